@@ -1,0 +1,203 @@
+//! Scenario files: loading, `--set` overrides, schema and validation.
+//!
+//! Every error names the file, the field path and what is allowed, e.g.
+//! `scenarios/x.toml: agents[1].lidar.beams = 0: must be 1..=512`.
+
+mod overrides;
+mod schema;
+mod validate;
+
+pub use overrides::Override;
+pub use schema::*;
+
+use std::path::{Path, PathBuf};
+
+/// Why a scenario could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Io {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML.
+    #[error("{file}: invalid TOML: {message}")]
+    Syntax { file: PathBuf, message: String },
+    /// A field is unknown, missing or of the wrong type.
+    #[error("{file}: {field}: {message}")]
+    Schema {
+        file: PathBuf,
+        field: String,
+        message: String,
+    },
+    /// A field holds a value outside what is allowed.
+    #[error("{file}: {field} = {value}: {rule}{}", if *.from_set { " (set by --set)" } else { "" })]
+    Invalid {
+        file: PathBuf,
+        field: String,
+        value: String,
+        rule: String,
+        from_set: bool,
+    },
+    /// A `--set` argument is malformed or addresses nothing.
+    #[error("--set {arg}: {message}")]
+    BadOverride { arg: String, message: String },
+}
+
+/// Reads, overrides and validates a scenario file.
+pub fn load(file: &Path, overrides: &[String]) -> Result<Scenario, ScenarioError> {
+    let text = std::fs::read_to_string(file).map_err(|source| ScenarioError::Io {
+        file: file.to_path_buf(),
+        source,
+    })?;
+    from_toml_str(&text, file, overrides)
+}
+
+/// Parses scenario text; `file` is only used in error messages.
+pub fn from_toml_str(
+    text: &str,
+    file: &Path,
+    overrides: &[String],
+) -> Result<Scenario, ScenarioError> {
+    let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| ScenarioError::Syntax {
+        file: file.to_path_buf(),
+        message: e.to_string().trim().replace('\n', " "),
+    })?;
+    let mut parsed = Vec::with_capacity(overrides.len());
+    for raw in overrides {
+        let ov = Override::parse(raw).map_err(|message| ScenarioError::BadOverride {
+            arg: raw.clone(),
+            message,
+        })?;
+        ov.apply(&mut doc).map_err(|message| ScenarioError::BadOverride {
+            arg: raw.clone(),
+            message,
+        })?;
+        parsed.push(ov);
+    }
+    let scenario: Scenario =
+        serde_path_to_error::deserialize(toml::Value::Table(doc)).map_err(|e| {
+            let field = e.path().to_string();
+            let message = e.into_inner().to_string().trim().replace('\n', " ");
+            let from_set = parsed.iter().any(|o| field.starts_with(&o.path) || o.path.starts_with(&field));
+            ScenarioError::Schema {
+                file: file.to_path_buf(),
+                field,
+                message: if from_set {
+                    format!("{message} (set by --set)")
+                } else {
+                    message
+                },
+            }
+        })?;
+    validate::validate(&scenario).map_err(|v| ScenarioError::Invalid {
+        file: file.to_path_buf(),
+        from_set: parsed.iter().any(|o| o.path == v.field),
+        field: v.field,
+        value: v.value,
+        rule: v.rule,
+    })?;
+    Ok(scenario)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+        [world]
+        seed = 3
+        layout = "intersection"
+        traffic_density = 20.0
+        distractor_share = 0.3
+        frame_rate_hz = 10.0
+        frames = 5
+
+        [[agents]]
+        name = "car"
+        kind = "vehicle"
+        ego = true
+        lane = 0
+        start_m = 50.0
+        speed_mps = 8.0
+        [agents.lidar]
+        mount = { z = 1.9 }
+        beams = 32
+        vertical_fov_deg = [-25.0, 5.0]
+        horizontal_fov_deg = 360.0
+        azimuth_steps = 512
+        max_range_m = 100.0
+
+        [[agents]]
+        name = "rsu"
+        kind = "rsu"
+        position = [12.0, 12.0]
+        yaw_deg = 225.0
+        [agents.lidar]
+        mount = { z = 5.5, pitch_deg = 10.0 }
+        beams = 64
+        vertical_fov_deg = [-30.0, 10.0]
+        horizontal_fov_deg = 100.0
+        azimuth_steps = 512
+        max_range_m = 120.0
+    "#;
+
+    fn parse(text: &str, sets: &[&str]) -> Result<Scenario, String> {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        from_toml_str(text, Path::new("scenarios/x.toml"), &sets).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn minimal_scenario_loads() {
+        let s = parse(MINIMAL, &[]).unwrap();
+        assert_eq!(s.agents.len(), 2);
+        assert_eq!(s.ego_index(), 0);
+        assert_eq!(s.world.roadside_density, 40.0);
+        assert_eq!(s.frame_time_us(3), 300_000);
+    }
+
+    #[test]
+    fn out_of_range_value_names_file_field_and_rule() {
+        let text = MINIMAL.replace("beams = 64", "beams = 0");
+        assert_eq!(
+            parse(&text, &[]).unwrap_err(),
+            "scenarios/x.toml: agents[1].lidar.beams = 0: must be 1..=512"
+        );
+    }
+
+    #[test]
+    fn set_goes_through_the_same_validation() {
+        assert_eq!(
+            parse(MINIMAL, &["agents[1].lidar.beams=0"]).unwrap_err(),
+            "scenarios/x.toml: agents[1].lidar.beams = 0: must be 1..=512 (set by --set)"
+        );
+        let s = parse(MINIMAL, &["world.seed=99", "world.frames=7"]).unwrap();
+        assert_eq!((s.world.seed, s.world.frames), (99, 7));
+    }
+
+    #[test]
+    fn unknown_key_is_rejected_with_its_path() {
+        let text = MINIMAL.replace("frames = 5", "frames = 5\nfrmaes = 6");
+        let err = parse(&text, &[]).unwrap_err();
+        assert!(err.starts_with("scenarios/x.toml: world.frmaes: unknown field `frmaes`"), "{err}");
+        let err = parse(MINIMAL, &["agents[0].lidar.bems=3"]).unwrap_err();
+        assert!(err.starts_with("scenarios/x.toml: agents[0].lidar.bems: unknown field `bems`"), "{err}");
+        assert!(err.ends_with("(set by --set)"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_and_bad_override_are_reported() {
+        let err = parse(MINIMAL, &["world.seed=abc"]).unwrap_err();
+        assert!(err.starts_with("scenarios/x.toml: world.seed: invalid type"), "{err}");
+        assert_eq!(
+            parse(MINIMAL, &["agents[9].lane=1"]).unwrap_err(),
+            "--set agents[9].lane=1: agents[9]: index out of range (agents has 2 entries)"
+        );
+        assert_eq!(
+            parse(MINIMAL, &["world.seed"]).unwrap_err(),
+            "--set world.seed: expected key.path=value"
+        );
+    }
+}

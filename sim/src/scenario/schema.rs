@@ -1,0 +1,232 @@
+//! The scenario file's typed schema.
+//!
+//! A scenario describes one experiment: the world (seed, layout, traffic), the
+//! agents with their sensors, and the channel and model settings. Every table
+//! rejects unknown keys, so a typo is an error rather than a silently ignored
+//! setting. Angles are degrees here (user-facing); the simulator converts them
+//! to radians.
+
+use serde::{Deserialize, Serialize};
+
+/// A whole scenario file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// The synthetic world every agent senses.
+    pub world: WorldConfig,
+    /// Vehicles and roadside units; exactly one is the ego.
+    pub agents: Vec<AgentConfig>,
+    /// Communication settings (filled by the communication issue).
+    #[serde(default)]
+    pub channel: ChannelConfig,
+    /// Perception model settings (filled by the perception issues).
+    #[serde(default)]
+    pub model: ModelConfig,
+}
+
+/// Road layout families.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// Two crossing two-lane-per-direction roads (DAIR-V2X style).
+    Intersection,
+    /// One long three-lane-per-direction road.
+    Straight,
+    /// A 3 x 3 grid of one-lane-per-direction streets with buildings in the blocks.
+    GridTown,
+}
+
+impl Layout {
+    /// Name as written in scenario files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Intersection => "intersection",
+            Layout::Straight => "straight",
+            Layout::GridTown => "grid_town",
+        }
+    }
+}
+
+/// The world: deterministic from `seed` and the frame index.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldConfig {
+    /// Seed of every random draw in the world and the sensors.
+    pub seed: u64,
+    /// Road layout.
+    pub layout: Layout,
+    /// Moving vehicles per kilometre of lane (0..=120).
+    pub traffic_density: f64,
+    /// Objects per kilometre of curb, parked vehicles or distractors (0..=150).
+    #[serde(default = "default_roadside_density")]
+    pub roadside_density: f64,
+    /// Share of roadside objects that are distractors (containers, kiosks, hedges)
+    /// rather than parked vehicles (0..=1).
+    pub distractor_share: f64,
+    /// Whether blocks hold buildings (occluders).
+    #[serde(default = "default_true")]
+    pub buildings: bool,
+    /// Frames per second (10 Hz in DAIR-V2X and OPV2V).
+    pub frame_rate_hz: f64,
+    /// Number of frames in a run.
+    pub frames: u64,
+}
+
+fn default_roadside_density() -> f64 {
+    40.0
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// Agent kinds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AgentKind {
+    /// A connected vehicle driving in a lane.
+    Vehicle,
+    /// A roadside unit standing on a pole.
+    Rsu,
+}
+
+/// One agent: where it is, how it moves, what it senses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    /// Unique name, used in file names, reports and service names.
+    pub name: String,
+    /// Vehicle or roadside unit.
+    pub kind: AgentKind,
+    /// Whether this agent is the ego (the receiver that fuses and is evaluated).
+    #[serde(default)]
+    pub ego: bool,
+    /// Vehicles: index of the lane it drives in (see docs/architecture.md for each layout's lanes).
+    #[serde(default)]
+    pub lane: Option<usize>,
+    /// Vehicles: distance along the lane at frame 0, metres.
+    #[serde(default)]
+    pub start_m: Option<f64>,
+    /// Vehicles: constant speed, metres per second; traffic in its lane moves with it.
+    #[serde(default)]
+    pub speed_mps: Option<f64>,
+    /// RSUs: position of the pole on the ground, world metres [x, y].
+    #[serde(default)]
+    pub position: Option<[f64; 2]>,
+    /// RSUs: heading of the unit, degrees counter-clockwise from world +x.
+    #[serde(default)]
+    pub yaw_deg: Option<f64>,
+    /// The LiDAR, if the agent has one.
+    #[serde(default)]
+    pub lidar: Option<LidarSpec>,
+    /// Cameras, in order (up to 8).
+    #[serde(default)]
+    pub cameras: Vec<CameraSpec>,
+}
+
+/// Where a sensor sits on its agent: translation in the agent frame (x forward,
+/// y left, z up from the ground) and orientation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Mount {
+    /// Forward offset, metres.
+    #[serde(default)]
+    pub x: f64,
+    /// Leftward offset, metres.
+    #[serde(default)]
+    pub y: f64,
+    /// Height above the ground, metres.
+    pub z: f64,
+    /// Rotation about the agent's up axis, degrees, counter-clockwise.
+    #[serde(default)]
+    pub yaw_deg: f64,
+    /// Rotation about the sensor's left axis, degrees; positive tilts the sensor down.
+    #[serde(default)]
+    pub pitch_deg: f64,
+    /// Rotation about the sensor's forward axis, degrees.
+    #[serde(default)]
+    pub roll_deg: f64,
+}
+
+/// A spinning (or solid-state, when the horizontal FOV is below 360 deg) LiDAR.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LidarSpec {
+    /// Pose on the agent.
+    pub mount: Mount,
+    /// Number of beams (rows), evenly spaced over the vertical FOV.
+    pub beams: u32,
+    /// Lowest and highest beam elevation, degrees.
+    pub vertical_fov_deg: [f64; 2],
+    /// Horizontal field of view, degrees, centred on the sensor's forward axis.
+    pub horizontal_fov_deg: f64,
+    /// Azimuth steps (columns) over the horizontal FOV.
+    pub azimuth_steps: u32,
+    /// Maximum range, metres.
+    pub max_range_m: f64,
+    /// Standard deviation of Gaussian range noise, metres.
+    #[serde(default)]
+    pub range_noise_m: f64,
+    /// Probability that a return is dropped.
+    #[serde(default)]
+    pub dropout: f64,
+}
+
+/// A pinhole camera.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// Name, unique within the agent (e.g. "front").
+    pub name: String,
+    /// Pose on the agent.
+    pub mount: Mount,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Horizontal field of view, degrees.
+    pub hfov_deg: f64,
+}
+
+/// Channel settings. The communication issue fills this table; until then it
+/// must be empty.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelConfig {}
+
+/// Model profiles (design.md section 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Profile {
+    /// Sized to train on a 2-core CPU.
+    #[default]
+    Cpu,
+    /// The paper's shapes.
+    Paper,
+}
+
+/// Model settings. The perception issues add fields here.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Model size profile.
+    #[serde(default)]
+    pub profile: Profile,
+}
+
+impl Scenario {
+    /// Index of the ego agent (validation guarantees exactly one).
+    pub fn ego_index(&self) -> usize {
+        self.agents.iter().position(|a| a.ego).unwrap_or(0)
+    }
+
+    /// Index of the agent called `name`.
+    pub fn agent_index(&self, name: &str) -> Option<usize> {
+        self.agents.iter().position(|a| a.name == name)
+    }
+
+    /// Simulated capture time of `frame`, microseconds since the run started.
+    pub fn frame_time_us(&self, frame: u64) -> u64 {
+        (frame as f64 * 1e6 / self.world.frame_rate_hz).round() as u64
+    }
+}

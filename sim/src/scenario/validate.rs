@@ -1,0 +1,176 @@
+//! Range and consistency checks of a typed scenario. The first failure is
+//! reported with its field path, the offending value and the rule.
+
+use super::schema::*;
+use crate::roads::RoadNetwork;
+
+/// One failed check.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Failure {
+    pub field: String,
+    pub value: String,
+    pub rule: String,
+}
+
+type Check = Result<(), Failure>;
+
+fn fail(field: impl Into<String>, value: impl ToString, rule: impl Into<String>) -> Failure {
+    Failure {
+        field: field.into(),
+        value: value.to_string(),
+        rule: rule.into(),
+    }
+}
+
+fn int_in(field: &str, v: u64, lo: u64, hi: u64) -> Check {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(fail(field, v, format!("must be {lo}..={hi}")))
+    }
+}
+
+/// Inclusive float range; NaN fails.
+fn float_in(field: &str, v: f64, lo: f64, hi: f64) -> Check {
+    if v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(fail(field, v, format!("must be {lo}..={hi}")))
+    }
+}
+
+/// Float range open at the bottom: lo < v <= hi.
+fn float_above(field: &str, v: f64, lo: f64, hi: f64) -> Check {
+    if v > lo && v <= hi {
+        Ok(())
+    } else {
+        Err(fail(field, v, format!("must be > {lo} and <= {hi}")))
+    }
+}
+
+/// Checks every field of `s`; returns the first failure.
+pub fn validate(s: &Scenario) -> Check {
+    let w = &s.world;
+    int_in("world.frames", w.frames, 1, 1_000_000)?;
+    float_above("world.frame_rate_hz", w.frame_rate_hz, 0.0, 100.0)?;
+    float_in("world.traffic_density", w.traffic_density, 0.0, 120.0)?;
+    float_in("world.roadside_density", w.roadside_density, 0.0, 150.0)?;
+    float_in("world.distractor_share", w.distractor_share, 0.0, 1.0)?;
+
+    if s.agents.is_empty() || s.agents.len() > 16 {
+        return Err(fail("agents", s.agents.len(), "must hold 1..=16 agents"));
+    }
+    let egos = s.agents.iter().filter(|a| a.ego).count();
+    if egos != 1 {
+        return Err(fail("agents", format!("{egos} egos"), "exactly one agent must have ego = true"));
+    }
+    let roads = RoadNetwork::new(w.layout);
+    for (i, a) in s.agents.iter().enumerate() {
+        let p = format!("agents[{i}]");
+        if a.name.is_empty() || !a.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            return Err(fail(format!("{p}.name"), format!("{:?}", a.name), "must be non-empty ASCII letters, digits, '_' or '-'"));
+        }
+        if let Some(j) = s.agents[..i].iter().position(|b| b.name == a.name) {
+            return Err(fail(format!("{p}.name"), format!("{:?}", a.name), format!("must be unique (agents[{j}] has it too)")));
+        }
+        validate_placement(s, &roads, i)?;
+        if a.lidar.is_none() && a.cameras.is_empty() {
+            return Err(fail(format!("{p}.lidar"), "none", "an agent needs a LiDAR or at least one camera"));
+        }
+        if let Some(l) = &a.lidar {
+            validate_lidar(&format!("{p}.lidar"), l)?;
+        }
+        if a.cameras.len() > 8 {
+            return Err(fail(format!("{p}.cameras"), a.cameras.len(), "must hold at most 8 cameras"));
+        }
+        for (k, c) in a.cameras.iter().enumerate() {
+            let cp = format!("{p}.cameras[{k}]");
+            if c.name.is_empty() || !c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {
+                return Err(fail(format!("{cp}.name"), format!("{:?}", c.name), "must be non-empty ASCII letters, digits, '_' or '-'"));
+            }
+            if a.cameras[..k].iter().any(|o| o.name == c.name) {
+                return Err(fail(format!("{cp}.name"), format!("{:?}", c.name), "must be unique within the agent"));
+            }
+            validate_mount(&format!("{cp}.mount"), &c.mount)?;
+            int_in(&format!("{cp}.width"), c.width as u64, 8, 4096)?;
+            int_in(&format!("{cp}.height"), c.height as u64, 8, 4096)?;
+            float_above(&format!("{cp}.hfov_deg"), c.hfov_deg, 1.0, 170.0)?;
+        }
+    }
+    Ok(())
+}
+
+fn validate_placement(s: &Scenario, roads: &RoadNetwork, i: usize) -> Check {
+    let a = &s.agents[i];
+    let p = format!("agents[{i}]");
+    match a.kind {
+        AgentKind::Vehicle => {
+            for (name, present) in [("position", a.position.is_some()), ("yaw_deg", a.yaw_deg.is_some())] {
+                if present {
+                    return Err(fail(format!("{p}.{name}"), "set", "only roadside units have a position/yaw_deg; vehicles use lane, start_m, speed_mps"));
+                }
+            }
+            let lanes = roads.lanes().len();
+            let lane = a.lane.ok_or_else(|| fail(format!("{p}.lane"), "missing", format!("vehicles need a lane 0..={} ({} layout)", lanes - 1, s.world.layout.name())))?;
+            int_in(&format!("{p}.lane"), lane as u64, 0, lanes as u64 - 1)?;
+            let length = roads.lanes()[lane].length();
+            let start = a.start_m.unwrap_or(0.0);
+            float_in(&format!("{p}.start_m"), start, 0.0, length)?;
+            let speed = a.speed_mps.unwrap_or(0.0);
+            float_in(&format!("{p}.speed_mps"), speed, 0.0, 40.0)?;
+            for (j, b) in s.agents[..i].iter().enumerate() {
+                if b.kind != AgentKind::Vehicle || b.lane != Some(lane) {
+                    continue;
+                }
+                if b.speed_mps.unwrap_or(0.0) != speed {
+                    return Err(fail(format!("{p}.speed_mps"), speed, format!("must equal agents[{j}].speed_mps ({}) since both drive in lane {lane}", b.speed_mps.unwrap_or(0.0))));
+                }
+                let gap = (b.start_m.unwrap_or(0.0) - start).abs();
+                if gap < 12.0 {
+                    return Err(fail(format!("{p}.start_m"), start, format!("must be at least 12 m from agents[{j}] in the same lane")));
+                }
+            }
+        }
+        AgentKind::Rsu => {
+            for (name, present) in [("lane", a.lane.is_some()), ("start_m", a.start_m.is_some()), ("speed_mps", a.speed_mps.is_some())] {
+                if present {
+                    return Err(fail(format!("{p}.{name}"), "set", "roadside units stand still; use position and yaw_deg"));
+                }
+            }
+            let pos = a.position.ok_or_else(|| fail(format!("{p}.position"), "missing", "roadside units need position = [x, y]"))?;
+            for (k, v) in pos.iter().enumerate() {
+                float_in(&format!("{p}.position[{k}]"), *v, -500.0, 500.0)?;
+            }
+            float_in(&format!("{p}.yaw_deg"), a.yaw_deg.unwrap_or(0.0), -360.0, 360.0)?;
+        }
+    }
+    Ok(())
+}
+
+fn validate_mount(p: &str, m: &Mount) -> Check {
+    float_in(&format!("{p}.x"), m.x, -20.0, 20.0)?;
+    float_in(&format!("{p}.y"), m.y, -20.0, 20.0)?;
+    float_in(&format!("{p}.z"), m.z, 0.1, 30.0)?;
+    float_in(&format!("{p}.yaw_deg"), m.yaw_deg, -360.0, 360.0)?;
+    float_in(&format!("{p}.pitch_deg"), m.pitch_deg, -90.0, 90.0)?;
+    float_in(&format!("{p}.roll_deg"), m.roll_deg, -180.0, 180.0)
+}
+
+fn validate_lidar(p: &str, l: &LidarSpec) -> Check {
+    validate_mount(&format!("{p}.mount"), &l.mount)?;
+    int_in(&format!("{p}.beams"), l.beams as u64, 1, 512)?;
+    let [lo, hi] = l.vertical_fov_deg;
+    float_in(&format!("{p}.vertical_fov_deg[0]"), lo, -90.0, 90.0)?;
+    float_in(&format!("{p}.vertical_fov_deg[1]"), hi, -90.0, 90.0)?;
+    if hi < lo || (hi == lo && l.beams > 1) {
+        return Err(fail(format!("{p}.vertical_fov_deg"), format!("[{lo}, {hi}]"), "must be [lowest, highest] with lowest < highest (equal only for one beam)"));
+    }
+    float_above(&format!("{p}.horizontal_fov_deg"), l.horizontal_fov_deg, 0.0, 360.0)?;
+    int_in(&format!("{p}.azimuth_steps"), l.azimuth_steps as u64, 1, 8192)?;
+    float_above(&format!("{p}.max_range_m"), l.max_range_m, 0.0, 500.0)?;
+    float_in(&format!("{p}.range_noise_m"), l.range_noise_m, 0.0, 1.0)?;
+    if !(l.dropout >= 0.0 && l.dropout < 1.0) {
+        return Err(fail(format!("{p}.dropout"), l.dropout, "must be >= 0 and < 1"));
+    }
+    Ok(())
+}

@@ -1,0 +1,3 @@
+//! One module per `v2x` subcommand.
+
+pub mod sim;

@@ -1,0 +1,5 @@
+//! The `v2x` command-line orchestrator's logic; `main.rs` only parses
+//! arguments and calls into here.
+
+pub mod commands;
+pub mod frame_range;
