@@ -75,8 +75,15 @@ const SUN: [f64; 3] = [0.42, 0.30, 0.86];
 const SKY_HORIZON: [f64; 3] = [0.80, 0.85, 0.92];
 const SKY_ZENITH: [f64; 3] = [0.38, 0.55, 0.85];
 
+/// Linear 0..=1 -> 8-bit gamma 2.2, through a table (a powf per channel was a
+/// fifth of the render time).
 fn to_srgb(v: f64) -> u8 {
-    (v.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0 + 0.5) as u8
+    const STEPS: usize = 4096;
+    static TABLE: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    let table = TABLE.get_or_init(|| {
+        (0..=STEPS).map(|i| ((i as f64 / STEPS as f64).powf(1.0 / 2.2) * 255.0 + 0.5) as u8).collect()
+    });
+    table[(v.clamp(0.0, 1.0) * STEPS as f64 + 0.5) as usize]
 }
 
 /// Renders `scene` through a camera whose optical frame maps to the world by
@@ -101,9 +108,12 @@ pub fn render(
     let rot = optical_to_world.rotation.to_rotation_matrix();
     let sun = Vector3::from(SUN).normalize();
     let mut caster = scene.caster();
-    for v in 0..h {
-        for u in 0..w {
-            let local = intr.ray(u as f64 + 0.5, v as f64 + 0.5);
+    // Unnormalised optical-frame ray components per column and row.
+    let xs: Vec<f64> = (0..w).map(|u| (u as f64 + 0.5 - intr.cx) / intr.fx).collect();
+    let ys: Vec<f64> = (0..h).map(|v| (v as f64 + 0.5 - intr.cy) / intr.fy).collect();
+    for (v, &y) in ys.iter().enumerate() {
+        for (u, &x) in xs.iter().enumerate() {
+            let local = Vector3::new(x, y, 1.0) / (x * x + y * y + 1.0).sqrt();
             let d = rot * local;
             let i = v * w + u;
             let color = match caster.cast(&origin, &d, FAR, own_body) {

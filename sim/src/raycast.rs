@@ -10,7 +10,7 @@ use crate::objects::{Object, ObjectId};
 use nalgebra::Vector3;
 
 /// Edge of one grid cell, metres.
-const CELL: f64 = 4.0;
+const CELL: f64 = 16.0;
 /// Ignore hits closer than this (a ray leaving a surface must not hit it again).
 const T_MIN: f64 = 1e-6;
 
@@ -44,6 +44,8 @@ struct PreparedBox {
     half: Vector3<f64>,
     cos: f64,
     sin: f64,
+    /// Radius of the footprint's circumcircle, for a cheap 2D reject.
+    radius: f64,
     id: ObjectId,
 }
 
@@ -55,8 +57,17 @@ impl PreparedBox {
             half: Vector3::from(o.geom.size) / 2.0,
             cos,
             sin,
+            radius: (o.geom.size[0].powi(2) + o.geom.size[1].powi(2)).sqrt() / 2.0,
             id: o.id,
         }
+    }
+
+    /// Whether the ray's ground projection passes farther from the box centre
+    /// than its circumradius (so it cannot hit). `inv_len2` is 1 / |d_xy|.
+    #[inline]
+    fn misses_circle(&self, o: &Vector3<f64>, d: &Vector3<f64>, inv_len2: f64) -> bool {
+        let (rx, ry) = (self.center.x - o.x, self.center.y - o.y);
+        (d.x * ry - d.y * rx).abs() * inv_len2 > self.radius
     }
 
     /// Footprint bounding rectangle (min x, min y, max x, max y).
@@ -132,6 +143,8 @@ pub struct Scene {
     dims: [usize; 2],
     cell_start: Vec<u32>,
     cell_items: Vec<u32>,
+    /// Highest box top registered in each cell: a ray passing above it skips the cell.
+    cell_top: Vec<f64>,
 }
 
 /// Per-caller scratch (so a scene can be shared by threads, each with its own).
@@ -183,12 +196,15 @@ impl Scene {
         }
         let mut fill = counts.clone();
         let mut items = vec![0u32; *counts.last().unwrap_or(&0) as usize];
+        let mut cell_top = vec![0.0f64; dims[0] * dims[1]];
         for (bi, r) in ranges.iter().enumerate() {
+            let b_top = boxes[bi].center.z + boxes[bi].half.z;
             for cy in r[1]..=r[3] {
                 for cx in r[0]..=r[2] {
                     let c = cy * dims[0] + cx;
                     items[fill[c] as usize] = bi as u32;
                     fill[c] += 1;
+                    cell_top[c] = cell_top[c].max(b_top);
                 }
             }
         }
@@ -199,6 +215,7 @@ impl Scene {
             dims,
             cell_start: counts,
             cell_items: items,
+            cell_top,
         }
     }
 
@@ -310,10 +327,19 @@ impl Caster<'_> {
                 t_next[axis] = (lo[axis] + cell[axis] as f64 * CELL - o[axis]) / d[axis];
             }
         }
+        let len2 = (d.x * d.x + d.y * d.y).sqrt();
+        let inv_len2 = if len2 > 1e-12 { 1.0 / len2 } else { 0.0 };
         let mut best: Option<(f64, u8, usize)> = None;
+        let mut t_enter = t_start;
         loop {
             let c = cell[1] as usize * scene.dims[0] + cell[0] as usize;
-            let (a, b) = (scene.cell_start[c] as usize, scene.cell_start[c + 1] as usize);
+            let t_exit = t_next[0].min(t_next[1]);
+            let z_low = o.z + d.z * if d.z < 0.0 { t_exit.min(t_end) } else { t_enter };
+            let (a, b) = if z_low > scene.cell_top[c] {
+                (0, 0)
+            } else {
+                (scene.cell_start[c] as usize, scene.cell_start[c + 1] as usize)
+            };
             for &bi in &scene.cell_items[a..b] {
                 let bi = bi as usize;
                 if self.stamps[bi] == self.stamp {
@@ -321,7 +347,7 @@ impl Caster<'_> {
                 }
                 self.stamps[bi] = self.stamp;
                 let bx = &scene.boxes[bi];
-                if Some(bx.id) == ignore {
+                if Some(bx.id) == ignore || bx.misses_circle(o, d, inv_len2) {
                     continue;
                 }
                 let limit = best.map_or(t_max, |h| h.0);
@@ -329,10 +355,10 @@ impl Caster<'_> {
                     best = Some((t, face, bi));
                 }
             }
-            let t_exit = t_next[0].min(t_next[1]);
             if best.is_some_and(|h| h.0 <= t_exit) || t_exit >= t_end {
                 break;
             }
+            t_enter = t_exit;
             let axis = if t_next[0] < t_next[1] { 0 } else { 1 };
             cell[axis] += step[axis];
             if cell[axis] < 0 || cell[axis] >= scene.dims[axis] as i64 {
