@@ -21,7 +21,9 @@ pub fn parse_frames(text: &str, frames: u64) -> Result<Range<u64>, String> {
         return Err(format!("--frames {text}: empty range"));
     }
     if range.end > frames {
-        return Err(format!("--frames {text}: beyond the scenario's world.frames = {frames} (frames are 0..{frames})"));
+        return Err(format!(
+            "--frames {text}: beyond the scenario's world.frames = {frames} (frames are 0..{frames})"
+        ));
     }
     Ok(range)
 }

@@ -7,7 +7,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "v2x", version, about = "Multi-agent cooperative perception under emulated V2X links")]
+#[command(
+    name = "v2x",
+    version,
+    about = "Multi-agent cooperative perception under emulated V2X links"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -52,7 +56,15 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Sim { scenario, overrides, frames, out, bev_range, depth, threads } => {
+        Command::Sim {
+            scenario,
+            overrides,
+            frames,
+            out,
+            bev_range,
+            depth,
+            threads,
+        } => {
             if !(bev_range > 0.0 && bev_range <= 500.0) {
                 anyhow::bail!("--bev-range {bev_range}: must be > 0 and <= 500 metres");
             }
@@ -61,7 +73,10 @@ fn run(cli: Cli) -> Result<()> {
                 overrides: &overrides,
                 frames: frames.as_deref(),
                 out: &out,
-                options: sim::export::ExportOptions { bev_half_extent_m: bev_range, depth },
+                options: sim::export::ExportOptions {
+                    bev_half_extent_m: bev_range,
+                    depth,
+                },
                 threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             };
             v2x::commands::sim::run(&args, |s| println!("{s}"))?;

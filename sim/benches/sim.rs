@@ -2,16 +2,16 @@
 //!
 //! `cargo bench -p sim --bench sim`
 
-use criterion::{criterion_group, criterion_main, Criterion};
-use std::hint::black_box;
+use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::Vector3;
-use sim::camera::{render, Intrinsics};
+use sim::camera::{Intrinsics, render};
 use sim::frames::{mount_to_agent, optical_to_body};
 use sim::ground_truth::vehicle_boxes_in_agent_frame;
 use sim::lidar::Lidar;
 use sim::raycast::Scene;
-use sim::rng::{stream_rng, Stream};
+use sim::rng::{Stream, stream_rng};
 use sim::{Scenario, World};
+use std::hint::black_box;
 use std::path::Path;
 
 /// dair_like with a 64-beam x 1024-step vehicle LiDAR and exactly 150 objects
@@ -38,13 +38,25 @@ fn benches(c: &mut Criterion) {
     let lidar = Lidar::new(&spec);
     let sensor_to_world = wf.agent_poses[ego] * mount_to_agent(&spec.mount);
     let own = wf.agent_body(ego).map(|o| o.id);
-    eprintln!("scene: {} objects; scan: {} beams x {} steps", wf.objects.len(), spec.beams, spec.azimuth_steps);
+    eprintln!(
+        "scene: {} objects; scan: {} beams x {} steps",
+        wf.objects.len(),
+        spec.beams,
+        spec.azimuth_steps
+    );
 
     let mut g = c.benchmark_group("lidar_64x1024");
     g.sample_size(20);
     g.bench_function("grid_index", |b| {
         b.iter(|| {
-            let mut rng = stream_rng(1, Stream::SensorNoise { agent: 0, sensor: 0, frame: 10 });
+            let mut rng = stream_rng(
+                1,
+                Stream::SensorNoise {
+                    agent: 0,
+                    sensor: 0,
+                    frame: 10,
+                },
+            );
             black_box(lidar.scan(&scene, &wf.objects, world.roads(), &sensor_to_world, own, &mut rng))
         })
     });
@@ -54,15 +66,28 @@ fn benches(c: &mut Criterion) {
     let dirs: Vec<Vector3<f64>> = lidar
         .elevations()
         .iter()
-        .flat_map(|&el| lidar.azimuths().iter().map(move |&az| Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin())))
+        .flat_map(|&el| {
+            lidar
+                .azimuths()
+                .iter()
+                .map(move |&az| Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()))
+        })
         .map(|d| rot * d)
         .collect();
     g.bench_function("brute_force_rays_only", |b| {
-        b.iter(|| dirs.iter().filter(|d| scene.cast_brute_force(&origin, d, spec.max_range_m, own).is_some()).count())
+        b.iter(|| {
+            dirs.iter()
+                .filter(|d| scene.cast_brute_force(&origin, d, spec.max_range_m, own).is_some())
+                .count()
+        })
     });
     g.bench_function("grid_index_rays_only", |b| {
         let mut caster = scene.caster();
-        b.iter(|| dirs.iter().filter(|d| caster.cast(&origin, d, spec.max_range_m, own).is_some()).count())
+        b.iter(|| {
+            dirs.iter()
+                .filter(|d| caster.cast(&origin, d, spec.max_range_m, own).is_some())
+                .count()
+        })
     });
     g.finish();
 
@@ -72,10 +97,23 @@ fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("camera");
     g.sample_size(20);
     g.bench_function("render_320x240", |b| {
-        b.iter(|| black_box(render(&scene, &wf.objects, world.roads(), &intr, &optical_to_world, own)))
+        b.iter(|| {
+            black_box(render(
+                &scene,
+                &wf.objects,
+                world.roads(),
+                &intr,
+                &optical_to_world,
+                own,
+            ))
+        })
     });
     // The shipped dair_like traffic (denser than the 150-object scene).
-    let shipped = sim::scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"), &[]).unwrap();
+    let shipped = sim::scenario::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+        &[],
+    )
+    .unwrap();
     let shipped_world = World::new(&shipped);
     let swf = shipped_world.frame(10);
     let sscene = Scene::new(&swf.objects);
@@ -92,7 +130,9 @@ fn benches(c: &mut Criterion) {
         b.iter(|| {
             f = (f + 1) % s.world.frames;
             let wf = world.frame(f);
-            let boxes: usize = (0..s.agents.len()).map(|a| vehicle_boxes_in_agent_frame(&wf, a).len()).sum();
+            let boxes: usize = (0..s.agents.len())
+                .map(|a| vehicle_boxes_in_agent_frame(&wf, a).len())
+                .sum();
             black_box((wf, boxes))
         })
     });

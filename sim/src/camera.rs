@@ -81,7 +81,9 @@ fn to_srgb(v: f64) -> u8 {
     const STEPS: usize = 4096;
     static TABLE: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
     let table = TABLE.get_or_init(|| {
-        (0..=STEPS).map(|i| ((i as f64 / STEPS as f64).powf(1.0 / 2.2) * 255.0 + 0.5) as u8).collect()
+        (0..=STEPS)
+            .map(|i| ((i as f64 / STEPS as f64).powf(1.0 / 2.2) * 255.0 + 0.5) as u8)
+            .collect()
     });
     table[(v.clamp(0.0, 1.0) * STEPS as f64 + 0.5) as usize]
 }
@@ -159,13 +161,20 @@ mod tests {
         // left, at 0.5 m height is 1 m below the camera: optical (x, y, z) = (-2, 1, 20).
         // u = 160 * -2 / 20 + 160 = 144, v = 160 * 1 / 20 + 120 = 128.
         let k = Intrinsics::from_hfov(320, 240, 90.0);
-        let mount = Mount { z: 1.5, ..Default::default() };
+        let mount = Mount {
+            z: 1.5,
+            ..Default::default()
+        };
         let opt_to_world = ground_pose(0.0, 0.0, 0.0) * mount_to_agent(&mount) * optical_to_body();
         let p = opt_to_world.inverse() * Point3::new(20.0, 2.0, 0.5);
         let [u, v] = k.project(&p).unwrap();
         assert!((u - 144.0).abs() < 1e-9 && (v - 128.0).abs() < 1e-9, "({u}, {v})");
         // Yawed 90 deg left, the same point must be seen from a camera rotated with it.
-        let mount = Mount { z: 1.5, yaw_deg: 90.0, ..Default::default() };
+        let mount = Mount {
+            z: 1.5,
+            yaw_deg: 90.0,
+            ..Default::default()
+        };
         let opt_to_world = mount_to_agent(&mount) * optical_to_body();
         let p = opt_to_world.inverse() * Point3::new(2.0, 20.0, 0.5);
         let [u, v] = k.project(&p).unwrap();
@@ -190,7 +199,10 @@ mod tests {
         let scene = Scene::new(&objects);
         let roads = RoadNetwork::new(Layout::Intersection);
         let k = Intrinsics::from_hfov(320, 240, 90.0);
-        let mount = Mount { z: 1.6, ..Default::default() };
+        let mount = Mount {
+            z: 1.6,
+            ..Default::default()
+        };
         let opt_to_world = mount_to_agent(&mount) * optical_to_body();
         let img = render(&scene, &objects, &roads, &k, &opt_to_world, None);
         let (mut u0, mut v0, mut u1, mut v1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
@@ -202,7 +214,8 @@ mod tests {
         let (mut pu0, mut pv0, mut pu1, mut pv1) = (usize::MAX, usize::MAX, 0, 0);
         for v in 0..240 {
             for u in 0..320 {
-                let inside = (u as f64 + 0.5) > u0 && (u as f64 + 0.5) < u1 && (v as f64 + 0.5) > v0 && (v as f64 + 0.5) < v1;
+                let inside =
+                    (u as f64 + 0.5) > u0 && (u as f64 + 0.5) < u1 && (v as f64 + 0.5) > v0 && (v as f64 + 0.5) < v1;
                 if img.instance[v * 320 + u] == 9 {
                     count += 1;
                     assert!(inside, "pixel ({u}, {v}) outside the corner hull box");
@@ -213,7 +226,13 @@ mod tests {
         }
         assert!(count > 500);
         // The instance box spans the projected corners to within one pixel.
-        assert!((pu0 as f64 - u0).abs() <= 1.0 && (pu1 as f64 + 1.0 - u1).abs() <= 1.0, "u {pu0}..{pu1} vs {u0}..{u1}");
-        assert!((pv0 as f64 - v0).abs() <= 1.0 && (pv1 as f64 + 1.0 - v1).abs() <= 1.0, "v {pv0}..{pv1} vs {v0}..{v1}");
+        assert!(
+            (pu0 as f64 - u0).abs() <= 1.0 && (pu1 as f64 + 1.0 - u1).abs() <= 1.0,
+            "u {pu0}..{pu1} vs {u0}..{u1}"
+        );
+        assert!(
+            (pv0 as f64 - v0).abs() <= 1.0 && (pv1 as f64 + 1.0 - v1).abs() <= 1.0,
+            "v {pv0}..{pv1} vs {v0}..{v1}"
+        );
     }
 }

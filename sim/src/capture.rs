@@ -2,12 +2,12 @@
 //! computed from (scenario, agent, frame) alone so an agent process needs
 //! nothing else. [`Simulator`] caches the seed-dependent world.
 
-use crate::camera::{render, CameraImage, Intrinsics};
+use crate::camera::{CameraImage, Intrinsics, render};
 use crate::frames::{mount_to_agent, optical_to_body};
 use crate::ground_truth::{Observation, SensorRef};
 use crate::lidar::{Lidar, PointCloud};
 use crate::raycast::Scene;
-use crate::rng::{stream_rng, Stream};
+use crate::rng::{Stream, stream_rng};
 use crate::scenario::Scenario;
 use crate::world::{World, WorldFrame};
 use nalgebra::Isometry3;
@@ -51,7 +51,11 @@ impl AgentCapture {
             out.push(Observation::from_labels(self.agent, SensorRef::Lidar, &l.cloud.labels));
         }
         for (k, c) in self.cameras.iter().enumerate() {
-            out.push(Observation::from_labels(self.agent, SensorRef::Camera(k), &c.image.instance));
+            out.push(Observation::from_labels(
+                self.agent,
+                SensorRef::Camera(k),
+                &c.image.instance,
+            ));
         }
         out
     }
@@ -70,7 +74,11 @@ impl Simulator {
     pub fn new(scenario: &Scenario) -> Simulator {
         Simulator {
             world: World::new(scenario),
-            lidars: scenario.agents.iter().map(|a| a.lidar.as_ref().map(Lidar::new)).collect(),
+            lidars: scenario
+                .agents
+                .iter()
+                .map(|a| a.lidar.as_ref().map(Lidar::new))
+                .collect(),
             scenario: scenario.clone(),
         }
     }
@@ -98,7 +106,9 @@ impl Simulator {
     /// What every agent senses in `wf`, sharing one spatial index.
     pub fn capture_all(&self, wf: &WorldFrame) -> Vec<AgentCapture> {
         let scene = Scene::new(&wf.objects);
-        (0..self.scenario.agents.len()).map(|a| self.capture(wf, &scene, a)).collect()
+        (0..self.scenario.agents.len())
+            .map(|a| self.capture(wf, &scene, a))
+            .collect()
     }
 
     /// What agent `agent` senses in `wf`, given the frame's scene.
@@ -107,19 +117,23 @@ impl Simulator {
         let pose = wf.agent_poses[agent];
         let own = wf.agent_body(agent).map(|o| o.id);
         let roads = self.world.roads();
-        let lidar = cfg.lidar.as_ref().zip(self.lidars[agent].as_ref()).map(|(spec, model)| {
-            let sensor_to_agent = mount_to_agent(&spec.mount);
-            let mut rng = stream_rng(
-                self.scenario.world.seed,
-                Stream::SensorNoise {
-                    agent: agent as u32,
-                    sensor: 0,
-                    frame: wf.frame,
-                },
-            );
-            let cloud = model.scan(scene, &wf.objects, roads, &(pose * sensor_to_agent), own, &mut rng);
-            LidarCapture { sensor_to_agent, cloud }
-        });
+        let lidar = cfg
+            .lidar
+            .as_ref()
+            .zip(self.lidars[agent].as_ref())
+            .map(|(spec, model)| {
+                let sensor_to_agent = mount_to_agent(&spec.mount);
+                let mut rng = stream_rng(
+                    self.scenario.world.seed,
+                    Stream::SensorNoise {
+                        agent: agent as u32,
+                        sensor: 0,
+                        frame: wf.frame,
+                    },
+                );
+                let cloud = model.scan(scene, &wf.objects, roads, &(pose * sensor_to_agent), own, &mut rng);
+                LidarCapture { sensor_to_agent, cloud }
+            });
         let cameras = cfg
             .cameras
             .iter()
@@ -143,5 +157,71 @@ impl Simulator {
             lidar,
             cameras,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn dair(sets: &[&str]) -> Scenario {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        crate::scenario::load(&file, &sets).unwrap()
+    }
+
+    fn bytes(c: &AgentCapture) -> (Vec<u8>, Vec<u8>) {
+        let l = c.lidar.as_ref().unwrap();
+        let pts: Vec<u8> = l.cloud.points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+        let img: Vec<u8> = c.cameras.iter().flat_map(|k| k.image.rgb.clone()).collect();
+        (pts, img)
+    }
+
+    #[test]
+    fn same_seed_and_frame_give_identical_bytes_and_other_seeds_differ() {
+        let s = dair(&[]);
+        let a = Simulator::new(&s).capture_agent(1, 12);
+        let b = Simulator::new(&s).capture_agent(1, 12);
+        assert_eq!(bytes(&a), bytes(&b));
+        assert_eq!(
+            a.lidar.as_ref().unwrap().cloud.labels,
+            b.lidar.as_ref().unwrap().cloud.labels
+        );
+        // One agent alone equals the same agent captured together with the others.
+        let sim = Simulator::new(&s);
+        let all = sim.capture_all(&sim.frame(12));
+        assert_eq!(bytes(&all[1]), bytes(&a));
+        let other = Simulator::new(&dair(&["world.seed=2025"])).capture_agent(1, 12);
+        let (pa, ia) = bytes(&a);
+        let (po, io) = bytes(&other);
+        assert_ne!(pa, po);
+        assert_ne!(ia, io);
+        let later = Simulator::new(&s).capture_agent(0, 13);
+        assert_ne!(bytes(&later), bytes(&Simulator::new(&s).capture_agent(0, 12)));
+    }
+
+    #[test]
+    fn observations_match_labels_and_instance_images() {
+        let s = dair(&[]);
+        let c = Simulator::new(&s).capture_agent(0, 0);
+        let obs = c.observations();
+        assert_eq!(obs.len(), 2);
+        let lidar_total: u32 = obs[0].counts.values().sum();
+        let non_ground = c
+            .lidar
+            .as_ref()
+            .unwrap()
+            .cloud
+            .labels
+            .iter()
+            .filter(|&&l| l != 0)
+            .count();
+        assert_eq!(lidar_total as usize, non_ground);
+        let img = &c.cameras[0].image;
+        let cam_total: u32 = obs[1].counts.values().sum();
+        assert_eq!(cam_total as usize, img.instance.iter().filter(|&&i| i != 0).count());
+        assert!(!obs[0].counts.contains_key(&1), "the ego does not see its own body");
+        assert_eq!(img.instance.len(), (img.width * img.height) as usize);
     }
 }

@@ -4,7 +4,7 @@
 
 use crate::capture::Simulator;
 use crate::frame_truth::FrameTruth;
-use crate::viz::{draw_bev, write_depth_png, write_rgb_png, BevView, PngError};
+use crate::viz::{BevView, PngError, draw_bev, write_depth_png, write_rgb_png};
 use std::path::{Path, PathBuf};
 
 /// What to write besides the defaults.
@@ -72,7 +72,12 @@ pub fn frame_dir(out: &Path, frame: u64) -> PathBuf {
 }
 
 /// Simulates `frame` and writes its files under `out/frame_NNNNNN/`.
-pub fn export_frame(sim: &Simulator, frame: u64, out: &Path, opts: &ExportOptions) -> Result<FrameSummary, ExportError> {
+pub fn export_frame(
+    sim: &Simulator,
+    frame: u64,
+    out: &Path,
+    opts: &ExportOptions,
+) -> Result<FrameSummary, ExportError> {
     let scenario = sim.scenario();
     let dir = frame_dir(out, frame);
     let io = |path: &Path| {
@@ -88,9 +93,19 @@ pub fn export_frame(sim: &Simulator, frame: u64, out: &Path, opts: &ExportOption
         let agent = &scenario.agents[cap.agent].name;
         for cam in &cap.cameras {
             let img = &cam.image;
-            write_rgb_png(&dir.join(format!("{agent}_{}.png", cam.name)), img.width, img.height, &img.rgb)?;
+            write_rgb_png(
+                &dir.join(format!("{agent}_{}.png", cam.name)),
+                img.width,
+                img.height,
+                &img.rgb,
+            )?;
             if opts.depth {
-                write_depth_png(&dir.join(format!("{agent}_{}_depth.png", cam.name)), img.width, img.height, &img.depth)?;
+                write_depth_png(
+                    &dir.join(format!("{agent}_{}_depth.png", cam.name)),
+                    img.width,
+                    img.height,
+                    &img.depth,
+                )?;
             }
             images += 1;
         }
@@ -111,7 +126,11 @@ pub fn export_frame(sim: &Simulator, frame: u64, out: &Path, opts: &ExportOption
         vehicles,
         evaluable,
         distractors: wf.objects.iter().filter(|o| o.class.is_distractor()).count(),
-        points: captures.iter().filter_map(|c| c.lidar.as_ref()).map(|l| l.cloud.len()).sum(),
+        points: captures
+            .iter()
+            .filter_map(|c| c.lidar.as_ref())
+            .map(|l| l.cloud.len())
+            .sum(),
         images,
         dir,
     })

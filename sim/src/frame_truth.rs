@@ -4,7 +4,7 @@
 
 use crate::capture::AgentCapture;
 use crate::frames::yaw_of;
-use crate::ground_truth::{is_evaluable, vehicle_boxes_in_agent_frame, world_box, GtBox, Observation, SensorRef};
+use crate::ground_truth::{GtBox, Observation, SensorRef, is_evaluable, vehicle_boxes_in_agent_frame, world_box};
 use crate::objects::ObjectClass;
 use crate::scenario::{AgentKind, Scenario};
 use crate::world::WorldFrame;
@@ -108,7 +108,10 @@ impl FrameTruth {
                         z: p.translation.vector.z,
                         yaw: yaw_of(p),
                     },
-                    lidar_points: captures.get(i).and_then(|c| c.lidar.as_ref()).map_or(0, |l| l.cloud.len()),
+                    lidar_points: captures
+                        .get(i)
+                        .and_then(|c| c.lidar.as_ref())
+                        .map_or(0, |l| l.cloud.len()),
                 }
             })
             .collect();

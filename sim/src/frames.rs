@@ -58,7 +58,11 @@ mod tests {
 
     #[test]
     fn pitch_down_points_forward_axis_below_horizon() {
-        let m = Mount { z: 5.0, pitch_deg: 30.0, ..Default::default() };
+        let m = Mount {
+            z: 5.0,
+            pitch_deg: 30.0,
+            ..Default::default()
+        };
         let d = mount_to_agent(&m).rotation * Vector3::x();
         assert!((d.z + 0.5).abs() < 1e-12);
         assert!((d.x - 3f64.sqrt() / 2.0).abs() < 1e-12);

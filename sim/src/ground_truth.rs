@@ -131,7 +131,17 @@ mod tests {
 
     #[test]
     fn boxes_round_trip_agent_world_agent() {
-        let b = GtBox { id: 3, class: ObjectClass::Car, x: 12.5, y: -3.25, z: 0.8, l: 4.5, w: 1.8, h: 1.6, yaw: 2.9 };
+        let b = GtBox {
+            id: 3,
+            class: ObjectClass::Car,
+            x: 12.5,
+            y: -3.25,
+            z: 0.8,
+            l: 4.5,
+            w: 1.8,
+            h: 1.6,
+            yaw: 2.9,
+        };
         for (ax, ay, ayaw) in [(0.0, 0.0, 0.0), (105.3, -47.1, 2.2), (-3.0, 88.0, -3.1)] {
             let agent_to_world = ground_pose(ax, ay, ayaw);
             let w = transform_box(&b, &agent_to_world);

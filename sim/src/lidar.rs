@@ -45,12 +45,20 @@ impl Lidar {
         let [lo, hi] = spec.vertical_fov_deg.map(f64::to_radians);
         let beams = spec.beams as usize;
         let elevations = (0..beams)
-            .map(|b| if beams == 1 { (lo + hi) / 2.0 } else { lo + (hi - lo) * b as f64 / (beams - 1) as f64 })
+            .map(|b| {
+                if beams == 1 {
+                    (lo + hi) / 2.0
+                } else {
+                    lo + (hi - lo) * b as f64 / (beams - 1) as f64
+                }
+            })
             .collect();
         // Column 0 at the left edge (+FOV/2), centres of equal azimuth steps.
         let fov = spec.horizontal_fov_deg.to_radians();
         let steps = spec.azimuth_steps as usize;
-        let azimuths = (0..steps).map(|i| fov / 2.0 - (i as f64 + 0.5) * fov / steps as f64).collect();
+        let azimuths = (0..steps)
+            .map(|i| fov / 2.0 - (i as f64 + 0.5) * fov / steps as f64)
+            .collect();
         Lidar {
             spec: spec.clone(),
             elevations,
@@ -99,7 +107,11 @@ impl Lidar {
                 };
                 // Draws happen for every return, so dropout does not shift later noise.
                 let drop: f64 = rng.random();
-                let dr = if self.spec.range_noise_m > 0.0 { noise.sample(rng) } else { 0.0 };
+                let dr = if self.spec.range_noise_m > 0.0 {
+                    noise.sample(rng)
+                } else {
+                    0.0
+                };
                 let jitter: f64 = rng.random_range(-0.03..0.03);
                 if drop < self.spec.dropout {
                     continue;
@@ -109,7 +121,9 @@ impl Lidar {
                 let look = appearance(objects, roads, &hit);
                 let cos_inc = hit.normal.dot(&d).abs();
                 let intensity = (look.reflectivity * (0.35 + 0.65 * cos_inc) + jitter).clamp(0.0, 1.0);
-                cloud.points.push([p.x as f32, p.y as f32, p.z as f32, intensity as f32]);
+                cloud
+                    .points
+                    .push([p.x as f32, p.y as f32, p.z as f32, intensity as f32]);
                 cloud.labels.push(match hit.target {
                     Target::Ground => 0,
                     Target::Object(i) => objects[i].id,
@@ -124,12 +138,15 @@ impl Lidar {
 mod tests {
     use super::*;
     use crate::objects::{BoxGeom, ObjectClass};
-    use crate::rng::{stream_rng, Stream};
+    use crate::rng::{Stream, stream_rng};
     use crate::scenario::{Layout, Mount};
 
     fn spec(hfov: f64, beams: u32) -> LidarSpec {
         LidarSpec {
-            mount: Mount { z: 2.0, ..Default::default() },
+            mount: Mount {
+                z: 2.0,
+                ..Default::default()
+            },
             beams,
             vertical_fov_deg: [-20.0, 5.0],
             horizontal_fov_deg: hfov,
@@ -154,7 +171,14 @@ mod tests {
     fn scan(spec: &LidarSpec, objects: &[Object], pose: Isometry3<f64>) -> PointCloud {
         let roads = RoadNetwork::new(Layout::Intersection);
         let scene = Scene::new(objects);
-        let rng = &mut stream_rng(1, Stream::SensorNoise { agent: 0, sensor: 0, frame: 0 });
+        let rng = &mut stream_rng(
+            1,
+            Stream::SensorNoise {
+                agent: 0,
+                sensor: 0,
+                frame: 0,
+            },
+        );
         Lidar::new(spec).scan(&scene, objects, &roads, &pose, None, rng)
     }
 
@@ -174,7 +198,10 @@ mod tests {
             assert!((x * x + y * y + z * z).sqrt() <= 80.0 + 1e-3);
         }
         assert!(cloud.labels.contains(&5));
-        assert!(!cloud.labels.contains(&7), "the car behind the sensor is outside the 100 deg FOV");
+        assert!(
+            !cloud.labels.contains(&7),
+            "the car behind the sensor is outside the 100 deg FOV"
+        );
     }
 
     #[test]

@@ -65,10 +65,16 @@ fn object(o: &Object, hit: &Hit) -> Appearance {
             let wheel_r = if o.class == ObjectClass::Truck { 0.5 } else { 0.34 };
             let axle = l / 2.0 - if o.class == ObjectClass::Truck { 1.4 } else { 0.85 };
             if side && zb < 2.0 * wheel_r && ((p.x.abs() - axle).powi(2) + (zb - wheel_r).powi(2)).sqrt() < wheel_r {
-                return Appearance { albedo: [0.04, 0.04, 0.04], reflectivity: 0.05 };
+                return Appearance {
+                    albedo: [0.04, 0.04, 0.04],
+                    reflectivity: 0.05,
+                };
             }
             if (side || end) && zb < 0.12 {
-                return Appearance { albedo: [0.05, 0.05, 0.05], reflectivity: 0.05 };
+                return Appearance {
+                    albedo: [0.05, 0.05, 0.05],
+                    reflectivity: 0.05,
+                };
             }
             // Glass band; trucks have it only on the cab at the front.
             let in_band = zb > 0.58 * h && zb < 0.9 * h && (side || end);
@@ -77,46 +83,92 @@ fn object(o: &Object, hit: &Hit) -> Appearance {
                 _ => in_band && (end || p.x.abs() < l / 2.0 - 0.35),
             };
             if glass {
-                Appearance { albedo: [0.08, 0.10, 0.13], reflectivity: 0.08 }
+                Appearance {
+                    albedo: [0.08, 0.10, 0.13],
+                    reflectivity: 0.08,
+                }
             } else if end && zb > 0.3 * h && zb < 0.45 * h && p.y.abs() > w / 2.0 - 0.4 {
                 // Lights: white in front, red at the back.
-                let albedo = if hit.face == 1 { [0.95, 0.95, 0.85] } else { [0.8, 0.05, 0.05] };
-                Appearance { albedo, reflectivity: 0.9 }
+                let albedo = if hit.face == 1 {
+                    [0.95, 0.95, 0.85]
+                } else {
+                    [0.8, 0.05, 0.05]
+                };
+                Appearance {
+                    albedo,
+                    reflectivity: 0.9,
+                }
             } else {
-                Appearance { albedo: rgb(o.color, if top { 0.9 } else { 1.0 }), reflectivity: 0.55 }
+                Appearance {
+                    albedo: rgb(o.color, if top { 0.9 } else { 1.0 }),
+                    reflectivity: 0.55,
+                }
             }
         }
         ObjectClass::Container => {
             // Vertical corrugation ribs every 0.3 m along the long faces.
             let along = if side { p.x } else { p.y };
-            let rib = if (along / 0.15).floor().rem_euclid(2.0) == 0.0 { 1.0 } else { 0.72 };
+            let rib = if (along / 0.15).floor().rem_euclid(2.0) == 0.0 {
+                1.0
+            } else {
+                0.72
+            };
             let band = if zb > h - 0.15 || zb < 0.15 { 0.6 } else { 1.0 };
-            Appearance { albedo: rgb(o.color, rib * band), reflectivity: 0.45 }
+            Appearance {
+                albedo: rgb(o.color, rib * band),
+                reflectivity: 0.45,
+            }
         }
         ObjectClass::Kiosk => {
             if zb > 0.8 * h && !top {
-                return Appearance { albedo: [0.1, 0.35, 0.75], reflectivity: 0.4 };
+                return Appearance {
+                    albedo: [0.1, 0.35, 0.75],
+                    reflectivity: 0.4,
+                };
             }
             if end && zb > 0.35 * h && zb < 0.72 * h && p.y.abs() < w / 2.0 - 0.3 {
-                return Appearance { albedo: [0.12, 0.12, 0.1], reflectivity: 0.1 };
+                return Appearance {
+                    albedo: [0.12, 0.12, 0.1],
+                    reflectivity: 0.1,
+                };
             }
-            Appearance { albedo: rgb(o.color, 1.0), reflectivity: 0.35 }
+            Appearance {
+                albedo: rgb(o.color, 1.0),
+                reflectivity: 0.35,
+            }
         }
         ObjectClass::Hedge => {
             let q = |v: f64| (v / 0.18).floor() as i64;
             let n = hash_noise(q(p.x), q(p.y), q(p.z));
-            Appearance { albedo: rgb(o.color, 0.55 + 0.6 * n), reflectivity: 0.15 }
+            Appearance {
+                albedo: rgb(o.color, 0.55 + 0.6 * n),
+                reflectivity: 0.15,
+            }
         }
         ObjectClass::Building => {
             if top {
-                return Appearance { albedo: [0.35, 0.35, 0.36], reflectivity: 0.25 };
+                return Appearance {
+                    albedo: [0.35, 0.35, 0.36],
+                    reflectivity: 0.25,
+                };
             }
             let along = if side { p.x + l / 2.0 } else { p.y + w / 2.0 };
-            let window = zb > 1.0 && zb.rem_euclid(3.2) > 1.0 && zb.rem_euclid(3.2) < 2.3 && along.rem_euclid(3.0) > 0.8 && along.rem_euclid(3.0) < 2.2 && zb < h - 0.8;
+            let window = zb > 1.0
+                && zb.rem_euclid(3.2) > 1.0
+                && zb.rem_euclid(3.2) < 2.3
+                && along.rem_euclid(3.0) > 0.8
+                && along.rem_euclid(3.0) < 2.2
+                && zb < h - 0.8;
             if window {
-                Appearance { albedo: [0.15, 0.2, 0.28], reflectivity: 0.1 }
+                Appearance {
+                    albedo: [0.15, 0.2, 0.28],
+                    reflectivity: 0.1,
+                }
             } else {
-                Appearance { albedo: rgb(o.color, 1.0), reflectivity: 0.3 }
+                Appearance {
+                    albedo: rgb(o.color, 1.0),
+                    reflectivity: 0.3,
+                }
             }
         }
     }

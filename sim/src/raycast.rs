@@ -74,14 +74,23 @@ impl PreparedBox {
     fn aabb(&self) -> [f64; 4] {
         let ex = self.half.x * self.cos.abs() + self.half.y * self.sin.abs();
         let ey = self.half.x * self.sin.abs() + self.half.y * self.cos.abs();
-        [self.center.x - ex, self.center.y - ey, self.center.x + ex, self.center.y + ey]
+        [
+            self.center.x - ex,
+            self.center.y - ey,
+            self.center.x + ex,
+            self.center.y + ey,
+        ]
     }
 
     /// Slab test in the box frame: entry distance and face, if the ray enters
     /// the box at T_MIN < t < t_max. Rays starting inside the box miss it.
     fn intersect(&self, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64) -> Option<(f64, u8)> {
         let rel = o - self.center;
-        let lo = Vector3::new(self.cos * rel.x + self.sin * rel.y, -self.sin * rel.x + self.cos * rel.y, rel.z);
+        let lo = Vector3::new(
+            self.cos * rel.x + self.sin * rel.y,
+            -self.sin * rel.x + self.cos * rel.y,
+            rel.z,
+        );
         let ld = Vector3::new(self.cos * d.x + self.sin * d.y, -self.sin * d.x + self.cos * d.y, d.z);
         let mut t_near = f64::NEG_INFINITY;
         let mut t_far = f64::INFINITY;
@@ -253,7 +262,13 @@ impl Scene {
     }
 
     /// Reference cast: tests every box. `d` must be a unit vector.
-    pub fn cast_brute_force(&self, o: &Vector3<f64>, d: &Vector3<f64>, t_max: f64, ignore: Option<ObjectId>) -> Option<Hit> {
+    pub fn cast_brute_force(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+        ignore: Option<ObjectId>,
+    ) -> Option<Hit> {
         let mut best: Option<(f64, u8, usize)> = None;
         for (i, b) in self.boxes.iter().enumerate() {
             if Some(b.id) == ignore {
@@ -420,7 +435,10 @@ mod tests {
         assert!((h.t - 2.0 * 2f64.sqrt()).abs() < 1e-12);
         assert!((h.local - Vector3::new(2.0, 0.0, 0.0)).norm() < 1e-12);
         assert!(scene.caster().cast(&o, &d, 2.0, None).is_none(), "beyond max range");
-        assert!(scene.caster().cast(&o, &Vector3::x(), 100.0, None).is_none(), "parallel to ground");
+        assert!(
+            scene.caster().cast(&o, &Vector3::x(), 100.0, None).is_none(),
+            "parallel to ground"
+        );
     }
 
     #[test]
@@ -454,15 +472,28 @@ mod tests {
                     rng.random_range(-80.0..80.0),
                     rng.random_range(-80.0..80.0),
                     rng.random_range(-3.2..3.2),
-                    [rng.random_range(1.0..12.0), rng.random_range(1.0..3.0), rng.random_range(1.0..20.0)],
+                    [
+                        rng.random_range(1.0..12.0),
+                        rng.random_range(1.0..3.0),
+                        rng.random_range(1.0..20.0),
+                    ],
                 )
             })
             .collect();
         let scene = Scene::new(&objects);
         let mut c = scene.caster();
         for _ in 0..20000 {
-            let o = Vector3::new(rng.random_range(-100.0..100.0), rng.random_range(-100.0..100.0), rng.random_range(0.1..25.0));
-            let d = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-0.6..0.3)).normalize();
+            let o = Vector3::new(
+                rng.random_range(-100.0..100.0),
+                rng.random_range(-100.0..100.0),
+                rng.random_range(0.1..25.0),
+            );
+            let d = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.6..0.3),
+            )
+            .normalize();
             let a = c.cast(&o, &d, 150.0, Some(5));
             let b = scene.cast_brute_force(&o, &d, 150.0, Some(5));
             match (a, b) {

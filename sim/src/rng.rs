@@ -36,11 +36,7 @@ pub fn stream_rng(seed: u64, stream: Stream) -> SimRng {
     let words: [u64; 4] = match stream {
         Stream::Layout => [1, 0, 0, 0],
         Stream::Lane(lane) => [2, lane as u64, 0, 0],
-        Stream::SensorNoise {
-            agent,
-            sensor,
-            frame,
-        } => [3, agent as u64, sensor as u64, frame],
+        Stream::SensorNoise { agent, sensor, frame } => [3, agent as u64, sensor as u64, frame],
     };
     let mut h = splitmix64(seed);
     for w in words {

@@ -141,7 +141,10 @@ impl Lane {
     /// World position at distance `s` (wrapped into the lane).
     pub fn point_at(&self, s: f64) -> [f64; 2] {
         let s = s.rem_euclid(self.length);
-        [self.start[0] + self.direction[0] * s, self.start[1] + self.direction[1] * s]
+        [
+            self.start[0] + self.direction[0] * s,
+            self.start[1] + self.direction[1] * s,
+        ]
     }
 }
 
@@ -269,9 +272,10 @@ impl RoadNetwork {
     /// Whether a rectangle touches any road's corridor (asphalt, parking strip
     /// and sidewalk) grown by `margin`.
     pub fn touches_corridor(&self, r: &Rect, margin: f64) -> bool {
-        self.roads
-            .iter()
-            .any(|road| road.footprint(road.half_width() + PARKING_WIDTH + SIDEWALK_WIDTH + margin).overlaps(r))
+        self.roads.iter().any(|road| {
+            road.footprint(road.half_width() + PARKING_WIDTH + SIDEWALK_WIDTH + margin)
+                .overlaps(r)
+        })
     }
 
     /// The ground material at world point (x, y).
@@ -330,7 +334,10 @@ mod tests {
         assert_eq!(n.junctions().len(), 1);
         let l0 = &n.lanes()[0];
         assert_eq!(l0.direction, [1.0, 0.0]);
-        assert!((l0.start[1] + 1.75).abs() < 1e-12, "forward lane is right of centreline");
+        assert!(
+            (l0.start[1] + 1.75).abs() < 1e-12,
+            "forward lane is right of centreline"
+        );
         let l2 = &n.lanes()[2];
         assert_eq!(l2.direction, [-1.0, 0.0]);
         assert!((l2.start[1] - 1.75).abs() < 1e-12);
@@ -361,7 +368,11 @@ mod tests {
         assert_eq!(n.surface_at(50.0, -8.0), Surface::Parking);
         assert_eq!(n.surface_at(50.0, 11.0), Surface::Sidewalk);
         assert_eq!(n.surface_at(50.0, 30.0), Surface::Verge);
-        assert_eq!(n.surface_at(1.0, 0.15), Surface::Asphalt, "no markings inside the junction");
+        assert_eq!(
+            n.surface_at(1.0, 0.15),
+            Surface::Asphalt,
+            "no markings inside the junction"
+        );
         // dashed separator at 3.5 m: paint for 3 m of every 9 m
         assert_eq!(n.surface_at(28.0, 3.5), Surface::WhiteMarking);
         assert_eq!(n.surface_at(35.0, 3.5), Surface::Asphalt);

@@ -7,7 +7,7 @@
 //! never reverse. Because positions are a closed-form function of time, any
 //! process can compute frame f without simulating frames 0..f.
 
-use crate::objects::{sample_color, sample_size, sample_vehicle_class, ObjectClass};
+use crate::objects::{ObjectClass, sample_color, sample_size, sample_vehicle_class};
 use crate::rng::SimRng;
 use rand::Rng;
 
@@ -75,12 +75,12 @@ pub fn populate_lane(
             let color = sample_color(rng, class);
             let half = size[0] / 2.0;
             let s = cursor + half;
-            let blocked = reserved.iter().any(|r| {
-                circular_distance(r.s0, s, length) < half + r.length / 2.0 + MIN_CLEARANCE + SPAWN_GAP
-            });
-            let wraps_into_first = vehicles.first().is_some_and(|f: &LaneVehicle| {
-                s + half + MIN_CLEARANCE + SPAWN_GAP > f.s0 - f.size[0] / 2.0 + length
-            });
+            let blocked = reserved
+                .iter()
+                .any(|r| circular_distance(r.s0, s, length) < half + r.length / 2.0 + MIN_CLEARANCE + SPAWN_GAP);
+            let wraps_into_first = vehicles
+                .first()
+                .is_some_and(|f: &LaneVehicle| s + half + MIN_CLEARANCE + SPAWN_GAP > f.s0 - f.size[0] / 2.0 + length);
             if s + half > length || wraps_into_first {
                 break;
             }
@@ -102,10 +102,7 @@ pub fn populate_lane(
         }
     }
     assign_amplitudes(&mut vehicles, length, flow_speed, reserved);
-    LaneTraffic {
-        flow_speed,
-        vehicles,
-    }
+    LaneTraffic { flow_speed, vehicles }
 }
 
 /// Distance between two positions on a circular lane.
@@ -148,7 +145,7 @@ fn assign_amplitudes(vehicles: &mut [LaneVehicle], length: f64, flow_speed: f64,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::{stream_rng, Stream};
+    use crate::rng::{Stream, stream_rng};
 
     #[test]
     fn neighbours_never_touch_and_never_reverse() {

@@ -4,13 +4,12 @@
 
 use crate::frames::ground_pose;
 use crate::objects::{
-    sample_color, sample_distractor_class, sample_size, sample_vehicle_class, BoxGeom, Object, ObjectClass,
-    ObjectId,
+    BoxGeom, Object, ObjectClass, ObjectId, sample_color, sample_distractor_class, sample_size, sample_vehicle_class,
 };
-use crate::rng::{stream_rng, Stream};
-use crate::roads::{Rect, RoadNetwork, PARKING_WIDTH};
+use crate::rng::{Stream, stream_rng};
+use crate::roads::{PARKING_WIDTH, Rect, RoadNetwork};
 use crate::scenario::{AgentKind, Layout, Scenario};
-use crate::traffic::{populate_lane, LaneTraffic, Reserved};
+use crate::traffic::{LaneTraffic, Reserved, populate_lane};
 use nalgebra::Isometry3;
 use rand::Rng;
 
@@ -222,7 +221,10 @@ fn place_buildings(roads: &RoadNetwork, rng: &mut crate::rng::SimRng, next_id: &
         let size = sample_size(rng, ObjectClass::Building);
         let x = rng.random_range(ext.min[0]..ext.max[0]);
         let y = rng.random_range(ext.min[1]..ext.max[1]);
-        let rect = Rect::spanning([x - size[0] / 2.0, y - size[1] / 2.0], [x + size[0] / 2.0, y + size[1] / 2.0]);
+        let rect = Rect::spanning(
+            [x - size[0] / 2.0, y - size[1] / 2.0],
+            [x + size[0] / 2.0, y + size[1] / 2.0],
+        );
         if roads.touches_corridor(&rect, 1.5) || placed.iter().any(|p| p.grown(2.0).overlaps(&rect)) {
             continue;
         }
@@ -284,10 +286,11 @@ fn place_roadside(
                 let inside = ext.contains(x, y);
                 let clear_of_others = !out.iter().any(|o: &Object| o.geom.footprints_overlap(&geom));
                 let clear_of_other_roads = roads.roads().iter().all(|r| {
-                    std::ptr::eq(r, road) || !r.footprint(r.half_width() + 0.5).overlaps(&Rect::spanning(
-                        [x - size[0] / 2.0, y - size[0] / 2.0],
-                        [x + size[0] / 2.0, y + size[0] / 2.0],
-                    ))
+                    std::ptr::eq(r, road)
+                        || !r.footprint(r.half_width() + 0.5).overlaps(&Rect::spanning(
+                            [x - size[0] / 2.0, y - size[0] / 2.0],
+                            [x + size[0] / 2.0, y + size[0] / 2.0],
+                        ))
                 });
                 if clear_of_junctions && inside && clear_of_others && clear_of_other_roads {
                     out.push(Object {
@@ -342,7 +345,12 @@ mod tests {
             let movers: Vec<_> = fr.objects.iter().filter(|o| o.class.is_vehicle()).collect();
             for (i, a) in movers.iter().enumerate() {
                 for b in &movers[i + 1..] {
-                    assert!(!a.geom.footprints_overlap(&b.geom), "frame {f}: {} overlaps {}", a.id, b.id);
+                    assert!(
+                        !a.geom.footprints_overlap(&b.geom),
+                        "frame {f}: {} overlaps {}",
+                        a.id,
+                        b.id
+                    );
                 }
             }
         }
@@ -356,7 +364,12 @@ mod tests {
         assert!(count(ObjectClass::is_vehicle) > 20);
         assert!(count(ObjectClass::is_distractor) > 5);
         assert!(count(|c| c == ObjectClass::Building) > 10);
-        assert!(fr.objects.iter().any(|o| o.class.is_vehicle() && o.velocity == [0.0, 0.0]), "some parked");
+        assert!(
+            fr.objects
+                .iter()
+                .any(|o| o.class.is_vehicle() && o.velocity == [0.0, 0.0]),
+            "some parked"
+        );
         let ego = s.ego_index();
         assert_eq!(fr.agent_body(ego).unwrap().id, 1);
     }

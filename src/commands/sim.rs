@@ -2,8 +2,8 @@
 
 use crate::frame_range::parse_frames;
 use anyhow::{Context, Result};
-use sim::export::{export_frame, ExportOptions, FrameSummary};
 use sim::Simulator;
+use sim::export::{ExportOptions, FrameSummary, export_frame};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -28,7 +28,8 @@ pub fn run(args: &SimArgs, mut print: impl FnMut(&FrameSummary)) -> Result<Vec<F
         Some(text) => parse_frames(text, scenario.world.frames).map_err(anyhow::Error::msg)?,
         None => 0..scenario.world.frames,
     };
-    std::fs::create_dir_all(args.out).with_context(|| format!("{}: cannot create output directory", args.out.display()))?;
+    std::fs::create_dir_all(args.out)
+        .with_context(|| format!("{}: cannot create output directory", args.out.display()))?;
     let resolved = toml::to_string_pretty(&scenario).context("serialising the resolved scenario")?;
     std::fs::write(args.out.join("scenario.toml"), resolved)
         .with_context(|| format!("{}: cannot write scenario.toml", args.out.display()))?;
@@ -40,10 +41,16 @@ pub fn run(args: &SimArgs, mut print: impl FnMut(&FrameSummary)) -> Result<Vec<F
         for _ in 0..args.threads.max(1) {
             let tx = tx.clone();
             let (simulator, next, end) = (&simulator, &next, range.end);
-            s.spawn(move || loop {
-                let f = next.fetch_add(1, Ordering::Relaxed);
-                if f >= end || tx.send((f, export_frame(simulator, f, args.out, &args.options))).is_err() {
-                    break;
+            s.spawn(move || {
+                loop {
+                    let f = next.fetch_add(1, Ordering::Relaxed);
+                    if f >= end
+                        || tx
+                            .send((f, export_frame(simulator, f, args.out, &args.options)))
+                            .is_err()
+                    {
+                        break;
+                    }
                 }
             });
         }

@@ -56,11 +56,7 @@ pub fn load(file: &Path, overrides: &[String]) -> Result<Scenario, ScenarioError
 }
 
 /// Parses scenario text; `file` is only used in error messages.
-pub fn from_toml_str(
-    text: &str,
-    file: &Path,
-    overrides: &[String],
-) -> Result<Scenario, ScenarioError> {
+pub fn from_toml_str(text: &str, file: &Path, overrides: &[String]) -> Result<Scenario, ScenarioError> {
     let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| ScenarioError::Syntax {
         file: file.to_path_buf(),
         message: e.to_string().trim().replace('\n', " "),
@@ -77,21 +73,27 @@ pub fn from_toml_str(
         })?;
         parsed.push(ov);
     }
-    let scenario: Scenario =
-        serde_path_to_error::deserialize(toml::Value::Table(doc)).map_err(|e| {
-            let field = e.path().to_string();
-            let message = e.into_inner().to_string().trim().replace('\n', " ");
-            let from_set = parsed.iter().any(|o| field.starts_with(&o.path) || o.path.starts_with(&field));
-            ScenarioError::Schema {
-                file: file.to_path_buf(),
-                field,
-                message: if from_set {
-                    format!("{message} (set by --set)")
-                } else {
-                    message
-                },
-            }
-        })?;
+    let scenario: Scenario = serde_path_to_error::deserialize(toml::Value::Table(doc)).map_err(|e| {
+        let field = e.path().to_string();
+        let message = e.into_inner().to_string().trim().replace('\n', " ");
+        // The TOML deserializer may repeat the path we already print first.
+        let message = message
+            .strip_suffix(&format!(" in `{field}`"))
+            .map(str::to_string)
+            .unwrap_or(message);
+        let from_set = parsed
+            .iter()
+            .any(|o| field.starts_with(&o.path) || o.path.starts_with(&field));
+        ScenarioError::Schema {
+            file: file.to_path_buf(),
+            field,
+            message: if from_set {
+                format!("{message} (set by --set)")
+            } else {
+                message
+            },
+        }
+    })?;
     validate::validate(&scenario).map_err(|v| ScenarioError::Invalid {
         file: file.to_path_buf(),
         from_set: parsed.iter().any(|o| o.path == v.field),
@@ -181,9 +183,15 @@ mod tests {
     fn unknown_key_is_rejected_with_its_path() {
         let text = MINIMAL.replace("frames = 5", "frames = 5\nfrmaes = 6");
         let err = parse(&text, &[]).unwrap_err();
-        assert!(err.starts_with("scenarios/x.toml: world.frmaes: unknown field `frmaes`"), "{err}");
+        assert!(
+            err.starts_with("scenarios/x.toml: world.frmaes: unknown field `frmaes`"),
+            "{err}"
+        );
         let err = parse(MINIMAL, &["agents[0].lidar.bems=3"]).unwrap_err();
-        assert!(err.starts_with("scenarios/x.toml: agents[0].lidar.bems: unknown field `bems`"), "{err}");
+        assert!(
+            err.starts_with("scenarios/x.toml: agents[0].lidar.bems: unknown field `bems`"),
+            "{err}"
+        );
         assert!(err.ends_with("(set by --set)"), "{err}");
     }
 

@@ -58,8 +58,7 @@ impl Override {
                 doc.insert(first.clone(), self.value.clone());
                 return Ok(());
             }
-            doc.entry(first.clone())
-                .or_insert_with(|| Value::Table(Table::new()))
+            doc.entry(first.clone()).or_insert_with(|| Value::Table(Table::new()))
         };
         let mut walked = match &self.segments[0] {
             Segment::Key(k) => k.clone(),
@@ -76,9 +75,7 @@ impl Override {
                         table.insert(key.clone(), self.value.clone());
                         return Ok(());
                     }
-                    current = table
-                        .entry(key.clone())
-                        .or_insert_with(|| Value::Table(Table::new()));
+                    current = table.entry(key.clone()).or_insert_with(|| Value::Table(Table::new()));
                     walked = format!("{walked}.{key}");
                 }
                 Segment::Index(idx) => {
@@ -86,9 +83,9 @@ impl Override {
                         .as_array_mut()
                         .ok_or_else(|| format!("{walked}: is not an array, cannot index [{idx}]"))?;
                     let len = array.len();
-                    let slot = array.get_mut(*idx).ok_or_else(|| {
-                        format!("{walked}[{idx}]: index out of range ({walked} has {len} entries)")
-                    })?;
+                    let slot = array
+                        .get_mut(*idx)
+                        .ok_or_else(|| format!("{walked}[{idx}]: index out of range ({walked} has {len} entries)"))?;
                     if last {
                         *slot = self.value.clone();
                         return Ok(());
@@ -155,8 +152,14 @@ mod tests {
     fn sets_nested_and_indexed_values() {
         let mut d = doc();
         Override::parse("world.seed=42").unwrap().apply(&mut d).unwrap();
-        Override::parse("agents[1].lidar.beams=64").unwrap().apply(&mut d).unwrap();
-        Override::parse("world.layout=grid_town").unwrap().apply(&mut d).unwrap();
+        Override::parse("agents[1].lidar.beams=64")
+            .unwrap()
+            .apply(&mut d)
+            .unwrap();
+        Override::parse("world.layout=grid_town")
+            .unwrap()
+            .apply(&mut d)
+            .unwrap();
         assert_eq!(d["world"]["seed"].as_integer(), Some(42));
         assert_eq!(d["agents"][1]["lidar"]["beams"].as_integer(), Some(64));
         assert_eq!(d["world"]["layout"].as_str(), Some("grid_town"));

@@ -62,34 +62,72 @@ pub fn validate(s: &Scenario) -> Check {
     }
     let egos = s.agents.iter().filter(|a| a.ego).count();
     if egos != 1 {
-        return Err(fail("agents", format!("{egos} egos"), "exactly one agent must have ego = true"));
+        return Err(fail(
+            "agents",
+            format!("{egos} egos"),
+            "exactly one agent must have ego = true",
+        ));
     }
     let roads = RoadNetwork::new(w.layout);
     for (i, a) in s.agents.iter().enumerate() {
         let p = format!("agents[{i}]");
-        if a.name.is_empty() || !a.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
-            return Err(fail(format!("{p}.name"), format!("{:?}", a.name), "must be non-empty ASCII letters, digits, '_' or '-'"));
+        if a.name.is_empty()
+            || !a
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
+            return Err(fail(
+                format!("{p}.name"),
+                format!("{:?}", a.name),
+                "must be non-empty ASCII letters, digits, '_' or '-'",
+            ));
         }
         if let Some(j) = s.agents[..i].iter().position(|b| b.name == a.name) {
-            return Err(fail(format!("{p}.name"), format!("{:?}", a.name), format!("must be unique (agents[{j}] has it too)")));
+            return Err(fail(
+                format!("{p}.name"),
+                format!("{:?}", a.name),
+                format!("must be unique (agents[{j}] has it too)"),
+            ));
         }
         validate_placement(s, &roads, i)?;
         if a.lidar.is_none() && a.cameras.is_empty() {
-            return Err(fail(format!("{p}.lidar"), "none", "an agent needs a LiDAR or at least one camera"));
+            return Err(fail(
+                format!("{p}.lidar"),
+                "none",
+                "an agent needs a LiDAR or at least one camera",
+            ));
         }
         if let Some(l) = &a.lidar {
             validate_lidar(&format!("{p}.lidar"), l)?;
         }
         if a.cameras.len() > 8 {
-            return Err(fail(format!("{p}.cameras"), a.cameras.len(), "must hold at most 8 cameras"));
+            return Err(fail(
+                format!("{p}.cameras"),
+                a.cameras.len(),
+                "must hold at most 8 cameras",
+            ));
         }
         for (k, c) in a.cameras.iter().enumerate() {
             let cp = format!("{p}.cameras[{k}]");
-            if c.name.is_empty() || !c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-') {
-                return Err(fail(format!("{cp}.name"), format!("{:?}", c.name), "must be non-empty ASCII letters, digits, '_' or '-'"));
+            if c.name.is_empty()
+                || !c
+                    .name
+                    .chars()
+                    .all(|ch| ch.is_ascii_alphanumeric() || ch == '_' || ch == '-')
+            {
+                return Err(fail(
+                    format!("{cp}.name"),
+                    format!("{:?}", c.name),
+                    "must be non-empty ASCII letters, digits, '_' or '-'",
+                ));
             }
             if a.cameras[..k].iter().any(|o| o.name == c.name) {
-                return Err(fail(format!("{cp}.name"), format!("{:?}", c.name), "must be unique within the agent"));
+                return Err(fail(
+                    format!("{cp}.name"),
+                    format!("{:?}", c.name),
+                    "must be unique within the agent",
+                ));
             }
             validate_mount(&format!("{cp}.mount"), &c.mount)?;
             int_in(&format!("{cp}.width"), c.width as u64, 8, 4096)?;
@@ -107,11 +145,25 @@ fn validate_placement(s: &Scenario, roads: &RoadNetwork, i: usize) -> Check {
         AgentKind::Vehicle => {
             for (name, present) in [("position", a.position.is_some()), ("yaw_deg", a.yaw_deg.is_some())] {
                 if present {
-                    return Err(fail(format!("{p}.{name}"), "set", "only roadside units have a position/yaw_deg; vehicles use lane, start_m, speed_mps"));
+                    return Err(fail(
+                        format!("{p}.{name}"),
+                        "set",
+                        "only roadside units have a position/yaw_deg; vehicles use lane, start_m, speed_mps",
+                    ));
                 }
             }
             let lanes = roads.lanes().len();
-            let lane = a.lane.ok_or_else(|| fail(format!("{p}.lane"), "missing", format!("vehicles need a lane 0..={} ({} layout)", lanes - 1, s.world.layout.name())))?;
+            let lane = a.lane.ok_or_else(|| {
+                fail(
+                    format!("{p}.lane"),
+                    "missing",
+                    format!(
+                        "vehicles need a lane 0..={} ({} layout)",
+                        lanes - 1,
+                        s.world.layout.name()
+                    ),
+                )
+            })?;
             int_in(&format!("{p}.lane"), lane as u64, 0, lanes as u64 - 1)?;
             let length = roads.lanes()[lane].length();
             let start = a.start_m.unwrap_or(0.0);
@@ -123,21 +175,46 @@ fn validate_placement(s: &Scenario, roads: &RoadNetwork, i: usize) -> Check {
                     continue;
                 }
                 if b.speed_mps.unwrap_or(0.0) != speed {
-                    return Err(fail(format!("{p}.speed_mps"), speed, format!("must equal agents[{j}].speed_mps ({}) since both drive in lane {lane}", b.speed_mps.unwrap_or(0.0))));
+                    return Err(fail(
+                        format!("{p}.speed_mps"),
+                        speed,
+                        format!(
+                            "must equal agents[{j}].speed_mps ({}) since both drive in lane {lane}",
+                            b.speed_mps.unwrap_or(0.0)
+                        ),
+                    ));
                 }
                 let gap = (b.start_m.unwrap_or(0.0) - start).abs();
                 if gap < 12.0 {
-                    return Err(fail(format!("{p}.start_m"), start, format!("must be at least 12 m from agents[{j}] in the same lane")));
+                    return Err(fail(
+                        format!("{p}.start_m"),
+                        start,
+                        format!("must be at least 12 m from agents[{j}] in the same lane"),
+                    ));
                 }
             }
         }
         AgentKind::Rsu => {
-            for (name, present) in [("lane", a.lane.is_some()), ("start_m", a.start_m.is_some()), ("speed_mps", a.speed_mps.is_some())] {
+            for (name, present) in [
+                ("lane", a.lane.is_some()),
+                ("start_m", a.start_m.is_some()),
+                ("speed_mps", a.speed_mps.is_some()),
+            ] {
                 if present {
-                    return Err(fail(format!("{p}.{name}"), "set", "roadside units stand still; use position and yaw_deg"));
+                    return Err(fail(
+                        format!("{p}.{name}"),
+                        "set",
+                        "roadside units stand still; use position and yaw_deg",
+                    ));
                 }
             }
-            let pos = a.position.ok_or_else(|| fail(format!("{p}.position"), "missing", "roadside units need position = [x, y]"))?;
+            let pos = a.position.ok_or_else(|| {
+                fail(
+                    format!("{p}.position"),
+                    "missing",
+                    "roadside units need position = [x, y]",
+                )
+            })?;
             for (k, v) in pos.iter().enumerate() {
                 float_in(&format!("{p}.position[{k}]"), *v, -500.0, 500.0)?;
             }
@@ -163,7 +240,11 @@ fn validate_lidar(p: &str, l: &LidarSpec) -> Check {
     float_in(&format!("{p}.vertical_fov_deg[0]"), lo, -90.0, 90.0)?;
     float_in(&format!("{p}.vertical_fov_deg[1]"), hi, -90.0, 90.0)?;
     if hi < lo || (hi == lo && l.beams > 1) {
-        return Err(fail(format!("{p}.vertical_fov_deg"), format!("[{lo}, {hi}]"), "must be [lowest, highest] with lowest < highest (equal only for one beam)"));
+        return Err(fail(
+            format!("{p}.vertical_fov_deg"),
+            format!("[{lo}, {hi}]"),
+            "must be [lowest, highest] with lowest < highest (equal only for one beam)",
+        ));
     }
     float_above(&format!("{p}.horizontal_fov_deg"), l.horizontal_fov_deg, 0.0, 360.0)?;
     int_in(&format!("{p}.azimuth_steps"), l.azimuth_steps as u64, 1, 8192)?;

@@ -37,7 +37,12 @@ impl BevView {
 fn height_color(z: f64) -> [u8; 3] {
     // 0 m blue -> 1 m green -> 2 m yellow -> 3+ m red.
     let t = (z / 3.0).clamp(0.0, 1.0);
-    let stops = [[40.0, 120.0, 255.0], [40.0, 220.0, 90.0], [250.0, 230.0, 40.0], [255.0, 60.0, 40.0]];
+    let stops = [
+        [40.0, 120.0, 255.0],
+        [40.0, 220.0, 90.0],
+        [250.0, 230.0, 40.0],
+        [255.0, 60.0, 40.0],
+    ];
     let s = t * 3.0;
     let i = (s.floor() as usize).min(2);
     let f = s - i as f64;
@@ -77,7 +82,10 @@ pub fn draw_bev(
         }
     }
     let footprint_px = |corners: [[f64; 2]; 4]| -> Vec<[f64; 2]> {
-        corners.iter().map(|c| view.to_px(&(world_to_view * Point3::new(c[0], c[1], 0.0)))).collect()
+        corners
+            .iter()
+            .map(|c| view.to_px(&(world_to_view * Point3::new(c[0], c[1], 0.0))))
+            .collect()
     };
     for o in wf.objects.iter().filter(|o| o.class == ObjectClass::Building) {
         canvas.fill_polygon(&footprint_px(o.geom.footprint()), [70, 70, 78]);
@@ -122,7 +130,10 @@ pub fn draw_bev(
         let agent_to_view = world_to_view * wf.agent_poses[i];
         let c = view.to_px(&(agent_to_view * Point3::origin()));
         let r = 5.0;
-        canvas.fill_polygon(&[[c[0] - r, c[1]], [c[0], c[1] - r], [c[0] + r, c[1]], [c[0], c[1] + r]], [0, 230, 230]);
+        canvas.fill_polygon(
+            &[[c[0] - r, c[1]], [c[0], c[1] - r], [c[0] + r, c[1]], [c[0], c[1] + r]],
+            [0, 230, 230],
+        );
         for cam in &a.cameras {
             let mount = crate::frames::mount_to_agent(&cam.mount);
             let apex = agent_to_view * mount * Point3::origin();

@@ -31,7 +31,11 @@ impl Canvas {
         let n = (b[0] - a[0]).abs().max((b[1] - a[1]).abs()).ceil().clamp(1.0, 1e5) as usize;
         for i in 0..=n {
             let t = i as f64 / n as f64;
-            self.put((a[0] + (b[0] - a[0]) * t).round() as i64, (a[1] + (b[1] - a[1]) * t).round() as i64, c);
+            self.put(
+                (a[0] + (b[0] - a[0]) * t).round() as i64,
+                (a[1] + (b[1] - a[1]) * t).round() as i64,
+                c,
+            );
         }
     }
 
@@ -45,7 +49,12 @@ impl Canvas {
     /// Filled convex (or any simple) polygon by scanlines through pixel centres.
     pub fn fill_polygon(&mut self, pts: &[[f64; 2]], c: [u8; 3]) {
         let y0 = pts.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min).floor().max(0.0) as i64;
-        let y1 = pts.iter().map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max).ceil().min(self.height as f64) as i64;
+        let y1 = pts
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::NEG_INFINITY, f64::max)
+            .ceil()
+            .min(self.height as f64) as i64;
         let mut xs = Vec::new();
         for y in y0..y1 {
             let yc = y as f64 + 0.5;

@@ -5,6 +5,6 @@ mod bev;
 mod canvas;
 mod png_out;
 
-pub use bev::{draw_bev, BevView};
+pub use bev::{BevView, draw_bev};
 pub use canvas::Canvas;
-pub use png_out::{write_depth_png, write_rgb_png, PngError};
+pub use png_out::{PngError, write_depth_png, write_rgb_png};

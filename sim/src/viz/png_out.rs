@@ -12,8 +12,18 @@ pub struct PngError {
     pub message: String,
 }
 
-fn write(path: &Path, width: u32, height: u32, color: png::ColorType, depth: png::BitDepth, data: &[u8]) -> Result<(), PngError> {
-    let err = |m: String| PngError { path: path.to_path_buf(), message: m };
+fn write(
+    path: &Path,
+    width: u32,
+    height: u32,
+    color: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<(), PngError> {
+    let err = |m: String| PngError {
+        path: path.to_path_buf(),
+        message: m,
+    };
     let file = File::create(path).map_err(|e| err(e.to_string()))?;
     let mut enc = png::Encoder::new(BufWriter::new(file), width, height);
     enc.set_color(color);
@@ -36,5 +46,12 @@ pub fn write_depth_png(path: &Path, width: u32, height: u32, depth_m: &[f32]) ->
         .iter()
         .flat_map(|d| ((d * 1000.0).round().clamp(0.0, 65535.0) as u16).to_be_bytes())
         .collect();
-    write(path, width, height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &bytes)
+    write(
+        path,
+        width,
+        height,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &bytes,
+    )
 }
