@@ -235,4 +235,44 @@ mod tests {
             "v {pv0}..{pv1} vs {v0}..{v1}"
         );
     }
+
+    #[test]
+    fn box_straddling_the_left_edge_is_clipped_to_the_image() {
+        // A box ahead and to the left (+y): its left part lies outside the 90 deg FOV.
+        let objects = [Object {
+            id: 4,
+            class: ObjectClass::Container,
+            geom: BoxGeom::on_ground(10.0, 10.0, 0.0, [6.0, 2.4, 2.6]),
+            color: [200, 100, 30],
+            velocity: [0.0, 0.0],
+            agent: None,
+        }];
+        let scene = Scene::new(&objects);
+        let roads = RoadNetwork::new(Layout::Intersection);
+        let k = Intrinsics::from_hfov(160, 120, 90.0);
+        let opt_to_world = mount_to_agent(&Mount {
+            z: 1.5,
+            ..Default::default()
+        }) * optical_to_body();
+        let img = render(&scene, &objects, &roads, &k, &opt_to_world, None);
+        assert_eq!(img.instance.len(), 160 * 120);
+        let cols: Vec<usize> = (0..160 * 120)
+            .filter(|&i| img.instance[i] == 4)
+            .map(|i| i % 160)
+            .collect();
+        assert!(!cols.is_empty());
+        assert_eq!(
+            *cols.iter().min().unwrap(),
+            0,
+            "the box reaches the left edge (column 0)"
+        );
+        assert!(
+            *cols.iter().max().unwrap() < 80,
+            "a box on the left stays in the left half"
+        );
+        // Its right edge in the image is the far-right corner (13, 8.8): optical
+        // x = -8.8, z = 13, so u = cx + fx * (-8.8 / 13).
+        let u_edge = 80.0 - 80.0 * 8.8 / 13.0;
+        assert!((*cols.iter().max().unwrap() as f64 + 1.0 - u_edge).abs() <= 1.0);
+    }
 }
