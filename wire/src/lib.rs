@@ -1,3 +1,16 @@
-//! The wire format every process speaks: a validated `#[repr(C)]` header plus a
-//! byte slice, and the transports that carry it (iceoryx2 zero-copy shared memory
-//! on one machine, zenoh across machines). Filled by the communication issue.
+//! The wire format every process speaks: a validated `#[repr(C)]` header
+//! plus a byte slice. The same bytes travel over iceoryx2 (zero-copy, the
+//! header as user header and the payload written into a loaned sample) and
+//! zenoh (header bytes followed by the payload). Every receiver validates
+//! before it trusts: a malformed message is a typed [`WireError`], never a
+//! panic.
+
+mod error;
+mod header;
+mod message;
+mod tensor;
+
+pub use error::WireError;
+pub use header::*;
+pub use message::*;
+pub use tensor::{CodecId, DType};
