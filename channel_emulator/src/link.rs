@@ -1,0 +1,689 @@
+//! The sans-IO link model: every sender has a link to the ego with its own
+//! rate, queue, latency, jitter and loss; optionally all links share one
+//! medium whose capacity is split max-min fairly among the links
+//! transmitting at the same moment (each still capped by its own rate).
+//!
+//! Time and messages go in (`submit`, `advance_to`), fates come out
+//! (`poll_output`), and `next_event` tells a realtime shell when to call back.
+//! Nothing here reads a clock or does I/O, so virtual and realtime runs share
+//! this code and tests drive it deterministically.
+//!
+//! Per message: it waits in its link's FIFO queue (bounded in bytes, with a
+//! drop-newest or drop-oldest policy, and an optional per-frame byte budget),
+//! is serialised at the link's share of capacity (bits on air / rate; bytes on
+//! air = payload + one header per MTU-sized fragment), loses each fragment by
+//! the loss model (the message is lost if any fragment is, unless partial
+//! delivery is on), then propagates for latency + jitter. Arrival order on a
+//! link is kept unless reordering is allowed. A message arriving after
+//! capture time + deadline is late.
+
+use crate::fate::{Fate, Outcome};
+use crate::loss::{LossModel, LossState};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+use std::cmp::Reverse;
+use std::collections::{BTreeMap, BinaryHeap, VecDeque};
+
+/// Delay variation added to a link's fixed latency.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Jitter {
+    #[default]
+    None,
+    /// Uniform in [-ms, +ms].
+    Uniform { ms: f64 },
+    /// Normal with standard deviation `ms`.
+    Normal { ms: f64 },
+    /// Heavy-tailed extra delay >= 0 with mean `ms` (Pareto with tail index `shape` > 1).
+    Pareto { ms: f64, shape: f64 },
+}
+
+impl Jitter {
+    /// One draw, milliseconds.
+    pub fn sample<R: Rng>(&self, rng: &mut R) -> f64 {
+        match *self {
+            Jitter::None => 0.0,
+            Jitter::Uniform { ms } => rng.random_range(-1.0..=1.0) * ms,
+            Jitter::Normal { ms } => Normal::new(0.0, ms.max(0.0)).map_or(0.0, |n| n.sample(rng)),
+            Jitter::Pareto { ms, shape } => {
+                let xm = ms * (shape - 1.0);
+                let u: f64 = rng.random::<f64>().max(1e-300);
+                xm / u.powf(1.0 / shape) - xm
+            }
+        }
+    }
+}
+
+/// Which message a full queue gives up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DropPolicy {
+    /// The arriving message is dropped.
+    #[default]
+    DropNewest,
+    /// Waiting messages are dropped, oldest first, until the new one fits.
+    DropOldest,
+}
+
+/// Physical settings of one link.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinkParams {
+    pub rate_bps: f64,
+    pub latency_us: f64,
+    pub jitter: Jitter,
+    pub loss: LossModel,
+    pub mtu_bytes: u32,
+    pub fragment_overhead_bytes: u32,
+    pub queue_bytes: u64,
+    pub drop_policy: DropPolicy,
+    pub frame_budget_bytes: Option<u64>,
+    pub deadline_us: u64,
+    pub partial_delivery: bool,
+    pub reorder: bool,
+}
+
+impl LinkParams {
+    /// Fragments a message of `payload` bytes needs.
+    pub fn fragments(&self, payload: u64) -> u64 {
+        let per = (self.mtu_bytes.saturating_sub(self.fragment_overhead_bytes)).max(1) as u64;
+        payload.div_ceil(per).max(1)
+    }
+
+    /// Bytes on the air for a message of `payload` bytes: payload plus a header per fragment.
+    pub fn bytes_on_air(&self, payload: u64) -> u64 {
+        payload + self.fragments(payload) * self.fragment_overhead_bytes as u64
+    }
+}
+
+/// A message offered to a link.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Submission {
+    pub sender: usize,
+    pub frame: u64,
+    pub capture_time_us: u64,
+    /// Encoded payload plus message header, bytes.
+    pub message_bytes: u64,
+}
+
+#[derive(Debug, Clone)]
+struct Queued {
+    seq: u64,
+    sub: Submission,
+    submit_us: f64,
+    on_air: u64,
+}
+
+#[derive(Debug, Clone)]
+struct InFlight {
+    q: Queued,
+    start_us: f64,
+    remaining_bits: f64,
+}
+
+#[derive(Debug)]
+struct Link {
+    params: LinkParams,
+    queue: VecDeque<Queued>,
+    queued_bytes: u64,
+    current: Option<InFlight>,
+    last_arrival_us: f64,
+    rng: ChaCha8Rng,
+    loss_state: LossState,
+    frame_bytes: BTreeMap<u64, u64>,
+}
+
+/// The link model of one receiver.
+#[derive(Debug)]
+pub struct LinkModel {
+    links: Vec<Link>,
+    medium_bps: Option<f64>,
+    now_us: f64,
+    next_seq: u64,
+    pending: BinaryHeap<Reverse<(u64, u64)>>,
+    outcomes: BTreeMap<u64, Outcome>,
+}
+
+const EPS_BITS: f64 = 1e-6;
+
+impl LinkModel {
+    /// One link per sender (index = sender), an optional shared medium
+    /// capacity in bits per second, and the seed of every draw.
+    pub fn new(links: Vec<LinkParams>, medium_bps: Option<f64>, seed: u64) -> LinkModel {
+        let links = links
+            .into_iter()
+            .enumerate()
+            .map(|(i, params)| Link {
+                params,
+                queue: VecDeque::new(),
+                queued_bytes: 0,
+                current: None,
+                last_arrival_us: 0.0,
+                rng: ChaCha8Rng::seed_from_u64(
+                    seed ^ 0x4c49_4e4b_0000_0000 ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                ),
+                loss_state: LossState::default(),
+                frame_bytes: BTreeMap::new(),
+            })
+            .collect();
+        LinkModel {
+            links,
+            medium_bps,
+            now_us: 0.0,
+            next_seq: 0,
+            pending: BinaryHeap::new(),
+            outcomes: BTreeMap::new(),
+        }
+    }
+
+    /// Current model time, microseconds.
+    pub fn now_us(&self) -> f64 {
+        self.now_us
+    }
+
+    /// The parameters of `sender`'s link.
+    pub fn params(&self, sender: usize) -> &LinkParams {
+        &self.links[sender].params
+    }
+
+    /// Offers a message at time `now_us` (>= the model time); returns its seq.
+    /// Drops decided at submission appear in `poll_output` right away.
+    pub fn submit(&mut self, now_us: f64, sub: Submission) -> u64 {
+        self.advance_to(now_us);
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        let link = &mut self.links[sub.sender];
+        let on_air = link.params.bytes_on_air(sub.message_bytes);
+        let q = Queued {
+            seq,
+            sub,
+            submit_us: self.now_us,
+            on_air,
+        };
+        if let Some(budget) = link.params.frame_budget_bytes {
+            let used = link.frame_bytes.get(&q.sub.frame).copied().unwrap_or(0);
+            if used + on_air > budget {
+                let reason = format!("over the per-frame budget ({} + {on_air} > {budget} bytes)", used);
+                self.emit_dropped(q, reason);
+                return seq;
+            }
+        }
+        let buffered = |l: &Link| l.queued_bytes + l.current.as_ref().map_or(0, |c| c.q.on_air);
+        if buffered(link) + on_air > link.params.queue_bytes {
+            match link.params.drop_policy {
+                DropPolicy::DropNewest => {
+                    let reason = format!(
+                        "queue overflow ({} + {on_air} > {} bytes)",
+                        buffered(link),
+                        link.params.queue_bytes
+                    );
+                    self.emit_dropped(q, reason);
+                    return seq;
+                }
+                DropPolicy::DropOldest => {
+                    let mut evicted = Vec::new();
+                    while buffered(link) + on_air > link.params.queue_bytes {
+                        let Some(old) = link.queue.pop_front() else { break };
+                        link.queued_bytes -= old.on_air;
+                        evicted.push(old);
+                    }
+                    let fits = buffered(link) + on_air <= link.params.queue_bytes;
+                    for old in evicted {
+                        self.emit_dropped(old, "queue overflow (evicted by a newer message)".into());
+                    }
+                    if !fits {
+                        self.emit_dropped(q, "larger than the queue".into());
+                        return seq;
+                    }
+                }
+            }
+        }
+        let link = &mut self.links[q.sub.sender];
+        *link.frame_bytes.entry(q.sub.frame).or_insert(0) += on_air;
+        link.queued_bytes += on_air;
+        link.queue.push_back(q);
+        self.start_idle_links();
+        seq
+    }
+
+    fn emit_dropped(&mut self, q: Queued, reason: String) {
+        let t = self.now_us.ceil() as u64;
+        self.push(
+            t,
+            Outcome {
+                seq: q.seq,
+                sender: q.sub.sender,
+                frame: q.sub.frame,
+                fate: Fate::Dropped,
+                reason: Some(reason),
+                capture_time_us: q.sub.capture_time_us,
+                submit_time_us: q.submit_us.ceil() as u64,
+                bytes_on_air: 0,
+                queue_delay_us: 0,
+                arrival_time_us: None,
+                total_latency_us: None,
+                partial: false,
+            },
+        );
+    }
+
+    fn push(&mut self, at_us: u64, o: Outcome) {
+        self.pending.push(Reverse((at_us, o.seq)));
+        self.outcomes.insert(o.seq, o);
+    }
+
+    fn start_idle_links(&mut self) {
+        let now = self.now_us;
+        for link in &mut self.links {
+            if link.current.is_none() {
+                if let Some(q) = link.queue.pop_front() {
+                    link.queued_bytes -= q.on_air;
+                    let bits = q.on_air as f64 * 8.0;
+                    link.current = Some(InFlight {
+                        q,
+                        start_us: now,
+                        remaining_bits: bits,
+                    });
+                }
+            }
+        }
+    }
+
+    /// Current rate of each link, bits per microsecond (0 when idle):
+    /// max-min fair share of the medium, capped by each link's own rate.
+    fn rates(&self) -> Vec<f64> {
+        let mut rates: Vec<f64> = self
+            .links
+            .iter()
+            .map(|l| {
+                if l.current.is_some() {
+                    l.params.rate_bps / 1e6
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        if let Some(medium) = self.medium_bps {
+            let mut active: Vec<usize> = (0..rates.len()).filter(|&i| rates[i] > 0.0).collect();
+            active.sort_by(|&a, &b| rates[a].total_cmp(&rates[b]).then(a.cmp(&b)));
+            let mut left = medium / 1e6;
+            for (k, &i) in active.iter().enumerate() {
+                let share = left / (active.len() - k) as f64;
+                rates[i] = rates[i].min(share);
+                left -= rates[i];
+            }
+        }
+        rates
+    }
+
+    /// Time of the next internal event (a transmission ending or an outcome
+    /// becoming due), if any.
+    pub fn next_event(&self) -> Option<f64> {
+        let rates = self.rates();
+        let done = self
+            .links
+            .iter()
+            .zip(&rates)
+            .filter_map(|(l, &r)| {
+                l.current
+                    .as_ref()
+                    .filter(|_| r > 0.0)
+                    .map(|c| self.now_us + c.remaining_bits / r)
+            })
+            .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.min(t))));
+        let due = self.pending.peek().map(|Reverse((t, _))| *t as f64);
+        match (done, due) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// Runs the model up to `t_us`.
+    pub fn advance_to(&mut self, t_us: f64) {
+        while t_us > self.now_us {
+            let rates = self.rates();
+            let done_at: Vec<f64> = self
+                .links
+                .iter()
+                .zip(&rates)
+                .map(|(l, &r)| match &l.current {
+                    Some(c) if r > 0.0 => self.now_us + c.remaining_bits / r,
+                    _ => f64::INFINITY,
+                })
+                .collect();
+            let next_done = done_at.iter().copied().fold(f64::INFINITY, f64::min);
+            let step_to = next_done.min(t_us);
+            let dt = step_to - self.now_us;
+            self.now_us = step_to;
+            // Links whose transmission ends by `step_to` finish exactly there
+            // (decided by time, not by a float remainder reaching zero).
+            for i in 0..self.links.len() {
+                let ends = done_at[i] <= step_to;
+                let Some(c) = &mut self.links[i].current else { continue };
+                if ends {
+                    let c = self.links[i].current.take().expect("checked above");
+                    self.finish(i, c);
+                } else {
+                    c.remaining_bits = (c.remaining_bits - rates[i] * dt).max(EPS_BITS);
+                }
+            }
+            self.start_idle_links();
+            if next_done > t_us {
+                break;
+            }
+        }
+    }
+
+    /// Runs until every queued and in-flight message has a fate (outcomes
+    /// still travelling are due at their arrival times).
+    pub fn drain(&mut self) {
+        while self.links.iter().any(|l| l.current.is_some() || !l.queue.is_empty()) {
+            let rates = self.rates();
+            let next_done = self
+                .links
+                .iter()
+                .zip(&rates)
+                .filter_map(|(l, &r)| {
+                    l.current
+                        .as_ref()
+                        .filter(|_| r > 0.0)
+                        .map(|c| self.now_us + c.remaining_bits / r)
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert!(next_done.is_finite(), "busy links always progress");
+            self.advance_to(next_done);
+        }
+    }
+
+    fn finish(&mut self, i: usize, c: InFlight) {
+        let now = self.now_us;
+        let link = &mut self.links[i];
+        let p = &link.params;
+        let fragments = p.fragments(c.q.sub.message_bytes);
+        let mut lost = 0u64;
+        let mut first_lost = None;
+        for k in 0..fragments {
+            if link.loss_state.next_lost(&p.loss, &mut link.rng) {
+                lost += 1;
+                first_lost.get_or_insert(k);
+            }
+        }
+        let jitter_ms = p.jitter.sample(&mut link.rng);
+        let mut arrival = now + (p.latency_us + jitter_ms * 1000.0).max(0.0);
+        if !p.reorder {
+            arrival = arrival.max(link.last_arrival_us);
+        }
+        let queue_delay = (c.start_us - c.q.submit_us).max(0.0).round() as u64;
+        let base = Outcome {
+            seq: c.q.seq,
+            sender: c.q.sub.sender,
+            frame: c.q.sub.frame,
+            fate: Fate::Lost,
+            reason: None,
+            capture_time_us: c.q.sub.capture_time_us,
+            submit_time_us: c.q.submit_us.ceil() as u64,
+            bytes_on_air: c.q.on_air,
+            queue_delay_us: queue_delay,
+            arrival_time_us: None,
+            total_latency_us: None,
+            partial: false,
+        };
+        let outcome = if lost > 0 && !p.partial_delivery {
+            let reason = format!(
+                "{lost} of {fragments} fragments lost (first: {})",
+                first_lost.unwrap_or(0)
+            );
+            Outcome {
+                reason: Some(reason),
+                ..base
+            }
+        } else {
+            link.last_arrival_us = arrival;
+            let arrival_us = arrival.ceil() as u64;
+            let late = arrival_us > c.q.sub.capture_time_us + p.deadline_us;
+            Outcome {
+                fate: if late { Fate::Late } else { Fate::Delivered },
+                reason: match (late, lost > 0) {
+                    (true, _) => Some(format!(
+                        "arrived {} us after capture, deadline {} us",
+                        arrival_us - c.q.sub.capture_time_us,
+                        p.deadline_us
+                    )),
+                    (false, true) => Some(format!("partial: {lost} of {fragments} fragments lost")),
+                    _ => None,
+                },
+                arrival_time_us: Some(arrival_us),
+                total_latency_us: Some(arrival_us.saturating_sub(c.q.sub.capture_time_us)),
+                partial: lost > 0,
+                ..base
+            }
+        };
+        let at = outcome.arrival_time_us.unwrap_or(now.ceil() as u64);
+        self.push(at, outcome);
+    }
+
+    /// The next outcome due by the model time, in time order (ties by seq).
+    pub fn poll_output(&mut self) -> Option<Outcome> {
+        let Reverse((t, seq)) = *self.pending.peek()?;
+        if t as f64 > self.now_us.ceil() {
+            return None;
+        }
+        self.pending.pop();
+        self.outcomes.remove(&seq)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(rate_mbps: f64) -> LinkParams {
+        LinkParams {
+            rate_bps: rate_mbps * 1e6,
+            latency_us: 0.0,
+            jitter: Jitter::None,
+            loss: LossModel::None,
+            mtu_bytes: 1500,
+            fragment_overhead_bytes: 0,
+            queue_bytes: 100_000_000,
+            drop_policy: DropPolicy::DropNewest,
+            frame_budget_bytes: None,
+            deadline_us: 100_000,
+            partial_delivery: false,
+            reorder: false,
+        }
+    }
+
+    fn sub(sender: usize, frame: u64, bytes: u64) -> Submission {
+        Submission {
+            sender,
+            frame,
+            capture_time_us: frame * 100_000,
+            message_bytes: bytes,
+        }
+    }
+
+    fn drain(m: &mut LinkModel) -> Vec<Outcome> {
+        m.drain();
+        m.advance_to(m.next_event().unwrap_or(m.now_us()).max(m.now_us()) + 1e9);
+        std::iter::from_fn(|| m.poll_output()).collect()
+    }
+
+    #[test]
+    fn serialization_delay_is_bits_over_rate() {
+        // 125 000 bytes = 1 Mbit at 10 Mb/s: 100 ms, plus 5 ms latency.
+        let mut p = params(10.0);
+        p.latency_us = 5_000.0;
+        p.deadline_us = 1_000_000;
+        let mut m = LinkModel::new(vec![p], None, 1);
+        m.submit(0.0, sub(0, 0, 125_000));
+        let out = drain(&mut m);
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].fate, Fate::Delivered);
+        assert_eq!(out[0].arrival_time_us, Some(105_000));
+        assert_eq!(out[0].bytes_on_air, 125_000);
+    }
+
+    #[test]
+    fn bytes_on_air_count_a_header_per_fragment() {
+        let mut p = params(10.0);
+        p.fragment_overhead_bytes = 52;
+        assert_eq!(p.fragments(1448), 1);
+        assert_eq!(p.fragments(1449), 2);
+        assert_eq!(p.bytes_on_air(10_000), 10_000 + 7 * 52);
+        assert_eq!(p.bytes_on_air(0), 52);
+    }
+
+    #[test]
+    fn shared_medium_splits_capacity() {
+        // Two 10 Mb/s links on a 10 Mb/s medium: each gets 5 Mb/s while both send.
+        let mut m = LinkModel::new(vec![params(10.0), params(10.0)], Some(10e6), 1);
+        m.submit(0.0, sub(0, 0, 62_500)); // 0.5 Mbit
+        m.submit(0.0, sub(1, 0, 125_000)); // 1 Mbit
+        let mut out = drain(&mut m);
+        out.sort_by_key(|o| o.sender);
+        // Link 0: 0.5 Mbit at 5 Mb/s = 100 ms. Link 1: 0.5 Mbit by then, the rest alone at 10 Mb/s: +50 ms.
+        assert_eq!(out[0].arrival_time_us, Some(100_000));
+        assert_eq!(out[1].arrival_time_us, Some(150_000));
+        // A slow link is capped by its own rate and leaves the rest to the other.
+        let mut m = LinkModel::new(vec![params(2.0), params(10.0)], Some(10e6), 1);
+        m.submit(0.0, sub(0, 0, 25_000)); // 0.2 Mbit at 2 Mb/s = 100 ms
+        m.submit(0.0, sub(1, 0, 100_000)); // 0.8 Mbit at 8 Mb/s = 100 ms
+        let out = drain(&mut m);
+        assert!(out.iter().all(|o| o.arrival_time_us == Some(100_000)), "{out:?}");
+    }
+
+    #[test]
+    fn queue_overflow_drops_by_policy_and_records_it() {
+        let mut p = params(1.0);
+        p.queue_bytes = 250_000;
+        p.deadline_us = u64::MAX / 2;
+        for policy in [DropPolicy::DropNewest, DropPolicy::DropOldest] {
+            p.drop_policy = policy;
+            let mut m = LinkModel::new(vec![p.clone()], None, 1);
+            for f in 0..4 {
+                m.submit(0.0, sub(0, f, 100_000));
+            }
+            let out = drain(&mut m);
+            assert_eq!(out.len(), 4, "every message gets a fate");
+            let fate_of = |f: u64| out.iter().find(|o| o.frame == f).unwrap().fate.clone();
+            let dropped: Vec<u64> = (0..4).filter(|&f| fate_of(f) == Fate::Dropped).collect();
+            match policy {
+                // 0 is in flight, 1 waits; 2 and 3 do not fit.
+                DropPolicy::DropNewest => assert_eq!(dropped, vec![2, 3]),
+                // 2 evicts 1, then 3 evicts 2.
+                DropPolicy::DropOldest => assert_eq!(dropped, vec![1, 2]),
+            }
+            assert!(
+                out.iter()
+                    .filter(|o| o.fate == Fate::Dropped)
+                    .all(|o| o.bytes_on_air == 0 && o.reason.as_deref().unwrap().contains("queue overflow"))
+            );
+        }
+    }
+
+    #[test]
+    fn frame_budget_drops_the_excess() {
+        let mut p = params(100.0);
+        p.frame_budget_bytes = Some(150_000);
+        let mut m = LinkModel::new(vec![p], None, 1);
+        m.submit(0.0, sub(0, 0, 100_000));
+        m.submit(0.0, sub(0, 0, 100_000));
+        m.submit(0.0, sub(0, 1, 100_000));
+        let out = drain(&mut m);
+        let fates: Vec<(u64, Fate)> = out.iter().map(|o| (o.seq, o.fate.clone())).collect();
+        assert!(fates.contains(&(1, Fate::Dropped)));
+        assert!(fates.contains(&(0, Fate::Delivered)) && fates.contains(&(2, Fate::Delivered)));
+    }
+
+    #[test]
+    fn deadline_marks_late_and_queueing_is_measured() {
+        // 1 Mbit per message at 10 Mb/s: the second waits 100 ms and arrives at 200 ms.
+        let mut m = LinkModel::new(vec![params(10.0)], None, 1);
+        m.submit(
+            0.0,
+            Submission {
+                sender: 0,
+                frame: 0,
+                capture_time_us: 0,
+                message_bytes: 125_000,
+            },
+        );
+        m.submit(
+            0.0,
+            Submission {
+                sender: 0,
+                frame: 1,
+                capture_time_us: 0,
+                message_bytes: 125_000,
+            },
+        );
+        let out = drain(&mut m);
+        assert_eq!(out[0].fate, Fate::Delivered);
+        assert_eq!(out[1].fate, Fate::Late);
+        assert_eq!(out[1].queue_delay_us, 100_000);
+        assert_eq!(out[1].total_latency_us, Some(200_000));
+    }
+
+    #[test]
+    fn jitter_sample_statistics() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let stats = |j: Jitter, rng: &mut ChaCha8Rng| {
+            let v: Vec<f64> = (0..50_000).map(|_| j.sample(rng)).collect();
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            (
+                m,
+                (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt(),
+            )
+        };
+        let (m, s) = stats(Jitter::Uniform { ms: 6.0 }, &mut rng);
+        assert!(m.abs() < 0.1 && (s - 6.0 / 3f64.sqrt()).abs() < 0.1, "{m} {s}");
+        let (m, s) = stats(Jitter::Normal { ms: 4.0 }, &mut rng);
+        assert!(m.abs() < 0.1 && (s - 4.0).abs() < 0.1, "{m} {s}");
+        let (m, _) = stats(Jitter::Pareto { ms: 5.0, shape: 3.0 }, &mut rng);
+        assert!((m - 5.0).abs() < 0.3, "pareto mean {m}");
+    }
+
+    #[test]
+    fn no_reordering_unless_allowed() {
+        let mut p = params(1000.0);
+        p.latency_us = 20_000.0;
+        p.jitter = Jitter::Uniform { ms: 15.0 };
+        p.deadline_us = 1_000_000;
+        for reorder in [false, true] {
+            p.reorder = reorder;
+            let mut m = LinkModel::new(vec![p.clone()], None, 4);
+            for f in 0..200 {
+                m.submit(f as f64 * 1000.0, sub(0, f, 1000));
+            }
+            let mut out = drain(&mut m);
+            out.sort_by_key(|o| o.seq);
+            let arrivals: Vec<u64> = out.iter().map(|o| o.arrival_time_us.unwrap()).collect();
+            let in_order = arrivals.windows(2).all(|w| w[0] <= w[1]);
+            assert_eq!(in_order, !reorder);
+        }
+    }
+
+    #[test]
+    fn loss_is_per_fragment_and_same_seed_gives_same_fates() {
+        let mut p = params(100.0);
+        p.loss = LossModel::Bernoulli { p: 0.01 };
+        let run = |seed| {
+            let mut m = LinkModel::new(vec![p.clone()], None, seed);
+            for f in 0..300 {
+                m.submit(f as f64 * 100_000.0, sub(0, f, 30_000)); // 21 fragments each
+            }
+            drain(&mut m)
+                .into_iter()
+                .map(|o| (o.seq, o.fate, o.arrival_time_us))
+                .collect::<Vec<_>>()
+        };
+        let a = run(7);
+        assert_eq!(a, run(7));
+        assert_ne!(a, run(8));
+        let lost = a.iter().filter(|o| o.1 == Fate::Lost).count() as f64 / 300.0;
+        // P(message lost) = 1 - 0.99^21 = 0.19
+        assert!((lost - 0.19).abs() < 0.06, "{lost}");
+    }
+}
