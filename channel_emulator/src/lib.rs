@@ -4,6 +4,7 @@
 //! I/O) is filled by the communication issue's process work.
 
 pub mod codec;
+pub mod config;
 pub mod fate;
 pub mod link;
 pub mod loss;

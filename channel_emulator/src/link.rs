@@ -18,53 +18,28 @@
 //! capture time + deadline is late.
 
 use crate::fate::{Fate, Outcome};
-use crate::loss::{LossModel, LossState};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use crate::loss::LossState;
+use rand::Rng;
 use rand_distr::{Distribution, Normal};
-use serde::{Deserialize, Serialize};
+use sim::rng::{SimRng, Stream, stream_rng};
+use sim::scenario::channel::{DropPolicy, Jitter, LossModel};
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap, VecDeque};
 
-/// Delay variation added to a link's fixed latency.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Jitter {
-    #[default]
-    None,
-    /// Uniform in [-ms, +ms].
-    Uniform { ms: f64 },
-    /// Normal with standard deviation `ms`.
-    Normal { ms: f64 },
-    /// Heavy-tailed extra delay >= 0 with mean `ms` (Pareto with tail index `shape` > 1).
-    Pareto { ms: f64, shape: f64 },
-}
-
-impl Jitter {
-    /// One draw, milliseconds.
-    pub fn sample<R: Rng>(&self, rng: &mut R) -> f64 {
-        match *self {
-            Jitter::None => 0.0,
-            Jitter::Uniform { ms } => rng.random_range(-1.0..=1.0) * ms,
-            Jitter::Normal { ms } => Normal::new(0.0, ms.max(0.0)).map_or(0.0, |n| n.sample(rng)),
-            Jitter::Pareto { ms, shape } => {
-                let xm = ms * (shape - 1.0);
-                let u: f64 = rng.random::<f64>().max(1e-300);
-                xm / u.powf(1.0 / shape) - xm
-            }
+/// One jitter draw, milliseconds: uniform in [-ms, ms], normal with standard
+/// deviation ms, or Pareto extra delay >= 0 with mean ms.
+pub fn sample_jitter<R: Rng>(j: &Jitter, rng: &mut R) -> f64 {
+    match *j {
+        Jitter::None => 0.0,
+        Jitter::Uniform { ms } => rng.random_range(-1.0..=1.0) * ms,
+        Jitter::Normal { ms } => Normal::new(0.0, ms.max(0.0)).map_or(0.0, |n| n.sample(rng)),
+        Jitter::Pareto { ms, shape } => {
+            // Pareto(x_m, shape) - x_m has mean x_m / (shape - 1) = ms.
+            let xm = ms * (shape - 1.0);
+            let u: f64 = rng.random::<f64>().max(1e-300);
+            xm / u.powf(1.0 / shape) - xm
         }
     }
-}
-
-/// Which message a full queue gives up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum DropPolicy {
-    /// The arriving message is dropped.
-    #[default]
-    DropNewest,
-    /// Waiting messages are dropped, oldest first, until the new one fits.
-    DropOldest,
 }
 
 /// Physical settings of one link.
@@ -129,7 +104,7 @@ struct Link {
     queued_bytes: u64,
     current: Option<InFlight>,
     last_arrival_us: f64,
-    rng: ChaCha8Rng,
+    rng: SimRng,
     loss_state: LossState,
     frame_bytes: BTreeMap<u64, u64>,
 }
@@ -160,9 +135,7 @@ impl LinkModel {
                 queued_bytes: 0,
                 current: None,
                 last_arrival_us: 0.0,
-                rng: ChaCha8Rng::seed_from_u64(
-                    seed ^ 0x4c49_4e4b_0000_0000 ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
-                ),
+                rng: stream_rng(seed, Stream::Link(i as u32)),
                 loss_state: LossState::default(),
                 frame_bytes: BTreeMap::new(),
             })
@@ -409,7 +382,7 @@ impl LinkModel {
                 first_lost.get_or_insert(k);
             }
         }
-        let jitter_ms = p.jitter.sample(&mut link.rng);
+        let jitter_ms = sample_jitter(&p.jitter, &mut link.rng);
         let mut arrival = now + (p.latency_us + jitter_ms * 1000.0).max(0.0);
         if !p.reorder {
             arrival = arrival.max(link.last_arrival_us);
@@ -628,9 +601,9 @@ mod tests {
 
     #[test]
     fn jitter_sample_statistics() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let stats = |j: Jitter, rng: &mut ChaCha8Rng| {
-            let v: Vec<f64> = (0..50_000).map(|_| j.sample(rng)).collect();
+        let mut rng = stream_rng(3, Stream::Link(0));
+        let stats = |j: Jitter, rng: &mut SimRng| {
+            let v: Vec<f64> = (0..50_000).map(|_| sample_jitter(&j, rng)).collect();
             let m = v.iter().sum::<f64>() / v.len() as f64;
             (
                 m,

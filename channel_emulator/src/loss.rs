@@ -1,69 +1,23 @@
 //! Fragment loss: Bernoulli or Gilbert-Elliott (a two-state Markov chain,
-//! stepping once per fragment).
+//! stepping once per fragment). The model's parameters are scenario data
+//! (`sim::scenario::channel::LossModel`); this is its behaviour.
 
 use rand::Rng;
-use serde::{Deserialize, Serialize};
+pub use sim::scenario::channel::LossModel;
 
-/// Loss model of a link.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum LossModel {
-    #[default]
-    None,
-    /// Each fragment lost independently with probability `p`.
-    Bernoulli { p: f64 },
-    /// Good/bad states: p_gb = P(good -> bad), p_bg = P(bad -> good) per fragment;
-    /// a fragment is lost with `loss_good` in the good state and `loss_bad` in the bad one.
-    GilbertElliott {
-        p_gb: f64,
-        p_bg: f64,
-        loss_good: f64,
-        loss_bad: f64,
-    },
-}
-
-impl LossModel {
-    /// Long-run fragment loss rate.
-    pub fn stationary_loss(&self) -> f64 {
-        match *self {
-            LossModel::None => 0.0,
-            LossModel::Bernoulli { p } => p,
-            LossModel::GilbertElliott {
-                p_gb,
-                p_bg,
-                loss_good,
-                loss_bad,
-            } => {
-                let bad = if p_gb + p_bg > 0.0 { p_gb / (p_gb + p_bg) } else { 0.0 };
-                (1.0 - bad) * loss_good + bad * loss_bad
-            }
-        }
-    }
-
-    /// Checks probabilities are in 0..=1; returns the offending field.
-    pub fn check(&self) -> Result<(), &'static str> {
-        let ok = |p: f64| (0.0..=1.0).contains(&p);
-        match *self {
-            LossModel::None => Ok(()),
-            LossModel::Bernoulli { p } => ok(p).then_some(()).ok_or("p"),
-            LossModel::GilbertElliott {
-                p_gb,
-                p_bg,
-                loss_good,
-                loss_bad,
-            } => {
-                for (name, v) in [
-                    ("p_gb", p_gb),
-                    ("p_bg", p_bg),
-                    ("loss_good", loss_good),
-                    ("loss_bad", loss_bad),
-                ] {
-                    if !ok(v) {
-                        return Err(name);
-                    }
-                }
-                Ok(())
-            }
+/// Long-run fragment loss rate of a model.
+pub fn stationary_loss(model: &LossModel) -> f64 {
+    match *model {
+        LossModel::None => 0.0,
+        LossModel::Bernoulli { p } => p,
+        LossModel::GilbertElliott {
+            p_gb,
+            p_bg,
+            loss_good,
+            loss_bad,
+        } => {
+            let bad = if p_gb + p_bg > 0.0 { p_gb / (p_gb + p_bg) } else { 0.0 };
+            (1.0 - bad) * loss_good + bad * loss_bad
         }
     }
 }
@@ -109,7 +63,7 @@ mod tests {
             loss_good: 0.005,
             loss_bad: 0.6,
         };
-        let expected = m.stationary_loss();
+        let expected = stationary_loss(&m);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         let mut s = LossState::default();
         let n = 100_000;
@@ -127,6 +81,6 @@ mod tests {
         let mut s = LossState::default();
         let lost = (0..100_000).filter(|_| s.next_lost(&m, &mut rng)).count() as f64 / 1e5;
         assert!((lost - 0.1).abs() < 0.003, "{lost}");
-        assert_eq!(LossModel::Bernoulli { p: 1.5 }.check(), Err("p"));
+        assert_eq!(stationary_loss(&m), 0.1);
     }
 }

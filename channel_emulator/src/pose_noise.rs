@@ -5,33 +5,9 @@
 //! messages are processed in (OpenCOOD, by contrast, re-seeds every call and
 //! so applies one constant bias).
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use serde::{Deserialize, Serialize};
-
-/// Noise distribution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum NoiseDistribution {
-    #[default]
-    Gaussian,
-    Laplace,
-}
-
-/// Pose-noise settings of a link.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct PoseNoise {
-    /// Standard deviation on x and y, metres.
-    #[serde(default)]
-    pub sigma_p_m: f64,
-    /// Standard deviation on yaw, degrees.
-    #[serde(default)]
-    pub sigma_r_deg: f64,
-    #[serde(default)]
-    pub distribution: NoiseDistribution,
-}
+use sim::rng::{Stream, stream_rng};
+pub use sim::scenario::channel::{NoiseDistribution, PoseNoise};
 
 /// One draw: offsets added to the sender's x, y (m) and yaw (rad).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,17 +17,21 @@ pub struct PoseOffset {
     pub dyaw: f64,
 }
 
-impl PoseNoise {
-    /// The offset for `sender`'s message of `frame` under run seed `seed`.
-    pub fn draw(&self, seed: u64, sender: usize, frame: u64) -> PoseOffset {
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            seed ^ 0x7053_4e4f_4953_4500 ^ (sender as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ frame.rotate_left(32),
-        );
+/// The offset for `sender`'s message of `frame` under run seed `seed`.
+pub fn draw(noise: &PoseNoise, seed: u64, sender: usize, frame: u64) -> PoseOffset {
+    let mut rng = stream_rng(
+        seed,
+        Stream::PoseNoise {
+            sender: sender as u32,
+            frame,
+        },
+    );
+    {
         let mut sample = |sigma: f64| -> f64 {
             if sigma <= 0.0 {
                 return 0.0;
             }
-            match self.distribution {
+            match noise.distribution {
                 NoiseDistribution::Gaussian => Normal::new(0.0, sigma).expect("sigma > 0").sample(&mut rng),
                 NoiseDistribution::Laplace => {
                     // Laplace with scale b = sigma / sqrt(2) has standard deviation sigma.
@@ -62,9 +42,9 @@ impl PoseNoise {
             }
         };
         PoseOffset {
-            dx: sample(self.sigma_p_m),
-            dy: sample(self.sigma_p_m),
-            dyaw: sample(self.sigma_r_deg).to_radians(),
+            dx: sample(noise.sigma_p_m),
+            dy: sample(noise.sigma_p_m),
+            dyaw: sample(noise.sigma_r_deg).to_radians(),
         }
     }
 }
@@ -89,7 +69,7 @@ mod tests {
                 sigma_r_deg: 0.4,
                 distribution,
             };
-            let draws: Vec<PoseOffset> = (0..20_000).map(|f| n.draw(11, (f % 3) as usize, f / 3)).collect();
+            let draws: Vec<PoseOffset> = (0..20_000).map(|f| draw(&n, 11, (f % 3) as usize, f / 3)).collect();
             let (mx, sx) = stats(&draws.iter().map(|d| d.dx).collect::<Vec<_>>());
             let (my, sy) = stats(&draws.iter().map(|d| d.dy).collect::<Vec<_>>());
             let (mr, sr) = stats(&draws.iter().map(|d| d.dyaw.to_degrees()).collect::<Vec<_>>());
@@ -107,11 +87,11 @@ mod tests {
             sigma_r_deg: 0.2,
             distribution: NoiseDistribution::Gaussian,
         };
-        assert_eq!(n.draw(1, 0, 5), n.draw(1, 0, 5));
-        assert_ne!(n.draw(1, 0, 5), n.draw(1, 0, 6));
-        assert_ne!(n.draw(1, 0, 5), n.draw(1, 1, 5));
-        assert_ne!(n.draw(1, 0, 5), n.draw(2, 0, 5));
-        let zero = PoseNoise::default().draw(1, 0, 5);
+        assert_eq!(draw(&n, 1, 0, 5), draw(&n, 1, 0, 5));
+        assert_ne!(draw(&n, 1, 0, 5), draw(&n, 1, 0, 6));
+        assert_ne!(draw(&n, 1, 0, 5), draw(&n, 1, 1, 5));
+        assert_ne!(draw(&n, 1, 0, 5), draw(&n, 2, 0, 5));
+        let zero = draw(&PoseNoise::default(), 1, 0, 5);
         assert_eq!((zero.dx, zero.dy, zero.dyaw), (0.0, 0.0, 0.0));
     }
 }

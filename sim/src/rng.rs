@@ -21,6 +21,10 @@ pub enum Stream {
     Lane(u32),
     /// Noise of one sensor of one agent in one frame.
     SensorNoise { agent: u32, sensor: u32, frame: u64 },
+    /// A channel link's own draws (loss, jitter), in message order.
+    Link(u32),
+    /// Pose noise on one sender's message of one frame.
+    PoseNoise { sender: u32, frame: u64 },
 }
 
 /// One round of SplitMix64: a fast, well-mixing bijection on u64.
@@ -37,6 +41,8 @@ pub fn stream_rng(seed: u64, stream: Stream) -> SimRng {
         Stream::Layout => [1, 0, 0, 0],
         Stream::Lane(lane) => [2, lane as u64, 0, 0],
         Stream::SensorNoise { agent, sensor, frame } => [3, agent as u64, sensor as u64, frame],
+        Stream::Link(link) => [4, link as u64, 0, 0],
+        Stream::PoseNoise { sender, frame } => [5, sender as u64, frame, 0],
     };
     let mut h = splitmix64(seed);
     for w in words {

@@ -3,10 +3,12 @@
 //! Every error names the file, the field path and what is allowed, e.g.
 //! `scenarios/x.toml: agents[1].lidar.beams = 0: must be 1..=512`.
 
+pub mod channel;
 mod overrides;
 mod schema;
 mod validate;
 
+pub use channel::ChannelConfig;
 pub use overrides::Override;
 pub use schema::*;
 
@@ -207,5 +209,37 @@ mod tests {
             parse(MINIMAL, &["world.seed"]).unwrap_err(),
             "--set world.seed: expected key.path=value"
         );
+    }
+
+    #[test]
+    fn channel_settings_are_validated_and_reachable_with_set() {
+        let s = parse(
+            MINIMAL,
+            &["channel.default.rate_mbps=6", "channel.links.rsu.latency_ms=50"],
+        )
+        .unwrap();
+        assert_eq!(s.channel.link_for("rsu").rate_mbps, 6.0);
+        assert_eq!(s.channel.link_for("rsu").latency_ms, 50.0);
+        assert_eq!(s.channel.link_for("car").latency_ms, 10.0);
+        assert_eq!(
+            parse(MINIMAL, &["channel.default.rate_mbps=0"]).unwrap_err(),
+            "scenarios/x.toml: channel.default.rate_mbps = 0: must be > 0 and <= 100000 (set by --set)"
+        );
+        assert_eq!(
+            parse(MINIMAL, &["channel.links.bus.rate_mbps=3"]).unwrap_err(),
+            "scenarios/x.toml: channel.links.bus = table: names no agent (agents: car, rsu)"
+        );
+        let err = parse(MINIMAL, &[r#"channel.default.codec=["lz4", "int8"]"#]).unwrap_err();
+        assert!(
+            err.contains("channel.default.codec") && err.contains("may only come first"),
+            "{err}"
+        );
+        let err = parse(MINIMAL, &[r#"channel.default.loss={ kind = "bernoulli", p = 2.0 }"#]).unwrap_err();
+        assert!(
+            err.starts_with("scenarios/x.toml: channel.default.loss.p = 2: must be 0..=1"),
+            "{err}"
+        );
+        let err = parse(MINIMAL, &["channel.default.jiter=3"]).unwrap_err();
+        assert!(err.contains("channel.default.jiter: unknown field"), "{err}");
     }
 }

@@ -16,9 +16,9 @@ pub struct Scenario {
     pub world: WorldConfig,
     /// Vehicles and roadside units; exactly one is the ego.
     pub agents: Vec<AgentConfig>,
-    /// Communication settings (filled by the communication issue).
+    /// Communication settings: every sender's link to the ego.
     #[serde(default)]
-    pub channel: ChannelConfig,
+    pub channel: super::channel::ChannelConfig,
     /// Perception model settings (filled by the perception issues).
     #[serde(default)]
     pub model: ModelConfig,
@@ -187,12 +187,6 @@ pub struct CameraSpec {
     /// Horizontal field of view, degrees.
     pub hfov_deg: f64,
 }
-
-/// Channel settings. The communication issue fills this table; until then it
-/// must be empty.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct ChannelConfig {}
 
 /// Model profiles (design.md section 5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]

@@ -1,6 +1,7 @@
 //! Range and consistency checks of a typed scenario. The first failure is
 //! reported with its field path, the offending value and the rule.
 
+use super::channel::{CodecName, Jitter, LinkSpec, LossModel};
 use super::schema::*;
 use crate::roads::RoadNetwork;
 
@@ -133,6 +134,108 @@ pub fn validate(s: &Scenario) -> Check {
             int_in(&format!("{cp}.width"), c.width as u64, 8, 4096)?;
             int_in(&format!("{cp}.height"), c.height as u64, 8, 4096)?;
             float_above(&format!("{cp}.hfov_deg"), c.hfov_deg, 1.0, 170.0)?;
+        }
+    }
+    validate_channel(s)
+}
+
+fn validate_channel(s: &Scenario) -> Check {
+    let c = &s.channel;
+    if let Some(m) = c.shared_medium_mbps {
+        float_above("channel.shared_medium_mbps", m, 0.0, 100_000.0)?;
+    }
+    validate_link("channel.default", &c.default)?;
+    for (name, spec) in &c.links {
+        let p = format!("channel.links.{name}");
+        if s.agent_index(name).is_none() {
+            let names: Vec<&str> = s.agents.iter().map(|a| a.name.as_str()).collect();
+            return Err(fail(
+                p,
+                "table",
+                format!("names no agent (agents: {})", names.join(", ")),
+            ));
+        }
+        validate_link(&p, spec)?;
+    }
+    Ok(())
+}
+
+fn validate_link(p: &str, l: &LinkSpec) -> Check {
+    if let Some(v) = l.rate_mbps {
+        float_above(&format!("{p}.rate_mbps"), v, 0.0, 100_000.0)?;
+    }
+    if let Some(v) = l.latency_ms {
+        float_in(&format!("{p}.latency_ms"), v, 0.0, 10_000.0)?;
+    }
+    if let Some(v) = l.deadline_ms {
+        float_above(&format!("{p}.deadline_ms"), v, 0.0, 100_000.0)?;
+    }
+    if let Some(v) = l.mtu_bytes {
+        int_in(&format!("{p}.mtu_bytes"), v as u64, 64, 65_535)?;
+    }
+    let mtu = l.mtu_bytes.unwrap_or(1500);
+    if let Some(v) = l.fragment_overhead_bytes {
+        if v >= mtu {
+            return Err(fail(
+                format!("{p}.fragment_overhead_bytes"),
+                v,
+                format!("must be below mtu_bytes ({mtu})"),
+            ));
+        }
+    }
+    if let Some(v) = l.queue_bytes {
+        int_in(&format!("{p}.queue_bytes"), v, 1, 1 << 40)?;
+    }
+    if let Some(v) = l.frame_budget_bytes {
+        int_in(&format!("{p}.frame_budget_bytes"), v, 1, 1 << 40)?;
+    }
+    if let Some(v) = l.zlib_level {
+        int_in(&format!("{p}.zlib_level"), v as u64, 0, 9)?;
+    }
+    match l.jitter {
+        Some(Jitter::Uniform { ms }) | Some(Jitter::Normal { ms }) => {
+            float_in(&format!("{p}.jitter.ms"), ms, 0.0, 10_000.0)?
+        }
+        Some(Jitter::Pareto { ms, shape }) => {
+            float_in(&format!("{p}.jitter.ms"), ms, 0.0, 10_000.0)?;
+            float_above(&format!("{p}.jitter.shape"), shape, 1.0, 100.0)?;
+        }
+        _ => {}
+    }
+    match l.loss {
+        Some(LossModel::Bernoulli { p: q }) => float_in(&format!("{p}.loss.p"), q, 0.0, 1.0)?,
+        Some(LossModel::GilbertElliott {
+            p_gb,
+            p_bg,
+            loss_good,
+            loss_bad,
+        }) => {
+            for (k, v) in [
+                ("p_gb", p_gb),
+                ("p_bg", p_bg),
+                ("loss_good", loss_good),
+                ("loss_bad", loss_bad),
+            ] {
+                float_in(&format!("{p}.loss.{k}"), v, 0.0, 1.0)?;
+            }
+        }
+        _ => {}
+    }
+    if let Some(n) = l.pose_noise {
+        float_in(&format!("{p}.pose_noise.sigma_p_m"), n.sigma_p_m, 0.0, 100.0)?;
+        float_in(&format!("{p}.pose_noise.sigma_r_deg"), n.sigma_r_deg, 0.0, 180.0)?;
+    }
+    if let Some(chain) = &l.codec {
+        if chain.len() > 4 {
+            return Err(fail(format!("{p}.codec"), format!("{chain:?}"), "at most 4 stages"));
+        }
+        let lossy = |c: &CodecName| matches!(c, CodecName::F16 | CodecName::Int8 | CodecName::Autoencoder);
+        if chain.iter().skip(1).any(lossy) {
+            return Err(fail(
+                format!("{p}.codec"),
+                format!("{chain:?}"),
+                "a lossy stage (f16, int8, autoencoder) may only come first",
+            ));
         }
     }
     Ok(())

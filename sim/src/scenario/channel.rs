@@ -1,0 +1,250 @@
+//! The `[channel]` table: how each sender's link to the ego behaves. Plain
+//! data; the behaviour lives in the `channel_emulator` crate.
+//!
+//! ```toml
+//! [channel]
+//! shared_medium_mbps = 27.0          # optional: all links contend for this capacity
+//! [channel.default]                  # every link unless overridden
+//! rate_mbps = 27.0
+//! latency_ms = 10.0
+//! jitter = { kind = "normal", ms = 2.0 }
+//! loss = { kind = "gilbert_elliott", p_gb = 0.01, p_bg = 0.3, loss_good = 0.0, loss_bad = 0.5 }
+//! pose_noise = { sigma_p_m = 0.2, sigma_r_deg = 0.2 }
+//! codec = ["int8", "lz4"]
+//! [channel.links.rsu]                # per-sender overrides, by agent name
+//! rate_mbps = 6.0
+//! ```
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Delay variation added to a link's fixed latency.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Jitter {
+    #[default]
+    None,
+    /// Uniform in [-ms, +ms].
+    Uniform { ms: f64 },
+    /// Normal with standard deviation `ms`.
+    Normal { ms: f64 },
+    /// Heavy-tailed extra delay >= 0 with mean `ms` (Pareto, tail index `shape` > 1).
+    Pareto { ms: f64, shape: f64 },
+}
+
+/// Fragment loss model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum LossModel {
+    #[default]
+    None,
+    /// Each fragment lost independently with probability `p`.
+    Bernoulli { p: f64 },
+    /// Good/bad Markov chain stepping per fragment: p_gb = P(good -> bad),
+    /// p_bg = P(bad -> good); fragments are lost with `loss_good` / `loss_bad`.
+    GilbertElliott {
+        p_gb: f64,
+        p_bg: f64,
+        loss_good: f64,
+        loss_bad: f64,
+    },
+}
+
+/// Which message a full queue gives up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DropPolicy {
+    /// The arriving message is dropped.
+    #[default]
+    DropNewest,
+    /// Waiting messages are dropped, oldest first, until the new one fits.
+    DropOldest,
+}
+
+/// Pose-noise distribution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseDistribution {
+    #[default]
+    Gaussian,
+    /// Laplace with the same standard deviation.
+    Laplace,
+}
+
+/// Noise on the transmitted sender pose (never on ground truth).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct PoseNoise {
+    /// Standard deviation on x and y, metres.
+    #[serde(default)]
+    pub sigma_p_m: f64,
+    /// Standard deviation on yaw, degrees.
+    #[serde(default)]
+    pub sigma_r_deg: f64,
+    #[serde(default)]
+    pub distribution: NoiseDistribution,
+}
+
+/// Codec stage names as written in scenario files.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CodecName {
+    F16,
+    Int8,
+    Lz4,
+    Zlib,
+    Autoencoder,
+}
+
+/// Settings of one link. In `[channel.default]` every field has a default;
+/// in `[channel.links.<agent>]` only the fields given override the default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct LinkSpec {
+    /// Link rate, megabits per second (default 27, the 802.11p maximum).
+    pub rate_mbps: Option<f64>,
+    /// Fixed one-way latency, milliseconds (default 10).
+    pub latency_ms: Option<f64>,
+    pub jitter: Option<Jitter>,
+    pub loss: Option<LossModel>,
+    /// Maximum transmission unit, bytes (default 1500).
+    pub mtu_bytes: Option<u32>,
+    /// Header bytes per fragment (default 52: MAC + IP + UDP + fragment header).
+    pub fragment_overhead_bytes: Option<u32>,
+    /// Sender queue capacity, bytes (default 16 MB).
+    pub queue_bytes: Option<u64>,
+    pub drop_policy: Option<DropPolicy>,
+    /// Bytes a sender may put on the air per frame; more is dropped (default: no budget).
+    pub frame_budget_bytes: Option<u64>,
+    /// A message arriving later than capture + deadline is late (default 100 ms).
+    pub deadline_ms: Option<f64>,
+    /// Deliver tensors with lost fragments, with a mask, instead of losing the message (default false).
+    pub partial_delivery: Option<bool>,
+    /// Allow jitter to reorder messages on the link (default false).
+    pub reorder: Option<bool>,
+    pub pose_noise: Option<PoseNoise>,
+    /// Codec chain applied to tensors, lossy stage first (default none).
+    pub codec: Option<Vec<CodecName>>,
+    /// zlib level 0..=9 (default 6).
+    pub zlib_level: Option<u32>,
+}
+
+/// The whole `[channel]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelConfig {
+    /// Capacity of a medium all links share, megabits per second (default: none).
+    #[serde(default)]
+    pub shared_medium_mbps: Option<f64>,
+    /// Settings of every link.
+    #[serde(default)]
+    pub default: LinkSpec,
+    /// Per-sender overrides, keyed by agent name.
+    #[serde(default)]
+    pub links: BTreeMap<String, LinkSpec>,
+}
+
+/// A link's settings with every default applied.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ResolvedLink {
+    pub rate_mbps: f64,
+    pub latency_ms: f64,
+    pub jitter: Jitter,
+    pub loss: LossModel,
+    pub mtu_bytes: u32,
+    pub fragment_overhead_bytes: u32,
+    pub queue_bytes: u64,
+    pub drop_policy: DropPolicy,
+    pub frame_budget_bytes: Option<u64>,
+    pub deadline_ms: f64,
+    pub partial_delivery: bool,
+    pub reorder: bool,
+    pub pose_noise: PoseNoise,
+    pub codec: Vec<CodecName>,
+    pub zlib_level: u32,
+}
+
+impl LinkSpec {
+    /// `self` with the fields `over` sets replaced.
+    pub fn overridden_by(&self, over: &LinkSpec) -> LinkSpec {
+        macro_rules! pick {
+            ($($f:ident),*) => { LinkSpec { $($f: over.$f.clone().or_else(|| self.$f.clone())),* } };
+        }
+        pick!(
+            rate_mbps,
+            latency_ms,
+            jitter,
+            loss,
+            mtu_bytes,
+            fragment_overhead_bytes,
+            queue_bytes,
+            drop_policy,
+            frame_budget_bytes,
+            deadline_ms,
+            partial_delivery,
+            reorder,
+            pose_noise,
+            codec,
+            zlib_level
+        )
+    }
+
+    /// Every field, defaults filled in.
+    pub fn resolve(&self) -> ResolvedLink {
+        ResolvedLink {
+            rate_mbps: self.rate_mbps.unwrap_or(27.0),
+            latency_ms: self.latency_ms.unwrap_or(10.0),
+            jitter: self.jitter.unwrap_or_default(),
+            loss: self.loss.unwrap_or_default(),
+            mtu_bytes: self.mtu_bytes.unwrap_or(1500),
+            fragment_overhead_bytes: self.fragment_overhead_bytes.unwrap_or(52),
+            queue_bytes: self.queue_bytes.unwrap_or(16_000_000),
+            drop_policy: self.drop_policy.unwrap_or_default(),
+            frame_budget_bytes: self.frame_budget_bytes,
+            deadline_ms: self.deadline_ms.unwrap_or(100.0),
+            partial_delivery: self.partial_delivery.unwrap_or(false),
+            reorder: self.reorder.unwrap_or(false),
+            pose_noise: self.pose_noise.unwrap_or_default(),
+            codec: self.codec.clone().unwrap_or_default(),
+            zlib_level: self.zlib_level.unwrap_or(6),
+        }
+    }
+}
+
+impl ChannelConfig {
+    /// The settings of the link from agent `name`.
+    pub fn link_for(&self, name: &str) -> ResolvedLink {
+        match self.links.get(name) {
+            Some(over) => self.default.overridden_by(over).resolve(),
+            None => self.default.resolve(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_replace_only_the_fields_given() {
+        let cfg: ChannelConfig = toml::from_str(
+            r#"
+            [default]
+            rate_mbps = 27.0
+            latency_ms = 20.0
+            codec = ["int8", "lz4"]
+            [links.rsu]
+            rate_mbps = 6.0
+            loss = { kind = "bernoulli", p = 0.1 }
+            "#,
+        )
+        .unwrap();
+        let rsu = cfg.link_for("rsu");
+        assert_eq!((rsu.rate_mbps, rsu.latency_ms), (6.0, 20.0));
+        assert_eq!(rsu.loss, LossModel::Bernoulli { p: 0.1 });
+        assert_eq!(rsu.codec, vec![CodecName::Int8, CodecName::Lz4]);
+        let car = cfg.link_for("car");
+        assert_eq!((car.rate_mbps, car.loss), (27.0, LossModel::None));
+        assert_eq!(ChannelConfig::default().link_for("x").deadline_ms, 100.0);
+    }
+}
