@@ -6,6 +6,7 @@
 pub mod codec;
 pub mod config;
 pub mod fate;
+pub mod ledger;
 pub mod link;
 pub mod loss;
 pub mod pose_noise;

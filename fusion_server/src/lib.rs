@@ -1,3 +1,5 @@
-//! The `v2x-fusion` process: assembles each frame from every sender's fate, runs
-//! the cooperative architecture and scores it against regenerated ground truth.
-//! Filled by the communication and RG-Attn issues.
+//! The `v2x-fusion` process's logic: assembles each frame from every
+//! sender's fate and hands complete frames to the architecture (filled by the
+//! RG-Attn issue) and the evaluation.
+
+pub mod assembler;

@@ -1,0 +1,173 @@
+//! The frame assembler, sans-IO: fates and time in, complete frames out.
+//!
+//! Frame f is complete when every live sender has a fate for it, or once its
+//! deadline (capture time + deadline) has passed: a message still travelling
+//! then is not waited for (it will be late and may serve a later frame as
+//! stale data). A sender declared down gets a "lost" fate, reason
+//! "sender down", for every frame from then on, so its absence never stalls
+//! assembly. Frames complete in order.
+
+use channel_emulator::fate::{Fate, Outcome};
+use std::collections::BTreeMap;
+
+/// A complete frame: one entry per sender, `None` where the message was
+/// still travelling when the deadline passed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AssembledFrame {
+    pub frame: u64,
+    pub fates: Vec<Option<Fate>>,
+    /// Whether the deadline, not the last fate, completed the frame.
+    pub by_deadline: bool,
+}
+
+#[derive(Debug, Clone)]
+struct Slot {
+    capture_time_us: u64,
+    fates: Vec<Option<Fate>>,
+}
+
+/// Assembles frames `0..frames` from `senders` senders.
+#[derive(Debug, Clone)]
+pub struct FrameAssembler {
+    senders: usize,
+    frames: u64,
+    deadline_us: u64,
+    frame_period_us: f64,
+    next: u64,
+    slots: BTreeMap<u64, Slot>,
+    down_from: Vec<Option<u64>>,
+}
+
+impl FrameAssembler {
+    pub fn new(senders: usize, frames: u64, frame_period_us: f64, deadline_us: u64) -> FrameAssembler {
+        FrameAssembler {
+            senders,
+            frames,
+            deadline_us,
+            frame_period_us,
+            next: 0,
+            slots: BTreeMap::new(),
+            down_from: vec![None; senders],
+        }
+    }
+
+    fn slot(&mut self, frame: u64) -> &mut Slot {
+        let (senders, period) = (self.senders, self.frame_period_us);
+        self.slots.entry(frame).or_insert_with(|| Slot {
+            capture_time_us: (frame as f64 * period).round() as u64,
+            fates: vec![None; senders],
+        })
+    }
+
+    /// Records a message's fate (late fates of already assembled frames are ignored here).
+    pub fn on_outcome(&mut self, o: &Outcome) {
+        if o.frame >= self.next && o.sender < self.senders {
+            self.slot(o.frame).fates[o.sender] = Some(o.fate.clone());
+        }
+    }
+
+    /// Declares `sender` down from `frame` on; returns the synthesised
+    /// "sender down" fates the ledger must record (frames without a fate).
+    pub fn sender_down(&mut self, sender: usize, frame: u64) -> Vec<u64> {
+        self.down_from[sender] = Some(frame);
+        let mut synthesised = Vec::new();
+        for f in frame.max(self.next)..self.frames {
+            let slot = self.slot(f);
+            if slot.fates[sender].is_none() {
+                slot.fates[sender] = Some(Fate::Lost);
+                synthesised.push(f);
+            }
+        }
+        synthesised
+    }
+
+    /// The next complete frame at time `now_us`, if any.
+    pub fn poll_complete(&mut self, now_us: u64) -> Option<AssembledFrame> {
+        if self.next >= self.frames {
+            return None;
+        }
+        let f = self.next;
+        let deadline = self.deadline_us;
+        let slot = self.slot(f).clone();
+        let all = slot.fates.iter().all(|x| x.is_some());
+        let expired = now_us >= slot.capture_time_us + deadline;
+        if !(all || expired) {
+            return None;
+        }
+        self.slots.remove(&f);
+        self.next += 1;
+        Some(AssembledFrame {
+            frame: f,
+            fates: slot.fates,
+            by_deadline: !all,
+        })
+    }
+
+    /// Frames assembled so far.
+    pub fn assembled(&self) -> u64 {
+        self.next
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn o(sender: usize, frame: u64, fate: Fate) -> Outcome {
+        Outcome {
+            seq: 0,
+            sender,
+            frame,
+            fate,
+            reason: None,
+            capture_time_us: frame * 100_000,
+            submit_time_us: 0,
+            bytes_on_air: 0,
+            queue_delay_us: 0,
+            arrival_time_us: None,
+            total_latency_us: None,
+            partial: false,
+        }
+    }
+
+    #[test]
+    fn frames_complete_in_order_on_all_fates_or_deadline() {
+        let mut a = FrameAssembler::new(2, 3, 100_000.0, 100_000);
+        a.on_outcome(&o(0, 1, Fate::Delivered));
+        a.on_outcome(&o(1, 1, Fate::Lost));
+        assert_eq!(
+            a.poll_complete(50_000),
+            None,
+            "frame 0 is missing fates and not expired"
+        );
+        a.on_outcome(&o(0, 0, Fate::Delivered));
+        assert_eq!(a.poll_complete(60_000), None);
+        let f0 = a.poll_complete(100_000).unwrap();
+        assert_eq!((f0.frame, f0.by_deadline), (0, true));
+        assert_eq!(f0.fates, vec![Some(Fate::Delivered), None]);
+        let f1 = a.poll_complete(100_000).unwrap();
+        assert_eq!((f1.frame, f1.by_deadline), (1, false));
+        assert_eq!(a.poll_complete(100_000), None);
+    }
+
+    #[test]
+    fn a_dead_sender_never_stalls_assembly() {
+        let mut a = FrameAssembler::new(2, 4, 100_000.0, 1_000_000);
+        a.on_outcome(&o(0, 0, Fate::Delivered));
+        a.on_outcome(&o(1, 0, Fate::Delivered));
+        assert_eq!(a.poll_complete(0).unwrap().frame, 0);
+        a.on_outcome(&o(1, 1, Fate::Delivered));
+        assert_eq!(
+            a.sender_down(1, 1),
+            vec![2, 3],
+            "frame 1 already has a fate from sender 1"
+        );
+        for f in 1..4 {
+            a.on_outcome(&o(0, f, Fate::Delivered));
+            let done = a.poll_complete(f * 100_000).unwrap();
+            assert_eq!(done.frame, f);
+            assert!(!done.by_deadline);
+        }
+        assert_eq!(a.assembled(), 4);
+    }
+}
