@@ -39,7 +39,7 @@ pub mod modality {
 }
 
 /// Calibration of one camera of the sender.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct CameraCalib {
     pub width: u32,
@@ -51,7 +51,7 @@ pub struct CameraCalib {
 }
 
 /// Description of one tensor in the payload.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct TensorDesc {
     /// UTF-8 name, NUL-padded (e.g. "bev", "points", "cam0").
@@ -72,7 +72,7 @@ pub struct TensorDesc {
 }
 
 /// The message header.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("v2x::wire::Header")]
 #[repr(C)]
 pub struct Header {

@@ -9,6 +9,7 @@ mod error;
 mod header;
 mod message;
 mod tensor;
+pub mod transport;
 
 pub use error::WireError;
 pub use header::*;

@@ -1,0 +1,109 @@
+//! Transports: one interface, two backends.
+//!
+//! - [`iox`]: iceoryx2 shared memory on one machine. The publisher loans a
+//!   sample and the producer writes the payload straight into it; the
+//!   receiver is woken by an event service through a WaitSet and reads the
+//!   sample in place.
+//! - zenoh (planned, see docs/architecture.md): zenoh in peer mode with explicit endpoints, for runs
+//!   across machines; the same header and payload bytes, framed.
+//!
+//! Topics are namespaced by run id (`v2x/<run>/<topic>`), so concurrent runs
+//! and tests never see each other's messages.
+
+pub mod iox;
+
+use crate::header::Header;
+use std::time::Duration;
+
+/// A transport operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error("{backend}: cannot {what} '{topic}': {message}")]
+    Setup {
+        backend: &'static str,
+        what: &'static str,
+        topic: String,
+        message: String,
+    },
+    #[error("{backend}: send on '{topic}' failed: {message}")]
+    Send {
+        backend: &'static str,
+        topic: String,
+        message: String,
+    },
+    #[error("{backend}: receive on '{topic}' failed: {message}")]
+    Receive {
+        backend: &'static str,
+        topic: String,
+        message: String,
+    },
+    #[error("interrupted by a signal")]
+    Interrupted,
+}
+
+/// Which backend carries messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TransportKind {
+    Iceoryx2,
+    Zenoh,
+}
+
+impl TransportKind {
+    /// Parses the command-line name.
+    pub fn parse(s: &str) -> Result<TransportKind, String> {
+        match s {
+            "iceoryx2" => Ok(TransportKind::Iceoryx2),
+            "zenoh" => Ok(TransportKind::Zenoh),
+            other => Err(format!("unknown transport '{other}': expected iceoryx2 or zenoh")),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TransportKind::Iceoryx2 => "iceoryx2",
+            TransportKind::Zenoh => "zenoh",
+        }
+    }
+}
+
+/// The full name of `topic` in run `run_id`.
+pub fn topic_name(run_id: u64, topic: &str) -> String {
+    format!("v2x/{run_id:016x}/{topic}")
+}
+
+/// Sends messages on one topic.
+pub trait Publisher {
+    /// Sends one message: reserves `payload_len` bytes (in shared memory for
+    /// iceoryx2), lets `fill` write the payload in place, seals `header`
+    /// (payload length and checksum) and publishes.
+    fn publish_with(
+        &mut self,
+        header: Header,
+        payload_len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+    ) -> Result<(), TransportError>;
+
+    /// Sends a header and a payload that already exist (one copy).
+    fn publish(&mut self, header: Header, payload: &[u8]) -> Result<(), TransportError> {
+        self.publish_with(header, payload.len(), &mut |dst| dst.copy_from_slice(payload))
+    }
+}
+
+/// Receives messages from one or more topics.
+pub trait Subscriber {
+    /// Waits up to `timeout` for the next message and hands its header and
+    /// payload (in place, unvalidated) to `on_message`. Returns whether a
+    /// message was handled.
+    fn receive_with(
+        &mut self,
+        timeout: Duration,
+        on_message: &mut dyn FnMut(&Header, &[u8]),
+    ) -> Result<bool, TransportError>;
+
+    /// Like `receive_with`, copying the message out.
+    fn receive(&mut self, timeout: Duration) -> Result<Option<(Header, Vec<u8>)>, TransportError> {
+        let mut out = None;
+        self.receive_with(timeout, &mut |h, p| out = Some((*h, p.to_vec())))?;
+        Ok(out)
+    }
+}
