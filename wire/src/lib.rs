@@ -5,6 +5,7 @@
 //! before it trusts: a malformed message is a typed [`WireError`], never a
 //! panic.
 
+pub mod control;
 mod error;
 mod header;
 mod message;

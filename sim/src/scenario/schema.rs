@@ -199,13 +199,39 @@ pub enum Profile {
     Paper,
 }
 
+/// What an agent puts in its message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PayloadKind {
+    /// The raw LiDAR points, agent frame (early fusion).
+    RawPoints,
+    /// The LiDAR BEV tensor (intermediate fusion).
+    LidarBev,
+}
+
 /// Model settings. The perception issues add fields here.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     /// Model size profile.
     #[serde(default)]
     pub profile: Profile,
+    /// Payloads every agent shares (default: the LiDAR BEV).
+    #[serde(default = "default_share")]
+    pub share: Vec<PayloadKind>,
+}
+
+fn default_share() -> Vec<PayloadKind> {
+    vec![PayloadKind::LidarBev]
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            profile: Profile::default(),
+            share: default_share(),
+        }
+    }
 }
 
 impl Scenario {

@@ -1,0 +1,106 @@
+//! The control protocol between `v2x run` and the processes it spawns: one
+//! JSON object per line, commands on the child's stdin, events on its
+//! stdout. Data never travels here, only orchestration (ticks, readiness,
+//! completion); payloads go through the transports.
+
+use serde::{Deserialize, Serialize};
+use std::io::{BufRead, Write};
+
+/// Orchestrator -> process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "cmd", rename_all = "snake_case")]
+pub enum Command {
+    /// Agents: produce and publish frame `frame`.
+    Tick { frame: u64 },
+    /// Channel: take frame `frame` from `senders`, record senders in `down` as
+    /// lost ("sender down"), run the link model up to `until_us` and publish
+    /// every outcome due by then.
+    Frame {
+        frame: u64,
+        senders: Vec<usize>,
+        down: Vec<usize>,
+        until_us: u64,
+    },
+    /// Fusion: wait for `fates` fates and `links` link messages in total, then
+    /// assemble every frame complete at `now_us`.
+    Time { now_us: u64, fates: u64, links: u64 },
+    /// Channel: drain the link model and publish what is left. Fusion: wait for
+    /// `fates` / `links` in total, then report. Agents: exit.
+    Finish { fates: u64, links: u64 },
+}
+
+/// Process -> orchestrator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    /// Ports are up; `shm_bytes` is the shared memory this process's publishers reserve.
+    Ready { shm_bytes: u64 },
+    /// An agent published frame `frame` (`bytes` = header + payload).
+    Sent { frame: u64, bytes: u64 },
+    /// The channel handled a frame command; totals published so far.
+    FrameDone { frame: u64, fates: u64, links: u64 },
+    /// The channel drained; totals published.
+    Drained { fates: u64, links: u64 },
+    /// The fusion server's report block.
+    Report { report: serde_json::Value },
+    /// Fatal error in the process (it exits afterwards).
+    Failed { message: String },
+}
+
+/// Writes one line.
+pub fn send_line<T: Serialize, W: Write>(out: &mut W, msg: &T) -> std::io::Result<()> {
+    let mut line = serde_json::to_string(msg).map_err(std::io::Error::other)?;
+    line.push('\n');
+    out.write_all(line.as_bytes())?;
+    out.flush()
+}
+
+/// Reads one line; `Ok(None)` at end of input.
+pub fn read_line<T: for<'de> Deserialize<'de>, R: BufRead>(input: &mut R) -> std::io::Result<Option<T>> {
+    let mut line = String::new();
+    if input.read_line(&mut line)? == 0 {
+        return Ok(None);
+    }
+    serde_json::from_str(line.trim()).map(Some).map_err(|e| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("bad control line {:?}: {e}", line.trim()),
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lines_round_trip() {
+        let mut buf = Vec::new();
+        send_line(
+            &mut buf,
+            &Command::Frame {
+                frame: 3,
+                senders: vec![0, 2],
+                down: vec![1],
+                until_us: 400_000,
+            },
+        )
+        .unwrap();
+        send_line(&mut buf, &Event::Sent { frame: 3, bytes: 99 }).unwrap();
+        let mut r = std::io::BufReader::new(&buf[..]);
+        let c: Command = read_line(&mut r).unwrap().unwrap();
+        assert_eq!(
+            c,
+            Command::Frame {
+                frame: 3,
+                senders: vec![0, 2],
+                down: vec![1],
+                until_us: 400_000
+            }
+        );
+        let e: Event = read_line(&mut r).unwrap().unwrap();
+        assert_eq!(e, Event::Sent { frame: 3, bytes: 99 });
+        assert!(read_line::<Command, _>(&mut r).unwrap().is_none());
+        assert!(read_line::<Command, _>(&mut std::io::BufReader::new(&b"{\"cmd\":\"nope\"}\n"[..])).is_err());
+    }
+}
