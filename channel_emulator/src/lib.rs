@@ -5,6 +5,7 @@
 
 pub mod codec;
 pub mod config;
+pub mod emulator;
 pub mod fate;
 pub mod ledger;
 pub mod link;

@@ -1,0 +1,335 @@
+//! The emulator core, sans-IO: received messages and time in; what the
+//! receiver gets (re-encoded messages with their arrival times) and every
+//! message's fate out.
+//!
+//! Per received message: validate (a malformed one is "rejected" with the
+//! decoder's reason), encode each tensor with the link's codec chain (bytes
+//! on the air shrink accordingly), add the link's pose noise to the
+//! transmitted sender pose, reseal, and hand it to the link model. When the
+//! link model decides its fate, an arriving message is released together
+//! with its outcome.
+
+use crate::codec::{Chain, CodecError};
+use crate::config::{codec_chain, link_params};
+use crate::fate::{Fate, Outcome};
+use crate::link::{LinkModel, Submission};
+use crate::pose_noise;
+use sim::scenario::Scenario;
+use std::collections::BTreeMap;
+use wire::{DType, HEADER_BYTES, Header, Message, TensorSpec, validate};
+
+/// What the emulator emits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Output {
+    pub outcome: Outcome,
+    /// The message as received at the ego (delivered and late only).
+    pub message: Option<Message>,
+}
+
+/// The emulator of one run.
+#[derive(Debug)]
+pub struct Emulator {
+    model: LinkModel,
+    chains: Vec<Chain>,
+    noise: Vec<sim::scenario::channel::PoseNoise>,
+    seed: u64,
+    run_id: u64,
+    in_flight: BTreeMap<u64, Message>,
+    immediate: Vec<Output>,
+    next_rejected_seq: u64,
+}
+
+impl Emulator {
+    /// One link per scenario agent (the ego's own link is unused but kept so
+    /// indices match agent indices).
+    pub fn new(scenario: &Scenario, run_id: u64) -> Emulator {
+        let links: Vec<_> = scenario
+            .agents
+            .iter()
+            .map(|a| scenario.channel.link_for(&a.name))
+            .collect();
+        Emulator {
+            model: LinkModel::new(
+                links.iter().map(link_params).collect(),
+                scenario.channel.shared_medium_mbps.map(|m| m * 1e6),
+                scenario.world.seed,
+            ),
+            chains: links.iter().map(codec_chain).collect(),
+            noise: links.iter().map(|l| l.pose_noise).collect(),
+            seed: scenario.world.seed,
+            run_id,
+            in_flight: BTreeMap::new(),
+            immediate: Vec::new(),
+            next_rejected_seq: 1 << 62,
+        }
+    }
+
+    /// The link model (for inspection).
+    pub fn model(&self) -> &LinkModel {
+        &self.model
+    }
+
+    fn rejected(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64, reason: String) {
+        let seq = self.next_rejected_seq;
+        self.next_rejected_seq += 1;
+        self.immediate.push(Output {
+            outcome: Outcome {
+                seq,
+                sender,
+                frame,
+                fate: Fate::Rejected,
+                reason: Some(reason),
+                capture_time_us,
+                submit_time_us: now_us.ceil() as u64,
+                bytes_on_air: 0,
+                queue_delay_us: 0,
+                arrival_time_us: None,
+                total_latency_us: None,
+                partial: false,
+            },
+            message: None,
+        });
+    }
+
+    /// A message from a sender at `now_us`. Returns the bytes it will put on
+    /// the air, or `None` when it was rejected.
+    pub fn on_message(&mut self, now_us: f64, header: &Header, payload: &[u8], senders: usize) -> Option<u64> {
+        let (sender, frame, t) = (header.sender as usize, header.frame, header.capture_time_us);
+        if let Err(e) = validate(header, payload, Some(self.run_id)) {
+            self.rejected(
+                sender.min(senders.saturating_sub(1)),
+                frame,
+                t,
+                now_us,
+                format!("invalid message: {e}"),
+            );
+            return None;
+        }
+        if sender >= senders {
+            self.rejected(0, frame, t, now_us, format!("unknown sender {sender}"));
+            return None;
+        }
+        let encoded = match self.encode(header, payload, sender) {
+            Ok(m) => m,
+            Err(e) => {
+                self.rejected(sender, frame, t, now_us, format!("cannot encode: {e}"));
+                return None;
+            }
+        };
+        let bytes = (HEADER_BYTES + encoded.payload.len()) as u64;
+        let seq = self.model.submit(
+            now_us,
+            Submission {
+                sender,
+                frame,
+                capture_time_us: t,
+                message_bytes: bytes,
+            },
+        );
+        self.in_flight.insert(seq, encoded);
+        Some(self.model.params(sender).bytes_on_air(bytes))
+    }
+
+    /// Codec chain and pose noise of `sender`'s link applied to a valid message.
+    fn encode(&self, header: &Header, payload: &[u8], sender: usize) -> Result<Message, CodecError> {
+        let chain = &self.chains[sender];
+        let mut parts = Vec::new();
+        for t in header.tensors() {
+            let raw = &payload[t.offset as usize..(t.offset + t.len) as usize];
+            let dtype = DType::from_u8(t.dtype).expect("validated");
+            let name = t.name_str().expect("validated").to_string();
+            let (bytes, codecs) = if !t.codec_ids().is_empty() {
+                // Already encoded by the sender: carried as is.
+                (
+                    raw.to_vec(),
+                    t.codec_ids()
+                        .iter()
+                        .filter_map(|&c| wire::CodecId::from_u8(c))
+                        .collect(),
+                )
+            } else {
+                // Lossy stages apply to f32 tensors only; others get the lossless part of the chain.
+                let lossy = |c: &wire::CodecId| {
+                    matches!(c, wire::CodecId::F16 | wire::CodecId::Int8 | wire::CodecId::Autoencoder)
+                };
+                let stages: Vec<_> = chain
+                    .stages
+                    .iter()
+                    .copied()
+                    .filter(|c| dtype == DType::F32 || !lossy(c))
+                    .collect();
+                let tensor_chain = Chain {
+                    stages: stages.clone(),
+                    zlib_level: chain.zlib_level,
+                };
+                (tensor_chain.encode(raw, dtype, t.dims())?, stages)
+            };
+            parts.push((
+                TensorSpec {
+                    name,
+                    dtype,
+                    shape: t.dims().to_vec(),
+                    codecs,
+                    len: bytes.len() as u64,
+                    partial: t.flags & 1 == 1,
+                },
+                bytes,
+            ));
+        }
+        let mut base = *header;
+        let off = pose_noise::draw(&self.noise[sender], self.seed, sender, header.frame);
+        base.pose = noisy_pose(&header.pose, off);
+        let specs: Vec<(TensorSpec, &[u8])> = parts.iter().map(|(s, b)| (s.clone(), b.as_slice())).collect();
+        Message::build(base, header.modality, &specs).map_err(|e| CodecError::Corrupt {
+            codec: "relayout",
+            message: e.to_string(),
+        })
+    }
+
+    /// Records every frame-`frame` message of a sender that is down as lost.
+    pub fn sender_down(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64) {
+        let seq = self.next_rejected_seq;
+        self.next_rejected_seq += 1;
+        self.immediate.push(Output {
+            outcome: Outcome {
+                seq,
+                sender,
+                frame,
+                fate: Fate::Lost,
+                reason: Some("sender down".into()),
+                capture_time_us,
+                submit_time_us: now_us.ceil() as u64,
+                bytes_on_air: 0,
+                queue_delay_us: 0,
+                arrival_time_us: None,
+                total_latency_us: None,
+                partial: false,
+            },
+            message: None,
+        });
+    }
+
+    /// Runs the link model up to `t_us`.
+    pub fn advance_to(&mut self, t_us: f64) {
+        self.model.advance_to(t_us);
+    }
+
+    /// Runs until every message has a fate.
+    pub fn drain(&mut self) {
+        self.model.drain();
+        let far = self
+            .model
+            .next_event()
+            .unwrap_or(self.model.now_us())
+            .max(self.model.now_us());
+        self.model.advance_to(far + 1e12);
+    }
+
+    /// The next output due: rejections and sender-down fates first, then link outcomes in time order.
+    pub fn poll(&mut self) -> Option<Output> {
+        if !self.immediate.is_empty() {
+            return Some(self.immediate.remove(0));
+        }
+        let outcome = self.model.poll_output()?;
+        let message = self.in_flight.remove(&outcome.seq).filter(|_| outcome.fate.arrives());
+        Some(Output { outcome, message })
+    }
+
+    /// Messages whose fate is still open.
+    pub fn pending(&self) -> usize {
+        self.in_flight.len()
+    }
+}
+
+/// The header pose with x, y and yaw offsets applied (the rotation gains a yaw about z).
+fn noisy_pose(p: &[f64; 7], off: pose_noise::PoseOffset) -> [f64; 7] {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(p[6], p[3], p[4], p[5]));
+    let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), off.dyaw) * q;
+    let c = q.coords;
+    [p[0] + off.dx, p[1] + off.dy, p[2], c.x, c.y, c.z, c.w]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn scenario(sets: &[&str]) -> Scenario {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
+        sim::scenario::load(&file, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    }
+
+    fn bev_message(run: u64, sender: u32, frame: u64) -> Message {
+        let vals: Vec<u8> = (0..2 * 64 * 128)
+            .flat_map(|i| (if i % 17 == 0 { 3.0f32 } else { 0.0 }).to_le_bytes())
+            .collect();
+        Message::build(
+            Header::new(run, sender, frame, frame * 100_000, [1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            wire::modality::LIDAR_BEV,
+            &[(TensorSpec::raw("bev", DType::F32, &[2, 64, 128]), &vals)],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn codec_shrinks_bytes_on_air_and_receiver_decodes_what_was_sent() {
+        let s = scenario(&[r#"channel.default.codec=["int8", "zlib"]"#]);
+        let mut e = Emulator::new(&s, 5);
+        let m = bev_message(5, 1, 0);
+        let on_air = e.on_message(0.0, &m.header, &m.payload, 2).unwrap();
+        assert!(
+            on_air < (m.payload.len() / 4) as u64,
+            "{on_air} bytes on air for {}",
+            m.payload.len()
+        );
+        e.drain();
+        let out = e.poll().unwrap();
+        assert_eq!(out.outcome.fate, Fate::Delivered);
+        let got = out.message.unwrap();
+        validate(&got.header, &got.payload, Some(5)).unwrap();
+        let (desc, bytes) = got.tensor("bev").unwrap();
+        let decoded = crate::codec::decode(
+            bytes,
+            &[wire::CodecId::Int8, wire::CodecId::Zlib],
+            DType::F32,
+            desc.dims(),
+        )
+        .unwrap();
+        assert_eq!(decoded, m.payload, "3.0 and 0.0 are exact in int8 with scale 3/127");
+    }
+
+    #[test]
+    fn corrupt_and_foreign_messages_are_rejected_with_a_reason() {
+        let s = scenario(&[]);
+        let mut e = Emulator::new(&s, 5);
+        let mut m = bev_message(5, 1, 0);
+        m.payload[100] ^= 0xff;
+        assert_eq!(e.on_message(0.0, &m.header, &m.payload, 2), None);
+        let other_run = bev_message(6, 1, 1);
+        assert_eq!(e.on_message(0.0, &other_run.header, &other_run.payload, 2), None);
+        let a = e.poll().unwrap().outcome;
+        assert_eq!(a.fate, Fate::Rejected);
+        assert!(a.reason.unwrap().contains("checksum mismatch"));
+        assert!(e.poll().unwrap().outcome.reason.unwrap().contains("run"));
+    }
+
+    #[test]
+    fn pose_noise_moves_the_transmitted_pose_only() {
+        let s = scenario(&[
+            "channel.default.pose_noise.sigma_p_m=0.5",
+            "channel.default.pose_noise.sigma_r_deg=1.0",
+        ]);
+        let mut e = Emulator::new(&s, 5);
+        let m = bev_message(5, 1, 4);
+        e.on_message(0.0, &m.header, &m.payload, 2).unwrap();
+        e.drain();
+        let got = e.poll().unwrap().message.unwrap();
+        let off = pose_noise::draw(&s.channel.link_for("rsu").pose_noise, s.world.seed, 1, 4);
+        assert!((got.header.pose[0] - (1.0 + off.dx)).abs() < 1e-12);
+        assert!((got.header.pose[1] - (2.0 + off.dy)).abs() < 1e-12);
+        let yaw = 2.0 * got.header.pose[5].atan2(got.header.pose[6]);
+        assert!((yaw - off.dyaw).abs() < 1e-9);
+        assert_eq!(got.payload, m.payload, "the payload is untouched without a codec");
+    }
+}
