@@ -3,3 +3,5 @@
 
 pub mod commands;
 pub mod frame_range;
+pub mod processes;
+pub mod topology;

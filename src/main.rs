@@ -5,6 +5,8 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(Parser)]
 #[command(
@@ -42,11 +44,37 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Run a scenario as separate processes: agents -> channel emulator -> fusion server.
+    Run {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Override a scenario field, e.g. --set channel.default.rate_mbps=6.
+        #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
+        overrides: Vec<String>,
+        /// Transport between the processes: iceoryx2 (shared memory) or zenoh.
+        #[arg(long, default_value = "iceoryx2")]
+        transport: String,
+        /// virtual (frames ticked by the orchestrator, reproducible) or realtime.
+        #[arg(long, default_value = "virtual")]
+        time: String,
+        /// Payload source of every agent: sim, or replay:DIR (recorded by --record).
+        #[arg(long, default_value = "sim")]
+        source: String,
+        /// Record every agent's published messages under DIR/payloads.
+        #[arg(long)]
+        record: bool,
+        /// Fault injection: kill agent NAME (SIGKILL) at frame F, as NAME:F.
+        #[arg(long, value_name = "NAME:FRAME")]
+        kill_agent: Option<String>,
+        /// Output directory for report.json and friends.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
     match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
@@ -54,7 +82,12 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+/// Exit status of a run that completed with agents down.
+const EXIT_AGENTS_DOWN: u8 = 3;
+/// Exit status of a run stopped by Ctrl-C (report still written).
+const EXIT_INTERRUPTED: u8 = 130;
+
+fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Sim {
             scenario,
@@ -80,7 +113,45 @@ fn run(cli: Cli) -> Result<()> {
                 threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             };
             v2x::commands::sim::run(&args, |s| println!("{s}"))?;
-            Ok(())
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Run {
+            scenario,
+            overrides,
+            transport,
+            time,
+            source,
+            record,
+            kill_agent,
+            out,
+        } => {
+            let interrupted = Arc::new(AtomicBool::new(false));
+            let flag = interrupted.clone();
+            ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))?;
+            let args = v2x::commands::run::RunArgs {
+                scenario,
+                overrides,
+                transport,
+                time,
+                out,
+                source,
+                record,
+                kill_agent,
+            };
+            let outcome = v2x::commands::run::run(&args, interrupted, v2x::commands::run::eprint_line)?;
+            println!("report: {}", outcome.report_path.display());
+            Ok(if outcome.interrupted {
+                eprintln!("interrupted: the report covers the frames run so far");
+                ExitCode::from(EXIT_INTERRUPTED)
+            } else if outcome.agents_down > 0 {
+                eprintln!(
+                    "{} agent(s) went down during the run; see agents_down in the report",
+                    outcome.agents_down
+                );
+                ExitCode::from(EXIT_AGENTS_DOWN)
+            } else {
+                ExitCode::SUCCESS
+            })
         }
     }
 }

@@ -34,6 +34,7 @@ pub struct Emulator {
     noise: Vec<sim::scenario::channel::PoseNoise>,
     seed: u64,
     run_id: u64,
+    ego: usize,
     in_flight: BTreeMap<u64, Message>,
     immediate: Vec<Output>,
     next_rejected_seq: u64,
@@ -58,6 +59,7 @@ impl Emulator {
             noise: links.iter().map(|l| l.pose_noise).collect(),
             seed: scenario.world.seed,
             run_id,
+            ego: scenario.ego_index(),
             in_flight: BTreeMap::new(),
             immediate: Vec::new(),
             next_rejected_seq: 1 << 62,
@@ -108,6 +110,32 @@ impl Emulator {
         if sender >= senders {
             self.rejected(0, frame, t, now_us, format!("unknown sender {sender}"));
             return None;
+        }
+        if sender == self.ego {
+            // The ego's own data never goes on the air: delivered locally, as is.
+            let seq = self.next_rejected_seq;
+            self.next_rejected_seq += 1;
+            self.immediate.push(Output {
+                outcome: Outcome {
+                    seq,
+                    sender,
+                    frame,
+                    fate: Fate::Delivered,
+                    reason: Some("local (ego)".into()),
+                    capture_time_us: t,
+                    submit_time_us: now_us.ceil() as u64,
+                    bytes_on_air: 0,
+                    queue_delay_us: 0,
+                    arrival_time_us: Some(t.max(now_us.ceil() as u64)),
+                    total_latency_us: Some((now_us.ceil() as u64).saturating_sub(t)),
+                    partial: false,
+                },
+                message: Some(Message {
+                    header: *header,
+                    payload: payload.to_vec(),
+                }),
+            });
+            return Some(0);
         }
         let encoded = match self.encode(header, payload, sender) {
             Ok(m) => m,
@@ -258,6 +286,20 @@ mod tests {
     fn scenario(sets: &[&str]) -> Scenario {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
         sim::scenario::load(&file, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    }
+
+    #[test]
+    fn the_egos_own_message_is_delivered_locally_without_bytes_on_air() {
+        let s = scenario(&["channel.default.latency_ms=50"]);
+        let mut e = Emulator::new(&s, 5);
+        let m = bev_message(5, 0, 2);
+        assert_eq!(e.on_message(200_000.0, &m.header, &m.payload, 2), Some(0));
+        let out = e.poll().unwrap();
+        assert_eq!(
+            (out.outcome.fate, out.outcome.bytes_on_air, out.outcome.total_latency_us),
+            (Fate::Delivered, 0, Some(0))
+        );
+        assert_eq!(out.message.unwrap(), m);
     }
 
     fn bev_message(run: u64, sender: u32, frame: u64) -> Message {

@@ -48,7 +48,7 @@ pub enum Event {
 }
 
 /// Writes one line.
-pub fn send_line<T: Serialize, W: Write>(out: &mut W, msg: &T) -> std::io::Result<()> {
+pub fn send_line<T: Serialize, W: Write + ?Sized>(out: &mut W, msg: &T) -> std::io::Result<()> {
     let mut line = serde_json::to_string(msg).map_err(std::io::Error::other)?;
     line.push('\n');
     out.write_all(line.as_bytes())?;
@@ -56,7 +56,7 @@ pub fn send_line<T: Serialize, W: Write>(out: &mut W, msg: &T) -> std::io::Resul
 }
 
 /// Reads one line; `Ok(None)` at end of input.
-pub fn read_line<T: for<'de> Deserialize<'de>, R: BufRead>(input: &mut R) -> std::io::Result<Option<T>> {
+pub fn read_line<T: for<'de> Deserialize<'de>, R: BufRead + ?Sized>(input: &mut R) -> std::io::Result<Option<T>> {
     let mut line = String::new();
     if input.read_line(&mut line)? == 0 {
         return Ok(None);

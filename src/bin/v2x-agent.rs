@@ -1,0 +1,49 @@
+//! `v2x-agent`: one vehicle or roadside unit. Spawned by `v2x run`.
+
+use clap::Parser;
+use v2x::processes::agent::{AgentConfig, Source, run};
+use v2x::processes::shell::{ProcessArgs, main_with};
+
+#[derive(Parser)]
+#[command(name = "v2x-agent", about = "One agent process of a v2x run (spawned by `v2x run`)")]
+struct Cli {
+    #[command(flatten)]
+    common: ProcessArgs,
+    /// Index of this agent in the scenario.
+    #[arg(long)]
+    agent: usize,
+    /// `sim` (sense the world) or `replay:DIR` (publish recorded payloads).
+    #[arg(long, default_value = "sim")]
+    source: String,
+    /// Record every published message under this directory.
+    #[arg(long)]
+    record: Option<std::path::PathBuf>,
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    main_with(&cli.common, |scenario, input, output| {
+        if cli.agent >= scenario.agents.len() {
+            return Err(format!(
+                "--agent {}: the scenario has {} agents",
+                cli.agent,
+                scenario.agents.len()
+            ));
+        }
+        let source = match cli.source.as_str() {
+            "sim" => Source::Sim,
+            s => match s.strip_prefix("replay:") {
+                Some(dir) => Source::Replay(dir.into()),
+                None => return Err(format!("--source {s}: expected sim or replay:DIR")),
+            },
+        };
+        let cfg = AgentConfig {
+            scenario: scenario.clone(),
+            agent: cli.agent,
+            run_id: cli.common.run_id,
+            source,
+            record: cli.record.clone(),
+        };
+        run(&cfg, input, output).map_err(|e| e.to_string())
+    })
+}

@@ -1,0 +1,456 @@
+//! `v2x run`: spawn one agent process per scenario agent, one channel
+//! emulator and one fusion server, tick frames in virtual time, and write the
+//! run's report.
+//!
+//! The orchestrator only orchestrates (JSON lines on each child's
+//! stdin/stdout); payloads travel between the children over the transport.
+//! Children run in their own process group, so Ctrl-C reaches only the
+//! orchestrator, which then stops ticking, lets the children finish and still
+//! writes the report. An agent that dies mid-run is recorded as down: its
+//! remaining frames are lost with reason "sender down" and the run goes on.
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+use std::io::{BufReader, Write};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command as Proc, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, mpsc};
+use std::time::{Duration, Instant};
+use wire::control::{Command, Event, send_line};
+
+/// How long a child may take to answer one command.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Time modes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimeMode {
+    Virtual,
+}
+
+impl TimeMode {
+    pub fn parse(s: &str) -> Result<TimeMode> {
+        match s {
+            "virtual" => Ok(TimeMode::Virtual),
+            "realtime" => bail!("--time realtime: not available yet (virtual only in this build)"),
+            other => bail!("unknown time mode '{other}': expected virtual or realtime"),
+        }
+    }
+}
+
+/// Arguments of `v2x run`.
+#[derive(Debug, Clone)]
+pub struct RunArgs {
+    pub scenario: PathBuf,
+    pub overrides: Vec<String>,
+    pub transport: String,
+    pub time: String,
+    pub out: PathBuf,
+    /// `sim` or `replay:DIR`, for every agent.
+    pub source: String,
+    /// Record every agent's published messages under `DIR/payloads`.
+    pub record: bool,
+    /// Fault injection: SIGKILL agent NAME just before it would send frame F (`NAME:F`).
+    pub kill_agent: Option<String>,
+}
+
+/// What a finished run tells its caller.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    pub report_path: PathBuf,
+    pub agents_down: usize,
+    pub interrupted: bool,
+}
+
+struct ChildProc {
+    name: String,
+    child: Child,
+    stdin: Option<ChildStdin>,
+    events: mpsc::Receiver<Option<Event>>,
+}
+
+impl ChildProc {
+    fn spawn(bin: &Path, name: &str, args: &[String]) -> Result<ChildProc> {
+        let mut child = Proc::new(bin)
+            .args(args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("cannot start {}", bin.display()))?;
+        let stdout = child.stdout.take().expect("piped");
+        let (tx, rx) = mpsc::channel();
+        let who = name.to_string();
+        std::thread::spawn(move || {
+            let mut r = BufReader::new(stdout);
+            loop {
+                match wire::control::read_line::<Event, _>(&mut r) {
+                    Ok(Some(e)) => {
+                        if tx.send(Some(e)).is_err() {
+                            return;
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        eprintln!("{who}: {e}");
+                        break;
+                    }
+                }
+            }
+            let _ = tx.send(None);
+        });
+        Ok(ChildProc {
+            name: name.to_string(),
+            stdin: child.stdin.take(),
+            child,
+            events: rx,
+        })
+    }
+
+    fn send(&mut self, cmd: &Command) -> Result<()> {
+        let stdin = self
+            .stdin
+            .as_mut()
+            .with_context(|| format!("{}: already finished", self.name))?;
+        send_line(stdin, cmd).with_context(|| format!("{}: cannot send {cmd:?} (process gone?)", self.name))
+    }
+
+    /// The next event; `Ok(None)` when the process closed its output.
+    fn next(&mut self) -> Result<Option<Event>> {
+        match self.events.recv_timeout(ANSWER_TIMEOUT) {
+            Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
+            Ok(e) => Ok(e),
+            Err(_) => bail!("{}: no answer within {ANSWER_TIMEOUT:?}", self.name),
+        }
+    }
+
+    fn expect(&mut self, what: &str) -> Result<Event> {
+        self.next()?
+            .with_context(|| format!("{}: exited while we waited for {what}", self.name))
+    }
+
+    fn close_and_wait(&mut self, grace: Duration) -> String {
+        self.stdin = None;
+        let start = Instant::now();
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => return status.to_string(),
+                Ok(None) if start.elapsed() < grace => std::thread::sleep(Duration::from_millis(20)),
+                _ => {
+                    let _ = self.child.kill();
+                    return self
+                        .child
+                        .wait()
+                        .map(|s| format!("{s} (killed after {grace:?})"))
+                        .unwrap_or_default();
+                }
+            }
+        }
+    }
+}
+
+/// The directory holding the process binaries (next to this executable).
+fn bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("cannot locate the v2x executable")?;
+    Ok(exe.parent().context("executable has no directory")?.to_path_buf())
+}
+
+fn find_bin(dir: &Path, name: &str) -> Result<PathBuf> {
+    let p = dir.join(name);
+    if p.is_file() {
+        Ok(p)
+    } else {
+        bail!(
+            "cannot find {name} in {} (build the whole workspace: cargo build --release)",
+            dir.display()
+        )
+    }
+}
+
+/// Runs the scenario; `progress` gets one line per frame.
+pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMut(&str)) -> Result<RunOutcome> {
+    if args.transport != "iceoryx2" {
+        if args.transport == "zenoh" {
+            bail!("--transport zenoh: not available in this build yet (use iceoryx2)");
+        }
+        bail!("unknown transport '{}': expected iceoryx2 or zenoh", args.transport);
+    }
+    let mode = TimeMode::parse(&args.time)?;
+    let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
+    let kill = match &args.kill_agent {
+        None => None,
+        Some(spec) => {
+            let (name, frame) = spec
+                .rsplit_once(':')
+                .with_context(|| format!("--kill-agent {spec}: expected NAME:FRAME"))?;
+            let idx = scenario
+                .agent_index(name)
+                .with_context(|| format!("--kill-agent {spec}: no agent named {name}"))?;
+            let frame: u64 = frame
+                .parse()
+                .with_context(|| format!("--kill-agent {spec}: bad frame"))?;
+            Some((idx, frame))
+        }
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create output directory", args.out.display()))?;
+    let resolved = args.out.join("scenario.toml");
+    std::fs::write(&resolved, toml::to_string_pretty(&scenario)?)
+        .with_context(|| format!("{}: cannot write", resolved.display()))?;
+    let run_id = {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_nanos() as u64;
+        t ^ ((std::process::id() as u64) << 32)
+    };
+    // Creating a node removes shared-memory leftovers of crashed runs.
+    drop(wire::transport::iox::IoxNode::new("v2x-run")?);
+    let dir = bin_dir()?;
+    let (agent_bin, channel_bin, fusion_bin) = (
+        find_bin(&dir, "v2x-agent")?,
+        find_bin(&dir, "v2x-channel")?,
+        find_bin(&dir, "v2x-fusion")?,
+    );
+    let common = vec![
+        "--scenario".to_string(),
+        resolved.display().to_string(),
+        "--run-id".into(),
+        format!("{run_id:x}"),
+        "--transport".into(),
+        args.transport.clone(),
+    ];
+    let started = Instant::now();
+    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &common)?;
+    let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &common)?;
+    let mut agents = Vec::new();
+    for (i, a) in scenario.agents.iter().enumerate() {
+        let mut argv = common.clone();
+        argv.extend(["--agent".into(), i.to_string(), "--source".into(), args.source.clone()]);
+        if args.record {
+            argv.extend(["--record".into(), args.out.join("payloads").display().to_string()]);
+        }
+        agents.push(ChildProc::spawn(&agent_bin, &format!("v2x-agent[{}]", a.name), &argv)?);
+    }
+    let result = drive(
+        &scenario,
+        mode,
+        kill,
+        &mut fusion,
+        &mut channel,
+        &mut agents,
+        &interrupted,
+        &mut progress,
+    );
+    // Whatever happened, every child is stopped before we return.
+    let mut statuses = vec![("v2x-fusion".to_string(), fusion.close_and_wait(Duration::from_secs(10)))];
+    statuses.push(("v2x-channel".into(), channel.close_and_wait(Duration::from_secs(10))));
+    for a in &mut agents {
+        statuses.push((a.name.clone(), a.close_and_wait(Duration::from_secs(10))));
+    }
+    // A fresh node cleans up what killed children left in shared memory.
+    drop(wire::transport::iox::IoxNode::new("v2x-run")?);
+    let driven = result?;
+    let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
+    let report = build_report(&scenario, &args.transport, mode, &driven, &names)?;
+    let report_path = args.out.join("report.json");
+    std::fs::write(&report_path, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("{}: cannot write", report_path.display()))?;
+    std::fs::write(
+        args.out.join("frames.json"),
+        serde_json::to_vec_pretty(&driven.fusion_report["frames"])?,
+    )?;
+    std::fs::write(
+        args.out.join("outcomes.json"),
+        serde_json::to_vec_pretty(&driven.fusion_report["outcomes"])?,
+    )?;
+    let run_info = json!({
+        "run_id": format!("{run_id:016x}"),
+        "wall_time_s": started.elapsed().as_secs_f64(),
+        "shm_reserved_bytes": driven.shm_bytes,
+        "exit_status": statuses.iter().map(|(n, s)| json!({"process": n, "status": s})).collect::<Vec<_>>(),
+    });
+    std::fs::write(args.out.join("run.json"), serde_json::to_vec_pretty(&run_info)?)?;
+    Ok(RunOutcome {
+        report_path,
+        agents_down: driven.down.len(),
+        interrupted: driven.interrupted,
+    })
+}
+
+struct Driven {
+    frames_ticked: u64,
+    down: Vec<(usize, u64, String)>,
+    interrupted: bool,
+    shm_bytes: u64,
+    fusion_report: Value,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drive(
+    scenario: &sim::Scenario,
+    _mode: TimeMode,
+    kill: Option<(usize, u64)>,
+    fusion: &mut ChildProc,
+    channel: &mut ChildProc,
+    agents: &mut [ChildProc],
+    interrupted: &AtomicBool,
+    progress: &mut impl FnMut(&str),
+) -> Result<Driven> {
+    let mut shm_bytes = 0;
+    for p in std::iter::once(&mut *fusion)
+        .chain(std::iter::once(&mut *channel))
+        .chain(agents.iter_mut())
+    {
+        match p.expect("readiness")? {
+            Event::Ready { shm_bytes: b } => shm_bytes += b,
+            other => bail!("{}: expected ready, got {other:?}", p.name),
+        }
+    }
+    let n = agents.len();
+    let mut alive = vec![true; n];
+    let mut down: Vec<(usize, u64, String)> = Vec::new();
+    let mut frames_ticked = 0;
+    let mut interrupted_at = false;
+    for f in 0..scenario.world.frames {
+        if interrupted.load(Ordering::Relaxed) {
+            interrupted_at = true;
+            break;
+        }
+        if let Some((k, kf)) = kill {
+            if kf == f && alive[k] {
+                let _ = agents[k].child.kill();
+            }
+        }
+        for (i, a) in agents.iter_mut().enumerate() {
+            if alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
+                alive[i] = false;
+                down.push((i, f, "stdin closed".into()));
+            }
+        }
+        let mut senders = Vec::new();
+        for (i, a) in agents.iter_mut().enumerate() {
+            if !alive[i] {
+                continue;
+            }
+            match a.next() {
+                Ok(Some(Event::Sent { frame, .. })) if frame == f => senders.push(i),
+                Ok(Some(other)) => bail!("{}: expected sent {f}, got {other:?}", a.name),
+                Ok(None) | Err(_) => {
+                    alive[i] = false;
+                    let status = a.child.wait().map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
+                    progress(&format!("agent {} went down at frame {f}: {status}", a.name));
+                    down.push((i, f, status));
+                }
+            }
+        }
+        let dead: Vec<usize> = (0..n).filter(|&i| !alive[i]).collect();
+        let until = scenario.frame_time_us(f + 1);
+        channel.send(&Command::Frame {
+            frame: f,
+            senders: senders.clone(),
+            down: dead,
+            until_us: until,
+        })?;
+        let (fates, links) = match channel.expect("frame_done")? {
+            Event::FrameDone { frame, fates, links } if frame == f => (fates, links),
+            other => bail!("v2x-channel: expected frame_done {f}, got {other:?}"),
+        };
+        fusion.send(&Command::Time {
+            now_us: until,
+            fates,
+            links,
+        })?;
+        frames_ticked = f + 1;
+        progress(&format!(
+            "frame {f:>5}: {}/{} senders, {fates} fates, {links} messages delivered so far",
+            senders.len(),
+            n
+        ));
+    }
+    for (i, a) in agents.iter_mut().enumerate() {
+        if alive[i] {
+            let _ = a.send(&Command::Finish { fates: 0, links: 0 });
+        }
+    }
+    channel.send(&Command::Finish { fates: 0, links: 0 })?;
+    let (fates, links) = match channel.expect("drained")? {
+        Event::Drained { fates, links } => (fates, links),
+        other => bail!("v2x-channel: expected drained, got {other:?}"),
+    };
+    fusion.send(&Command::Finish { fates, links })?;
+    let fusion_report = match fusion.expect("report")? {
+        Event::Report { report } => report,
+        other => bail!("v2x-fusion: expected report, got {other:?}"),
+    };
+    Ok(Driven {
+        frames_ticked,
+        down,
+        interrupted: interrupted_at,
+        shm_bytes,
+        fusion_report,
+    })
+}
+
+fn build_report(
+    scenario: &sim::Scenario,
+    transport: &str,
+    mode: TimeMode,
+    d: &Driven,
+    names: &[String],
+) -> Result<Value> {
+    let ledger = &d.fusion_report["ledger"];
+    let total = &ledger["total"];
+    let per_link = ledger["per_link"].as_object().cloned().unwrap_or_default();
+    let frames = d.frames_ticked.max(1) as f64;
+    let bytes_total = total["bytes_on_air"].as_u64().unwrap_or(0);
+    let per_link_bytes: serde_json::Map<String, Value> = per_link
+        .iter()
+        .map(|(k, v)| (k.clone(), v["bytes_on_air"].clone()))
+        .collect();
+    let per_link_ledger: serde_json::Map<String, Value> =
+        per_link.iter().map(|(k, v)| (k.clone(), v["ledger"].clone())).collect();
+    let per_link_latency: serde_json::Map<String, Value> = per_link
+        .iter()
+        .map(|(k, v)| (k.clone(), v["latency"].clone()))
+        .collect();
+    let mut ledger_block = total["ledger"].clone();
+    ledger_block["total"] = json!(
+        total["ledger"]
+            .as_object()
+            .map_or(0, |m| m.values().filter_map(Value::as_u64).sum::<u64>())
+    );
+    ledger_block["per_link"] = Value::Object(per_link_ledger);
+    let per_frame = bytes_total as f64 / frames;
+    Ok(json!({
+        "frames": d.frames_ticked,
+        "transport": transport,
+        "time_mode": match mode { TimeMode::Virtual => "virtual" },
+        "ledger": ledger_block,
+        "bytes_on_air": {
+            "total": bytes_total,
+            "per_link": per_link_bytes,
+            "per_frame": per_frame,
+            "mbit_per_frame": per_frame * 8.0 / 1e6,
+            "log2_bytes_per_frame": if per_frame > 0.0 { per_frame.log2() } else { 0.0 },
+        },
+        "latency_ms": {
+            "p50": total["latency"]["p50_ms"],
+            "p95": total["latency"]["p95_ms"],
+            "max": total["latency"]["max_ms"],
+            "per_link": per_link_latency,
+        },
+        "frames_assembled": d.fusion_report["frames_assembled"],
+        "agents_down": d.down.iter().map(|(i, f, status)| json!({"agent": names[*i], "from_frame": f, "reason": "sender down", "status": status})).collect::<Vec<_>>(),
+        "interrupted": d.interrupted,
+        "scenario": serde_json::to_value(scenario)?,
+        "versions": { "v2x": env!("CARGO_PKG_VERSION"), "wire": wire::VERSION },
+    }))
+}
+
+/// Writes `line` to stderr (progress goes to stderr, results to files).
+pub fn eprint_line(line: &str) {
+    let _ = writeln!(std::io::stderr(), "{line}");
+}

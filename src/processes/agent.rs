@@ -1,0 +1,161 @@
+//! The `v2x-agent` process loop: on each `tick f` command, produce frame f (from
+//! the simulator, or from a recording) and publish it on `agent/<index>`.
+
+use crate::topology;
+use agent::payload::Outgoing;
+use sim::Simulator;
+use sim::scenario::Scenario;
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+use wire::control::{Command, Event, read_line, send_line};
+use wire::transport::iox::IoxNode;
+use wire::transport::{Publisher, TransportError};
+use wire::{HEADER_BYTES, Message};
+
+/// Where an agent's payloads come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source {
+    /// Sense the simulated world.
+    Sim,
+    /// Replay framed messages recorded by an earlier run from this directory
+    /// (`<dir>/<agent name>/frame_NNNNNN.v2x`).
+    Replay(PathBuf),
+}
+
+/// What an agent process needs.
+#[derive(Debug, Clone)]
+pub struct AgentConfig {
+    pub scenario: Scenario,
+    pub agent: usize,
+    pub run_id: u64,
+    pub source: Source,
+    /// Record every published message under this directory.
+    pub record: Option<PathBuf>,
+}
+
+/// Why an agent process stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error("control channel: {0}")]
+    Control(#[from] std::io::Error),
+    #[error("{path}: {message}")]
+    Replay { path: PathBuf, message: String },
+    #[error("payload: {0}")]
+    Payload(#[from] wire::WireError),
+}
+
+/// Runs the agent until `finish` or end of input.
+pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
+    cfg: &AgentConfig,
+    input: &mut R,
+    output: &mut W,
+) -> Result<(), AgentError> {
+    let name = &cfg.scenario.agents[cfg.agent].name;
+    let node = IoxNode::new(&format!("v2x-agent-{name}"))?;
+    let (topic, qos) = topology::agent_topic(&cfg.scenario, cfg.run_id, cfg.agent);
+    let mut publisher = node.publisher(&topic, qos)?;
+    let sim = (cfg.source == Source::Sim).then(|| Simulator::new(&cfg.scenario));
+    send_line(
+        output,
+        &Event::Ready {
+            shm_bytes: publisher.reserved_bytes(),
+        },
+    )?;
+    while let Some(cmd) = read_line::<Command, _>(input)? {
+        match cmd {
+            Command::Tick { frame } => {
+                let bytes = match (&sim, &cfg.source) {
+                    (Some(sim), _) => {
+                        let capture = sim.capture_agent(cfg.agent, frame);
+                        let out = Outgoing::new(&capture, cfg.run_id, &cfg.scenario.model.share)?;
+                        publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
+                        if let Some(dir) = &cfg.record {
+                            record(dir, name, &out.to_message())?;
+                        }
+                        out.layout.payload_len()
+                    }
+                    (None, Source::Replay(dir)) => {
+                        let m = replay(dir, name, frame, cfg.run_id, cfg.scenario.frame_time_us(frame))?;
+                        publisher.publish(m.header, &m.payload)?;
+                        m.payload.len()
+                    }
+                    (None, Source::Sim) => unreachable!("a simulator exists for the sim source"),
+                };
+                send_line(
+                    output,
+                    &Event::Sent {
+                        frame,
+                        bytes: (HEADER_BYTES + bytes) as u64,
+                    },
+                )?;
+            }
+            Command::Finish { .. } => break,
+            other => {
+                return Err(AgentError::Control(std::io::Error::other(format!(
+                    "agents do not take {other:?}"
+                ))));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn recording_path(dir: &std::path::Path, agent: &str, frame: u64) -> PathBuf {
+    dir.join(agent).join(format!("frame_{frame:06}.v2x"))
+}
+
+fn record(dir: &std::path::Path, agent: &str, m: &Message) -> Result<(), AgentError> {
+    let path = recording_path(dir, agent, m.header.frame);
+    let err = |e: std::io::Error| AgentError::Replay {
+        path: path.clone(),
+        message: e.to_string(),
+    };
+    std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(err)?;
+    std::fs::write(&path, m.encode()).map_err(err)
+}
+
+/// Loads the recorded message for `frame` (recordings shorter than the run
+/// are cycled) and re-labels it for this run: run id, frame, capture time,
+/// checksum.
+fn replay(dir: &std::path::Path, agent: &str, frame: u64, run_id: u64, time_us: u64) -> Result<Message, AgentError> {
+    let agent_dir = dir.join(agent);
+    let mut path = recording_path(dir, agent, frame);
+    if !path.exists() {
+        let recorded = std::fs::read_dir(&agent_dir)
+            .map_err(|e| AgentError::Replay {
+                path: agent_dir.clone(),
+                message: e.to_string(),
+            })?
+            .filter(|e| {
+                e.as_ref()
+                    .is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".v2x"))
+            })
+            .count() as u64;
+        if recorded == 0 {
+            return Err(AgentError::Replay {
+                path: agent_dir,
+                message: "no recorded frames".into(),
+            });
+        }
+        path = recording_path(dir, agent, frame % recorded);
+    }
+    let bytes = std::fs::read(&path).map_err(|e| AgentError::Replay {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    let m = Message::decode(&bytes, None).map_err(|e| AgentError::Replay {
+        path: path.clone(),
+        message: format!("corrupt recording: {e}"),
+    })?;
+    let mut header = m.header;
+    header.run_id = run_id;
+    header.frame = frame;
+    header.capture_time_us = time_us;
+    wire::seal(&mut header, &m.payload);
+    Ok(Message {
+        header,
+        payload: m.payload,
+    })
+}

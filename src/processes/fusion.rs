@@ -1,0 +1,253 @@
+//! The `v2x-fusion` process loop: receives `link` messages and `fate`
+//! outcomes, keeps the ledger, assembles frames and, until the perception
+//! models exist, measures what each frame's received payloads hold (decoded
+//! through the link's codecs, exactly as a receiver would).
+
+use super::channel::ProcessError;
+use crate::topology;
+use channel_emulator::fate::{Fate, Outcome};
+use channel_emulator::ledger::Ledger;
+use fusion_server::assembler::FrameAssembler;
+use serde::Serialize;
+use sim::scenario::Scenario;
+use std::collections::BTreeMap;
+use std::io::{BufRead, Write};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, mpsc};
+use std::time::Duration;
+use wire::control::{Command, Event, read_line, send_line};
+use wire::transport::Subscriber;
+use wire::transport::iox::IoxNode;
+use wire::{CodecId, DType, Header, Message};
+
+const PUMP_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// What one sender contributed to an assembled frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SenderInFrame {
+    pub agent: String,
+    /// `None` when the message was still travelling at the deadline.
+    pub fate: Option<Fate>,
+    /// BEV cells with at least one point, after decoding.
+    pub bev_cells: Option<u64>,
+    /// Points received, after decoding.
+    pub points: Option<u64>,
+}
+
+/// One assembled frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameRecord {
+    pub frame: u64,
+    pub by_deadline: bool,
+    pub senders: Vec<SenderInFrame>,
+}
+
+/// Counts decoded payload content (BEV occupancy and points) of a message.
+fn measure(m: &Message) -> Result<(Option<u64>, Option<u64>), String> {
+    let decode = |name: &str| -> Result<Option<(Vec<u32>, Vec<u8>)>, String> {
+        let Some((desc, bytes)) = m.tensor(name) else {
+            return Ok(None);
+        };
+        let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+        let dtype = DType::from_u8(desc.dtype).ok_or("bad dtype")?;
+        let raw =
+            channel_emulator::codec::decode(bytes, &stages, dtype, desc.dims()).map_err(|e| format!("{name}: {e}"))?;
+        Ok(Some((desc.dims().to_vec(), raw)))
+    };
+    let bev = decode("bev")?.map(|(dims, raw)| {
+        let plane = (dims[1] * dims[2]) as usize;
+        raw[..plane * 4]
+            .chunks_exact(4)
+            .filter(|c| f32::from_le_bytes((*c).try_into().unwrap()) > 0.0)
+            .count() as u64
+    });
+    let points = decode("points")?.map(|(dims, _)| dims[0] as u64);
+    Ok((bev, points))
+}
+
+enum Incoming {
+    Link(Message),
+    Fate(Outcome),
+}
+
+/// Runs the fusion server in virtual time until `finish`.
+pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
+    scenario: &Scenario,
+    run_id: u64,
+    input: &mut R,
+    output: &mut W,
+) -> Result<(), ProcessError> {
+    let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
+    let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
+    let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
+    // The receiving thread owns its iceoryx2 ports (they are single-threaded)
+    // and drains them continuously, so the channel never waits on us.
+    let (tx, rx) = mpsc::channel::<Result<Incoming, String>>();
+    let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop_rx = stop.clone();
+    let receiver = std::thread::spawn(move || {
+        let setup = || -> Result<_, wire::transport::TransportError> {
+            let node = IoxNode::new("v2x-fusion")?;
+            let sub = node.subscriber(&[(link_topic.clone(), link_qos), (fate_topic.clone(), fate_qos)])?;
+            Ok((node, sub))
+        };
+        let (_node, mut sub) = match setup() {
+            Ok(x) => {
+                let _ = ready_tx.send(Ok(()));
+                x
+            }
+            Err(e) => {
+                let _ = ready_tx.send(Err(e.to_string()));
+                return;
+            }
+        };
+        while !stop_rx.load(Ordering::Relaxed) {
+            let mut got: Option<(Header, Vec<u8>)> = None;
+            match sub.receive_with(Duration::from_millis(50), &mut |h, p| got = Some((*h, p.to_vec()))) {
+                Ok(_) => {}
+                Err(e) => {
+                    let _ = tx.send(Err(e.to_string()));
+                    return;
+                }
+            }
+            let Some((header, payload)) = got else { continue };
+            let item = match wire::validate(&header, &payload, Some(run_id)) {
+                Err(e) => Err(format!("invalid message from the channel: {e}")),
+                Ok(()) => {
+                    let m = Message { header, payload };
+                    match m.tensor("outcome") {
+                        Some((_, json)) => serde_json::from_slice::<Outcome>(json)
+                            .map(Incoming::Fate)
+                            .map_err(|e| e.to_string()),
+                        None => Ok(Incoming::Link(m)),
+                    }
+                }
+            };
+            if tx.send(item).is_err() {
+                return;
+            }
+        }
+    });
+    ready_rx
+        .recv()
+        .map_err(|_| ProcessError::Protocol("receiver thread died".into()))?
+        .map_err(ProcessError::Protocol)?;
+    send_line(output, &Event::Ready { shm_bytes: 0 })?;
+
+    let period_us = 1e6 / scenario.world.frame_rate_hz;
+    let deadline_us = scenario.channel.link_for(&names[scenario.ego_index()]).deadline_ms as u64 * 1000;
+    let mut ledger = Ledger::new();
+    let mut assembler = FrameAssembler::new(names.len(), scenario.world.frames, period_us, deadline_us);
+    let mut messages: BTreeMap<(usize, u64), Message> = BTreeMap::new();
+    let mut links = 0u64;
+    let mut frames: Vec<FrameRecord> = Vec::new();
+    let pump = |want_fates: u64,
+                want_links: u64,
+                ledger: &mut Ledger,
+                assembler: &mut FrameAssembler,
+                links: &mut u64,
+                messages: &mut BTreeMap<(usize, u64), Message>|
+     -> Result<(), ProcessError> {
+        while (ledger.len() as u64) < want_fates || *links < want_links {
+            let item = rx.recv_timeout(PUMP_TIMEOUT).map_err(|_| {
+                ProcessError::Protocol(format!(
+                    "waited {PUMP_TIMEOUT:?} for {want_fates} fates / {want_links} links, have {} / {links}",
+                    ledger.len()
+                ))
+            })?;
+            match item.map_err(ProcessError::Protocol)? {
+                Incoming::Fate(o) => {
+                    assembler.on_outcome(&o);
+                    ledger.record(o).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+                }
+                Incoming::Link(m) => {
+                    *links += 1;
+                    messages.insert((m.header.sender as usize, m.header.frame), m);
+                }
+            }
+        }
+        Ok(())
+    };
+    let assemble = |now_us: u64,
+                    assembler: &mut FrameAssembler,
+                    messages: &mut BTreeMap<(usize, u64), Message>,
+                    frames: &mut Vec<FrameRecord>|
+     -> Result<(), ProcessError> {
+        while let Some(done) = assembler.poll_complete(now_us) {
+            let mut senders = Vec::new();
+            for (s, fate) in done.fates.iter().enumerate() {
+                let (bev_cells, points) = match messages.remove(&(s, done.frame)) {
+                    Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
+                        measure(&m).map_err(ProcessError::Protocol)?
+                    }
+                    _ => (None, None),
+                };
+                senders.push(SenderInFrame {
+                    agent: names[s].clone(),
+                    fate: fate.clone(),
+                    bev_cells,
+                    points,
+                });
+            }
+            frames.push(FrameRecord {
+                frame: done.frame,
+                by_deadline: done.by_deadline,
+                senders,
+            });
+        }
+        Ok(())
+    };
+    let result = (|| -> Result<(), ProcessError> {
+        while let Some(cmd) = read_line::<Command, _>(input)? {
+            match cmd {
+                Command::Time {
+                    now_us,
+                    fates,
+                    links: want_links,
+                } => {
+                    pump(
+                        fates,
+                        want_links,
+                        &mut ledger,
+                        &mut assembler,
+                        &mut links,
+                        &mut messages,
+                    )?;
+                    assemble(now_us, &mut assembler, &mut messages, &mut frames)?;
+                }
+                Command::Finish {
+                    fates,
+                    links: want_links,
+                } => {
+                    pump(
+                        fates,
+                        want_links,
+                        &mut ledger,
+                        &mut assembler,
+                        &mut links,
+                        &mut messages,
+                    )?;
+                    assemble(u64::MAX, &mut assembler, &mut messages, &mut frames)?;
+                    let report = serde_json::json!({
+                        "ledger": ledger.summary(&names),
+                        "frames_assembled": assembler.assembled(),
+                        "frames": frames,
+                        "outcomes": ledger.outcomes().collect::<Vec<_>>(),
+                    });
+                    send_line(output, &Event::Report { report })?;
+                    return Ok(());
+                }
+                other => {
+                    return Err(ProcessError::Protocol(format!(
+                        "the fusion server does not take {other:?}"
+                    )));
+                }
+            }
+        }
+        Ok(())
+    })();
+    stop.store(true, Ordering::Relaxed);
+    let _ = receiver.join();
+    result
+}

@@ -1,0 +1,58 @@
+//! What every spawned process shares: its command-line arguments and how it
+//! reports a fatal error to the orchestrator.
+
+use clap::Args;
+use std::path::PathBuf;
+use wire::control::{Event, send_line};
+
+/// Arguments every process takes from `v2x run`.
+#[derive(Debug, Clone, Args)]
+pub struct ProcessArgs {
+    /// The resolved scenario the orchestrator wrote.
+    #[arg(long)]
+    pub scenario: PathBuf,
+    /// Run id (hex), namespacing every topic of this run.
+    #[arg(long, value_parser = parse_hex)]
+    pub run_id: u64,
+    /// Transport backend.
+    #[arg(long, default_value = "iceoryx2")]
+    pub transport: String,
+}
+
+fn parse_hex(s: &str) -> Result<u64, String> {
+    u64::from_str_radix(s, 16).map_err(|e| format!("run id {s:?}: {e}"))
+}
+
+/// Loads the scenario and checks the transport, then runs `body` on stdin/stdout.
+/// A failure is reported as a `failed` event and on stderr, with exit status 1.
+pub fn main_with(
+    args: &ProcessArgs,
+    body: impl FnOnce(&sim::Scenario, &mut dyn std::io::BufRead, &mut dyn std::io::Write) -> Result<(), String>,
+) -> std::process::ExitCode {
+    let stdin = std::io::stdin();
+    let mut input = stdin.lock();
+    let mut output = std::io::stdout();
+    let result = (|| -> Result<(), String> {
+        if args.transport != "iceoryx2" {
+            return Err(format!(
+                "transport '{}' is not available in this build of the processes (use iceoryx2)",
+                args.transport
+            ));
+        }
+        let scenario = sim::scenario::load(&args.scenario, &[]).map_err(|e| e.to_string())?;
+        body(&scenario, &mut input, &mut output)
+    })();
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(message) => {
+            let _ = send_line(
+                &mut output,
+                &Event::Failed {
+                    message: message.clone(),
+                },
+            );
+            eprintln!("error: {message}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
