@@ -27,7 +27,29 @@ pub struct CameraCapture {
     /// Optical frame (OpenCV) -> agent frame.
     pub optical_to_agent: Isometry3<f64>,
     pub intrinsics: Intrinsics,
-    pub image: CameraImage,
+    /// The rendered image (`None` when the capture did not ask for images).
+    pub image: Option<CameraImage>,
+}
+
+/// Which sensors a capture runs. Calibration is always filled in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SensorSelection {
+    pub lidar: bool,
+    /// Render camera images (the expensive part of a capture).
+    pub cameras: bool,
+}
+
+impl SensorSelection {
+    /// Every sensor.
+    pub const ALL: SensorSelection = SensorSelection {
+        lidar: true,
+        cameras: true,
+    };
+    /// LiDAR only; cameras keep their calibration but are not rendered.
+    pub const LIDAR_ONLY: SensorSelection = SensorSelection {
+        lidar: true,
+        cameras: false,
+    };
 }
 
 /// Everything one agent senses in one frame.
@@ -51,11 +73,13 @@ impl AgentCapture {
             out.push(Observation::from_labels(self.agent, SensorRef::Lidar, &l.cloud.labels));
         }
         for (k, c) in self.cameras.iter().enumerate() {
-            out.push(Observation::from_labels(
-                self.agent,
-                SensorRef::Camera(k),
-                &c.image.instance,
-            ));
+            if let Some(img) = &c.image {
+                out.push(Observation::from_labels(
+                    self.agent,
+                    SensorRef::Camera(k),
+                    &img.instance,
+                ));
+            }
         }
         out
     }
@@ -96,11 +120,16 @@ impl Simulator {
         self.world.frame(frame)
     }
 
-    /// What agent `agent` senses at `frame` (builds the frame itself).
+    /// What agent `agent` senses at `frame` with every sensor (builds the frame itself).
     pub fn capture_agent(&self, agent: usize, frame: u64) -> AgentCapture {
+        self.capture_agent_with(agent, frame, SensorSelection::ALL)
+    }
+
+    /// What agent `agent` senses at `frame` with the selected sensors.
+    pub fn capture_agent_with(&self, agent: usize, frame: u64, sensors: SensorSelection) -> AgentCapture {
         let wf = self.frame(frame);
         let scene = Scene::new(&wf.objects);
-        self.capture(&wf, &scene, agent)
+        self.capture_with(&wf, &scene, agent, sensors)
     }
 
     /// What every agent senses in `wf`, sharing one spatial index.
@@ -111,8 +140,13 @@ impl Simulator {
             .collect()
     }
 
-    /// What agent `agent` senses in `wf`, given the frame's scene.
+    /// What agent `agent` senses in `wf` with every sensor, given the frame's scene.
     pub fn capture(&self, wf: &WorldFrame, scene: &Scene, agent: usize) -> AgentCapture {
+        self.capture_with(wf, scene, agent, SensorSelection::ALL)
+    }
+
+    /// What agent `agent` senses in `wf` with the selected sensors.
+    pub fn capture_with(&self, wf: &WorldFrame, scene: &Scene, agent: usize, sensors: SensorSelection) -> AgentCapture {
         let cfg = &self.scenario.agents[agent];
         let pose = wf.agent_poses[agent];
         let own = wf.agent_body(agent).map(|o| o.id);
@@ -140,7 +174,9 @@ impl Simulator {
             .map(|c| {
                 let optical_to_agent = mount_to_agent(&c.mount) * optical_to_body();
                 let intrinsics = Intrinsics::from_hfov(c.width, c.height, c.hfov_deg);
-                let image = render(scene, &wf.objects, roads, &intrinsics, &(pose * optical_to_agent), own);
+                let image = sensors
+                    .cameras
+                    .then(|| render(scene, &wf.objects, roads, &intrinsics, &(pose * optical_to_agent), own));
                 CameraCapture {
                     name: c.name.clone(),
                     optical_to_agent,
@@ -174,7 +210,11 @@ mod tests {
     fn bytes(c: &AgentCapture) -> (Vec<u8>, Vec<u8>) {
         let l = c.lidar.as_ref().unwrap();
         let pts: Vec<u8> = l.cloud.points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
-        let img: Vec<u8> = c.cameras.iter().flat_map(|k| k.image.rgb.clone()).collect();
+        let img: Vec<u8> = c
+            .cameras
+            .iter()
+            .flat_map(|k| k.image.as_ref().unwrap().rgb.clone())
+            .collect();
         (pts, img)
     }
 
@@ -218,7 +258,7 @@ mod tests {
             .filter(|&&l| l != 0)
             .count();
         assert_eq!(lidar_total as usize, non_ground);
-        let img = &c.cameras[0].image;
+        let img = c.cameras[0].image.as_ref().unwrap();
         let cam_total: u32 = obs[1].counts.values().sum();
         assert_eq!(cam_total as usize, img.instance.iter().filter(|&&i| i != 0).count());
         assert!(!obs[0].counts.contains_key(&1), "the ego does not see its own body");

@@ -92,7 +92,7 @@ pub fn export_frame(
     for cap in &captures {
         let agent = &scenario.agents[cap.agent].name;
         for cam in &cap.cameras {
-            let img = &cam.image;
+            let Some(img) = &cam.image else { continue };
             write_rgb_png(
                 &dir.join(format!("{agent}_{}.png", cam.name)),
                 img.width,

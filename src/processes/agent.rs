@@ -68,7 +68,9 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
             Command::Tick { frame } => {
                 let bytes = match (&sim, &cfg.source) {
                     (Some(sim), _) => {
-                        let capture = sim.capture_agent(cfg.agent, frame);
+                        // Cameras are not shared until the camera encoder exists: calibration only.
+                        let capture =
+                            sim.capture_agent_with(cfg.agent, frame, sim::capture::SensorSelection::LIDAR_ONLY);
                         let out = Outgoing::new(&capture, cfg.run_id, &cfg.scenario.model.share)?;
                         publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
                         if let Some(dir) = &cfg.record {

@@ -1,0 +1,205 @@
+//! `v2x run` end to end: real agent, channel and fusion processes over
+//! iceoryx2 in virtual time.
+
+use serde_json::Value;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn v2x(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_v2x"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("v2x runs")
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Bytes on air of one uncoded BEV message: header + 2 x 64 x 128 f32, plus
+/// 52 header bytes per 1448-byte fragment (MTU 1500).
+const BEV_MESSAGE_ON_AIR: u64 = {
+    let message: u64 = 1336 + 2 * 64 * 128 * 4;
+    message + message.div_ceil(1448) * 52
+};
+
+#[test]
+fn four_agents_thirty_frames_every_message_accounted_and_reproducible() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |name: &str| {
+        let out = tmp.path().join(name);
+        let o = v2x(&[
+            "run",
+            "scenarios/opv2v_like.toml",
+            "--set",
+            "world.frames=30",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        out
+    };
+    let a = run("a");
+    let report = json(&a.join("report.json"));
+    assert_eq!(report["frames"], 30);
+    assert_eq!(report["transport"], "iceoryx2");
+    assert_eq!(report["time_mode"], "virtual");
+    let ledger = &report["ledger"];
+    assert_eq!(ledger["total"], 4 * 30, "ledger total = agents x frames");
+    let sum: u64 = ["delivered", "late", "lost", "dropped", "rejected"]
+        .iter()
+        .map(|k| ledger[k].as_u64().unwrap())
+        .sum();
+    assert_eq!(sum, 120);
+    // Every outcome's bytes on air is what the link model says for the message sent.
+    let outcomes = json(&a.join("outcomes.json"));
+    let outcomes = outcomes.as_array().unwrap();
+    assert_eq!(outcomes.len(), 120);
+    for o in outcomes {
+        let expected = if o["sender"] == 0 { 0 } else { BEV_MESSAGE_ON_AIR };
+        assert_eq!(o["bytes_on_air"].as_u64().unwrap(), expected, "{o}");
+    }
+    assert_eq!(
+        report["bytes_on_air"]["total"].as_u64().unwrap(),
+        3 * 30 * BEV_MESSAGE_ON_AIR
+    );
+    for name in ["cav1", "cav2", "cav3"] {
+        assert_eq!(
+            report["bytes_on_air"]["per_link"][name].as_u64().unwrap(),
+            30 * BEV_MESSAGE_ON_AIR
+        );
+        assert_eq!(ledger["per_link"][name]["delivered"], 30);
+    }
+    assert_eq!(report["frames_assembled"], 30);
+    let frames = json(&a.join("frames.json"));
+    assert!(
+        frames[5]["senders"][1]["bev_cells"].as_u64().unwrap() > 500,
+        "the fusion server decoded a real BEV"
+    );
+    // A second run gives the identical report.
+    let b = run("b");
+    assert_eq!(
+        std::fs::read(a.join("report.json")).unwrap(),
+        std::fs::read(b.join("report.json")).unwrap()
+    );
+}
+
+#[test]
+fn a_constrained_lossy_link_still_accounts_for_every_message() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("lossy");
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=40",
+        "--set",
+        "channel.default.rate_mbps=3",
+        "--set",
+        "channel.default.queue_bytes=200000",
+        "--set",
+        r#"channel.default.loss={ kind = "bernoulli", p = 0.01 }"#,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report = json(&out.join("report.json"));
+    let rsu = &report["ledger"]["per_link"]["rsu"];
+    let total: u64 = ["delivered", "late", "lost", "dropped", "rejected"]
+        .iter()
+        .map(|k| rsu[k].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 40);
+    // 69 kB at 3 Mb/s takes 185 ms per frame of 100 ms: the queue fills, so
+    // some messages are late and some dropped; 1% fragment loss loses ~38%.
+    assert!(rsu["late"].as_u64().unwrap() > 0, "{rsu}");
+    assert!(rsu["dropped"].as_u64().unwrap() > 0, "{rsu}");
+    assert!(rsu["lost"].as_u64().unwrap() > 0, "{rsu}");
+    assert_eq!(report["ledger"]["per_link"]["vehicle"]["delivered"], 40);
+}
+
+#[test]
+fn an_agent_killed_mid_run_is_reported_and_the_run_completes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("kill");
+    let o = v2x(&[
+        "run",
+        "scenarios/opv2v_like.toml",
+        "--set",
+        "world.frames=20",
+        "--kill-agent",
+        "cav2:10",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "exit status says an agent went down: {}",
+        stderr(&o)
+    );
+    assert!(
+        stderr(&o).contains("agent v2x-agent[cav2] went down at frame 10"),
+        "{}",
+        stderr(&o)
+    );
+    let report = json(&out.join("report.json"));
+    assert_eq!(report["ledger"]["total"], 80, "every (sender, frame) still has a fate");
+    assert_eq!(report["agents_down"][0]["agent"], "cav2");
+    assert_eq!(report["agents_down"][0]["from_frame"], 10);
+    let cav2 = &report["ledger"]["per_link"]["cav2"];
+    assert_eq!(
+        (cav2["delivered"].as_u64().unwrap(), cav2["lost"].as_u64().unwrap()),
+        (10, 10)
+    );
+    let outcomes = json(&out.join("outcomes.json"));
+    let down: Vec<&Value> = outcomes
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["reason"] == "sender down")
+        .collect();
+    assert_eq!(down.len(), 10);
+    assert!(down.iter().all(|o| o["sender"] == 2 && o["fate"] == "lost"));
+}
+
+#[test]
+fn bad_run_arguments_fail_with_one_clear_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("o");
+    let out = out.to_str().unwrap();
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--transport",
+        "carrier-pigeon",
+        "--out",
+        out,
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(
+        stderr(&o).trim(),
+        "error: unknown transport 'carrier-pigeon': expected iceoryx2 or zenoh"
+    );
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "channel.links.bus.rate_mbps=3",
+        "--out",
+        out,
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(
+        stderr(&o).trim(),
+        "error: scenarios/dair_like.toml: channel.links.bus = table: names no agent (agents: vehicle, rsu)"
+    );
+    let o = v2x(&["run", "scenarios/dair_like.toml", "--kill-agent", "bus:3", "--out", out]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("no agent named bus"), "{}", stderr(&o));
+}
