@@ -88,6 +88,8 @@ impl Emulator {
                 arrival_time_us: None,
                 total_latency_us: None,
                 partial: false,
+                tx_start_us: None,
+                tx_end_us: None,
             },
             message: None,
         });
@@ -129,6 +131,8 @@ impl Emulator {
                     arrival_time_us: Some(t.max(now_us.ceil() as u64)),
                     total_latency_us: Some((now_us.ceil() as u64).saturating_sub(t)),
                     partial: false,
+                    tx_start_us: None,
+                    tx_end_us: None,
                 },
                 message: Some(Message {
                     header: *header,
@@ -232,6 +236,8 @@ impl Emulator {
                 arrival_time_us: None,
                 total_latency_us: None,
                 partial: false,
+                tx_start_us: None,
+                tx_end_us: None,
             },
             message: None,
         });

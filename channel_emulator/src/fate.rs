@@ -60,4 +60,9 @@ pub struct Outcome {
     pub total_latency_us: Option<u64>,
     /// The message arrived with some fragments missing (partial delivery enabled).
     pub partial: bool,
+    /// When its transmission started and ended on the link (messages that went on the air).
+    #[serde(default)]
+    pub tx_start_us: Option<u64>,
+    #[serde(default)]
+    pub tx_end_us: Option<u64>,
 }

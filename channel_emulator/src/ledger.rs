@@ -179,6 +179,8 @@ mod tests {
             arrival_time_us: latency_us.map(|l| frame * 100_000 + l),
             total_latency_us: latency_us,
             partial: false,
+            tx_start_us: None,
+            tx_end_us: None,
         }
     }
 

@@ -237,6 +237,8 @@ impl LinkModel {
                 arrival_time_us: None,
                 total_latency_us: None,
                 partial: false,
+                tx_start_us: None,
+                tx_end_us: None,
             },
         );
     }
@@ -401,6 +403,8 @@ impl LinkModel {
             arrival_time_us: None,
             total_latency_us: None,
             partial: false,
+            tx_start_us: Some(c.start_us.round() as u64),
+            tx_end_us: Some(now.round() as u64),
         };
         let outcome = if lost > 0 && !p.partial_delivery {
             let reason = format!(

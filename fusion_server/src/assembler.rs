@@ -127,6 +127,8 @@ mod tests {
             arrival_time_us: None,
             total_latency_us: None,
             partial: false,
+            tx_start_us: None,
+            tx_end_us: None,
         }
     }
 

@@ -11,11 +11,19 @@ use v2x::processes::shell::{ProcessArgs, main_with};
 struct Cli {
     #[command(flatten)]
     common: ProcessArgs,
+    /// virtual (ticked by the orchestrator) or realtime (on the wall clock).
+    #[arg(long, default_value = "virtual")]
+    time: String,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     main_with(&cli.common, |scenario, input, output| {
-        v2x::processes::channel::run(scenario, cli.common.run_id, input, output).map_err(|e| e.to_string())
+        let realtime = match cli.time.as_str() {
+            "virtual" => false,
+            "realtime" => true,
+            other => return Err(format!("--time {other}: expected virtual or realtime")),
+        };
+        v2x::processes::channel::run(scenario, cli.common.run_id, realtime, input, output).map_err(|e| e.to_string())
     })
 }

@@ -26,14 +26,18 @@ const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
 /// Time modes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TimeMode {
+    /// The orchestrator ticks frames; arrival times are simulated; reproducible.
     Virtual,
+    /// Agents are ticked on the wall clock and the emulator holds messages
+    /// until their arrival time.
+    Realtime,
 }
 
 impl TimeMode {
     pub fn parse(s: &str) -> Result<TimeMode> {
         match s {
             "virtual" => Ok(TimeMode::Virtual),
-            "realtime" => bail!("--time realtime: not available yet (virtual only in this build)"),
+            "realtime" => Ok(TimeMode::Realtime),
             other => bail!("unknown time mode '{other}': expected virtual or realtime"),
         }
     }
@@ -123,6 +127,16 @@ impl ChildProc {
             Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
             Ok(e) => Ok(e),
             Err(_) => bail!("{}: no answer within {ANSWER_TIMEOUT:?}", self.name),
+        }
+    }
+
+    /// An event if one is waiting; `Ok(Some(None))` when the process closed its output.
+    fn try_next(&mut self) -> Result<Option<Option<Event>>> {
+        match self.events.try_recv() {
+            Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
+            Ok(e) => Ok(Some(e)),
+            Err(mpsc::TryRecvError::Empty) => Ok(None),
+            Err(mpsc::TryRecvError::Disconnected) => Ok(Some(None)),
         }
     }
 
@@ -224,7 +238,9 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     ];
     let started = Instant::now();
     let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &common)?;
-    let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &common)?;
+    let mut channel_args = common.clone();
+    channel_args.extend(["--time".into(), args.time.clone()]);
+    let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &channel_args)?;
     let mut agents = Vec::new();
     for (i, a) in scenario.agents.iter().enumerate() {
         let mut argv = common.clone();
@@ -270,6 +286,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         "run_id": format!("{run_id:016x}"),
         "wall_time_s": started.elapsed().as_secs_f64(),
         "shm_reserved_bytes": driven.shm_bytes,
+        "channel_peak_rss_bytes": driven.channel_peak_rss,
         "exit_status": statuses.iter().map(|(n, s)| json!({"process": n, "status": s})).collect::<Vec<_>>(),
     });
     std::fs::write(args.out.join("run.json"), serde_json::to_vec_pretty(&run_info)?)?;
@@ -285,13 +302,14 @@ struct Driven {
     down: Vec<(usize, u64, String)>,
     interrupted: bool,
     shm_bytes: u64,
+    channel_peak_rss: u64,
     fusion_report: Value,
 }
 
 #[allow(clippy::too_many_arguments)]
 fn drive(
     scenario: &sim::Scenario,
-    _mode: TimeMode,
+    mode: TimeMode,
     kill: Option<(usize, u64)>,
     fusion: &mut ChildProc,
     channel: &mut ChildProc,
@@ -309,44 +327,131 @@ fn drive(
             other => bail!("{}: expected ready, got {other:?}", p.name),
         }
     }
+    let mut state = Ticking {
+        alive: vec![true; agents.len()],
+        sent: vec![0; agents.len()],
+        down: Vec::new(),
+        frames_ticked: 0,
+        interrupted: false,
+    };
+    let finish_sent = match mode {
+        TimeMode::Virtual => tick_virtual(
+            scenario,
+            kill,
+            channel,
+            fusion,
+            agents,
+            interrupted,
+            progress,
+            &mut state,
+        )?,
+        TimeMode::Realtime => tick_realtime(
+            scenario,
+            kill,
+            channel,
+            fusion,
+            agents,
+            interrupted,
+            progress,
+            &mut state,
+        )?,
+    };
+    for (i, a) in agents.iter_mut().enumerate() {
+        if state.alive[i] {
+            let _ = a.send(&Command::Finish { fates: 0, links: 0 });
+        }
+    }
+    channel.send(&Command::Finish {
+        fates: finish_sent,
+        links: 0,
+    })?;
+    let (fates, links, channel_peak_rss) = match channel.expect("drained")? {
+        Event::Drained {
+            fates,
+            links,
+            peak_rss_bytes,
+        } => (fates, links, peak_rss_bytes),
+        other => bail!("v2x-channel: expected drained, got {other:?}"),
+    };
+    fusion.send(&Command::Finish { fates, links })?;
+    let fusion_report = match fusion.expect("report")? {
+        Event::Report { report } => report,
+        other => bail!("v2x-fusion: expected report, got {other:?}"),
+    };
+    Ok(Driven {
+        frames_ticked: state.frames_ticked,
+        down: state.down,
+        interrupted: state.interrupted,
+        shm_bytes,
+        channel_peak_rss,
+        fusion_report,
+    })
+}
+
+/// What the ticking loops track.
+struct Ticking {
+    alive: Vec<bool>,
+    /// Frames each agent reported as sent.
+    sent: Vec<u64>,
+    down: Vec<(usize, u64, String)>,
+    frames_ticked: u64,
+    interrupted: bool,
+}
+
+impl Ticking {
+    fn mark_down(&mut self, i: usize, frame: u64, a: &mut ChildProc, progress: &mut impl FnMut(&str)) {
+        self.alive[i] = false;
+        // Its output ended, so it is exiting; a process that lingers is killed.
+        let status = a.close_and_wait(Duration::from_secs(5));
+        progress(&format!("agent {} went down at frame {frame}: {status}", a.name));
+        self.down.push((i, frame, status));
+    }
+}
+
+/// Virtual time: tick, wait for every agent, let the channel run the frame,
+/// tell the fusion server the time. Returns the number of messages sent.
+#[allow(clippy::too_many_arguments)]
+fn tick_virtual(
+    scenario: &sim::Scenario,
+    kill: Option<(usize, u64)>,
+    channel: &mut ChildProc,
+    fusion: &mut ChildProc,
+    agents: &mut [ChildProc],
+    interrupted: &AtomicBool,
+    progress: &mut impl FnMut(&str),
+    st: &mut Ticking,
+) -> Result<u64> {
     let n = agents.len();
-    let mut alive = vec![true; n];
-    let mut down: Vec<(usize, u64, String)> = Vec::new();
-    let mut frames_ticked = 0;
-    let mut interrupted_at = false;
     for f in 0..scenario.world.frames {
         if interrupted.load(Ordering::Relaxed) {
-            interrupted_at = true;
+            st.interrupted = true;
             break;
         }
         if let Some((k, kf)) = kill {
-            if kf == f && alive[k] {
+            if kf == f && st.alive[k] {
                 let _ = agents[k].child.kill();
             }
         }
         for (i, a) in agents.iter_mut().enumerate() {
-            if alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
-                alive[i] = false;
-                down.push((i, f, "stdin closed".into()));
+            if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
+                st.mark_down(i, f, a, progress);
             }
         }
         let mut senders = Vec::new();
         for (i, a) in agents.iter_mut().enumerate() {
-            if !alive[i] {
+            if !st.alive[i] {
                 continue;
             }
             match a.next() {
-                Ok(Some(Event::Sent { frame, .. })) if frame == f => senders.push(i),
-                Ok(Some(other)) => bail!("{}: expected sent {f}, got {other:?}", a.name),
-                Ok(None) | Err(_) => {
-                    alive[i] = false;
-                    let status = a.child.wait().map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
-                    progress(&format!("agent {} went down at frame {f}: {status}", a.name));
-                    down.push((i, f, status));
+                Ok(Some(Event::Sent { frame, .. })) if frame == f => {
+                    senders.push(i);
+                    st.sent[i] += 1;
                 }
+                Ok(Some(other)) => bail!("{}: expected sent {f}, got {other:?}", a.name),
+                Ok(None) | Err(_) => st.mark_down(i, f, a, progress),
             }
         }
-        let dead: Vec<usize> = (0..n).filter(|&i| !alive[i]).collect();
+        let dead: Vec<usize> = (0..n).filter(|&i| !st.alive[i]).collect();
         let until = scenario.frame_time_us(f + 1);
         channel.send(&Command::Frame {
             frame: f,
@@ -363,35 +468,111 @@ fn drive(
             fates,
             links,
         })?;
-        frames_ticked = f + 1;
+        st.frames_ticked = f + 1;
         progress(&format!(
             "frame {f:>5}: {}/{} senders, {fates} fates, {links} messages delivered so far",
             senders.len(),
             n
         ));
     }
+    Ok(st.sent.iter().sum())
+}
+
+/// Takes the agents' `sent` events (realtime): what is waiting, or with
+/// `until` = n, blocking until every live agent reported n frames. An agent
+/// whose output ends is down from its first unsent frame; the channel is told.
+fn collect_sent(
+    st: &mut Ticking,
+    agents: &mut [ChildProc],
+    channel: &mut ChildProc,
+    until: Option<u64>,
+    progress: &mut impl FnMut(&str),
+) -> Result<()> {
     for (i, a) in agents.iter_mut().enumerate() {
-        if alive[i] {
-            let _ = a.send(&Command::Finish { fates: 0, links: 0 });
+        while st.alive[i] {
+            if until.is_some_and(|t| st.sent[i] >= t) {
+                break;
+            }
+            let ev = match until {
+                Some(_) => Some(a.next().unwrap_or(None)),
+                None => a.try_next()?,
+            };
+            match ev {
+                None => break,
+                Some(Some(Event::Sent { .. })) => st.sent[i] += 1,
+                Some(Some(other)) => bail!("{}: unexpected {other:?}", a.name),
+                Some(None) => {
+                    let from = st.sent[i];
+                    st.mark_down(i, from, a, progress);
+                    channel.send(&Command::Down {
+                        sender: i,
+                        from_frame: from,
+                    })?;
+                }
+            }
         }
     }
-    channel.send(&Command::Finish { fates: 0, links: 0 })?;
-    let (fates, links) = match channel.expect("drained")? {
-        Event::Drained { fates, links } => (fates, links),
-        other => bail!("v2x-channel: expected drained, got {other:?}"),
-    };
-    fusion.send(&Command::Finish { fates, links })?;
-    let fusion_report = match fusion.expect("report")? {
-        Event::Report { report } => report,
-        other => bail!("v2x-fusion: expected report, got {other:?}"),
-    };
-    Ok(Driven {
-        frames_ticked,
-        down,
-        interrupted: interrupted_at,
-        shm_bytes,
-        fusion_report,
-    })
+    Ok(())
+}
+
+/// Realtime: tick agents on the wall clock without waiting for them; the
+/// channel runs on the same clock. Returns the number of messages sent.
+#[allow(clippy::too_many_arguments)]
+fn tick_realtime(
+    scenario: &sim::Scenario,
+    kill: Option<(usize, u64)>,
+    channel: &mut ChildProc,
+    fusion: &mut ChildProc,
+    agents: &mut [ChildProc],
+    interrupted: &AtomicBool,
+    progress: &mut impl FnMut(&str),
+    st: &mut Ticking,
+) -> Result<u64> {
+    let epoch = crate::processes::channel::unix_us() + 300_000;
+    channel.send(&Command::Start { epoch_unix_us: epoch })?;
+    for f in 0..scenario.world.frames {
+        if interrupted.load(Ordering::Relaxed) {
+            st.interrupted = true;
+            break;
+        }
+        let due = epoch + scenario.frame_time_us(f);
+        let now = crate::processes::channel::unix_us();
+        if due > now {
+            std::thread::sleep(Duration::from_micros(due - now));
+        }
+        if let Some((k, kf)) = kill {
+            if kf == f && st.alive[k] {
+                let _ = agents[k].child.kill();
+            }
+        }
+        for (i, a) in agents.iter_mut().enumerate() {
+            if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
+                let from = st.sent[i];
+                st.mark_down(i, from, a, progress);
+                channel.send(&Command::Down {
+                    sender: i,
+                    from_frame: from,
+                })?;
+            }
+        }
+        collect_sent(st, agents, channel, None, progress)?;
+        fusion.send(&Command::Time {
+            now_us: scenario.frame_time_us(f),
+            fates: 0,
+            links: 0,
+        })?;
+        st.frames_ticked = f + 1;
+        if f % 10 == 0 {
+            progress(&format!(
+                "frame {f:>5}: ticked at +{:.1} ms",
+                (crate::processes::channel::unix_us() - due) as f64 / 1e3
+            ));
+        }
+    }
+    // Wait for every live agent to report its last frame.
+    let ticked = st.frames_ticked;
+    collect_sent(st, agents, channel, Some(ticked), progress)?;
+    Ok(st.sent.iter().sum())
 }
 
 fn build_report(
@@ -427,7 +608,7 @@ fn build_report(
     Ok(json!({
         "frames": d.frames_ticked,
         "transport": transport,
-        "time_mode": match mode { TimeMode::Virtual => "virtual" },
+        "time_mode": match mode { TimeMode::Virtual => "virtual", TimeMode::Realtime => "realtime" },
         "ledger": ledger_block,
         "bytes_on_air": {
             "total": bytes_total,

@@ -27,6 +27,25 @@ pub enum ProcessError {
     Protocol(String),
 }
 
+/// Peak resident memory of this process (VmHWM), bytes; 0 where unknown.
+pub fn peak_rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+        })
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// Microseconds since the Unix epoch.
+pub fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
+
 /// Encodes an outcome as a message on the fate topic: the header names the
 /// sender and frame, one u8 tensor holds the outcome as JSON.
 pub fn fate_message(run_id: u64, o: &channel_emulator::fate::Outcome) -> Message {
@@ -92,10 +111,14 @@ impl Channel {
     }
 }
 
-/// Runs the channel emulator in virtual time until `finish`.
+/// Runs the channel emulator until `finish`: in virtual time, frame by
+/// frame as the orchestrator ticks; in realtime, on the wall clock, holding
+/// every message until its arrival time. In realtime, commands are read from
+/// the process's stdin by a thread (they must be taken while waiting for data).
 pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     scenario: &Scenario,
     run_id: u64,
+    realtime: bool,
     input: &mut R,
     output: &mut W,
 ) -> Result<(), ProcessError> {
@@ -124,6 +147,28 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
             shm_bytes: ch.link.reserved_bytes() + ch.fate.reserved_bytes(),
         },
     )?;
+    if realtime {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut stdin = std::io::BufReader::new(std::io::stdin());
+            while let Ok(Some(cmd)) = read_line::<Command, _>(&mut stdin) {
+                if tx.send(cmd).is_err() {
+                    break;
+                }
+            }
+        });
+        realtime_loop(scenario, &mut ch, &rx, output)
+    } else {
+        virtual_loop(scenario, &mut ch, input, output)
+    }
+}
+
+fn virtual_loop<R: BufRead + ?Sized, W: Write + ?Sized>(
+    scenario: &Scenario,
+    ch: &mut Channel,
+    input: &mut R,
+    output: &mut W,
+) -> Result<(), ProcessError> {
     while let Some(cmd) = read_line::<Command, _>(input)? {
         match cmd {
             Command::Frame {
@@ -164,12 +209,86 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                     &Event::Drained {
                         fates: ch.fates,
                         links: ch.links,
+                        peak_rss_bytes: peak_rss_bytes(),
                     },
                 )?;
-                break;
+                return Ok(());
             }
-            other => return Err(ProcessError::Protocol(format!("the channel does not take {other:?}"))),
+            other => {
+                return Err(ProcessError::Protocol(format!(
+                    "the virtual-time channel does not take {other:?}"
+                )));
+            }
         }
     }
     Ok(())
+}
+
+/// Longest sleep between checks of the clock and the command queue.
+const REALTIME_POLL: Duration = Duration::from_millis(2);
+
+fn realtime_loop<W: Write + ?Sized>(
+    scenario: &Scenario,
+    ch: &mut Channel,
+    commands: &std::sync::mpsc::Receiver<Command>,
+    output: &mut W,
+) -> Result<(), ProcessError> {
+    let epoch = match commands.recv() {
+        Ok(Command::Start { epoch_unix_us }) => epoch_unix_us,
+        other => {
+            return Err(ProcessError::Protocol(format!(
+                "the realtime channel expected start, got {other:?}"
+            )));
+        }
+    };
+    let now_us = || unix_us().saturating_sub(epoch) as f64;
+    let mut received = 0u64;
+    // (sender, frame) pairs already given a fate by message or by "sender down":
+    // a message racing its sender's death must not get a second fate.
+    let mut seen = std::collections::BTreeSet::new();
+    let mut finish_after: Option<u64> = None;
+    loop {
+        let now = now_us();
+        let wait = ch.emulator.model().next_event().map_or(REALTIME_POLL, |t| {
+            Duration::from_micros((t - now).max(0.0) as u64).min(REALTIME_POLL)
+        });
+        if let Some((h, p)) = ch.subscriber.receive(wait)? {
+            received += 1;
+            if seen.insert((h.sender as usize, h.frame)) {
+                ch.emulator.on_message(now_us(), &h, &p, ch.senders);
+            }
+        }
+        // The emulator really holds each message until its arrival time.
+        ch.emulator.advance_to(now_us());
+        ch.publish_outputs()?;
+        while let Ok(cmd) = commands.try_recv() {
+            match cmd {
+                Command::Down { sender, from_frame } => {
+                    for f in from_frame..scenario.world.frames {
+                        if seen.insert((sender, f)) {
+                            ch.emulator.sender_down(sender, f, scenario.frame_time_us(f), now_us());
+                        }
+                    }
+                }
+                Command::Finish { fates: sent, .. } => finish_after = Some(sent),
+                other => {
+                    return Err(ProcessError::Protocol(format!(
+                        "the realtime channel does not take {other:?}"
+                    )));
+                }
+            }
+        }
+        if finish_after.is_some_and(|sent| received >= sent) && ch.emulator.pending() == 0 {
+            ch.publish_outputs()?;
+            send_line(
+                output,
+                &Event::Drained {
+                    fates: ch.fates,
+                    links: ch.links,
+                    peak_rss_bytes: peak_rss_bytes(),
+                },
+            )?;
+            return Ok(());
+        }
+    }
 }

@@ -70,6 +70,84 @@ enum Incoming {
     Fate(Outcome),
 }
 
+/// The fusion server's books: ledger, assembler, messages waiting for their frame.
+struct FusionState {
+    ledger: Ledger,
+    assembler: FrameAssembler,
+    messages: BTreeMap<(usize, u64), Message>,
+    links: u64,
+    frames: Vec<FrameRecord>,
+    names: Vec<String>,
+}
+
+impl FusionState {
+    fn take(&mut self, item: Result<Incoming, String>) -> Result<(), ProcessError> {
+        match item.map_err(ProcessError::Protocol)? {
+            Incoming::Fate(o) => {
+                self.assembler.on_outcome(&o);
+                self.ledger
+                    .record(o)
+                    .map_err(|e| ProcessError::Protocol(e.to_string()))?;
+            }
+            Incoming::Link(m) => {
+                self.links += 1;
+                self.messages.insert((m.header.sender as usize, m.header.frame), m);
+            }
+        }
+        Ok(())
+    }
+
+    /// Blocks until the counts the channel reported, then takes whatever else is already here.
+    fn pump(
+        &mut self,
+        rx: &mpsc::Receiver<Result<Incoming, String>>,
+        fates: u64,
+        links: u64,
+    ) -> Result<(), ProcessError> {
+        while (self.ledger.len() as u64) < fates || self.links < links {
+            let item = rx.recv_timeout(PUMP_TIMEOUT).map_err(|_| {
+                ProcessError::Protocol(format!(
+                    "waited {PUMP_TIMEOUT:?} for {fates} fates / {links} links, have {} / {}",
+                    self.ledger.len(),
+                    self.links
+                ))
+            })?;
+            self.take(item)?;
+        }
+        while let Ok(item) = rx.try_recv() {
+            self.take(item)?;
+        }
+        Ok(())
+    }
+
+    /// Records every frame complete at `now_us`.
+    fn assemble(&mut self, now_us: u64) -> Result<(), ProcessError> {
+        while let Some(done) = self.assembler.poll_complete(now_us) {
+            let mut senders = Vec::new();
+            for (s, fate) in done.fates.iter().enumerate() {
+                let (bev_cells, points) = match self.messages.remove(&(s, done.frame)) {
+                    Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
+                        measure(&m).map_err(ProcessError::Protocol)?
+                    }
+                    _ => (None, None),
+                };
+                senders.push(SenderInFrame {
+                    agent: self.names[s].clone(),
+                    fate: fate.clone(),
+                    bev_cells,
+                    points,
+                });
+            }
+            self.frames.push(FrameRecord {
+                frame: done.frame,
+                by_deadline: done.by_deadline,
+                senders,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// Runs the fusion server in virtual time until `finish`.
 pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     scenario: &Scenario,
@@ -137,103 +215,29 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
 
     let period_us = 1e6 / scenario.world.frame_rate_hz;
     let deadline_us = scenario.channel.link_for(&names[scenario.ego_index()]).deadline_ms as u64 * 1000;
-    let mut ledger = Ledger::new();
-    let mut assembler = FrameAssembler::new(names.len(), scenario.world.frames, period_us, deadline_us);
-    let mut messages: BTreeMap<(usize, u64), Message> = BTreeMap::new();
-    let mut links = 0u64;
-    let mut frames: Vec<FrameRecord> = Vec::new();
-    let pump = |want_fates: u64,
-                want_links: u64,
-                ledger: &mut Ledger,
-                assembler: &mut FrameAssembler,
-                links: &mut u64,
-                messages: &mut BTreeMap<(usize, u64), Message>|
-     -> Result<(), ProcessError> {
-        while (ledger.len() as u64) < want_fates || *links < want_links {
-            let item = rx.recv_timeout(PUMP_TIMEOUT).map_err(|_| {
-                ProcessError::Protocol(format!(
-                    "waited {PUMP_TIMEOUT:?} for {want_fates} fates / {want_links} links, have {} / {links}",
-                    ledger.len()
-                ))
-            })?;
-            match item.map_err(ProcessError::Protocol)? {
-                Incoming::Fate(o) => {
-                    assembler.on_outcome(&o);
-                    ledger.record(o).map_err(|e| ProcessError::Protocol(e.to_string()))?;
-                }
-                Incoming::Link(m) => {
-                    *links += 1;
-                    messages.insert((m.header.sender as usize, m.header.frame), m);
-                }
-            }
-        }
-        Ok(())
-    };
-    let assemble = |now_us: u64,
-                    assembler: &mut FrameAssembler,
-                    messages: &mut BTreeMap<(usize, u64), Message>,
-                    frames: &mut Vec<FrameRecord>|
-     -> Result<(), ProcessError> {
-        while let Some(done) = assembler.poll_complete(now_us) {
-            let mut senders = Vec::new();
-            for (s, fate) in done.fates.iter().enumerate() {
-                let (bev_cells, points) = match messages.remove(&(s, done.frame)) {
-                    Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
-                        measure(&m).map_err(ProcessError::Protocol)?
-                    }
-                    _ => (None, None),
-                };
-                senders.push(SenderInFrame {
-                    agent: names[s].clone(),
-                    fate: fate.clone(),
-                    bev_cells,
-                    points,
-                });
-            }
-            frames.push(FrameRecord {
-                frame: done.frame,
-                by_deadline: done.by_deadline,
-                senders,
-            });
-        }
-        Ok(())
+    let mut st = FusionState {
+        ledger: Ledger::new(),
+        assembler: FrameAssembler::new(names.len(), scenario.world.frames, period_us, deadline_us),
+        messages: BTreeMap::new(),
+        links: 0,
+        frames: Vec::new(),
+        names: names.clone(),
     };
     let result = (|| -> Result<(), ProcessError> {
         while let Some(cmd) = read_line::<Command, _>(input)? {
             match cmd {
-                Command::Time {
-                    now_us,
-                    fates,
-                    links: want_links,
-                } => {
-                    pump(
-                        fates,
-                        want_links,
-                        &mut ledger,
-                        &mut assembler,
-                        &mut links,
-                        &mut messages,
-                    )?;
-                    assemble(now_us, &mut assembler, &mut messages, &mut frames)?;
+                Command::Time { now_us, fates, links } => {
+                    st.pump(&rx, fates, links)?;
+                    st.assemble(now_us)?;
                 }
-                Command::Finish {
-                    fates,
-                    links: want_links,
-                } => {
-                    pump(
-                        fates,
-                        want_links,
-                        &mut ledger,
-                        &mut assembler,
-                        &mut links,
-                        &mut messages,
-                    )?;
-                    assemble(u64::MAX, &mut assembler, &mut messages, &mut frames)?;
+                Command::Finish { fates, links } => {
+                    st.pump(&rx, fates, links)?;
+                    st.assemble(u64::MAX)?;
                     let report = serde_json::json!({
-                        "ledger": ledger.summary(&names),
-                        "frames_assembled": assembler.assembled(),
-                        "frames": frames,
-                        "outcomes": ledger.outcomes().collect::<Vec<_>>(),
+                        "ledger": st.ledger.summary(&names),
+                        "frames_assembled": st.assembler.assembled(),
+                        "frames": st.frames,
+                        "outcomes": st.ledger.outcomes().collect::<Vec<_>>(),
                     });
                     send_line(output, &Event::Report { report })?;
                     return Ok(());

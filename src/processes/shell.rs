@@ -29,8 +29,8 @@ pub fn main_with(
     args: &ProcessArgs,
     body: impl FnOnce(&sim::Scenario, &mut dyn std::io::BufRead, &mut dyn std::io::Write) -> Result<(), String>,
 ) -> std::process::ExitCode {
-    let stdin = std::io::stdin();
-    let mut input = stdin.lock();
+    // Not `stdin.lock()`: a realtime loop reads stdin from its own thread.
+    let mut input = std::io::BufReader::new(std::io::stdin());
     let mut output = std::io::stdout();
     let result = (|| -> Result<(), String> {
         if args.transport != "iceoryx2" {

@@ -24,8 +24,15 @@ pub enum Command {
     /// Fusion: wait for `fates` fates and `links` link messages in total, then
     /// assemble every frame complete at `now_us`.
     Time { now_us: u64, fates: u64, links: u64 },
-    /// Channel: drain the link model and publish what is left. Fusion: wait for
-    /// `fates` / `links` in total, then report. Agents: exit.
+    /// Realtime channel: the run's clock starts at this wall-clock instant
+    /// (microseconds since the Unix epoch); frame f is captured at start + t_f.
+    Start { epoch_unix_us: u64 },
+    /// Realtime channel: `sender` is down from frame `from_frame` on.
+    Down { sender: usize, from_frame: u64 },
+    /// Channel: drain the link model and publish what is left (realtime: once
+    /// `fates` messages, the number the agents sent, have been received, and in
+    /// real time). Fusion: wait for `fates` / `links` in total, then report.
+    /// Agents: exit.
     Finish { fates: u64, links: u64 },
 }
 
@@ -39,8 +46,12 @@ pub enum Event {
     Sent { frame: u64, bytes: u64 },
     /// The channel handled a frame command; totals published so far.
     FrameDone { frame: u64, fates: u64, links: u64 },
-    /// The channel drained; totals published.
-    Drained { fates: u64, links: u64 },
+    /// The channel drained; totals published and its peak resident memory.
+    Drained {
+        fates: u64,
+        links: u64,
+        peak_rss_bytes: u64,
+    },
     /// The fusion server's report block.
     Report { report: serde_json::Value },
     /// Fatal error in the process (it exits afterwards).
