@@ -203,3 +203,57 @@ fn bad_run_arguments_fail_with_one_clear_line() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no agent named bus"), "{}", stderr(&o));
 }
+
+#[test]
+fn replaying_recorded_payloads_reproduces_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("rec");
+    let lossy = r#"channel.default.loss={ kind = "gilbert_elliott", p_gb = 0.05, p_bg = 0.3, loss_good = 0.0, loss_bad = 0.3 }"#;
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=12",
+        "--set",
+        lossy,
+        "--record",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let replay = tmp.path().join("replay");
+    let source = format!("replay:{}", rec.join("payloads").display());
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=12",
+        "--set",
+        lossy,
+        "--source",
+        &source,
+        "--out",
+        replay.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read(rec.join("report.json")).unwrap(),
+        std::fs::read(replay.join("report.json")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(rec.join("frames.json")).unwrap(),
+        std::fs::read(replay.join("frames.json")).unwrap()
+    );
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--source",
+        "replay:/nonexistent",
+        "--set",
+        "world.frames=2",
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("/nonexistent/vehicle"), "{}", stderr(&o));
+}

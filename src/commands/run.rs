@@ -448,7 +448,10 @@ fn tick_virtual(
                     st.sent[i] += 1;
                 }
                 Ok(Some(other)) => bail!("{}: expected sent {f}, got {other:?}", a.name),
-                Ok(None) | Err(_) => st.mark_down(i, f, a, progress),
+                // Output ended without a `failed` event: the process crashed or was killed.
+                Ok(None) => st.mark_down(i, f, a, progress),
+                // A reported failure (bad input such as a missing recording) is fatal.
+                Err(e) => return Err(e),
             }
         }
         let dead: Vec<usize> = (0..n).filter(|&i| !st.alive[i]).collect();
@@ -494,7 +497,7 @@ fn collect_sent(
                 break;
             }
             let ev = match until {
-                Some(_) => Some(a.next().unwrap_or(None)),
+                Some(_) => Some(a.next()?),
                 None => a.try_next()?,
             };
             match ev {
@@ -605,6 +608,23 @@ fn build_report(
     );
     ledger_block["per_link"] = Value::Object(per_link_ledger);
     let per_frame = bytes_total as f64 / frames;
+    // Achieved throughput on the air: bytes sent over the span from the first
+    // transmission start to the last transmission end.
+    let outcomes = d.fusion_report["outcomes"].as_array().cloned().unwrap_or_default();
+    let sent: Vec<(u64, u64, u64)> = outcomes
+        .iter()
+        .filter_map(|o| {
+            Some((
+                o["tx_start_us"].as_u64()?,
+                o["tx_end_us"].as_u64()?,
+                o["bytes_on_air"].as_u64()?,
+            ))
+        })
+        .collect();
+    let throughput_mbps = match (sent.iter().map(|s| s.0).min(), sent.iter().map(|s| s.1).max()) {
+        (Some(a), Some(b)) if b > a => sent.iter().map(|s| s.2).sum::<u64>() as f64 * 8.0 / (b - a) as f64,
+        _ => 0.0,
+    };
     Ok(json!({
         "frames": d.frames_ticked,
         "transport": transport,
@@ -616,6 +636,7 @@ fn build_report(
             "per_frame": per_frame,
             "mbit_per_frame": per_frame * 8.0 / 1e6,
             "log2_bytes_per_frame": if per_frame > 0.0 { per_frame.log2() } else { 0.0 },
+            "throughput_mbps": throughput_mbps,
         },
         "latency_ms": {
             "p50": total["latency"]["p50_ms"],

@@ -1,0 +1,107 @@
+//! Realtime runs: wall-clock ticking, the emulator holding messages until
+//! their arrival time, and the communication stress test.
+
+use serde_json::Value;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn v2x(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_v2x"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("v2x runs")
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn realtime_run_delivers_with_link_latency_on_the_clock() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("rt");
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=20",
+        "--time",
+        "realtime",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = json(&out.join("report.json"));
+    assert_eq!(r["time_mode"], "realtime");
+    assert_eq!(r["ledger"]["total"], 40);
+    assert_eq!(r["ledger"]["per_link"]["rsu"]["delivered"], 20);
+    // 69 kB at 27 Mb/s is 20.5 ms on the air, plus 10 ms latency: no message
+    // can arrive sooner than 30.5 ms after capture on the wall clock.
+    let p50 = r["latency_ms"]["per_link"]["rsu"]["p50_ms"].as_f64().unwrap();
+    assert!((30.5..100.0).contains(&p50), "rsu p50 latency {p50} ms");
+}
+
+/// Eight agents replaying ~2 MB recorded payloads at 10 Hz for 10 s through a
+/// shared 100 Mb/s medium: 16 MB offered per frame, so queues overflow.
+#[test]
+fn stress_eight_replaying_agents_through_a_limited_medium() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("rec");
+    let o = v2x(&[
+        "run",
+        "scenarios/stress_8.toml",
+        "--set",
+        "world.frames=3",
+        "--record",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "recording: {}", stderr(&o));
+    let size = std::fs::metadata(rec.join("payloads/v3/frame_000001.v2x"))
+        .unwrap()
+        .len();
+    assert!(
+        (1_800_000..2_500_000).contains(&size),
+        "recorded message of {size} bytes"
+    );
+    let out = tmp.path().join("stress");
+    let source = format!("replay:{}", rec.join("payloads").display());
+    let o = v2x(&[
+        "run",
+        "scenarios/stress_8.toml",
+        "--time",
+        "realtime",
+        "--source",
+        &source,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = json(&out.join("report.json"));
+    let l = &r["ledger"];
+    assert_eq!(l["total"], 8 * 100, "every message accounted");
+    let sum: u64 = ["delivered", "late", "lost", "dropped", "rejected"]
+        .iter()
+        .map(|k| l[k].as_u64().unwrap())
+        .sum();
+    assert_eq!(sum, 800);
+    assert!(
+        l["dropped"].as_u64().unwrap() > 0,
+        "the medium cannot carry 1.3 Gb/s: {l}"
+    );
+    let throughput = r["bytes_on_air"]["throughput_mbps"].as_f64().unwrap();
+    assert!(
+        throughput <= 100.0 * 1.05,
+        "throughput {throughput} Mb/s on a 100 Mb/s medium"
+    );
+    assert!(throughput > 80.0, "the medium is kept busy: {throughput} Mb/s");
+    let run = json(&out.join("run.json"));
+    let rss = run["channel_peak_rss_bytes"].as_u64().unwrap();
+    // Queues hold at most 6 MB per link (48 MB); the rest is code and buffers.
+    assert!(rss < 400 << 20, "emulator peak RSS {rss} bytes");
+}
