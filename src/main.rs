@@ -66,6 +66,12 @@ enum Command {
         /// Fault injection: kill agent NAME (SIGKILL) at frame F, as NAME:F.
         #[arg(long, value_name = "NAME:FRAME")]
         kill_agent: Option<String>,
+        /// zenoh: endpoint the channel emulator listens on (e.g. tcp/0.0.0.0:7447), for agents elsewhere.
+        #[arg(long)]
+        listen: Option<String>,
+        /// zenoh: extra endpoints every process connects to.
+        #[arg(long)]
+        connect: Vec<String>,
         /// Output directory for report.json and friends.
         #[arg(long)]
         out: PathBuf,
@@ -123,6 +129,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             source,
             record,
             kill_agent,
+            listen,
+            connect,
             out,
         } => {
             let interrupted = Arc::new(AtomicBool::new(false));
@@ -137,6 +145,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 source,
                 record,
                 kill_agent,
+                listen,
+                connect,
             };
             let outcome = v2x::commands::run::run(&args, interrupted, v2x::commands::run::eprint_line)?;
             println!("report: {}", outcome.report_path.display());

@@ -257,3 +257,32 @@ fn replaying_recorded_payloads_reproduces_the_run() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("/nonexistent/vehicle"), "{}", stderr(&o));
 }
+
+#[test]
+fn zenoh_carries_the_same_bytes_and_gives_the_same_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut reports = Vec::new();
+    for transport in ["iceoryx2", "zenoh"] {
+        let out = tmp.path().join(transport);
+        let o = v2x(&[
+            "run",
+            "scenarios/opv2v_like.toml",
+            "--set",
+            "world.frames=8",
+            "--transport",
+            transport,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{transport}: {}", stderr(&o));
+        let mut r = json(&out.join("report.json"));
+        assert_eq!(r["transport"], transport);
+        r["transport"] = Value::Null;
+        reports.push(r);
+    }
+    assert_eq!(reports[0]["ledger"]["total"], 32);
+    assert_eq!(
+        reports[0], reports[1],
+        "the transport changes nothing the link model sees"
+    );
+}

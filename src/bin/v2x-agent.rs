@@ -44,6 +44,6 @@ fn main() -> std::process::ExitCode {
             source,
             record: cli.record.clone(),
         };
-        run(&cfg, input, output).map_err(|e| e.to_string())
+        run(&cfg, &cli.common, input, output).map_err(|e| e.to_string())
     })
 }

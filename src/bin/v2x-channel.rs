@@ -24,6 +24,6 @@ fn main() -> std::process::ExitCode {
             "realtime" => true,
             other => return Err(format!("--time {other}: expected virtual or realtime")),
         };
-        v2x::processes::channel::run(scenario, cli.common.run_id, realtime, input, output).map_err(|e| e.to_string())
+        v2x::processes::channel::run(scenario, &cli.common, realtime, input, output).map_err(|e| e.to_string())
     })
 }

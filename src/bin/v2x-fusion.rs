@@ -16,6 +16,6 @@ struct Cli {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     main_with(&cli.common, |scenario, input, output| {
-        v2x::processes::fusion::run(scenario, cli.common.run_id, input, output).map_err(|e| e.to_string())
+        v2x::processes::fusion::run(scenario, &cli.common, input, output).map_err(|e| e.to_string())
     })
 }

@@ -57,6 +57,21 @@ pub struct RunArgs {
     pub record: bool,
     /// Fault injection: SIGKILL agent NAME just before it would send frame F (`NAME:F`).
     pub kill_agent: Option<String>,
+    /// zenoh: endpoint the channel emulator listens on (default: a free loopback port),
+    /// so agents on other machines can connect to it.
+    pub listen: Option<String>,
+    /// zenoh: extra endpoints every process connects to.
+    pub connect: Vec<String>,
+}
+
+/// Time the zenoh sessions get to exchange their subscriptions before the
+/// first frame (a publication before that is not routed).
+const ZENOH_SETTLE: Duration = Duration::from_millis(1500);
+
+/// A free loopback TCP endpoint for zenoh.
+fn free_endpoint() -> Result<String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
 /// What a finished run tells its caller.
@@ -185,12 +200,7 @@ fn find_bin(dir: &Path, name: &str) -> Result<PathBuf> {
 
 /// Runs the scenario; `progress` gets one line per frame.
 pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMut(&str)) -> Result<RunOutcome> {
-    if args.transport != "iceoryx2" {
-        if args.transport == "zenoh" {
-            bail!("--transport zenoh: not available in this build yet (use iceoryx2)");
-        }
-        bail!("unknown transport '{}': expected iceoryx2 or zenoh", args.transport);
-    }
+    let transport = wire::transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
     let mode = TimeMode::parse(&args.time)?;
     let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
     let kill = match &args.kill_agent {
@@ -236,24 +246,49 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         "--transport".into(),
         args.transport.clone(),
     ];
-    let started = Instant::now();
-    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &common)?;
-    let mut channel_args = common.clone();
+    // zenoh: the fusion server listens, the channel connects to it and
+    // listens for the agents, which connect to the channel.
+    let (mut fusion_args, mut channel_args, mut agent_extra) = (common.clone(), common.clone(), Vec::new());
+    if transport == wire::transport::TransportKind::Zenoh {
+        let fusion_ep = free_endpoint()?;
+        let channel_ep = match &args.listen {
+            Some(ep) => ep.clone(),
+            None => free_endpoint()?,
+        };
+        let agent_ep = channel_ep.replace("0.0.0.0", "127.0.0.1");
+        fusion_args.extend(["--listen".into(), fusion_ep.clone()]);
+        channel_args.extend(["--listen".into(), channel_ep, "--connect".into(), fusion_ep]);
+        agent_extra.extend(["--connect".into(), agent_ep]);
+        for ep in &args.connect {
+            for list in [&mut fusion_args, &mut channel_args, &mut agent_extra] {
+                list.extend(["--connect".into(), ep.clone()]);
+            }
+        }
+    }
     channel_args.extend(["--time".into(), args.time.clone()]);
+    let started = Instant::now();
+    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args)?;
     let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &channel_args)?;
     let mut agents = Vec::new();
     for (i, a) in scenario.agents.iter().enumerate() {
         let mut argv = common.clone();
         argv.extend(["--agent".into(), i.to_string(), "--source".into(), args.source.clone()]);
+        argv.extend(agent_extra.iter().cloned());
         if args.record {
             argv.extend(["--record".into(), args.out.join("payloads").display().to_string()]);
         }
         agents.push(ChildProc::spawn(&agent_bin, &format!("v2x-agent[{}]", a.name), &argv)?);
     }
+    let settle = if transport == wire::transport::TransportKind::Zenoh {
+        ZENOH_SETTLE
+    } else {
+        Duration::ZERO
+    };
     let result = drive(
         &scenario,
         mode,
         kill,
+        settle,
         &mut fusion,
         &mut channel,
         &mut agents,
@@ -270,7 +305,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     drop(wire::transport::iox::IoxNode::new("v2x-run")?);
     let driven = result?;
     let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
-    let report = build_report(&scenario, &args.transport, mode, &driven, &names)?;
+    let report = build_report(&scenario, transport.name(), mode, &driven, &names)?;
     let report_path = args.out.join("report.json");
     std::fs::write(&report_path, serde_json::to_vec_pretty(&report)?)
         .with_context(|| format!("{}: cannot write", report_path.display()))?;
@@ -311,6 +346,7 @@ fn drive(
     scenario: &sim::Scenario,
     mode: TimeMode,
     kill: Option<(usize, u64)>,
+    settle: Duration,
     fusion: &mut ChildProc,
     channel: &mut ChildProc,
     agents: &mut [ChildProc],
@@ -327,6 +363,7 @@ fn drive(
             other => bail!("{}: expected ready, got {other:?}", p.name),
         }
     }
+    std::thread::sleep(settle);
     let mut state = Ticking {
         alive: vec![true; agents.len()],
         sent: vec![0; agents.len()],

@@ -1,6 +1,7 @@
 //! The `v2x-agent` process loop: on each `tick f` command, produce frame f (from
 //! the simulator, or from a recording) and publish it on `agent/<index>`.
 
+use super::shell::ProcessArgs;
 use crate::topology;
 use agent::payload::Outgoing;
 use sim::Simulator;
@@ -8,8 +9,7 @@ use sim::scenario::Scenario;
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
 use wire::control::{Command, Event, read_line, send_line};
-use wire::transport::iox::IoxNode;
-use wire::transport::{Publisher, TransportError};
+use wire::transport::TransportError;
 use wire::{HEADER_BYTES, Message};
 
 /// Where an agent's payloads come from.
@@ -44,16 +44,19 @@ pub enum AgentError {
     Replay { path: PathBuf, message: String },
     #[error("payload: {0}")]
     Payload(#[from] wire::WireError),
+    #[error("{0}")]
+    Setup(String),
 }
 
 /// Runs the agent until `finish` or end of input.
 pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     cfg: &AgentConfig,
+    args: &ProcessArgs,
     input: &mut R,
     output: &mut W,
 ) -> Result<(), AgentError> {
     let name = &cfg.scenario.agents[cfg.agent].name;
-    let node = IoxNode::new(&format!("v2x-agent-{name}"))?;
+    let node = args.node(&format!("v2x-agent-{name}")).map_err(AgentError::Setup)?;
     let (topic, qos) = topology::agent_topic(&cfg.scenario, cfg.run_id, cfg.agent);
     let mut publisher = node.publisher(&topic, qos)?;
     let sim = (cfg.source == Source::Sim).then(|| Simulator::new(&cfg.scenario));

@@ -2,6 +2,7 @@
 //! them through the emulator core, and publishes what the ego receives on
 //! `link` and every message's fate on `fate`.
 
+use super::shell::ProcessArgs;
 use crate::topology;
 use channel_emulator::emulator::{Emulator, Output};
 use sim::scenario::Scenario;
@@ -9,7 +10,6 @@ use std::collections::BTreeMap;
 use std::io::{BufRead, Write};
 use std::time::Duration;
 use wire::control::{Command, Event, read_line, send_line};
-use wire::transport::iox::{IoxNode, IoxPublisher, IoxSubscriber};
 use wire::transport::{Publisher, Subscriber};
 use wire::{DType, Header, Message, TensorSpec};
 
@@ -69,9 +69,9 @@ struct Channel {
     emulator: Emulator,
     run_id: u64,
     senders: usize,
-    subscriber: IoxSubscriber,
-    link: IoxPublisher,
-    fate: IoxPublisher,
+    subscriber: Box<dyn Subscriber>,
+    link: Box<dyn Publisher>,
+    fate: Box<dyn Publisher>,
     stash: BTreeMap<(usize, u64), (Header, Vec<u8>)>,
     fates: u64,
     links: u64,
@@ -117,12 +117,13 @@ impl Channel {
 /// the process's stdin by a thread (they must be taken while waiting for data).
 pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     scenario: &Scenario,
-    run_id: u64,
+    args: &ProcessArgs,
     realtime: bool,
     input: &mut R,
     output: &mut W,
 ) -> Result<(), ProcessError> {
-    let node = IoxNode::new("v2x-channel")?;
+    let run_id = args.run_id;
+    let node = args.node("v2x-channel").map_err(ProcessError::Protocol)?;
     let agents: Vec<_> = (0..scenario.agents.len())
         .map(|a| topology::agent_topic(scenario, run_id, a))
         .collect();

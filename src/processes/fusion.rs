@@ -16,8 +16,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, mpsc};
 use std::time::Duration;
 use wire::control::{Command, Event, read_line, send_line};
-use wire::transport::Subscriber;
-use wire::transport::iox::IoxNode;
+
+use super::shell::ProcessArgs;
 use wire::{CodecId, DType, Header, Message};
 
 const PUMP_TIMEOUT: Duration = Duration::from_secs(30);
@@ -151,10 +151,11 @@ impl FusionState {
 /// Runs the fusion server in virtual time until `finish`.
 pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     scenario: &Scenario,
-    run_id: u64,
+    args: &ProcessArgs,
     input: &mut R,
     output: &mut W,
 ) -> Result<(), ProcessError> {
+    let run_id = args.run_id;
     let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
     let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
     let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
@@ -164,10 +165,13 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
     let stop = Arc::new(AtomicBool::new(false));
     let stop_rx = stop.clone();
+    let thread_args = args.clone();
     let receiver = std::thread::spawn(move || {
-        let setup = || -> Result<_, wire::transport::TransportError> {
-            let node = IoxNode::new("v2x-fusion")?;
-            let sub = node.subscriber(&[(link_topic.clone(), link_qos), (fate_topic.clone(), fate_qos)])?;
+        let setup = || -> Result<_, String> {
+            let node = thread_args.node("v2x-fusion")?;
+            let sub = node
+                .subscriber(&[(link_topic.clone(), link_qos), (fate_topic.clone(), fate_qos)])
+                .map_err(|e| e.to_string())?;
             Ok((node, sub))
         };
         let (_node, mut sub) = match setup() {
@@ -176,7 +180,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                 x
             }
             Err(e) => {
-                let _ = ready_tx.send(Err(e.to_string()));
+                let _ = ready_tx.send(Err(e));
                 return;
             }
         };

@@ -14,9 +14,27 @@ pub struct ProcessArgs {
     /// Run id (hex), namespacing every topic of this run.
     #[arg(long, value_parser = parse_hex)]
     pub run_id: u64,
-    /// Transport backend.
+    /// Transport backend: iceoryx2 or zenoh.
     #[arg(long, default_value = "iceoryx2")]
     pub transport: String,
+    /// zenoh: endpoints to listen on (e.g. tcp/0.0.0.0:7447).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// zenoh: endpoints to connect to.
+    #[arg(long)]
+    pub connect: Vec<String>,
+}
+
+impl ProcessArgs {
+    /// Opens the transport these arguments name.
+    pub fn node(&self, name: &str) -> Result<wire::transport::Node, String> {
+        let kind = wire::transport::TransportKind::parse(&self.transport)?;
+        let endpoints = wire::transport::zenoh_peer::Endpoints {
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+        };
+        wire::transport::Node::open(kind, name, &endpoints).map_err(|e| e.to_string())
+    }
 }
 
 fn parse_hex(s: &str) -> Result<u64, String> {
@@ -33,12 +51,7 @@ pub fn main_with(
     let mut input = std::io::BufReader::new(std::io::stdin());
     let mut output = std::io::stdout();
     let result = (|| -> Result<(), String> {
-        if args.transport != "iceoryx2" {
-            return Err(format!(
-                "transport '{}' is not available in this build of the processes (use iceoryx2)",
-                args.transport
-            ));
-        }
+        wire::transport::TransportKind::parse(&args.transport)?;
         let scenario = sim::scenario::load(&args.scenario, &[]).map_err(|e| e.to_string())?;
         body(&scenario, &mut input, &mut output)
     })();

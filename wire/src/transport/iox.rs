@@ -195,16 +195,14 @@ pub struct IoxPublisher {
     qos: TopicQos,
 }
 
-impl IoxPublisher {
+impl Publisher for IoxPublisher {
     /// Shared memory this publisher reserves for its samples, bytes:
     /// subscribers x (buffer + borrowed) + loaned samples, each of the
     /// expected largest payload.
-    pub fn reserved_bytes(&self) -> u64 {
+    fn reserved_bytes(&self) -> u64 {
         (self.qos.subscribers * (self.qos.buffer + 1) + 1) as u64 * self.qos.max_payload as u64
     }
-}
 
-impl Publisher for IoxPublisher {
     fn publish_with(
         &mut self,
         mut header: Header,

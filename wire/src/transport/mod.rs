@@ -4,13 +4,14 @@
 //!   sample and the producer writes the payload straight into it; the
 //!   receiver is woken by an event service through a WaitSet and reads the
 //!   sample in place.
-//! - zenoh (planned, see docs/architecture.md): zenoh in peer mode with explicit endpoints, for runs
+//! - [`zenoh_peer`]: zenoh in peer mode with explicit endpoints, for runs
 //!   across machines; the same header and payload bytes, framed.
 //!
 //! Topics are namespaced by run id (`v2x/<run>/<topic>`), so concurrent runs
 //! and tests never see each other's messages.
 
 pub mod iox;
+pub mod zenoh_peer;
 
 use crate::header::Header;
 use std::time::Duration;
@@ -83,6 +84,11 @@ pub trait Publisher {
         fill: &mut dyn FnMut(&mut [u8]),
     ) -> Result<(), TransportError>;
 
+    /// Shared memory this publisher reserves, bytes (0 for network backends).
+    fn reserved_bytes(&self) -> u64 {
+        0
+    }
+
     /// Sends a header and a payload that already exist (one copy).
     fn publish(&mut self, header: Header, payload: &[u8]) -> Result<(), TransportError> {
         self.publish_with(header, payload.len(), &mut |dst| dst.copy_from_slice(payload))
@@ -105,5 +111,37 @@ pub trait Subscriber {
         let mut out = None;
         self.receive_with(timeout, &mut |h, p| out = Some((*h, p.to_vec())))?;
         Ok(out)
+    }
+}
+
+/// A process's handle on the chosen backend.
+pub enum Node {
+    Iceoryx2(iox::IoxNode),
+    Zenoh(zenoh_peer::ZenohSession),
+}
+
+impl Node {
+    /// Opens the backend; `endpoints` only matter to zenoh.
+    pub fn open(kind: TransportKind, name: &str, endpoints: &zenoh_peer::Endpoints) -> Result<Node, TransportError> {
+        Ok(match kind {
+            TransportKind::Iceoryx2 => Node::Iceoryx2(iox::IoxNode::new(name)?),
+            TransportKind::Zenoh => Node::Zenoh(zenoh_peer::ZenohSession::open(endpoints)?),
+        })
+    }
+
+    /// A publisher on `topic` (the QoS sizes iceoryx2's shared memory).
+    pub fn publisher(&self, topic: &str, qos: iox::TopicQos) -> Result<Box<dyn Publisher>, TransportError> {
+        Ok(match self {
+            Node::Iceoryx2(n) => Box::new(n.publisher(topic, qos)?),
+            Node::Zenoh(s) => Box::new(s.publisher(topic)?),
+        })
+    }
+
+    /// A subscriber on every topic given.
+    pub fn subscriber(&self, topics: &[(String, iox::TopicQos)]) -> Result<Box<dyn Subscriber>, TransportError> {
+        Ok(match self {
+            Node::Iceoryx2(n) => Box::new(n.subscriber(topics)?),
+            Node::Zenoh(s) => Box::new(s.subscriber(&topics.iter().map(|(t, _)| t.clone()).collect::<Vec<_>>())?),
+        })
     }
 }
