@@ -20,7 +20,48 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum BenchWhat {
+    /// Cross-process publish -> receive latency by payload size (iceoryx2, zenoh, memcpy).
+    Transport {
+        /// Messages per size (large sizes use at most 100).
+        #[arg(long, default_value_t = 300)]
+        count: usize,
+        /// Write the figures as JSON here too.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Throughput and ratio of every codec chain on real BEV tensors and points.
+    Codec {
+        #[arg(long, default_value = "scenarios/dair_like.toml")]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        frames: u64,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
 enum Command {
+    /// Benchmarks of the harness itself (figures in docs/benchmarks.md).
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+    /// Receiving side of `v2x bench transport` (spawned by it).
+    #[command(hide = true)]
+    BenchPeer {
+        #[arg(long)]
+        transport: String,
+        #[arg(long, value_parser = |s: &str| u64::from_str_radix(s, 16))]
+        run_id: u64,
+        #[arg(long)]
+        size: usize,
+        #[arg(long)]
+        count: usize,
+        #[arg(long)]
+        listen: Option<String>,
+    },
     /// Simulate frames of a scenario: camera PNGs, a BEV PNG and gt.json per frame.
     Sim {
         /// Scenario file (TOML).
@@ -93,8 +134,39 @@ const EXIT_AGENTS_DOWN: u8 = 3;
 /// Exit status of a run stopped by Ctrl-C (report still written).
 const EXIT_INTERRUPTED: u8 = 130;
 
+fn write_json(out: &Option<PathBuf>, v: &serde_json::Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(v)?;
+    println!("{text}");
+    if let Some(p) = out {
+        std::fs::write(p, &text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Bench {
+            what: BenchWhat::Transport { count, out },
+        } => {
+            write_json(&out, &v2x::commands::bench::transport(count)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what: BenchWhat::Codec { scenario, frames, out },
+        } => {
+            write_json(&out, &v2x::commands::bench::codec(&scenario, frames)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::BenchPeer {
+            transport,
+            run_id,
+            size,
+            count,
+            listen,
+        } => {
+            v2x::commands::bench::peer(&transport, run_id, size, count, listen)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Sim {
             scenario,
             overrides,

@@ -1,4 +1,5 @@
 //! One module per `v2x` subcommand.
 
+pub mod bench;
 pub mod run;
 pub mod sim;

@@ -1,0 +1,275 @@
+//! `v2x bench transport` and `v2x bench codec`.
+//!
+//! transport: cross-process publish -> receive latency by payload size for
+//! iceoryx2 and zenoh (loopback TCP), measured from just before
+//! `publish_with` (the sample's payload already prepared) to the receiver's
+//! callback holding the message, with `memcpy` of the same size and our own
+//! per-message O(n) work (zeroing the loan, xxh3 checksum) measured beside it
+//! in the same run.
+//!
+//! codec: encode/decode throughput and ratio of every codec chain on real BEV
+//! tensors (and raw points) produced by the simulator.
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command as Proc, Stdio};
+use std::time::{Duration, Instant};
+use wire::Header;
+use wire::transport::iox::TopicQos;
+use wire::transport::zenoh_peer::Endpoints;
+use wire::transport::{Node, TransportKind, topic_name};
+
+/// Payload sizes of the transport benchmark.
+pub const SIZES: [usize; 4] = [64, 64 << 10, 1 << 20, 8 << 20];
+
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
+fn summary(mut v: Vec<f64>) -> Value {
+    v.sort_by(f64::total_cmp);
+    json!({ "n": v.len(), "p50_us": percentile(&v, 0.5), "p95_us": percentile(&v, 0.95), "max_us": v.last().copied().unwrap_or(f64::NAN) })
+}
+
+/// The receiving side (a separate process): prints `ready`, then one latency
+/// (microseconds) per message, then exits after `count` messages.
+pub fn peer(transport: &str, run_id: u64, size: usize, count: usize, listen: Option<String>) -> Result<()> {
+    let kind = TransportKind::parse(transport).map_err(anyhow::Error::msg)?;
+    let eps = Endpoints {
+        listen: listen.into_iter().collect(),
+        connect: vec![],
+    };
+    let node = Node::open(kind, "v2x-bench-peer", &eps)?;
+    let qos = TopicQos {
+        publishers: 1,
+        subscribers: 1,
+        buffer: 4,
+        max_payload: size.max(1),
+    };
+    let mut sub = node.subscriber(&[(topic_name(run_id, "bench/ping"), qos)])?;
+    let mut out = std::io::stdout();
+    writeln!(out, "ready")?;
+    out.flush()?;
+    let mut got = 0;
+    while got < count {
+        let mut lat = None;
+        sub.receive_with(Duration::from_secs(10), &mut |_h, p| {
+            let now = unix_ns();
+            let sent = u64::from_le_bytes(p[..8].try_into().unwrap_or([0; 8]));
+            lat = Some(now.saturating_sub(sent) as f64 / 1e3);
+        })?;
+        match lat {
+            Some(l) => {
+                writeln!(out, "{l}")?;
+                got += 1;
+            }
+            None => bail!("bench peer: no message within 10 s ({got} of {count})"),
+        }
+    }
+    out.flush()?;
+    Ok(())
+}
+
+fn run_pair(transport: &str, size: usize, count: usize) -> Result<Value> {
+    let kind = TransportKind::parse(transport).map_err(anyhow::Error::msg)?;
+    let run_id = unix_ns() ^ size as u64;
+    let ep = match kind {
+        TransportKind::Zenoh => {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+            Some(format!("tcp/127.0.0.1:{port}"))
+        }
+        TransportKind::Iceoryx2 => None,
+    };
+    let exe = std::env::current_exe()?;
+    let mut args = vec![
+        "bench-peer".to_string(),
+        "--transport".into(),
+        transport.into(),
+        "--run-id".into(),
+        format!("{run_id:x}"),
+    ];
+    args.extend(["--size".into(), size.to_string(), "--count".into(), count.to_string()]);
+    if let Some(ep) = &ep {
+        args.extend(["--listen".into(), ep.clone()]);
+    }
+    let mut child = Proc::new(exe)
+        .args(&args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()?;
+    let mut lines = BufReader::new(child.stdout.take().context("peer stdout")?).lines();
+    let first = lines.next().context("bench peer exited before it was ready")??;
+    if first != "ready" {
+        bail!("bench peer: unexpected {first:?}");
+    }
+    let eps = Endpoints {
+        listen: vec![],
+        connect: ep.into_iter().collect(),
+    };
+    let node = Node::open(kind, "v2x-bench", &eps)?;
+    let qos = TopicQos {
+        publishers: 1,
+        subscribers: 1,
+        buffer: 4,
+        max_payload: size.max(1),
+    };
+    let mut publisher = node.publisher(&topic_name(run_id, "bench/ping"), qos)?;
+    std::thread::sleep(if kind == TransportKind::Zenoh {
+        Duration::from_millis(1500)
+    } else {
+        Duration::from_millis(100)
+    });
+    let header = Header::new(run_id, 0, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    for _ in 0..count {
+        let stamp = unix_ns();
+        publisher.publish_with(header, size.max(8), &mut |p| {
+            p[..8].copy_from_slice(&stamp.to_le_bytes())
+        })?;
+        // Keep messages apart so each measures latency, not queueing.
+        std::thread::sleep(Duration::from_millis(if size >= 1 << 20 { 20 } else { 2 }));
+    }
+    let lat: Vec<f64> = lines
+        .take(count)
+        .map(|l| l.map_err(anyhow::Error::from).and_then(|l| Ok(l.parse::<f64>()?)))
+        .collect::<Result<_>>()?;
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("bench peer ({transport}, {size} B) failed: {status}");
+    }
+    Ok(summary(lat))
+}
+
+/// Time of work proportional to the size, per message, in this process:
+/// memcpy, zeroing a buffer, xxh3 over it.
+fn local_costs(size: usize, reps: usize) -> Value {
+    let src = vec![7u8; size];
+    let mut dst = vec![0u8; size];
+    let time = |f: &mut dyn FnMut()| {
+        let mut v: Vec<f64> = (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        v.sort_by(f64::total_cmp);
+        percentile(&v, 0.5)
+    };
+    let memcpy = time(&mut || {
+        dst.copy_from_slice(&src);
+        std::hint::black_box(&dst);
+    });
+    let zero = time(&mut || {
+        dst.iter_mut().for_each(|b| *b = 0);
+        std::hint::black_box(&dst);
+    });
+    let hash = time(&mut || {
+        std::hint::black_box(xxhash_rust::xxh3::xxh3_64(&src));
+    });
+    json!({ "memcpy_p50_us": memcpy, "zero_p50_us": zero, "xxh3_p50_us": hash })
+}
+
+/// `v2x bench transport`.
+pub fn transport(count: usize) -> Result<Value> {
+    let mut rows = Vec::new();
+    for size in SIZES {
+        let n = if size >= 1 << 20 { count.min(100) } else { count };
+        let mut row = json!({ "size_bytes": size, "local": local_costs(size, 30) });
+        for t in ["iceoryx2", "zenoh"] {
+            row[t] = run_pair(t, size, n)?;
+        }
+        eprintln!("{row}");
+        rows.push(row);
+    }
+    Ok(json!({ "machine_cores": std::thread::available_parallelism().map_or(0, |n| n.get()), "rows": rows }))
+}
+
+/// `v2x bench codec`: every chain on BEV tensors and raw points of dair_like frames.
+pub fn codec(scenario: &std::path::Path, frames: u64) -> Result<Value> {
+    use channel_emulator::codec::{Chain, decode};
+    use wire::{CodecId, DType};
+    let s = sim::scenario::load(scenario, &[])?;
+    let simulator = sim::Simulator::new(&s);
+    let mut bevs = Vec::new();
+    let mut points = Vec::new();
+    for f in 0..frames {
+        for a in 0..s.agents.len() {
+            let cap = simulator.capture_agent_with(a, f, sim::capture::SensorSelection::LIDAR_ONLY);
+            let out = agent::payload::Outgoing::new(
+                &cap,
+                1,
+                &[
+                    sim::scenario::PayloadKind::LidarBev,
+                    sim::scenario::PayloadKind::RawPoints,
+                ],
+            )?;
+            let m = out.to_message();
+            let (d, b) = m.tensor("bev").context("bev tensor")?;
+            bevs.push((d.dims().to_vec(), b.to_vec()));
+            let (d, b) = m.tensor("points").context("points tensor")?;
+            points.push((d.dims().to_vec(), b.to_vec()));
+        }
+    }
+    let chains: Vec<Vec<CodecId>> = vec![
+        vec![CodecId::Lz4],
+        vec![CodecId::Zlib],
+        vec![CodecId::F16],
+        vec![CodecId::F16, CodecId::Lz4],
+        vec![CodecId::Int8],
+        vec![CodecId::Int8, CodecId::Lz4],
+        vec![CodecId::Int8, CodecId::Zlib],
+    ];
+    let mut rows = Vec::new();
+    for (kind, tensors) in [("bev", &bevs), ("points", &points)] {
+        let raw_total: usize = tensors.iter().map(|t| t.1.len()).sum();
+        for stages in &chains {
+            if kind == "points" && stages.contains(&CodecId::Int8) {
+                continue; // per-channel int8 is meant for feature maps
+            }
+            for level in if stages.contains(&CodecId::Zlib) {
+                vec![1, 6]
+            } else {
+                vec![6]
+            } {
+                let chain = Chain {
+                    stages: stages.clone(),
+                    zlib_level: level,
+                };
+                let t = Instant::now();
+                let enc: Vec<Vec<u8>> = tensors
+                    .iter()
+                    .map(|(d, b)| chain.encode(b, DType::F32, d))
+                    .collect::<Result<_, _>>()?;
+                let t_enc = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                for ((d, _), e) in tensors.iter().zip(&enc) {
+                    std::hint::black_box(decode(e, stages, DType::F32, d)?);
+                }
+                let t_dec = t.elapsed().as_secs_f64();
+                let enc_total: usize = enc.iter().map(Vec::len).sum();
+                let name = stages.iter().map(|c| c.name()).collect::<Vec<_>>().join("+");
+                let row = json!({
+                    "tensor": kind,
+                    "chain": if stages.contains(&CodecId::Zlib) { format!("{name} (level {level})") } else { name },
+                    "ratio": raw_total as f64 / enc_total as f64,
+                    "encode_mb_s": raw_total as f64 / 1e6 / t_enc,
+                    "decode_mb_s": raw_total as f64 / 1e6 / t_dec,
+                    "raw_bytes_per_message": raw_total / tensors.len(),
+                });
+                eprintln!("{row}");
+                rows.push(row);
+            }
+        }
+    }
+    Ok(json!({ "messages": bevs.len(), "rows": rows }))
+}
