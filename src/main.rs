@@ -30,6 +30,13 @@ enum BenchWhat {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The channel emulator's own cost per 8 MB message (codec none and lz4).
+    Emulator {
+        #[arg(long, default_value_t = 30)]
+        reps: usize,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Throughput and ratio of every codec chain on real BEV tensors and points.
     Codec {
         #[arg(long, default_value = "scenarios/dair_like.toml")]
@@ -149,6 +156,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             what: BenchWhat::Transport { count, out },
         } => {
             write_json(&out, &v2x::commands::bench::transport(count)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what: BenchWhat::Emulator { reps, out },
+        } => {
+            write_json(&out, &v2x::commands::bench::emulator(reps)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {

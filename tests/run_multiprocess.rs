@@ -286,3 +286,43 @@ fn zenoh_carries_the_same_bytes_and_gives_the_same_report() {
         "the transport changes nothing the link model sees"
     );
 }
+
+#[test]
+fn ctrl_c_stops_the_run_and_still_writes_the_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("int");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_v2x"))
+        .args([
+            "run",
+            "scenarios/dair_like.toml",
+            "--set",
+            "world.frames=100000",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    // SIGINT, as Ctrl-C in a terminal delivers it.
+    assert!(
+        Command::new("kill")
+            .args(["-INT", &child.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130));
+    let r = json(&out.join("report.json"));
+    assert_eq!(r["interrupted"], true);
+    let frames = r["frames"].as_u64().unwrap();
+    assert!(frames > 0 && frames < 100_000);
+    assert_eq!(
+        r["ledger"]["total"].as_u64().unwrap(),
+        2 * frames,
+        "every ticked frame is accounted"
+    );
+}

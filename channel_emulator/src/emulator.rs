@@ -98,8 +98,13 @@ impl Emulator {
     /// A message from a sender at `now_us`. Returns the bytes it will put on
     /// the air, or `None` when it was rejected.
     pub fn on_message(&mut self, now_us: f64, header: &Header, payload: &[u8], senders: usize) -> Option<u64> {
+        self.on_message_owned(now_us, header, payload.to_vec(), senders)
+    }
+
+    /// Like `on_message`, taking the payload by value (no copy when no codec applies).
+    pub fn on_message_owned(&mut self, now_us: f64, header: &Header, payload: Vec<u8>, senders: usize) -> Option<u64> {
         let (sender, frame, t) = (header.sender as usize, header.frame, header.capture_time_us);
-        if let Err(e) = validate(header, payload, Some(self.run_id)) {
+        if let Err(e) = validate(header, &payload, Some(self.run_id)) {
             self.rejected(
                 sender.min(senders.saturating_sub(1)),
                 frame,
@@ -136,7 +141,7 @@ impl Emulator {
                 },
                 message: Some(Message {
                     header: *header,
-                    payload: payload.to_vec(),
+                    payload,
                 }),
             });
             return Some(0);
@@ -163,8 +168,16 @@ impl Emulator {
     }
 
     /// Codec chain and pose noise of `sender`'s link applied to a valid message.
-    fn encode(&self, header: &Header, payload: &[u8], sender: usize) -> Result<Message, CodecError> {
+    fn encode(&self, header: &Header, payload: Vec<u8>, sender: usize) -> Result<Message, CodecError> {
         let chain = &self.chains[sender];
+        let off = pose_noise::draw(&self.noise[sender], self.seed, sender, header.frame);
+        if chain.stages.is_empty() {
+            // No codec: the payload goes on as it is; only the pose changes.
+            let mut h = *header;
+            h.pose = noisy_pose(&header.pose, off);
+            wire::seal(&mut h, &payload);
+            return Ok(Message { header: h, payload });
+        }
         let mut parts = Vec::new();
         for t in header.tensors() {
             let raw = &payload[t.offset as usize..(t.offset + t.len) as usize];
@@ -209,7 +222,6 @@ impl Emulator {
             ));
         }
         let mut base = *header;
-        let off = pose_noise::draw(&self.noise[sender], self.seed, sender, header.frame);
         base.pose = noisy_pose(&header.pose, off);
         let specs: Vec<(TensorSpec, &[u8])> = parts.iter().map(|(s, b)| (s.clone(), b.as_slice())).collect();
         Message::build(base, header.modality, &specs).map_err(|e| CodecError::Corrupt {

@@ -273,3 +273,47 @@ pub fn codec(scenario: &std::path::Path, frames: u64) -> Result<Value> {
     }
     Ok(json!({ "messages": bevs.len(), "rows": rows }))
 }
+
+/// `v2x bench emulator`: the channel emulator's own cost per message (validate,
+/// encode, reseal, link model, release) for an 8 MB tensor, codec none and lz4.
+pub fn emulator(reps: usize) -> Result<Value> {
+    use channel_emulator::emulator::Emulator;
+    use wire::{DType, Message, TensorSpec};
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/dair_like.toml");
+    // 2 x 1024 x 1024 f32 = 8 MiB, 5% of cells set (a sparse BEV-like map).
+    let values: Vec<u8> = (0..2 * 1024 * 1024u32)
+        .flat_map(|i| (if i % 20 == 0 { (i % 7) as f32 } else { 0.0 }).to_le_bytes())
+        .collect();
+    let header = Header::new(9, 1, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    let m = Message::build(
+        header,
+        wire::modality::LIDAR_BEV,
+        &[(TensorSpec::raw("bev", DType::F32, &[2, 1024, 1024]), &values)],
+    )?;
+    let mut rows = Vec::new();
+    for codec in ["[]", r#"["lz4"]"#] {
+        let sets = vec![
+            "channel.default.rate_mbps=100000".to_string(),
+            "channel.default.latency_ms=0".into(),
+            format!("channel.default.codec={codec}"),
+        ];
+        let s = sim::scenario::load(&file, &sets)?;
+        let mut times = Vec::new();
+        for rep in 0..reps {
+            let mut e = Emulator::new(&s, 9);
+            let mut h = m.header;
+            h.frame = rep as u64;
+            wire::seal(&mut h, &m.payload);
+            let payload = m.payload.clone();
+            let t = Instant::now();
+            e.on_message_owned(0.0, &h, payload, 2).context("message rejected")?;
+            e.drain();
+            let out = e.poll().context("no outcome")?;
+            std::hint::black_box(out);
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        rows.push(json!({ "codec": codec, "payload_bytes": m.payload.len(), "p50_ms": percentile(&times, 0.5), "p95_ms": percentile(&times, 0.95) }));
+    }
+    Ok(json!({ "rows": rows }))
+}

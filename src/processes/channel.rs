@@ -185,8 +185,8 @@ fn virtual_loop<R: BufRead + ?Sized, W: Write + ?Sized>(
                 for &s in &senders {
                     got.push(ch.wait_for(s, frame)?);
                 }
-                for (h, p) in &got {
-                    ch.emulator.on_message(now, h, p, ch.senders);
+                for (h, p) in got {
+                    ch.emulator.on_message_owned(now, &h, p, ch.senders);
                 }
                 for &s in &down {
                     ch.emulator.sender_down(s, frame, scenario.frame_time_us(frame), now);
@@ -256,7 +256,7 @@ fn realtime_loop<W: Write + ?Sized>(
         if let Some((h, p)) = ch.subscriber.receive(wait)? {
             received += 1;
             if seen.insert((h.sender as usize, h.frame)) {
-                ch.emulator.on_message(now_us(), &h, &p, ch.senders);
+                ch.emulator.on_message_owned(now_us(), &h, p, ch.senders);
             }
         }
         // The emulator really holds each message until its arrival time.
