@@ -59,3 +59,56 @@ pub fn fate_topic(scenario: &Scenario, run_id: u64) -> (String, TopicQos) {
         },
     )
 }
+
+/// Shared memory the whole run reserves: every agent topic, `link` and
+/// `fate`, each subscribers x (buffer + 1) + 1 samples of its largest payload.
+pub fn shm_needed_bytes(scenario: &Scenario, run_id: u64) -> u64 {
+    let reserve = |q: &TopicQos| (q.subscribers * (q.buffer + 1) + 1) as u64 * q.max_payload as u64;
+    let agents: u64 = (0..scenario.agents.len())
+        .map(|a| reserve(&agent_topic(scenario, run_id, a).1))
+        .sum();
+    agents + reserve(&link_topic(scenario, run_id).1) + reserve(&fate_topic(scenario, run_id).1)
+}
+
+/// Checks `available` bytes of shared memory cover `needed`, with a message
+/// that says what to do when they do not.
+pub fn check_shm(needed: u64, available: u64) -> Result<(), String> {
+    if needed <= available {
+        return Ok(());
+    }
+    let mb = |b: u64| b as f64 / (1 << 20) as f64;
+    Err(format!(
+        "/dev/shm too small: the run needs {:.0} MB of shared memory, {:.0} MB are free (enlarge /dev/shm, e.g. mount -o remount,size=2G /dev/shm, use fewer agents, or --transport zenoh)",
+        mb(needed),
+        mb(available)
+    ))
+}
+
+/// Free bytes of /dev/shm.
+pub fn shm_available_bytes() -> Option<u64> {
+    let s = rustix::fs::statvfs("/dev/shm").ok()?;
+    Some(s.f_bavail * s.f_frsize)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shared_memory_need_is_summed_and_checked() {
+        let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/dair_like.toml");
+        let s = sim::scenario::load(&file, &[]).unwrap();
+        let need = shm_needed_bytes(&s, 1);
+        // Two agent topics (1 x 3 + 1 samples each), link (1 x 7 + 1), fate (1 x 25 + 1 of 4 KiB).
+        let sizes: Vec<u64> = (0..2).map(|a| max_payload_bytes(&s, a) as u64).collect();
+        let expected = 4 * sizes[0] + 4 * sizes[1] + 8 * sizes[0].max(sizes[1]) + 26 * 4096;
+        assert_eq!(need, expected);
+        assert!(check_shm(need, need).is_ok());
+        let err = check_shm(300 << 20, 64 << 20).unwrap_err();
+        assert!(
+            err.starts_with("/dev/shm too small: the run needs 300 MB of shared memory, 64 MB are free"),
+            "{err}"
+        );
+        assert!(shm_available_bytes().is_some_and(|b| b > 0));
+    }
+}

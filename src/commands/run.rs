@@ -232,6 +232,12 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     };
     // Creating a node removes shared-memory leftovers of crashed runs.
     drop(wire::transport::iox::IoxNode::new("v2x-run")?);
+    if transport == wire::transport::TransportKind::Iceoryx2 {
+        if let Some(free) = crate::topology::shm_available_bytes() {
+            crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
+                .map_err(anyhow::Error::msg)?;
+        }
+    }
     let dir = bin_dir()?;
     let (agent_bin, channel_bin, fusion_bin) = (
         find_bin(&dir, "v2x-agent")?,
