@@ -326,3 +326,45 @@ fn ctrl_c_stops_the_run_and_still_writes_the_report() {
         "every ticked frame is accounted"
     );
 }
+
+#[test]
+fn partial_delivery_delivers_masked_messages_end_to_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("partial");
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=20",
+        "--set",
+        r#"channel.default.loss={ kind = "bernoulli", p = 0.05 }"#,
+        "--set",
+        "channel.default.partial_delivery=true",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let outcomes = json(&out.join("outcomes.json"));
+    let partial: Vec<&Value> = outcomes
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["partial"] == true)
+        .collect();
+    // 47 fragments at 5% loss: most messages lose some fragment, ~5% lose the header.
+    assert!(partial.len() > 8, "{} partial messages", partial.len());
+    assert!(
+        partial
+            .iter()
+            .all(|o| o["fate"] == "delivered" && !o["lost_fragments"].as_array().unwrap().is_empty())
+    );
+    let frames = json(&out.join("frames.json"));
+    assert!(
+        frames
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f["senders"][1]["bev_cells"].as_u64().is_some()),
+        "masked BEVs decode"
+    );
+}

@@ -90,6 +90,7 @@ impl Emulator {
                 partial: false,
                 tx_start_us: None,
                 tx_end_us: None,
+                lost_fragments: Vec::new(),
             },
             message: None,
         });
@@ -138,6 +139,7 @@ impl Emulator {
                     partial: false,
                     tx_start_us: None,
                     tx_end_us: None,
+                    lost_fragments: Vec::new(),
                 },
                 message: Some(Message {
                     header: *header,
@@ -250,6 +252,7 @@ impl Emulator {
                 partial: false,
                 tx_start_us: None,
                 tx_end_us: None,
+                lost_fragments: Vec::new(),
             },
             message: None,
         });
@@ -277,8 +280,58 @@ impl Emulator {
             return Some(self.immediate.remove(0));
         }
         let outcome = self.model.poll_output()?;
-        let message = self.in_flight.remove(&outcome.seq).filter(|_| outcome.fate.arrives());
+        let mut message = self.in_flight.remove(&outcome.seq).filter(|_| outcome.fate.arrives());
+        if outcome.partial {
+            message = message.map(|m| self.mask_lost_fragments(m, outcome.sender, &outcome.lost_fragments));
+        }
         Some(Output { outcome, message })
+    }
+
+    /// A partially delivered message as the receiver gets it: the payload
+    /// bytes of lost fragments zeroed, tensors that lost bytes flagged
+    /// partial, and a `mask` tensor (u8 per fragment, 1 = received) appended.
+    /// Fragment k covers bytes [k p, (k + 1) p) of the framed message
+    /// (header first), p = MTU - fragment header.
+    fn mask_lost_fragments(&self, m: Message, sender: usize, lost: &[u32]) -> Message {
+        let params = self.model.params(sender);
+        let per = (params.mtu_bytes - params.fragment_overhead_bytes).max(1) as usize;
+        let fragments = params.fragments((HEADER_BYTES + m.payload.len()) as u64) as usize;
+        let mut payload = m.payload;
+        let mut mask = vec![1u8; fragments];
+        let mut hit: Vec<(usize, usize)> = Vec::new();
+        for &k in lost {
+            let k = k as usize;
+            mask[k.min(fragments - 1)] = 0;
+            let start = (k * per).saturating_sub(HEADER_BYTES).min(payload.len());
+            let end = ((k + 1) * per).saturating_sub(HEADER_BYTES).min(payload.len());
+            payload[start..end].iter_mut().for_each(|b| *b = 0);
+            hit.push((start, end));
+        }
+        let mut parts: Vec<(TensorSpec, Vec<u8>)> = m
+            .header
+            .tensors()
+            .iter()
+            .map(|t| {
+                let (a, b) = (t.offset as usize, (t.offset + t.len) as usize);
+                let partial = t.flags & 1 == 1 || hit.iter().any(|&(s, e)| s < b && a < e);
+                let spec = TensorSpec {
+                    name: t.name_str().unwrap_or("?").to_string(),
+                    dtype: DType::from_u8(t.dtype).unwrap_or(DType::U8),
+                    shape: t.dims().to_vec(),
+                    codecs: t
+                        .codec_ids()
+                        .iter()
+                        .filter_map(|&c| wire::CodecId::from_u8(c))
+                        .collect(),
+                    len: t.len,
+                    partial,
+                };
+                (spec, payload[a..b].to_vec())
+            })
+            .collect();
+        parts.push((TensorSpec::raw("mask", DType::U8, &[fragments as u32]), mask));
+        let specs: Vec<(TensorSpec, &[u8])> = parts.iter().map(|(s, b)| (s.clone(), b.as_slice())).collect();
+        Message::build(m.header, m.header.modality, &specs).expect("the original layout plus a mask fits")
     }
 
     /// Messages whose fate is still open.
@@ -318,6 +371,52 @@ mod tests {
             (Fate::Delivered, 0, Some(0))
         );
         assert_eq!(out.message.unwrap(), m);
+    }
+
+    #[test]
+    fn partial_delivery_zeroes_lost_fragments_and_attaches_a_mask() {
+        let s = scenario(&[
+            r#"channel.default.loss={ kind = "bernoulli", p = 0.2 }"#,
+            "channel.default.partial_delivery=true",
+        ]);
+        let mut e = Emulator::new(&s, 5);
+        let mut checked = 0;
+        for f in 0..20 {
+            let m = bev_message(5, 1, f);
+            e.on_message(f as f64 * 100_000.0, &m.header, &m.payload, 2).unwrap();
+            e.drain();
+            let out = e.poll().unwrap();
+            if out.outcome.fate == Fate::Lost {
+                assert_eq!(
+                    out.outcome.reason.as_deref().map(|r| r.contains("(first: 0)")),
+                    Some(true),
+                    "only a lost header loses the message"
+                );
+                continue;
+            }
+            let got = out.message.unwrap();
+            validate(&got.header, &got.payload, Some(5)).unwrap();
+            let (mask_desc, mask) = got.tensor("mask").unwrap();
+            assert_eq!(mask_desc.dims(), &[47], "66 872 message bytes in 1448-byte fragments");
+            assert_eq!(
+                mask.iter().filter(|&&b| b == 0).count(),
+                out.outcome.lost_fragments.len()
+            );
+            let (bev, bytes) = got.tensor("bev").unwrap();
+            assert_eq!(bev.flags & 1 == 1, out.outcome.partial);
+            for (k, &ok) in mask.iter().enumerate() {
+                let start = (k * 1448).saturating_sub(1336);
+                let end = ((k + 1) * 1448).saturating_sub(1336).min(bytes.len());
+                let same = bytes[start..end] == m.payload[start..end];
+                if ok == 1 {
+                    assert!(same, "received fragment {k} is intact");
+                } else {
+                    assert!(bytes[start..end].iter().all(|&b| b == 0), "lost fragment {k} is zeroed");
+                }
+            }
+            checked += out.outcome.partial as u32;
+        }
+        assert!(checked > 5, "20% fragment loss makes most messages partial ({checked})");
     }
 
     fn bev_message(run: u64, sender: u32, frame: u64) -> Message {

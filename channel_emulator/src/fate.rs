@@ -65,4 +65,7 @@ pub struct Outcome {
     pub tx_start_us: Option<u64>,
     #[serde(default)]
     pub tx_end_us: Option<u64>,
+    /// Indices of the fragments lost from a partially delivered message.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lost_fragments: Vec<u32>,
 }

@@ -181,6 +181,7 @@ mod tests {
             partial: false,
             tx_start_us: None,
             tx_end_us: None,
+            lost_fragments: Vec::new(),
         }
     }
 

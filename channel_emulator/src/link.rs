@@ -239,6 +239,7 @@ impl LinkModel {
                 partial: false,
                 tx_start_us: None,
                 tx_end_us: None,
+                lost_fragments: Vec::new(),
             },
         );
     }
@@ -376,14 +377,16 @@ impl LinkModel {
         let link = &mut self.links[i];
         let p = &link.params;
         let fragments = p.fragments(c.q.sub.message_bytes);
-        let mut lost = 0u64;
-        let mut first_lost = None;
+        let mut lost_list = Vec::new();
         for k in 0..fragments {
             if link.loss_state.next_lost(&p.loss, &mut link.rng) {
-                lost += 1;
-                first_lost.get_or_insert(k);
+                lost_list.push(k as u32);
             }
         }
+        let lost = lost_list.len() as u64;
+        let first_lost = lost_list.first().map(|&k| k as u64);
+        // The first fragment carries the message header: without it nothing can be used.
+        let header_lost = first_lost == Some(0);
         let jitter_ms = sample_jitter(&p.jitter, &mut link.rng);
         let mut arrival = now + (p.latency_us + jitter_ms * 1000.0).max(0.0);
         if !p.reorder {
@@ -405,8 +408,9 @@ impl LinkModel {
             partial: false,
             tx_start_us: Some(c.start_us.round() as u64),
             tx_end_us: Some(now.round() as u64),
+            lost_fragments: Vec::new(),
         };
-        let outcome = if lost > 0 && !p.partial_delivery {
+        let outcome = if lost > 0 && (!p.partial_delivery || header_lost) {
             let reason = format!(
                 "{lost} of {fragments} fragments lost (first: {})",
                 first_lost.unwrap_or(0)
@@ -433,6 +437,7 @@ impl LinkModel {
                 arrival_time_us: Some(arrival_us),
                 total_latency_us: Some(arrival_us.saturating_sub(c.q.sub.capture_time_us)),
                 partial: lost > 0,
+                lost_fragments: lost_list,
                 ..base
             }
         };

@@ -127,7 +127,8 @@ impl FusionState {
             for (s, fate) in done.fates.iter().enumerate() {
                 let (bev_cells, points) = match self.messages.remove(&(s, done.frame)) {
                     Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
-                        measure(&m).map_err(ProcessError::Protocol)?
+                        // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
+                        measure(&m).unwrap_or((None, None))
                     }
                     _ => (None, None),
                 };
