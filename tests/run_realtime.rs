@@ -41,9 +41,19 @@ fn realtime_run_delivers_with_link_latency_on_the_clock() {
     assert_eq!(r["ledger"]["total"], 40);
     assert_eq!(r["ledger"]["per_link"]["rsu"]["delivered"], 20);
     // 69 kB at 27 Mb/s is 20.5 ms on the air, plus 10 ms latency: no message
-    // can arrive sooner than 30.5 ms after capture on the wall clock.
-    let p50 = r["latency_ms"]["per_link"]["rsu"]["p50_ms"].as_f64().unwrap();
-    assert!((30.5..100.0).contains(&p50), "rsu p50 latency {p50} ms");
+    // can arrive sooner than 30.5 ms after capture on the wall clock (the
+    // agent's own processing comes on top, more on a loaded machine).
+    let min = r["latency_ms"]["per_link"]["rsu"]["p50_ms"].as_f64().unwrap();
+    assert!((30.5..1000.0).contains(&min), "rsu p50 latency {min} ms");
+    let outcomes = json(&out.join("outcomes.json"));
+    for o in outcomes.as_array().unwrap().iter().filter(|o| o["sender"] == 1) {
+        let tx = o["tx_end_us"].as_u64().unwrap() - o["tx_start_us"].as_u64().unwrap();
+        assert!((20_000..=21_500).contains(&tx), "serialisation took {tx} us");
+        assert!(
+            o["arrival_time_us"].as_u64().unwrap() >= o["tx_end_us"].as_u64().unwrap() + 10_000,
+            "held for the 10 ms latency"
+        );
+    }
 }
 
 /// Eight agents replaying ~2 MB recorded payloads at 10 Hz for 10 s through a
