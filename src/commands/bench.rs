@@ -1,11 +1,11 @@
 //! `v2x bench transport` and `v2x bench codec`.
 //!
 //! transport: cross-process publish -> receive latency by payload size for
-//! iceoryx2 and zenoh (loopback TCP), measured from just before
-//! `publish_with` (the sample's payload already prepared) to the receiver's
-//! callback holding the message, with `memcpy` of the same size and our own
-//! per-message O(n) work (zeroing the loan, xxh3 checksum) measured beside it
-//! in the same run.
+//! iceoryx2 and zenoh (loopback TCP), twice: from just before `publish_with`
+//! (loan, zero, fill, seal, send) and "transport only" from just after the
+//! seal (`publish_stamped`), each to the receiver's callback holding the
+//! message; with `memcpy` of the same size and our own per-message O(n) work
+//! (zeroing the loan, xxh3 checksum) measured beside it in the same run.
 //!
 //! codec: encode/decode throughput and ratio of every codec chain on real BEV
 //! tensors (and raw points) produced by the simulator.
@@ -80,7 +80,7 @@ pub fn peer(transport: &str, run_id: u64, size: usize, count: usize, listen: Opt
     Ok(())
 }
 
-fn run_pair(transport: &str, size: usize, count: usize) -> Result<Value> {
+fn run_pair(transport: &str, size: usize, count: usize, transport_only: bool) -> Result<Value> {
     let kind = TransportKind::parse(transport).map_err(anyhow::Error::msg)?;
     let run_id = unix_ns() ^ size as u64;
     let ep = match kind {
@@ -131,10 +131,16 @@ fn run_pair(transport: &str, size: usize, count: usize) -> Result<Value> {
     });
     let header = Header::new(run_id, 0, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
     for _ in 0..count {
-        let stamp = unix_ns();
-        publisher.publish_with(header, size.max(8), &mut |p| {
-            p[..8].copy_from_slice(&stamp.to_le_bytes())
-        })?;
+        if transport_only {
+            // Stamp after the message is prepared and sealed: the transport alone.
+            let stamp = &mut |p: &mut [u8]| p[..8].copy_from_slice(&unix_ns().to_le_bytes());
+            publisher.publish_stamped(header, size.max(8), &mut |_| {}, stamp)?;
+        } else {
+            let stamp = unix_ns();
+            publisher.publish_with(header, size.max(8), &mut |p| {
+                p[..8].copy_from_slice(&stamp.to_le_bytes())
+            })?;
+        }
         // Keep messages apart so each measures latency, not queueing.
         std::thread::sleep(Duration::from_millis(if size >= 1 << 20 { 20 } else { 2 }));
     }
@@ -186,7 +192,8 @@ pub fn transport(count: usize) -> Result<Value> {
         let n = if size >= 1 << 20 { count.min(100) } else { count };
         let mut row = json!({ "size_bytes": size, "local": local_costs(size, 30) });
         for t in ["iceoryx2", "zenoh"] {
-            row[t] = run_pair(t, size, n)?;
+            row[t] = run_pair(t, size, n, false)?;
+            row[format!("{t}_transport_only")] = run_pair(t, size, n, true)?;
         }
         eprintln!("{row}");
         rows.push(row);

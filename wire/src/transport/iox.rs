@@ -205,9 +205,19 @@ impl Publisher for IoxPublisher {
 
     fn publish_with(
         &mut self,
+        header: Header,
+        payload_len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+    ) -> Result<(), TransportError> {
+        self.publish_stamped(header, payload_len, fill, &mut |_| {})
+    }
+
+    fn publish_stamped(
+        &mut self,
         mut header: Header,
         payload_len: usize,
         fill: &mut dyn FnMut(&mut [u8]),
+        after_seal: &mut dyn FnMut(&mut [u8]),
     ) -> Result<(), TransportError> {
         let send_err = |e: &dyn std::fmt::Debug| TransportError::Send {
             backend: BACKEND,
@@ -224,6 +234,7 @@ impl Publisher for IoxPublisher {
         fill(payload);
         header.payload_len = payload_len as u64;
         seal(&mut header, payload);
+        after_seal(payload);
         *sample.user_header_mut() = header;
         sample.send().map_err(|e| send_err(&e))?;
         self.notifier.notify().map_err(|e| send_err(&e))?;

@@ -84,6 +84,18 @@ pub trait Publisher {
         fill: &mut dyn FnMut(&mut [u8]),
     ) -> Result<(), TransportError>;
 
+    /// For benchmarks only: like `publish_with`, then `after_seal` may change
+    /// the sealed payload in place right before the send (the checksum no
+    /// longer matches; receivers that validate reject it). This separates the
+    /// transport's own latency from the O(n) preparation of a message.
+    fn publish_stamped(
+        &mut self,
+        header: Header,
+        payload_len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+        after_seal: &mut dyn FnMut(&mut [u8]),
+    ) -> Result<(), TransportError>;
+
     /// Shared memory this publisher reserves, bytes (0 for network backends).
     fn reserved_bytes(&self) -> u64 {
         0

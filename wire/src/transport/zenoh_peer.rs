@@ -101,9 +101,19 @@ pub struct ZenohPublisher {
 impl Publisher for ZenohPublisher {
     fn publish_with(
         &mut self,
+        header: Header,
+        payload_len: usize,
+        fill: &mut dyn FnMut(&mut [u8]),
+    ) -> Result<(), TransportError> {
+        self.publish_stamped(header, payload_len, fill, &mut |_| {})
+    }
+
+    fn publish_stamped(
+        &mut self,
         mut header: Header,
         payload_len: usize,
         fill: &mut dyn FnMut(&mut [u8]),
+        after_seal: &mut dyn FnMut(&mut [u8]),
     ) -> Result<(), TransportError> {
         self.buf.clear();
         self.buf.resize(HEADER_BYTES + payload_len, 0);
@@ -112,6 +122,7 @@ impl Publisher for ZenohPublisher {
         header.payload_len = payload_len as u64;
         seal(&mut header, payload);
         head.copy_from_slice(&header.to_bytes());
+        after_seal(payload);
         self.publisher
             .put(self.buf.clone())
             .wait()
