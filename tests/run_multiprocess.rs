@@ -1,25 +1,10 @@
 //! `v2x run` end to end: real agent, channel and fusion processes over
 //! iceoryx2 in virtual time.
 
+mod common;
+use common::{json, stderr, v2x};
 use serde_json::Value;
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn v2x(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_v2x"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("v2x runs")
-}
-
-fn json(path: &Path) -> Value {
-    serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use std::process::Command;
 
 /// Bytes on air of one uncoded BEV message: header + 2 x 64 x 128 f32, plus
 /// 52 header bytes per 1448-byte fragment (MTU 1500).

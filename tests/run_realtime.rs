@@ -1,25 +1,8 @@
 //! Realtime runs: wall-clock ticking, the emulator holding messages until
 //! their arrival time, and the communication stress test.
 
-use serde_json::Value;
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn v2x(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_v2x"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("v2x runs")
-}
-
-fn json(path: &Path) -> Value {
-    serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+mod common;
+use common::{json, stderr, v2x};
 
 #[test]
 fn realtime_run_delivers_with_link_latency_on_the_clock() {

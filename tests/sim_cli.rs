@@ -1,20 +1,9 @@
 //! `v2x sim` end to end: files written, determinism, and the exact error
 //! messages and exit status for bad scenarios and overrides.
 
+mod common;
+use common::{stderr, v2x};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn v2x(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_v2x"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("v2x runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 /// Writes a broken copy of dair_like.toml and returns its path.
 fn broken_scenario(dir: &Path, from: &str, to: &str) -> PathBuf {

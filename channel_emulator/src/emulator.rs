@@ -75,23 +75,15 @@ impl Emulator {
         let seq = self.next_rejected_seq;
         self.next_rejected_seq += 1;
         self.immediate.push(Output {
-            outcome: Outcome {
+            outcome: Outcome::unsent(
                 seq,
                 sender,
                 frame,
-                fate: Fate::Rejected,
-                reason: Some(reason),
+                Fate::Rejected,
+                &reason,
                 capture_time_us,
-                submit_time_us: now_us.ceil() as u64,
-                bytes_on_air: 0,
-                queue_delay_us: 0,
-                arrival_time_us: None,
-                total_latency_us: None,
-                partial: false,
-                tx_start_us: None,
-                tx_end_us: None,
-                lost_fragments: Vec::new(),
-            },
+                now_us.ceil() as u64,
+            ),
             message: None,
         });
     }
@@ -125,21 +117,17 @@ impl Emulator {
             self.next_rejected_seq += 1;
             self.immediate.push(Output {
                 outcome: Outcome {
-                    seq,
-                    sender,
-                    frame,
-                    fate: Fate::Delivered,
-                    reason: Some("local (ego)".into()),
-                    capture_time_us: t,
-                    submit_time_us: now_us.ceil() as u64,
-                    bytes_on_air: 0,
-                    queue_delay_us: 0,
                     arrival_time_us: Some(t.max(now_us.ceil() as u64)),
                     total_latency_us: Some((now_us.ceil() as u64).saturating_sub(t)),
-                    partial: false,
-                    tx_start_us: None,
-                    tx_end_us: None,
-                    lost_fragments: Vec::new(),
+                    ..Outcome::unsent(
+                        seq,
+                        sender,
+                        frame,
+                        Fate::Delivered,
+                        "local (ego)",
+                        t,
+                        now_us.ceil() as u64,
+                    )
                 },
                 message: Some(Message {
                     header: *header,
@@ -237,23 +225,15 @@ impl Emulator {
         let seq = self.next_rejected_seq;
         self.next_rejected_seq += 1;
         self.immediate.push(Output {
-            outcome: Outcome {
+            outcome: Outcome::unsent(
                 seq,
                 sender,
                 frame,
-                fate: Fate::Lost,
-                reason: Some("sender down".into()),
+                Fate::Lost,
+                "sender down",
                 capture_time_us,
-                submit_time_us: now_us.ceil() as u64,
-                bytes_on_air: 0,
-                queue_delay_us: 0,
-                arrival_time_us: None,
-                total_latency_us: None,
-                partial: false,
-                tx_start_us: None,
-                tx_end_us: None,
-                lost_fragments: Vec::new(),
-            },
+                now_us.ceil() as u64,
+            ),
             message: None,
         });
     }

@@ -69,3 +69,36 @@ pub struct Outcome {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub lost_fragments: Vec<u32>,
 }
+
+impl Outcome {
+    /// An outcome decided without the message going on the air (rejected,
+    /// dropped, sender down) or delivered locally: no bytes on air, no
+    /// queueing, no transmission times.
+    pub fn unsent(
+        seq: u64,
+        sender: usize,
+        frame: u64,
+        fate: Fate,
+        reason: &str,
+        capture_time_us: u64,
+        submit_time_us: u64,
+    ) -> Outcome {
+        Outcome {
+            seq,
+            sender,
+            frame,
+            fate,
+            reason: Some(reason.to_string()),
+            capture_time_us,
+            submit_time_us,
+            bytes_on_air: 0,
+            queue_delay_us: 0,
+            arrival_time_us: None,
+            total_latency_us: None,
+            partial: false,
+            tx_start_us: None,
+            tx_end_us: None,
+            lost_fragments: Vec::new(),
+        }
+    }
+}

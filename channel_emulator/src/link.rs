@@ -222,26 +222,16 @@ impl LinkModel {
 
     fn emit_dropped(&mut self, q: Queued, reason: String) {
         let t = self.now_us.ceil() as u64;
-        self.push(
-            t,
-            Outcome {
-                seq: q.seq,
-                sender: q.sub.sender,
-                frame: q.sub.frame,
-                fate: Fate::Dropped,
-                reason: Some(reason),
-                capture_time_us: q.sub.capture_time_us,
-                submit_time_us: q.submit_us.ceil() as u64,
-                bytes_on_air: 0,
-                queue_delay_us: 0,
-                arrival_time_us: None,
-                total_latency_us: None,
-                partial: false,
-                tx_start_us: None,
-                tx_end_us: None,
-                lost_fragments: Vec::new(),
-            },
+        let o = Outcome::unsent(
+            q.seq,
+            q.sub.sender,
+            q.sub.frame,
+            Fate::Dropped,
+            &reason,
+            q.sub.capture_time_us,
+            q.submit_us.ceil() as u64,
         );
+        self.push(t, o);
     }
 
     fn push(&mut self, at_us: u64, o: Outcome) {

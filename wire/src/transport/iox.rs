@@ -203,15 +203,6 @@ impl Publisher for IoxPublisher {
         (self.qos.subscribers * (self.qos.buffer + 1) + 1) as u64 * self.qos.max_payload as u64
     }
 
-    fn publish_with(
-        &mut self,
-        header: Header,
-        payload_len: usize,
-        fill: &mut dyn FnMut(&mut [u8]),
-    ) -> Result<(), TransportError> {
-        self.publish_stamped(header, payload_len, fill, &mut |_| {})
-    }
-
     fn publish_stamped(
         &mut self,
         mut header: Header,

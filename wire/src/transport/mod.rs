@@ -82,7 +82,9 @@ pub trait Publisher {
         header: Header,
         payload_len: usize,
         fill: &mut dyn FnMut(&mut [u8]),
-    ) -> Result<(), TransportError>;
+    ) -> Result<(), TransportError> {
+        self.publish_stamped(header, payload_len, fill, &mut |_| {})
+    }
 
     /// For benchmarks only: like `publish_with`, then `after_seal` may change
     /// the sealed payload in place right before the send (the checksum no

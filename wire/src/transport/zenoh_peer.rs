@@ -99,15 +99,6 @@ pub struct ZenohPublisher {
 }
 
 impl Publisher for ZenohPublisher {
-    fn publish_with(
-        &mut self,
-        header: Header,
-        payload_len: usize,
-        fill: &mut dyn FnMut(&mut [u8]),
-    ) -> Result<(), TransportError> {
-        self.publish_stamped(header, payload_len, fill, &mut |_| {})
-    }
-
     fn publish_stamped(
         &mut self,
         mut header: Header,
