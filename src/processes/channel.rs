@@ -2,6 +2,7 @@
 //! them through the emulator core, and publishes what the ego receives on
 //! `link` and every message's fate on `fate`.
 
+use super::ProcessError;
 use super::shell::ProcessArgs;
 use crate::topology;
 use channel_emulator::emulator::{Emulator, Output};
@@ -15,17 +16,6 @@ use wire::{DType, Header, Message, TensorSpec};
 
 /// How long to wait for a message an agent reported as sent.
 const RECEIVE_TIMEOUT: Duration = Duration::from_secs(30);
-
-/// A process loop failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ProcessError {
-    #[error(transparent)]
-    Transport(#[from] wire::transport::TransportError),
-    #[error("control channel: {0}")]
-    Control(#[from] std::io::Error),
-    #[error("{0}")]
-    Protocol(String),
-}
 
 /// Peak resident memory of this process (VmHWM), bytes; 0 where unknown.
 pub fn peak_rss_bytes() -> u64 {

@@ -3,7 +3,7 @@
 //! models exist, measures what each frame's received payloads hold (decoded
 //! through the link's codecs, exactly as a receiver would).
 
-use super::channel::ProcessError;
+use super::ProcessError;
 use crate::topology;
 use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::Ledger;

@@ -7,3 +7,14 @@ pub mod agent;
 pub mod channel;
 pub mod fusion;
 pub mod shell;
+
+/// A process loop failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError {
+    #[error(transparent)]
+    Transport(#[from] wire::transport::TransportError),
+    #[error("control channel: {0}")]
+    Control(#[from] std::io::Error),
+    #[error("{0}")]
+    Protocol(String),
+}
