@@ -184,6 +184,25 @@ fn bad_run_arguments_fail_with_one_clear_line() {
         stderr(&o).trim(),
         "error: scenarios/dair_like.toml: channel.links.bus = table: names no agent (agents: vehicle, rsu)"
     );
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--transport",
+        "zenoh",
+        "--connect",
+        "tcp/127.0.0.1:9",
+        "--set",
+        "world.frames=2",
+        "--out",
+        out,
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert_eq!(err.trim().lines().count(), 1, "one error line: {err}");
+    assert!(
+        err.starts_with("error: v2x-") && err.contains("tcp/127.0.0.1:9"),
+        "{err}"
+    );
     let o = v2x(&["run", "scenarios/dair_like.toml", "--kill-agent", "bus:3", "--out", out]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no agent named bus"), "{}", stderr(&o));

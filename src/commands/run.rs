@@ -90,12 +90,15 @@ struct ChildProc {
 }
 
 impl ChildProc {
-    fn spawn(bin: &Path, name: &str, args: &[String]) -> Result<ChildProc> {
+    /// Starts `bin`; its stderr goes to `log` (failures also arrive as
+    /// `failed` events, which the orchestrator reports in one line).
+    fn spawn(bin: &Path, name: &str, args: &[String], log: &Path) -> Result<ChildProc> {
+        let log_file = std::fs::File::create(log).with_context(|| format!("{}: cannot create log", log.display()))?;
         let mut child = Proc::new(bin)
             .args(args)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(Stdio::from(log_file))
             .process_group(0)
             .spawn()
             .with_context(|| format!("cannot start {}", bin.display()))?;
@@ -273,8 +276,10 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     }
     channel_args.extend(["--time".into(), args.time.clone()]);
     let started = Instant::now();
-    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args)?;
-    let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &channel_args)?;
+    let logs = args.out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("{}: cannot create", logs.display()))?;
+    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args, &logs.join("fusion.log"))?;
+    let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &channel_args, &logs.join("channel.log"))?;
     let mut agents = Vec::new();
     for (i, a) in scenario.agents.iter().enumerate() {
         let mut argv = common.clone();
@@ -283,7 +288,13 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         if args.record {
             argv.extend(["--record".into(), args.out.join("payloads").display().to_string()]);
         }
-        agents.push(ChildProc::spawn(&agent_bin, &format!("v2x-agent[{}]", a.name), &argv)?);
+        let log = logs.join(format!("agent-{}.log", a.name));
+        agents.push(ChildProc::spawn(
+            &agent_bin,
+            &format!("v2x-agent[{}]", a.name),
+            &argv,
+            &log,
+        )?);
     }
     let settle = if transport == wire::transport::TransportKind::Zenoh {
         ZENOH_SETTLE
