@@ -36,7 +36,7 @@ impl BevGrid {
         let c = ((x - self.x_min) / self.cell_m).floor();
         let r = ((y - self.y_min) / self.cell_m).floor();
         (c >= 0.0 && r >= 0.0 && (c as usize) < self.width && (r as usize) < self.height)
-            .then(|| (r as usize, c as usize))
+            .then_some((r as usize, c as usize))
     }
 }
 

@@ -242,16 +242,16 @@ impl LinkModel {
     fn start_idle_links(&mut self) {
         let now = self.now_us;
         for link in &mut self.links {
-            if link.current.is_none() {
-                if let Some(q) = link.queue.pop_front() {
-                    link.queued_bytes -= q.on_air;
-                    let bits = q.on_air as f64 * 8.0;
-                    link.current = Some(InFlight {
-                        q,
-                        start_us: now,
-                        remaining_bits: bits,
-                    });
-                }
+            if link.current.is_none()
+                && let Some(q) = link.queue.pop_front()
+            {
+                link.queued_bytes -= q.on_air;
+                let bits = q.on_air as f64 * 8.0;
+                link.current = Some(InFlight {
+                    q,
+                    start_us: now,
+                    remaining_bits: bits,
+                });
             }
         }
     }

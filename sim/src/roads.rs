@@ -231,10 +231,10 @@ impl RoadNetwork {
         let mut junctions = Vec::new();
         for (i, a) in roads.iter().enumerate() {
             for b in &roads[i + 1..] {
-                if a.axis != b.axis {
-                    if let Some(j) = a.footprint(a.half_width()).intersection(&b.footprint(b.half_width())) {
-                        junctions.push(j);
-                    }
+                if a.axis != b.axis
+                    && let Some(j) = a.footprint(a.half_width()).intersection(&b.footprint(b.half_width()))
+                {
+                    junctions.push(j);
                 }
             }
         }

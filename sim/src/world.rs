@@ -111,14 +111,14 @@ impl World {
             let mut flow = rng.random_range(lo..hi);
             let mut reserved = Vec::new();
             for m in &agents {
-                if let AgentMotion::Lane { lane: l, start, speed } = m {
-                    if *l == li {
-                        flow = *speed;
-                        reserved.push(Reserved {
-                            s0: *start,
-                            length: AGENT_VEHICLE_SIZE[0],
-                        });
-                    }
+                if let AgentMotion::Lane { lane: l, start, speed } = m
+                    && *l == li
+                {
+                    flow = *speed;
+                    reserved.push(Reserved {
+                        s0: *start,
+                        length: AGENT_VEHICLE_SIZE[0],
+                    });
                 }
             }
             let traffic = populate_lane(&mut rng, lane.length(), cfg.traffic_density, flow, &reserved);

@@ -235,11 +235,11 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     };
     // Creating a node removes shared-memory leftovers of crashed runs.
     drop(wire::transport::iox::IoxNode::new("v2x-run")?);
-    if transport == wire::transport::TransportKind::Iceoryx2 {
-        if let Some(free) = crate::topology::shm_available_bytes() {
-            crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
-                .map_err(anyhow::Error::msg)?;
-        }
+    if transport == wire::transport::TransportKind::Iceoryx2
+        && let Some(free) = crate::topology::shm_available_bytes()
+    {
+        crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
+            .map_err(anyhow::Error::msg)?;
     }
     let dir = bin_dir()?;
     let (agent_bin, channel_bin, fusion_bin) = (
@@ -481,10 +481,11 @@ fn tick_virtual(
             st.interrupted = true;
             break;
         }
-        if let Some((k, kf)) = kill {
-            if kf == f && st.alive[k] {
-                let _ = agents[k].child.kill();
-            }
+        if let Some((k, kf)) = kill
+            && kf == f
+            && st.alive[k]
+        {
+            let _ = agents[k].child.kill();
         }
         for (i, a) in agents.iter_mut().enumerate() {
             if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
@@ -597,10 +598,11 @@ fn tick_realtime(
         if due > now {
             std::thread::sleep(Duration::from_micros(due - now));
         }
-        if let Some((k, kf)) = kill {
-            if kf == f && st.alive[k] {
-                let _ = agents[k].child.kill();
-            }
+        if let Some((k, kf)) = kill
+            && kf == f
+            && st.alive[k]
+        {
+            let _ = agents[k].child.kill();
         }
         for (i, a) in agents.iter_mut().enumerate() {
             if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {

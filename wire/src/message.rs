@@ -146,13 +146,13 @@ pub fn validate(header: &Header, payload: &[u8], expected_run: Option<u64>) -> R
     if header._pad0 != 0 {
         return Err(WireError::NonZeroPadding);
     }
-    if let Some(run) = expected_run {
-        if header.run_id != run {
-            return Err(WireError::WrongRun {
-                found: header.run_id,
-                expected: run,
-            });
-        }
+    if let Some(run) = expected_run
+        && header.run_id != run
+    {
+        return Err(WireError::WrongRun {
+            found: header.run_id,
+            expected: run,
+        });
     }
     if header.modality & !modality::ALL != 0 {
         return Err(WireError::UnknownModality { bits: header.modality });
@@ -235,7 +235,7 @@ fn validate_tensor(t: &TensorDesc, payload_len: u64, prev_end: u64) -> Result<()
         return Err(format!("{name}: unknown flags or non-zero padding"));
     }
     let nd = t.ndim as usize;
-    if t.shape[..nd].iter().any(|&d| d == 0) || t.shape[nd..].iter().any(|&d| d != 0) {
+    if t.shape[..nd].contains(&0) || t.shape[nd..].iter().any(|&d| d != 0) {
         return Err(format!("{name}: shape {:?} has zero or stray dimensions", t.shape));
     }
     let ids = t.codec_ids();

@@ -174,14 +174,14 @@ fn validate_link(p: &str, l: &LinkSpec) -> Check {
         int_in(&format!("{p}.mtu_bytes"), v as u64, 64, 65_535)?;
     }
     let mtu = l.mtu_bytes.unwrap_or(1500);
-    if let Some(v) = l.fragment_overhead_bytes {
-        if v >= mtu {
-            return Err(fail(
-                format!("{p}.fragment_overhead_bytes"),
-                v,
-                format!("must be below mtu_bytes ({mtu})"),
-            ));
-        }
+    if let Some(v) = l.fragment_overhead_bytes
+        && v >= mtu
+    {
+        return Err(fail(
+            format!("{p}.fragment_overhead_bytes"),
+            v,
+            format!("must be below mtu_bytes ({mtu})"),
+        ));
     }
     if let Some(v) = l.queue_bytes {
         int_in(&format!("{p}.queue_bytes"), v, 1, 1 << 40)?;
