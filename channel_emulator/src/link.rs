@@ -283,21 +283,28 @@ impl LinkModel {
         rates
     }
 
+    /// When each link's current transmission ends at `rates` (infinite when idle).
+    fn completion_times(&self, rates: &[f64]) -> Vec<f64> {
+        self.links
+            .iter()
+            .zip(rates)
+            .map(|(l, &r)| match &l.current {
+                Some(c) if r > 0.0 => self.now_us + c.remaining_bits / r,
+                _ => f64::INFINITY,
+            })
+            .collect()
+    }
+
+    /// The earliest transmission end at `rates` (infinite when all links are idle).
+    fn next_completion(&self, rates: &[f64]) -> f64 {
+        self.completion_times(rates).into_iter().fold(f64::INFINITY, f64::min)
+    }
+
     /// Time of the next internal event (a transmission ending or an outcome
     /// becoming due), if any.
     pub fn next_event(&self) -> Option<f64> {
-        let rates = self.rates();
-        let done = self
-            .links
-            .iter()
-            .zip(&rates)
-            .filter_map(|(l, &r)| {
-                l.current
-                    .as_ref()
-                    .filter(|_| r > 0.0)
-                    .map(|c| self.now_us + c.remaining_bits / r)
-            })
-            .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.min(t))));
+        let next_done = self.next_completion(&self.rates());
+        let done = next_done.is_finite().then_some(next_done);
         let due = self.pending.peek().map(|Reverse((t, _))| *t as f64);
         match (done, due) {
             (Some(a), Some(b)) => Some(a.min(b)),
@@ -309,15 +316,7 @@ impl LinkModel {
     pub fn advance_to(&mut self, t_us: f64) {
         while t_us > self.now_us {
             let rates = self.rates();
-            let done_at: Vec<f64> = self
-                .links
-                .iter()
-                .zip(&rates)
-                .map(|(l, &r)| match &l.current {
-                    Some(c) if r > 0.0 => self.now_us + c.remaining_bits / r,
-                    _ => f64::INFINITY,
-                })
-                .collect();
+            let done_at = self.completion_times(&rates);
             let next_done = done_at.iter().copied().fold(f64::INFINITY, f64::min);
             let step_to = next_done.min(t_us);
             let dt = step_to - self.now_us;
@@ -345,18 +344,7 @@ impl LinkModel {
     /// still travelling are due at their arrival times).
     pub fn drain(&mut self) {
         while self.links.iter().any(|l| l.current.is_some() || !l.queue.is_empty()) {
-            let rates = self.rates();
-            let next_done = self
-                .links
-                .iter()
-                .zip(&rates)
-                .filter_map(|(l, &r)| {
-                    l.current
-                        .as_ref()
-                        .filter(|_| r > 0.0)
-                        .map(|c| self.now_us + c.remaining_bits / r)
-                })
-                .fold(f64::INFINITY, f64::min);
+            let next_done = self.next_completion(&self.rates());
             assert!(next_done.is_finite(), "busy links always progress");
             self.advance_to(next_done);
         }

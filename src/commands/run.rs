@@ -453,6 +453,16 @@ struct Ticking {
 }
 
 impl Ticking {
+    /// Fault injection: SIGKILL the chosen agent when frame `f` comes.
+    fn inject_kill(&self, kill: Option<(usize, u64)>, f: u64, agents: &mut [ChildProc]) {
+        if let Some((k, kf)) = kill
+            && kf == f
+            && self.alive[k]
+        {
+            let _ = agents[k].child.kill();
+        }
+    }
+
     fn mark_down(&mut self, i: usize, frame: u64, a: &mut ChildProc, progress: &mut impl FnMut(&str)) {
         self.alive[i] = false;
         // Its output ended, so it is exiting; a process that lingers is killed.
@@ -481,12 +491,7 @@ fn tick_virtual(
             st.interrupted = true;
             break;
         }
-        if let Some((k, kf)) = kill
-            && kf == f
-            && st.alive[k]
-        {
-            let _ = agents[k].child.kill();
-        }
+        st.inject_kill(kill, f, agents);
         for (i, a) in agents.iter_mut().enumerate() {
             if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
                 st.mark_down(i, f, a, progress);
@@ -598,12 +603,7 @@ fn tick_realtime(
         if due > now {
             std::thread::sleep(Duration::from_micros(due - now));
         }
-        if let Some((k, kf)) = kill
-            && kf == f
-            && st.alive[k]
-        {
-            let _ = agents[k].child.kill();
-        }
+        st.inject_kill(kill, f, agents);
         for (i, a) in agents.iter_mut().enumerate() {
             if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
                 let from = st.sent[i];

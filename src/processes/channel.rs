@@ -81,6 +81,20 @@ impl Channel {
         Ok(())
     }
 
+    /// Publishes what is left and reports the totals.
+    fn finish<W: Write + ?Sized>(&mut self, output: &mut W) -> Result<(), ProcessError> {
+        self.publish_outputs()?;
+        send_line(
+            output,
+            &Event::Drained {
+                fates: self.fates,
+                links: self.links,
+                peak_rss_bytes: peak_rss_bytes(),
+            },
+        )?;
+        Ok(())
+    }
+
     /// Receives until frame `frame` of `sender` is in the stash.
     fn wait_for(&mut self, sender: usize, frame: u64) -> Result<(Header, Vec<u8>), ProcessError> {
         let deadline = std::time::Instant::now() + RECEIVE_TIMEOUT;
@@ -194,16 +208,7 @@ fn virtual_loop<R: BufRead + ?Sized, W: Write + ?Sized>(
             }
             Command::Finish { .. } => {
                 ch.emulator.drain();
-                ch.publish_outputs()?;
-                send_line(
-                    output,
-                    &Event::Drained {
-                        fates: ch.fates,
-                        links: ch.links,
-                        peak_rss_bytes: peak_rss_bytes(),
-                    },
-                )?;
-                return Ok(());
+                return ch.finish(output);
             }
             other => {
                 return Err(ProcessError::Protocol(format!(
@@ -270,16 +275,7 @@ fn realtime_loop<W: Write + ?Sized>(
             }
         }
         if finish_after.is_some_and(|sent| received >= sent) && ch.emulator.pending() == 0 {
-            ch.publish_outputs()?;
-            send_line(
-                output,
-                &Event::Drained {
-                    fates: ch.fates,
-                    links: ch.links,
-                    peak_rss_bytes: peak_rss_bytes(),
-                },
-            )?;
-            return Ok(());
+            return ch.finish(output);
         }
     }
 }

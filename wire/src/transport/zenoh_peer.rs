@@ -125,6 +125,17 @@ impl Publisher for ZenohPublisher {
     }
 }
 
+/// Hands a sample's header and payload to `on_message`. Bytes too short to
+/// hold a header come as an invalid (default) header, so the receiver
+/// rejects them rather than losing them.
+fn deliver(sample: &Sample, on_message: &mut dyn FnMut(&Header, &[u8])) {
+    let bytes = sample.payload().to_bytes();
+    match decode_frame(&bytes) {
+        Ok((h, p)) => on_message(&h, p),
+        Err(_) => on_message(&Header::default(), &[]),
+    }
+}
+
 /// Receives framed messages from one or more keys.
 pub struct ZenohSubscriber {
     subs: Vec<(String, zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>)>,
@@ -149,12 +160,7 @@ impl Subscriber for ZenohSubscriber {
                     message: e.to_string(),
                 })?;
                 if let Some(sample) = got {
-                    let bytes = sample.payload().to_bytes();
-                    match decode_frame(&bytes) {
-                        Ok((h, p)) => on_message(&h, p),
-                        // Too short to hold a header: hand the receiver an invalid header so it is rejected, not lost.
-                        Err(_) => on_message(&Header::default(), &[]),
-                    }
+                    deliver(&sample, on_message);
                     self.next = (i + 1) % n;
                     return Ok(true);
                 }
@@ -173,11 +179,7 @@ impl Subscriber for ZenohSubscriber {
                     message: e.to_string(),
                 })?;
             if let Some(sample) = got {
-                let bytes = sample.payload().to_bytes();
-                match decode_frame(&bytes) {
-                    Ok((h, p)) => on_message(&h, p),
-                    Err(_) => on_message(&Header::default(), &[]),
-                }
+                deliver(&sample, on_message);
                 return Ok(true);
             }
         }
