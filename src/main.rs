@@ -49,7 +49,98 @@ enum BenchWhat {
 }
 
 #[derive(Subcommand)]
+enum DatasetWhat {
+    /// Generate frames of a scenario into a dataset cache for training / validation.
+    Build {
+        /// Scenario file (TOML); its world seed is the base the split's seeds are derived from.
+        scenario: PathBuf,
+        #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
+        overrides: Vec<String>,
+        /// train or val (disjoint worlds).
+        #[arg(long)]
+        split: String,
+        /// Samples to build.
+        #[arg(long)]
+        frames: usize,
+        /// Samples taken from each world (evenly spaced over its frames).
+        #[arg(long, default_value_t = 10)]
+        per_world: usize,
+        /// Keep camera images and per-column labels (large).
+        #[arg(long)]
+        images: bool,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum Command {
+    /// Dataset caches for training and validation.
+    Dataset {
+        #[command(subcommand)]
+        what: DatasetWhat,
+    },
+    /// Train a detector; writes the weights, a checkpoint, a log and a model card.
+    Train {
+        /// Architecture (single_lidar).
+        #[arg(long)]
+        arch: String,
+        /// Scenario whose family the data comes from.
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Model profile: cpu or paper.
+        #[arg(long, default_value = "cpu")]
+        profile: String,
+        #[arg(long, default_value_t = 3000)]
+        steps: u64,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        #[arg(long, default_value_t = 2e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Resume from a checkpoint written by an earlier run (OUT with extension .ckpt.safetensors).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Training dataset directory (default data/<family>/train, built when missing).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Validation dataset directory (default data/<family>/val, built when missing).
+        #[arg(long)]
+        val: Option<PathBuf>,
+        /// Samples to build when the training set is missing.
+        #[arg(long, default_value_t = 2000)]
+        train_samples: usize,
+        /// Validation samples (built when missing, and scored).
+        #[arg(long, default_value_t = 100)]
+        val_samples: usize,
+        /// Validate every N steps.
+        #[arg(long, default_value_t = 500)]
+        val_every: u64,
+        /// Output weights (.safetensors); the card goes beside it as .md.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Evaluate a trained detector on a scenario's frames: report.json, detections.json, bev_*.png.
+    Eval {
+        #[arg(long)]
+        arch: String,
+        #[arg(long)]
+        scenario: PathBuf,
+        #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
+        overrides: Vec<String>,
+        /// Weight file (default models/<arch>.safetensors).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Frames A..B with B excluded (default: all of world.frames).
+        #[arg(long)]
+        frames: Option<String>,
+        /// BEV pictures to write.
+        #[arg(long, default_value_t = 4)]
+        pictures: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmarks of the harness itself (figures in docs/benchmarks.md).
     Bench {
         #[command(subcommand)]
@@ -152,6 +243,95 @@ fn write_json(out: &Option<PathBuf>, v: &serde_json::Value) -> Result<()> {
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Dataset {
+            what:
+                DatasetWhat::Build {
+                    scenario,
+                    overrides,
+                    split,
+                    frames,
+                    per_world,
+                    images,
+                    out,
+                },
+        } => {
+            let split = match split.as_str() {
+                "train" => perception::dataset::Split::Train,
+                "val" => perception::dataset::Split::Val,
+                other => anyhow::bail!("--split {other}: must be train or val"),
+            };
+            let spec = perception::dataset::BuildSpec {
+                split,
+                samples: frames,
+                per_world,
+                images,
+            };
+            let ds = v2x::commands::train::build_dataset(&scenario, &overrides, &spec, &out)?;
+            println!(
+                "{}: {} samples from {} worlds",
+                out.display(),
+                ds.len(),
+                ds.meta.seeds.len()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Eval {
+            arch,
+            scenario,
+            overrides,
+            weights,
+            frames,
+            pictures,
+            out,
+        } => {
+            let args = v2x::commands::eval::EvalArgs {
+                arch,
+                scenario,
+                overrides,
+                weights,
+                frames,
+                pictures,
+                out,
+            };
+            let report = v2x::commands::eval::eval(&args)?;
+            println!("{}", serde_json::to_string_pretty(&report["ap"])?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Train {
+            arch,
+            scenario,
+            profile,
+            steps,
+            batch,
+            lr,
+            seed,
+            resume,
+            data,
+            val,
+            train_samples,
+            val_samples,
+            val_every,
+            out,
+        } => {
+            let args = v2x::commands::train::TrainArgs {
+                arch,
+                scenario,
+                profile,
+                steps,
+                batch,
+                lr,
+                seed,
+                resume,
+                data,
+                val,
+                train_samples,
+                val_samples,
+                val_every,
+                out,
+            };
+            v2x::commands::train::train(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Bench {
             what: BenchWhat::Transport { count, out },
         } => {

@@ -134,7 +134,7 @@ impl ModelConfig {
                     stride: 2,
                 },
             ],
-            up_channels: 64,
+            up_channels: 32,
             anchor: Self::car_anchor(),
             camera: CameraSpec {
                 image_w: 320,

@@ -4,8 +4,22 @@
 
 pub mod anchors;
 pub mod ap;
+pub mod augment;
 pub mod boxes;
 pub mod config;
+pub mod dataset;
+pub mod detector;
+pub mod error;
+pub mod eval;
+pub mod head;
+pub mod layers;
 pub mod losses;
 pub mod nms;
+pub mod optim;
 pub mod pillars;
+pub mod pointpillar;
+pub mod sample;
+pub mod sampler;
+pub mod train;
+pub mod warp;
+pub mod weights;

@@ -1,5 +1,7 @@
 //! One module per `v2x` subcommand.
 
 pub mod bench;
+pub mod eval;
 pub mod run;
 pub mod sim;
+pub mod train;

@@ -1,0 +1,153 @@
+//! PointPillar encoder: pillar feature net (linear + batch norm + ReLU +
+//! max over each pillar's points), scatter to the BEV canvas with
+//! `index_add`, and a strided BEV backbone whose levels are upsampled and
+//! concatenated into F_bev [B, C1, H1, W1].
+
+use crate::config::ModelConfig;
+use crate::layers::{ConvBnRelu, UpBnRelu};
+use crate::pillars::{POINT_FEATURES, PillarBatch};
+use candle_core::{DType, Device, Module, ModuleT, Result, Tensor};
+use candle_nn::{BatchNorm, Linear, VarBuilder};
+
+/// A pillar batch as tensors.
+#[derive(Debug, Clone)]
+pub struct PillarTensors {
+    /// [num_points, 10]
+    pub features: Tensor,
+    /// [num_pillars * slots] u32 rows into the features plus one zero row.
+    pub gather: Tensor,
+    /// [num_pillars] u32 flat canvas cells.
+    pub cells: Tensor,
+    pub num_points: usize,
+    pub num_pillars: usize,
+    pub slots: usize,
+    pub batch: usize,
+}
+
+impl PillarTensors {
+    pub fn new(b: &PillarBatch, dev: &Device) -> Result<PillarTensors> {
+        Ok(PillarTensors {
+            features: Tensor::from_slice(&b.features, (b.num_points, POINT_FEATURES), dev)?,
+            gather: Tensor::from_slice(&b.gather, b.gather.len(), dev)?,
+            cells: Tensor::from_slice(&b.cells, b.cells.len(), dev)?,
+            num_points: b.num_points,
+            num_pillars: b.num_pillars,
+            slots: b.slots,
+            batch: b.batch,
+        })
+    }
+}
+
+/// The pillar feature net and scatter: points -> BEV pseudo-image [B, C, H, W].
+#[derive(Debug, Clone)]
+pub struct PillarFeatureNet {
+    linear: Linear,
+    bn: BatchNorm,
+    channels: usize,
+    height: usize,
+    width: usize,
+}
+
+impl PillarFeatureNet {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<PillarFeatureNet> {
+        Ok(PillarFeatureNet {
+            linear: candle_nn::linear_no_bias(POINT_FEATURES, cfg.pfn_channels, vb.pp("linear"))?,
+            bn: candle_nn::batch_norm(cfg.pfn_channels, 1e-3, vb.pp("bn"))?,
+            channels: cfg.pfn_channels,
+            height: cfg.grid.height(),
+            width: cfg.grid.width(),
+        })
+    }
+
+    pub fn forward_t(&self, p: &PillarTensors, train: bool) -> Result<Tensor> {
+        let dev = p.features.device();
+        let cells = p.batch * self.height * self.width;
+        let canvas = Tensor::zeros((cells, self.channels), DType::F32, dev)?;
+        // Batch norm needs two points to have a variance; fewer means an empty scene.
+        let canvas = if p.num_points < 2 || p.num_pillars == 0 {
+            canvas
+        } else {
+            let f = self.bn.forward_t(&self.linear.forward(&p.features)?, train)?.relu()?;
+            // Empty slots select a zero row; after ReLU every value is >= 0, so it never wins the max.
+            let f = Tensor::cat(&[&f, &Tensor::zeros((1, self.channels), DType::F32, dev)?], 0)?;
+            let per_pillar = f
+                .index_select(&p.gather, 0)?
+                .reshape((p.num_pillars, p.slots, self.channels))?
+                .max(1)?;
+            canvas.index_add(&p.cells, &per_pillar, 0)?
+        };
+        canvas
+            .reshape((p.batch, self.height, self.width, self.channels))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()
+    }
+}
+
+/// The BEV backbone: strided levels, each upsampled back to the first
+/// level's resolution and concatenated.
+#[derive(Debug, Clone)]
+pub struct BevBackbone {
+    levels: Vec<Vec<ConvBnRelu>>,
+    ups: Vec<Either>,
+}
+
+#[derive(Debug, Clone)]
+enum Either {
+    Same(ConvBnRelu),
+    Up(UpBnRelu),
+}
+
+impl BevBackbone {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<BevBackbone> {
+        let mut levels = Vec::new();
+        let mut ups = Vec::new();
+        let mut cin = cfg.pfn_channels;
+        let mut total_stride = 1;
+        for (i, l) in cfg.levels.iter().enumerate() {
+            let vbl = vb.pp(format!("level{i}"));
+            let mut convs = vec![ConvBnRelu::new(cin, l.channels, 3, l.stride, vbl.pp("conv0"))?];
+            for k in 1..l.blocks {
+                convs.push(ConvBnRelu::new(
+                    l.channels,
+                    l.channels,
+                    3,
+                    1,
+                    vbl.pp(format!("conv{k}")),
+                )?);
+            }
+            levels.push(convs);
+            total_stride *= l.stride;
+            let factor = total_stride / cfg.levels[0].stride;
+            let vbu = vb.pp(format!("up{i}"));
+            ups.push(if factor == 1 {
+                Either::Same(ConvBnRelu::new(l.channels, cfg.up_channels, 1, 1, vbu)?)
+            } else {
+                Either::Up(UpBnRelu::new(l.channels, cfg.up_channels, factor, vbu)?)
+            });
+            cin = l.channels;
+        }
+        Ok(BevBackbone { levels, ups })
+    }
+
+    /// The per-level features (before upsampling) and F_bev.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<(Vec<Tensor>, Tensor)> {
+        let mut feats = Vec::new();
+        let mut x = x.clone();
+        for convs in &self.levels {
+            for c in convs {
+                x = c.forward_t(&x, train)?;
+            }
+            feats.push(x.clone());
+        }
+        let ups = feats
+            .iter()
+            .zip(&self.ups)
+            .map(|(f, u)| match u {
+                Either::Same(c) => c.forward_t(f, train),
+                Either::Up(c) => c.forward_t(f, train),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let bev = Tensor::cat(&ups, 1)?;
+        Ok((feats, bev))
+    }
+}

@@ -1,0 +1,258 @@
+//! The training loop: seeded data order and augmentation, AdamW with a step
+//! schedule and global-norm clipping, periodic validation AP, checkpoints
+//! that resume bit-for-bit (weights, optimizer moments, batch-norm statistics
+//! and the step; data order and augmentation are functions of seed and step).
+
+use crate::augment::{Augment, AugmentSpec};
+use crate::boxes::Box3;
+use crate::dataset::Dataset;
+use crate::detector::LidarDetector;
+use crate::error::{PerceptionError, Result};
+use crate::eval::{FrameDetections, eval_gt, score, train_gt};
+use crate::head::LossParts;
+use crate::optim::{AdamW, AdamWConfig, StepSchedule, clip_grad_norm};
+use crate::weights;
+use candle_core::Var;
+use candle_nn::VarMap;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// How to train.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainSpec {
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub max_grad_norm: f64,
+    pub seed: u64,
+    /// Validate every this many steps (0: only at the end).
+    pub val_every: u64,
+    /// Validation samples used (the first ones of the val split).
+    pub val_samples: usize,
+    pub checkpoint_every: u64,
+    pub augment: AugmentSpec,
+}
+
+impl Default for TrainSpec {
+    fn default() -> Self {
+        TrainSpec {
+            steps: 3000,
+            batch: 4,
+            lr: 2e-3,
+            weight_decay: 1e-2,
+            max_grad_norm: 10.0,
+            seed: 7,
+            val_every: 500,
+            val_samples: 100,
+            checkpoint_every: 250,
+            augment: AugmentSpec::default(),
+        }
+    }
+}
+
+/// What the loop reports as it goes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrainEvent {
+    Step {
+        step: u64,
+        loss: f64,
+        parts: LossParts,
+        grad_norm: f64,
+        lr: f64,
+    },
+    Validation {
+        step: u64,
+        ap30: f64,
+        ap50: f64,
+        ap70: f64,
+    },
+    Checkpoint {
+        step: u64,
+        path: PathBuf,
+    },
+}
+
+/// The trainable variables of a var map: everything but batch-norm running statistics.
+pub fn trainable(vars: &VarMap) -> Vec<(String, Var)> {
+    let data = vars.data().lock().expect("var map lock");
+    let mut v: Vec<(String, Var)> = data
+        .iter()
+        .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Sample indices of step `step`: epochs are seeded permutations.
+pub fn batch_indices(len: usize, batch: usize, seed: u64, step: u64) -> Vec<usize> {
+    let mut out = Vec::with_capacity(batch);
+    let mut cached: Option<(u64, Vec<usize>)> = None;
+    for k in 0..batch as u64 {
+        let pos = step * batch as u64 + k;
+        let (epoch, within) = (pos / len as u64, (pos % len as u64) as usize);
+        if cached.as_ref().map(|c| c.0) != Some(epoch) {
+            let mut perm: Vec<usize> = (0..len).collect();
+            perm.shuffle(&mut ChaCha8Rng::seed_from_u64(
+                seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            ));
+            cached = Some((epoch, perm));
+        }
+        out.push(cached.as_ref().expect("set above").1[within]);
+    }
+    out
+}
+
+/// Runs validation: detection on the first `n` val samples of the ego agent.
+pub fn validate(det: &LidarDetector, val: &Dataset, n: usize) -> Result<Vec<FrameDetections>> {
+    let mut frames = Vec::new();
+    for i in 0..n.min(val.len()) {
+        let s = val.get(i)?;
+        let ego = &s.agents[s.ego()];
+        let dets = det.detect(&[&ego.points])?.remove(0);
+        frames.push(FrameDetections {
+            seed: s.seed,
+            frame: s.frame,
+            agent: ego.name.clone(),
+            detections: dets,
+            gt: eval_gt(ego, &det.cfg.grid),
+        });
+    }
+    Ok(frames)
+}
+
+/// Metadata stored in weight files and checkpoints.
+pub fn metadata(arch: &str, det: &LidarDetector, step: u64) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("arch".to_string(), arch.to_string()),
+        ("profile".to_string(), det.cfg.profile.clone()),
+        (
+            "config".to_string(),
+            serde_json::to_string(&det.cfg).expect("config serialises"),
+        ),
+        ("step".to_string(), step.to_string()),
+    ])
+}
+
+/// The checkpoint path beside the output weights.
+pub fn checkpoint_path(out: &Path) -> PathBuf {
+    out.with_extension("ckpt.safetensors")
+}
+
+/// Trains `det` (whose variables live in `vars`) on `train`, starting from
+/// `resume` when given. Returns the final validation frames.
+#[allow(clippy::too_many_arguments)]
+pub fn train_lidar(
+    arch: &str,
+    det: &LidarDetector,
+    vars: &VarMap,
+    train: &Dataset,
+    val: &Dataset,
+    spec: &TrainSpec,
+    out: &Path,
+    resume: Option<&Path>,
+    mut on_event: impl FnMut(&TrainEvent),
+) -> Result<Vec<FrameDetections>> {
+    if train.is_empty() {
+        return Err(PerceptionError::Dataset {
+            path: train.dir.clone(),
+            reason: "the training set is empty".into(),
+        });
+    }
+    let mut opt = AdamW::new(
+        trainable(vars),
+        AdamWConfig {
+            lr: spec.lr,
+            weight_decay: spec.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let mut start = 0;
+    if let Some(ck) = resume {
+        let file = weights::read(ck)?;
+        weights::load_into(vars, &file, ck, &[("arch", arch), ("profile", &det.cfg.profile)])?;
+        let step: u64 =
+            file.metadata
+                .get("step")
+                .and_then(|s| s.parse().ok())
+                .ok_or_else(|| PerceptionError::WeightsFormat {
+                    path: ck.to_path_buf(),
+                    reason: "no `step` in the checkpoint metadata".into(),
+                })?;
+        opt.restore(&file.tensors, step)?;
+        start = step;
+    }
+    let schedule = StepSchedule {
+        base: spec.lr,
+        warmup: (spec.steps / 20).clamp(1, 200),
+        milestones: vec![0.7, 0.9],
+        gamma: 0.1,
+        total: spec.steps,
+    };
+    let ckpt = checkpoint_path(out);
+    for step in start..spec.steps {
+        let idx = batch_indices(train.len(), spec.batch, spec.seed, step);
+        let mut clouds = Vec::with_capacity(spec.batch);
+        let mut gts: Vec<Vec<Box3>> = Vec::with_capacity(spec.batch);
+        for (k, &i) in idx.iter().enumerate() {
+            let s = train.get(i)?;
+            let mut ego = s.agents[s.ego()].clone();
+            let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (step << 8) ^ k as u64 ^ 0xA5A5_0000_0000);
+            let aug = Augment::draw(&spec.augment, &mut rng);
+            aug.points(&mut ego.points);
+            for g in &mut ego.gt {
+                g.bbox = aug.bbox(&g.bbox);
+            }
+            gts.push(train_gt(&ego, &det.cfg.grid));
+            clouds.push(ego.points);
+        }
+        let refs: Vec<&[[f32; 4]]> = clouds.iter().map(|c| c.as_slice()).collect();
+        let (loss, parts) = det.loss(&refs, &gts)?;
+        let loss_v = loss.to_scalar::<f32>()? as f64;
+        let mut grads = loss.backward()?;
+        let grad_norm = clip_grad_norm(&opt, &mut grads, spec.max_grad_norm)?;
+        let lr = schedule.lr(step);
+        if loss_v.is_finite() && grad_norm.is_finite() {
+            opt.step(&grads, lr)?;
+        }
+        on_event(&TrainEvent::Step {
+            step: step + 1,
+            loss: loss_v,
+            parts,
+            grad_norm,
+            lr,
+        });
+        let done = step + 1;
+        if spec.checkpoint_every > 0 && done % spec.checkpoint_every == 0 && done < spec.steps {
+            weights::save(vars, &opt.state(), &metadata(arch, det, done), &ckpt)?;
+            on_event(&TrainEvent::Checkpoint {
+                step: done,
+                path: ckpt.clone(),
+            });
+        }
+        if spec.val_every > 0 && done % spec.val_every == 0 && done < spec.steps {
+            let e = score(&validate(det, val, spec.val_samples)?);
+            on_event(&TrainEvent::Validation {
+                step: done,
+                ap30: e.ap30,
+                ap50: e.ap50,
+                ap70: e.ap70,
+            });
+        }
+    }
+    weights::save(vars, &BTreeMap::new(), &metadata(arch, det, spec.steps), out)?;
+    weights::save(vars, &opt.state(), &metadata(arch, det, spec.steps), &ckpt)?;
+    let frames = validate(det, val, spec.val_samples)?;
+    let e = score(&frames);
+    on_event(&TrainEvent::Validation {
+        step: spec.steps,
+        ap30: e.ap30,
+        ap50: e.ap50,
+        ap70: e.ap70,
+    });
+    Ok(frames)
+}

@@ -1,0 +1,274 @@
+//! `v2x dataset build` and `v2x train`: thin shells over
+//! `perception::dataset` and `perception::train` with progress bars.
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use indicatif::{ProgressBar, ProgressStyle};
+use perception::config::ModelConfig;
+use perception::dataset::{BuildSpec, Dataset, Split};
+use perception::detector::LidarDetector;
+use perception::train::{TrainEvent, TrainSpec, train_lidar};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Architectures `v2x train` / `v2x eval` know.
+pub const ARCHS: &[&str] = &["single_lidar"];
+
+/// The scenario family name: the file stem (e.g. `dair_like`).
+pub fn family(scenario: &Path) -> String {
+    scenario
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scenario".into())
+}
+
+/// Builds a dataset split with a progress bar.
+pub fn build_dataset(scenario: &Path, overrides: &[String], spec: &BuildSpec, out: &Path) -> Result<Dataset> {
+    let sc = sim::scenario::load(scenario, overrides)?;
+    let bar = ProgressBar::new(spec.samples as u64).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} samples, {per_sec}, eta {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("building {} {}", family(scenario), spec.split.name()));
+    perception::dataset::build(&sc, &family(scenario), spec, out, |done, _| {
+        bar.set_position(done as u64)
+    })
+    .with_context(|| format!("building the dataset in {}", out.display()))?;
+    bar.finish();
+    Ok(Dataset::open(out)?)
+}
+
+/// Opens `dir`, or builds it first when it does not exist yet.
+pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, images: bool) -> Result<Dataset> {
+    if dir.join("meta.json").exists() {
+        let ds = Dataset::open(dir)?;
+        if ds.meta.scenario != family(scenario) || ds.meta.split != split {
+            bail!(
+                "{}: holds the {} split of `{}`, not the {} split of `{}`",
+                dir.display(),
+                ds.meta.split.name(),
+                ds.meta.scenario,
+                split.name(),
+                family(scenario)
+            );
+        }
+        return Ok(ds);
+    }
+    let spec = BuildSpec {
+        split,
+        samples,
+        per_world: 10,
+        images,
+    };
+    build_dataset(scenario, &[], &spec, dir)
+}
+
+/// Arguments of `v2x train`.
+#[derive(Debug, Clone)]
+pub struct TrainArgs {
+    pub arch: String,
+    pub scenario: PathBuf,
+    pub profile: String,
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    pub resume: Option<PathBuf>,
+    pub data: Option<PathBuf>,
+    pub val: Option<PathBuf>,
+    pub train_samples: usize,
+    pub val_samples: usize,
+    pub val_every: u64,
+    pub out: PathBuf,
+}
+
+/// Runs `v2x train` and writes the weights and the model card.
+pub fn train(args: &TrainArgs) -> Result<()> {
+    if !ARCHS.contains(&args.arch.as_str()) {
+        bail!(
+            "--arch {}: unknown architecture (known: {})",
+            args.arch,
+            ARCHS.join(", ")
+        );
+    }
+    let cfg = ModelConfig::by_name(&args.profile)
+        .with_context(|| format!("--profile {}: unknown profile (cpu or paper)", args.profile))?;
+    let fam = family(&args.scenario);
+    let data = args
+        .data
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/train")));
+    let val_dir = args
+        .val
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val")));
+    let train_ds = open_or_build(&args.scenario, &data, Split::Train, args.train_samples, false)?;
+    let val_ds = open_or_build(&args.scenario, &val_dir, Split::Val, args.val_samples, false)?;
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let det = LidarDetector::new(&cfg, vb)?;
+    let spec = TrainSpec {
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        seed: args.seed,
+        val_every: args.val_every,
+        val_samples: args.val_samples,
+        ..TrainSpec::default()
+    };
+    let bar = ProgressBar::new(args.steps).with_style(
+        ProgressStyle::with_template("[{elapsed_precise}] [{bar:30}] {pos}/{len} {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    let t0 = Instant::now();
+    let log_path = args.out.with_extension("log.jsonl");
+    if let Some(dir) = log_path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("{}: cannot open the training log", log_path.display()))?;
+    let mut smooth: Option<f64> = None;
+    let mut validations = Vec::new();
+    let first_step = std::cell::Cell::new(None::<u64>);
+    let frames = train_lidar(
+        &args.arch,
+        &det,
+        &vars,
+        &train_ds,
+        &val_ds,
+        &spec,
+        &args.out,
+        args.resume.as_deref(),
+        |ev| {
+            use std::io::Write;
+            let line = match ev {
+                TrainEvent::Step {
+                    step,
+                    loss,
+                    parts,
+                    grad_norm,
+                    lr,
+                } => {
+                    if first_step.get().is_none() {
+                        first_step.set(Some(*step - 1));
+                        bar.set_position(*step - 1);
+                        bar.reset_elapsed();
+                    }
+                    smooth = Some(smooth.map_or(*loss, |s| 0.98 * s + 0.02 * loss));
+                    let done = step - first_step.get().unwrap_or(0);
+                    let rate = done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+                    bar.set_position(*step);
+                    bar.set_message(format!(
+                        "loss {:.3} (cls {:.3} reg {:.3} dir {:.3}) {rate:.2} steps/s",
+                        smooth.unwrap_or(*loss),
+                        parts.cls,
+                        parts.reg,
+                        parts.dir
+                    ));
+                    serde_json::json!({"step": step, "loss": loss, "cls": parts.cls, "reg": parts.reg, "dir": parts.dir,
+                        "positives": parts.positives, "grad_norm": grad_norm, "lr": lr, "elapsed_s": t0.elapsed().as_secs_f64()})
+                }
+                TrainEvent::Validation { step, ap30, ap50, ap70 } => {
+                    bar.println(format!("step {step}: val AP30 {ap30:.3} AP50 {ap50:.3} AP70 {ap70:.3}"));
+                    validations.push((*step, *ap30, *ap50, *ap70));
+                    serde_json::json!({"step": step, "val_ap30": ap30, "val_ap50": ap50, "val_ap70": ap70})
+                }
+                TrainEvent::Checkpoint { step, path } => serde_json::json!({"step": step, "checkpoint": path}),
+            };
+            let _ = writeln!(log, "{line}");
+        },
+    )?;
+    bar.finish();
+    let wall = t0.elapsed().as_secs_f64();
+    let e = perception::eval::score(&frames);
+    let card = model_card(args, &cfg, &train_ds, &val_ds, wall, &e, &validations);
+    let card_path = args.out.with_extension("md");
+    std::fs::write(&card_path, card)
+        .with_context(|| format!("{}: cannot write the model card", card_path.display()))?;
+    println!("weights: {}\ncard: {}", args.out.display(), card_path.display());
+    Ok(())
+}
+
+fn model_card(
+    args: &TrainArgs,
+    cfg: &ModelConfig,
+    train: &Dataset,
+    val: &Dataset,
+    wall_s: f64,
+    e: &perception::ap::Evaluation,
+    validations: &[(u64, f64, f64, f64)],
+) -> String {
+    let mut s = String::new();
+    s += &format!("# {} ({} profile)\n\n", args.arch, cfg.profile);
+    s += "Written by `v2x train` at the end of training.\n\n";
+    s += "## Data\n";
+    s += &format!(
+        "- train: `{}` split of `{}`: {} samples from {} worlds (seeds hashed from base seed {}), frames {:?} of each\n",
+        train.meta.split.name(),
+        train.meta.scenario,
+        train.len(),
+        train.meta.seeds.len(),
+        train.meta.base_seed,
+        train.meta.frames
+    );
+    s += &format!(
+        "- val: {} samples from {} worlds disjoint from the training worlds; the first {} are scored below\n",
+        val.len(),
+        val.meta.seeds.len(),
+        args.val_samples.min(val.len())
+    );
+    s += "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]\n";
+    s += "- training targets: vehicles with >= 1 point of the ego LiDAR; evaluation GT: the scenario's evaluation rule (any sensor of any agent), centre inside the grid\n\n";
+    s += "## Training\n";
+    s += &format!(
+        "- command: `v2x train --arch {} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {} --out {}`\n",
+        args.arch,
+        args.scenario.display(),
+        args.profile,
+        args.steps,
+        args.batch,
+        args.lr,
+        args.seed,
+        args.out.display()
+    );
+    s += &format!("- AdamW (weight decay 0.01), warm-up then x0.1 at 70% and 90% of the steps, global-norm clip 10\n");
+    s += &format!(
+        "- wall time of this invocation: {:.1} min on {} threads\n",
+        wall_s / 60.0,
+        rayon_threads()
+    );
+    s += "- validation during training:\n\n| step | AP30 | AP50 | AP70 |\n|---|---|---|---|\n";
+    for (st, a, b, c) in validations {
+        s += &format!("| {st} | {a:.3} | {b:.3} | {c:.3} |\n");
+    }
+    s += "\n## Validation AP at the end\n";
+    s += &format!(
+        "AP30 {:.3}, AP50 {:.3}, AP70 {:.3} over {} frames, {} GT boxes (global sort, VOC all-points).\n\n",
+        e.ap30, e.ap50, e.ap70, e.frames, e.num_gt
+    );
+    s += "| range | AP30 | AP50 | AP70 | GT |\n|---|---|---|---|---|\n";
+    for (k, b) in &e.by_range {
+        s += &format!(
+            "| {k} m | {:.3} | {:.3} | {:.3} | {} |\n",
+            b.ap30, b.ap50, b.ap70, b.num_gt
+        );
+    }
+    s += &format!(
+        "\n## Profile\n```json\n{}\n```\n",
+        serde_json::to_string_pretty(cfg).unwrap_or_default()
+    );
+    s
+}
+
+fn rayon_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
