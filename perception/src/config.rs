@@ -200,6 +200,36 @@ impl ModelConfig {
         }
     }
 
+    /// A tiny profile for tests and smoke runs: 64 x 32 pillars, two thin
+    /// levels, an 8-channel camera stem. Same code paths as `cpu`.
+    pub fn tiny() -> ModelConfig {
+        let mut c = Self::cpu();
+        c.profile = "tiny".into();
+        c.grid.x_min = -25.6;
+        c.grid.x_max = 25.6;
+        c.grid.y_min = -12.8;
+        c.grid.y_max = 12.8;
+        c.pfn_channels = 16;
+        c.levels = vec![
+            LevelSpec {
+                channels: 16,
+                blocks: 1,
+                stride: 1,
+            },
+            LevelSpec {
+                channels: 32,
+                blocks: 1,
+                stride: 2,
+            },
+        ];
+        c.up_channels = 16;
+        c.camera.widths = [8, 8, 16];
+        c.camera.c2 = 4;
+        c.camera.h2 = 8;
+        c.camera.w2 = 16;
+        c
+    }
+
     fn car_anchor() -> AnchorSpec {
         AnchorSpec {
             l: 3.9,
@@ -216,6 +246,7 @@ impl ModelConfig {
         match name {
             "cpu" => Some(Self::cpu()),
             "paper" => Some(Self::paper()),
+            "tiny" => Some(Self::tiny()),
             _ => None,
         }
     }

@@ -64,10 +64,14 @@ impl AdamW {
         let bc2 = 1.0 - c.beta2.powi(self.step as i32);
         for (name, var) in &self.vars {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
+            // Gradients computed by backward still reference the step's forward
+            // graph; detaching keeps the moments from chaining every step's
+            // graph together (an unbounded memory leak otherwise).
+            let g = g.detach();
             let m = self.m.get_mut(name).expect("moment per var");
             let v = self.v.get_mut(name).expect("moment per var");
-            *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
-            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            *m = ((&*m * c.beta1)? + (&g * (1.0 - c.beta1))?)?.detach();
+            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?.detach();
             let update = ((&*m / bc1)? / ((&*v / bc2)?.sqrt()? + c.eps)?)?;
             let decayed = (var.as_tensor() * (1.0 - lr * c.weight_decay))?;
             var.set(&(decayed - (update * lr)?)?)?;

@@ -109,6 +109,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
     let det = LidarDetector::new(&cfg, vb)?;
+    perception::init::seeded_init(&vars, args.seed)?;
     let spec = TrainSpec {
         steps: args.steps,
         batch: args.batch,
