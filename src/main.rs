@@ -37,6 +37,18 @@ enum BenchWhat {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The cpu detector's cost per frame and per training step (and the upsampling choice).
+    Detector {
+        #[arg(long, default_value = "scenarios/dair_like.toml")]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        frames: u64,
+        /// Trained weights (default: freshly initialised; cost does not depend on the values).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Throughput and ratio of every codec chain on real BEV tensors and points.
     Codec {
         #[arg(long, default_value = "scenarios/dair_like.toml")]
@@ -342,6 +354,21 @@ fn run(cli: Cli) -> Result<ExitCode> {
             what: BenchWhat::Emulator { reps, out },
         } => {
             write_json(&out, &v2x::commands::bench::emulator(reps)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what:
+                BenchWhat::Detector {
+                    scenario,
+                    frames,
+                    weights,
+                    out,
+                },
+        } => {
+            write_json(
+                &out,
+                &v2x::commands::bench_detector::detector(&scenario, frames, weights.as_deref())?,
+            )?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {

@@ -7,6 +7,7 @@
 //! mirrored or rescaled images, so [`Augment::rotation_only`] is used there.
 
 use crate::boxes::Box3;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 
 /// Augmentation ranges.
@@ -82,6 +83,25 @@ impl Augment {
         }
     }
 
+    /// A camera's optical -> agent pose (translation, quaternion w x y z as in
+    /// [`crate::sample::CameraRecord`]) after the augmentation, so that the
+    /// moved points still project where the image shows them. Only defined
+    /// for rotation-only draws (flip and scale have no rigid equivalent).
+    pub fn extrinsic(&self, pose: &[f64; 7]) -> [f64; 7] {
+        debug_assert!(!self.flip && self.scale == 1.0, "only rotations keep images consistent");
+        let iso = Isometry3::from_parts(
+            Translation3::new(pose[0], pose[1], pose[2]),
+            UnitQuaternion::from_quaternion(Quaternion::new(pose[3], pose[4], pose[5], pose[6])),
+        );
+        let moved = Isometry3::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.rotation),
+        ) * iso;
+        let t = moved.translation.vector;
+        let q = moved.rotation.quaternion();
+        [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
+    }
+
     pub fn bbox(&self, b: &Box3) -> Box3 {
         let (x, y) = self.xy(b.x, b.y);
         let yaw = if self.flip { -b.yaw } else { b.yaw } + self.rotation;
@@ -100,6 +120,34 @@ impl Augment {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Point3;
+
+    #[test]
+    fn rotated_points_project_to_the_same_pixel_through_the_rotated_camera() {
+        let a = Augment {
+            flip: true,
+            rotation: -0.6,
+            scale: 1.03,
+        }
+        .rotation_only();
+        // A camera 1 m ahead, 1.6 m up, looking along +x (optical z = agent x).
+        let q = UnitQuaternion::from_matrix(&nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0));
+        let qq = q.quaternion();
+        let cam = [1.0, 0.0, 1.6, qq.w, qq.i, qq.j, qq.k];
+        let to_iso = |p: &[f64; 7]| {
+            Isometry3::from_parts(
+                Translation3::new(p[0], p[1], p[2]),
+                UnitQuaternion::from_quaternion(Quaternion::new(p[3], p[4], p[5], p[6])),
+            )
+        };
+        let pt = [[12.0f32, 2.5, 0.7, 0.0]];
+        let mut moved = pt;
+        a.points(&mut moved);
+        let before = to_iso(&cam).inverse() * Point3::new(12.0, 2.5, 0.7);
+        let after = to_iso(&a.extrinsic(&cam)).inverse()
+            * Point3::new(moved[0][0] as f64, moved[0][1] as f64, moved[0][2] as f64);
+        assert!((before - after).norm() < 1e-5, "{before:?} vs {after:?}");
+    }
 
     #[test]
     fn points_and_boxes_move_together() {

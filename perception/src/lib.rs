@@ -20,6 +20,7 @@ pub mod nms;
 pub mod optim;
 pub mod pillars;
 pub mod pointpillar;
+pub mod rg_attn;
 pub mod sample;
 pub mod sampler;
 pub mod train;

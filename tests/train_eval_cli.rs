@@ -1,0 +1,140 @@
+//! `v2x dataset build`, `v2x train` and `v2x eval` end to end on the tiny
+//! profile: a dataset is built, a model trained for a few steps and
+//! evaluated on frames of an unseen world; bad weights fail cleanly.
+
+mod common;
+use common::{json, stderr, v2x};
+
+#[test]
+fn build_train_eval_round_trip_and_bad_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |s: &str| tmp.path().join(s).to_string_lossy().into_owned();
+    for (split, n) in [("train", "3"), ("val", "2")] {
+        let o = v2x(&[
+            "dataset",
+            "build",
+            "scenarios/dair_like.toml",
+            "--split",
+            split,
+            "--frames",
+            n,
+            "--per-world",
+            "2",
+            "--out",
+            &p(split),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let meta = json(&tmp.path().join(split).join("meta.json"));
+        assert_eq!(meta["index"].as_array().unwrap().len(), n.parse::<usize>().unwrap());
+    }
+    let weights = p("m/tiny.safetensors");
+    let o = v2x(&[
+        "train",
+        "--arch",
+        "single_lidar",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--profile",
+        "tiny",
+        "--steps",
+        "3",
+        "--batch",
+        "1",
+        "--val-samples",
+        "2",
+        "--data",
+        &p("train"),
+        "--val",
+        &p("val"),
+        "--out",
+        &weights,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let card = std::fs::read_to_string(tmp.path().join("m/tiny.md")).unwrap();
+    assert!(
+        card.contains("single_lidar (tiny profile)") && card.contains("AP50"),
+        "{card}"
+    );
+    let log = std::fs::read_to_string(tmp.path().join("m/tiny.log.jsonl")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
+
+    let out = p("eval");
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "single_lidar",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.seed=99",
+        "--weights",
+        &weights,
+        "--frames",
+        "0..3",
+        "--pictures",
+        "1",
+        "--out",
+        &out,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = json(&tmp.path().join("eval/report.json"));
+    assert_eq!(r["seed"], 99);
+    for k in ["ap30", "ap50", "ap70"] {
+        assert!(r["ap"][k].as_f64().unwrap().is_finite(), "{k}");
+    }
+    assert!(r["ap"]["opencood"]["ap_50"].is_number() && r["ap"]["by_range"]["0-30"]["ap50"].is_number());
+    let d = json(&tmp.path().join("eval/detections.json"));
+    let frames = d.as_array().unwrap();
+    assert_eq!(frames.len(), 3);
+    assert!(
+        frames.iter().any(|f| !f["gt"].as_array().unwrap().is_empty()),
+        "dair_like frames have vehicles"
+    );
+    assert!(tmp.path().join("eval/bev_000000.png").exists());
+
+    // Bad input: a missing file, a file of another arch, garbage.
+    let bad = |w: &str| {
+        v2x(&[
+            "eval",
+            "--arch",
+            "single_lidar",
+            "--scenario",
+            "scenarios/dair_like.toml",
+            "--weights",
+            w,
+            "--frames",
+            "0..1",
+            "--out",
+            &out,
+        ])
+    };
+    let o = bad(&p("nope.safetensors"));
+    assert!(
+        !o.status.success() && stderr(&o).contains("nope.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::write(p("junk.safetensors"), b"\x08\0\0\0\0\0\0\0{}garbage").unwrap();
+    let o = bad(&p("junk.safetensors"));
+    assert!(
+        !o.status.success() && stderr(&o).contains("junk.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "ptp_nonexistent",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--weights",
+        &weights,
+        "--out",
+        &out,
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("unknown architecture"),
+        "{}",
+        stderr(&o)
+    );
+}
