@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Evaluates the shipped single_lidar model on worlds and scenario variants it
+# was never trained on (training seeds are hashed from the base seed, so
+# small seeds never coincide with them). Writes out/eval/<name>/report.json;
+# docs/results.md quotes these reports.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+V2X="${V2X:-cargo run --release --}"
+run() { name=$1; shift; $V2X eval --arch single_lidar --out "out/eval/$name" "$@" > /dev/null; \
+  python3 -c "import json,sys; r=json.load(open('out/eval/$name/report.json'))['ap']; b=r['by_range']; print('| $name | %.3f | %.3f | %.3f | %s | %.3f / %.3f / %.3f |' % (r['ap30'], r['ap50'], r['ap70'], r['num_gt'], b['0-30']['ap50'], b['30-50']['ap50'], b['50+']['ap50']))"; }
+echo "| eval set | AP30 | AP50 | AP70 | GT boxes | AP50 by range 0-30 / 30-50 / 50+ m |"
+echo "|---|---|---|---|---|---|"
+for seed in 101 202 303 404 505; do
+  run "dair_like_seed$seed" --scenario scenarios/dair_like.toml --set world.seed=$seed
+done
+run dair_like_dense_seed101 --scenario scenarios/dair_like.toml --set world.seed=101 --set world.traffic_density=60
+run opv2v_like --scenario scenarios/opv2v_like.toml
