@@ -83,6 +83,14 @@ fn build_train_eval_round_trip_and_bad_weights() {
         assert!(r["ap"][k].as_f64().unwrap().is_finite(), "{k}");
     }
     assert!(r["ap"]["opencood"]["ap_50"].is_number() && r["ap"]["by_range"]["0-30"]["ap50"].is_number());
+    let pf = r["per_frame"].as_array().unwrap();
+    assert_eq!(pf.len(), 3);
+    let gt_sum: u64 = pf.iter().map(|f| f["gt"].as_u64().unwrap()).sum();
+    assert_eq!(
+        gt_sum,
+        r["ap"]["num_gt"].as_u64().unwrap(),
+        "per-frame counts add up to the total"
+    );
     let d = json(&tmp.path().join("eval/detections.json"));
     let frames = d.as_array().unwrap();
     assert_eq!(frames.len(), 3);

@@ -96,6 +96,20 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     }
     bar.finish_and_clear();
     let e = score(&frames);
+    let per_frame: Vec<serde_json::Value> = frames
+        .iter()
+        .map(|f| {
+            let tp = |t: f64| {
+                perception::ap::match_frame(&f.detections, &f.gt, t)
+                    .scored
+                    .iter()
+                    .filter(|x| x.1)
+                    .count()
+            };
+            serde_json::json!({"frame": f.frame, "gt": f.gt.len(), "detections": f.detections.len(),
+                "tp30": tp(0.3), "tp50": tp(0.5), "tp70": tp(0.7)})
+        })
+        .collect();
     forward_s.sort_by(f64::total_cmp);
     let median_ms = forward_s.get(forward_s.len() / 2).copied().unwrap_or(0.0) * 1e3;
     let report = serde_json::json!({
@@ -109,6 +123,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         "gt_rule": "vehicles seen by any sensor of any agent (>= 1 LiDAR point or >= 30 camera pixels), centre inside the grid",
         "detector_ms_median": median_ms,
         "ap": e,
+        "per_frame": per_frame,
     });
     write_json(&args.out.join("report.json"), &report)?;
     write_json(&args.out.join("detections.json"), &serde_json::to_value(&frames)?)?;
