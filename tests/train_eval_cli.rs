@@ -100,6 +100,29 @@ fn build_train_eval_round_trip_and_bad_weights() {
     );
     assert!(tmp.path().join("eval/bev_000000.png").exists());
 
+    // The cooperative baselines run on the same weights and score the same GT.
+    for arch in ["early", "late"] {
+        let o = v2x(&[
+            "eval",
+            "--arch",
+            arch,
+            "--scenario",
+            "scenarios/dair_like.toml",
+            "--weights",
+            &weights,
+            "--frames",
+            "0..2",
+            "--pictures",
+            "0",
+            "--out",
+            &p(arch),
+        ]);
+        assert!(o.status.success(), "{arch}: {}", stderr(&o));
+        let r = json(&tmp.path().join(arch).join("report.json"));
+        assert_eq!(r["arch"], arch);
+        assert!(r["ap"]["ap50"].as_f64().unwrap().is_finite());
+    }
+
     // Bad input: a missing file, a file of another arch, garbage.
     let bad = |w: &str| {
         v2x(&[

@@ -8,6 +8,7 @@ pub mod augment;
 pub mod boxes;
 pub mod camera;
 pub mod config;
+pub mod coop;
 pub mod dataset;
 pub mod detector;
 pub mod error;

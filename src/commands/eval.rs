@@ -11,7 +11,7 @@ use perception::boxes::Box3;
 use perception::config::ModelConfig;
 use perception::detector::LidarDetector;
 use perception::eval::{FrameDetections, eval_gt, score};
-use perception::sample::{AgentSample, capture_sample};
+use perception::sample::capture_sample;
 use sim::viz::Canvas;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -30,9 +30,20 @@ pub struct EvalArgs {
     pub out: PathBuf,
 }
 
+/// Architectures `v2x eval` runs: the single-agent detector and the two
+/// non-learned cooperative baselines built on its weights.
+pub const EVAL_ARCHS: &[&str] = &["single_lidar", "early", "late"];
+
+/// The trained model an arch runs on: early and late fusion reuse the
+/// single-agent detector (not retrained on merged clouds), so for now every
+/// arch maps to `single_lidar`.
+fn model_of(_arch: &str) -> &'static str {
+    "single_lidar"
+}
+
 /// The weights `v2x eval` uses for an arch when `--weights` is not given.
 pub fn default_weights(arch: &str) -> PathBuf {
-    PathBuf::from(format!("models/{arch}.safetensors"))
+    PathBuf::from(format!("models/{}.safetensors", model_of(arch)))
 }
 
 /// Loads a detector from a weight file, checking arch and profile.
@@ -49,16 +60,16 @@ pub fn load_detector(arch: &str, path: &Path) -> Result<LidarDetector> {
 
 /// Runs the evaluation; returns the report JSON.
 pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
-    if !super::train::ARCHS.contains(&args.arch.as_str()) {
+    if !EVAL_ARCHS.contains(&args.arch.as_str()) {
         bail!(
             "--arch {}: unknown architecture (known: {})",
             args.arch,
-            super::train::ARCHS.join(", ")
+            EVAL_ARCHS.join(", ")
         );
     }
     let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
     let weights = args.weights.clone().unwrap_or_else(|| default_weights(&args.arch));
-    let det = load_detector(&args.arch, &weights)?;
+    let det = load_detector(model_of(&args.arch), &weights)?;
     let range = match &args.frames {
         Some(text) => crate::frame_range::parse_frames(text, scenario.world.frames).map_err(anyhow::Error::msg)?,
         None => 0..scenario.world.frames,
@@ -78,7 +89,11 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         let s = capture_sample(&simulator, f, false);
         let ego = &s.agents[s.ego()];
         let t = Instant::now();
-        let dets = det.detect(&[&ego.points])?.remove(0);
+        let dets = match args.arch.as_str() {
+            "early" => perception::coop::early(&det, &s)?,
+            "late" => perception::coop::late(&det, &s)?,
+            _ => det.detect(&[&ego.points])?.remove(0),
+        };
         forward_s.push(t.elapsed().as_secs_f64());
         let fd = FrameDetections {
             seed: s.seed,
@@ -89,7 +104,12 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         };
         if pictures.contains(&f) {
             let path = args.out.join(format!("bev_{f:06}.png"));
-            draw(&det.cfg, ego, &fd, &path)?;
+            let pts = if args.arch == "single_lidar" {
+                ego.points.clone()
+            } else {
+                perception::coop::merged_points(&s)
+            };
+            draw(&det.cfg, &pts, &fd, &path)?;
         }
         frames.push(fd);
         bar.inc(1);
@@ -140,13 +160,13 @@ fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
 
 /// Picture of one frame: points (grey), GT (green), predictions (red, with a
 /// heading tick and brightness by score); x forward is up.
-fn draw(cfg: &ModelConfig, ego: &AgentSample, fd: &FrameDetections, path: &Path) -> Result<()> {
+fn draw(cfg: &ModelConfig, points: &[[f32; 4]], fd: &FrameDetections, path: &Path) -> Result<()> {
     let ppm = 6.0;
     let g = cfg.grid;
     let (w, h) = (((g.y_max - g.y_min) * ppm) as u32, ((g.x_max - g.x_min) * ppm) as u32);
     let to_px = |x: f64, y: f64| [(g.y_max - y) * ppm, (g.x_max - x) * ppm];
     let mut c = Canvas::new(w, h, [12, 12, 16]);
-    for p in &ego.points {
+    for p in points {
         let [u, v] = to_px(p[0] as f64, p[1] as f64);
         c.put(u as i64, v as i64, [110, 110, 110]);
     }

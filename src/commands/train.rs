@@ -12,7 +12,7 @@ use perception::train::{TrainEvent, TrainSpec, train_lidar};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Architectures `v2x train` / `v2x eval` know.
+/// Architectures `v2x train` knows.
 pub const ARCHS: &[&str] = &["single_lidar"];
 
 /// The scenario family name: the file stem (e.g. `dair_like`).

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# single_lidar vs the non-learned cooperative baselines (early: merged
+# points, late: merged boxes) on unseen dair_like worlds, all on the shipped
+# single_lidar weights. Prints the table docs/results.md quotes.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+V2X="${V2X:-cargo run --release --}"
+echo "| arch | seed 101 | seed 202 | seed 303 | seed 404 | seed 505 | mean AP50 |"
+echo "|---|---|---|---|---|---|---|"
+for arch in single_lidar early late; do
+  row="| $arch"
+  for seed in 101 202 303 404 505; do
+    out="out/eval/${arch}_dair_like_seed$seed"
+    $V2X eval --arch "$arch" --scenario scenarios/dair_like.toml --set world.seed=$seed --pictures 2 --out "$out" > /dev/null
+    row="$row | $(python3 -c "import json; print('%.3f' % json.load(open('$out/report.json'))['ap']['ap50'])")"
+  done
+  mean=$(python3 -c "import json; v=[json.load(open('out/eval/${arch}_dair_like_seed%d/report.json' % s))['ap']['ap50'] for s in (101,202,303,404,505)]; print('%.3f' % (sum(v)/len(v)))")
+  echo "$row | $mean |"
+done
