@@ -21,6 +21,7 @@ pub mod nms;
 pub mod optim;
 pub mod pillars;
 pub mod pointpillar;
+pub mod pyramid;
 pub mod rg_attn;
 pub mod sample;
 pub mod sampler;

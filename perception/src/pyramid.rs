@@ -1,0 +1,319 @@
+//! HEAL-style pyramid fusion: every agent's multi-scale BEV features (the
+//! backbone levels) are scored per cell by an occupancy head, features and
+//! scores are warped into the ego frame, and at every level the agents are
+//! combined with a softmax over their scores (cells an agent does not cover
+//! have score zero and are excluded). The fused levels are upsampled to the
+//! first level's resolution, concatenated and shrunk by a 3x3 conv.
+
+use crate::boxes::Box3;
+use crate::config::LevelSpec;
+use crate::layers::{ConvBnRelu, UpBnRelu};
+use crate::sampler::BilinearSampler;
+use crate::warp::{BevGeometry, warp};
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+/// Occupancy supervision weights per level (the reference's).
+pub const OCCUPANCY_WEIGHTS: [f64; 3] = [0.4, 0.2, 0.1];
+
+#[derive(Debug, Clone)]
+enum Up {
+    Same(ConvBnRelu),
+    Up(UpBnRelu),
+}
+
+/// The fusion module (its per-agent encoder is the detector's backbone).
+#[derive(Debug, Clone)]
+pub struct PyramidFusion {
+    occ: Vec<Linear>,
+    ups: Vec<Up>,
+    shrink: ConvBnRelu,
+}
+
+/// Per-agent occupancy logits per level, in each agent's own frame, for supervision.
+pub type OccupancyLogits = Vec<Vec<Tensor>>;
+
+impl PyramidFusion {
+    pub fn new(levels: &[LevelSpec], up_channels: usize, out_channels: usize, vb: VarBuilder) -> Result<PyramidFusion> {
+        let mut occ = Vec::new();
+        let mut ups = Vec::new();
+        let mut total = 1;
+        for (i, l) in levels.iter().enumerate() {
+            occ.push(candle_nn::linear(l.channels, 1, vb.pp(format!("occ{i}")))?);
+            total *= l.stride;
+            let factor = total / levels[0].stride;
+            let v = vb.pp(format!("up{i}"));
+            ups.push(if factor == 1 {
+                Up::Same(ConvBnRelu::new(l.channels, up_channels, 1, 1, v)?)
+            } else {
+                Up::Up(UpBnRelu::new(l.channels, up_channels, factor, v)?)
+            });
+        }
+        Ok(PyramidFusion {
+            occ,
+            ups,
+            shrink: ConvBnRelu::new(up_channels * levels.len(), out_channels, 3, 1, vb.pp("shrink"))?,
+        })
+    }
+
+    /// Occupancy logits [1, 1, H, W] of one level's features [1, C, H, W].
+    fn occupancy(&self, level: usize, f: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = f.dims4()?;
+        let cells = f.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
+        self.occ[level]
+            .forward(&cells)?
+            .reshape((b, h, w, 1))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()
+    }
+
+    /// Fuses agents. `per_agent[a][l]` is agent a's level-l map [1, C_l, H_l, W_l]
+    /// in its own frame; `warps[a][l]` brings it into the ego frame (None:
+    /// already there, e.g. the ego). Returns the fused map [1, out, H_0, W_0]
+    /// and every agent's occupancy logits.
+    pub fn forward(
+        &self,
+        per_agent: &[Vec<Tensor>],
+        warps: &[Vec<Option<BilinearSampler>>],
+        train: bool,
+    ) -> Result<(Tensor, OccupancyLogits)> {
+        let mut logits: OccupancyLogits = vec![Vec::new(); per_agent.len()];
+        let mut fused_levels = Vec::with_capacity(self.occ.len());
+        for l in 0..self.occ.len() {
+            let mut feats = Vec::with_capacity(per_agent.len());
+            let mut scores = Vec::with_capacity(per_agent.len());
+            for (a, levels) in per_agent.iter().enumerate() {
+                let f = &levels[l];
+                let z = self.occupancy(l, f)?;
+                let s = (candle_nn::ops::sigmoid(&z)? + 1e-4)?;
+                logits[a].push(z);
+                match &warps[a][l] {
+                    Some(w) => {
+                        feats.push(warp(f, w)?);
+                        scores.push(warp(&s, w)?);
+                    }
+                    None => {
+                        feats.push(f.clone());
+                        scores.push(s);
+                    }
+                }
+            }
+            // Softmax over agents of the scores, cells with score 0 (not covered) excluded.
+            let s = Tensor::cat(&scores, 0)?; // [A, 1, H, W]
+            let covered = s.gt(0.0)?.to_dtype(s.dtype())?;
+            let e = (s.exp()? * covered)?;
+            let denom = (e.sum_keepdim(0)? + 1e-12)?;
+            let wts = e.broadcast_div(&denom)?;
+            let f = Tensor::cat(&feats, 0)?; // [A, C, H, W]
+            fused_levels.push(f.broadcast_mul(&wts)?.sum_keepdim(0)?);
+        }
+        let ups = fused_levels
+            .iter()
+            .zip(&self.ups)
+            .map(|(f, u)| match u {
+                Up::Same(c) => c.forward_t(f, train),
+                Up::Up(c) => c.forward_t(f, train),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok((self.shrink.forward_t(&Tensor::cat(&ups, 1)?, train)?, logits))
+    }
+}
+
+/// Occupancy targets of a level: 1 where the cell centre lies inside a GT
+/// box footprint, [H * W] in row-major order.
+pub fn occupancy_targets(geom: &BevGeometry, boxes: &[Box3]) -> Vec<f32> {
+    let mut t = vec![0f32; geom.width * geom.height];
+    for b in boxes {
+        let (s, c) = b.yaw.sin_cos();
+        let reach = b.radius();
+        let [u0, v0] = geom.pixel(b.x - reach, b.y - reach);
+        let [u1, v1] = geom.pixel(b.x + reach, b.y + reach);
+        let (c0, c1) = (
+            u0.floor().max(0.0) as usize,
+            (u1.ceil().max(0.0) as usize).min(geom.width.saturating_sub(1)),
+        );
+        let (r0, r1) = (
+            v0.floor().max(0.0) as usize,
+            (v1.ceil().max(0.0) as usize).min(geom.height.saturating_sub(1)),
+        );
+        for r in r0..=r1 {
+            for col in c0..=c1 {
+                let [x, y] = geom.centre(r, col);
+                let (dx, dy) = (x - b.x, y - b.y);
+                let (along, across) = (c * dx + s * dy, -s * dx + c * dy);
+                if along.abs() <= b.l / 2.0 && across.abs() <= b.w / 2.0 {
+                    t[r * geom.width + col] = 1.0;
+                }
+            }
+        }
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::warp::warp_sampler;
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarMap;
+    use sim::frames::ground_pose;
+
+    fn levels() -> Vec<LevelSpec> {
+        vec![
+            LevelSpec {
+                channels: 4,
+                blocks: 1,
+                stride: 1,
+            },
+            LevelSpec {
+                channels: 8,
+                blocks: 1,
+                stride: 2,
+            },
+        ]
+    }
+
+    fn geoms() -> Vec<BevGeometry> {
+        (0..2)
+            .map(|l| BevGeometry {
+                x_min: -6.4,
+                y_min: -3.2,
+                cell_m: 0.8 * (1 << l) as f64,
+                width: 16 >> l,
+                height: 8 >> l,
+            })
+            .collect()
+    }
+
+    fn maps(dev: &Device, seed: f32) -> Vec<Tensor> {
+        geoms()
+            .iter()
+            .zip(levels())
+            .map(|(g, l)| {
+                let n = l.channels * g.height * g.width;
+                let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37 + seed).sin()).collect();
+                Tensor::from_vec(v, (1, l.channels, g.height, g.width), dev).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn co_located_copies_and_agents_off_the_map_change_nothing() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let fusion = PyramidFusion::new(&levels(), 4, 6, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        let ego = maps(&dev, 0.0);
+        let (alone, _) = fusion
+            .forward(std::slice::from_ref(&ego), &[vec![None, None]], false)
+            .unwrap();
+        // The same agent twice at the same pose: softmax gives 1/2 each -> same result.
+        let (twice, _) = fusion
+            .forward(
+                &[ego.clone(), ego.clone()],
+                &[vec![None, None], vec![None, None]],
+                false,
+            )
+            .unwrap();
+        let d = (&alone - &twice)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-5, "{d}");
+        // Another agent 500 m away covers no ego cell: it is excluded everywhere.
+        let far = ground_pose(500.0, 0.0, 0.0);
+        let w: Vec<Option<BilinearSampler>> = geoms()
+            .iter()
+            .map(|g| Some(warp_sampler(g, &far.inverse(), &dev).unwrap()))
+            .collect();
+        let (with_far, logits) = fusion
+            .forward(&[ego.clone(), maps(&dev, 1.0)], &[vec![None, None], w], false)
+            .unwrap();
+        let d = (&alone - &with_far)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-5, "{d}");
+        assert_eq!(logits.len(), 2);
+        assert_eq!(logits[1][1].dims(), &[1, 1, 4, 8]);
+        assert_eq!(alone.dims(), &[1, 6, 8, 16]);
+    }
+
+    #[test]
+    fn a_second_agent_changes_covered_cells_and_gradients_reach_both() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let fusion = PyramidFusion::new(&levels(), 4, 6, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        let ego: Vec<Var> = maps(&dev, 0.0).iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let other: Vec<Var> = maps(&dev, 2.0).iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let shift = ground_pose(1.6, 0.0, 0.0);
+        let w: Vec<Option<BilinearSampler>> = geoms()
+            .iter()
+            .map(|g| Some(warp_sampler(g, &shift.inverse(), &dev).unwrap()))
+            .collect();
+        let agents = vec![
+            ego.iter().map(|v| v.as_tensor().clone()).collect::<Vec<_>>(),
+            other.iter().map(|v| v.as_tensor().clone()).collect(),
+        ];
+        let (out, logits) = fusion.forward(&agents, &[vec![None, None], w], true).unwrap();
+        let loss = (out.sqr().unwrap().sum_all().unwrap() + logits[1][0].sum_all().unwrap()).unwrap();
+        let g = loss.backward().unwrap();
+        for v in ego.iter().chain(&other) {
+            let n = g
+                .get(v.as_tensor())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(n > 0.0);
+        }
+        for (name, v) in vars.data().lock().unwrap().iter().filter(|(n, _)| n.starts_with("occ")) {
+            assert!(g.get(v.as_tensor()).is_some(), "no gradient for {name}");
+        }
+    }
+
+    #[test]
+    fn occupancy_targets_mark_the_cells_under_a_box() {
+        let g = BevGeometry {
+            x_min: -6.4,
+            y_min: -3.2,
+            cell_m: 0.8,
+            width: 16,
+            height: 8,
+        };
+        // A 3.9 x 1.6 m box centred on the corner between four cells, heading
+        // along x: cell centres at x = +-0.4, +-1.2 and y = +-0.4 are inside.
+        let b = Box3 {
+            x: 0.0,
+            y: 0.0,
+            z: 0.8,
+            l: 3.9,
+            w: 1.6,
+            h: 1.5,
+            yaw: 0.0,
+        };
+        let t = occupancy_targets(&g, &[b]);
+        assert_eq!(t.iter().filter(|&&v| v > 0.0).count(), 4 * 2, "{t:?}");
+        assert_eq!(t[4 * 16 + 9], 1.0, "cell (row 4, column 9) has centre (1.2, 0.4)");
+        // Turned 90 degrees it covers 2 columns x 4 rows.
+        let t = occupancy_targets(
+            &g,
+            &[Box3 {
+                yaw: std::f64::consts::FRAC_PI_2,
+                ..b
+            }],
+        );
+        assert_eq!(t.iter().filter(|&&v| v > 0.0).count(), 2 * 4);
+        assert_eq!(t[5 * 16 + 7], 1.0, "cell (row 5, column 7) has centre (-0.4, 1.2)");
+    }
+}
