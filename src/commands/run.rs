@@ -221,6 +221,12 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
             Some((idx, frame))
         }
     };
+    // The fusion server loads the detector; check its weights here so a bad
+    // file is one clear error before any process starts.
+    fusion_server::detection::FrameDetector::new(
+        &scenario,
+        std::path::Path::new(crate::processes::fusion::DEFAULT_WEIGHTS),
+    )?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create output directory", args.out.display()))?;
     let resolved = args.out.join("scenario.toml");
@@ -334,6 +340,9 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         args.out.join("outcomes.json"),
         serde_json::to_vec_pretty(&driven.fusion_report["outcomes"])?,
     )?;
+    if let Some(frames) = driven.fusion_report["detection"].get("frames") {
+        std::fs::write(args.out.join("detections.json"), serde_json::to_vec_pretty(frames)?)?;
+    }
     let run_info = json!({
         "run_id": format!("{run_id:016x}"),
         "wall_time_s": started.elapsed().as_secs_f64(),
@@ -701,6 +710,10 @@ fn build_report(
             "per_link": per_link_latency,
         },
         "frames_assembled": d.fusion_report["frames_assembled"],
+        "detection": match &d.fusion_report["detection"] {
+            Value::Null => Value::Null,
+            v => json!({"arch": v["arch"], "ap": v["ap"]}),
+        },
         "agents_down": d.down.iter().map(|(i, f, status)| json!({"agent": names[*i], "from_frame": f, "reason": "sender down", "status": status})).collect::<Vec<_>>(),
         "interrupted": d.interrupted,
         "scenario": serde_json::to_value(scenario)?,

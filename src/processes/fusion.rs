@@ -8,6 +8,7 @@ use crate::topology;
 use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::Ledger;
 use fusion_server::assembler::FrameAssembler;
+use fusion_server::detection::{FrameDetector, Received};
 use serde::Serialize;
 use sim::scenario::Scenario;
 use std::collections::BTreeMap;
@@ -65,6 +66,22 @@ fn measure(m: &Message) -> Result<(Option<u64>, Option<u64>), String> {
     Ok((bev, points))
 }
 
+/// The decoded agent-frame points of a message, if it carries them.
+fn decode_points(m: &Message) -> Option<Vec<[f32; 4]>> {
+    let (desc, bytes) = m.tensor("points")?;
+    let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+    let dtype = DType::from_u8(desc.dtype)?;
+    let raw = channel_emulator::codec::decode(bytes, &stages, dtype, desc.dims()).ok()?;
+    Some(
+        raw.chunks_exact(16)
+            .map(|c| std::array::from_fn(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().expect("4 bytes"))))
+            .collect(),
+    )
+}
+
+/// Where `v2x-fusion` looks for the detector's weights when the scenario names none.
+pub const DEFAULT_WEIGHTS: &str = "models/single_lidar.safetensors";
+
 enum Incoming {
     Link(Message),
     Fate(Outcome),
@@ -78,6 +95,7 @@ struct FusionState {
     links: u64,
     frames: Vec<FrameRecord>,
     names: Vec<String>,
+    detector: Option<FrameDetector>,
 }
 
 impl FusionState {
@@ -124,9 +142,19 @@ impl FusionState {
     fn assemble(&mut self, now_us: u64) -> Result<(), ProcessError> {
         while let Some(done) = self.assembler.poll_complete(now_us) {
             let mut senders = Vec::new();
+            let mut received = Vec::new();
             for (s, fate) in done.fates.iter().enumerate() {
                 let (bev_cells, points) = match self.messages.remove(&(s, done.frame)) {
                     Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
+                        if self.detector.is_some()
+                            && let Some(points) = decode_points(&m)
+                        {
+                            received.push(Received {
+                                sender: s,
+                                pose: m.header.pose,
+                                points,
+                            });
+                        }
                         // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
                         measure(&m).unwrap_or((None, None))
                     }
@@ -138,6 +166,10 @@ impl FusionState {
                     bev_cells,
                     points,
                 });
+            }
+            if let Some(d) = self.detector.as_mut() {
+                d.on_frame(done.frame, &received)
+                    .map_err(|e| ProcessError::Protocol(format!("detection on frame {}: {e}", done.frame)))?;
             }
             self.frames.push(FrameRecord {
                 frame: done.frame,
@@ -158,6 +190,9 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
 ) -> Result<(), ProcessError> {
     let run_id = args.run_id;
     let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
+    // Before readiness: a bad weight file fails the handshake, not frame 0.
+    let detector = FrameDetector::new(scenario, std::path::Path::new(DEFAULT_WEIGHTS))
+        .map_err(|e| ProcessError::Protocol(e.to_string()))?;
     let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
     let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
     // The receiving thread owns its iceoryx2 ports (they are single-threaded)
@@ -227,6 +262,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
         links: 0,
         frames: Vec::new(),
         names: names.clone(),
+        detector,
     };
     let result = (|| -> Result<(), ProcessError> {
         while let Some(cmd) = read_line::<Command, _>(input)? {
@@ -238,7 +274,12 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                 Command::Finish { fates, links } => {
                     st.pump(&rx, fates, links)?;
                     st.assemble(u64::MAX)?;
+                    let detection = st
+                        .detector
+                        .as_ref()
+                        .map(|d| serde_json::json!({"arch": d.arch(), "ap": d.evaluation(), "frames": d.frames()}));
                     let report = serde_json::json!({
+                        "detection": detection,
                         "ledger": st.ledger.summary(&names),
                         "frames_assembled": st.assembler.assembled(),
                         "frames": st.frames,

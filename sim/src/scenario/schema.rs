@@ -209,6 +209,20 @@ pub enum PayloadKind {
     LidarBev,
 }
 
+/// What the fusion server of `v2x run` detects with, on what it received.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DetectorArch {
+    /// No detection: the run reports the ledger and payload contents only.
+    #[default]
+    None,
+    /// The ego's own points only (no cooperation; the baseline).
+    SingleLidar,
+    /// Early fusion: every delivered sender's points, moved into the ego
+    /// frame with the pose its message carries (noise included), merged.
+    Early,
+}
+
 /// Model settings. The perception issues add fields here.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -219,6 +233,12 @@ pub struct ModelConfig {
     /// Payloads every agent shares (default: the LiDAR BEV).
     #[serde(default = "default_share")]
     pub share: Vec<PayloadKind>,
+    /// Detection the fusion server runs and scores (AP) per assembled frame.
+    #[serde(default)]
+    pub detector: DetectorArch,
+    /// Weight file of the detector (default: models/single_lidar.safetensors).
+    #[serde(default)]
+    pub weights: Option<String>,
 }
 
 fn default_share() -> Vec<PayloadKind> {
@@ -230,6 +250,8 @@ impl Default for ModelConfig {
         ModelConfig {
             profile: Profile::default(),
             share: default_share(),
+            detector: DetectorArch::default(),
+            weights: None,
         }
     }
 }

@@ -136,6 +136,17 @@ pub fn validate(s: &Scenario) -> Check {
             float_above(&format!("{cp}.hfov_deg"), c.hfov_deg, 1.0, 170.0)?;
         }
     }
+    if s.model.detector != DetectorArch::None && !s.model.share.contains(&PayloadKind::RawPoints) {
+        return Err(fail(
+            "model.detector",
+            match s.model.detector {
+                DetectorArch::None => "none",
+                DetectorArch::SingleLidar => "single_lidar",
+                DetectorArch::Early => "early",
+            },
+            "needs \"raw_points\" in model.share (the detector runs on points)",
+        ));
+    }
     validate_channel(s)
 }
 

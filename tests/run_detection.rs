@@ -1,0 +1,101 @@
+//! `v2x run` with a detector at the fusion server: AP computed from what
+//! actually crossed the channel, equal to the single-process `v2x eval` when
+//! the link is clean, and reduced to the ego alone when the link carries
+//! nothing.
+
+mod common;
+use common::{json, stderr, v2x};
+
+fn run(out: &std::path::Path, detector: &str, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=4",
+        "--set",
+        r#"model.share=["raw_points"]"#,
+    ];
+    let d = format!("model.detector={detector}");
+    args.extend(["--set", &d]);
+    args.extend(extra);
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = v2x(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    json(&out.join("report.json"))
+}
+
+#[test]
+fn fusion_server_detects_on_received_points_and_scores_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let single = run(&tmp.path().join("single"), "single_lidar", &[]);
+    let early = run(&tmp.path().join("early"), "early", &[]);
+    for r in [&single, &early] {
+        let ap = &r["detection"]["ap"];
+        assert!(ap["ap50"].as_f64().unwrap() > 0.3, "{ap}");
+        assert_eq!(ap["frames"], 4);
+    }
+    assert_eq!(early["detection"]["arch"], "early");
+    // The single-process evaluation of the same frames gives the same AP.
+    let ev = tmp.path().join("eval");
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "single_lidar",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--frames",
+        "0..4",
+        "--pictures",
+        "0",
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = json(&ev.join("report.json"));
+    assert_eq!(e["ap"]["ap50"], single["detection"]["ap"]["ap50"]);
+    assert_eq!(e["ap"]["num_gt"], single["detection"]["ap"]["num_gt"]);
+    let dets = json(&tmp.path().join("early/detections.json"));
+    assert_eq!(dets.as_array().unwrap().len(), 4);
+
+    // A link that loses everything: early fusion falls back to the ego's own
+    // points, so it scores exactly what single_lidar does.
+    let cut = run(
+        &tmp.path().join("cut"),
+        "early",
+        &["--set", r#"channel.links.rsu.loss={ kind = "bernoulli", p = 1.0 }"#],
+    );
+    assert_eq!(cut["ledger"]["per_link"]["rsu"]["lost"], 4);
+    assert_eq!(cut["detection"]["ap"]["ap50"], single["detection"]["ap"]["ap50"]);
+}
+
+#[test]
+fn a_detector_without_points_to_run_on_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "model.detector=early",
+        "--out",
+        tmp.path().to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(err.contains("model.detector") && err.contains("raw_points"), "{err}");
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        r#"model.share=["raw_points"]"#,
+        "--set",
+        "model.detector=early",
+        "--set",
+        r#"model.weights="models/missing.safetensors""#,
+        "--set",
+        "world.frames=2",
+        "--out",
+        tmp.path().to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("missing.safetensors"), "{}", stderr(&o));
+}
