@@ -24,9 +24,7 @@ pub fn seeded_init(vars: &VarMap, seed: u64) -> Result<()> {
         let is_bn = name.contains(".bn.");
         let value: Option<Vec<f32>> = if name.ends_with("running_mean") {
             Some(vec![0.0; n])
-        } else if name.ends_with("running_var") {
-            Some(vec![1.0; n])
-        } else if name.ends_with("weight") && is_bn {
+        } else if name.ends_with("running_var") || (name.ends_with("weight") && is_bn) {
             Some(vec![1.0; n])
         } else if name.ends_with("weight") && name.starts_with("head.") {
             // Output layers start small so the first losses are the prior's, not noise.

@@ -156,6 +156,9 @@ pub fn optical_to_target(target_from_agent: &Isometry3<f64>, optical_to_agent: &
     target_from_agent * optical_to_agent
 }
 
+/// A source of dropout masks (keep-scaled, the given shape) for training.
+pub type DropoutMask = dyn FnMut(&[usize]) -> Result<Tensor>;
+
 /// How tokens are told where they are.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PositionalEncoding {
@@ -213,7 +216,7 @@ impl RgAttn {
         pe: PositionalEncoding,
         vb: VarBuilder,
     ) -> Result<RgAttn> {
-        if c1 % heads != 0 {
+        if !c1.is_multiple_of(heads) {
             candle_core::bail!("RG-Attn: C1 = {c1} is not divisible by {heads} heads");
         }
         let (pe_bev, pe_cam) = match pe {
@@ -279,7 +282,7 @@ impl RgAttn {
         fcam: &Tensor,
         geom: &SectorGeometry,
         bev: &BevGeometry,
-        drop: Option<&mut dyn FnMut(&[usize]) -> Result<Tensor>>,
+        drop: Option<&mut DropoutMask>,
     ) -> Result<Tensor> {
         let dev = fbev.device();
         let (b, c1, hh, ww) = fbev.dims4()?;

@@ -238,7 +238,7 @@ fn model_card(
         args.seed,
         args.out.display()
     );
-    s += &format!("- AdamW (weight decay 0.01), warm-up then x0.1 at 70% and 90% of the steps, global-norm clip 10\n");
+    s += "- AdamW (weight decay 0.01), warm-up then x0.1 at 70% and 90% of the steps, global-norm clip 10\n";
     s += &format!(
         "- wall time of this invocation: {:.1} min on {} threads\n",
         wall_s / 60.0,
