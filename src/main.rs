@@ -103,7 +103,8 @@ enum Command {
         /// Model profile: cpu or paper.
         #[arg(long, default_value = "cpu")]
         profile: String,
-        #[arg(long, default_value_t = 3000)]
+        /// Optimizer steps (the shipped single_lidar used the default 2000).
+        #[arg(long, default_value_t = 2000)]
         steps: u64,
         #[arg(long, default_value_t = 4)]
         batch: usize,

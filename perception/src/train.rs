@@ -40,7 +40,7 @@ pub struct TrainSpec {
 impl Default for TrainSpec {
     fn default() -> Self {
         TrainSpec {
-            steps: 3000,
+            steps: 2000,
             batch: 4,
             lr: 2e-3,
             weight_decay: 1e-2,
