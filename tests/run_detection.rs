@@ -56,6 +56,43 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
     assert_eq!(e["ap"]["num_gt"], single["detection"]["ap"]["num_gt"]);
     let dets = json(&tmp.path().join("early/detections.json"));
     assert_eq!(dets.as_array().unwrap().len(), 4);
+    // At the default rate the RSU's 1 MB clouds miss the 100 ms deadline, so
+    // they are not fused and early fusion scores what the ego alone does.
+    assert_eq!(early["ledger"]["per_link"]["rsu"]["late"], 4);
+    assert_eq!(early["detection"]["ap"], single["detection"]["ap"]);
+    // A fast link delivers them in time: early fusion then sees the RSU's
+    // points and matches the single-process early evaluation.
+    let fast = run(
+        &tmp.path().join("fast"),
+        "early",
+        &["--set", "channel.default.rate_mbps=2000"],
+    );
+    assert_eq!(fast["ledger"]["per_link"]["rsu"]["delivered"], 4);
+    let ev = tmp.path().join("eval_early");
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "early",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--frames",
+        "0..4",
+        "--pictures",
+        "0",
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = json(&ev.join("report.json"));
+    let (a, b) = (
+        e["ap"]["ap50"].as_f64().unwrap(),
+        fast["detection"]["ap"]["ap50"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 0.02, "eval {a} vs run {b}");
+    assert_ne!(
+        fast["detection"]["ap"], single["detection"]["ap"],
+        "the RSU's points changed the result"
+    );
 
     // A link that loses everything: early fusion falls back to the ego's own
     // points, so it scores exactly what single_lidar does.

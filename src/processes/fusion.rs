@@ -146,7 +146,10 @@ impl FusionState {
             for (s, fate) in done.fates.iter().enumerate() {
                 let (bev_cells, points) = match self.messages.remove(&(s, done.frame)) {
                     Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
+                        // Only messages that arrived by the deadline are fused:
+                        // late ones are in the ledger but came after the frame was due.
                         if self.detector.is_some()
+                            && fate == &Some(Fate::Delivered)
                             && let Some(points) = decode_points(&m)
                         {
                             received.push(Received {
