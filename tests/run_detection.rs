@@ -56,7 +56,7 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
     assert_eq!(e["ap"]["num_gt"], single["detection"]["ap"]["num_gt"]);
     let dets = json(&tmp.path().join("early/detections.json"));
     assert_eq!(dets.as_array().unwrap().len(), 4);
-    // At the default rate the RSU's 1 MB clouds miss the 100 ms deadline, so
+    // At the default 27 Mb/s the RSU's ~0.5 MB clouds miss the 100 ms deadline, so
     // they are not fused and early fusion scores what the ego alone does.
     assert_eq!(early["ledger"]["per_link"]["rsu"]["late"], 4);
     assert_eq!(early["detection"]["ap"], single["detection"]["ap"]);
