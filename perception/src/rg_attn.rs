@@ -151,6 +151,31 @@ impl SectorGeometry {
     }
 }
 
+/// Set_{ik->j} resolved against one BEV grid: the GridSectorSample and
+/// GridSectorInverse samplers and the sector mask, built once per geometry
+/// and reused by every forward pass.
+#[derive(Debug, Clone)]
+pub struct SectorSamplers {
+    pub geometry: SectorGeometry,
+    forward: BilinearSampler,
+    inverse: BilinearSampler,
+    /// [H*W, 1]: 1 for BEV cells inside the sector.
+    mask: Tensor,
+}
+
+impl SectorSamplers {
+    pub fn new(geometry: SectorGeometry, bev: &BevGeometry, dev: &Device) -> Result<SectorSamplers> {
+        let forward = geometry.forward_sampler(bev, dev)?;
+        let (inverse, mask) = geometry.inverse_sampler(bev, dev)?;
+        Ok(SectorSamplers {
+            geometry,
+            forward,
+            inverse,
+            mask,
+        })
+    }
+}
+
 /// Camera position of a sector's apex, for callers holding an agent pose chain.
 pub fn optical_to_target(target_from_agent: &Isometry3<f64>, optical_to_agent: &Isometry3<f64>) -> Isometry3<f64> {
     target_from_agent * optical_to_agent
@@ -273,23 +298,24 @@ impl RgAttn {
         }
     }
 
-    /// Fuses one camera into F_bev [B, C1, H1, W1] with F_cam [B, C2, H2, W2]:
+    /// Fuses one camera into F_bev [B, C1, H1, W1] (on the grid `sector` was
+    /// built for) with F_cam [B, C2, H2, W2]:
     /// returns the residual term (zero outside the sector). `drop` is a
     /// seeded source of dropout masks during training (None: no dropout).
     pub fn fuse(
         &self,
         fbev: &Tensor,
         fcam: &Tensor,
-        geom: &SectorGeometry,
-        bev: &BevGeometry,
+        sector: &SectorSamplers,
         drop: Option<&mut DropoutMask>,
     ) -> Result<Tensor> {
         let dev = fbev.device();
+        let geom = &sector.geometry;
         let (b, c1, hh, ww) = fbev.dims4()?;
         let (_, c2, h2, w2) = fcam.dims4()?;
         let h = self.h;
         // GridSectorSample -> tokens [B * W2, h, C1].
-        let fsub = geom.forward_sampler(bev, dev)?.sample_nchw(fbev)?; // [B, C1, h * W2]
+        let fsub = sector.forward.sample_nchw(fbev)?; // [B, C1, h * W2]
         let bev_tok = fsub
             .reshape((b, c1, h, w2))?
             .permute((0, 3, 2, 1))?
@@ -331,9 +357,8 @@ impl RgAttn {
             .permute((0, 2, 1, 3))?
             .contiguous()?
             .reshape((b, h * w2, c1))?;
-        let (inv, mask) = geom.inverse_sampler(bev, dev)?;
         let per: Vec<Tensor> = (0..b)
-            .map(|i| inv.sample_flat(&polar.get(i)?)?.broadcast_mul(&mask))
+            .map(|i| sector.inverse.sample_flat(&polar.get(i)?)?.broadcast_mul(&sector.mask))
             .collect::<Result<_>>()?;
         Tensor::stack(&per, 0)?
             .reshape((b, hh, ww, c1))?
@@ -540,7 +565,8 @@ mod tests {
                 candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 16, 16, 32), &dev).unwrap()).unwrap();
             let fcam = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 4, 6, 10), &dev).unwrap()).unwrap();
             let s = SectorGeometry::new(&camera(0.0, 0.0, 0.0), 10, 16, 14.3);
-            let res = m.fuse(fbev.as_tensor(), fcam.as_tensor(), &s, &g, None).unwrap();
+            let sector = SectorSamplers::new(s, &g, &dev).unwrap();
+            let res = m.fuse(fbev.as_tensor(), fcam.as_tensor(), &sector, None).unwrap();
             assert_eq!(res.dims(), &[2, 16, 16, 32]);
             // Behind the camera (x < 0) nothing is added.
             let behind = res
