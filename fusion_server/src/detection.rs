@@ -64,24 +64,8 @@ impl FrameDetector {
             .as_ref()
             .map(PathBuf::from)
             .unwrap_or_else(|| weights_default.to_path_buf());
-        let fail = |source| DetectionError::Weights {
-            path: path.clone(),
-            source,
-        };
-        let file = perception::weights::read(&path).map_err(fail)?;
-        let profile = file.metadata.get("profile").cloned().unwrap_or_else(|| "cpu".into());
-        let cfg = perception::config::ModelConfig::by_name(&profile).ok_or_else(|| {
-            fail(perception::error::PerceptionError::Config(format!(
-                "unknown profile `{profile}`"
-            )))
-        })?;
-        let vars = candle_nn::VarMap::new();
-        let det = LidarDetector::new(
-            &cfg,
-            candle_nn::VarBuilder::from_varmap(&vars, candle_core::DType::F32, &candle_core::Device::Cpu),
-        )?;
-        perception::weights::load_into(&vars, &file, &path, &[("arch", "single_lidar"), ("profile", &profile)])
-            .map_err(fail)?;
+        let det =
+            LidarDetector::load(&path, "single_lidar").map_err(|source| DetectionError::Weights { path, source })?;
         Ok(Some(FrameDetector {
             arch: scenario.model.detector,
             det,
@@ -142,10 +126,6 @@ impl FrameDetector {
     }
 
     pub fn arch(&self) -> &'static str {
-        match self.arch {
-            DetectorArch::None => "none",
-            DetectorArch::SingleLidar => "single_lidar",
-            DetectorArch::Early => "early",
-        }
+        self.arch.name()
     }
 }

@@ -33,6 +33,24 @@ impl LidarDetector {
         })
     }
 
+    /// Builds the detector a weight file describes (profile from its
+    /// metadata) and fills it, checking that the file is for `arch`.
+    pub fn load(path: &std::path::Path, arch: &str) -> crate::error::Result<LidarDetector> {
+        let file = crate::weights::read(path)?;
+        let profile = file.metadata.get("profile").cloned().unwrap_or_else(|| "cpu".into());
+        let cfg = ModelConfig::by_name(&profile).ok_or_else(|| crate::error::PerceptionError::WeightsFormat {
+            path: path.to_path_buf(),
+            reason: format!("unknown profile `{profile}` in the metadata"),
+        })?;
+        let vars = candle_nn::VarMap::new();
+        let det = LidarDetector::new(
+            &cfg,
+            VarBuilder::from_varmap(&vars, candle_core::DType::F32, &Device::Cpu),
+        )?;
+        crate::weights::load_into(&vars, &file, path, &[("arch", arch), ("profile", &profile)])?;
+        Ok(det)
+    }
+
     pub fn anchors(&self) -> &[Box3] {
         &self.anchors
     }

@@ -4,8 +4,6 @@
 //! ego frame) and `bev_*.png` pictures of predictions against GT.
 
 use anyhow::{Context, Result, bail};
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 use perception::boxes::Box3;
 use perception::config::ModelConfig;
@@ -48,14 +46,7 @@ pub fn default_weights(arch: &str) -> PathBuf {
 
 /// Loads a detector from a weight file, checking arch and profile.
 pub fn load_detector(arch: &str, path: &Path) -> Result<LidarDetector> {
-    let file = perception::weights::read(path)?;
-    let profile = file.metadata.get("profile").cloned().unwrap_or_else(|| "cpu".into());
-    let cfg = ModelConfig::by_name(&profile)
-        .with_context(|| format!("{}: unknown profile `{profile}` in the metadata", path.display()))?;
-    let vars = VarMap::new();
-    let det = LidarDetector::new(&cfg, VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))?;
-    perception::weights::load_into(&vars, &file, path, &[("arch", arch), ("profile", &profile)])?;
-    Ok(det)
+    Ok(LidarDetector::load(path, arch)?)
 }
 
 /// Runs the evaluation; returns the report JSON.

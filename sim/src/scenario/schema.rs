@@ -223,6 +223,17 @@ pub enum DetectorArch {
     Early,
 }
 
+impl DetectorArch {
+    /// The name as written in scenario files.
+    pub fn name(self) -> &'static str {
+        match self {
+            DetectorArch::None => "none",
+            DetectorArch::SingleLidar => "single_lidar",
+            DetectorArch::Early => "early",
+        }
+    }
+}
+
 /// Model settings. The perception issues add fields here.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

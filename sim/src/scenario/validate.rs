@@ -139,11 +139,7 @@ pub fn validate(s: &Scenario) -> Check {
     if s.model.detector != DetectorArch::None && !s.model.share.contains(&PayloadKind::RawPoints) {
         return Err(fail(
             "model.detector",
-            match s.model.detector {
-                DetectorArch::None => "none",
-                DetectorArch::SingleLidar => "single_lidar",
-                DetectorArch::Early => "early",
-            },
+            s.model.detector.name(),
             "needs \"raw_points\" in model.share (the detector runs on points)",
         ));
     }
