@@ -85,6 +85,44 @@ impl UpBnRelu {
     }
 }
 
+/// A pyramid level brought to the first level's resolution with `cout`
+/// channels: a 1x1 conv when it is already there, learned upsampling otherwise.
+#[derive(Debug, Clone)]
+pub enum LevelUp {
+    Same(ConvBnRelu),
+    Up(UpBnRelu),
+}
+
+impl LevelUp {
+    pub fn new(cin: usize, cout: usize, factor: usize, vb: VarBuilder) -> Result<LevelUp> {
+        Ok(if factor == 1 {
+            LevelUp::Same(ConvBnRelu::new(cin, cout, 1, 1, vb)?)
+        } else {
+            LevelUp::Up(UpBnRelu::new(cin, cout, factor, vb)?)
+        })
+    }
+
+    /// One `LevelUp` per level, named `up<i>`, from the levels' strides.
+    pub fn for_levels(levels: &[crate::config::LevelSpec], cout: usize, vb: &VarBuilder) -> Result<Vec<LevelUp>> {
+        let mut total = 1;
+        levels
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                total *= l.stride;
+                LevelUp::new(l.channels, cout, total / levels[0].stride, vb.pp(format!("up{i}")))
+            })
+            .collect()
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        match self {
+            LevelUp::Same(c) => c.forward_t(x, train),
+            LevelUp::Up(c) => c.forward_t(x, train),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

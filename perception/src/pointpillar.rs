@@ -4,7 +4,7 @@
 //! concatenated into F_bev [B, C1, H1, W1].
 
 use crate::config::ModelConfig;
-use crate::layers::{ConvBnRelu, UpBnRelu};
+use crate::layers::{ConvBnRelu, LevelUp};
 use crate::pillars::{POINT_FEATURES, PillarBatch};
 use candle_core::{DType, Device, Module, ModuleT, Result, Tensor};
 use candle_nn::{BatchNorm, Linear, VarBuilder};
@@ -88,21 +88,13 @@ impl PillarFeatureNet {
 #[derive(Debug, Clone)]
 pub struct BevBackbone {
     levels: Vec<Vec<ConvBnRelu>>,
-    ups: Vec<Either>,
-}
-
-#[derive(Debug, Clone)]
-enum Either {
-    Same(ConvBnRelu),
-    Up(UpBnRelu),
+    ups: Vec<LevelUp>,
 }
 
 impl BevBackbone {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<BevBackbone> {
         let mut levels = Vec::new();
-        let mut ups = Vec::new();
         let mut cin = cfg.pfn_channels;
-        let mut total_stride = 1;
         for (i, l) in cfg.levels.iter().enumerate() {
             let vbl = vb.pp(format!("level{i}"));
             let mut convs = vec![ConvBnRelu::new(cin, l.channels, 3, l.stride, vbl.pp("conv0"))?];
@@ -116,16 +108,9 @@ impl BevBackbone {
                 )?);
             }
             levels.push(convs);
-            total_stride *= l.stride;
-            let factor = total_stride / cfg.levels[0].stride;
-            let vbu = vb.pp(format!("up{i}"));
-            ups.push(if factor == 1 {
-                Either::Same(ConvBnRelu::new(l.channels, cfg.up_channels, 1, 1, vbu)?)
-            } else {
-                Either::Up(UpBnRelu::new(l.channels, cfg.up_channels, factor, vbu)?)
-            });
             cin = l.channels;
         }
+        let ups = LevelUp::for_levels(&cfg.levels, cfg.up_channels, &vb)?;
         Ok(BevBackbone { levels, ups })
     }
 
@@ -142,10 +127,7 @@ impl BevBackbone {
         let ups = feats
             .iter()
             .zip(&self.ups)
-            .map(|(f, u)| match u {
-                Either::Same(c) => c.forward_t(f, train),
-                Either::Up(c) => c.forward_t(f, train),
-            })
+            .map(|(f, u)| u.forward_t(f, train))
             .collect::<Result<Vec<_>>>()?;
         let bev = Tensor::cat(&ups, 1)?;
         Ok((feats, bev))

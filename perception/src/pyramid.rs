@@ -7,7 +7,7 @@
 
 use crate::boxes::Box3;
 use crate::config::LevelSpec;
-use crate::layers::{ConvBnRelu, UpBnRelu};
+use crate::layers::{ConvBnRelu, LevelUp};
 use crate::sampler::BilinearSampler;
 use crate::warp::{BevGeometry, warp};
 use candle_core::{Module, Result, Tensor};
@@ -16,17 +16,11 @@ use candle_nn::{Linear, VarBuilder};
 /// Occupancy supervision weights per level (the reference's).
 pub const OCCUPANCY_WEIGHTS: [f64; 3] = [0.4, 0.2, 0.1];
 
-#[derive(Debug, Clone)]
-enum Up {
-    Same(ConvBnRelu),
-    Up(UpBnRelu),
-}
-
 /// The fusion module (its per-agent encoder is the detector's backbone).
 #[derive(Debug, Clone)]
 pub struct PyramidFusion {
     occ: Vec<Linear>,
-    ups: Vec<Up>,
+    ups: Vec<LevelUp>,
     shrink: ConvBnRelu,
 }
 
@@ -35,23 +29,14 @@ pub type OccupancyLogits = Vec<Vec<Tensor>>;
 
 impl PyramidFusion {
     pub fn new(levels: &[LevelSpec], up_channels: usize, out_channels: usize, vb: VarBuilder) -> Result<PyramidFusion> {
-        let mut occ = Vec::new();
-        let mut ups = Vec::new();
-        let mut total = 1;
-        for (i, l) in levels.iter().enumerate() {
-            occ.push(candle_nn::linear(l.channels, 1, vb.pp(format!("occ{i}")))?);
-            total *= l.stride;
-            let factor = total / levels[0].stride;
-            let v = vb.pp(format!("up{i}"));
-            ups.push(if factor == 1 {
-                Up::Same(ConvBnRelu::new(l.channels, up_channels, 1, 1, v)?)
-            } else {
-                Up::Up(UpBnRelu::new(l.channels, up_channels, factor, v)?)
-            });
-        }
+        let occ = levels
+            .iter()
+            .enumerate()
+            .map(|(i, l)| candle_nn::linear(l.channels, 1, vb.pp(format!("occ{i}"))))
+            .collect::<Result<Vec<_>>>()?;
         Ok(PyramidFusion {
             occ,
-            ups,
+            ups: LevelUp::for_levels(levels, up_channels, &vb)?,
             shrink: ConvBnRelu::new(up_channels * levels.len(), out_channels, 3, 1, vb.pp("shrink"))?,
         })
     }
@@ -110,10 +95,7 @@ impl PyramidFusion {
         let ups = fused_levels
             .iter()
             .zip(&self.ups)
-            .map(|(f, u)| match u {
-                Up::Same(c) => c.forward_t(f, train),
-                Up::Up(c) => c.forward_t(f, train),
-            })
+            .map(|(f, u)| u.forward_t(f, train))
             .collect::<Result<Vec<_>>>()?;
         Ok((self.shrink.forward_t(&Tensor::cat(&ups, 1)?, train)?, logits))
     }

@@ -98,7 +98,7 @@ pub fn detector(scenario: &Path, frames: u64, weights: Option<&Path>) -> Result<
     Ok(json!({
         "profile": det.cfg.profile,
         "frames": clouds.len(),
-        "threads": rayon_threads(),
+        "threads": super::train::rayon_threads(),
         "points_per_frame_median": med(&clouds.iter().map(|c| c.len() as f64).collect::<Vec<_>>()),
         "pillarise_ms": summary(pill),
         "forward_ms": summary(fwd),
@@ -118,11 +118,4 @@ fn summary(mut v: Vec<f64>) -> Value {
             .copied()
     };
     json!({ "n": v.len(), "p50_ms": at(0.5), "p95_ms": at(0.95), "max_ms": v.last().copied() })
-}
-
-fn rayon_threads() -> usize {
-    std::env::var("RAYON_NUM_THREADS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }

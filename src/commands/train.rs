@@ -267,7 +267,8 @@ fn model_card(
     s
 }
 
-fn rayon_threads() -> usize {
+/// Threads candle's CPU kernels use (rayon's pool: RAYON_NUM_THREADS or the cores).
+pub(crate) fn rayon_threads() -> usize {
     std::env::var("RAYON_NUM_THREADS")
         .ok()
         .and_then(|v| v.parse().ok())
