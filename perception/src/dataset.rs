@@ -34,16 +34,14 @@ impl Split {
     }
 }
 
-/// The world seed of world `i` of a split (splitmix64 of base, split and index).
+/// The world seed of world `i` of a split: SplitMix64's finaliser of
+/// base, split tag and index.
 pub fn split_seed(base: u64, split: Split, i: u64) -> u64 {
     let tag: u64 = match split {
         Split::Train => 0x7472_6169_6e00_0000,
         Split::Val => 0x7661_6c00_0000_0000,
     };
-    let mut z = base ^ tag ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    sim::rng::mix64(base ^ tag ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
 /// What a dataset holds.

@@ -130,6 +130,19 @@ fn dataset_round_trips_and_splits_are_disjoint() {
     let va = tiny_dataset(&tmp.path().join("val"), Split::Val, 2, false);
     assert_eq!((tr.len(), va.len()), (3, 2));
     assert!(tr.meta.seeds.iter().all(|s| !va.meta.seeds.contains(s)));
+    // The seeds behind the shipped model's data (data/dair_like/*/meta.json).
+    assert_eq!(
+        perception::dataset::split_seed(2024, Split::Train, 0),
+        7282002693655502520
+    );
+    assert_eq!(
+        perception::dataset::split_seed(2024, Split::Train, 1),
+        12143247768044049587
+    );
+    assert_eq!(
+        perception::dataset::split_seed(2024, Split::Val, 0),
+        2931355675447088180
+    );
     let s = tr.get(0).unwrap();
     assert_eq!(s.agents.len(), 2);
     assert!(s.agents[s.ego()].points.len() > 1000);
