@@ -94,9 +94,16 @@ enum Command {
     },
     /// Train a detector; writes the weights, a checkpoint, a log and a model card.
     Train {
-        /// Architecture (single_lidar).
+        /// Architecture: single_lidar, single_lc, pyramid_lidar, ptp, coscoco, prgaf.
         #[arg(long)]
         arch: String,
+        /// Initialise the LiDAR encoder and head of a learned cooperative
+        /// arch from single_lidar weights (`none`: from scratch).
+        #[arg(long, default_value = "models/single_lidar.safetensors")]
+        init: String,
+        /// RG-Attn positional encoding: none, learnable, depth_height.
+        #[arg(long, default_value = "learnable")]
+        pe: String,
         /// Scenario whose family the data comes from.
         #[arg(long)]
         scenario: PathBuf,
@@ -115,7 +122,8 @@ enum Command {
         /// Resume from a checkpoint written by an earlier run (OUT with extension .ckpt.safetensors).
         #[arg(long)]
         resume: Option<PathBuf>,
-        /// Training dataset directory (default data/<family>/train, built when missing).
+        /// Training dataset directory (default data/<family>/train, or train_img
+        /// for camera archs; built when missing).
         #[arg(long)]
         data: Option<PathBuf>,
         /// Validation dataset directory (default data/<family>/val, built when missing).
@@ -312,6 +320,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Train {
             arch,
+            init,
+            pe,
             scenario,
             profile,
             steps,
@@ -328,6 +338,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         } => {
             let args = v2x::commands::train::TrainArgs {
                 arch,
+                init: (init != "none").then(|| PathBuf::from(init)),
+                pe,
                 scenario,
                 profile,
                 steps,

@@ -4,11 +4,14 @@
 
 pub mod anchors;
 pub mod ap;
+pub mod architectures;
 pub mod augment;
 pub mod boxes;
 pub mod camera;
 pub mod config;
 pub mod coop;
+pub mod coop_input;
+pub mod coop_train;
 pub mod dataset;
 pub mod detector;
 pub mod error;

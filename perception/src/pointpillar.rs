@@ -92,7 +92,17 @@ pub struct BevBackbone {
 }
 
 impl BevBackbone {
+    /// Levels plus the upsample-and-concatenate neck (single-agent models).
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<BevBackbone> {
+        let mut b = Self::encoder(cfg, vb.clone())?;
+        b.ups = LevelUp::for_levels(&cfg.levels, cfg.up_channels, &vb)?;
+        Ok(b)
+    }
+
+    /// The strided levels only: the per-agent encoder of the pyramid
+    /// architectures, whose neck runs after fusion (same variable names as
+    /// [`BevBackbone::new`], so single-agent weights initialise it).
+    pub fn encoder(cfg: &ModelConfig, vb: VarBuilder) -> Result<BevBackbone> {
         let mut levels = Vec::new();
         let mut cin = cfg.pfn_channels;
         for (i, l) in cfg.levels.iter().enumerate() {
@@ -110,26 +120,47 @@ impl BevBackbone {
             levels.push(convs);
             cin = l.channels;
         }
-        let ups = LevelUp::for_levels(&cfg.levels, cfg.up_channels, &vb)?;
-        Ok(BevBackbone { levels, ups })
+        Ok(BevBackbone {
+            levels,
+            ups: Vec::new(),
+        })
     }
 
-    /// The per-level features (before upsampling) and F_bev.
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<(Vec<Tensor>, Tensor)> {
-        let mut feats = Vec::new();
+    pub fn num_levels(&self) -> usize {
+        self.levels.len()
+    }
+
+    /// Level `i` alone: its input is level i-1's output (the PFN canvas for 0).
+    pub fn level_t(&self, i: usize, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut x = x.clone();
-        for convs in &self.levels {
-            for c in convs {
-                x = c.forward_t(&x, train)?;
-            }
-            feats.push(x.clone());
+        for c in &self.levels[i] {
+            x = c.forward_t(&x, train)?;
+        }
+        Ok(x)
+    }
+
+    /// The neck: every level upsampled to level 0's resolution, concatenated.
+    pub fn neck_t(&self, feats: &[Tensor], train: bool) -> Result<Tensor> {
+        if self.ups.is_empty() {
+            candle_core::bail!("this backbone was built as an encoder only (no neck)");
         }
         let ups = feats
             .iter()
             .zip(&self.ups)
             .map(|(f, u)| u.forward_t(f, train))
             .collect::<Result<Vec<_>>>()?;
-        let bev = Tensor::cat(&ups, 1)?;
+        Tensor::cat(&ups, 1)
+    }
+
+    /// The per-level features (before upsampling) and F_bev.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<(Vec<Tensor>, Tensor)> {
+        let mut feats: Vec<Tensor> = Vec::new();
+        for i in 0..self.levels.len() {
+            let input = feats.last().unwrap_or(x);
+            let y = self.level_t(i, input, train)?;
+            feats.push(y);
+        }
+        let bev = self.neck_t(&feats, train)?;
         Ok((feats, bev))
     }
 }

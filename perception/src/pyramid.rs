@@ -29,10 +29,17 @@ pub type OccupancyLogits = Vec<Vec<Tensor>>;
 
 impl PyramidFusion {
     pub fn new(levels: &[LevelSpec], up_channels: usize, out_channels: usize, vb: VarBuilder) -> Result<PyramidFusion> {
+        // Occupancy bias starts at a 1% foreground prior, as focal training expects.
+        let prior = -((1.0f64 - 0.01) / 0.01).ln();
         let occ = levels
             .iter()
             .enumerate()
-            .map(|(i, l)| candle_nn::linear(l.channels, 1, vb.pp(format!("occ{i}"))))
+            .map(|(i, l)| {
+                let v = vb.pp(format!("occ{i}"));
+                let w = v.get_with_hints((1, l.channels), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+                let b = v.get_with_hints(1, "bias", candle_nn::Init::Const(prior))?;
+                Ok(Linear::new(w, Some(b)))
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(PyramidFusion {
             occ,

@@ -196,6 +196,26 @@ pub enum PositionalEncoding {
     DepthHeight,
 }
 
+impl PositionalEncoding {
+    pub const ALL: [PositionalEncoding; 3] = [
+        PositionalEncoding::None,
+        PositionalEncoding::Learnable,
+        PositionalEncoding::DepthHeight,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            PositionalEncoding::None => "none",
+            PositionalEncoding::Learnable => "learnable",
+            PositionalEncoding::DepthHeight => "depth_height",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<PositionalEncoding> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+}
+
 /// Sinusoidal features of values in [0, 1]: [n, 2 * freqs].
 fn sinusoids(values: &[f64], freqs: usize, dev: &Device) -> Result<Tensor> {
     let mut v = Vec::with_capacity(values.len() * 2 * freqs);
@@ -368,7 +388,7 @@ impl RgAttn {
 }
 
 /// A dropout mask source from a seeded RNG: keep with probability 1 - p, scaled by 1 / (1 - p).
-pub fn seeded_dropout(p: f64, seed: u64, dev: &Device) -> impl FnMut(&[usize]) -> Result<Tensor> {
+pub fn seeded_dropout(p: f64, seed: u64, dev: &Device) -> impl FnMut(&[usize]) -> Result<Tensor> + use<> {
     let mut local = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let dev = dev.clone();
     move |dims: &[usize]| {

@@ -61,6 +61,8 @@ pub enum TrainEvent {
         step: u64,
         loss: f64,
         parts: LossParts,
+        /// Further named terms (occupancy, column loss, ...).
+        aux: Vec<(&'static str, f64)>,
         grad_norm: f64,
         lr: f64,
     },
@@ -127,12 +129,17 @@ pub fn validate(det: &LidarDetector, val: &Dataset, n: usize) -> Result<Vec<Fram
 
 /// Metadata stored in weight files and checkpoints.
 pub fn metadata(arch: &str, det: &LidarDetector, step: u64) -> BTreeMap<String, String> {
+    metadata_for(arch, &det.cfg, step)
+}
+
+/// Metadata of any model on `cfg`.
+pub fn metadata_for(arch: &str, cfg: &crate::config::ModelConfig, step: u64) -> BTreeMap<String, String> {
     BTreeMap::from([
         ("arch".to_string(), arch.to_string()),
-        ("profile".to_string(), det.cfg.profile.clone()),
+        ("profile".to_string(), cfg.profile.clone()),
         (
             "config".to_string(),
-            serde_json::to_string(&det.cfg).expect("config serialises"),
+            serde_json::to_string(cfg).expect("config serialises"),
         ),
         ("step".to_string(), step.to_string()),
     ])
@@ -141,6 +148,28 @@ pub fn metadata(arch: &str, det: &LidarDetector, step: u64) -> BTreeMap<String, 
 /// The checkpoint path beside the output weights.
 pub fn checkpoint_path(out: &Path) -> PathBuf {
     out.with_extension("ckpt.safetensors")
+}
+
+/// What one training step computed.
+pub struct StepLoss {
+    pub loss: candle_core::Tensor,
+    pub parts: LossParts,
+    /// Further named loss terms or statistics, for the log.
+    pub aux: Vec<(&'static str, f64)>,
+}
+
+/// A model the generic loop trains: its loss on a batch of sample indices
+/// (with the step, for seeded augmentation), its validation frames and the
+/// metadata its files carry.
+pub struct Trainee<'a> {
+    pub vars: &'a VarMap,
+    /// Training samples (for the data order).
+    pub len: usize,
+    pub loss: &'a dyn Fn(u64, &[usize]) -> Result<StepLoss>,
+    pub validate: &'a dyn Fn() -> Result<Vec<FrameDetections>>,
+    pub metadata: &'a dyn Fn(u64) -> BTreeMap<String, String>,
+    /// Metadata a resumed checkpoint must carry (arch, profile, ...).
+    pub expect: &'a [(&'static str, &'a str)],
 }
 
 /// Trains `det` (whose variables live in `vars`) on `train`, starting from
@@ -155,7 +184,7 @@ pub fn train_lidar(
     spec: &TrainSpec,
     out: &Path,
     resume: Option<&Path>,
-    mut on_event: impl FnMut(&TrainEvent),
+    on_event: impl FnMut(&TrainEvent),
 ) -> Result<Vec<FrameDetections>> {
     if train.is_empty() {
         return Err(PerceptionError::Dataset {
@@ -163,6 +192,57 @@ pub fn train_lidar(
             reason: "the training set is empty".into(),
         });
     }
+    let loss = |step: u64, idx: &[usize]| -> Result<StepLoss> {
+        let mut clouds = Vec::with_capacity(idx.len());
+        let mut gts: Vec<Vec<Box3>> = Vec::with_capacity(idx.len());
+        for (k, &i) in idx.iter().enumerate() {
+            let s = train.get(i)?;
+            let mut ego = s.agents[s.ego()].clone();
+            let aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
+            aug.points(&mut ego.points);
+            for g in &mut ego.gt {
+                g.bbox = aug.bbox(&g.bbox);
+            }
+            gts.push(train_gt(&ego, &det.cfg.grid));
+            clouds.push(ego.points);
+        }
+        let refs: Vec<&[[f32; 4]]> = clouds.iter().map(|c| c.as_slice()).collect();
+        let (loss, parts) = det.loss(&refs, &gts)?;
+        Ok(StepLoss {
+            loss,
+            parts,
+            aux: Vec::new(),
+        })
+    };
+    let validate_fn = || validate(det, val, spec.val_samples);
+    let meta = |step: u64| metadata(arch, det, step);
+    let t = Trainee {
+        vars,
+        len: train.len(),
+        loss: &loss,
+        validate: &validate_fn,
+        metadata: &meta,
+        expect: &[("arch", arch), ("profile", &det.cfg.profile)],
+    };
+    train_loop(&t, spec, out, resume, on_event)
+}
+
+/// The augmentation RNG of sample `k` of step `step`.
+pub fn augment_rng(seed: u64, step: u64, k: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ (step << 8) ^ k as u64 ^ 0xA5A5_0000_0000)
+}
+
+/// The loop every model trains with: AdamW over the trainable variables,
+/// the warm-up + step schedule, clipping, checkpoints, validation, and the
+/// final weights at `out`.
+pub fn train_loop(
+    t: &Trainee,
+    spec: &TrainSpec,
+    out: &Path,
+    resume: Option<&Path>,
+    mut on_event: impl FnMut(&TrainEvent),
+) -> Result<Vec<FrameDetections>> {
+    let vars = t.vars;
     let mut opt = AdamW::new(
         trainable(vars),
         AdamWConfig {
@@ -174,7 +254,7 @@ pub fn train_lidar(
     let mut start = 0;
     if let Some(ck) = resume {
         let file = weights::read(ck)?;
-        weights::load_into(vars, &file, ck, &[("arch", arch), ("profile", &det.cfg.profile)])?;
+        weights::load_into(vars, &file, ck, t.expect)?;
         let step: u64 =
             file.metadata
                 .get("step")
@@ -194,24 +274,18 @@ pub fn train_lidar(
         total: spec.steps,
     };
     let ckpt = checkpoint_path(out);
-    for step in start..spec.steps {
-        let idx = batch_indices(train.len(), spec.batch, spec.seed, step);
-        let mut clouds = Vec::with_capacity(spec.batch);
-        let mut gts: Vec<Vec<Box3>> = Vec::with_capacity(spec.batch);
-        for (k, &i) in idx.iter().enumerate() {
-            let s = train.get(i)?;
-            let mut ego = s.agents[s.ego()].clone();
-            let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ (step << 8) ^ k as u64 ^ 0xA5A5_0000_0000);
-            let aug = Augment::draw(&spec.augment, &mut rng);
-            aug.points(&mut ego.points);
-            for g in &mut ego.gt {
-                g.bbox = aug.bbox(&g.bbox);
-            }
-            gts.push(train_gt(&ego, &det.cfg.grid));
-            clouds.push(ego.points);
+    let score_val = |frames: &[FrameDetections], step: u64| {
+        let e = score(frames);
+        TrainEvent::Validation {
+            step,
+            ap30: e.ap30,
+            ap50: e.ap50,
+            ap70: e.ap70,
         }
-        let refs: Vec<&[[f32; 4]]> = clouds.iter().map(|c| c.as_slice()).collect();
-        let (loss, parts) = det.loss(&refs, &gts)?;
+    };
+    for step in start..spec.steps {
+        let idx = batch_indices(t.len, spec.batch, spec.seed, step);
+        let StepLoss { loss, parts, aux } = (t.loss)(step, &idx)?;
         let loss_v = loss.to_scalar::<f32>()? as f64;
         let mut grads = loss.backward()?;
         let grad_norm = clip_grad_norm(&opt, &mut grads, spec.max_grad_norm)?;
@@ -223,36 +297,25 @@ pub fn train_lidar(
             step: step + 1,
             loss: loss_v,
             parts,
+            aux,
             grad_norm,
             lr,
         });
         let done = step + 1;
         if spec.checkpoint_every > 0 && done % spec.checkpoint_every == 0 && done < spec.steps {
-            weights::save(vars, &opt.state(), &metadata(arch, det, done), &ckpt)?;
+            weights::save(vars, &opt.state(), &(t.metadata)(done), &ckpt)?;
             on_event(&TrainEvent::Checkpoint {
                 step: done,
                 path: ckpt.clone(),
             });
         }
         if spec.val_every > 0 && done % spec.val_every == 0 && done < spec.steps {
-            let e = score(&validate(det, val, spec.val_samples)?);
-            on_event(&TrainEvent::Validation {
-                step: done,
-                ap30: e.ap30,
-                ap50: e.ap50,
-                ap70: e.ap70,
-            });
+            on_event(&score_val(&(t.validate)()?, done));
         }
     }
-    weights::save(vars, &BTreeMap::new(), &metadata(arch, det, spec.steps), out)?;
-    weights::save(vars, &opt.state(), &metadata(arch, det, spec.steps), &ckpt)?;
-    let frames = validate(det, val, spec.val_samples)?;
-    let e = score(&frames);
-    on_event(&TrainEvent::Validation {
-        step: spec.steps,
-        ap30: e.ap30,
-        ap50: e.ap50,
-        ap70: e.ap70,
-    });
+    weights::save(vars, &BTreeMap::new(), &(t.metadata)(spec.steps), out)?;
+    weights::save(vars, &opt.state(), &(t.metadata)(spec.steps), &ckpt)?;
+    let frames = (t.validate)()?;
+    on_event(&score_val(&frames, spec.steps));
     Ok(frames)
 }

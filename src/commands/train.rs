@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Architectures `v2x train` knows.
-pub const ARCHS: &[&str] = &["single_lidar"];
+pub const ARCHS: &[&str] = &["single_lidar", "single_lc", "pyramid_lidar", "ptp", "coscoco", "prgaf"];
 
 /// The scenario family name: the file stem (e.g. `dair_like`).
 pub fn family(scenario: &Path) -> String {
@@ -69,6 +69,9 @@ pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, 
 #[derive(Debug, Clone)]
 pub struct TrainArgs {
     pub arch: String,
+    /// single_lidar weights the cooperative archs start from.
+    pub init: Option<PathBuf>,
+    pub pe: String,
     pub scenario: PathBuf,
     pub profile: String,
     pub steps: u64,
@@ -96,20 +99,35 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let cfg = ModelConfig::by_name(&args.profile)
         .with_context(|| format!("--profile {}: unknown profile (cpu or paper)", args.profile))?;
     let fam = family(&args.scenario);
+    let coop = perception::architectures::CoopArch::parse(&args.arch);
+    let images = coop.is_some_and(|a| a.uses_cameras());
+    let suffix = if images { "_img" } else { "" };
     let data = args
         .data
         .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/train")));
+        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/train{suffix}")));
     let val_dir = args
         .val
         .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val")));
-    let train_ds = open_or_build(&args.scenario, &data, Split::Train, args.train_samples, false)?;
-    let val_ds = open_or_build(&args.scenario, &val_dir, Split::Val, args.val_samples, false)?;
+        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val{suffix}")));
+    let pe = perception::rg_attn::PositionalEncoding::parse(&args.pe).with_context(|| {
+        format!(
+            "--pe {}: unknown positional encoding (none, learnable, depth_height)",
+            args.pe
+        )
+    })?;
+    if let Some(init) = args.init.as_ref().filter(|_| coop.is_some())
+        && !init.exists()
+    {
+        bail!(
+            "--init {}: no such weight file (train single_lidar first, or pass --init none)",
+            init.display()
+        );
+    }
+    let train_ds = open_or_build(&args.scenario, &data, Split::Train, args.train_samples, images)?;
+    let val_ds = open_or_build(&args.scenario, &val_dir, Split::Val, args.val_samples, images)?;
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
-    let det = LidarDetector::new(&cfg, vb)?;
-    perception::init::seeded_init(&vars, args.seed)?;
     let spec = TrainSpec {
         steps: args.steps,
         batch: args.batch,
@@ -118,6 +136,26 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         val_every: args.val_every,
         val_samples: args.val_samples,
         ..TrainSpec::default()
+    };
+    enum Model {
+        Lidar(LidarDetector),
+        Coop(perception::architectures::CoopDetector),
+    }
+    let model = match coop {
+        None => {
+            let det = LidarDetector::new(&cfg, vb)?;
+            perception::init::seeded_init(&vars, args.seed)?;
+            Model::Lidar(det)
+        }
+        Some(arch) => {
+            let m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
+            perception::init::seeded_init(&vars, args.seed)?;
+            if let Some(init) = &args.init {
+                let n = perception::coop_train::init_from_single_lidar(&m, &vars, init)?;
+                println!("initialised {n} tensors from {}", init.display());
+            }
+            Model::Coop(m)
+        }
     };
     let bar = ProgressBar::new(args.steps).with_style(
         ProgressStyle::with_template("[{elapsed_precise}] [{bar:30}] {pos}/{len} {msg}")
@@ -137,54 +175,73 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let mut smooth: Option<f64> = None;
     let mut validations = Vec::new();
     let first_step = std::cell::Cell::new(None::<u64>);
-    let frames = train_lidar(
-        &args.arch,
-        &det,
-        &vars,
-        &train_ds,
-        &val_ds,
-        &spec,
-        &args.out,
-        args.resume.as_deref(),
-        |ev| {
-            use std::io::Write;
-            let line = match ev {
-                TrainEvent::Step {
-                    step,
-                    loss,
-                    parts,
-                    grad_norm,
-                    lr,
-                } => {
-                    if first_step.get().is_none() {
-                        first_step.set(Some(*step - 1));
-                        bar.set_position(*step - 1);
-                        bar.reset_elapsed();
-                    }
-                    smooth = Some(smooth.map_or(*loss, |s| 0.98 * s + 0.02 * loss));
-                    let done = step - first_step.get().unwrap_or(0);
-                    let rate = done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-                    bar.set_position(*step);
-                    bar.set_message(format!(
-                        "loss {:.3} (cls {:.3} reg {:.3} dir {:.3}) {rate:.2} steps/s",
-                        smooth.unwrap_or(*loss),
-                        parts.cls,
-                        parts.reg,
-                        parts.dir
-                    ));
-                    serde_json::json!({"step": step, "loss": loss, "cls": parts.cls, "reg": parts.reg, "dir": parts.dir,
-                        "positives": parts.positives, "grad_norm": grad_norm, "lr": lr, "elapsed_s": t0.elapsed().as_secs_f64()})
+    let on_event = |ev: &TrainEvent| {
+        use std::io::Write;
+        let line = match ev {
+            TrainEvent::Step {
+                step,
+                loss,
+                parts,
+                aux,
+                grad_norm,
+                lr,
+            } => {
+                if first_step.get().is_none() {
+                    first_step.set(Some(*step - 1));
+                    bar.set_position(*step - 1);
+                    bar.reset_elapsed();
                 }
-                TrainEvent::Validation { step, ap30, ap50, ap70 } => {
-                    bar.println(format!("step {step}: val AP30 {ap30:.3} AP50 {ap50:.3} AP70 {ap70:.3}"));
-                    validations.push((*step, *ap30, *ap50, *ap70));
-                    serde_json::json!({"step": step, "val_ap30": ap30, "val_ap50": ap50, "val_ap70": ap70})
+                smooth = Some(smooth.map_or(*loss, |s| 0.98 * s + 0.02 * loss));
+                let done = step - first_step.get().unwrap_or(0);
+                let rate = done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+                bar.set_position(*step);
+                let extra: String = aux.iter().map(|(k, v)| format!(" {k} {v:.3}")).collect();
+                bar.set_message(format!(
+                    "loss {:.3} (cls {:.3} reg {:.3} dir {:.3}{extra}) {rate:.2} steps/s",
+                    smooth.unwrap_or(*loss),
+                    parts.cls,
+                    parts.reg,
+                    parts.dir
+                ));
+                let mut j = serde_json::json!({"step": step, "loss": loss, "cls": parts.cls, "reg": parts.reg, "dir": parts.dir,
+                        "positives": parts.positives, "grad_norm": grad_norm, "lr": lr, "elapsed_s": t0.elapsed().as_secs_f64()});
+                for (k, v) in aux {
+                    j[*k] = serde_json::json!(v);
                 }
-                TrainEvent::Checkpoint { step, path } => serde_json::json!({"step": step, "checkpoint": path}),
-            };
-            let _ = writeln!(log, "{line}");
-        },
-    )?;
+                j
+            }
+            TrainEvent::Validation { step, ap30, ap50, ap70 } => {
+                bar.println(format!("step {step}: val AP30 {ap30:.3} AP50 {ap50:.3} AP70 {ap70:.3}"));
+                validations.push((*step, *ap30, *ap50, *ap70));
+                serde_json::json!({"step": step, "val_ap30": ap30, "val_ap50": ap50, "val_ap70": ap70})
+            }
+            TrainEvent::Checkpoint { step, path } => serde_json::json!({"step": step, "checkpoint": path}),
+        };
+        let _ = writeln!(log, "{line}");
+    };
+    let frames = match &model {
+        Model::Lidar(det) => train_lidar(
+            &args.arch,
+            det,
+            &vars,
+            &train_ds,
+            &val_ds,
+            &spec,
+            &args.out,
+            args.resume.as_deref(),
+            on_event,
+        )?,
+        Model::Coop(m) => perception::coop_train::train_coop(
+            m,
+            &vars,
+            &train_ds,
+            &val_ds,
+            &spec,
+            &args.out,
+            args.resume.as_deref(),
+            on_event,
+        )?,
+    };
     bar.finish();
     let wall = t0.elapsed().as_secs_f64();
     let e = perception::eval::score(&frames);

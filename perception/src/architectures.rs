@@ -1,0 +1,519 @@
+//! The learned cooperative architectures of the paper and its baselines,
+//! one model type with the arch deciding where RG-Attn and pyramid fusion
+//! sit (the paper's Fig. 4):
+//!
+//! - `single_lc`: ego LiDAR F_bev + RG-Attn of the ego's cameras, no cooperation.
+//! - `pyramid_lidar`: HEAL-style pyramid fusion of every LiDAR agent's
+//!   multi-scale BEV (the strongest LiDAR-only baseline).
+//! - `ptp` (Paint-To-Puzzle): RG-Attn of each LC agent's own cameras on its
+//!   full-resolution BEV level, then pyramid fusion; camera-only agents are
+//!   excluded.
+//! - `coscoco` (Co-Sketching-Co-Coloring): pyramid fusion of the LiDAR
+//!   agents, then RG-Attn of every camera of every agent (camera-only
+//!   agents included) onto the fused ego BEV with inter-agent geometry.
+//! - `prgaf` (Pyramid-RG-Attn Fusion): RG-Attn at every pyramid level of
+//!   each LC agent (camera features pooled to the level's scale), then the
+//!   occupancy-weighted fusion.
+//!
+//! The per-agent LiDAR encoder is the single-agent detector's PFN and
+//! backbone levels (same variable names, so `single_lidar` weights
+//! initialise it); all agents share one encoder, as in the paper's
+//! homogeneous-encoder setting.
+
+use crate::anchors::{Targets, anchors, assign};
+use crate::boxes::{Box3, Detection};
+use crate::camera::{COLUMN_CLASSES, CameraEncoder, ColumnHead};
+use crate::config::ModelConfig;
+use crate::coop_input::AgentInput;
+use crate::head::{AnchorHead, HeadOutput, LossParts, detection_loss, postprocess};
+use crate::losses::focal_loss_sum;
+use crate::pillars::pillarise;
+use crate::pointpillar::{BevBackbone, PillarFeatureNet, PillarTensors};
+use crate::pyramid::{OCCUPANCY_WEIGHTS, PyramidFusion, occupancy_targets};
+use crate::rg_attn::{DropoutMask, PositionalEncoding, RgAttn, SectorCamera, SectorGeometry, SectorSamplers};
+use crate::warp::{BevGeometry, warp_sampler};
+use candle_core::{Device, Result, Tensor};
+use candle_nn::VarBuilder;
+
+/// Attention heads of every RG-Attn (the paper's 8).
+pub const RG_HEADS: usize = 8;
+/// Weight of the camera encoder's per-column auxiliary loss.
+pub const COLUMN_LOSS_WEIGHT: f64 = 0.2;
+
+/// The learned architectures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CoopArch {
+    SingleLc,
+    PyramidLidar,
+    Ptp,
+    CosCoco,
+    Prgaf,
+}
+
+impl CoopArch {
+    pub const ALL: [CoopArch; 5] = [
+        CoopArch::SingleLc,
+        CoopArch::PyramidLidar,
+        CoopArch::Ptp,
+        CoopArch::CosCoco,
+        CoopArch::Prgaf,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            CoopArch::SingleLc => "single_lc",
+            CoopArch::PyramidLidar => "pyramid_lidar",
+            CoopArch::Ptp => "ptp",
+            CoopArch::CosCoco => "coscoco",
+            CoopArch::Prgaf => "prgaf",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<CoopArch> {
+        Self::ALL.into_iter().find(|a| a.name() == name)
+    }
+
+    pub fn uses_cameras(self) -> bool {
+        !matches!(self, CoopArch::PyramidLidar)
+    }
+
+    /// The sensor mix the arch trains and validates on: every agent with
+    /// every sensor it uses (the paper's LC+LC; L+L for LiDAR-only archs).
+    pub fn training_mix(self) -> crate::coop_input::SensorMix {
+        use crate::coop_input::{Modality, SensorMix};
+        if self.uses_cameras() {
+            SensorMix::FULL
+        } else {
+            SensorMix {
+                ego: Modality::L,
+                others: Some(Modality::L),
+            }
+        }
+    }
+
+    pub fn cooperative(self) -> bool {
+        !matches!(self, CoopArch::SingleLc)
+    }
+
+    /// Pyramid levels that get RG-Attn before fusion (per agent).
+    fn intra_levels(self, n: usize) -> Vec<usize> {
+        match self {
+            CoopArch::Ptp => vec![0],
+            CoopArch::Prgaf => (0..n).collect(),
+            _ => Vec::new(),
+        }
+    }
+}
+
+/// One RG-Attn with the BEV grid it works on.
+#[derive(Debug, Clone)]
+struct RgSite {
+    attn: RgAttn,
+    bev: BevGeometry,
+    /// F_cam is average-pooled by this factor first (PRGAF's coarser levels).
+    pool: usize,
+}
+
+/// The model.
+#[derive(Debug, Clone)]
+pub struct CoopDetector {
+    pub cfg: ModelConfig,
+    pub arch: CoopArch,
+    pub pe: PositionalEncoding,
+    pfn: PillarFeatureNet,
+    backbone: BevBackbone,
+    camera: Option<CameraEncoder>,
+    column_head: Option<ColumnHead>,
+    /// single_lc and coscoco: one site on F_bev / the fused map; ptp: level 0; prgaf: every level.
+    rg: Vec<RgSite>,
+    fusion: Option<PyramidFusion>,
+    head: AnchorHead,
+    anchors: Vec<Box3>,
+    device: Device,
+}
+
+/// A forward pass's outputs.
+pub struct CoopOutput {
+    pub head: HeadOutput,
+    /// Per sample, per fused LiDAR agent, per level: occupancy logits [1, 1, H_l, W_l] (agent frame).
+    pub occupancy: Vec<Vec<Vec<Tensor>>>,
+    /// Column logits [cameras * W2, 3] and their labels, when labels were given.
+    pub columns: Option<(Tensor, Vec<u32>)>,
+}
+
+fn cumulative_strides(cfg: &ModelConfig) -> Vec<usize> {
+    let mut s = 1;
+    cfg.levels
+        .iter()
+        .map(|l| {
+            s *= l.stride;
+            s
+        })
+        .collect()
+}
+
+impl CoopDetector {
+    pub fn new(cfg: &ModelConfig, arch: CoopArch, pe: PositionalEncoding, vb: VarBuilder) -> Result<CoopDetector> {
+        let strides = cumulative_strides(cfg);
+        let cam = &cfg.camera;
+        let c1 = cfg.bev_channels();
+        let full = BevGeometry::of(&cfg.grid, strides[0]);
+        let site = |c: usize, stride: usize, pool: usize, name: String| -> Result<RgSite> {
+            let bev = BevGeometry::of(&cfg.grid, stride);
+            Ok(RgSite {
+                attn: RgAttn::new(c, cam.c2, bev.height, cam.h2 / pool, RG_HEADS, pe, vb.pp(name))?,
+                bev,
+                pool,
+            })
+        };
+        let rg = match arch {
+            CoopArch::PyramidLidar => Vec::new(),
+            CoopArch::SingleLc | CoopArch::CosCoco => vec![site(c1, strides[0], 1, "rg".into())?],
+            CoopArch::Ptp | CoopArch::Prgaf => arch
+                .intra_levels(cfg.levels.len())
+                .into_iter()
+                .map(|l| {
+                    site(
+                        cfg.levels[l].channels,
+                        strides[l],
+                        strides[l] / strides[0],
+                        format!("rg{l}"),
+                    )
+                })
+                .collect::<Result<_>>()?,
+        };
+        debug_assert!(rg.iter().all(|s| s.bev.width > 0 && full.width > 0));
+        let backbone = if arch.cooperative() {
+            BevBackbone::encoder(cfg, vb.pp("backbone"))?
+        } else {
+            BevBackbone::new(cfg, vb.pp("backbone"))?
+        };
+        let fusion = if arch.cooperative() {
+            Some(PyramidFusion::new(&cfg.levels, cfg.up_channels, c1, vb.pp("fusion"))?)
+        } else {
+            None
+        };
+        let (camera, column_head) = if arch.uses_cameras() {
+            (
+                Some(CameraEncoder::new(cam, vb.pp("camera"))?),
+                Some(ColumnHead::new(cam.c2, vb.pp("column_head"))?),
+            )
+        } else {
+            (None, None)
+        };
+        Ok(CoopDetector {
+            pfn: PillarFeatureNet::new(cfg, vb.pp("pfn"))?,
+            backbone,
+            camera,
+            column_head,
+            rg,
+            fusion,
+            head: AnchorHead::new(c1, vb.pp("head"))?,
+            anchors: anchors(cfg),
+            cfg: cfg.clone(),
+            arch,
+            pe,
+            device: vb.device().clone(),
+        })
+    }
+
+    pub fn anchors(&self) -> &[Box3] {
+        &self.anchors
+    }
+
+    /// The name a single-agent weight file gives the variable `name` of this
+    /// model, when it has one (initialisation from `single_lidar`).
+    pub fn single_lidar_name(&self, name: &str) -> Option<String> {
+        if name.starts_with("pfn.") || name.starts_with("backbone.level") || name.starts_with("head.") {
+            return Some(name.to_string());
+        }
+        if !self.arch.cooperative() && name.starts_with("backbone.up") {
+            return Some(name.to_string());
+        }
+        // The pyramid's neck plays the single-agent backbone's neck.
+        name.strip_prefix("fusion.up").map(|rest| format!("backbone.up{rest}"))
+    }
+
+    /// Which agents the arch uses, and how: (LiDAR encoder runs, cameras used).
+    fn roles(&self, agents: &[AgentInput]) -> Vec<(bool, bool)> {
+        agents
+            .iter()
+            .map(|a| {
+                let l = a.points.is_some();
+                let c = !a.cameras.is_empty();
+                match self.arch {
+                    CoopArch::SingleLc => (a.is_ego && l, a.is_ego && l && c),
+                    CoopArch::PyramidLidar => (l, false),
+                    CoopArch::Ptp | CoopArch::Prgaf => (l, l && c),
+                    CoopArch::CosCoco => (l, c),
+                }
+            })
+            .collect()
+    }
+
+    /// Checks a frame's agents can be used: the arch needs at least one LiDAR
+    /// it can fuse (single_lc: the ego's). Agents it cannot use are left out,
+    /// as the paper does (ptp/prgaf drop camera-only agents).
+    pub fn check(&self, agents: &[AgentInput]) -> std::result::Result<(), String> {
+        let roles = self.roles(agents);
+        if !roles.iter().any(|r| r.0) {
+            return Err(match self.arch {
+                CoopArch::SingleLc => format!(
+                    "{}: the ego brings no LiDAR (single_lc needs the ego's LiDAR BEV)",
+                    self.arch.name()
+                ),
+                _ => format!(
+                    "{}: no agent brings a LiDAR; the architecture builds its BEV from LiDAR (camera-only frames are not supported)",
+                    self.arch.name()
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The forward pass over a batch of frames (each a list of agents, ego first).
+    pub fn forward(
+        &self,
+        frames: &[Vec<AgentInput>],
+        train: bool,
+        mut drop: Option<&mut DropoutMask>,
+    ) -> Result<CoopOutput> {
+        let dev = &self.device;
+        let roles: Vec<Vec<(bool, bool)>> = frames.iter().map(|f| self.roles(f)).collect();
+        for f in frames {
+            self.check(f).map_err(candle_core::Error::msg)?;
+        }
+        // 1. LiDAR encoder on every used cloud of the batch at once.
+        let mut clouds: Vec<&[[f32; 4]]> = Vec::new();
+        let mut lidar_of: Vec<Vec<Option<usize>>> = Vec::new();
+        for (f, r) in frames.iter().zip(&roles) {
+            let mut v = Vec::new();
+            for (a, &(l, _)) in f.iter().zip(r) {
+                if l {
+                    v.push(Some(clouds.len()));
+                    clouds.push(a.points.as_deref().expect("role says LiDAR"));
+                } else {
+                    v.push(None);
+                }
+            }
+            lidar_of.push(v);
+        }
+        let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, &clouds);
+        let canvas = self.pfn.forward_t(&PillarTensors::new(&batch, dev)?, train)?;
+        // 2. Camera encoder on every used image of the batch at once.
+        let mut images = Vec::new();
+        let mut cams_of: Vec<Vec<Vec<usize>>> = Vec::new();
+        let mut labels: Vec<u32> = Vec::new();
+        let mut all_labelled = true;
+        for (f, r) in frames.iter().zip(&roles) {
+            let mut v = Vec::new();
+            for (a, &(_, c)) in f.iter().zip(r) {
+                let mut ks = Vec::new();
+                if c {
+                    for cam in &a.cameras {
+                        ks.push(images.len());
+                        images.push(cam.image.clone());
+                        match &cam.column_labels {
+                            Some(l) => labels.extend(l),
+                            None => all_labelled = false,
+                        }
+                    }
+                }
+                v.push(ks);
+            }
+            cams_of.push(v);
+        }
+        let fcam = match (&self.camera, images.is_empty()) {
+            (Some(enc), false) => Some(enc.forward_t(&Tensor::stack(&images, 0)?, train)?),
+            _ => None,
+        };
+        let columns = match (&fcam, &self.column_head) {
+            (Some(fc), Some(h)) if all_labelled && train => Some((h.forward(fc)?, labels)),
+            _ => None,
+        };
+        let fcam_at = |k: usize, pool: usize| -> Result<Tensor> {
+            let f = fcam.as_ref().expect("cameras were encoded").narrow(0, k, 1)?;
+            if pool > 1 { f.avg_pool2d(pool) } else { Ok(f) }
+        };
+        // RG-Attn of camera `cam` (pose given in the map's frame) onto `map`.
+        let mut glue = |site: &RgSite,
+                        map: &Tensor,
+                        k: usize,
+                        cam: &crate::coop_input::CameraInput,
+                        target_from_agent: &nalgebra::Isometry3<f64>|
+         -> Result<Tensor> {
+            let (_, _, _, w2) = fcam.as_ref().expect("cameras were encoded").dims4()?;
+            let geom = SectorGeometry::new(
+                &SectorCamera {
+                    optical_to_target: target_from_agent * cam.optical_to_agent,
+                    width: cam.width,
+                    fx: cam.fx,
+                    cx: cam.cx,
+                },
+                w2 / site.pool,
+                site.bev.height,
+                site.bev_half_diagonal(),
+            );
+            let samplers = SectorSamplers::new(geom, &site.bev, dev)?;
+            site.attn
+                .fuse(map, &fcam_at(k, site.pool)?, &samplers, drop.as_deref_mut())
+        };
+        let ident = nalgebra::Isometry3::identity();
+        // 3. Per-agent levels (with intra-agent RG-Attn for ptp / prgaf).
+        let mut fused_maps = Vec::with_capacity(frames.len());
+        let mut occupancy = Vec::with_capacity(frames.len());
+        if !self.arch.cooperative() {
+            let (_, bev) = self.backbone.forward_t(&canvas, train)?;
+            for (s, f) in frames.iter().enumerate() {
+                let ego = f.iter().position(|a| a.is_ego).unwrap_or(0);
+                let n = lidar_of[s][ego].expect("checked: the ego has a LiDAR");
+                let base = bev.narrow(0, n, 1)?;
+                let mut out = base.clone();
+                for (k, cam) in cams_of[s][ego].iter().zip(&f[ego].cameras) {
+                    out = (out + glue(&self.rg[0], &base, *k, cam, &ident)?)?;
+                }
+                fused_maps.push(out);
+                occupancy.push(Vec::new());
+            }
+        } else {
+            let intra = self.arch.intra_levels(self.cfg.levels.len());
+            let mut x = canvas;
+            let mut levels: Vec<Tensor> = Vec::new();
+            for l in 0..self.backbone.num_levels() {
+                x = self.backbone.level_t(l, &x, train)?;
+                if let Some(site_i) = intra.iter().position(|&i| i == l) {
+                    let site = &self.rg[site_i];
+                    let mut per = Vec::with_capacity(clouds.len());
+                    for n in 0..clouds.len() {
+                        per.push(x.narrow(0, n, 1)?);
+                    }
+                    for (s, f) in frames.iter().enumerate() {
+                        for (a, agent) in f.iter().enumerate() {
+                            let Some(n) = lidar_of[s][a] else { continue };
+                            let base = per[n].clone();
+                            for (k, cam) in cams_of[s][a].iter().zip(&agent.cameras) {
+                                per[n] = (&per[n] + glue(site, &base, *k, cam, &ident)?)?;
+                            }
+                        }
+                    }
+                    x = Tensor::cat(&per, 0)?;
+                }
+                levels.push(x.clone());
+            }
+            let strides = cumulative_strides(&self.cfg);
+            let fusion = self.fusion.as_ref().expect("cooperative archs have a fusion");
+            for (s, f) in frames.iter().enumerate() {
+                let mut per_agent = Vec::new();
+                let mut warps = Vec::new();
+                for (a, agent) in f.iter().enumerate() {
+                    let Some(n) = lidar_of[s][a] else { continue };
+                    per_agent.push(levels.iter().map(|t| t.narrow(0, n, 1)).collect::<Result<Vec<_>>>()?);
+                    warps.push(if agent.is_ego {
+                        vec![None; strides.len()]
+                    } else {
+                        let src = agent.ego_from_agent.inverse();
+                        strides
+                            .iter()
+                            .map(|&st| warp_sampler(&BevGeometry::of(&self.cfg.grid, st), &src, dev).map(Some))
+                            .collect::<Result<Vec<_>>>()?
+                    });
+                }
+                let (mut map, occ) = fusion.forward(&per_agent, &warps, train)?;
+                if self.arch == CoopArch::CosCoco {
+                    let base = map.clone();
+                    for (a, agent) in f.iter().enumerate() {
+                        for (k, cam) in cams_of[s][a].iter().zip(&agent.cameras) {
+                            map = (map + glue(&self.rg[0], &base, *k, cam, &agent.ego_from_agent)?)?;
+                        }
+                    }
+                }
+                fused_maps.push(map);
+                occupancy.push(occ);
+            }
+        }
+        let head = self.head.forward(&Tensor::cat(&fused_maps, 0)?)?;
+        Ok(CoopOutput {
+            head,
+            occupancy,
+            columns,
+        })
+    }
+
+    /// Training loss: detection + occupancy focal per level (0.4 / 0.2 / 0.1)
+    /// + the camera column auxiliary loss. `gt[s]` are frame s's ego-frame boxes.
+    pub fn loss(
+        &self,
+        frames: &[Vec<AgentInput>],
+        gt: &[Vec<Box3>],
+        drop: Option<&mut DropoutMask>,
+    ) -> Result<(Tensor, CoopLossParts)> {
+        let out = self.forward(frames, true, drop)?;
+        let targets: Vec<Targets> = gt.iter().map(|g| assign(&self.cfg, &self.anchors, g)).collect();
+        let (mut loss, det) = detection_loss(&out.head, &targets)?;
+        let mut parts = CoopLossParts {
+            det,
+            ..Default::default()
+        };
+        let strides = cumulative_strides(&self.cfg);
+        let roles: Vec<Vec<(bool, bool)>> = frames.iter().map(|f| self.roles(f)).collect();
+        let mut occ_total = 0.0;
+        for (s, f) in frames.iter().enumerate() {
+            let lidar_agents: Vec<&AgentInput> = f.iter().zip(&roles[s]).filter(|(_, r)| r.0).map(|(a, _)| a).collect();
+            for (a, logits) in lidar_agents.iter().zip(&out.occupancy[s]) {
+                for (l, z) in logits.iter().enumerate() {
+                    let geom = BevGeometry::of(&self.cfg.grid, strides[l]);
+                    let t = occupancy_targets(&geom, &a.own_gt);
+                    let npos = t.iter().filter(|&&v| v > 0.0).count().max(1) as f64;
+                    let n = t.len();
+                    let term = focal_loss_sum(
+                        &z.flatten_all()?,
+                        &Tensor::from_vec(t, n, &self.device)?,
+                        &Tensor::ones(n, candle_core::DType::F32, &self.device)?,
+                        crate::head::FOCAL_ALPHA,
+                        crate::head::FOCAL_GAMMA,
+                    )?;
+                    let term = (term * (OCCUPANCY_WEIGHTS[l.min(2)] / npos / frames.len() as f64))?;
+                    occ_total += term.to_scalar::<f32>()? as f64;
+                    loss = (loss + term)?;
+                }
+            }
+        }
+        parts.occupancy = occ_total;
+        if let Some((logits, labels)) = &out.columns {
+            let n = logits.dim(0)?;
+            if n == labels.len() && n > 0 {
+                let (c, acc) = crate::camera::column_loss(logits, labels)?;
+                let c = (c * COLUMN_LOSS_WEIGHT)?;
+                parts.column = c.to_scalar::<f32>()? as f64;
+                parts.column_accuracy = acc;
+                loss = (loss + c)?;
+            }
+        }
+        debug_assert_eq!(COLUMN_CLASSES, 3);
+        Ok((loss, parts))
+    }
+
+    /// Detections per frame (inference mode).
+    pub fn detect(&self, frames: &[Vec<AgentInput>]) -> Result<Vec<Vec<Detection>>> {
+        let out = self.forward(frames, false, None)?;
+        postprocess(&self.cfg, &self.anchors, &out.head)
+    }
+}
+
+impl RgSite {
+    /// R of the sampling configuration: half the BEV diagonal.
+    fn bev_half_diagonal(&self) -> f64 {
+        let w = self.bev.width as f64 * self.bev.cell_m;
+        let h = self.bev.height as f64 * self.bev.cell_m;
+        0.5 * (w * w + h * h).sqrt()
+    }
+}
+
+/// The loss's parts, for logging.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CoopLossParts {
+    pub det: LossParts,
+    pub occupancy: f64,
+    pub column: f64,
+    pub column_accuracy: f64,
+}

@@ -1,0 +1,341 @@
+//! What a cooperative model is given for one frame: every agent's points and
+//! camera images with the transform that brings its frame into the ego's,
+//! built from a [`Sample`] under a per-agent sensor mix (L, C, LC), with the
+//! training augmentation applied consistently to all agents.
+
+use crate::augment::Augment;
+use crate::boxes::Box3;
+use crate::camera::image_tensor;
+use crate::config::CameraSpec;
+use crate::coop::{ego_from, move_box};
+use crate::error::{PerceptionError, Result};
+use crate::sample::{CameraRecord, Sample};
+use candle_core::{Device, Tensor};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+
+/// The sensors an agent contributes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Modality {
+    pub lidar: bool,
+    pub camera: bool,
+}
+
+impl Modality {
+    pub const L: Modality = Modality {
+        lidar: true,
+        camera: false,
+    };
+    pub const C: Modality = Modality {
+        lidar: false,
+        camera: true,
+    };
+    pub const LC: Modality = Modality {
+        lidar: true,
+        camera: true,
+    };
+    pub const NONE: Modality = Modality {
+        lidar: false,
+        camera: false,
+    };
+
+    /// `L`, `C`, `LC` (or `-` for an agent that takes no part).
+    pub fn parse(text: &str) -> Option<Modality> {
+        match text.trim().to_ascii_uppercase().as_str() {
+            "L" => Some(Modality::L),
+            "C" => Some(Modality::C),
+            "LC" | "CL" => Some(Modality::LC),
+            "-" | "NONE" => Some(Modality::NONE),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match (self.lidar, self.camera) {
+            (true, true) => "LC",
+            (true, false) => "L",
+            (false, true) => "C",
+            (false, false) => "-",
+        }
+    }
+}
+
+/// A sensor mix in the paper's notation: the ego's modality, then (after
+/// `+`) the modality every other agent has, e.g. `LC+L`; a lone `LC` means
+/// the ego alone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SensorMix {
+    pub ego: Modality,
+    /// None: the other agents do not take part.
+    pub others: Option<Modality>,
+}
+
+impl SensorMix {
+    /// Every agent with everything it carries.
+    pub const FULL: SensorMix = SensorMix {
+        ego: Modality::LC,
+        others: Some(Modality::LC),
+    };
+
+    pub fn parse(text: &str) -> Option<SensorMix> {
+        let mut parts = text.split('+');
+        let ego = Modality::parse(parts.next()?)?;
+        let others = match parts.next() {
+            Some(o) => Some(Modality::parse(o)?),
+            None => None,
+        };
+        if parts.next().is_some() {
+            return None;
+        }
+        Some(SensorMix { ego, others })
+    }
+
+    pub fn name(&self) -> String {
+        match self.others {
+            Some(o) => format!("{}+{}", self.ego.name(), o.name()),
+            None => self.ego.name().to_string(),
+        }
+    }
+
+    /// Modality of agent `i` of a sample (the mix limited to what it carries).
+    pub fn of(&self, s: &Sample, i: usize) -> Modality {
+        let want = if i == s.ego() {
+            self.ego
+        } else {
+            self.others.unwrap_or(Modality::NONE)
+        };
+        let a = &s.agents[i];
+        Modality {
+            lidar: want.lidar && a.has_lidar,
+            camera: want.camera && !a.cameras.is_empty(),
+        }
+    }
+}
+
+/// One camera, ready for the encoder and RG-Attn.
+#[derive(Debug, Clone)]
+pub struct CameraInput {
+    /// [3, image_h, image_w]
+    pub image: Tensor,
+    pub optical_to_agent: Isometry3<f64>,
+    pub width: f64,
+    pub fx: f64,
+    pub cx: f64,
+    /// Per-column labels for the auxiliary head (training).
+    pub column_labels: Option<Vec<u32>>,
+}
+
+/// One agent's contribution to a frame.
+#[derive(Debug, Clone)]
+pub struct AgentInput {
+    pub name: String,
+    pub is_ego: bool,
+    /// Agent-frame points when its LiDAR takes part.
+    pub points: Option<Vec<[f32; 4]>>,
+    pub cameras: Vec<CameraInput>,
+    /// Agent frame -> ego frame (possibly with pose noise).
+    pub ego_from_agent: Isometry3<f64>,
+    /// The agent's own GT boxes (agent frame) its LiDAR hit: occupancy targets.
+    pub own_gt: Vec<Box3>,
+}
+
+/// A camera record's pose as an isometry.
+pub fn optical_pose(c: &CameraRecord) -> Isometry3<f64> {
+    let p = c.optical_to_agent;
+    Isometry3::from_parts(
+        Translation3::new(p[0], p[1], p[2]),
+        UnitQuaternion::from_quaternion(Quaternion::new(p[3], p[4], p[5], p[6])),
+    )
+}
+
+/// The rigid transform a relative pose becomes when both frames get the
+/// same augmentation `p -> A p` (A: flip, rotation, scale): A T A^-1, which
+/// is rigid for planar poses.
+pub fn conjugate(aug: &Augment, t: &Isometry3<f64>) -> Isometry3<f64> {
+    let yaw = t.rotation.euler_angles().2;
+    let yaw = if aug.flip { -yaw } else { yaw };
+    let v = t.translation.vector;
+    let b = aug.bbox(&Box3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+        l: 1.0,
+        w: 1.0,
+        h: 1.0,
+        yaw: 0.0,
+    });
+    Isometry3::from_parts(
+        Translation3::new(b.x, b.y, b.z),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    )
+}
+
+/// How to turn a sample into model inputs.
+#[derive(Debug, Clone, Copy)]
+pub struct InputSpec<'a> {
+    pub mix: SensorMix,
+    pub augment: Augment,
+    /// Perturbation (x m, y m, yaw rad) of agent i's pose in the ego frame,
+    /// indexed by the sample's agent index (empty: exact poses); the caller
+    /// draws it from a seeded RNG. The ego's entry is ignored.
+    pub pose_noise: &'a [[f64; 3]],
+    pub camera: &'a CameraSpec,
+    /// Keep per-column labels (training).
+    pub labels: bool,
+}
+
+/// The inputs of every agent taking part (the ego always first), and the
+/// ego-frame GT boxes after augmentation (all records; callers filter).
+pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<AgentInput>> {
+    let ego_i = s.ego();
+    let ego = &s.agents[ego_i];
+    let mut order: Vec<usize> = vec![ego_i];
+    order.extend((0..s.agents.len()).filter(|&i| i != ego_i));
+    let aug = spec.augment;
+    let mut out = Vec::new();
+    for i in order {
+        let m = spec.mix.of(s, i);
+        if !m.lidar && !m.camera {
+            continue;
+        }
+        let a = &s.agents[i];
+        let mut t = ego_from(ego, a);
+        if i != ego_i
+            && let Some(&[dx, dy, dyaw]) = spec.pose_noise.get(i)
+        {
+            let n = Isometry3::from_parts(
+                Translation3::new(dx, dy, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), dyaw),
+            );
+            t = n * t;
+        }
+        let points = m.lidar.then(|| {
+            let mut p = a.points.clone();
+            aug.points(&mut p);
+            p
+        });
+        let mut cameras = Vec::new();
+        if m.camera {
+            for c in &a.cameras {
+                let Some(image) = image_tensor(c, spec.camera, dev)? else {
+                    return Err(PerceptionError::Config(format!(
+                        "agent `{}` camera `{}`: the sample holds no image (build the dataset with --images)",
+                        a.name, c.name
+                    )));
+                };
+                let pose = optical_pose(c);
+                let pose = if aug == Augment::IDENTITY {
+                    pose
+                } else {
+                    let rec = CameraRecord {
+                        optical_to_agent: aug.extrinsic(&c.optical_to_agent),
+                        rgb: None,
+                        column_labels: None,
+                        ..c.clone()
+                    };
+                    optical_pose(&rec)
+                };
+                cameras.push(CameraInput {
+                    image,
+                    optical_to_agent: pose,
+                    width: c.width as f64,
+                    fx: c.fx,
+                    cx: c.cx,
+                    column_labels: if spec.labels {
+                        crate::camera::column_targets(c, spec.camera.w2)
+                    } else {
+                        None
+                    },
+                });
+            }
+        }
+        let own_gt =
+            a.gt.iter()
+                .filter(|g| g.own_points > 0)
+                .map(|g| aug.bbox(&g.bbox))
+                .collect();
+        out.push(AgentInput {
+            name: a.name.clone(),
+            is_ego: i == ego_i,
+            points,
+            cameras,
+            ego_from_agent: conjugate(&aug, &t),
+            own_gt,
+        });
+    }
+    Ok(out)
+}
+
+/// Ego-frame training boxes of a cooperative model: vehicles in the grid
+/// that some taking-part LiDAR hit, plus (`with_cameras`) those the
+/// scenario's evaluation rule keeps; augmented like the inputs.
+pub fn coop_train_gt(s: &Sample, mix: &SensorMix, with_cameras: bool, aug: &Augment) -> Vec<Box3> {
+    let ego = &s.agents[s.ego()];
+    let mut hit: std::collections::BTreeSet<u32> = std::collections::BTreeSet::new();
+    for (i, a) in s.agents.iter().enumerate() {
+        if mix.of(s, i).lidar {
+            hit.extend(a.gt.iter().filter(|g| g.own_points > 0).map(|g| g.id));
+        }
+    }
+    ego.gt
+        .iter()
+        .filter(|g| hit.contains(&g.id) || (with_cameras && g.evaluable))
+        .map(|g| aug.bbox(&g.bbox))
+        .collect()
+}
+
+/// Moves ego-frame boxes into an agent's frame.
+pub fn boxes_in_agent(boxes: &[Box3], ego_from_agent: &Isometry3<f64>) -> Vec<Box3> {
+    let inv = ego_from_agent.inverse();
+    boxes.iter().map(|b| move_box(b, &inv)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    #[test]
+    fn mixes_parse_and_name() {
+        let m = SensorMix::parse("LC+C").unwrap();
+        assert_eq!(m.ego, Modality::LC);
+        assert_eq!(m.others, Some(Modality::C));
+        assert_eq!(m.name(), "LC+C");
+        assert_eq!(SensorMix::parse("l").unwrap().others, None);
+        assert!(SensorMix::parse("LX").is_none());
+        assert!(SensorMix::parse("L+L+L").is_none());
+    }
+
+    #[test]
+    fn conjugated_pose_maps_augmented_points_like_the_augmented_scene() {
+        let t = Isometry3::from_parts(
+            Translation3::new(12.0, -4.0, 0.5),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.7),
+        );
+        for aug in [
+            Augment {
+                flip: true,
+                rotation: 0.4,
+                scale: 1.04,
+            },
+            Augment {
+                flip: false,
+                rotation: -1.1,
+                scale: 0.97,
+            },
+        ] {
+            let c = conjugate(&aug, &t);
+            let p = [3.0f32, 1.5, 0.8, 0.0];
+            // Augment in the agent's frame, then move with the conjugate ...
+            let mut pa = [p];
+            aug.points(&mut pa);
+            let lhs = c * Point3::new(pa[0][0] as f64, pa[0][1] as f64, pa[0][2] as f64);
+            // ... equals: move into the ego frame, then augment there.
+            let q = t * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let mut pe = [[q.x as f32, q.y as f32, q.z as f32, 0.0]];
+            aug.points(&mut pe);
+            assert!((lhs.x - pe[0][0] as f64).abs() < 1e-4, "{aug:?}");
+            assert!((lhs.y - pe[0][1] as f64).abs() < 1e-4, "{aug:?}");
+            assert!((lhs.z - pe[0][2] as f64).abs() < 1e-4, "{aug:?}");
+        }
+    }
+}

@@ -1,0 +1,211 @@
+//! Training and validation of the cooperative architectures
+//! ([`crate::architectures`]) on multi-agent samples, through the same loop
+//! as the single-agent detector, plus loading and initialisation of their
+//! weight files.
+
+use crate::architectures::{CoopArch, CoopDetector};
+use crate::augment::Augment;
+use crate::coop_input::{InputSpec, SensorMix, agent_inputs, coop_train_gt};
+use crate::dataset::Dataset;
+use crate::error::{PerceptionError, Result};
+use crate::eval::{FrameDetections, eval_gt};
+use crate::rg_attn::{PositionalEncoding, seeded_dropout};
+use crate::sample::Sample;
+use crate::train::{StepLoss, TrainEvent, TrainSpec, Trainee, augment_rng, metadata_for, train_loop};
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Dropout rate of RG-Attn during training (the paper's 0.1).
+pub const RG_DROPOUT: f64 = 0.1;
+
+/// Metadata of a cooperative model's files.
+pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String> {
+    let mut m = metadata_for(model.arch.name(), &model.cfg, step);
+    m.insert("positional_encoding".into(), model.pe.name().into());
+    m
+}
+
+/// Builds the model a weight file describes (profile and positional
+/// encoding from its metadata) and fills it, checking it is for `arch`.
+pub fn load(path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
+    let file = crate::weights::read(path)?;
+    let meta = |k: &str| file.metadata.get(k).cloned();
+    let profile = meta("profile").unwrap_or_else(|| "cpu".into());
+    let cfg = crate::config::ModelConfig::by_name(&profile).ok_or_else(|| PerceptionError::WeightsFormat {
+        path: path.to_path_buf(),
+        reason: format!("unknown profile `{profile}` in the metadata"),
+    })?;
+    let pe_name = meta("positional_encoding").unwrap_or_else(|| "learnable".into());
+    let pe = PositionalEncoding::parse(&pe_name).ok_or_else(|| PerceptionError::WeightsFormat {
+        path: path.to_path_buf(),
+        reason: format!("unknown positional_encoding `{pe_name}` in the metadata"),
+    })?;
+    let vars = VarMap::new();
+    let model = CoopDetector::new(&cfg, arch, pe, VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))?;
+    crate::weights::load_into(&vars, &file, path, &[("arch", arch.name()), ("profile", &profile)])?;
+    Ok((model, vars))
+}
+
+/// Copies every tensor a `single_lidar` weight file has for this model
+/// (PFN, backbone levels, neck, head); returns how many were set. The
+/// rest (fusion, RG-Attn, camera encoder) keeps its seeded initialisation.
+pub fn init_from_single_lidar(model: &CoopDetector, vars: &VarMap, path: &Path) -> Result<usize> {
+    let file = crate::weights::read(path)?;
+    let found = file.metadata.get("arch").map(String::as_str).unwrap_or("(none)");
+    if found != "single_lidar" {
+        return Err(PerceptionError::WeightsMismatch {
+            path: path.to_path_buf(),
+            field: "arch",
+            expected: "single_lidar".into(),
+            found: found.into(),
+        });
+    }
+    let data = vars.data().lock().expect("var map lock");
+    let mut n = 0;
+    for (name, var) in data.iter() {
+        let Some(src) = model.single_lidar_name(name) else {
+            continue;
+        };
+        let t = file.tensors.get(&src).ok_or_else(|| PerceptionError::WeightsMissing {
+            path: path.to_path_buf(),
+            tensor: src.clone(),
+        })?;
+        if t.dims() != var.dims() {
+            return Err(PerceptionError::WeightsShape {
+                path: path.to_path_buf(),
+                tensor: src,
+                expected: var.dims().to_vec(),
+                found: t.dims().to_vec(),
+            });
+        }
+        var.set(t)?;
+        n += 1;
+    }
+    Ok(n)
+}
+
+/// Detections of the ego for one sample under a sensor mix, with optional
+/// per-agent pose noise (see [`InputSpec::pose_noise`]).
+pub fn detect_sample(
+    model: &CoopDetector,
+    s: &Sample,
+    mix: &SensorMix,
+    pose_noise: &[[f64; 3]],
+) -> Result<Vec<crate::boxes::Detection>> {
+    let inputs = agent_inputs(
+        s,
+        &InputSpec {
+            mix: *mix,
+            augment: Augment::IDENTITY,
+            pose_noise,
+            camera: &model.cfg.camera,
+            labels: false,
+        },
+        &Device::Cpu,
+    )?;
+    model.check(&inputs).map_err(PerceptionError::Config)?;
+    Ok(model.detect(&[inputs])?.remove(0))
+}
+
+/// Validation frames: the first `n` val samples under the arch's training mix.
+pub fn validate_coop(model: &CoopDetector, val: &Dataset, n: usize) -> Result<Vec<FrameDetections>> {
+    let mut frames = Vec::new();
+    for i in 0..n.min(val.len()) {
+        let s = val.get(i)?;
+        let ego = &s.agents[s.ego()];
+        frames.push(FrameDetections {
+            seed: s.seed,
+            frame: s.frame,
+            agent: ego.name.clone(),
+            detections: detect_sample(model, &s, &model.arch.training_mix(), &[])?,
+            gt: eval_gt(ego, &model.cfg.grid),
+        });
+    }
+    Ok(frames)
+}
+
+/// Trains a cooperative model on every agent with every sensor (the
+/// paper's LC+LC training), validation with the same mix.
+#[allow(clippy::too_many_arguments)]
+pub fn train_coop(
+    model: &CoopDetector,
+    vars: &VarMap,
+    train: &Dataset,
+    val: &Dataset,
+    spec: &TrainSpec,
+    out: &Path,
+    resume: Option<&Path>,
+    on_event: impl FnMut(&TrainEvent),
+) -> Result<Vec<FrameDetections>> {
+    if train.is_empty() {
+        return Err(PerceptionError::Dataset {
+            path: train.dir.clone(),
+            reason: "the training set is empty".into(),
+        });
+    }
+    if model.arch.uses_cameras() && !train.meta.images {
+        return Err(PerceptionError::Dataset {
+            path: train.dir.clone(),
+            reason: format!(
+                "{} trains on camera images; this dataset was built without --images",
+                model.arch.name()
+            ),
+        });
+    }
+    let dev = Device::Cpu;
+    let grid = model.cfg.grid;
+    let loss = |step: u64, idx: &[usize]| -> Result<StepLoss> {
+        let mut frames = Vec::with_capacity(idx.len());
+        let mut gts = Vec::with_capacity(idx.len());
+        for (k, &i) in idx.iter().enumerate() {
+            let s = train.get(i)?;
+            let mut aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
+            if model.arch.uses_cameras() {
+                // Flip and scale have no rigid camera equivalent.
+                aug = aug.rotation_only();
+            }
+            let mix = model.arch.training_mix();
+            frames.push(agent_inputs(
+                &s,
+                &InputSpec {
+                    mix,
+                    augment: aug,
+                    pose_noise: &[],
+                    camera: &model.cfg.camera,
+                    labels: true,
+                },
+                &dev,
+            )?);
+            let gt: Vec<_> = coop_train_gt(&s, &mix, model.arch.uses_cameras(), &aug)
+                .into_iter()
+                .filter(|b| grid.contains(b.x, b.y))
+                .collect();
+            gts.push(gt);
+        }
+        let mut drop = seeded_dropout(RG_DROPOUT, spec.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D), &dev);
+        let (loss, parts) = model.loss(&frames, &gts, Some(&mut drop))?;
+        let mut aux = vec![("occupancy", parts.occupancy)];
+        if model.arch.uses_cameras() {
+            aux.push(("column", parts.column));
+            aux.push(("column_accuracy", parts.column_accuracy));
+        }
+        Ok(StepLoss {
+            loss,
+            parts: parts.det,
+            aux,
+        })
+    };
+    let validate = || validate_coop(model, val, spec.val_samples);
+    let meta = |step: u64| coop_metadata(model, step);
+    let t = Trainee {
+        vars,
+        len: train.len(),
+        loss: &loss,
+        validate: &validate,
+        metadata: &meta,
+        expect: &[("arch", model.arch.name()), ("profile", &model.cfg.profile)],
+    };
+    train_loop(&t, spec, out, resume, on_event)
+}

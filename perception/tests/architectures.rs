@@ -1,0 +1,242 @@
+//! The cooperative architectures on real simulator frames (tiny profile):
+//! which sensor mixes each one uses, refuses or ignores, fixed output
+//! shapes for 1..7 agents, gradients into every new part, and
+//! initialisation from single-agent weights.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use perception::architectures::{CoopArch, CoopDetector};
+use perception::augment::Augment;
+use perception::config::ModelConfig;
+use perception::coop_input::{InputSpec, Modality, SensorMix, agent_inputs};
+use perception::rg_attn::PositionalEncoding;
+use perception::sample::{Sample, capture_sample};
+use std::sync::OnceLock;
+
+fn sample() -> &'static Sample {
+    static S: OnceLock<Sample> = OnceLock::new();
+    S.get_or_init(|| {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let sc = sim::scenario::load(&root.join("scenarios/dair_like.toml"), &[]).unwrap();
+        let sim = sim::capture::Simulator::new(&sc);
+        capture_sample(&sim, 30, true)
+    })
+}
+
+fn model(arch: CoopArch) -> (VarMap, CoopDetector) {
+    let vars = VarMap::new();
+    let m = CoopDetector::new(
+        &ModelConfig::tiny(),
+        arch,
+        PositionalEncoding::Learnable,
+        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    perception::init::seeded_init(&vars, 3).unwrap();
+    (vars, m)
+}
+
+fn inputs(s: &Sample, mix: &str, labels: bool) -> Vec<perception::coop_input::AgentInput> {
+    agent_inputs(
+        s,
+        &InputSpec {
+            mix: SensorMix::parse(mix).unwrap(),
+            augment: Augment::IDENTITY,
+            pose_noise: &[],
+            camera: &ModelConfig::tiny().camera,
+            labels,
+        },
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+fn cls(m: &CoopDetector, s: &Sample, mix: &str) -> Tensor {
+    m.forward(&[inputs(s, mix, false)], false, None).unwrap().head.cls
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn each_arch_uses_exactly_the_sensors_the_paper_gives_it() {
+    let s = sample();
+    // The RSU must be within reach of the ego's tiny grid for fusion to matter.
+    for arch in CoopArch::ALL {
+        let (_, m) = model(arch);
+        let lc = cls(&m, s, "LC");
+        let lc_c = cls(&m, s, "LC+C");
+        let lc_l = cls(&m, s, "LC+L");
+        let lc_lc = cls(&m, s, "LC+LC");
+        let l = cls(&m, s, "L");
+        match arch {
+            CoopArch::SingleLc => {
+                // No cooperation: other agents change nothing, cameras do.
+                assert_eq!(max_diff(&lc, &lc_lc), 0.0);
+                assert!(max_diff(&lc, &l) > 0.0);
+            }
+            CoopArch::PyramidLidar => {
+                // Cameras are ignored; the other LiDAR is fused.
+                assert_eq!(max_diff(&lc_lc, &lc_l), 0.0);
+                assert_eq!(max_diff(&lc, &l), 0.0);
+                assert!(max_diff(&lc, &lc_l) > 0.0);
+            }
+            CoopArch::Ptp | CoopArch::Prgaf => {
+                // Camera-only agents are excluded; a LiDAR agent's cameras paint its BEV.
+                assert_eq!(max_diff(&lc, &lc_c), 0.0, "{}", arch.name());
+                assert!(max_diff(&lc_l, &lc_lc) > 0.0, "{}", arch.name());
+                assert!(max_diff(&lc, &l) > 0.0, "{}", arch.name());
+            }
+            CoopArch::CosCoco => {
+                // Camera-only agents colour the fused sketch.
+                assert!(max_diff(&lc, &lc_c) > 0.0);
+                assert!(max_diff(&lc_l, &lc_lc) > 0.0);
+            }
+        }
+        // Without any LiDAR the arch refuses with a message naming itself.
+        let c_only = inputs(s, "C+C", false);
+        let err = m.check(&c_only).unwrap_err();
+        assert!(err.contains(arch.name()) && err.contains("LiDAR"), "{err}");
+        assert!(m.forward(&[c_only], false, None).is_err());
+    }
+}
+
+#[test]
+fn output_shapes_do_not_depend_on_the_number_of_agents() {
+    let base = sample();
+    let want = {
+        let (_, m) = model(CoopArch::Ptp);
+        cls(&m, base, "LC").dims().to_vec()
+    };
+    for n in [1usize, 4, 7] {
+        // Copies of the RSU at shifted positions make up the extra agents.
+        let mut s = base.clone();
+        let rsu = s.agents.iter().find(|a| !a.ego).unwrap().clone();
+        s.agents.retain(|a| a.ego);
+        for k in 1..n {
+            let mut a = rsu.clone();
+            a.name = format!("rsu{k}");
+            a.pose[0] += 3.0 * k as f64;
+            a.pose[3] += 0.2 * k as f64;
+            s.agents.push(a);
+        }
+        for arch in [
+            CoopArch::PyramidLidar,
+            CoopArch::Ptp,
+            CoopArch::CosCoco,
+            CoopArch::Prgaf,
+        ] {
+            let (_, m) = model(arch);
+            let out = m.forward(&[inputs(&s, "LC+LC", false)], false, None).unwrap();
+            assert_eq!(out.head.cls.dims(), want.as_slice(), "{} with {n} agents", arch.name());
+            assert_eq!(out.occupancy[0].len(), n, "{} occupancy maps", arch.name());
+        }
+    }
+}
+
+#[test]
+fn gradients_reach_rg_attn_fusion_occupancy_and_the_camera_encoder() {
+    let s = sample();
+    for arch in [CoopArch::Ptp, CoopArch::CosCoco, CoopArch::Prgaf, CoopArch::SingleLc] {
+        let (vars, m) = model(arch);
+        let gt: Vec<_> = s.agents[s.ego()]
+            .gt
+            .iter()
+            .filter(|g| g.evaluable)
+            .map(|g| g.bbox)
+            .collect();
+        let mut drop = perception::rg_attn::seeded_dropout(0.1, 5, &Device::Cpu);
+        let (loss, parts) = m.loss(&[inputs(s, "LC+LC", true)], &[gt], Some(&mut drop)).unwrap();
+        assert!(loss.to_scalar::<f32>().unwrap().is_finite());
+        assert!(parts.column > 0.0, "{}: the column head is trained", arch.name());
+        if arch.cooperative() {
+            assert!(parts.occupancy > 0.0, "{}", arch.name());
+        }
+        let grads = loss.backward().unwrap();
+        let data = vars.data().lock().unwrap();
+        for prefix in [
+            "rg",
+            "camera.",
+            "fusion.occ",
+            "fusion.shrink",
+            "backbone.level0",
+            "pfn.",
+        ] {
+            if !arch.cooperative() && prefix.starts_with("fusion") {
+                continue;
+            }
+            let hits: Vec<&String> = data
+                .keys()
+                .filter(|n| n.starts_with(prefix) && !n.ends_with("running_mean") && !n.ends_with("running_var"))
+                .collect();
+            assert!(!hits.is_empty(), "{}: no variables under {prefix}", arch.name());
+            for n in hits {
+                let g = grads.get(data[n].as_tensor());
+                assert!(g.is_some(), "{}: no gradient for {n}", arch.name());
+            }
+        }
+    }
+}
+
+#[test]
+fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
+    let dir = std::env::temp_dir().join(format!("v2x-arch-init-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = ModelConfig::tiny();
+    let svars = VarMap::new();
+    let det = perception::detector::LidarDetector::new(&cfg, VarBuilder::from_varmap(&svars, DType::F32, &Device::Cpu))
+        .unwrap();
+    perception::init::seeded_init(&svars, 99).unwrap();
+    let path = dir.join("single.safetensors");
+    perception::weights::save(
+        &svars,
+        &Default::default(),
+        &perception::train::metadata("single_lidar", &det, 0),
+        &path,
+    )
+    .unwrap();
+    let (vars, m) = model(CoopArch::Ptp);
+    let n = perception::coop_train::init_from_single_lidar(&m, &vars, &path).unwrap();
+    let data = vars.data().lock().unwrap();
+    let sdata = svars.data().lock().unwrap();
+    let expected = data.keys().filter(|k| m.single_lidar_name(k).is_some()).count();
+    assert_eq!(n, expected);
+    for (mine, theirs) in [
+        ("head.cls.weight", "head.cls.weight"),
+        ("fusion.up1.deconv.weight", "backbone.up1.deconv.weight"),
+    ] {
+        assert_eq!(
+            max_diff(data[mine].as_tensor(), sdata[theirs].as_tensor()),
+            0.0,
+            "{mine} <- {theirs}"
+        );
+    }
+    drop(data);
+    // A file of another arch is refused by name.
+    let other = dir.join("other.safetensors");
+    perception::weights::save(
+        &vars,
+        &Default::default(),
+        &perception::coop_train::coop_metadata(&m, 0),
+        &other,
+    )
+    .unwrap();
+    let err = perception::coop_train::init_from_single_lidar(&m, &vars, &other)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("other.safetensors") && err.contains("ptp"), "{err}");
+    // Round trip through load().
+    let (back, _) = perception::coop_train::load(&other, CoopArch::Ptp).unwrap();
+    assert_eq!(back.pe, PositionalEncoding::Learnable);
+    assert!(perception::coop_train::load(&other, CoopArch::Prgaf).is_err());
+    let _ = Modality::LC;
+    std::fs::remove_dir_all(&dir).ok();
+}
