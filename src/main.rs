@@ -142,6 +142,24 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The paper's tables and figures on a family's val split: tables.md, results.json, fig5/fig6 PNGs.
+    Tables {
+        /// Scenario whose family's shipped weights and val split are used.
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Validation set with images (default data/<family>/val_img, built when missing).
+        #[arg(long)]
+        val: Option<PathBuf>,
+        /// Validation frames used.
+        #[arg(long, default_value_t = 100)]
+        frames: usize,
+        /// Pose-noise levels of Fig. 6, sigma_p (m) = sigma_r (deg).
+        #[arg(long, value_delimiter = ',', default_value = "0,0.2,0.4,0.6")]
+        noise: Vec<f64>,
+        /// Output directory (default out/tables/<family>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Evaluate a trained detector on a scenario's frames: report.json, detections.json, bev_*.png.
     Eval {
         #[arg(long)]
@@ -150,7 +168,7 @@ enum Command {
         scenario: PathBuf,
         #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
         overrides: Vec<String>,
-        /// Weight file (default models/<arch>.safetensors).
+        /// Weight file (default models/<family>/<arch>.safetensors, family = the scenario's file stem).
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Frames A..B with B excluded (default: all of world.frames).
@@ -159,6 +177,13 @@ enum Command {
         /// BEV pictures to write.
         #[arg(long, default_value_t = 4)]
         pictures: usize,
+        /// Sensor mix: the ego's modality, then every other agent's (LC, LC+L,
+        /// LC+C, LC+LC, L+L, ...). Default: every agent with every sensor the arch uses.
+        #[arg(long)]
+        mix: Option<String>,
+        /// Pose error of the other agents: sigma_p (m) = sigma_r (deg), Gaussian, seeded per frame.
+        #[arg(long, default_value_t = 0.0)]
+        pose_noise: f64,
         #[arg(long)]
         out: PathBuf,
     },
@@ -296,6 +321,25 @@ fn run(cli: Cli) -> Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
+        Command::Tables {
+            scenario,
+            val,
+            frames,
+            noise,
+            out,
+        } => {
+            let out = out.unwrap_or_else(|| v2x::commands::tables::default_out(&scenario));
+            let args = v2x::commands::tables::TablesArgs {
+                scenario,
+                val,
+                frames,
+                noise,
+                out: out.clone(),
+            };
+            v2x::commands::tables::tables(&args)?;
+            println!("{}", std::fs::read_to_string(out.join("tables.md"))?);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Eval {
             arch,
             scenario,
@@ -303,9 +347,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             weights,
             frames,
             pictures,
+            mix,
+            pose_noise,
             out,
         } => {
             let args = v2x::commands::eval::EvalArgs {
+                mix,
+                pose_noise,
                 arch,
                 scenario,
                 overrides,

@@ -174,10 +174,6 @@ pub fn conjugate(aug: &Augment, t: &Isometry3<f64>) -> Isometry3<f64> {
 pub struct InputSpec<'a> {
     pub mix: SensorMix,
     pub augment: Augment,
-    /// Perturbation (x m, y m, yaw rad) of agent i's pose in the ego frame,
-    /// indexed by the sample's agent index (empty: exact poses); the caller
-    /// draws it from a seeded RNG. The ego's entry is ignored.
-    pub pose_noise: &'a [[f64; 3]],
     pub camera: &'a CameraSpec,
     /// Keep per-column labels (training).
     pub labels: bool,
@@ -198,16 +194,7 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
             continue;
         }
         let a = &s.agents[i];
-        let mut t = ego_from(ego, a);
-        if i != ego_i
-            && let Some(&[dx, dy, dyaw]) = spec.pose_noise.get(i)
-        {
-            let n = Isometry3::from_parts(
-                Translation3::new(dx, dy, 0.0),
-                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), dyaw),
-            );
-            t = n * t;
-        }
+        let t = ego_from(ego, a);
         let points = m.lidar.then(|| {
             let mut p = a.points.clone();
             aug.points(&mut p);
@@ -263,6 +250,26 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
         });
     }
     Ok(out)
+}
+
+/// The sample as a receiver with pose error sees it: `offsets[i]` (x m,
+/// y m, yaw rad; the channel emulator's draw) added to every non-ego
+/// agent's world pose, the ego's own pose kept. Sensor data are unchanged,
+/// so each agent's data lands where its wrong pose says.
+pub fn with_pose_noise(s: &Sample, offsets: &[[f64; 3]]) -> Sample {
+    let mut out = s.clone();
+    let ego = s.ego();
+    for (i, a) in out.agents.iter_mut().enumerate() {
+        if i == ego {
+            continue;
+        }
+        if let Some(&[dx, dy, dyaw]) = offsets.get(i) {
+            a.pose[0] += dx;
+            a.pose[1] += dy;
+            a.pose[3] = sim::frames::wrap_angle(a.pose[3] + dyaw);
+        }
+    }
+    out
 }
 
 /// Ego-frame training boxes of a cooperative model: vehicles in the grid

@@ -86,20 +86,13 @@ pub fn init_from_single_lidar(model: &CoopDetector, vars: &VarMap, path: &Path) 
     Ok(n)
 }
 
-/// Detections of the ego for one sample under a sensor mix, with optional
-/// per-agent pose noise (see [`InputSpec::pose_noise`]).
-pub fn detect_sample(
-    model: &CoopDetector,
-    s: &Sample,
-    mix: &SensorMix,
-    pose_noise: &[[f64; 3]],
-) -> Result<Vec<crate::boxes::Detection>> {
+/// Detections of the ego for one sample under a sensor mix.
+pub fn detect_sample(model: &CoopDetector, s: &Sample, mix: &SensorMix) -> Result<Vec<crate::boxes::Detection>> {
     let inputs = agent_inputs(
         s,
         &InputSpec {
             mix: *mix,
             augment: Augment::IDENTITY,
-            pose_noise,
             camera: &model.cfg.camera,
             labels: false,
         },
@@ -119,7 +112,7 @@ pub fn validate_coop(model: &CoopDetector, val: &Dataset, n: usize) -> Result<Ve
             seed: s.seed,
             frame: s.frame,
             agent: ego.name.clone(),
-            detections: detect_sample(model, &s, &model.arch.training_mix(), &[])?,
+            detections: detect_sample(model, &s, &model.arch.training_mix())?,
             gt: eval_gt(ego, &model.cfg.grid),
         });
     }
@@ -172,7 +165,6 @@ pub fn train_coop(
                 &InputSpec {
                     mix,
                     augment: aug,
-                    pose_noise: &[],
                     camera: &model.cfg.camera,
                     labels: true,
                 },

@@ -31,3 +31,4 @@ pub mod sampler;
 pub mod train;
 pub mod warp;
 pub mod weights;
+pub mod zoo;

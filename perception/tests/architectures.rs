@@ -42,7 +42,6 @@ fn inputs(s: &Sample, mix: &str, labels: bool) -> Vec<perception::coop_input::Ag
         &InputSpec {
             mix: SensorMix::parse(mix).unwrap(),
             augment: Augment::IDENTITY,
-            pose_noise: &[],
             camera: &ModelConfig::tiny().camera,
             labels,
         },

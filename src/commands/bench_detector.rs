@@ -23,7 +23,7 @@ fn time<T>(f: impl FnOnce() -> Result<T>) -> Result<(f64, T)> {
 pub fn detector(scenario: &Path, frames: u64, weights: Option<&Path>) -> Result<Value> {
     let sc = sim::scenario::load(scenario, &[])?;
     let det = match weights {
-        Some(w) => super::eval::load_detector("single_lidar", w)?,
+        Some(w) => perception::detector::LidarDetector::load(w, "single_lidar")?,
         None => {
             let vars = VarMap::new();
             let det = LidarDetector::new(

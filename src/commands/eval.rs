@@ -7,9 +7,10 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use perception::boxes::Box3;
 use perception::config::ModelConfig;
-use perception::detector::LidarDetector;
+use perception::coop_input::{SensorMix, with_pose_noise};
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::capture_sample;
+use perception::zoo::Model;
 use sim::viz::Canvas;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -25,42 +26,62 @@ pub struct EvalArgs {
     pub frames: Option<String>,
     /// How many BEV pictures to write (evenly spread over the frames).
     pub pictures: usize,
+    /// Sensor mix (`LC+L`, ...); None: every agent with every sensor the arch uses.
+    pub mix: Option<String>,
+    /// Pose error of the other agents: sigma_p (m) = sigma_r (deg), Gaussian.
+    pub pose_noise: f64,
     pub out: PathBuf,
 }
 
-/// Architectures `v2x eval` runs: the single-agent detector and the two
-/// non-learned cooperative baselines built on its weights.
-pub const EVAL_ARCHS: &[&str] = &["single_lidar", "early", "late"];
+/// Architectures `v2x eval` runs.
+pub const EVAL_ARCHS: &[&str] = perception::zoo::ARCHS;
 
-/// The trained model an arch runs on: early and late fusion reuse the
-/// single-agent detector (not retrained on merged clouds), so for now every
-/// arch maps to `single_lidar`.
-fn model_of(_arch: &str) -> &'static str {
-    "single_lidar"
+/// Loads the model of an arch (the per-family default weights unless given).
+pub fn load_model(arch: &str, scenario: &Path, weights: Option<&Path>) -> Result<(Model, PathBuf)> {
+    if !EVAL_ARCHS.contains(&arch) {
+        bail!("--arch {arch}: unknown architecture (known: {})", EVAL_ARCHS.join(", "));
+    }
+    let path = weights
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| perception::zoo::default_weights(arch, &crate::commands::train::family(scenario)));
+    if !path.exists() {
+        bail!(
+            "{}: no weights for `{arch}` (train them with `v2x train --arch {}` or pass --weights)",
+            path.display(),
+            perception::zoo::weights_model(arch)
+        );
+    }
+    Ok((Model::load(arch, &path)?, path))
 }
 
-/// The weights `v2x eval` uses for an arch when `--weights` is not given.
-pub fn default_weights(arch: &str) -> PathBuf {
-    PathBuf::from(format!("models/{}.safetensors", model_of(arch)))
-}
-
-/// Loads a detector from a weight file, checking arch and profile.
-pub fn load_detector(arch: &str, path: &Path) -> Result<LidarDetector> {
-    Ok(LidarDetector::load(path, arch)?)
+/// The pose offsets of a frame's agents: the channel emulator's draw with
+/// sigma_p = `sigma` m and sigma_r = `sigma` deg, seeded by (seed, agent, frame).
+pub fn pose_offsets(sigma: f64, seed: u64, agents: usize, frame: u64) -> Vec<[f64; 3]> {
+    if sigma <= 0.0 {
+        return Vec::new();
+    }
+    let noise = channel_emulator::pose_noise::PoseNoise {
+        sigma_p_m: sigma,
+        sigma_r_deg: sigma,
+        ..Default::default()
+    };
+    (0..agents)
+        .map(|a| {
+            let o = channel_emulator::pose_noise::draw(&noise, seed, a, frame);
+            [o.dx, o.dy, o.dyaw]
+        })
+        .collect()
 }
 
 /// Runs the evaluation; returns the report JSON.
 pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
-    if !EVAL_ARCHS.contains(&args.arch.as_str()) {
-        bail!(
-            "--arch {}: unknown architecture (known: {})",
-            args.arch,
-            EVAL_ARCHS.join(", ")
-        );
-    }
+    let (model, weights) = load_model(&args.arch, &args.scenario, args.weights.as_deref())?;
     let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
-    let weights = args.weights.clone().unwrap_or_else(|| default_weights(&args.arch));
-    let det = load_detector(model_of(&args.arch), &weights)?;
+    let mix = match &args.mix {
+        Some(m) => SensorMix::parse(m).with_context(|| format!("--mix {m}: expected e.g. LC, LC+L, LC+C, L+L"))?,
+        None => model.default_mix(),
+    };
+    let cfg = model.cfg().clone();
     let range = match &args.frames {
         Some(text) => crate::frame_range::parse_frames(text, scenario.world.frames).map_err(anyhow::Error::msg)?,
         None => 0..scenario.world.frames,
@@ -77,21 +98,23 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     let mut frames = Vec::with_capacity(n);
     let mut forward_s = Vec::with_capacity(n);
     for f in range.clone() {
-        let s = capture_sample(&simulator, f, false);
+        let s = capture_sample(&simulator, f, model.uses_cameras());
+        let s = with_pose_noise(
+            &s,
+            &pose_offsets(args.pose_noise, scenario.world.seed, s.agents.len(), f),
+        );
         let ego = &s.agents[s.ego()];
         let t = Instant::now();
-        let dets = match args.arch.as_str() {
-            "early" => perception::coop::early(&det, &s)?,
-            "late" => perception::coop::late(&det, &s)?,
-            _ => det.detect(&[&ego.points])?.remove(0),
-        };
+        let dets = model
+            .detect(&s, &mix)
+            .with_context(|| format!("frame {f} with sensor mix {}", mix.name()))?;
         forward_s.push(t.elapsed().as_secs_f64());
         let fd = FrameDetections {
             seed: s.seed,
             frame: f,
             agent: ego.name.clone(),
             detections: dets,
-            gt: eval_gt(ego, &det.cfg.grid),
+            gt: eval_gt(ego, &cfg.grid),
         };
         if pictures.contains(&f) {
             let path = args.out.join(format!("bev_{f:06}.png"));
@@ -100,7 +123,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
             } else {
                 perception::coop::merged_points(&s)
             };
-            draw(&det.cfg, &pts, &fd, &path)?;
+            draw(&cfg, &pts, &fd, &path)?;
         }
         frames.push(fd);
         bar.inc(1);
@@ -126,7 +149,9 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     let report = serde_json::json!({
         "arch": args.arch,
         "weights": weights,
-        "profile": det.cfg.profile,
+        "profile": cfg.profile,
+        "mix": mix.name(),
+        "pose_noise": {"sigma_p_m": args.pose_noise, "sigma_r_deg": args.pose_noise},
         "scenario": args.scenario,
         "overrides": args.overrides,
         "seed": scenario.world.seed,

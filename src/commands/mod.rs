@@ -3,6 +3,8 @@
 pub mod bench;
 pub mod bench_detector;
 pub mod eval;
+pub mod plot;
 pub mod run;
 pub mod sim;
+pub mod tables;
 pub mod train;

@@ -1,0 +1,145 @@
+//! Every architecture `v2x eval`, the tables and the fusion server can run,
+//! behind one type: loading from a weight file, the default weight file of
+//! a scenario family, and detection on a sample under a sensor mix.
+
+use crate::architectures::{CoopArch, CoopDetector};
+use crate::boxes::Detection;
+use crate::config::ModelConfig;
+use crate::coop_input::{SensorMix, agent_inputs};
+use crate::detector::LidarDetector;
+use crate::error::{PerceptionError, Result};
+use crate::sample::Sample;
+use std::path::{Path, PathBuf};
+
+/// Every evaluable architecture, baselines first.
+pub const ARCHS: &[&str] = &[
+    "single_lidar",
+    "early",
+    "late",
+    "single_lc",
+    "pyramid_lidar",
+    "ptp",
+    "coscoco",
+    "prgaf",
+];
+
+/// A loaded model.
+pub enum Model {
+    /// The single-agent detector on the ego's own cloud.
+    SingleLidar(LidarDetector),
+    /// The single-agent detector on the merged clouds of every LiDAR agent.
+    Early(LidarDetector),
+    /// The single-agent detector per agent, boxes merged at the ego.
+    Late(LidarDetector),
+    Coop(CoopDetector),
+}
+
+/// The trained model an arch runs on: early and late fusion reuse the
+/// single-agent detector (not retrained on merged clouds).
+pub fn weights_model(arch: &str) -> &str {
+    match arch {
+        "early" | "late" => "single_lidar",
+        a => a,
+    }
+}
+
+/// The shipped weights of `arch` for a scenario family:
+/// `models/<family>/<model>.safetensors`, or `models/<model>.safetensors`
+/// (the first single_lidar, trained on dair_like) when only that exists.
+pub fn default_weights(arch: &str, family: &str) -> PathBuf {
+    let m = weights_model(arch);
+    let per_family = PathBuf::from(format!("models/{family}/{m}.safetensors"));
+    let shared = PathBuf::from(format!("models/{m}.safetensors"));
+    if !per_family.exists() && shared.exists() {
+        shared
+    } else {
+        per_family
+    }
+}
+
+impl Model {
+    /// Loads `arch` from `path`, checking the file is for that model.
+    pub fn load(arch: &str, path: &Path) -> Result<Model> {
+        Ok(match arch {
+            "single_lidar" => Model::SingleLidar(LidarDetector::load(path, "single_lidar")?),
+            "early" => Model::Early(LidarDetector::load(path, "single_lidar")?),
+            "late" => Model::Late(LidarDetector::load(path, "single_lidar")?),
+            other => {
+                let a = CoopArch::parse(other).ok_or_else(|| {
+                    PerceptionError::Config(format!("unknown architecture `{other}` (known: {})", ARCHS.join(", ")))
+                })?;
+                Model::Coop(crate::coop_train::load(path, a)?.0)
+            }
+        })
+    }
+
+    pub fn cfg(&self) -> &ModelConfig {
+        match self {
+            Model::SingleLidar(d) | Model::Early(d) | Model::Late(d) => &d.cfg,
+            Model::Coop(m) => &m.cfg,
+        }
+    }
+
+    /// Whether the model looks at camera images (the sample must hold them).
+    pub fn uses_cameras(&self) -> bool {
+        matches!(self, Model::Coop(m) if m.arch.uses_cameras())
+    }
+
+    /// The mix the model is evaluated on by default: every agent with every
+    /// sensor the model uses.
+    pub fn default_mix(&self) -> SensorMix {
+        match self {
+            Model::Coop(m) => m.arch.training_mix(),
+            _ => CoopArch::PyramidLidar.training_mix(),
+        }
+    }
+
+    /// The ego's detections for one sample under `mix`.
+    pub fn detect(&self, s: &Sample, mix: &SensorMix) -> Result<Vec<Detection>> {
+        match self {
+            Model::Coop(m) => {
+                let inputs = agent_inputs(
+                    s,
+                    &crate::coop_input::InputSpec {
+                        mix: *mix,
+                        augment: crate::augment::Augment::IDENTITY,
+                        camera: &m.cfg.camera,
+                        labels: false,
+                    },
+                    &candle_core::Device::Cpu,
+                )?;
+                m.check(&inputs).map_err(PerceptionError::Config)?;
+                Ok(m.detect(&[inputs])?.remove(0))
+            }
+            Model::SingleLidar(d) => {
+                if !mix.ego.lidar {
+                    return Err(PerceptionError::Config(
+                        "single_lidar: the mix gives the ego no LiDAR".into(),
+                    ));
+                }
+                let ego = &s.agents[s.ego()];
+                Ok(d.detect(&[&ego.points])?.remove(0))
+            }
+            Model::Early(d) | Model::Late(d) => {
+                // Only the agents whose LiDAR takes part.
+                let mut t = s.clone();
+                let keep: Vec<bool> = (0..s.agents.len()).map(|i| mix.of(s, i).lidar).collect();
+                for (a, &k) in t.agents.iter_mut().zip(&keep) {
+                    if !k {
+                        a.has_lidar = false;
+                        a.points.clear();
+                    }
+                }
+                if !keep.iter().any(|&k| k) {
+                    return Err(PerceptionError::Config(
+                        "early/late fusion: no agent brings a LiDAR".into(),
+                    ));
+                }
+                Ok(match self {
+                    Model::Early(_) => crate::coop::early(d, &t)?,
+                    _ => crate::coop::late(d, &t)?,
+                })
+            }
+        }
+    }
+}

@@ -1,0 +1,349 @@
+//! `v2x tables`: the paper's result tables and figures on a scenario
+//! family's validation split, with the single-process evaluation path:
+//! Table 1 (AP of every arch), Table 2 (sensor mixes), Table 3 (RG-Attn
+//! positional encodings in PTP), Fig. 5 (AP vs number of agents), Fig. 6
+//! (AP vs pose noise) and the payload sizes. Writes `tables.md`,
+//! `results.json` and the figure PNGs; archs without shipped weights are
+//! listed as missing rather than guessed.
+
+use crate::commands::eval::pose_offsets;
+use crate::commands::plot::{Series, line_chart};
+use crate::commands::train::{family, open_or_build};
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use perception::ap::Evaluation;
+use perception::coop_input::{SensorMix, with_pose_noise};
+use perception::dataset::Split;
+use perception::eval::{FrameDetections, eval_gt, score};
+use perception::sample::Sample;
+use perception::zoo::{Model, default_weights};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `v2x tables`.
+#[derive(Debug, Clone)]
+pub struct TablesArgs {
+    pub scenario: PathBuf,
+    /// Validation set with images (default data/<family>/val_img, built when missing).
+    pub val: Option<PathBuf>,
+    /// Validation frames used (the first ones).
+    pub frames: usize,
+    /// Pose-noise levels of Fig. 6: sigma_p (m) = sigma_r (deg).
+    pub noise: Vec<f64>,
+    pub out: PathBuf,
+}
+
+/// A model in the tables: its label, arch and weight file.
+struct Entry {
+    label: String,
+    arch: String,
+    weights: PathBuf,
+    model: Model,
+}
+
+/// Mixes of Table 2, in the paper's order.
+pub const TABLE2_MIXES: &[&str] = &["L", "LC", "LC+C", "LC+L", "LC+LC"];
+/// Archs of Table 2.
+pub const TABLE2_ARCHS: &[&str] = &["late", "pyramid_lidar", "ptp", "coscoco", "prgaf"];
+/// Archs of the sweeps (Fig. 5 and 6).
+pub const SWEEP_ARCHS: &[&str] = &["early", "late", "pyramid_lidar", "ptp", "coscoco", "prgaf"];
+
+/// Runs every table; returns results.json's value.
+pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
+    let fam = family(&args.scenario);
+    let val_dir = args
+        .val
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val_img")));
+    let val = open_or_build(&args.scenario, &val_dir, Split::Val, args.frames.max(1), true)?;
+    let n = args.frames.min(val.len());
+    let samples: Vec<Sample> = (0..n).map(|i| val.get(i)).collect::<Result<_, _>>()?;
+    // Every model with weights for this family; ablation variants of ptp beside them.
+    let mut entries = Vec::new();
+    let mut missing = Vec::new();
+    let mut add = |label: &str, arch: &str, weights: PathBuf| -> Result<()> {
+        if !weights.exists() {
+            missing.push(json!({"model": label, "weights": weights}));
+            return Ok(());
+        }
+        let model = Model::load(arch, &weights).with_context(|| format!("loading {label}"))?;
+        entries.push(Entry {
+            label: label.to_string(),
+            arch: arch.to_string(),
+            weights,
+            model,
+        });
+        Ok(())
+    };
+    for &arch in perception::zoo::ARCHS {
+        add(arch, arch, default_weights(arch, &fam))?;
+    }
+    for pe in ["none", "depth_height"] {
+        add(
+            &format!("ptp_pe_{pe}"),
+            "ptp",
+            PathBuf::from(format!("models/{fam}/ptp_pe_{pe}.safetensors")),
+        )?;
+    }
+    let find = |label: &str| entries.iter().find(|e| e.label == label);
+    let bar = ProgressBar::new(0).with_style(
+        ProgressStyle::with_template("tables [{bar:30}] {pos}/{len} evaluations {msg}").expect("static template"),
+    );
+    let run = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Option<Evaluation> {
+        bar.set_message(format!("{} {} sigma {sigma}", e.label, mix.name()));
+        let mut frames = Vec::with_capacity(samples.len());
+        for s in &samples {
+            let mut s = s.clone();
+            if let Some(k) = agents {
+                let ego = s.ego();
+                let mut kept = 0;
+                s.agents = s
+                    .agents
+                    .into_iter()
+                    .enumerate()
+                    .filter(|(i, _)| {
+                        let keep = *i == ego || kept + 1 < k;
+                        if *i != ego && keep {
+                            kept += 1;
+                        }
+                        keep
+                    })
+                    .map(|(_, a)| a)
+                    .collect();
+            }
+            let s = with_pose_noise(&s, &pose_offsets(sigma, s.seed, s.agents.len(), s.frame));
+            let ego = &s.agents[s.ego()];
+            let dets = e.model.detect(&s, mix).ok()?;
+            frames.push(FrameDetections {
+                seed: s.seed,
+                frame: s.frame,
+                agent: ego.name.clone(),
+                detections: dets,
+                gt: eval_gt(ego, &e.model.cfg().grid),
+            });
+        }
+        bar.inc(1);
+        Some(score(&frames))
+    };
+    let max_agents = samples.iter().map(|s| s.agents.len()).max().unwrap_or(1);
+    bar.set_length(
+        (entries.len() + TABLE2_ARCHS.len() * TABLE2_MIXES.len() + SWEEP_ARCHS.len() * (args.noise.len() + max_agents))
+            as u64,
+    );
+    let ap = |e: &Option<Evaluation>| match e {
+        Some(e) => json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70}),
+        None => json!(null),
+    };
+    // Table 1.
+    let mut t1 = Vec::new();
+    for e in &entries {
+        let mix = e.model.default_mix();
+        t1.push((e.label.clone(), mix.name(), run(e, &mix, 0.0, None)));
+    }
+    // Table 2.
+    let mut t2 = Vec::new();
+    for &arch in TABLE2_ARCHS {
+        let Some(e) = find(arch) else { continue };
+        let row: Vec<(String, Option<Evaluation>)> = TABLE2_MIXES
+            .iter()
+            .map(|m| {
+                let mix = SensorMix::parse(m).expect("static mixes parse");
+                (m.to_string(), run(e, &mix, 0.0, None))
+            })
+            .collect();
+        t2.push((arch.to_string(), row));
+    }
+    // Table 3.
+    let t3_rows = [
+        ("no cross-modal attention (pyramid_lidar)", "pyramid_lidar"),
+        ("RG-Attn, no positional encoding", "ptp_pe_none"),
+        ("RG-Attn, learnable encoding", "ptp"),
+        ("RG-Attn, depth-height hybrid", "ptp_pe_depth_height"),
+    ];
+    let t3: Vec<(String, Option<Evaluation>)> = t3_rows
+        .iter()
+        .map(|(name, label)| {
+            let r = t1.iter().find(|r| r.0 == *label).and_then(|r| r.2.clone());
+            (name.to_string(), r)
+        })
+        .collect();
+    // Fig. 6: pose noise; Fig. 5: number of agents.
+    let mut fig6 = Vec::new();
+    let mut fig5 = Vec::new();
+    for &arch in SWEEP_ARCHS {
+        let Some(e) = find(arch) else { continue };
+        let mix = e.model.default_mix();
+        let pts: Vec<(f64, Option<Evaluation>)> = args.noise.iter().map(|&s| (s, run(e, &mix, s, None))).collect();
+        fig6.push((arch.to_string(), pts));
+        let pts: Vec<(f64, Option<Evaluation>)> = (1..=max_agents)
+            .map(|k| (k as f64, run(e, &mix, 0.0, Some(k))))
+            .collect();
+        fig5.push((arch.to_string(), pts));
+    }
+    bar.finish_and_clear();
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let series = |rows: &[(String, Vec<(f64, Option<Evaluation>)>)], pick: fn(&Evaluation) -> f64| -> Vec<Series> {
+        rows.iter()
+            .map(|(name, pts)| Series {
+                name: name.clone(),
+                points: pts
+                    .iter()
+                    .filter_map(|(x, e)| e.as_ref().map(|e| (*x, pick(e))))
+                    .collect(),
+            })
+            .collect()
+    };
+    line_chart(
+        &args.out.join("fig6_pose_noise.png"),
+        &format!("{fam}: AP50 vs pose noise"),
+        "sigma_p (m) = sigma_r (deg)",
+        "AP50",
+        &series(&fig6, |e| e.ap50),
+    )?;
+    line_chart(
+        &args.out.join("fig5_agents.png"),
+        &format!("{fam}: AP50 vs agents"),
+        "agents taking part",
+        "AP50",
+        &series(&fig5, |e| e.ap50),
+    )?;
+    let payloads = payload_sizes(&entries, &samples);
+    let md = markdown(&fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
+    std::fs::write(args.out.join("tables.md"), &md)
+        .with_context(|| format!("{}: cannot write tables.md", args.out.display()))?;
+    let result = json!({
+        "family": fam,
+        "val": val_dir,
+        "frames": n,
+        "models": entries.iter().map(|e| json!({"label": e.label, "arch": e.arch, "weights": e.weights})).collect::<Vec<_>>(),
+        "missing": missing,
+        "table1": t1.iter().map(|(l, m, e)| json!({"model": l, "mix": m, "ap": ap(e)})).collect::<Vec<_>>(),
+        "table2": t2.iter().map(|(a, row)| json!({"arch": a, "mixes": row.iter().map(|(m, e)| json!({"mix": m, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
+        "table3": t3.iter().map(|(n, e)| json!({"variant": n, "ap": ap(e)})).collect::<Vec<_>>(),
+        "fig6_pose_noise": fig6.iter().map(|(a, pts)| json!({"arch": a, "points": pts.iter().map(|(x, e)| json!({"sigma": x, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
+        "fig5_agents": fig5.iter().map(|(a, pts)| json!({"arch": a, "points": pts.iter().map(|(x, e)| json!({"agents": x, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
+        "payload_bytes": payloads,
+    });
+    std::fs::write(args.out.join("results.json"), serde_json::to_string_pretty(&result)?)
+        .with_context(|| format!("{}: cannot write results.json", args.out.display()))?;
+    Ok(result)
+}
+
+/// Bytes one non-ego agent puts on the air per frame for each payload kind
+/// (uncompressed f32; raw points at 16 B per point, boxes at 32 B).
+fn payload_sizes(entries: &[Entry], samples: &[Sample]) -> serde_json::Value {
+    let others: Vec<&perception::sample::AgentSample> = samples
+        .iter()
+        .flat_map(|s| s.agents.iter().filter(|a| !a.ego))
+        .collect();
+    let mean = |f: &dyn Fn(&perception::sample::AgentSample) -> usize| -> f64 {
+        others.iter().map(|a| f(a) as f64).sum::<f64>() / others.len().max(1) as f64
+    };
+    let points = mean(&|a| a.points.len() * 16);
+    let cams = mean(&|a| a.cameras.len());
+    let Some(cfg) = entries.first().map(|e| e.model.cfg().clone()) else {
+        return json!({});
+    };
+    let (h, w) = cfg.head_shape();
+    let bev = cfg.levels[0].channels * h * w * 4;
+    let cam = cfg.camera.c2 * cfg.camera.h2 * cfg.camera.w2 * 4;
+    json!({
+        "raw_points (early)": points,
+        "boxes (late, 100 max)": 100 * 32,
+        "lidar_bev level 0 (pyramid_lidar, ptp, coscoco, prgaf)": bev,
+        "camera features per camera (coscoco, prgaf)": cam,
+        "cameras per agent": cams,
+    })
+}
+
+fn fmt(e: &Option<Evaluation>) -> String {
+    match e {
+        Some(e) => format!("{:.3} | {:.3} | {:.3}", e.ap30, e.ap50, e.ap70),
+        None => "/ | / | /".into(),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn markdown(
+    fam: &str,
+    n: usize,
+    t1: &[(String, String, Option<Evaluation>)],
+    t2: &[(String, Vec<(String, Option<Evaluation>)>)],
+    t3: &[(String, Option<Evaluation>)],
+    fig6: &[(String, Vec<(f64, Option<Evaluation>)>)],
+    fig5: &[(String, Vec<(f64, Option<Evaluation>)>)],
+    payloads: &serde_json::Value,
+    missing: &[serde_json::Value],
+) -> String {
+    let mut s = format!("# Results on `{fam}` (first {n} frames of the val split)\n\nWritten by `v2x tables`.\n\n");
+    s += "## Table 1: AP of every architecture\n\n| model | mix | AP30 | AP50 | AP70 |\n|---|---|---|---|---|\n";
+    for (l, m, e) in t1 {
+        s += &format!("| {l} | {m} | {} |\n", fmt(e));
+    }
+    s += "\n## Table 2: sensor mixes (AP30 / AP50 / AP70; `/`: the arch cannot run the mix)\n\n| arch |";
+    for m in TABLE2_MIXES {
+        s += &format!(" {m} |");
+    }
+    s += "\n|---|";
+    for _ in TABLE2_MIXES {
+        s += "---|";
+    }
+    s += "\n";
+    for (a, row) in t2 {
+        s += &format!("| {a} |");
+        for (_, e) in row {
+            s += &match e {
+                Some(e) => format!(" {:.3} / {:.3} / {:.3} |", e.ap30, e.ap50, e.ap70),
+                None => " / |".into(),
+            };
+        }
+        s += "\n";
+    }
+    s += "\n## Table 3: RG-Attn positional encoding in PTP\n\n| variant | AP30 | AP50 | AP70 |\n|---|---|---|---|\n";
+    for (v, e) in t3 {
+        s += &format!("| {v} | {} |\n", fmt(e));
+    }
+    let sweep = |s: &mut String, title: &str, x: &str, rows: &[(String, Vec<(f64, Option<Evaluation>)>)]| {
+        *s += &format!("\n## {title} (AP50)\n\n| arch |");
+        if let Some((_, pts)) = rows.first() {
+            for (v, _) in pts {
+                *s += &format!(" {x} {v} |");
+            }
+            *s += "\n|---|";
+            for _ in pts {
+                *s += "---|";
+            }
+            *s += "\n";
+        }
+        for (a, pts) in rows {
+            *s += &format!("| {a} |");
+            for (_, e) in pts {
+                *s += &match e {
+                    Some(e) => format!(" {:.3} |", e.ap50),
+                    None => " / |".into(),
+                };
+            }
+            *s += "\n";
+        }
+    };
+    sweep(&mut s, "Fig. 6: pose noise, sigma_p (m) = sigma_r (deg)", "sigma", fig6);
+    sweep(&mut s, "Fig. 5: number of agents", "agents", fig5);
+    s += "\n## Payload bytes per agent and frame (uncompressed)\n\n| payload | bytes |\n|---|---|\n";
+    if let Some(m) = payloads.as_object() {
+        for (k, v) in m {
+            s += &format!("| {k} | {:.0} |\n", v.as_f64().unwrap_or(0.0));
+        }
+    }
+    if !missing.is_empty() {
+        s += "\n## Not evaluated (no weights)\n\n";
+        for m in missing {
+            s += &format!("- {} ({})\n", m["model"].as_str().unwrap_or(""), m["weights"]);
+        }
+    }
+    s
+}
+
+/// The default output directory of `v2x tables`.
+pub fn default_out(scenario: &Path) -> PathBuf {
+    PathBuf::from(format!("out/tables/{}", family(scenario)))
+}
