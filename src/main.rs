@@ -104,6 +104,13 @@ enum Command {
         /// RG-Attn positional encoding: none, learnable, depth_height.
         #[arg(long, default_value = "learnable")]
         pe: String,
+        /// Train the learned channel codec at this ratio (2, 4, 8, 16, 32) on
+        /// a trained model (--base), the model frozen.
+        #[arg(long)]
+        autoencoder: Option<usize>,
+        /// The trained model the codec is added to (default models/<family>/<arch>.safetensors).
+        #[arg(long)]
+        base: Option<PathBuf>,
         /// Scenario whose family the data comes from.
         #[arg(long)]
         scenario: PathBuf,
@@ -370,6 +377,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             arch,
             init,
             pe,
+            autoencoder,
+            base,
             scenario,
             profile,
             steps,
@@ -388,6 +397,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 arch,
                 init: (init != "none").then(|| PathBuf::from(init)),
                 pe,
+                autoencoder,
+                base,
                 scenario,
                 profile,
                 steps,

@@ -130,6 +130,10 @@ pub struct CoopDetector {
     head: AnchorHead,
     anchors: Vec<Box3>,
     device: Device,
+    /// The learned channel codec on every non-ego agent's shared level-0 map.
+    pub codec: Option<crate::autoencoder::ChannelAutoencoder>,
+    /// Everything but the codec runs in inference mode (codec training).
+    pub frozen_base: bool,
 }
 
 /// A forward pass's outputs.
@@ -139,6 +143,8 @@ pub struct CoopOutput {
     pub occupancy: Vec<Vec<Vec<Tensor>>>,
     /// Column logits [cameras * W2, 3] and their labels, when labels were given.
     pub columns: Option<(Tensor, Vec<u32>)>,
+    /// Mean squared reconstruction error of the codec over the shared maps.
+    pub codec_mse: Option<Tensor>,
 }
 
 fn cumulative_strides(cfg: &ModelConfig) -> Vec<usize> {
@@ -214,7 +220,22 @@ impl CoopDetector {
             arch,
             pe,
             device: vb.device().clone(),
+            codec: None,
+            frozen_base: false,
         })
+    }
+
+    /// Adds the learned channel codec (variables under `codec.`) at `ratio`.
+    pub fn with_codec(mut self, ratio: usize, vb: VarBuilder) -> Result<CoopDetector> {
+        if !self.arch.cooperative() {
+            candle_core::bail!("{}: shares nothing, so it has no channel codec", self.arch.name());
+        }
+        self.codec = Some(crate::autoencoder::ChannelAutoencoder::new(
+            self.cfg.levels[0].channels,
+            ratio,
+            vb.pp("codec"),
+        )?);
+        Ok(self)
     }
 
     pub fn anchors(&self) -> &[Box3] {
@@ -279,6 +300,11 @@ impl CoopDetector {
         mut drop: Option<&mut DropoutMask>,
     ) -> Result<CoopOutput> {
         let dev = &self.device;
+        let codec_train = train;
+        let train = train && !self.frozen_base;
+        if self.frozen_base {
+            drop = None;
+        }
         let roles: Vec<Vec<(bool, bool)>> = frames.iter().map(|f| self.roles(f)).collect();
         for f in frames {
             self.check(f).map_err(candle_core::Error::msg)?;
@@ -362,6 +388,7 @@ impl CoopDetector {
         // 3. Per-agent levels (with intra-agent RG-Attn for ptp / prgaf).
         let mut fused_maps = Vec::with_capacity(frames.len());
         let mut occupancy = Vec::with_capacity(frames.len());
+        let mut codec_mse = None;
         if !self.arch.cooperative() {
             let (_, bev) = self.backbone.forward_t(&canvas, train)?;
             for (s, f) in frames.iter().enumerate() {
@@ -395,6 +422,33 @@ impl CoopDetector {
                                 per[n] = (&per[n] + glue(site, &base, *k, cam, &ident)?)?;
                             }
                         }
+                    }
+                    x = Tensor::cat(&per, 0)?;
+                }
+                if l == 0
+                    && let Some(codec) = &self.codec
+                {
+                    // What crosses the channel: every non-ego agent's level-0 map, through the codec.
+                    let mut per = Vec::with_capacity(clouds.len());
+                    let mut errs = Vec::new();
+                    for n in 0..clouds.len() {
+                        per.push(x.narrow(0, n, 1)?);
+                    }
+                    for (s, f) in frames.iter().enumerate() {
+                        for (a, agent) in f.iter().enumerate() {
+                            let Some(n) = lidar_of[s][a] else { continue };
+                            if agent.is_ego {
+                                continue;
+                            }
+                            let sent = per[n].detach();
+                            let back = codec.decode(&codec.encode(&sent, codec_train)?, codec_train)?;
+                            errs.push((&back - &sent)?.sqr()?.mean_all()?);
+                            per[n] = back;
+                        }
+                    }
+                    if !errs.is_empty() {
+                        let k = errs.len() as f64;
+                        codec_mse = Some((Tensor::stack(&errs, 0)?.sum_all()? / k)?);
                     }
                     x = Tensor::cat(&per, 0)?;
                 }
@@ -436,6 +490,7 @@ impl CoopDetector {
             head,
             occupancy,
             columns,
+            codec_mse,
         })
     }
 
@@ -479,6 +534,10 @@ impl CoopDetector {
             }
         }
         parts.occupancy = occ_total;
+        if let Some(mse) = &out.codec_mse {
+            parts.codec_mse = mse.to_scalar::<f32>()? as f64;
+            loss = (loss + mse)?;
+        }
         if let Some((logits, labels)) = &out.columns {
             let n = logits.dim(0)?;
             if n == labels.len() && n > 0 {
@@ -516,4 +575,5 @@ pub struct CoopLossParts {
     pub occupancy: f64,
     pub column: f64,
     pub column_accuracy: f64,
+    pub codec_mse: f64,
 }

@@ -24,14 +24,25 @@ pub const RG_DROPOUT: f64 = 0.1;
 pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String> {
     let mut m = metadata_for(model.arch.name(), &model.cfg, step);
     m.insert("positional_encoding".into(), model.pe.name().into());
+    if let Some(c) = &model.codec {
+        m.insert("autoencoder_ratio".into(), c.ratio.to_string());
+    }
     m
 }
 
-/// Builds the model a weight file describes (profile and positional
-/// encoding from its metadata) and fills it, checking it is for `arch`.
-pub fn load(path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
-    let file = crate::weights::read(path)?;
+/// Builds the model a weight file describes (profile, positional encoding
+/// and codec from its metadata), unfilled, checking it is for `arch`.
+fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
     let meta = |k: &str| file.metadata.get(k).cloned();
+    let found = meta("arch").unwrap_or_else(|| "(none)".into());
+    if found != arch.name() {
+        return Err(PerceptionError::WeightsMismatch {
+            path: path.to_path_buf(),
+            field: "arch",
+            expected: arch.name().into(),
+            found,
+        });
+    }
     let profile = meta("profile").unwrap_or_else(|| "cpu".into());
     let cfg = crate::config::ModelConfig::by_name(&profile).ok_or_else(|| PerceptionError::WeightsFormat {
         path: path.to_path_buf(),
@@ -43,8 +54,52 @@ pub fn load(path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
         reason: format!("unknown positional_encoding `{pe_name}` in the metadata"),
     })?;
     let vars = VarMap::new();
-    let model = CoopDetector::new(&cfg, arch, pe, VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))?;
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let mut model = CoopDetector::new(&cfg, arch, pe, vb.clone())?;
+    if let Some(r) = meta("autoencoder_ratio") {
+        let ratio: usize = r.parse().map_err(|_| PerceptionError::WeightsFormat {
+            path: path.to_path_buf(),
+            reason: format!("autoencoder_ratio `{r}` is not a number"),
+        })?;
+        model = model.with_codec(ratio, vb)?;
+    }
+    Ok((model, vars))
+}
+
+/// Builds the model a weight file describes and fills it, checking it is for `arch`.
+pub fn load(path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
+    let file = crate::weights::read(path)?;
+    let (model, vars) = build_for(&file, path, arch)?;
+    let profile = model.cfg.profile.clone();
     crate::weights::load_into(&vars, &file, path, &[("arch", arch.name()), ("profile", &profile)])?;
+    Ok((model, vars))
+}
+
+/// A trained model plus a fresh channel codec at `ratio` (seeded), the
+/// model frozen: what codec training starts from.
+pub fn with_new_codec(base: &Path, arch: CoopArch, ratio: usize, seed: u64) -> Result<(CoopDetector, VarMap)> {
+    let file = crate::weights::read(base)?;
+    if file.metadata.contains_key("autoencoder_ratio") {
+        return Err(PerceptionError::WeightsFormat {
+            path: base.to_path_buf(),
+            reason: "already holds a codec; start from the model without one".into(),
+        });
+    }
+    let (model, vars) = build_for(&file, base, arch)?;
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let mut model = model.with_codec(ratio, vb)?;
+    crate::init::seeded_init(&vars, seed)?;
+    {
+        let data = vars.data().lock().expect("var map lock");
+        for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.")) {
+            let t = file.tensors.get(name).ok_or_else(|| PerceptionError::WeightsMissing {
+                path: base.to_path_buf(),
+                tensor: name.clone(),
+            })?;
+            var.set(t)?;
+        }
+    }
+    model.frozen_base = true;
     Ok((model, vars))
 }
 
@@ -179,6 +234,9 @@ pub fn train_coop(
         let mut drop = seeded_dropout(RG_DROPOUT, spec.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D), &dev);
         let (loss, parts) = model.loss(&frames, &gts, Some(&mut drop))?;
         let mut aux = vec![("occupancy", parts.occupancy)];
+        if model.codec.is_some() {
+            aux.push(("codec_mse", parts.codec_mse));
+        }
         if model.arch.uses_cameras() {
             aux.push(("column", parts.column));
             aux.push(("column_accuracy", parts.column_accuracy));
@@ -198,6 +256,8 @@ pub fn train_coop(
         validate: &validate,
         metadata: &meta,
         expect: &[("arch", model.arch.name()), ("profile", &model.cfg.profile)],
+        // Codec training: the model is frozen, only the autoencoder learns.
+        only: model.frozen_base.then_some("codec."),
     };
     train_loop(&t, spec, out, resume, on_event)
 }

@@ -6,6 +6,7 @@ pub mod anchors;
 pub mod ap;
 pub mod architectures;
 pub mod augment;
+pub mod autoencoder;
 pub mod boxes;
 pub mod camera;
 pub mod config;

@@ -170,6 +170,8 @@ pub struct Trainee<'a> {
     pub metadata: &'a dyn Fn(u64) -> BTreeMap<String, String>,
     /// Metadata a resumed checkpoint must carry (arch, profile, ...).
     pub expect: &'a [(&'static str, &'a str)],
+    /// Train only the variables whose names start with this (the rest frozen).
+    pub only: Option<&'a str>,
 }
 
 /// Trains `det` (whose variables live in `vars`) on `train`, starting from
@@ -223,6 +225,7 @@ pub fn train_lidar(
         validate: &validate_fn,
         metadata: &meta,
         expect: &[("arch", arch), ("profile", &det.cfg.profile)],
+        only: None,
     };
     train_loop(&t, spec, out, resume, on_event)
 }
@@ -243,8 +246,12 @@ pub fn train_loop(
     mut on_event: impl FnMut(&TrainEvent),
 ) -> Result<Vec<FrameDetections>> {
     let vars = t.vars;
+    let params: Vec<(String, Var)> = trainable(vars)
+        .into_iter()
+        .filter(|(n, _)| t.only.is_none_or(|p| n.starts_with(p)))
+        .collect();
     let mut opt = AdamW::new(
-        trainable(vars),
+        params,
         AdamWConfig {
             lr: spec.lr,
             weight_decay: spec.weight_decay,

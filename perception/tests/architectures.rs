@@ -239,3 +239,78 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     let _ = Modality::LC;
     std::fs::remove_dir_all(&dir).ok();
 }
+
+fn tiny_dataset(
+    dir: &std::path::Path,
+    split: perception::dataset::Split,
+    samples: usize,
+) -> perception::dataset::Dataset {
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
+    let sc = sim::scenario::load(&file, &[]).unwrap();
+    let spec = perception::dataset::BuildSpec {
+        split,
+        samples,
+        per_world: 2,
+        images: true,
+    };
+    perception::dataset::build(&sc, "dair_like", &spec, dir, |_, _| {}).unwrap();
+    perception::dataset::Dataset::open(dir).unwrap()
+}
+
+#[test]
+fn coop_training_runs_and_codec_training_changes_only_the_codec() {
+    use perception::dataset::Split;
+    let tmp = tempfile::tempdir().unwrap();
+    let train = tiny_dataset(&tmp.path().join("train"), Split::Train, 2);
+    let val = tiny_dataset(&tmp.path().join("val"), Split::Val, 1);
+    let spec = perception::train::TrainSpec {
+        steps: 2,
+        batch: 1,
+        val_every: 0,
+        val_samples: 1,
+        checkpoint_every: 0,
+        ..Default::default()
+    };
+    let (vars, m) = model(CoopArch::Ptp);
+    let base = tmp.path().join("ptp.safetensors");
+    let mut losses = Vec::new();
+    perception::coop_train::train_coop(&m, &vars, &train, &val, &spec, &base, None, |e| {
+        if let perception::train::TrainEvent::Step { loss, aux, .. } = e {
+            losses.push(*loss);
+            assert!(aux.iter().any(|(k, v)| *k == "occupancy" && *v > 0.0), "{aux:?}");
+        }
+    })
+    .unwrap();
+    assert_eq!(losses.len(), 2);
+    assert!(losses.iter().all(|l| l.is_finite()));
+    // The codec on top: the base must come out bit-for-bit unchanged.
+    let (cm, cvars) = perception::coop_train::with_new_codec(&base, CoopArch::Ptp, 8, 1).unwrap();
+    assert!(cm.frozen_base);
+    let before: std::collections::HashMap<String, Vec<f32>> = cvars
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
+        .collect();
+    let out = tmp.path().join("ptp_ae8.safetensors");
+    perception::coop_train::train_coop(&cm, &cvars, &train, &val, &spec, &out, None, |e| {
+        if let perception::train::TrainEvent::Step { aux, .. } = e {
+            assert!(aux.iter().any(|(k, v)| *k == "codec_mse" && *v > 0.0), "{aux:?}");
+        }
+    })
+    .unwrap();
+    let after = perception::weights::read(&out).unwrap();
+    let mut codec_changed = false;
+    for (name, t) in &after.tensors {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        if name.starts_with("codec.") {
+            codec_changed |= v != before[name];
+        } else {
+            assert_eq!(v, before[name], "{name} moved while the base was frozen");
+        }
+    }
+    assert!(codec_changed, "the codec did not learn");
+    let (loaded, _) = perception::coop_train::load(&out, CoopArch::Ptp).unwrap();
+    assert_eq!(loaded.codec.as_ref().map(|c| c.ratio), Some(8));
+}

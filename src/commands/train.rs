@@ -72,6 +72,9 @@ pub struct TrainArgs {
     /// single_lidar weights the cooperative archs start from.
     pub init: Option<PathBuf>,
     pub pe: String,
+    /// Train only a channel codec at this ratio on `base`.
+    pub autoencoder: Option<usize>,
+    pub base: Option<PathBuf>,
     pub scenario: PathBuf,
     pub profile: String,
     pub steps: u64,
@@ -141,13 +144,31 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         Lidar(LidarDetector),
         Coop(perception::architectures::CoopDetector),
     }
-    let model = match coop {
-        None => {
+    let model = match (coop, args.autoencoder) {
+        (None, Some(_)) => bail!("--autoencoder: {} shares no BEV map to compress", args.arch),
+        (Some(arch), Some(ratio)) => {
+            let base = args
+                .base
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(format!("models/{fam}/{}.safetensors", arch.name())));
+            if !base.exists() {
+                bail!(
+                    "--base {}: no such weight file (train {} first)",
+                    base.display(),
+                    arch.name()
+                );
+            }
+            let (m, v) = perception::coop_train::with_new_codec(&base, arch, ratio, args.seed)?;
+            println!("codec at ratio {ratio} on {} (frozen)", base.display());
+            *vars.data().lock().expect("var map lock") = v.data().lock().expect("var map lock").clone();
+            Model::Coop(m)
+        }
+        (None, None) => {
             let det = LidarDetector::new(&cfg, vb)?;
             perception::init::seeded_init(&vars, args.seed)?;
             Model::Lidar(det)
         }
-        Some(arch) => {
+        (Some(arch), None) => {
             let m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
             perception::init::seeded_init(&vars, args.seed)?;
             if let Some(init) = &args.init {
