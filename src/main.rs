@@ -49,6 +49,15 @@ enum BenchWhat {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// RG-Attn vs naive cross-attention, and per-frame latency of every learned arch.
+    Archs {
+        #[arg(long, default_value = "scenarios/dair_like.toml")]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 7)]
+        reps: usize,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Throughput and ratio of every codec chain on real BEV tensors and points.
     Codec {
         #[arg(long, default_value = "scenarios/dair_like.toml")]
@@ -426,6 +435,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             what: BenchWhat::Emulator { reps, out },
         } => {
             write_json(&out, &v2x::commands::bench::emulator(reps)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what: BenchWhat::Archs { scenario, reps, out },
+        } => {
+            write_json(&out, &v2x::commands::bench_archs::archs(&scenario, reps)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {

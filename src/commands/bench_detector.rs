@@ -111,7 +111,7 @@ pub fn detector(scenario: &Path, frames: u64, weights: Option<&Path>) -> Result<
 }
 
 /// Median, p95 and max of timings in milliseconds (the same percentile rule as the other benches).
-fn summary(mut v: Vec<f64>) -> Value {
+pub(crate) fn summary(mut v: Vec<f64>) -> Value {
     v.sort_by(f64::total_cmp);
     let at = |p: f64| super::bench::percentile(&v, p);
     json!({ "n": v.len(), "p50_ms": at(0.5), "p95_ms": at(0.95), "max_ms": v.last().copied() })

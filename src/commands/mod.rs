@@ -1,6 +1,7 @@
 //! One module per `v2x` subcommand.
 
 pub mod bench;
+pub mod bench_archs;
 pub mod bench_detector;
 pub mod eval;
 pub mod plot;

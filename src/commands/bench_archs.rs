@@ -1,0 +1,143 @@
+//! `v2x bench archs`: the paper's cost claims on this machine (cpu
+//! profile): RG-Attn forward per camera against a naive cross-attention of
+//! every BEV cell to every camera token with the same projections (the
+//! linear-vs-quadratic claim), and the per-frame inference latency of every
+//! learned arch with the scenario's agents (2 in dair_like), with the
+//! prgaf / ptp ratio. Weights are freshly initialised: cost does not depend
+//! on their values.
+
+use super::bench_detector::summary;
+use anyhow::Result;
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use perception::architectures::{CoopArch, CoopDetector};
+use perception::config::ModelConfig;
+use perception::coop_input::{InputSpec, agent_inputs};
+use perception::rg_attn::{PositionalEncoding, RgAttn, SectorCamera, SectorGeometry, SectorSamplers};
+use perception::sample::capture_sample;
+use perception::warp::BevGeometry;
+use serde_json::{Value, json};
+use std::path::Path;
+use std::time::Instant;
+
+fn ms<T>(f: impl FnOnce() -> Result<T>) -> Result<f64> {
+    let t = Instant::now();
+    f()?;
+    Ok(t.elapsed().as_secs_f64() * 1e3)
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Runs the benchmark with `reps` repetitions per measurement.
+pub fn archs(scenario: &Path, reps: usize) -> Result<Value> {
+    let cfg = ModelConfig::cpu();
+    let dev = Device::Cpu;
+    let reps = reps.max(1);
+    // RG-Attn vs naive cross-attention on F_bev [1, C1, H1, W1] and F_cam [1, C2, H2, W2].
+    let c1 = cfg.bev_channels();
+    let cam = cfg.camera;
+    let bev = BevGeometry::of(&cfg.grid, 1);
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &dev);
+    let attn = RgAttn::new(
+        c1,
+        cam.c2,
+        bev.height,
+        cam.h2,
+        8,
+        PositionalEncoding::Learnable,
+        vb.pp("rg"),
+    )?;
+    let fbev = Tensor::randn(0f32, 1.0, (1, c1, bev.height, bev.width), &dev)?;
+    let fcam = Tensor::randn(0f32, 1.0, (1, cam.c2, cam.h2, cam.w2), &dev)?;
+    // A forward camera 1 m ahead of the agent centre, 1.6 m up.
+    let pose = nalgebra::Isometry3::translation(1.0, 0.0, 1.6) * sim::frames::optical_to_body();
+    let sector = SectorSamplers::new(
+        SectorGeometry::new(
+            &SectorCamera {
+                optical_to_target: pose,
+                width: 320.0,
+                fx: 160.0,
+                cx: 160.0,
+            },
+            cam.w2,
+            bev.height,
+            cfg.grid.half_diagonal(),
+        ),
+        &bev,
+        &dev,
+    )?;
+    let q = candle_nn::linear(c1, c1, vb.pp("naive.q"))?;
+    let k = candle_nn::linear(cam.c2, c1, vb.pp("naive.k"))?;
+    let v = candle_nn::linear(cam.c2, c1, vb.pp("naive.v"))?;
+    let naive = || -> Result<Tensor> {
+        let heads = 8;
+        let dh = c1 / heads;
+        let cells = bev.height * bev.width;
+        let tokens = cam.h2 * cam.w2;
+        let bt = fbev.flatten_from(2)?.squeeze(0)?.t()?.contiguous()?; // [cells, C1]
+        let ct = fcam.flatten_from(2)?.squeeze(0)?.t()?.contiguous()?; // [tokens, C2]
+        let split = |t: Tensor, n: usize| t.reshape((n, heads, dh))?.transpose(0, 1)?.contiguous();
+        let qh = split(q.forward(&bt)?, cells)?;
+        let kh = split(k.forward(&ct)?, tokens)?;
+        let vh = split(v.forward(&ct)?, tokens)?;
+        let s = (qh.matmul(&kh.transpose(1, 2)?.contiguous()?)? / (dh as f64).sqrt())?;
+        Ok(candle_nn::ops::softmax(&s, D::Minus1)?.matmul(&vh)?)
+    };
+    let (mut rg_ms, mut naive_ms) = (Vec::new(), Vec::new());
+    for _ in 0..reps {
+        rg_ms.push(ms(|| Ok(attn.fuse(&fbev, &fcam, &sector, None)?))?);
+        naive_ms.push(ms(naive)?);
+    }
+    // Per-frame latency of every learned arch on real frames.
+    let sc = sim::scenario::load(scenario, &[])?;
+    let simulator = sim::Simulator::new(&sc);
+    let samples: Vec<_> = (0..reps as u64)
+        .map(|f| capture_sample(&simulator, f * 5, true))
+        .collect();
+    let mut per_arch = serde_json::Map::new();
+    let mut medians = std::collections::BTreeMap::new();
+    for arch in CoopArch::ALL {
+        let vars = VarMap::new();
+        let m = CoopDetector::new(
+            &cfg,
+            arch,
+            PositionalEncoding::Learnable,
+            VarBuilder::from_varmap(&vars, DType::F32, &dev),
+        )?;
+        perception::init::seeded_init(&vars, 1)?;
+        let mut t = Vec::new();
+        for s in &samples {
+            let inputs = agent_inputs(
+                s,
+                &InputSpec {
+                    mix: arch.training_mix(),
+                    augment: perception::augment::Augment::IDENTITY,
+                    camera: &cfg.camera,
+                    labels: false,
+                },
+                &dev,
+            )?;
+            t.push(ms(|| Ok(m.detect(&[inputs])?))?);
+        }
+        medians.insert(arch.name(), median(&t));
+        per_arch.insert(arch.name().into(), summary(t));
+    }
+    Ok(json!({
+        "profile": cfg.profile,
+        "threads": super::train::rayon_threads(),
+        "agents": sc.agents.len(),
+        "rg_attn_per_camera": {
+            "bev": [c1, bev.height, bev.width], "camera": [cam.c2, cam.h2, cam.w2],
+            "rg_attn_ms": summary(rg_ms.clone()),
+            "naive_full_cross_attention_ms": summary(naive_ms.clone()),
+            "naive_over_rg_attn": median(&naive_ms) / median(&rg_ms),
+        },
+        "frame_latency_ms": per_arch,
+        "prgaf_over_ptp": medians["prgaf"] / medians["ptp"],
+    }))
+}
