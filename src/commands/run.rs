@@ -205,7 +205,14 @@ fn find_bin(dir: &Path, name: &str) -> Result<PathBuf> {
 pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMut(&str)) -> Result<RunOutcome> {
     let transport = wire::transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
     let mode = TimeMode::parse(&args.time)?;
-    let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
+    let mut scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
+    // Without model.weights the detector uses the shipped weights of the
+    // scenario's family; the resolved scenario the processes read names them.
+    if scenario.model.detector != sim::scenario::DetectorArch::None && scenario.model.weights.is_none() {
+        let fam = crate::commands::train::family(&args.scenario);
+        let w = perception::zoo::default_weights(scenario.model.detector.name(), &fam);
+        scenario.model.weights = Some(w.to_string_lossy().into_owned());
+    }
     let kill = match &args.kill_agent {
         None => None,
         Some(spec) => {

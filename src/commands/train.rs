@@ -302,12 +302,52 @@ fn model_card(
         val.meta.seeds.len(),
         args.val_samples.min(val.len())
     );
-    s += "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]\n";
-    s += "- training targets: vehicles with >= 1 point of the ego LiDAR; evaluation GT: the scenario's evaluation rule (any sensor of any agent), centre inside the grid\n\n";
+    let coop = perception::architectures::CoopArch::parse(&args.arch);
+    let cams = coop.is_some_and(|a| a.uses_cameras());
+    s += if cams {
+        "- augmentation: rotation in [-45, 45] deg only (applied to every agent in its own frame, relative poses conjugated, camera extrinsics rotated); images unchanged\n"
+    } else if coop.is_some() {
+        "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05], applied to every agent in its own frame with the relative poses conjugated\n"
+    } else {
+        "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]\n"
+    };
+    s += match (coop, cams) {
+        (None, _) => "- training targets: vehicles with >= 1 point of the ego LiDAR",
+        (Some(_), false) => {
+            "- training targets: vehicles with >= 1 point of any agent's LiDAR; occupancy targets per agent: boxes its own LiDAR hit"
+        }
+        (Some(_), true) => {
+            "- training targets: vehicles hit by any agent's LiDAR or kept by the evaluation rule (cameras count); occupancy targets per agent: boxes its own LiDAR hit; camera column labels for the auxiliary head"
+        }
+    };
+    s += "; evaluation GT: the scenario's evaluation rule (any sensor of any agent), centre inside the grid\n";
+    if let Some(a) = coop {
+        s += &format!("- sensor mix in training and validation: {}\n", a.training_mix().name());
+        match (&args.autoencoder, &args.init) {
+            (Some(r), _) => {
+                s += &format!(
+                    "- learned channel codec at ratio {r} on `{}`; every other tensor frozen (inference-mode batch norm)\n",
+                    args.base
+                        .as_ref()
+                        .map(|p| p.display().to_string())
+                        .unwrap_or_else(|| "the family's shipped model".into())
+                )
+            }
+            (None, Some(i)) => s += &format!("- LiDAR encoder, neck and head initialised from `{}`\n", i.display()),
+            (None, None) => s += "- initialised from scratch (seeded)\n",
+        }
+        s += &format!("- RG-Attn positional encoding: {}\n", args.pe);
+    }
+    s += "\n";
     s += "## Training\n";
     s += &format!(
-        "- command: `v2x train --arch {} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {} --out {}`\n",
+        "- command: `v2x train --arch {}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {} --out {}`\n",
         args.arch,
+        match (&args.autoencoder, coop) {
+            (Some(r), _) => format!(" --autoencoder {r}"),
+            (None, Some(_)) => format!(" --pe {}", args.pe),
+            (None, None) => String::new(),
+        },
         args.scenario.display(),
         args.profile,
         args.steps,

@@ -247,7 +247,8 @@ pub struct ModelConfig {
     /// Detection the fusion server runs and scores (AP) per assembled frame.
     #[serde(default)]
     pub detector: DetectorArch,
-    /// Weight file of the detector (default: models/single_lidar.safetensors).
+    /// Weight file of the detector (default: the shipped weights of the
+    /// scenario family, models/<family>/<arch>.safetensors, else models/<arch>.safetensors).
     #[serde(default)]
     pub weights: Option<String>,
 }
