@@ -172,6 +172,12 @@ enum Command {
         /// Pose-noise levels of Fig. 6, sigma_p (m) = sigma_r (deg).
         #[arg(long, value_delimiter = ',', default_value = "0,0.2,0.4,0.6")]
         noise: Vec<f64>,
+        /// Use the shipped weights of this family (cross-family generalisation).
+        #[arg(long)]
+        models_from: Option<String>,
+        /// Only these models, comma-separated (labels of Table 1).
+        #[arg(long, value_delimiter = ',')]
+        only: Option<Vec<String>>,
         /// Output directory (default out/tables/<family>).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -342,6 +348,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             val,
             frames,
             noise,
+            models_from,
+            only,
             out,
         } => {
             let out = out.unwrap_or_else(|| v2x::commands::tables::default_out(&scenario));
@@ -350,6 +358,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 val,
                 frames,
                 noise,
+                models_from,
+                only,
                 out: out.clone(),
             };
             v2x::commands::tables::tables(&args)?;

@@ -145,6 +145,9 @@ pub struct CoopOutput {
     pub columns: Option<(Tensor, Vec<u32>)>,
     /// Mean squared reconstruction error of the codec over the shared maps.
     pub codec_mse: Option<Tensor>,
+    /// What every non-ego LiDAR agent puts on the channel: its level-0 map
+    /// [1, C0, H, W] before the codec (empty for single_lc).
+    pub shared: Vec<Tensor>,
 }
 
 fn cumulative_strides(cfg: &ModelConfig) -> Vec<usize> {
@@ -389,6 +392,7 @@ impl CoopDetector {
         let mut fused_maps = Vec::with_capacity(frames.len());
         let mut occupancy = Vec::with_capacity(frames.len());
         let mut codec_mse = None;
+        let mut shared = Vec::new();
         if !self.arch.cooperative() {
             let (_, bev) = self.backbone.forward_t(&canvas, train)?;
             for (s, f) in frames.iter().enumerate() {
@@ -424,6 +428,15 @@ impl CoopDetector {
                         }
                     }
                     x = Tensor::cat(&per, 0)?;
+                }
+                if l == 0 {
+                    for (s, f) in frames.iter().enumerate() {
+                        for (a, agent) in f.iter().enumerate() {
+                            if let Some(n) = lidar_of[s][a].filter(|_| !agent.is_ego) {
+                                shared.push(x.narrow(0, n, 1)?);
+                            }
+                        }
+                    }
                 }
                 if l == 0
                     && let Some(codec) = &self.codec
@@ -491,6 +504,7 @@ impl CoopDetector {
             occupancy,
             columns,
             codec_mse,
+            shared,
         })
     }
 

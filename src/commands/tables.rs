@@ -30,6 +30,11 @@ pub struct TablesArgs {
     pub frames: usize,
     /// Pose-noise levels of Fig. 6: sigma_p (m) = sigma_r (deg).
     pub noise: Vec<f64>,
+    /// Use the shipped weights of this family instead of the scenario's own
+    /// (cross-family generalisation; the tables say so).
+    pub models_from: Option<String>,
+    /// Only these models (labels as in Table 1); None: all with weights.
+    pub only: Option<Vec<String>>,
     pub out: PathBuf,
 }
 
@@ -51,6 +56,7 @@ pub const SWEEP_ARCHS: &[&str] = &["early", "late", "pyramid_lidar", "ptp", "cos
 /// Runs every table; returns results.json's value.
 pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let fam = family(&args.scenario);
+    let weights_fam = args.models_from.clone().unwrap_or_else(|| fam.clone());
     let val_dir = args
         .val
         .clone()
@@ -62,6 +68,9 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let mut entries = Vec::new();
     let mut missing = Vec::new();
     let mut add = |label: &str, arch: &str, weights: PathBuf| -> Result<()> {
+        if args.only.as_ref().is_some_and(|o| !o.iter().any(|x| x == label)) {
+            return Ok(());
+        }
         if !weights.exists() {
             missing.push(json!({"model": label, "weights": weights}));
             return Ok(());
@@ -76,15 +85,20 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         Ok(())
     };
     for &arch in perception::zoo::ARCHS {
-        add(arch, arch, default_weights(arch, &fam))?;
+        add(arch, arch, default_weights(arch, &weights_fam))?;
     }
     for pe in ["none", "depth_height"] {
         add(
             &format!("ptp_pe_{pe}"),
             "ptp",
-            PathBuf::from(format!("models/{fam}/ptp_pe_{pe}.safetensors")),
+            PathBuf::from(format!("models/{weights_fam}/ptp_pe_{pe}.safetensors")),
         )?;
     }
+    add(
+        "ptp_ae32",
+        "ptp",
+        PathBuf::from(format!("models/{weights_fam}/ptp_ae32.safetensors")),
+    )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("tables [{bar:30}] {pos}/{len} evaluations {msg}").expect("static template"),
@@ -208,11 +222,14 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         &series(&fig5, |e| e.ap50),
     )?;
     let payloads = payload_sizes(&entries, &samples);
-    let md = markdown(&fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
+    let compression = compression(&entries, &samples, &t1)?;
+    let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
+    md += &compression_markdown(&compression);
     std::fs::write(args.out.join("tables.md"), &md)
         .with_context(|| format!("{}: cannot write tables.md", args.out.display()))?;
     let result = json!({
         "family": fam,
+        "weights_family": weights_fam,
         "val": val_dir,
         "frames": n,
         "models": entries.iter().map(|e| json!({"label": e.label, "arch": e.arch, "weights": e.weights})).collect::<Vec<_>>(),
@@ -223,6 +240,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "fig6_pose_noise": fig6.iter().map(|(a, pts)| json!({"arch": a, "points": pts.iter().map(|(x, e)| json!({"sigma": x, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "fig5_agents": fig5.iter().map(|(a, pts)| json!({"arch": a, "points": pts.iter().map(|(x, e)| json!({"agents": x, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "payload_bytes": payloads,
+        "compression": compression,
     });
     std::fs::write(args.out.join("results.json"), serde_json::to_string_pretty(&result)?)
         .with_context(|| format!("{}: cannot write results.json", args.out.display()))?;
@@ -256,6 +274,123 @@ fn payload_sizes(entries: &[Entry], samples: &[Sample]) -> serde_json::Value {
     })
 }
 
+/// The shared level-0 map of `ptp` under every codec: measured bytes on 10
+/// frames (lossless and quantising chains of the channel emulator, and the
+/// learned codec's latent), with the AP of `ptp` and `ptp_ae32` from Table 1.
+fn compression(
+    entries: &[Entry],
+    samples: &[Sample],
+    t1: &[(String, String, Option<Evaluation>)],
+) -> Result<serde_json::Value> {
+    let Some(ptp) = entries.iter().find(|e| e.label == "ptp") else {
+        return Ok(json!(null));
+    };
+    let Model::Coop(m) = &ptp.model else {
+        return Ok(json!(null));
+    };
+    let mut maps: Vec<Vec<f32>> = Vec::new();
+    let mut shape = Vec::new();
+    for s in samples.iter().take(10) {
+        let inputs = perception::coop_input::agent_inputs(
+            s,
+            &perception::coop_input::InputSpec {
+                mix: SensorMix::FULL,
+                augment: perception::augment::Augment::IDENTITY,
+                camera: &m.cfg.camera,
+                labels: false,
+            },
+            &candle_core::Device::Cpu,
+        )?;
+        for t in m.forward(&[inputs], false, None)?.shared {
+            shape = t.dims()[1..].iter().map(|&d| d as u32).collect();
+            maps.push(t.flatten_all()?.to_vec1()?);
+        }
+    }
+    if maps.is_empty() {
+        return Ok(json!(null));
+    }
+    use wire::CodecId::*;
+    let chains: [(&str, Vec<wire::CodecId>); 5] = [
+        ("none (f32)", vec![]),
+        ("lz4", vec![Lz4]),
+        ("zlib", vec![Zlib]),
+        ("f16 + lz4", vec![F16, Lz4]),
+        ("int8 + zlib", vec![Int8, Zlib]),
+    ];
+    let mut rows = Vec::new();
+    for (name, stages) in chains {
+        let chain = channel_emulator::codec::Chain { stages, zlib_level: 6 };
+        let mut total = 0usize;
+        for v in &maps {
+            let raw: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            total += chain.encode(&raw, wire::DType::F32, &shape)?.len();
+        }
+        rows.push(json!({"codec": name, "bytes_per_agent_frame": total as f64 / maps.len() as f64}));
+    }
+    let ap_of = |label: &str| t1.iter().find(|r| r.0 == label).and_then(|r| r.2.clone());
+    let raw = shape.iter().product::<u32>() as f64 * 4.0;
+    let mut learned = json!(null);
+    if let Some(e) = entries.iter().find(|e| e.label == "ptp_ae32")
+        && let Model::Coop(am) = &e.model
+        && let Some(c) = &am.codec
+    {
+        learned = json!({"ratio": c.ratio, "bytes_per_agent_frame": raw / c.ratio as f64,
+            "ap": ap_of("ptp_ae32").map(|e| json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70}))});
+    }
+    Ok(json!({
+        "map_shape": shape,
+        "frames": maps.len(),
+        "chains": rows,
+        "ptp_ap": ap_of("ptp").map(|e| json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70})),
+        "autoencoder": learned,
+    }))
+}
+
+fn compression_markdown(c: &serde_json::Value) -> String {
+    if c.is_null() {
+        return "\n## Compression\n\nNo `ptp` weights: not measured.\n".into();
+    }
+    let mut s = format!(
+        "\n## Compression of the shared map (ptp, level 0 {:?}, {} agent-frames)\n\n| codec | bytes per agent and frame | AP30 | AP50 | AP70 |\n|---|---|---|---|---|\n",
+        c["map_shape"], c["frames"]
+    );
+    let ap = |a: &serde_json::Value| {
+        if a.is_null() {
+            "/ | / | /".to_string()
+        } else {
+            format!(
+                "{:.3} | {:.3} | {:.3}",
+                a["ap30"].as_f64().unwrap_or(0.0),
+                a["ap50"].as_f64().unwrap_or(0.0),
+                a["ap70"].as_f64().unwrap_or(0.0)
+            )
+        }
+    };
+    for r in c["chains"].as_array().into_iter().flatten() {
+        let name = r["codec"].as_str().unwrap_or("");
+        // Lossless chains keep the uncompressed AP; lossy ones were not re-scored.
+        let a = if name.starts_with("none") || name == "lz4" || name == "zlib" {
+            ap(&c["ptp_ap"])
+        } else {
+            "not scored | | ".into()
+        };
+        s += &format!(
+            "| {name} | {:.0} | {a} |\n",
+            r["bytes_per_agent_frame"].as_f64().unwrap_or(0.0)
+        );
+    }
+    let ae = &c["autoencoder"];
+    if !ae.is_null() {
+        s += &format!(
+            "| learned autoencoder x{} | {:.0} | {} |\n",
+            ae["ratio"],
+            ae["bytes_per_agent_frame"].as_f64().unwrap_or(0.0),
+            ap(&ae["ap"])
+        );
+    }
+    s
+}
+
 fn fmt(e: &Option<Evaluation>) -> String {
     match e {
         Some(e) => format!("{:.3} | {:.3} | {:.3}", e.ap30, e.ap50, e.ap70),
@@ -266,6 +401,7 @@ fn fmt(e: &Option<Evaluation>) -> String {
 #[allow(clippy::too_many_arguments)]
 fn markdown(
     fam: &str,
+    weights_fam: &str,
     n: usize,
     t1: &[(String, String, Option<Evaluation>)],
     t2: &[(String, Vec<(String, Option<Evaluation>)>)],
@@ -275,7 +411,9 @@ fn markdown(
     payloads: &serde_json::Value,
     missing: &[serde_json::Value],
 ) -> String {
-    let mut s = format!("# Results on `{fam}` (first {n} frames of the val split)\n\nWritten by `v2x tables`.\n\n");
+    let mut s = format!(
+        "# Results on `{fam}` (first {n} frames of the val split)\n\nWritten by `v2x tables`; weights trained on `{weights_fam}`.\n\n"
+    );
     s += "## Table 1: AP of every architecture\n\n| model | mix | AP30 | AP50 | AP70 |\n|---|---|---|---|---|\n";
     for (l, m, e) in t1 {
         s += &format!("| {l} | {m} | {} |\n", fmt(e));
