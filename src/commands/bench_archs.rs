@@ -99,23 +99,22 @@ pub fn archs(scenario: &Path, reps: usize) -> Result<Value> {
     let samples: Vec<_> = (0..reps as u64)
         .map(|f| capture_sample(&simulator, f * 5, true))
         .collect();
-    let mut per_arch = serde_json::Map::new();
-    let mut medians = std::collections::BTreeMap::new();
+    let mut models = Vec::new();
     for arch in CoopArch::ALL {
         let vars = VarMap::new();
-        let m = CoopDetector::new(
-            &cfg,
-            arch,
-            PositionalEncoding::Learnable,
-            VarBuilder::from_varmap(&vars, DType::F32, &dev),
-        )?;
+        let m = CoopDetector::new(&cfg, arch, PositionalEncoding::Learnable, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
         perception::init::seeded_init(&vars, 1)?;
-        let mut t = Vec::new();
-        for s in &samples {
+        models.push((m, vars));
+    }
+    // Archs interleaved within each frame, so load from other processes
+    // spreads over all of them alike and the ratios stay meaningful.
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); models.len()];
+    for s in &samples {
+        for ((m, _), t) in models.iter().zip(times.iter_mut()) {
             let inputs = agent_inputs(
                 s,
                 &InputSpec {
-                    mix: arch.training_mix(),
+                    mix: m.arch.training_mix(),
                     augment: perception::augment::Augment::IDENTITY,
                     camera: &cfg.camera,
                     labels: false,
@@ -124,8 +123,12 @@ pub fn archs(scenario: &Path, reps: usize) -> Result<Value> {
             )?;
             t.push(ms(|| Ok(m.detect(&[inputs])?))?);
         }
-        medians.insert(arch.name(), median(&t));
-        per_arch.insert(arch.name().into(), summary(t));
+    }
+    let mut per_arch = serde_json::Map::new();
+    let mut medians = std::collections::BTreeMap::new();
+    for ((m, _), t) in models.iter().zip(times) {
+        medians.insert(m.arch.name(), median(&t));
+        per_arch.insert(m.arch.name().into(), summary(t));
     }
     Ok(json!({
         "profile": cfg.profile,
