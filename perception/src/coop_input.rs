@@ -312,6 +312,78 @@ mod tests {
         assert!(SensorMix::parse("L+L+L").is_none());
     }
 
+    fn agent(name: &str, ego: bool, pose: [f64; 4], gt: Vec<crate::sample::GtRecord>) -> crate::sample::AgentSample {
+        crate::sample::AgentSample {
+            name: name.into(),
+            is_rsu: !ego,
+            ego,
+            pose,
+            points: vec![[1.0, 0.0, 0.0, 0.0]],
+            has_lidar: true,
+            gt,
+            cameras: vec![],
+        }
+    }
+
+    fn gt(id: u32, x: f64, own_points: u32, evaluable: bool) -> crate::sample::GtRecord {
+        crate::sample::GtRecord {
+            bbox: Box3 {
+                x,
+                y: 0.0,
+                z: 0.8,
+                l: 4.0,
+                w: 1.8,
+                h: 1.5,
+                yaw: 0.0,
+            },
+            id,
+            evaluable,
+            own_points,
+        }
+    }
+
+    #[test]
+    fn pose_noise_moves_only_the_partners_and_training_gt_follows_the_mix() {
+        let s = Sample {
+            seed: 1,
+            frame: 0,
+            agents: vec![
+                // Box 1: the ego's LiDAR hit it; box 2: only the RSU's; box 3: only a camera saw it.
+                agent(
+                    "ego",
+                    true,
+                    [0.0, 0.0, 0.0, 0.0],
+                    vec![gt(1, 5.0, 9, true), gt(2, 20.0, 0, true), gt(3, 30.0, 0, true)],
+                ),
+                agent("rsu", false, [10.0, 0.0, 0.0, 0.0], vec![gt(2, 10.0, 40, true)]),
+            ],
+        };
+        let noisy = with_pose_noise(&s, &[[5.0, 5.0, 1.0], [0.5, -0.25, 0.01]]);
+        assert_eq!(noisy.agents[0].pose, s.agents[0].pose, "the ego keeps its own pose");
+        assert!((noisy.agents[1].pose[0] - 10.5).abs() < 1e-12 && (noisy.agents[1].pose[1] + 0.25).abs() < 1e-12);
+        assert!((noisy.agents[1].pose[3] - 0.01).abs() < 1e-12);
+        let ids = |v: Vec<Box3>| v.iter().map(|b| b.x as u32).collect::<Vec<_>>();
+        let l_l = SensorMix::parse("L+L").unwrap();
+        let l = SensorMix::parse("L").unwrap();
+        assert_eq!(ids(coop_train_gt(&s, &l_l, false, &Augment::IDENTITY)), vec![5, 20]);
+        assert_eq!(ids(coop_train_gt(&s, &l, false, &Augment::IDENTITY)), vec![5]);
+        assert_eq!(ids(coop_train_gt(&s, &l, true, &Augment::IDENTITY)), vec![5, 20, 30]);
+        // Inputs: ego first, own GT only where its LiDAR hit, transform ego <- rsu.
+        let spec = InputSpec {
+            mix: l_l,
+            augment: Augment::IDENTITY,
+            camera: &crate::config::ModelConfig::tiny().camera,
+            labels: false,
+        };
+        let inputs = agent_inputs(&s, &spec, &Device::Cpu).unwrap();
+        assert_eq!(inputs.len(), 2);
+        assert!(inputs[0].is_ego && inputs[0].own_gt.len() == 1);
+        assert!((inputs[1].ego_from_agent.translation.vector.x - 10.0).abs() < 1e-12);
+        // A mix without partners leaves the RSU out.
+        let alone = agent_inputs(&s, &InputSpec { mix: l, ..spec }, &Device::Cpu).unwrap();
+        assert_eq!(alone.len(), 1);
+    }
+
     #[test]
     fn conjugated_pose_maps_augmented_points_like_the_augmented_scene() {
         let t = Isometry3::from_parts(
