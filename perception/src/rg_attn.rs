@@ -564,6 +564,38 @@ mod tests {
     }
 
     #[test]
+    fn a_zeroed_camera_with_zero_biases_adds_nothing() {
+        let dev = Device::Cpu;
+        let vars = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, candle_core::DType::F32, &dev);
+        let m = RgAttn::new(16, 4, 16, 6, 8, PositionalEncoding::Learnable, vb).unwrap();
+        for (name, v) in vars.data().lock().unwrap().iter() {
+            if name.ends_with("bias") {
+                v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
+            }
+        }
+        let g = BevGeometry {
+            x_min: -12.8,
+            y_min: -6.4,
+            cell_m: 0.8,
+            width: 32,
+            height: 16,
+        };
+        let sector = SectorSamplers::new(SectorGeometry::new(&camera(0.0, 0.0, 0.0), 10, 16, 14.3), &g, &dev).unwrap();
+        let fbev = Tensor::randn(0f32, 1.0, (1, 16, 16, 32), &dev).unwrap();
+        // Learnable camera-row encodings would make zero features non-zero tokens: zero them too.
+        let fcam = Tensor::zeros((1, 4, 6, 10), candle_core::DType::F32, &dev).unwrap();
+        for (name, v) in vars.data().lock().unwrap().iter() {
+            if name.ends_with("pe_cam") {
+                v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
+            }
+        }
+        let res = m.fuse(&fbev, &fcam, &sector, None).unwrap();
+        let max = res.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(max, 0.0, "V = 0 for zero camera tokens, so attention adds nothing");
+    }
+
+    #[test]
     fn rg_attn_fuses_only_inside_the_sector_and_gradients_flow() {
         let dev = Device::Cpu;
         let vars = candle_nn::VarMap::new();

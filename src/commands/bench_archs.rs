@@ -102,7 +102,12 @@ pub fn archs(scenario: &Path, reps: usize) -> Result<Value> {
     let mut models = Vec::new();
     for arch in CoopArch::ALL {
         let vars = VarMap::new();
-        let m = CoopDetector::new(&cfg, arch, PositionalEncoding::Learnable, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
+        let m = CoopDetector::new(
+            &cfg,
+            arch,
+            PositionalEncoding::Learnable,
+            VarBuilder::from_varmap(&vars, DType::F32, &dev),
+        )?;
         perception::init::seeded_init(&vars, 1)?;
         models.push((m, vars));
     }

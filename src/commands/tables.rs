@@ -100,6 +100,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         PathBuf::from(format!("models/{weights_fam}/ptp_ae32.safetensors")),
     )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
+    // Evaluations an arch cannot run (e.g. a mix without a usable LiDAR), with the reason.
+    let skipped = std::cell::RefCell::new(Vec::new());
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("tables [{bar:30}] {pos}/{len} evaluations {msg}").expect("static template"),
     );
@@ -127,7 +129,16 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             }
             let s = with_pose_noise(&s, &pose_offsets(sigma, s.seed, s.agents.len(), s.frame));
             let ego = &s.agents[s.ego()];
-            let dets = e.model.detect(&s, mix).ok()?;
+            let dets = match e.model.detect(&s, mix) {
+                Ok(d) => d,
+                Err(err) => {
+                    skipped
+                        .borrow_mut()
+                        .push(json!({"model": e.label, "mix": mix.name(), "sigma": sigma,
+                        "agents": agents, "reason": err.to_string()}));
+                    return None;
+                }
+            };
             frames.push(FrameDetections {
                 seed: s.seed,
                 frame: s.frame,
@@ -234,6 +245,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "frames": n,
         "models": entries.iter().map(|e| json!({"label": e.label, "arch": e.arch, "weights": e.weights})).collect::<Vec<_>>(),
         "missing": missing,
+        "skipped": skipped.borrow().clone(),
         "table1": t1.iter().map(|(l, m, e)| json!({"model": l, "mix": m, "ap": ap(e)})).collect::<Vec<_>>(),
         "table2": t2.iter().map(|(a, row)| json!({"arch": a, "mixes": row.iter().map(|(m, e)| json!({"mix": m, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "table3": t3.iter().map(|(n, e)| json!({"variant": n, "ap": ap(e)})).collect::<Vec<_>>(),
