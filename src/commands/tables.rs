@@ -105,7 +105,11 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("tables [{bar:30}] {pos}/{len} evaluations {msg}").expect("static template"),
     );
-    let run = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Option<Evaluation> {
+    let max_agents = samples.iter().map(|s| s.agents.len()).max().unwrap_or(1);
+    // The same evaluation asked twice (Table 2's LC+LC, Fig. 6 at sigma 0,
+    // Fig. 5 with every agent are all Table 1 for some archs) runs once.
+    let memo: std::cell::RefCell<std::collections::HashMap<String, Option<Evaluation>>> = Default::default();
+    let evaluate_once = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Option<Evaluation> {
         bar.set_message(format!("{} {} sigma {sigma}", e.label, mix.name()));
         let mut frames = Vec::with_capacity(samples.len());
         for s in &samples {
@@ -150,7 +154,17 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         bar.inc(1);
         Some(score(&frames))
     };
-    let max_agents = samples.iter().map(|s| s.agents.len()).max().unwrap_or(1);
+    let run = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Option<Evaluation> {
+        let agents = agents.filter(|&k| k < max_agents);
+        let key = format!("{}|{}|{sigma}|{agents:?}", e.label, mix.name());
+        if let Some(hit) = memo.borrow().get(&key) {
+            bar.inc(1);
+            return hit.clone();
+        }
+        let result = evaluate_once(e, mix, sigma, agents);
+        memo.borrow_mut().insert(key, result.clone());
+        result
+    };
     bar.set_length(
         (entries.len() + TABLE2_ARCHS.len() * TABLE2_MIXES.len() + SWEEP_ARCHS.len() * (args.noise.len() + max_agents))
             as u64,
@@ -363,8 +377,9 @@ fn compression_markdown(c: &serde_json::Value) -> String {
         return "\n## Compression\n\nNo `ptp` weights: not measured.\n".into();
     }
     let mut s = format!(
-        "\n## Compression of the shared map (ptp, level 0 {:?}, {} agent-frames)\n\n| codec | bytes per agent and frame | AP30 | AP50 | AP70 |\n|---|---|---|---|---|\n",
-        c["map_shape"], c["frames"]
+        "\n## Compression of the shared map (ptp, level 0 {}, {} agent-frames)\n\n| codec | bytes per agent and frame | AP30 | AP50 | AP70 |\n|---|---|---|---|---|\n",
+        serde_json::to_string(&c["map_shape"]).unwrap_or_default(),
+        c["frames"]
     );
     let ap = |a: &serde_json::Value| {
         if a.is_null() {
