@@ -31,7 +31,7 @@ pub enum Model {
     Early(LidarDetector),
     /// The single-agent detector per agent, boxes merged at the ego.
     Late(LidarDetector),
-    Coop(CoopDetector),
+    Coop(Box<CoopDetector>),
 }
 
 /// The trained model an arch runs on: early and late fusion reuse the
@@ -68,7 +68,7 @@ impl Model {
                 let a = CoopArch::parse(other).ok_or_else(|| {
                     PerceptionError::Config(format!("unknown architecture `{other}` (known: {})", ARCHS.join(", ")))
                 })?;
-                Model::Coop(crate::coop_train::load(path, a)?.0)
+                Model::Coop(Box::new(crate::coop_train::load(path, a)?.0))
             }
         })
     }

@@ -46,6 +46,13 @@ struct Entry {
     model: Model,
 }
 
+/// A Table 1 row: model label, sensor mix, AP (None: could not run).
+type ModelRow = (String, String, Option<Evaluation>);
+/// A named AP (None: could not run).
+type NamedAp = (String, Option<Evaluation>);
+/// One line of a sweep: arch and (x, AP) points.
+type SweepLine = (String, Vec<(f64, Option<Evaluation>)>);
+
 /// Mixes of Table 2, in the paper's order.
 pub const TABLE2_MIXES: &[&str] = &["L", "LC", "LC+C", "LC+L", "LC+LC"];
 /// Archs of Table 2.
@@ -221,7 +228,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     }
     bar.finish_and_clear();
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
-    let series = |rows: &[(String, Vec<(f64, Option<Evaluation>)>)], pick: fn(&Evaluation) -> f64| -> Vec<Series> {
+    let series = |rows: &[SweepLine], pick: fn(&Evaluation) -> f64| -> Vec<Series> {
         rows.iter()
             .map(|(name, pts)| Series {
                 name: name.clone(),
@@ -303,11 +310,7 @@ fn payload_sizes(entries: &[Entry], samples: &[Sample]) -> serde_json::Value {
 /// The shared level-0 map of `ptp` under every codec: measured bytes on 10
 /// frames (lossless and quantising chains of the channel emulator, and the
 /// learned codec's latent), with the AP of `ptp` and `ptp_ae32` from Table 1.
-fn compression(
-    entries: &[Entry],
-    samples: &[Sample],
-    t1: &[(String, String, Option<Evaluation>)],
-) -> Result<serde_json::Value> {
+fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result<serde_json::Value> {
     let Some(ptp) = entries.iter().find(|e| e.label == "ptp") else {
         return Ok(json!(null));
     };
@@ -430,11 +433,11 @@ fn markdown(
     fam: &str,
     weights_fam: &str,
     n: usize,
-    t1: &[(String, String, Option<Evaluation>)],
-    t2: &[(String, Vec<(String, Option<Evaluation>)>)],
-    t3: &[(String, Option<Evaluation>)],
-    fig6: &[(String, Vec<(f64, Option<Evaluation>)>)],
-    fig5: &[(String, Vec<(f64, Option<Evaluation>)>)],
+    t1: &[ModelRow],
+    t2: &[(String, Vec<NamedAp>)],
+    t3: &[NamedAp],
+    fig6: &[SweepLine],
+    fig5: &[SweepLine],
     payloads: &serde_json::Value,
     missing: &[serde_json::Value],
 ) -> String {
@@ -468,7 +471,7 @@ fn markdown(
     for (v, e) in t3 {
         s += &format!("| {v} | {} |\n", fmt(e));
     }
-    let sweep = |s: &mut String, title: &str, x: &str, rows: &[(String, Vec<(f64, Option<Evaluation>)>)]| {
+    let sweep = |s: &mut String, title: &str, x: &str, rows: &[SweepLine]| {
         *s += &format!("\n## {title} (AP50)\n\n| arch |");
         if let Some((_, pts)) = rows.first() {
             for (v, _) in pts {

@@ -141,8 +141,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         ..TrainSpec::default()
     };
     enum Model {
-        Lidar(LidarDetector),
-        Coop(perception::architectures::CoopDetector),
+        Lidar(Box<LidarDetector>),
+        Coop(Box<perception::architectures::CoopDetector>),
     }
     let model = match (coop, args.autoencoder) {
         (None, Some(_)) => bail!("--autoencoder: {} shares no BEV map to compress", args.arch),
@@ -161,12 +161,12 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             let (m, v) = perception::coop_train::with_new_codec(&base, arch, ratio, args.seed)?;
             println!("codec at ratio {ratio} on {} (frozen)", base.display());
             *vars.data().lock().expect("var map lock") = v.data().lock().expect("var map lock").clone();
-            Model::Coop(m)
+            Model::Coop(Box::new(m))
         }
         (None, None) => {
             let det = LidarDetector::new(&cfg, vb)?;
             perception::init::seeded_init(&vars, args.seed)?;
-            Model::Lidar(det)
+            Model::Lidar(Box::new(det))
         }
         (Some(arch), None) => {
             let m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
@@ -175,7 +175,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
                 let n = perception::coop_train::init_from_single_lidar(&m, &vars, init)?;
                 println!("initialised {n} tensors from {}", init.display());
             }
-            Model::Coop(m)
+            Model::Coop(Box::new(m))
         }
     };
     let bar = ProgressBar::new(args.steps).with_style(
