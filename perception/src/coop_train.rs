@@ -34,15 +34,7 @@ pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String
 /// and codec from its metadata), unfilled, checking it is for `arch`.
 fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
     let meta = |k: &str| file.metadata.get(k).cloned();
-    let found = meta("arch").unwrap_or_else(|| "(none)".into());
-    if found != arch.name() {
-        return Err(PerceptionError::WeightsMismatch {
-            path: path.to_path_buf(),
-            field: "arch",
-            expected: arch.name().into(),
-            found,
-        });
-    }
+    crate::weights::check_metadata(file, path, &[("arch", arch.name())])?;
     let profile = meta("profile").unwrap_or_else(|| "cpu".into());
     let cfg = crate::config::ModelConfig::by_name(&profile).ok_or_else(|| PerceptionError::WeightsFormat {
         path: path.to_path_buf(),
@@ -69,9 +61,9 @@ fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> 
 /// Builds the model a weight file describes and fills it, checking it is for `arch`.
 pub fn load(path: &Path, arch: CoopArch) -> Result<(CoopDetector, VarMap)> {
     let file = crate::weights::read(path)?;
+    // build_for checked the arch; the profile and codec come from this file's own metadata.
     let (model, vars) = build_for(&file, path, arch)?;
-    let profile = model.cfg.profile.clone();
-    crate::weights::load_into(&vars, &file, path, &[("arch", arch.name()), ("profile", &profile)])?;
+    crate::weights::load_into(&vars, &file, path, &[])?;
     Ok((model, vars))
 }
 
@@ -92,11 +84,7 @@ pub fn with_new_codec(base: &Path, arch: CoopArch, ratio: usize, seed: u64) -> R
     {
         let data = vars.data().lock().expect("var map lock");
         for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.")) {
-            let t = file.tensors.get(name).ok_or_else(|| PerceptionError::WeightsMissing {
-                path: base.to_path_buf(),
-                tensor: name.clone(),
-            })?;
-            var.set(t)?;
+            crate::weights::set_var(var, &file, base, name)?;
         }
     }
     model.frozen_base = true;
@@ -108,35 +96,14 @@ pub fn with_new_codec(base: &Path, arch: CoopArch, ratio: usize, seed: u64) -> R
 /// rest (fusion, RG-Attn, camera encoder) keeps its seeded initialisation.
 pub fn init_from_single_lidar(model: &CoopDetector, vars: &VarMap, path: &Path) -> Result<usize> {
     let file = crate::weights::read(path)?;
-    let found = file.metadata.get("arch").map(String::as_str).unwrap_or("(none)");
-    if found != "single_lidar" {
-        return Err(PerceptionError::WeightsMismatch {
-            path: path.to_path_buf(),
-            field: "arch",
-            expected: "single_lidar".into(),
-            found: found.into(),
-        });
-    }
+    crate::weights::check_metadata(&file, path, &[("arch", "single_lidar")])?;
     let data = vars.data().lock().expect("var map lock");
     let mut n = 0;
     for (name, var) in data.iter() {
-        let Some(src) = model.single_lidar_name(name) else {
-            continue;
-        };
-        let t = file.tensors.get(&src).ok_or_else(|| PerceptionError::WeightsMissing {
-            path: path.to_path_buf(),
-            tensor: src.clone(),
-        })?;
-        if t.dims() != var.dims() {
-            return Err(PerceptionError::WeightsShape {
-                path: path.to_path_buf(),
-                tensor: src,
-                expected: var.dims().to_vec(),
-                found: t.dims().to_vec(),
-            });
+        if let Some(src) = model.single_lidar_name(name) {
+            crate::weights::set_var(var, &file, path, &src)?;
+            n += 1;
         }
-        var.set(t)?;
-        n += 1;
     }
     Ok(n)
 }

@@ -83,6 +83,18 @@ pub fn read(path: &Path) -> Result<WeightFile> {
 /// `expect` (e.g. arch, profile) first. Tensors are checked in name order,
 /// so the error names the first one that is missing or has the wrong shape.
 pub fn load_into(vars: &VarMap, file: &WeightFile, path: &Path, expect: &[(&'static str, &str)]) -> Result<()> {
+    check_metadata(file, path, expect)?;
+    let data = vars.data().lock().expect("var map lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        set_var(&data[name], file, path, name)?;
+    }
+    Ok(())
+}
+
+/// Checks that the file's metadata carries each `(field, value)` of `expect`.
+pub fn check_metadata(file: &WeightFile, path: &Path, expect: &[(&'static str, &str)]) -> Result<()> {
     for &(field, want) in expect {
         let found = file.metadata.get(field).map(String::as_str).unwrap_or("(none)");
         if found != want {
@@ -94,24 +106,24 @@ pub fn load_into(vars: &VarMap, file: &WeightFile, path: &Path, expect: &[(&'sta
             });
         }
     }
-    let data = vars.data().lock().expect("var map lock");
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for name in names {
-        let var = &data[name];
-        let t = file.tensors.get(name).ok_or_else(|| PerceptionError::WeightsMissing {
+    Ok(())
+}
+
+/// Sets `var` to the file's tensor `name`, naming it when it is missing or
+/// its shape differs.
+pub fn set_var(var: &candle_core::Var, file: &WeightFile, path: &Path, name: &str) -> Result<()> {
+    let t = file.tensors.get(name).ok_or_else(|| PerceptionError::WeightsMissing {
+        path: path.to_path_buf(),
+        tensor: name.to_string(),
+    })?;
+    if t.dims() != var.dims() {
+        return Err(PerceptionError::WeightsShape {
             path: path.to_path_buf(),
-            tensor: name.clone(),
-        })?;
-        if t.dims() != var.dims() {
-            return Err(PerceptionError::WeightsShape {
-                path: path.to_path_buf(),
-                tensor: name.clone(),
-                expected: var.dims().to_vec(),
-                found: t.dims().to_vec(),
-            });
-        }
-        var.set(t)?;
+            tensor: name.to_string(),
+            expected: var.dims().to_vec(),
+            found: t.dims().to_vec(),
+        });
     }
+    var.set(t)?;
     Ok(())
 }
