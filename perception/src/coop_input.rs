@@ -252,14 +252,27 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
     Ok(out)
 }
 
+/// Inference inputs: no augmentation, no column labels.
+pub fn inference_inputs(s: &Sample, mix: &SensorMix, camera: &CameraSpec, dev: &Device) -> Result<Vec<AgentInput>> {
+    agent_inputs(
+        s,
+        &InputSpec {
+            mix: *mix,
+            augment: Augment::IDENTITY,
+            camera,
+            labels: false,
+        },
+        dev,
+    )
+}
+
 /// The sample as a receiver with pose error sees it: `offsets[i]` (x m,
 /// y m, yaw rad; the channel emulator's draw) added to every non-ego
 /// agent's world pose, the ego's own pose kept. Sensor data are unchanged,
 /// so each agent's data lands where its wrong pose says.
-pub fn with_pose_noise(s: &Sample, offsets: &[[f64; 3]]) -> Sample {
-    let mut out = s.clone();
+pub fn apply_pose_noise(s: &mut Sample, offsets: &[[f64; 3]]) {
     let ego = s.ego();
-    for (i, a) in out.agents.iter_mut().enumerate() {
+    for (i, a) in s.agents.iter_mut().enumerate() {
         if i == ego {
             continue;
         }
@@ -269,7 +282,6 @@ pub fn with_pose_noise(s: &Sample, offsets: &[[f64; 3]]) -> Sample {
             a.pose[3] = sim::frames::wrap_angle(a.pose[3] + dyaw);
         }
     }
-    out
 }
 
 /// Ego-frame training boxes of a cooperative model: vehicles in the grid
@@ -358,7 +370,8 @@ mod tests {
                 agent("rsu", false, [10.0, 0.0, 0.0, 0.0], vec![gt(2, 10.0, 40, true)]),
             ],
         };
-        let noisy = with_pose_noise(&s, &[[5.0, 5.0, 1.0], [0.5, -0.25, 0.01]]);
+        let mut noisy = s.clone();
+        apply_pose_noise(&mut noisy, &[[5.0, 5.0, 1.0], [0.5, -0.25, 0.01]]);
         assert_eq!(noisy.agents[0].pose, s.agents[0].pose, "the ego keeps its own pose");
         assert!((noisy.agents[1].pose[0] - 10.5).abs() < 1e-12 && (noisy.agents[1].pose[1] + 0.25).abs() < 1e-12);
         assert!((noisy.agents[1].pose[3] - 0.01).abs() < 1e-12);

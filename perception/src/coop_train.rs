@@ -5,7 +5,7 @@
 
 use crate::architectures::{CoopArch, CoopDetector};
 use crate::augment::Augment;
-use crate::coop_input::{InputSpec, SensorMix, agent_inputs, coop_train_gt};
+use crate::coop_input::{InputSpec, SensorMix, agent_inputs, coop_train_gt, inference_inputs};
 use crate::dataset::Dataset;
 use crate::error::{PerceptionError, Result};
 use crate::eval::{FrameDetections, eval_gt};
@@ -110,16 +110,7 @@ pub fn init_from_single_lidar(model: &CoopDetector, vars: &VarMap, path: &Path) 
 
 /// Detections of the ego for one sample under a sensor mix.
 pub fn detect_sample(model: &CoopDetector, s: &Sample, mix: &SensorMix) -> Result<Vec<crate::boxes::Detection>> {
-    let inputs = agent_inputs(
-        s,
-        &InputSpec {
-            mix: *mix,
-            augment: Augment::IDENTITY,
-            camera: &model.cfg.camera,
-            labels: false,
-        },
-        &Device::Cpu,
-    )?;
+    let inputs = inference_inputs(s, mix, &model.cfg.camera, &Device::Cpu)?;
     model.check(&inputs).map_err(PerceptionError::Config)?;
     Ok(model.detect(&[inputs])?.remove(0))
 }
@@ -154,12 +145,7 @@ pub fn train_coop(
     resume: Option<&Path>,
     on_event: impl FnMut(&TrainEvent),
 ) -> Result<Vec<FrameDetections>> {
-    if train.is_empty() {
-        return Err(PerceptionError::Dataset {
-            path: train.dir.clone(),
-            reason: "the training set is empty".into(),
-        });
-    }
+    crate::train::require_samples(train)?;
     if model.arch.uses_cameras() && !train.meta.images {
         return Err(PerceptionError::Dataset {
             path: train.dir.clone(),

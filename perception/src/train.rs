@@ -188,12 +188,7 @@ pub fn train_lidar(
     resume: Option<&Path>,
     on_event: impl FnMut(&TrainEvent),
 ) -> Result<Vec<FrameDetections>> {
-    if train.is_empty() {
-        return Err(PerceptionError::Dataset {
-            path: train.dir.clone(),
-            reason: "the training set is empty".into(),
-        });
-    }
+    require_samples(train)?;
     let loss = |step: u64, idx: &[usize]| -> Result<StepLoss> {
         let mut clouds = Vec::with_capacity(idx.len());
         let mut gts: Vec<Vec<Box3>> = Vec::with_capacity(idx.len());
@@ -228,6 +223,17 @@ pub fn train_lidar(
         only: None,
     };
     train_loop(&t, spec, out, resume, on_event)
+}
+
+/// Refuses an empty training set, naming its directory.
+pub fn require_samples(train: &Dataset) -> Result<()> {
+    if train.is_empty() {
+        return Err(PerceptionError::Dataset {
+            path: train.dir.clone(),
+            reason: "the training set is empty".into(),
+        });
+    }
+    Ok(())
 }
 
 /// The augmentation RNG of sample `k` of step `step`.

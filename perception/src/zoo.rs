@@ -5,7 +5,7 @@
 use crate::architectures::{CoopArch, CoopDetector};
 use crate::boxes::Detection;
 use crate::config::ModelConfig;
-use crate::coop_input::{SensorMix, agent_inputs};
+use crate::coop_input::SensorMix;
 use crate::detector::LidarDetector;
 use crate::error::{PerceptionError, Result};
 use crate::sample::Sample;
@@ -97,20 +97,7 @@ impl Model {
     /// The ego's detections for one sample under `mix`.
     pub fn detect(&self, s: &Sample, mix: &SensorMix) -> Result<Vec<Detection>> {
         match self {
-            Model::Coop(m) => {
-                let inputs = agent_inputs(
-                    s,
-                    &crate::coop_input::InputSpec {
-                        mix: *mix,
-                        augment: crate::augment::Augment::IDENTITY,
-                        camera: &m.cfg.camera,
-                        labels: false,
-                    },
-                    &candle_core::Device::Cpu,
-                )?;
-                m.check(&inputs).map_err(PerceptionError::Config)?;
-                Ok(m.detect(&[inputs])?.remove(0))
-            }
+            Model::Coop(m) => crate::coop_train::detect_sample(m, s, mix),
             Model::SingleLidar(d) => {
                 if !mix.ego.lidar {
                     return Err(PerceptionError::Config(

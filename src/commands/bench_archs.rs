@@ -12,7 +12,7 @@ use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use perception::architectures::{CoopArch, CoopDetector};
 use perception::config::ModelConfig;
-use perception::coop_input::{InputSpec, agent_inputs};
+use perception::coop_input::inference_inputs;
 use perception::rg_attn::{PositionalEncoding, RgAttn, SectorCamera, SectorGeometry, SectorSamplers};
 use perception::sample::capture_sample;
 use perception::warp::BevGeometry;
@@ -116,16 +116,7 @@ pub fn archs(scenario: &Path, reps: usize) -> Result<Value> {
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); models.len()];
     for s in &samples {
         for ((m, _), t) in models.iter().zip(times.iter_mut()) {
-            let inputs = agent_inputs(
-                s,
-                &InputSpec {
-                    mix: m.arch.training_mix(),
-                    augment: perception::augment::Augment::IDENTITY,
-                    camera: &cfg.camera,
-                    labels: false,
-                },
-                &dev,
-            )?;
+            let inputs = inference_inputs(s, &m.arch.training_mix(), &cfg.camera, &dev)?;
             t.push(ms(|| Ok(m.detect(&[inputs])?))?);
         }
     }

@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use perception::boxes::Box3;
 use perception::config::ModelConfig;
-use perception::coop_input::{SensorMix, with_pose_noise};
+use perception::coop_input::{SensorMix, apply_pose_noise};
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::capture_sample;
 use perception::zoo::Model;
@@ -98,11 +98,9 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     let mut frames = Vec::with_capacity(n);
     let mut forward_s = Vec::with_capacity(n);
     for f in range.clone() {
-        let s = capture_sample(&simulator, f, model.uses_cameras());
-        let s = with_pose_noise(
-            &s,
-            &pose_offsets(args.pose_noise, scenario.world.seed, s.agents.len(), f),
-        );
+        let mut s = capture_sample(&simulator, f, model.uses_cameras());
+        let offsets = pose_offsets(args.pose_noise, scenario.world.seed, s.agents.len(), f);
+        apply_pose_noise(&mut s, &offsets);
         let ego = &s.agents[s.ego()];
         let t = Instant::now();
         let dets = model

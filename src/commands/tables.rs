@@ -12,7 +12,7 @@ use crate::commands::train::{family, open_or_build};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use perception::ap::Evaluation;
-use perception::coop_input::{SensorMix, with_pose_noise};
+use perception::coop_input::{SensorMix, apply_pose_noise};
 use perception::dataset::Split;
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::Sample;
@@ -138,7 +138,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
                     .map(|(_, a)| a)
                     .collect();
             }
-            let s = with_pose_noise(&s, &pose_offsets(sigma, s.seed, s.agents.len(), s.frame));
+            let offsets = pose_offsets(sigma, s.seed, s.agents.len(), s.frame);
+            apply_pose_noise(&mut s, &offsets);
             let ego = &s.agents[s.ego()];
             let dets = match e.model.detect(&s, mix) {
                 Ok(d) => d,
@@ -176,10 +177,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         (entries.len() + TABLE2_ARCHS.len() * TABLE2_MIXES.len() + SWEEP_ARCHS.len() * (args.noise.len() + max_agents))
             as u64,
     );
-    let ap = |e: &Option<Evaluation>| match e {
-        Some(e) => json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70}),
-        None => json!(null),
-    };
+    let ap = ap_json;
     // Table 1.
     let mut t1 = Vec::new();
     for e in &entries {
@@ -320,16 +318,8 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
     let mut maps: Vec<Vec<f32>> = Vec::new();
     let mut shape = Vec::new();
     for s in samples.iter().take(10) {
-        let inputs = perception::coop_input::agent_inputs(
-            s,
-            &perception::coop_input::InputSpec {
-                mix: SensorMix::FULL,
-                augment: perception::augment::Augment::IDENTITY,
-                camera: &m.cfg.camera,
-                labels: false,
-            },
-            &candle_core::Device::Cpu,
-        )?;
+        let inputs =
+            perception::coop_input::inference_inputs(s, &SensorMix::FULL, &m.cfg.camera, &candle_core::Device::Cpu)?;
         for t in m.forward(&[inputs], false, None)?.shared {
             shape = t.dims()[1..].iter().map(|&d| d as u32).collect();
             maps.push(t.flatten_all()?.to_vec1()?);
@@ -364,13 +354,13 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         && let Some(c) = &am.codec
     {
         learned = json!({"ratio": c.ratio, "bytes_per_agent_frame": raw / c.ratio as f64,
-            "ap": ap_of("ptp_ae32").map(|e| json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70}))});
+            "ap": ap_json(&ap_of("ptp_ae32"))});
     }
     Ok(json!({
         "map_shape": shape,
         "frames": maps.len(),
         "chains": rows,
-        "ptp_ap": ap_of("ptp").map(|e| json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70})),
+        "ptp_ap": ap_json(&ap_of("ptp")),
         "autoencoder": learned,
     }))
 }
@@ -419,6 +409,14 @@ fn compression_markdown(c: &serde_json::Value) -> String {
         );
     }
     s
+}
+
+/// An AP block as JSON (null: the evaluation could not run).
+fn ap_json(e: &Option<Evaluation>) -> serde_json::Value {
+    match e {
+        Some(e) => json!({"ap30": e.ap30, "ap50": e.ap50, "ap70": e.ap70}),
+        None => json!(null),
+    }
 }
 
 fn fmt(e: &Option<Evaluation>) -> String {
