@@ -23,7 +23,7 @@
 use crate::anchors::{Targets, anchors, assign};
 use crate::boxes::{Box3, Detection};
 use crate::camera::{COLUMN_CLASSES, CameraEncoder, ColumnHead};
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, cumulative_strides};
 use crate::coop_input::AgentInput;
 use crate::head::{AnchorHead, HeadOutput, LossParts, detection_loss, postprocess};
 use crate::losses::focal_loss_sum;
@@ -150,20 +150,9 @@ pub struct CoopOutput {
     pub shared: Vec<Tensor>,
 }
 
-fn cumulative_strides(cfg: &ModelConfig) -> Vec<usize> {
-    let mut s = 1;
-    cfg.levels
-        .iter()
-        .map(|l| {
-            s *= l.stride;
-            s
-        })
-        .collect()
-}
-
 impl CoopDetector {
     pub fn new(cfg: &ModelConfig, arch: CoopArch, pe: PositionalEncoding, vb: VarBuilder) -> Result<CoopDetector> {
-        let strides = cumulative_strides(cfg);
+        let strides = cumulative_strides(&cfg.levels);
         let cam = &cfg.camera;
         let c1 = cfg.bev_channels();
         let full = BevGeometry::of(&cfg.grid, strides[0]);
@@ -381,7 +370,8 @@ impl CoopDetector {
                 },
                 w2 / site.pool,
                 site.bev.height,
-                site.bev_half_diagonal(),
+                // R of the sampling configuration: half the BEV diagonal.
+                self.cfg.grid.half_diagonal(),
             );
             let samplers = SectorSamplers::new(geom, &site.bev, dev)?;
             site.attn
@@ -467,7 +457,7 @@ impl CoopDetector {
                 }
                 levels.push(x.clone());
             }
-            let strides = cumulative_strides(&self.cfg);
+            let strides = cumulative_strides(&self.cfg.levels);
             let fusion = self.fusion.as_ref().expect("cooperative archs have a fusion");
             for (s, f) in frames.iter().enumerate() {
                 let mut per_agent = Vec::new();
@@ -523,7 +513,7 @@ impl CoopDetector {
             det,
             ..Default::default()
         };
-        let strides = cumulative_strides(&self.cfg);
+        let strides = cumulative_strides(&self.cfg.levels);
         let roles: Vec<Vec<(bool, bool)>> = frames.iter().map(|f| self.roles(f)).collect();
         let mut occ_total = 0.0;
         for (s, f) in frames.iter().enumerate() {
@@ -570,15 +560,6 @@ impl CoopDetector {
     pub fn detect(&self, frames: &[Vec<AgentInput>]) -> Result<Vec<Vec<Detection>>> {
         let out = self.forward(frames, false, None)?;
         postprocess(&self.cfg, &self.anchors, &out.head)
-    }
-}
-
-impl RgSite {
-    /// R of the sampling configuration: half the BEV diagonal.
-    fn bev_half_diagonal(&self) -> f64 {
-        let w = self.bev.width as f64 * self.bev.cell_m;
-        let h = self.bev.height as f64 * self.bev.cell_m;
-        0.5 * (w * w + h * h).sqrt()
     }
 }
 

@@ -38,6 +38,19 @@ impl GridSpec {
     }
 }
 
+/// Each level's stride relative to the pillar grid (the product of the
+/// strides up to and including it).
+pub fn cumulative_strides(levels: &[LevelSpec]) -> Vec<usize> {
+    let mut s = 1;
+    levels
+        .iter()
+        .map(|l| {
+            s *= l.stride;
+            s
+        })
+        .collect()
+}
+
 /// One level of the BEV backbone: a strided 3x3 conv into `channels`, then
 /// `blocks - 1` more 3x3 convs, each with batch norm and ReLU.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -104,14 +104,11 @@ impl LevelUp {
 
     /// One `LevelUp` per level, named `up<i>`, from the levels' strides.
     pub fn for_levels(levels: &[crate::config::LevelSpec], cout: usize, vb: &VarBuilder) -> Result<Vec<LevelUp>> {
-        let mut total = 1;
         levels
             .iter()
+            .zip(crate::config::cumulative_strides(levels))
             .enumerate()
-            .map(|(i, l)| {
-                total *= l.stride;
-                LevelUp::new(l.channels, cout, total / levels[0].stride, vb.pp(format!("up{i}")))
-            })
+            .map(|(i, (l, total))| LevelUp::new(l.channels, cout, total / levels[0].stride, vb.pp(format!("up{i}"))))
             .collect()
     }
 
