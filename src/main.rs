@@ -106,10 +106,17 @@ enum Command {
         /// Architecture: single_lidar, single_lc, pyramid_lidar, ptp, coscoco, prgaf.
         #[arg(long)]
         arch: String,
-        /// Initialise the LiDAR encoder and head of a learned cooperative
-        /// arch from single_lidar weights (`none`: from scratch).
-        #[arg(long, default_value = "models/single_lidar.safetensors")]
-        init: String,
+        /// Start weights: a single_lidar file (a cooperative arch takes its
+        /// encoder and head; single_lidar fine-tunes it) or a trained model of
+        /// the same arch (fine-tuning, e.g. on another family); `none`: from
+        /// scratch. Default for cooperative archs: the family's single_lidar,
+        /// else models/single_lidar.safetensors.
+        #[arg(long)]
+        init: Option<String>,
+        /// Cooperative archs: at most K agents per training sample (the ego
+        /// plus partners drawn per step), for large fleets on small machines.
+        #[arg(long)]
+        max_agents: Option<usize>,
         /// RG-Attn positional encoding: none, learnable, depth_height.
         #[arg(long, default_value = "learnable")]
         pe: String,
@@ -395,6 +402,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Train {
             arch,
             init,
+            max_agents,
             pe,
             autoencoder,
             base,
@@ -412,9 +420,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             val_every,
             out,
         } => {
+            let init = v2x::commands::train::resolve_init(&arch, init.as_deref(), &scenario);
             let args = v2x::commands::train::TrainArgs {
                 arch,
-                init: (init != "none").then(|| PathBuf::from(init)),
+                init,
+                max_agents,
                 pe,
                 autoencoder,
                 base,

@@ -114,6 +114,17 @@ struct RgSite {
     pool: usize,
 }
 
+/// What one agent puts on the channel for a learned arch
+/// ([`CoopDetector::agent_features`]).
+#[derive(Debug, Clone)]
+pub struct AgentFeatures {
+    /// Level-0 map [1, C0, H, W] in the agent's frame (None: no LiDAR used).
+    pub level0: Option<Tensor>,
+    /// F_cam [1, C2, H2, W2] per camera, in the agent's camera order, when
+    /// the receiver needs them.
+    pub cameras: Vec<Tensor>,
+}
+
 /// The model.
 #[derive(Debug, Clone)]
 pub struct CoopDetector {
@@ -247,12 +258,17 @@ impl CoopDetector {
         name.strip_prefix("fusion.up").map(|rest| format!("backbone.up{rest}"))
     }
 
-    /// Which agents the arch uses, and how: (LiDAR encoder runs, cameras used).
+    /// Which agents the arch uses, and how: (LiDAR BEV taken part, cameras used).
+    /// An agent's LiDAR counts when it brings points or a received level-0 map.
     fn roles(&self, agents: &[AgentInput]) -> Vec<(bool, bool)> {
         agents
             .iter()
             .map(|a| {
-                let l = a.points.is_some();
+                let l = match self.arch {
+                    // single_lc runs its whole backbone at the ego: raw points only.
+                    CoopArch::SingleLc => a.points.is_some(),
+                    _ => a.points.is_some() || a.level0.is_some(),
+                };
                 let c = !a.cameras.is_empty();
                 match self.arch {
                     CoopArch::SingleLc => (a.is_ego && l, a.is_ego && l && c),
@@ -284,7 +300,100 @@ impl CoopDetector {
         Ok(())
     }
 
+    /// What an agent computes before the channel (inference mode): its
+    /// level-0 map (ptp and prgaf: with its own cameras painted in by
+    /// RG-Attn), before any codec, and the camera features the receiver
+    /// still needs (coscoco: every camera, for Co-Coloring at the ego;
+    /// prgaf: for RG-Attn at the coarser levels; single_lc: the ego's).
+    /// Feeding these back as [`AgentInput::level0`] and
+    /// [`CameraInput::features`] gives the same detections as raw inputs.
+    pub fn agent_features(&self, agent: &AgentInput) -> Result<AgentFeatures> {
+        let dev = &self.device;
+        let (lidar, cams) = self.roles(std::slice::from_ref(agent))[0];
+        let lidar = lidar && self.arch.cooperative() && agent.points.is_some();
+        let fcam: Vec<Tensor> = match (&self.camera, cams) {
+            (Some(enc), true) => agent
+                .cameras
+                .iter()
+                .map(|c| self.camera_features(enc, c))
+                .collect::<Result<_>>()?,
+            _ => Vec::new(),
+        };
+        let level0 = match agent.points.as_deref().filter(|_| lidar) {
+            None => None,
+            Some(points) => {
+                let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, &[points]);
+                let canvas = self.pfn.forward_t(&PillarTensors::new(&batch, dev)?, false)?;
+                let base = self.backbone.level_t(0, &canvas, false)?;
+                let mut x = base.clone();
+                if let Some(site) = self.intra_site(0) {
+                    for (f, cam) in fcam.iter().zip(&agent.cameras) {
+                        x = (x + self.rg_camera(site, &base, f, cam, &nalgebra::Isometry3::identity(), None)?)?;
+                    }
+                }
+                Some(x)
+            }
+        };
+        let share_cameras = matches!(self.arch, CoopArch::CosCoco | CoopArch::Prgaf | CoopArch::SingleLc);
+        Ok(AgentFeatures {
+            level0,
+            cameras: if share_cameras { fcam } else { Vec::new() },
+        })
+    }
+
+    /// F_cam [1, C2, H2, W2] of one camera: received, or encoded from its image.
+    fn camera_features(&self, enc: &CameraEncoder, cam: &crate::coop_input::CameraInput) -> Result<Tensor> {
+        match (&cam.features, &cam.image) {
+            (Some(f), _) => Ok(f.clone()),
+            (None, Some(img)) => enc.forward_t(&img.unsqueeze(0)?, false),
+            (None, None) => candle_core::bail!("a camera with neither an image nor received features"),
+        }
+    }
+
+    /// The intra-agent RG-Attn site of pyramid level `l` (ptp: level 0; prgaf: every level).
+    fn intra_site(&self, l: usize) -> Option<&RgSite> {
+        let intra = self.arch.intra_levels(self.cfg.levels.len());
+        intra.iter().position(|&i| i == l).map(|k| &self.rg[k])
+    }
+
+    /// RG-Attn of one camera (F_cam [1, C2, H2, W2], pooled to the site's
+    /// scale here) onto `map`, the camera's pose given in the map's frame by
+    /// `target_from_agent`: the residual term.
+    fn rg_camera(
+        &self,
+        site: &RgSite,
+        map: &Tensor,
+        fcam: &Tensor,
+        cam: &crate::coop_input::CameraInput,
+        target_from_agent: &nalgebra::Isometry3<f64>,
+        drop: Option<&mut DropoutMask>,
+    ) -> Result<Tensor> {
+        let (_, _, _, w2) = fcam.dims4()?;
+        let geom = SectorGeometry::new(
+            &SectorCamera {
+                optical_to_target: target_from_agent * cam.optical_to_agent,
+                width: cam.width,
+                fx: cam.fx,
+                cx: cam.cx,
+            },
+            w2 / site.pool,
+            site.bev.height,
+            // R of the sampling configuration: half the BEV diagonal.
+            self.cfg.grid.half_diagonal(),
+        );
+        let samplers = SectorSamplers::new(geom, &site.bev, &self.device)?;
+        let f = if site.pool > 1 {
+            fcam.avg_pool2d(site.pool)?
+        } else {
+            fcam.clone()
+        };
+        site.attn.fuse(map, &f, &samplers, drop)
+    }
+
     /// The forward pass over a batch of frames (each a list of agents, ego first).
+    /// Agents may bring raw inputs or what crossed the channel
+    /// ([`Self::agent_features`]); the codec runs only on raw inputs (it
+    /// stands for the channel, which received features already went through).
     pub fn forward(
         &self,
         frames: &[Vec<AgentInput>],
@@ -301,26 +410,40 @@ impl CoopDetector {
         for f in frames {
             self.check(f).map_err(candle_core::Error::msg)?;
         }
-        // 1. LiDAR encoder on every used cloud of the batch at once.
+        // 1. LiDAR encoder on every raw cloud of the batch at once; `slot_of`
+        // numbers every LiDAR agent of the batch, `cloud_of` the raw ones.
         let mut clouds: Vec<&[[f32; 4]]> = Vec::new();
         let mut lidar_of: Vec<Vec<Option<usize>>> = Vec::new();
+        let mut cloud_of: Vec<Option<usize>> = Vec::new();
         for (f, r) in frames.iter().zip(&roles) {
             let mut v = Vec::new();
             for (a, &(l, _)) in f.iter().zip(r) {
-                if l {
-                    v.push(Some(clouds.len()));
-                    clouds.push(a.points.as_deref().expect("role says LiDAR"));
-                } else {
+                if !l {
                     v.push(None);
+                    continue;
+                }
+                v.push(Some(cloud_of.len()));
+                match (&a.level0, &a.points) {
+                    (Some(_), _) if self.arch.cooperative() => cloud_of.push(None),
+                    (_, Some(p)) => {
+                        cloud_of.push(Some(clouds.len()));
+                        clouds.push(p);
+                    }
+                    _ => unreachable!("roles: a LiDAR agent brings points or a level-0 map"),
                 }
             }
             lidar_of.push(v);
         }
-        let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, &clouds);
-        let canvas = self.pfn.forward_t(&PillarTensors::new(&batch, dev)?, train)?;
-        // 2. Camera encoder on every used image of the batch at once.
+        let canvas = if clouds.is_empty() {
+            None
+        } else {
+            let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, &clouds);
+            Some(self.pfn.forward_t(&PillarTensors::new(&batch, dev)?, train)?)
+        };
+        // 2. Camera encoder on every used image of the batch at once; received features as they are.
         let mut images = Vec::new();
         let mut cams_of: Vec<Vec<Vec<usize>>> = Vec::new();
+        let mut source: Vec<std::result::Result<usize, Tensor>> = Vec::new();
         let mut labels: Vec<u32> = Vec::new();
         let mut all_labelled = true;
         for (f, r) in frames.iter().zip(&roles) {
@@ -329,11 +452,24 @@ impl CoopDetector {
                 let mut ks = Vec::new();
                 if c {
                     for cam in &a.cameras {
-                        ks.push(images.len());
-                        images.push(cam.image.clone());
-                        match &cam.column_labels {
-                            Some(l) => labels.extend(l),
-                            None => all_labelled = false,
+                        ks.push(source.len());
+                        match (&cam.features, &cam.image) {
+                            (Some(feat), _) => {
+                                source.push(Err(feat.clone()));
+                                all_labelled = false;
+                            }
+                            (None, Some(img)) => {
+                                source.push(Ok(images.len()));
+                                images.push(img.clone());
+                                match &cam.column_labels {
+                                    Some(l) => labels.extend(l),
+                                    None => all_labelled = false,
+                                }
+                            }
+                            (None, None) => candle_core::bail!(
+                                "agent `{}`: a camera with neither an image nor received features",
+                                a.name
+                            ),
                         }
                     }
                 }
@@ -341,42 +477,21 @@ impl CoopDetector {
             }
             cams_of.push(v);
         }
-        let fcam = match (&self.camera, images.is_empty()) {
+        let encoded = match (&self.camera, images.is_empty()) {
             (Some(enc), false) => Some(enc.forward_t(&Tensor::stack(&images, 0)?, train)?),
             _ => None,
         };
-        let columns = match (&fcam, &self.column_head) {
+        let columns = match (&encoded, &self.column_head) {
             (Some(fc), Some(h)) if all_labelled && train => Some((h.forward(fc)?, labels)),
             _ => None,
         };
-        let fcam_at = |k: usize, pool: usize| -> Result<Tensor> {
-            let f = fcam.as_ref().expect("cameras were encoded").narrow(0, k, 1)?;
-            if pool > 1 { f.avg_pool2d(pool) } else { Ok(f) }
-        };
-        // RG-Attn of camera `cam` (pose given in the map's frame) onto `map`.
-        let mut glue = |site: &RgSite,
-                        map: &Tensor,
-                        k: usize,
-                        cam: &crate::coop_input::CameraInput,
-                        target_from_agent: &nalgebra::Isometry3<f64>|
-         -> Result<Tensor> {
-            let (_, _, _, w2) = fcam.as_ref().expect("cameras were encoded").dims4()?;
-            let geom = SectorGeometry::new(
-                &SectorCamera {
-                    optical_to_target: target_from_agent * cam.optical_to_agent,
-                    width: cam.width,
-                    fx: cam.fx,
-                    cx: cam.cx,
-                },
-                w2 / site.pool,
-                site.bev.height,
-                // R of the sampling configuration: half the BEV diagonal.
-                self.cfg.grid.half_diagonal(),
-            );
-            let samplers = SectorSamplers::new(geom, &site.bev, dev)?;
-            site.attn
-                .fuse(map, &fcam_at(k, site.pool)?, &samplers, drop.as_deref_mut())
-        };
+        let fcams: Vec<Tensor> = source
+            .into_iter()
+            .map(|s| match s {
+                Ok(i) => encoded.as_ref().expect("images were encoded").narrow(0, i, 1),
+                Err(t) => Ok(t),
+            })
+            .collect::<Result<_>>()?;
         let ident = nalgebra::Isometry3::identity();
         // 3. Per-agent levels (with intra-agent RG-Attn for ptp / prgaf).
         let mut fused_maps = Vec::with_capacity(frames.len());
@@ -384,36 +499,65 @@ impl CoopDetector {
         let mut codec_mse = None;
         let mut shared = Vec::new();
         if !self.arch.cooperative() {
+            let canvas = canvas.expect("checked: the ego brings points");
             let (_, bev) = self.backbone.forward_t(&canvas, train)?;
             for (s, f) in frames.iter().enumerate() {
                 let ego = f.iter().position(|a| a.is_ego).unwrap_or(0);
-                let n = lidar_of[s][ego].expect("checked: the ego has a LiDAR");
-                let base = bev.narrow(0, n, 1)?;
+                let slot = lidar_of[s][ego].expect("checked: the ego has a LiDAR");
+                let base = bev.narrow(0, cloud_of[slot].expect("single_lc: raw points"), 1)?;
                 let mut out = base.clone();
                 for (k, cam) in cams_of[s][ego].iter().zip(&f[ego].cameras) {
-                    out = (out + glue(&self.rg[0], &base, *k, cam, &ident)?)?;
+                    out = (out + self.rg_camera(&self.rg[0], &base, &fcams[*k], cam, &ident, drop.as_deref_mut())?)?;
                 }
                 fused_maps.push(out);
                 occupancy.push(Vec::new());
             }
         } else {
-            let intra = self.arch.intra_levels(self.cfg.levels.len());
-            let mut x = canvas;
+            // Level 0 of every raw cloud, then every LiDAR agent's level-0 map by slot.
+            let x0 = match &canvas {
+                Some(c) => Some(self.backbone.level_t(0, c, train)?),
+                None => None,
+            };
+            let mut per: Vec<Tensor> = Vec::with_capacity(cloud_of.len());
+            let mut raw: Vec<bool> = Vec::with_capacity(cloud_of.len());
+            for (s, f) in frames.iter().enumerate() {
+                for (a, agent) in f.iter().enumerate() {
+                    let Some(slot) = lidar_of[s][a] else { continue };
+                    debug_assert_eq!(slot, per.len());
+                    match cloud_of[slot] {
+                        Some(c) => {
+                            per.push(x0.as_ref().expect("raw clouds were encoded").narrow(0, c, 1)?);
+                            raw.push(true);
+                        }
+                        None => {
+                            per.push(agent.level0.clone().expect("a received level-0 map"));
+                            raw.push(false);
+                        }
+                    }
+                }
+            }
             let mut levels: Vec<Tensor> = Vec::new();
+            let mut x = Tensor::cat(&per, 0)?;
             for l in 0..self.backbone.num_levels() {
-                x = self.backbone.level_t(l, &x, train)?;
-                if let Some(site_i) = intra.iter().position(|&i| i == l) {
-                    let site = &self.rg[site_i];
-                    let mut per = Vec::with_capacity(clouds.len());
-                    for n in 0..clouds.len() {
+                if l > 0 {
+                    x = self.backbone.level_t(l, &x, train)?;
+                }
+                if let Some(site) = self.intra_site(l) {
+                    let mut per = Vec::with_capacity(cloud_of.len());
+                    for n in 0..cloud_of.len() {
                         per.push(x.narrow(0, n, 1)?);
                     }
                     for (s, f) in frames.iter().enumerate() {
                         for (a, agent) in f.iter().enumerate() {
                             let Some(n) = lidar_of[s][a] else { continue };
+                            if l == 0 && !raw[n] {
+                                // A received level-0 map was painted by its sender.
+                                continue;
+                            }
                             let base = per[n].clone();
                             for (k, cam) in cams_of[s][a].iter().zip(&agent.cameras) {
-                                per[n] = (&per[n] + glue(site, &base, *k, cam, &ident)?)?;
+                                per[n] = (&per[n]
+                                    + self.rg_camera(site, &base, &fcams[*k], cam, &ident, drop.as_deref_mut())?)?;
                             }
                         }
                     }
@@ -432,15 +576,15 @@ impl CoopDetector {
                     && let Some(codec) = &self.codec
                 {
                     // What crosses the channel: every non-ego agent's level-0 map, through the codec.
-                    let mut per = Vec::with_capacity(clouds.len());
+                    let mut per = Vec::with_capacity(cloud_of.len());
                     let mut errs = Vec::new();
-                    for n in 0..clouds.len() {
+                    for n in 0..cloud_of.len() {
                         per.push(x.narrow(0, n, 1)?);
                     }
                     for (s, f) in frames.iter().enumerate() {
                         for (a, agent) in f.iter().enumerate() {
                             let Some(n) = lidar_of[s][a] else { continue };
-                            if agent.is_ego {
+                            if agent.is_ego || !raw[n] {
                                 continue;
                             }
                             let sent = per[n].detach();
@@ -480,7 +624,15 @@ impl CoopDetector {
                     let base = map.clone();
                     for (a, agent) in f.iter().enumerate() {
                         for (k, cam) in cams_of[s][a].iter().zip(&agent.cameras) {
-                            map = (map + glue(&self.rg[0], &base, *k, cam, &agent.ego_from_agent)?)?;
+                            map = (map
+                                + self.rg_camera(
+                                    &self.rg[0],
+                                    &base,
+                                    &fcams[*k],
+                                    cam,
+                                    &agent.ego_from_agent,
+                                    drop.as_deref_mut(),
+                                )?)?;
                         }
                     }
                 }

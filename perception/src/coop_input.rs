@@ -114,8 +114,10 @@ impl SensorMix {
 /// One camera, ready for the encoder and RG-Attn.
 #[derive(Debug, Clone)]
 pub struct CameraInput {
-    /// [3, image_h, image_w]
-    pub image: Tensor,
+    /// [3, image_h, image_w]; None when `features` came over the channel.
+    pub image: Option<Tensor>,
+    /// F_cam [1, C2, H2, W2] as received (the sender ran the camera encoder).
+    pub features: Option<Tensor>,
     pub optical_to_agent: Isometry3<f64>,
     pub width: f64,
     pub fx: f64,
@@ -131,6 +133,9 @@ pub struct AgentInput {
     pub is_ego: bool,
     /// Agent-frame points when its LiDAR takes part.
     pub points: Option<Vec<[f32; 4]>>,
+    /// The agent's level-0 map [1, C0, H, W] as received over the channel
+    /// (learned archs; the receiver then needs no points).
+    pub level0: Option<Tensor>,
     pub cameras: Vec<CameraInput>,
     /// Agent frame -> ego frame (possibly with pose noise).
     pub ego_from_agent: Isometry3<f64>,
@@ -222,7 +227,8 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
                     optical_pose(&rec)
                 };
                 cameras.push(CameraInput {
-                    image,
+                    image: Some(image),
+                    features: None,
                     optical_to_agent: pose,
                     width: c.width as f64,
                     fx: c.fx,
@@ -244,6 +250,7 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
             name: a.name.clone(),
             is_ego: i == ego_i,
             points,
+            level0: None,
             cameras,
             ego_from_agent: conjugate(&aug, &t),
             own_gt,
@@ -282,6 +289,34 @@ pub fn apply_pose_noise(s: &mut Sample, offsets: &[[f64; 3]]) {
             a.pose[3] = sim::frames::wrap_angle(a.pose[3] + dyaw);
         }
     }
+}
+
+/// Keeps the ego and at most `max - 1` partners drawn at random (order
+/// kept): training on large fleets at the cost of small ones. Pyramid
+/// fusion's softmax over agents makes a model trained this way run on any
+/// agent count; the GT rule then counts only the kept agents' LiDAR hits.
+pub fn keep_agents(s: &mut Sample, max: usize, rng: &mut impl rand::Rng) {
+    let max = max.max(1);
+    if s.agents.len() <= max {
+        return;
+    }
+    let ego = s.ego();
+    let mut partners: Vec<usize> = (0..s.agents.len()).filter(|&i| i != ego).collect();
+    // Partial Fisher-Yates: the first max - 1 entries are a uniform draw.
+    for k in 0..max - 1 {
+        let j = rng.random_range(k..partners.len());
+        partners.swap(k, j);
+    }
+    let mut keep = vec![false; s.agents.len()];
+    keep[ego] = true;
+    for &i in &partners[..max - 1] {
+        keep[i] = true;
+    }
+    let mut i = 0;
+    s.agents.retain(|_| {
+        i += 1;
+        keep[i - 1]
+    });
 }
 
 /// Ego-frame training boxes of a cooperative model: vehicles in the grid
@@ -352,6 +387,48 @@ mod tests {
             evaluable,
             own_points,
         }
+    }
+
+    #[test]
+    fn keep_agents_keeps_the_ego_and_draws_partners_uniformly() {
+        use rand::SeedableRng;
+        let names = ["a", "b", "ego", "c", "d"];
+        let s = Sample {
+            seed: 1,
+            frame: 0,
+            agents: names.iter().map(|n| agent(n, *n == "ego", [0.0; 4], vec![])).collect(),
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut counts = std::collections::BTreeMap::new();
+        for _ in 0..4000 {
+            let mut k = s.clone();
+            keep_agents(&mut k, 3, &mut rng);
+            let kept: Vec<&str> = k.agents.iter().map(|a| a.name.as_str()).collect();
+            assert_eq!(kept.len(), 3);
+            assert!(kept.contains(&"ego"));
+            // Order kept, so the ego index still comes from the ego flag.
+            let pos: Vec<usize> = kept
+                .iter()
+                .map(|n| names.iter().position(|m| m == n).unwrap())
+                .collect();
+            assert!(pos.windows(2).all(|w| w[0] < w[1]), "{kept:?}");
+            for n in kept.into_iter().filter(|n| *n != "ego") {
+                *counts.entry(n.to_string()).or_insert(0usize) += 1;
+            }
+        }
+        // Each of 4 partners is kept with probability 2/4: 2000 of 4000.
+        for (n, c) in &counts {
+            assert!((c.abs_diff(2000)) < 150, "{n}: {c}");
+        }
+        let mut small = s.clone();
+        small.agents.truncate(2);
+        let before = small.clone();
+        keep_agents(&mut small, 3, &mut rng);
+        assert_eq!(small, before, "fewer agents than the cap: untouched");
+        let mut one = s.clone();
+        keep_agents(&mut one, 1, &mut rng);
+        assert_eq!(one.agents.len(), 1);
+        assert!(one.agents[0].ego);
     }
 
     #[test]

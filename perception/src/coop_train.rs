@@ -108,6 +108,43 @@ pub fn init_from_single_lidar(model: &CoopDetector, vars: &VarMap, path: &Path) 
     Ok(n)
 }
 
+/// Where a cooperative model's start came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InitSource {
+    /// Encoder and head from a `single_lidar` file.
+    SingleLidar,
+    /// Every tensor from a trained model of the same arch (fine-tuning,
+    /// e.g. on another scenario family); a codec is not copied.
+    SameArch,
+}
+
+/// Initialises from `path`: a `single_lidar` file (see
+/// [`init_from_single_lidar`]) or a trained model of the same arch, whose
+/// profile and positional encoding must match. Returns the tensors set and
+/// which kind of file it was.
+pub fn init_from(model: &CoopDetector, vars: &VarMap, path: &Path) -> Result<(usize, InitSource)> {
+    let file = crate::weights::read(path)?;
+    if file.metadata.get("arch").map(String::as_str) == Some("single_lidar") {
+        return Ok((init_from_single_lidar(model, vars, path)?, InitSource::SingleLidar));
+    }
+    crate::weights::check_metadata(
+        &file,
+        path,
+        &[
+            ("arch", model.arch.name()),
+            ("profile", &model.cfg.profile),
+            ("positional_encoding", model.pe.name()),
+        ],
+    )?;
+    let data = vars.data().lock().expect("var map lock");
+    let mut n = 0;
+    for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.")) {
+        crate::weights::set_var(var, &file, path, name)?;
+        n += 1;
+    }
+    Ok((n, InitSource::SameArch))
+}
+
 /// Detections of the ego for one sample under a sensor mix.
 pub fn detect_sample(model: &CoopDetector, s: &Sample, mix: &SensorMix) -> Result<Vec<crate::boxes::Detection>> {
     let inputs = inference_inputs(s, mix, &model.cfg.camera, &Device::Cpu)?;
@@ -161,7 +198,11 @@ pub fn train_coop(
         let mut frames = Vec::with_capacity(idx.len());
         let mut gts = Vec::with_capacity(idx.len());
         for (k, &i) in idx.iter().enumerate() {
-            let s = train.get(i)?;
+            let mut s = train.get(i)?;
+            if let Some(max) = spec.max_agents {
+                // A stream of its own, so capping agents leaves the augmentation draws unchanged.
+                crate::coop_input::keep_agents(&mut s, max, &mut augment_rng(spec.seed ^ 0x5EED_A6E7, step, k));
+            }
             let mut aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
             if model.arch.uses_cameras() {
                 // Flip and scale have no rigid camera equivalent.

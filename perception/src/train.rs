@@ -35,6 +35,9 @@ pub struct TrainSpec {
     pub val_samples: usize,
     pub checkpoint_every: u64,
     pub augment: AugmentSpec,
+    /// Cooperative training: at most this many agents per sample (the ego
+    /// plus partners drawn per step); `None` keeps every agent.
+    pub max_agents: Option<usize>,
 }
 
 impl Default for TrainSpec {
@@ -50,6 +53,7 @@ impl Default for TrainSpec {
             val_samples: 100,
             checkpoint_every: 250,
             augment: AugmentSpec::default(),
+            max_agents: None,
         }
     }
 }

@@ -236,6 +236,25 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     let (back, _) = perception::coop_train::load(&other, CoopArch::Ptp).unwrap();
     assert_eq!(back.pe, PositionalEncoding::Learnable);
     assert!(perception::coop_train::load(&other, CoopArch::Prgaf).is_err());
+    // init_from: a single_lidar file sets the encoder only, a same-arch file every tensor.
+    use perception::coop_train::{InitSource, init_from};
+    let (fresh_vars, fresh) = model(CoopArch::Ptp);
+    perception::init::seeded_init(&fresh_vars, 5).unwrap();
+    assert_eq!(
+        init_from(&fresh, &fresh_vars, &path).unwrap(),
+        (expected, InitSource::SingleLidar)
+    );
+    let (n_all, src) = init_from(&fresh, &fresh_vars, &other).unwrap();
+    assert_eq!(src, InitSource::SameArch);
+    let (a, b) = (fresh_vars.data().lock().unwrap(), vars.data().lock().unwrap());
+    assert_eq!(n_all, a.len());
+    for (name, v) in a.iter() {
+        assert_eq!(max_diff(v.as_tensor(), b[name].as_tensor()), 0.0, "{name}");
+    }
+    drop((a, b));
+    let (cvars, coscoco) = model(CoopArch::CosCoco);
+    let err = init_from(&coscoco, &cvars, &other).unwrap_err().to_string();
+    assert!(err.contains("other.safetensors") && err.contains("coscoco"), "{err}");
     let _ = Modality::LC;
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -313,4 +332,93 @@ fn coop_training_runs_and_codec_training_changes_only_the_codec() {
     assert!(codec_changed, "the codec did not learn");
     let (loaded, _) = perception::coop_train::load(&out, CoopArch::Ptp).unwrap();
     assert_eq!(loaded.codec.as_ref().map(|c| c.ratio), Some(8));
+}
+
+/// The inputs as a receiver has them after the channel: every agent's
+/// [`CoopDetector::agent_features`] in place of its points and images (the
+/// ego keeps its raw points for single_lc), `through` applied to every
+/// partner's level-0 map.
+fn as_received(
+    m: &CoopDetector,
+    raw: &[perception::coop_input::AgentInput],
+    through: impl Fn(&Tensor) -> Tensor,
+) -> Vec<perception::coop_input::AgentInput> {
+    raw.iter()
+        .map(|a| {
+            let f = m.agent_features(a).unwrap();
+            let mut r = a.clone();
+            r.level0 = f.level0.map(|t| if a.is_ego { t } else { through(&t) });
+            if r.level0.is_some() {
+                r.points = None;
+            }
+            if f.cameras.is_empty() {
+                if m.arch != CoopArch::Ptp {
+                    // Nothing of the cameras crosses the channel.
+                    r.cameras.clear();
+                }
+            } else {
+                assert_eq!(f.cameras.len(), a.cameras.len());
+                for (c, t) in r.cameras.iter_mut().zip(f.cameras) {
+                    c.image = None;
+                    c.features = Some(t);
+                }
+            }
+            if m.arch == CoopArch::Ptp {
+                // ptp paints at the sender: its cameras never travel.
+                r.cameras.clear();
+            }
+            r
+        })
+        .collect()
+}
+
+#[test]
+fn detecting_from_what_agents_send_equals_detecting_from_raw_inputs() {
+    let s = sample();
+    for arch in CoopArch::ALL {
+        let (_, m) = model(arch);
+        for mix in ["LC+LC", "LC+C", "LC+L"] {
+            let raw = inputs(s, mix, false);
+            let direct = m.forward(&[raw.clone()], false, None).unwrap().head.cls;
+            let sent = as_received(&m, &raw, |t| t.clone());
+            if arch.cooperative() {
+                assert!(
+                    sent.iter().all(|a| a.points.is_none()),
+                    "{}: points travelled",
+                    arch.name()
+                );
+            }
+            let via = m.forward(&[sent], false, None).unwrap().head.cls;
+            let d = max_diff(&direct, &via);
+            assert!(d < 1e-4, "{} {mix}: {d}", arch.name());
+        }
+    }
+    // With a codec: the receiver's decoded maps stand in for the model's own codec pass.
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let m = CoopDetector::new(
+        &ModelConfig::tiny(),
+        CoopArch::Ptp,
+        PositionalEncoding::Learnable,
+        vb.clone(),
+    )
+    .unwrap()
+    .with_codec(4, vb)
+    .unwrap();
+    perception::init::seeded_init(&vars, 3).unwrap();
+    let codec = m.codec.clone().unwrap();
+    let raw = inputs(s, "LC+LC", false);
+    let direct = m.forward(&[raw.clone()], false, None).unwrap().head.cls;
+    let sent = as_received(&m, &raw, |t| {
+        codec.decode(&codec.encode(t, false).unwrap(), false).unwrap()
+    });
+    let via = m.forward(&[sent.clone()], false, None).unwrap().head.cls;
+    assert!(max_diff(&direct, &via) < 1e-4, "{}", max_diff(&direct, &via));
+    // And the codec matters: the uncoded map gives another answer.
+    let plain = m
+        .forward(&[as_received(&m, &raw, |t| t.clone())], false, None)
+        .unwrap()
+        .head
+        .cls;
+    assert!(max_diff(&direct, &plain) > 1e-4);
 }

@@ -69,8 +69,12 @@ pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, 
 #[derive(Debug, Clone)]
 pub struct TrainArgs {
     pub arch: String,
-    /// single_lidar weights the cooperative archs start from.
+    /// Start weights: for a cooperative arch a single_lidar file (encoder
+    /// and head) or a trained model of the same arch (fine-tuning); for
+    /// single_lidar a single_lidar file. `None`: seeded initialisation.
     pub init: Option<PathBuf>,
+    /// Cooperative training: at most this many agents per sample.
+    pub max_agents: Option<usize>,
     pub pe: String,
     /// Train only a channel codec at this ratio on `base`.
     pub autoencoder: Option<usize>,
@@ -88,6 +92,26 @@ pub struct TrainArgs {
     pub val_samples: usize,
     pub val_every: u64,
     pub out: PathBuf,
+}
+
+/// The start weights `--init` names: `none`, a path, or (absent) the
+/// default: `single_lidar` of the scenario's family (else
+/// `models/single_lidar.safetensors`) for a cooperative arch, nothing for
+/// `single_lidar` itself.
+pub fn resolve_init(arch: &str, given: Option<&str>, scenario: &Path) -> Option<PathBuf> {
+    match given {
+        Some("none") => None,
+        Some(p) => Some(PathBuf::from(p)),
+        None if arch == "single_lidar" => None,
+        None => {
+            let own = PathBuf::from(format!("models/{}/single_lidar.safetensors", family(scenario)));
+            Some(if own.exists() {
+                own
+            } else {
+                PathBuf::from("models/single_lidar.safetensors")
+            })
+        }
+    }
 }
 
 /// Runs `v2x train` and writes the weights and the model card.
@@ -119,7 +143,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             args.pe
         )
     })?;
-    if let Some(init) = args.init.as_ref().filter(|_| coop.is_some())
+    if let Some(init) = args.init.as_ref()
         && !init.exists()
     {
         bail!(
@@ -138,12 +162,14 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         seed: args.seed,
         val_every: args.val_every,
         val_samples: args.val_samples,
+        max_agents: args.max_agents,
         ..TrainSpec::default()
     };
     enum Model {
         Lidar(Box<LidarDetector>),
         Coop(Box<perception::architectures::CoopDetector>),
     }
+    let mut init_note = "- initialised from scratch (seeded)\n".to_string();
     let model = match (coop, args.autoencoder) {
         (None, Some(_)) => bail!("--autoencoder: {} shares no BEV map to compress", args.arch),
         (Some(arch), Some(ratio)) => {
@@ -166,14 +192,33 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         (None, None) => {
             let det = LidarDetector::new(&cfg, vb)?;
             perception::init::seeded_init(&vars, args.seed)?;
+            if let Some(init) = &args.init {
+                let file = perception::weights::read(init)?;
+                perception::weights::load_into(
+                    &vars,
+                    &file,
+                    init,
+                    &[("arch", "single_lidar"), ("profile", &cfg.profile)],
+                )?;
+                println!("fine-tuning {}", init.display());
+                init_note = format!("- fine-tuned from `{}` (every tensor)\n", init.display());
+            }
             Model::Lidar(Box::new(det))
         }
         (Some(arch), None) => {
             let m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
             perception::init::seeded_init(&vars, args.seed)?;
             if let Some(init) = &args.init {
-                let n = perception::coop_train::init_from_single_lidar(&m, &vars, init)?;
+                let (n, src) = perception::coop_train::init_from(&m, &vars, init)?;
                 println!("initialised {n} tensors from {}", init.display());
+                init_note = match src {
+                    perception::coop_train::InitSource::SingleLidar => {
+                        format!("- LiDAR encoder, neck and head initialised from `{}`\n", init.display())
+                    }
+                    perception::coop_train::InitSource::SameArch => {
+                        format!("- fine-tuned from `{}` (every tensor)\n", init.display())
+                    }
+                };
             }
             Model::Coop(Box::new(m))
         }
@@ -266,7 +311,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     bar.finish();
     let wall = t0.elapsed().as_secs_f64();
     let e = perception::eval::score(&frames);
-    let card = model_card(args, &cfg, &train_ds, &val_ds, wall, &e, &validations);
+    let card = model_card(args, &cfg, &train_ds, &val_ds, wall, &e, &validations, &init_note);
     let card_path = args.out.with_extension("md");
     std::fs::write(&card_path, card)
         .with_context(|| format!("{}: cannot write the model card", card_path.display()))?;
@@ -282,6 +327,7 @@ fn model_card(
     wall_s: f64,
     e: &perception::ap::Evaluation,
     validations: &[(u64, f64, f64, f64)],
+    init_note: &str,
 ) -> String {
     let mut s = String::new();
     s += &format!("# {} ({} profile)\n\n", args.arch, cfg.profile);
@@ -323,8 +369,8 @@ fn model_card(
     s += "; evaluation GT: the scenario's evaluation rule (any sensor of any agent), centre inside the grid\n";
     if let Some(a) = coop {
         s += &format!("- sensor mix in training and validation: {}\n", a.training_mix().name());
-        match (&args.autoencoder, &args.init) {
-            (Some(r), _) => {
+        match &args.autoencoder {
+            Some(r) => {
                 s += &format!(
                     "- learned channel codec at ratio {r} on `{}`; every other tensor frozen (inference-mode batch norm)\n",
                     args.base
@@ -333,21 +379,34 @@ fn model_card(
                         .unwrap_or_else(|| "the family's shipped model".into())
                 )
             }
-            (None, Some(i)) => s += &format!("- LiDAR encoder, neck and head initialised from `{}`\n", i.display()),
-            (None, None) => s += "- initialised from scratch (seeded)\n",
+            None => s += init_note,
+        }
+        if let Some(k) = args.max_agents {
+            s += &format!("- at most {k} agents per training sample (the ego and partners drawn per step)\n");
         }
         s += &format!("- RG-Attn positional encoding: {}\n", args.pe);
+    }
+    if coop.is_none() {
+        s += init_note;
     }
     s += "\n";
     s += "## Training\n";
     s += &format!(
-        "- command: `v2x train --arch {}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {} --out {}`\n",
+        "- command: `v2x train --arch {}{}{}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {} --out {}`\n",
         args.arch,
         match (&args.autoencoder, coop) {
             (Some(r), _) => format!(" --autoencoder {r}"),
             (None, Some(_)) => format!(" --pe {}", args.pe),
             (None, None) => String::new(),
         },
+        match (&args.autoencoder, &args.init) {
+            (None, Some(i)) => format!(" --init {}", i.display()),
+            (None, None) if coop.is_some() => " --init none".to_string(),
+            _ => String::new(),
+        },
+        args.max_agents
+            .map(|k| format!(" --max-agents {k}"))
+            .unwrap_or_default(),
         args.scenario.display(),
         args.profile,
         args.steps,
