@@ -112,6 +112,8 @@ fn a_detector_without_points_to_run_on_is_a_clear_error() {
         "run",
         "scenarios/dair_like.toml",
         "--set",
+        r#"model.share=["lidar_bev"]"#,
+        "--set",
         "model.detector=early",
         "--out",
         tmp.path().to_str().unwrap(),

@@ -4,4 +4,5 @@
 //! parses arguments.
 
 pub mod bev_raster;
+pub mod encoder;
 pub mod payload;

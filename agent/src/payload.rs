@@ -3,7 +3,7 @@
 //! written straight into a loaned shared-memory sample.
 
 use crate::bev_raster::{BevGrid, rasterise};
-use nalgebra::{Isometry3, Point3};
+use nalgebra::Isometry3;
 use sim::capture::AgentCapture;
 use sim::scenario::PayloadKind;
 use wire::{CameraCalib, DType, Header, MAX_CAMERAS, PayloadLayout, TensorSpec, WireError, modality};
@@ -25,6 +25,8 @@ enum Part {
         points: Vec<[f32; 4]>,
         sensor_to_agent: Isometry3<f64>,
     },
+    /// Bytes the model stage already laid out (features, boxes; see `encoder`).
+    Bytes(Vec<u8>),
 }
 
 /// A message ready to be written into a payload buffer.
@@ -35,8 +37,14 @@ pub struct Outgoing {
 }
 
 impl Outgoing {
-    /// Builds the message of `capture` for run `run_id`.
-    pub fn new(capture: &AgentCapture, run_id: u64, share: &[PayloadKind]) -> Result<Outgoing, WireError> {
+    /// Builds the message of `capture` for run `run_id`: the raw payloads
+    /// `share` names plus the model stage's tensors `learned`.
+    pub fn new(
+        capture: &AgentCapture,
+        run_id: u64,
+        share: &[PayloadKind],
+        learned: Vec<(TensorSpec, Vec<u8>)>,
+    ) -> Result<Outgoing, WireError> {
         let mut base = Header::new(
             run_id,
             capture.agent as u32,
@@ -62,15 +70,7 @@ impl Outgoing {
             for kind in share {
                 match kind {
                     PayloadKind::RawPoints => {
-                        let pts: Vec<[f32; 4]> = l
-                            .cloud
-                            .points
-                            .iter()
-                            .map(|p| {
-                                let q = l.sensor_to_agent * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                                [q.x as f32, q.y as f32, q.z as f32, p[3]]
-                            })
-                            .collect();
+                        let pts = perception::sample::points_in_agent_frame(l);
                         specs.push(TensorSpec::raw("points", DType::F32, &[pts.len().max(1) as u32, 4]));
                         if pts.is_empty() {
                             // A zero-length dimension is not allowed on the wire: send one zero point.
@@ -93,8 +93,19 @@ impl Outgoing {
                         });
                         flags |= modality::LIDAR_BEV;
                     }
+                    // Made by the model stage.
+                    PayloadKind::Boxes | PayloadKind::BevFeatures | PayloadKind::CameraFeatures => {}
                 }
             }
+        }
+        for (spec, bytes) in learned {
+            flags |= match spec.name.as_str() {
+                "boxes" => modality::BOXES,
+                "camera_features" => modality::CAMERA_FEATURES,
+                _ => modality::LIDAR_BEV,
+            };
+            specs.push(spec);
+            parts.push(Part::Bytes(bytes));
         }
         let layout = PayloadLayout::new(base, flags, &specs)?;
         Ok(Outgoing { layout, parts })
@@ -114,6 +125,7 @@ impl Outgoing {
                     points,
                     sensor_to_agent,
                 } => rasterise(&BevGrid::CPU, points, sensor_to_agent, dst),
+                Part::Bytes(b) => dst.copy_from_slice(b),
             }
         }
     }
@@ -138,7 +150,7 @@ mod tests {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
         let s = sim::scenario::load(&file, &[]).unwrap();
         let cap = sim::Simulator::new(&s).capture_agent(1, 3);
-        let out = Outgoing::new(&cap, 77, &[PayloadKind::LidarBev, PayloadKind::RawPoints]).unwrap();
+        let out = Outgoing::new(&cap, 77, &[PayloadKind::LidarBev, PayloadKind::RawPoints], vec![]).unwrap();
         let m = out.to_message();
         wire::validate(&m.header, &m.payload, Some(77)).unwrap();
         assert_eq!((m.header.sender, m.header.frame, m.header.camera_count), (1, 3, 1));

@@ -173,25 +173,38 @@ impl Emulator {
             let raw = &payload[t.offset as usize..(t.offset + t.len) as usize];
             let dtype = DType::from_u8(t.dtype).expect("validated");
             let name = t.name_str().expect("validated").to_string();
-            let (bytes, codecs) = if !t.codec_ids().is_empty() {
-                // Already encoded by the sender: carried as is.
-                (
-                    raw.to_vec(),
-                    t.codec_ids()
-                        .iter()
-                        .filter_map(|&c| wire::CodecId::from_u8(c))
-                        .collect(),
-                )
+            let sender_codecs: Vec<wire::CodecId> = t
+                .codec_ids()
+                .iter()
+                .filter_map(|&c| wire::CodecId::from_u8(c))
+                .collect();
+            // The autoencoder runs at the sender (it needs the model); here it is skipped.
+            let lossless: Vec<_> = chain
+                .stages
+                .iter()
+                .copied()
+                .filter(|c| matches!(c, wire::CodecId::Lz4 | wire::CodecId::Zlib))
+                .collect();
+            let (bytes, codecs) = if sender_codecs == [wire::CodecId::Autoencoder] {
+                // The sender's latent: the link's lossless stages still apply.
+                let rest = Chain {
+                    stages: lossless.clone(),
+                    zlib_level: chain.zlib_level,
+                };
+                let mut codecs = sender_codecs;
+                codecs.extend(&lossless);
+                (rest.encode(raw, dtype, t.dims())?, codecs)
+            } else if !sender_codecs.is_empty() {
+                // Already encoded by the sender otherwise: carried as is.
+                (raw.to_vec(), sender_codecs)
             } else {
                 // Lossy stages apply to f32 tensors only; others get the lossless part of the chain.
-                let lossy = |c: &wire::CodecId| {
-                    matches!(c, wire::CodecId::F16 | wire::CodecId::Int8 | wire::CodecId::Autoencoder)
-                };
                 let stages: Vec<_> = chain
                     .stages
                     .iter()
                     .copied()
-                    .filter(|c| dtype == DType::F32 || !lossy(c))
+                    .filter(|c| *c != wire::CodecId::Autoencoder)
+                    .filter(|c| dtype == DType::F32 || lossless.contains(c))
                     .collect();
                 let tensor_chain = Chain {
                     stages: stages.clone(),
@@ -436,6 +449,61 @@ mod tests {
         )
         .unwrap();
         assert_eq!(decoded, m.payload, "3.0 and 0.0 are exact in int8 with scale 3/127");
+    }
+
+    #[test]
+    fn an_autoencoded_latent_gets_the_links_lossless_stages_and_other_tensors_skip_the_autoencoder() {
+        let s = scenario(&[r#"channel.default.codec=["autoencoder", "lz4"]"#, "model.detector=ptp"]);
+        let mut e = Emulator::new(&s, 5);
+        let latent: Vec<u8> = (0..4 * 8 * 8).flat_map(|i| ((i % 5) as f32).to_le_bytes()).collect();
+        let points: Vec<u8> = (0..3 * 4).flat_map(|i| (i as f32).to_le_bytes()).collect();
+        let m = Message::build(
+            Header::new(5, 1, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            wire::modality::LIDAR_BEV,
+            &[
+                (
+                    TensorSpec {
+                        name: "bev_features".into(),
+                        dtype: DType::F32,
+                        shape: vec![4, 8, 8],
+                        codecs: vec![wire::CodecId::Autoencoder],
+                        len: latent.len() as u64,
+                        partial: false,
+                    },
+                    &latent,
+                ),
+                (TensorSpec::raw("points", DType::F32, &[3, 4]), &points),
+            ],
+        )
+        .unwrap();
+        e.on_message(0.0, &m.header, &m.payload, 2).unwrap();
+        e.drain();
+        let got = e.poll().unwrap().message.unwrap();
+        let (desc, bytes) = got.tensor("bev_features").unwrap();
+        let ids: Vec<_> = desc
+            .codec_ids()
+            .iter()
+            .filter_map(|&c| wire::CodecId::from_u8(c))
+            .collect();
+        assert_eq!(ids, vec![wire::CodecId::Autoencoder, wire::CodecId::Lz4]);
+        assert!(bytes.len() < latent.len(), "lz4 shrinks the repetitive latent");
+        let back = crate::codec::decode(bytes, &ids[1..], DType::F32, desc.dims()).unwrap();
+        assert_eq!(back, latent);
+        let (desc, bytes) = got.tensor("points").unwrap();
+        let ids: Vec<_> = desc
+            .codec_ids()
+            .iter()
+            .filter_map(|&c| wire::CodecId::from_u8(c))
+            .collect();
+        assert_eq!(
+            ids,
+            vec![wire::CodecId::Lz4],
+            "the autoencoder applies to bev_features only"
+        );
+        assert_eq!(
+            crate::codec::decode(bytes, &ids, DType::F32, desc.dims()).unwrap(),
+            points
+        );
     }
 
     #[test]

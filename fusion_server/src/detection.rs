@@ -1,20 +1,29 @@
 //! Detection at the fusion server: turns what actually arrived for a frame
-//! (decoded points and the pose each message carries, noise included) into a
-//! cooperative sample, runs the scenario's detector on it and scores it
-//! against the frame's ground truth, which the server computes itself from
-//! the scenario (it never travels over the channel).
+//! (decoded tensors and the pose each message carries, noise included) into
+//! the inputs of the scenario's architecture, runs it and scores it against
+//! the frame's ground truth, which the server computes itself from the
+//! scenario (it never travels over the channel).
+//!
+//! - `single_lidar` / `early`: the ego's / every sender's points.
+//! - `late`: every sender's own boxes, merged in the ego frame.
+//! - learned archs: every sender's level-0 map (decoded by the model's
+//!   autoencoder when the link used it) and camera features with the
+//!   header's calibration, fused as `CoopDetector::forward` does.
 
-use nalgebra::{Quaternion, UnitQuaternion};
+use crate::received::{FeatureMap, Received};
+use candle_core::{Device, Tensor};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use perception::ap::Evaluation;
 use perception::boxes::Detection;
-use perception::detector::LidarDetector;
+use perception::coop_input::{AgentInput, CameraInput};
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::{AgentSample, Sample, capture_sample};
+use perception::zoo::Model;
 use sim::capture::Simulator;
 use sim::scenario::{DetectorArch, Scenario};
 use std::path::{Path, PathBuf};
 
-/// Why detection could not start.
+/// Why detection could not start or run.
 #[derive(Debug, thiserror::Error)]
 pub enum DetectionError {
     #[error("model.weights = {path}: {source}")]
@@ -23,33 +32,42 @@ pub enum DetectionError {
         #[source]
         source: perception::error::PerceptionError,
     },
+    #[error(
+        "model.weights = {path}: the file is for the `{found}` profile, the scenario's model.profile is `{expected}`"
+    )]
+    Profile {
+        path: PathBuf,
+        found: String,
+        expected: &'static str,
+    },
+    #[error("sender `{sender}`: {message}")]
+    Payload { sender: String, message: String },
     #[error("{0}")]
     Model(#[from] candle_core::Error),
-}
-
-/// What one sender delivered for a frame.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Received {
-    pub sender: usize,
-    /// The header's pose [x, y, z, qx, qy, qz, qw] (agent -> world, as transmitted).
-    pub pose: [f64; 7],
-    /// Decoded agent-frame points [x, y, z, intensity].
-    pub points: Vec<[f32; 4]>,
+    #[error("{0}")]
+    Perception(#[from] perception::error::PerceptionError),
 }
 
 /// The server-side detector and its scores so far.
 pub struct FrameDetector {
     arch: DetectorArch,
-    det: LidarDetector,
+    model: Model,
     sim: Simulator,
     ego: usize,
     names: Vec<String>,
     frames: Vec<FrameDetections>,
 }
 
-fn yaw_of(pose: &[f64; 7]) -> f64 {
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(pose[6], pose[3], pose[4], pose[5]));
-    q.euler_angles().2
+/// Agent -> world of a header pose [x, y, z, qx, qy, qz, qw].
+fn isometry(p: &[f64; 7]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(p[0], p[1], p[2]),
+        UnitQuaternion::from_quaternion(Quaternion::new(p[6], p[3], p[4], p[5])),
+    )
+}
+
+fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
+    Tensor::from_slice(&f.values, f.dims.as_slice(), &Device::Cpu)
 }
 
 impl FrameDetector {
@@ -64,11 +82,22 @@ impl FrameDetector {
             .as_ref()
             .map(PathBuf::from)
             .unwrap_or_else(|| weights_default.to_path_buf());
-        let det =
-            LidarDetector::load(&path, "single_lidar").map_err(|source| DetectionError::Weights { path, source })?;
+        let model = Model::load(scenario.model.detector.name(), &path).map_err(|source| DetectionError::Weights {
+            path: path.clone(),
+            source,
+        })?;
+        let expected = scenario.model.profile.name();
+        if model.cfg().profile != expected {
+            // Payload sizes (and shared-memory sizing) follow the scenario's profile.
+            return Err(DetectionError::Profile {
+                path,
+                found: model.cfg().profile.clone(),
+                expected,
+            });
+        }
         Ok(Some(FrameDetector {
             arch: scenario.model.detector,
-            det,
+            model,
             sim: Simulator::new(scenario),
             ego: scenario.ego_index(),
             names: scenario.agents.iter().map(|a| a.name.clone()).collect(),
@@ -76,34 +105,119 @@ impl FrameDetector {
         }))
     }
 
-    /// Detects on frame `frame` from what arrived and records the result.
-    /// Without the ego's own points (ego down) the frame has no detections.
-    pub fn on_frame(&mut self, frame: u64, received: &[Received]) -> Result<&FrameDetections, DetectionError> {
-        let truth = capture_sample(&self.sim, frame, false);
-        let gt = eval_gt(&truth.agents[self.ego], &self.det.cfg.grid);
-        let as_agent = |r: &Received| AgentSample {
+    fn as_agent(&self, r: &Received) -> AgentSample {
+        AgentSample {
             name: self.names[r.sender].clone(),
             is_rsu: false,
             ego: r.sender == self.ego,
-            pose: [r.pose[0], r.pose[1], r.pose[2], yaw_of(&r.pose)],
-            points: r.points.clone(),
-            has_lidar: true,
+            pose: [
+                r.pose[0],
+                r.pose[1],
+                r.pose[2],
+                isometry(&r.pose).rotation.euler_angles().2,
+            ],
+            points: r.points.clone().unwrap_or_default(),
+            has_lidar: r.points.is_some(),
             gt: vec![],
             cameras: vec![],
+        }
+    }
+
+    /// A learned arch's input of one sender, in the ego frame given by `ego`.
+    fn coop_input(
+        &self,
+        m: &perception::architectures::CoopDetector,
+        r: &Received,
+        ego: &AgentSample,
+    ) -> Result<AgentInput, DetectionError> {
+        let sender = || self.names[r.sender].clone();
+        let level0 = match &r.bev_features {
+            None => None,
+            Some(f) => {
+                let t = tensor(f)?.unsqueeze(0)?;
+                Some(match (f.autoencoded, &m.codec) {
+                    (false, _) => t,
+                    (true, Some(codec)) => codec.decode(&t, false)?,
+                    (true, None) => {
+                        return Err(DetectionError::Payload {
+                            sender: sender(),
+                            message: "bev_features arrived autoencoded, but the model holds no codec".into(),
+                        });
+                    }
+                })
+            }
         };
+        let mut cameras = Vec::new();
+        if let Some(f) = &r.camera_features {
+            let all = tensor(f)?;
+            for (k, c) in r.cameras.iter().enumerate() {
+                cameras.push(CameraInput {
+                    image: None,
+                    features: Some(all.narrow(0, k, 1)?),
+                    optical_to_agent: isometry(&c.optical_to_agent),
+                    width: c.width as f64,
+                    fx: c.intrinsics[0],
+                    cx: c.intrinsics[2],
+                    column_labels: None,
+                });
+            }
+        }
+        let me = self.as_agent(r);
+        Ok(AgentInput {
+            name: sender(),
+            is_ego: r.sender == self.ego,
+            // single_lc runs on the ego's raw points; the others on the maps.
+            points: if level0.is_some() { None } else { r.points.clone() },
+            level0,
+            cameras,
+            ego_from_agent: perception::coop::ego_from(ego, &me),
+            own_gt: Vec::new(),
+        })
+    }
+
+    /// Detects on frame `frame` from what arrived and records the result.
+    /// Without the ego's own message (ego down) the frame has no detections.
+    pub fn on_frame(&mut self, frame: u64, received: &[Received]) -> Result<&FrameDetections, DetectionError> {
+        let truth = capture_sample(&self.sim, frame, false);
+        let gt = eval_gt(&truth.agents[self.ego], &self.model.cfg().grid);
         let ego = received.iter().find(|r| r.sender == self.ego);
-        let detections: Vec<Detection> = match (ego, self.arch) {
-            (None, _) | (_, DetectorArch::None) => Vec::new(),
-            (Some(e), DetectorArch::SingleLidar) => self.det.detect(&[&e.points])?.remove(0),
-            (Some(e), DetectorArch::Early) => {
-                let mut agents = vec![as_agent(e)];
-                agents.extend(received.iter().filter(|r| r.sender != self.ego).map(as_agent));
+        let others = || received.iter().filter(|r| r.sender != self.ego);
+        let detections: Vec<Detection> = match (ego, &self.model) {
+            (None, _) => Vec::new(),
+            (Some(e), Model::SingleLidar(d)) => match &e.points {
+                Some(p) => d.detect(&[p])?.remove(0),
+                None => Vec::new(),
+            },
+            (Some(e), Model::Early(d)) => {
+                let mut agents = vec![self.as_agent(e)];
+                agents.extend(others().filter(|r| r.points.is_some()).map(|r| self.as_agent(r)));
                 let s = Sample {
                     seed: truth.seed,
                     frame,
                     agents,
                 };
-                perception::coop::early(&self.det, &s)?
+                perception::coop::early(d, &s)?
+            }
+            (Some(e), Model::Late(d)) => {
+                let ego_s = self.as_agent(e);
+                let agents: Vec<(AgentSample, Vec<Detection>)> = std::iter::once(e)
+                    .chain(others())
+                    .filter_map(|r| r.boxes.clone().map(|b| (self.as_agent(r), b)))
+                    .collect();
+                let refs: Vec<(&AgentSample, Vec<Detection>)> = agents.iter().map(|(a, b)| (a, b.clone())).collect();
+                perception::coop::merge_boxes(&d.cfg, &ego_s, &refs)
+            }
+            (Some(e), Model::Coop(m)) => {
+                let ego_s = self.as_agent(e);
+                let mut inputs = vec![self.coop_input(m, e, &ego_s)?];
+                for r in others() {
+                    inputs.push(self.coop_input(m, r, &ego_s)?);
+                }
+                match m.check(&inputs) {
+                    Ok(()) => m.detect(&[inputs])?.remove(0),
+                    // Nothing usable arrived (no LiDAR map at all): no detections for the frame.
+                    Err(_) => Vec::new(),
+                }
             }
         };
         self.frames.push(FrameDetections {

@@ -5,3 +5,4 @@
 
 pub mod assembler;
 pub mod detection;
+pub mod received;

@@ -68,16 +68,27 @@ pub fn late(det: &LidarDetector, s: &Sample) -> Result<Vec<Detection>> {
     let lidar_agents: Vec<&AgentSample> = s.agents.iter().filter(|a| a.has_lidar).collect();
     let clouds: Vec<&[[f32; 4]]> = lidar_agents.iter().map(|a| a.points.as_slice()).collect();
     let per_agent = det.detect(&clouds)?;
+    let boxes: Vec<(&AgentSample, Vec<Detection>)> = lidar_agents.into_iter().zip(per_agent).collect();
+    Ok(merge_boxes(&det.cfg, ego, &boxes))
+}
+
+/// Late fusion's merge: every agent's boxes (its own frame, at its pose)
+/// moved into the ego frame, those inside the ego's grid kept, rotated NMS.
+pub fn merge_boxes(
+    cfg: &crate::config::ModelConfig,
+    ego: &AgentSample,
+    per_agent: &[(&AgentSample, Vec<Detection>)],
+) -> Vec<Detection> {
     let mut all = Vec::new();
-    for (a, dets) in lidar_agents.iter().zip(per_agent) {
+    for (a, dets) in per_agent {
         let t = ego_from(ego, a);
-        all.extend(dets.into_iter().map(|d| Detection {
+        all.extend(dets.iter().map(|d| Detection {
             bbox: move_box(&d.bbox, &t),
             score: d.score,
         }));
     }
-    all.retain(|d| det.cfg.grid.contains(d.bbox.x, d.bbox.y));
-    Ok(rotated_nms(all, det.cfg.nms_iou, det.cfg.max_detections))
+    all.retain(|d| cfg.grid.contains(d.bbox.x, d.bbox.y));
+    rotated_nms(all, cfg.nms_iou, cfg.max_detections)
 }
 
 #[cfg(test)]

@@ -259,6 +259,49 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
     Ok(out)
 }
 
+/// One agent's own view of a capture, as its process has it (agent frame,
+/// no augmentation, no labels): what it encodes before the channel. The
+/// cameras are included when `cameras` and they were rendered.
+pub fn agent_input_from_capture(
+    c: &sim::capture::AgentCapture,
+    name: &str,
+    is_ego: bool,
+    cameras: bool,
+    camera: &CameraSpec,
+    dev: &Device,
+) -> Result<AgentInput> {
+    let mut inputs = Vec::new();
+    if cameras {
+        for k in &c.cameras {
+            let rec = crate::sample::camera_record(k, None);
+            let Some(image) = image_tensor(&rec, camera, dev)? else {
+                return Err(PerceptionError::Config(format!(
+                    "agent `{name}` camera `{}`: the capture rendered no image",
+                    k.name
+                )));
+            };
+            inputs.push(CameraInput {
+                image: Some(image),
+                features: None,
+                optical_to_agent: optical_pose(&rec),
+                width: rec.width as f64,
+                fx: rec.fx,
+                cx: rec.cx,
+                column_labels: None,
+            });
+        }
+    }
+    Ok(AgentInput {
+        name: name.to_string(),
+        is_ego,
+        points: c.lidar.as_ref().map(crate::sample::points_in_agent_frame),
+        level0: None,
+        cameras: inputs,
+        ego_from_agent: Isometry3::identity(),
+        own_gt: Vec::new(),
+    })
+}
+
 /// Inference inputs: no augmentation, no column labels.
 pub fn inference_inputs(s: &Sample, mix: &SensorMix, camera: &CameraSpec, dev: &Device) -> Result<Vec<AgentInput>> {
     agent_inputs(

@@ -107,12 +107,9 @@ fn agent_sample(sim: &Simulator, wf: &WorldFrame, c: &AgentCapture, obs: &[Obser
     let mut own: std::collections::BTreeMap<u32, u32> = std::collections::BTreeMap::new();
     let mut points = Vec::new();
     if let Some(l) = &c.lidar {
-        for (p, &label) in l.cloud.points.iter().zip(&l.cloud.labels) {
-            let q = l.sensor_to_agent * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            points.push([q.x as f32, q.y as f32, q.z as f32, p[3]]);
-            if label != 0 {
-                *own.entry(label).or_insert(0) += 1;
-            }
+        points = points_in_agent_frame(l);
+        for &label in l.cloud.labels.iter().filter(|&&l| l != 0) {
+            *own.entry(label).or_insert(0) += 1;
         }
     }
     let gt = vehicle_boxes_in_agent_frame(wf, c.agent)
@@ -132,27 +129,7 @@ fn agent_sample(sim: &Simulator, wf: &WorldFrame, c: &AgentCapture, obs: &[Obser
             own_points: own.get(&b.id).copied().unwrap_or(0),
         })
         .collect();
-    let cameras = c
-        .cameras
-        .iter()
-        .map(|k| {
-            let t = k.optical_to_agent.translation.vector;
-            let q = k.optical_to_agent.rotation.quaternion();
-            let column_labels = k.image.as_ref().map(|img| column_labels(img, wf));
-            CameraRecord {
-                name: k.name.clone(),
-                optical_to_agent: [t.x, t.y, t.z, q.w, q.i, q.j, q.k],
-                width: k.intrinsics.width,
-                height: k.intrinsics.height,
-                fx: k.intrinsics.fx,
-                fy: k.intrinsics.fy,
-                cx: k.intrinsics.cx,
-                cy: k.intrinsics.cy,
-                rgb: k.image.as_ref().map(|i| i.rgb.clone()),
-                column_labels,
-            }
-        })
-        .collect();
+    let cameras = c.cameras.iter().map(|k| camera_record(k, Some(wf))).collect();
     let p = &c.pose;
     AgentSample {
         name: cfg.name.clone(),
@@ -168,6 +145,40 @@ fn agent_sample(sim: &Simulator, wf: &WorldFrame, c: &AgentCapture, obs: &[Obser
         has_lidar: c.lidar.is_some(),
         gt,
         cameras,
+    }
+}
+
+/// A LiDAR capture's points [x, y, z, intensity] in the agent frame.
+pub fn points_in_agent_frame(l: &sim::capture::LidarCapture) -> Vec<[f32; 4]> {
+    l.cloud
+        .points
+        .iter()
+        .map(|p| {
+            let q = l.sensor_to_agent * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            [q.x as f32, q.y as f32, q.z as f32, p[3]]
+        })
+        .collect()
+}
+
+/// A camera capture as a sample record: calibration, the picture when it
+/// was rendered, and (given the world frame) per-column labels.
+pub fn camera_record(k: &sim::capture::CameraCapture, wf: Option<&WorldFrame>) -> CameraRecord {
+    let t = k.optical_to_agent.translation.vector;
+    let q = k.optical_to_agent.rotation.quaternion();
+    CameraRecord {
+        name: k.name.clone(),
+        optical_to_agent: [t.x, t.y, t.z, q.w, q.i, q.j, q.k],
+        width: k.intrinsics.width,
+        height: k.intrinsics.height,
+        fx: k.intrinsics.fx,
+        fy: k.intrinsics.fy,
+        cx: k.intrinsics.cx,
+        cy: k.intrinsics.cy,
+        rgb: k.image.as_ref().map(|i| i.rgb.clone()),
+        column_labels: match (&k.image, wf) {
+            (Some(img), Some(wf)) => Some(column_labels(img, wf)),
+            _ => None,
+        },
     }
 }
 

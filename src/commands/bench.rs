@@ -219,6 +219,7 @@ pub fn codec(scenario: &std::path::Path, frames: u64) -> Result<Value> {
                     sim::scenario::PayloadKind::LidarBev,
                     sim::scenario::PayloadKind::RawPoints,
                 ],
+                Vec::new(),
             )?;
             let m = out.to_message();
             let (d, b) = m.tensor("bev").context("bev tensor")?;

@@ -234,6 +234,10 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         &scenario,
         std::path::Path::new(crate::processes::fusion::DEFAULT_WEIGHTS),
     )?;
+    // So do the agents' model stages (e.g. an autoencoder link needs a model with a codec).
+    for a in 0..scenario.agents.len() {
+        agent::encoder::AgentEncoder::load(&scenario, a, &crate::processes::agent::weights_of(&scenario))?;
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create output directory", args.out.display()))?;
     let resolved = args.out.join("scenario.toml");
@@ -719,7 +723,7 @@ fn build_report(
         "frames_assembled": d.fusion_report["frames_assembled"],
         "detection": match &d.fusion_report["detection"] {
             Value::Null => Value::Null,
-            v => json!({"arch": v["arch"], "ap": v["ap"]}),
+            v => json!({"arch": v["arch"], "ap": v["ap"], "undecodable": v["undecodable"]}),
         },
         "agents_down": d.down.iter().map(|(i, f, status)| json!({"agent": names[*i], "from_frame": f, "reason": "sender down", "status": status})).collect::<Vec<_>>(),
         "interrupted": d.interrupted,

@@ -3,6 +3,7 @@
 
 use super::shell::ProcessArgs;
 use crate::topology;
+use agent::encoder::AgentEncoder;
 use agent::payload::Outgoing;
 use sim::Simulator;
 use sim::scenario::Scenario;
@@ -46,6 +47,8 @@ pub enum AgentError {
     Payload(#[from] wire::WireError),
     #[error("{0}")]
     Setup(String),
+    #[error(transparent)]
+    Encoder(#[from] agent::encoder::EncoderError),
 }
 
 /// Runs the agent until `finish` or end of input.
@@ -60,6 +63,17 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     let (topic, qos) = topology::agent_topic(&cfg.scenario, cfg.run_id, cfg.agent);
     let mut publisher = node.publisher(&topic, qos)?;
     let sim = (cfg.source == Source::Sim).then(|| Simulator::new(&cfg.scenario));
+    // The model stage (late fusion's boxes, the learned archs' features), loaded before readiness.
+    let encoder = match &sim {
+        Some(_) => AgentEncoder::load(&cfg.scenario, cfg.agent, &weights_of(&cfg.scenario))?,
+        None => None,
+    };
+    let selection = if encoder.as_ref().is_some_and(AgentEncoder::uses_cameras) {
+        sim::capture::SensorSelection::ALL
+    } else {
+        sim::capture::SensorSelection::LIDAR_ONLY
+    };
+    let share = cfg.scenario.model.shared();
     send_line(
         output,
         &Event::Ready {
@@ -71,10 +85,13 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
             Command::Tick { frame } => {
                 let bytes = match (&sim, &cfg.source) {
                     (Some(sim), _) => {
-                        // Cameras are not shared until the camera encoder exists: calibration only.
-                        let capture =
-                            sim.capture_agent_with(cfg.agent, frame, sim::capture::SensorSelection::LIDAR_ONLY);
-                        let out = Outgoing::new(&capture, cfg.run_id, &cfg.scenario.model.share)?;
+                        // Cameras are rendered only for a model that encodes them; calibration always travels.
+                        let capture = sim.capture_agent_with(cfg.agent, frame, selection);
+                        let learned = match &encoder {
+                            Some(e) => e.encode(&capture)?,
+                            None => Vec::new(),
+                        };
+                        let out = Outgoing::new(&capture, cfg.run_id, &share, learned)?;
                         publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
                         if let Some(dir) = &cfg.record {
                             record(dir, name, &out.to_message())?;
@@ -105,6 +122,17 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
         }
     }
     Ok(())
+}
+
+/// The weight file the scenario's detector runs on (`v2x run` resolves the
+/// family default into `model.weights`).
+pub fn weights_of(scenario: &Scenario) -> PathBuf {
+    scenario
+        .model
+        .weights
+        .as_ref()
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(super::fusion::DEFAULT_WEIGHTS))
 }
 
 fn recording_path(dir: &std::path::Path, agent: &str, frame: u64) -> PathBuf {

@@ -8,7 +8,7 @@ use crate::topology;
 use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::Ledger;
 use fusion_server::assembler::FrameAssembler;
-use fusion_server::detection::{FrameDetector, Received};
+use fusion_server::detection::FrameDetector;
 use serde::Serialize;
 use sim::scenario::Scenario;
 use std::collections::BTreeMap;
@@ -66,19 +66,6 @@ fn measure(m: &Message) -> Result<(Option<u64>, Option<u64>), String> {
     Ok((bev, points))
 }
 
-/// The decoded agent-frame points of a message, if it carries them.
-fn decode_points(m: &Message) -> Option<Vec<[f32; 4]>> {
-    let (desc, bytes) = m.tensor("points")?;
-    let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
-    let dtype = DType::from_u8(desc.dtype)?;
-    let raw = channel_emulator::codec::decode(bytes, &stages, dtype, desc.dims()).ok()?;
-    Some(
-        raw.chunks_exact(16)
-            .map(|c| std::array::from_fn(|k| f32::from_le_bytes(c[4 * k..4 * k + 4].try_into().expect("4 bytes"))))
-            .collect(),
-    )
-}
-
 /// Where `v2x-fusion` looks for the detector's weights when the scenario names none.
 pub const DEFAULT_WEIGHTS: &str = "models/single_lidar.safetensors";
 
@@ -96,6 +83,8 @@ struct FusionState {
     frames: Vec<FrameRecord>,
     names: Vec<String>,
     detector: Option<FrameDetector>,
+    /// Delivered messages the detector could not decode, with the reason.
+    undecodable: Vec<String>,
 }
 
 impl FusionState {
@@ -148,15 +137,12 @@ impl FusionState {
                     Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
                         // Only messages that arrived by the deadline are fused:
                         // late ones are in the ledger but came after the frame was due.
-                        if self.detector.is_some()
-                            && fate == &Some(Fate::Delivered)
-                            && let Some(points) = decode_points(&m)
-                        {
-                            received.push(Received {
-                                sender: s,
-                                pose: m.header.pose,
-                                points,
-                            });
+                        if self.detector.is_some() && fate == &Some(Fate::Delivered) {
+                            // A message whose tensors cannot be decoded is not fused, and the report says why.
+                            match fusion_server::received::decode(&m) {
+                                Ok(r) => received.push(r),
+                                Err(e) => self.undecodable.push(e.to_string()),
+                            }
                         }
                         // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
                         measure(&m).unwrap_or((None, None))
@@ -266,6 +252,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
         frames: Vec::new(),
         names: names.clone(),
         detector,
+        undecodable: Vec::new(),
     };
     let result = (|| -> Result<(), ProcessError> {
         while let Some(cmd) = read_line::<Command, _>(input)? {
@@ -280,7 +267,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                     let detection = st
                         .detector
                         .as_ref()
-                        .map(|d| serde_json::json!({"arch": d.arch(), "ap": d.evaluation(), "frames": d.frames()}));
+                        .map(|d| serde_json::json!({"arch": d.arch(), "ap": d.evaluation(), "frames": d.frames(), "undecodable": st.undecodable}));
                     let report = serde_json::json!({
                         "detection": detection,
                         "ledger": st.ledger.summary(&names),

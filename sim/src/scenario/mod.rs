@@ -242,4 +242,54 @@ mod tests {
         let err = parse(MINIMAL, &["channel.default.jiter=3"]).unwrap_err();
         assert!(err.contains("channel.default.jiter: unknown field"), "{err}");
     }
+
+    #[test]
+    fn what_agents_share_follows_the_detector_and_must_cover_it() {
+        use super::{DetectorArch, PayloadKind};
+        // Left out, the payloads are what the detector needs.
+        let s = parse(MINIMAL, &["model.detector=coscoco"]).unwrap();
+        assert_eq!(s.model.detector, DetectorArch::Coscoco);
+        assert_eq!(
+            s.model.shared(),
+            vec![PayloadKind::BevFeatures, PayloadKind::CameraFeatures]
+        );
+        assert_eq!(
+            parse(MINIMAL, &["model.detector=late"]).unwrap().model.shared(),
+            vec![PayloadKind::Boxes]
+        );
+        assert_eq!(parse(MINIMAL, &[]).unwrap().model.shared(), vec![PayloadKind::LidarBev]);
+        // Written out, they must cover it.
+        let err = parse(MINIMAL, &["model.detector=ptp", r#"model.share=["raw_points"]"#]).unwrap_err();
+        assert!(
+            err.contains("model.detector = ptp") && err.contains("needs \"bev_features\""),
+            "{err}"
+        );
+        // A model-made payload without the model that makes it.
+        let err = parse(
+            MINIMAL,
+            &["model.detector=early", r#"model.share=["raw_points", "boxes"]"#],
+        )
+        .unwrap_err();
+        assert!(
+            err.contains("model.share = boxes") && err.contains("\"early\" does not use it"),
+            "{err}"
+        );
+        // The autoencoder codec compresses learned features only.
+        let err = parse(
+            MINIMAL,
+            &[r#"channel.links.rsu.codec=["autoencoder"]"#, "model.detector=early"],
+        )
+        .unwrap_err();
+        assert!(err.contains("channel.links.rsu.codec = autoencoder"), "{err}");
+        assert!(
+            parse(
+                MINIMAL,
+                &[
+                    r#"channel.links.rsu.codec=["autoencoder", "lz4"]"#,
+                    "model.detector=ptp"
+                ]
+            )
+            .is_ok()
+        );
+    }
 }

@@ -199,14 +199,52 @@ pub enum Profile {
     Paper,
 }
 
+impl Profile {
+    /// The name as written in scenario files and weight-file metadata.
+    pub fn name(self) -> &'static str {
+        match self {
+            Profile::Cpu => "cpu",
+            Profile::Paper => "paper",
+        }
+    }
+}
+
 /// What an agent puts in its message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PayloadKind {
     /// The raw LiDAR points, agent frame (early fusion).
     RawPoints,
-    /// The LiDAR BEV tensor (intermediate fusion).
+    /// A non-learned LiDAR BEV raster (point counts / max height per cell).
     LidarBev,
+    /// The agent's boxes from its own detector, agent frame (late fusion).
+    Boxes,
+    /// The learned archs' level-0 BEV map from the agent's encoder
+    /// (ptp and prgaf: its own cameras painted in), the intermediate-fusion payload.
+    BevFeatures,
+    /// The camera encoder's features of every camera (coscoco, prgaf, single_lc).
+    CameraFeatures,
+}
+
+impl PayloadKind {
+    /// The name as written in scenario files.
+    pub fn name(self) -> &'static str {
+        match self {
+            PayloadKind::RawPoints => "raw_points",
+            PayloadKind::LidarBev => "lidar_bev",
+            PayloadKind::Boxes => "boxes",
+            PayloadKind::BevFeatures => "bev_features",
+            PayloadKind::CameraFeatures => "camera_features",
+        }
+    }
+
+    /// Whether an agent needs the trained model to produce it.
+    pub fn needs_model(self) -> bool {
+        matches!(
+            self,
+            PayloadKind::Boxes | PayloadKind::BevFeatures | PayloadKind::CameraFeatures
+        )
+    }
 }
 
 /// What the fusion server of `v2x run` detects with, on what it received.
@@ -221,16 +259,54 @@ pub enum DetectorArch {
     /// Early fusion: every delivered sender's points, moved into the ego
     /// frame with the pose its message carries (noise included), merged.
     Early,
+    /// Late fusion: every sender's boxes, moved into the ego frame, merged by NMS.
+    Late,
+    /// The ego's LiDAR and cameras through RG-Attn, no cooperation.
+    SingleLc,
+    /// HEAL-style pyramid fusion of the senders' BEV features.
+    PyramidLidar,
+    /// Paint-To-Puzzle: senders paint their BEV with their cameras, pyramid fusion at the ego.
+    Ptp,
+    /// Co-Sketching-Co-Coloring: pyramid fusion, then every received camera onto the fused map.
+    Coscoco,
+    /// Pyramid-RG-Attn Fusion: RG-Attn at every level, then fusion.
+    Prgaf,
 }
 
 impl DetectorArch {
-    /// The name as written in scenario files.
+    /// The name as written in scenario files (and `--arch` of `v2x eval`).
     pub fn name(self) -> &'static str {
         match self {
             DetectorArch::None => "none",
             DetectorArch::SingleLidar => "single_lidar",
             DetectorArch::Early => "early",
+            DetectorArch::Late => "late",
+            DetectorArch::SingleLc => "single_lc",
+            DetectorArch::PyramidLidar => "pyramid_lidar",
+            DetectorArch::Ptp => "ptp",
+            DetectorArch::Coscoco => "coscoco",
+            DetectorArch::Prgaf => "prgaf",
         }
+    }
+
+    /// The payloads every agent must share for this detector.
+    pub fn needs(self) -> &'static [PayloadKind] {
+        match self {
+            DetectorArch::None => &[],
+            DetectorArch::SingleLidar | DetectorArch::Early => &[PayloadKind::RawPoints],
+            DetectorArch::Late => &[PayloadKind::Boxes],
+            DetectorArch::SingleLc => &[PayloadKind::RawPoints, PayloadKind::CameraFeatures],
+            DetectorArch::PyramidLidar | DetectorArch::Ptp => &[PayloadKind::BevFeatures],
+            DetectorArch::Coscoco | DetectorArch::Prgaf => &[PayloadKind::BevFeatures, PayloadKind::CameraFeatures],
+        }
+    }
+
+    /// Whether agents render their cameras for this detector.
+    pub fn uses_cameras(self) -> bool {
+        matches!(
+            self,
+            DetectorArch::SingleLc | DetectorArch::Ptp | DetectorArch::Coscoco | DetectorArch::Prgaf
+        )
     }
 }
 
@@ -241,9 +317,10 @@ pub struct ModelConfig {
     /// Model size profile.
     #[serde(default)]
     pub profile: Profile,
-    /// Payloads every agent shares (default: the LiDAR BEV).
-    #[serde(default = "default_share")]
-    pub share: Vec<PayloadKind>,
+    /// Payloads every agent shares (default: what `detector` needs, or the
+    /// LiDAR BEV raster without a detector); see [`ModelConfig::shared`].
+    #[serde(default)]
+    pub share: Option<Vec<PayloadKind>>,
     /// Detection the fusion server runs and scores (AP) per assembled frame.
     #[serde(default)]
     pub detector: DetectorArch,
@@ -253,15 +330,23 @@ pub struct ModelConfig {
     pub weights: Option<String>,
 }
 
-fn default_share() -> Vec<PayloadKind> {
-    vec![PayloadKind::LidarBev]
+impl ModelConfig {
+    /// The payloads agents share: `share` as written, else what the detector
+    /// needs, else the LiDAR BEV raster.
+    pub fn shared(&self) -> Vec<PayloadKind> {
+        match (&self.share, self.detector) {
+            (Some(s), _) => s.clone(),
+            (None, DetectorArch::None) => vec![PayloadKind::LidarBev],
+            (None, d) => d.needs().to_vec(),
+        }
+    }
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
             profile: Profile::default(),
-            share: default_share(),
+            share: None,
             detector: DetectorArch::default(),
             weights: None,
         }

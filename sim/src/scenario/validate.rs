@@ -136,11 +136,28 @@ pub fn validate(s: &Scenario) -> Check {
             float_above(&format!("{cp}.hfov_deg"), c.hfov_deg, 1.0, 170.0)?;
         }
     }
-    if s.model.detector != DetectorArch::None && !s.model.share.contains(&PayloadKind::RawPoints) {
+    let shared = s.model.shared();
+    if let Some(missing) = s.model.detector.needs().iter().find(|k| !shared.contains(k)) {
         return Err(fail(
             "model.detector",
             s.model.detector.name(),
-            "needs \"raw_points\" in model.share (the detector runs on points)",
+            format!(
+                "needs \"{}\" in model.share (it runs on what agents send; leave model.share out to share what the detector needs)",
+                missing.name()
+            ),
+        ));
+    }
+    if let Some(k) = shared
+        .iter()
+        .find(|k| k.needs_model() && !s.model.detector.needs().contains(k))
+    {
+        return Err(fail(
+            "model.share",
+            k.name(),
+            format!(
+                "is computed by a trained model, and model.detector = \"{}\" does not use it",
+                s.model.detector.name()
+            ),
         ));
     }
     validate_channel(s)
@@ -163,6 +180,20 @@ fn validate_channel(s: &Scenario) -> Check {
             ));
         }
         validate_link(&p, spec)?;
+    }
+    // The learned autoencoder compresses the learned BEV features, with the detector's own codec.
+    let autoencodes = |l: &LinkSpec| l.codec.as_ref().and_then(|c| c.first()) == Some(&CodecName::Autoencoder);
+    let first = std::iter::once(("channel.default".to_string(), &c.default))
+        .chain(c.links.iter().map(|(n, l)| (format!("channel.links.{n}"), l)))
+        .find(|(_, l)| autoencodes(l));
+    if let Some((p, _)) = first
+        && !s.model.shared().contains(&PayloadKind::BevFeatures)
+    {
+        return Err(fail(
+            format!("{p}.codec"),
+            "autoencoder",
+            "compresses the learned BEV features (bev_features): set model.detector to pyramid_lidar, ptp, coscoco or prgaf and model.weights to a model trained with --autoencoder",
+        ));
     }
     Ok(())
 }

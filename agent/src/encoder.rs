@@ -1,0 +1,184 @@
+//! The agent's model stage: what late fusion and the learned architectures
+//! need computed at the sender, before the channel. Late fusion: the
+//! agent's own boxes. Learned archs: its level-0 BEV map (ptp and prgaf
+//! with its cameras painted in) and the camera features the receiver still
+//! needs, exactly what `CoopDetector::agent_features` defines. When the
+//! agent's link codec starts with `autoencoder`, the map leaves as the
+//! model's latent (codec id `autoencoder`, the latent's shape); the
+//! receiver decodes it with the same model.
+
+use candle_core::{Device, Tensor};
+use perception::zoo::Model;
+use sim::capture::AgentCapture;
+use sim::scenario::channel::CodecName;
+use sim::scenario::{PayloadKind, Scenario};
+use std::path::{Path, PathBuf};
+use wire::{CodecId, DType, TensorSpec};
+
+/// Values per box on the wire: x, y, z, l, w, h, yaw, score.
+pub const BOX_VALUES: usize = 8;
+
+/// Why the model stage cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum EncoderError {
+    #[error("model.weights = {path}: {source}")]
+    Weights {
+        path: PathBuf,
+        #[source]
+        source: perception::error::PerceptionError,
+    },
+    #[error("agent `{agent}`: {message}")]
+    Model { agent: String, message: String },
+}
+
+/// A loaded model stage for one agent.
+pub struct AgentEncoder {
+    model: Model,
+    share: Vec<PayloadKind>,
+    name: String,
+    is_ego: bool,
+    /// The link's codec starts with the learned autoencoder.
+    autoencode: bool,
+}
+
+/// Whether `agent`'s link compresses the BEV features with the model's autoencoder.
+pub fn link_autoencodes(scenario: &Scenario, agent: usize) -> bool {
+    let a = &scenario.agents[agent];
+    !a.ego
+        && scenario
+            .channel
+            .link_for(&a.name)
+            .codec
+            .first()
+            .is_some_and(|c| *c == CodecName::Autoencoder)
+}
+
+impl AgentEncoder {
+    /// The model stage of `agent` when the scenario's payloads need one
+    /// (`None` otherwise), loaded from `weights`.
+    pub fn load(scenario: &Scenario, agent: usize, weights: &Path) -> Result<Option<AgentEncoder>, EncoderError> {
+        let share = scenario.model.shared();
+        if !share.iter().any(|k| k.needs_model()) {
+            return Ok(None);
+        }
+        let a = &scenario.agents[agent];
+        let arch = scenario.model.detector;
+        let model = Model::load(arch.name(), weights).map_err(|source| EncoderError::Weights {
+            path: weights.to_path_buf(),
+            source,
+        })?;
+        let autoencode = link_autoencodes(scenario, agent);
+        if autoencode && !matches!(&model, Model::Coop(m) if m.codec.is_some()) {
+            return Err(EncoderError::Model {
+                agent: a.name.clone(),
+                message: format!(
+                    "channel codec `autoencoder`: {} holds no trained codec (train one with `v2x train --autoencoder 32`, e.g. models/dair_like/ptp_ae32.safetensors)",
+                    weights.display()
+                ),
+            });
+        }
+        Ok(Some(AgentEncoder {
+            model,
+            share,
+            name: a.name.clone(),
+            is_ego: a.ego,
+            autoencode,
+        }))
+    }
+
+    /// Whether captures must render the cameras for this stage.
+    pub fn uses_cameras(&self) -> bool {
+        self.model.uses_cameras()
+    }
+
+    fn fail(&self, e: impl std::fmt::Display) -> EncoderError {
+        EncoderError::Model {
+            agent: self.name.clone(),
+            message: e.to_string(),
+        }
+    }
+
+    /// The model-made tensors of one capture, ready for the payload.
+    pub fn encode(&self, capture: &AgentCapture) -> Result<Vec<(TensorSpec, Vec<u8>)>, EncoderError> {
+        let mut out = Vec::new();
+        match &self.model {
+            Model::Late(det) if self.share.contains(&PayloadKind::Boxes) => {
+                let points = capture
+                    .lidar
+                    .as_ref()
+                    .map(perception::sample::points_in_agent_frame)
+                    .unwrap_or_default();
+                let dets = if points.is_empty() {
+                    Vec::new()
+                } else {
+                    det.detect(&[&points]).map_err(|e| self.fail(e))?.remove(0)
+                };
+                // A zero-length dimension is not allowed on the wire: no boxes is one zero-score row.
+                let mut values: Vec<f32> = dets
+                    .iter()
+                    .flat_map(|d| {
+                        let b = &d.bbox;
+                        [b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, d.score].map(|v| v as f32)
+                    })
+                    .collect();
+                if values.is_empty() {
+                    values = vec![0.0; BOX_VALUES];
+                }
+                let rows = (values.len() / BOX_VALUES) as u32;
+                out.push(f32_tensor("boxes", &[rows, BOX_VALUES as u32], &values, vec![]));
+            }
+            Model::Coop(m) => {
+                let input = perception::coop_input::agent_input_from_capture(
+                    capture,
+                    &self.name,
+                    self.is_ego,
+                    m.arch.uses_cameras(),
+                    &m.cfg.camera,
+                    &Device::Cpu,
+                )
+                .map_err(|e| self.fail(e))?;
+                let f = m.agent_features(&input).map_err(|e| self.fail(e))?;
+                if let Some(level0) = f.level0.filter(|_| self.share.contains(&PayloadKind::BevFeatures)) {
+                    let (map, codecs) = match (&m.codec, self.autoencode) {
+                        (Some(codec), true) => (
+                            codec.encode(&level0, false).map_err(|e| self.fail(e))?,
+                            vec![CodecId::Autoencoder],
+                        ),
+                        _ => (level0, vec![]),
+                    };
+                    out.push(
+                        tensor_bytes("bev_features", &map.squeeze(0).map_err(|e| self.fail(e))?, codecs)
+                            .map_err(|e| self.fail(e))?,
+                    );
+                }
+                if !f.cameras.is_empty() && self.share.contains(&PayloadKind::CameraFeatures) {
+                    let all = Tensor::cat(&f.cameras, 0).map_err(|e| self.fail(e))?;
+                    out.push(tensor_bytes("camera_features", &all, vec![]).map_err(|e| self.fail(e))?);
+                }
+            }
+            _ => {}
+        }
+        Ok(out)
+    }
+}
+
+fn f32_tensor(name: &str, shape: &[u32], values: &[f32], codecs: Vec<CodecId>) -> (TensorSpec, Vec<u8>) {
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    (
+        TensorSpec {
+            name: name.to_string(),
+            dtype: DType::F32,
+            shape: shape.to_vec(),
+            codecs,
+            len: bytes.len() as u64,
+            partial: false,
+        },
+        bytes,
+    )
+}
+
+fn tensor_bytes(name: &str, t: &Tensor, codecs: Vec<CodecId>) -> candle_core::Result<(TensorSpec, Vec<u8>)> {
+    let shape: Vec<u32> = t.dims().iter().map(|&d| d as u32).collect();
+    let values: Vec<f32> = t.flatten_all()?.to_vec1()?;
+    Ok(f32_tensor(name, &shape, &values, codecs))
+}

@@ -1,0 +1,209 @@
+//! What one sender's message holds once decoded at the receiver: every
+//! tensor the fusion server can use, back through the link's codecs exactly
+//! as a receiver would, and the pose and camera calibration the header
+//! carries (noise included).
+
+use channel_emulator::codec::decode as decode_chain;
+use perception::boxes::{Box3, Detection};
+use wire::{CameraCalib, CodecId, DType, Message};
+
+/// A decoded f32 tensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureMap {
+    pub dims: Vec<usize>,
+    pub values: Vec<f32>,
+    /// The values are the learned autoencoder's latent; the receiver's model decodes them.
+    pub autoencoded: bool,
+}
+
+/// What one sender delivered for a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Received {
+    pub sender: usize,
+    /// The header's pose [x, y, z, qx, qy, qz, qw] (agent -> world, as transmitted).
+    pub pose: [f64; 7],
+    /// Agent-frame points [x, y, z, intensity] (`raw_points`).
+    pub points: Option<Vec<[f32; 4]>>,
+    /// The level-0 BEV map [C, H, W] of a learned arch (`bev_features`).
+    pub bev_features: Option<FeatureMap>,
+    /// F_cam of every camera [K, C2, H2, W2] (`camera_features`), in header camera order.
+    pub camera_features: Option<FeatureMap>,
+    /// The sender's camera calibration (header).
+    pub cameras: Vec<CameraCalib>,
+    /// The sender's own boxes, its frame (`boxes`).
+    pub boxes: Option<Vec<Detection>>,
+}
+
+/// A message the receiver cannot use, naming the tensor.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("sender {sender} frame {frame}, tensor `{tensor}`: {message}")]
+pub struct DecodeError {
+    pub sender: u32,
+    pub frame: u64,
+    pub tensor: String,
+    pub message: String,
+}
+
+/// Decodes every tensor of a validated message the fusion server knows.
+pub fn decode(m: &Message) -> Result<Received, DecodeError> {
+    let fail = |tensor: &str, message: String| DecodeError {
+        sender: m.header.sender,
+        frame: m.header.frame,
+        tensor: tensor.to_string(),
+        message,
+    };
+    let f32s = |name: &str| -> Result<Option<FeatureMap>, DecodeError> {
+        let Some((desc, bytes)) = m.tensor(name) else {
+            return Ok(None);
+        };
+        let mut stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+        let autoencoded = stages.first() == Some(&CodecId::Autoencoder);
+        if autoencoded {
+            // The shape is the latent's; the lossless stages after it decode here.
+            stages.remove(0);
+        }
+        if DType::from_u8(desc.dtype) != Some(DType::F32) {
+            return Err(fail(name, "expected f32".into()));
+        }
+        let raw = decode_chain(bytes, &stages, DType::F32, desc.dims()).map_err(|e| fail(name, e.to_string()))?;
+        Ok(Some(FeatureMap {
+            dims: desc.dims().iter().map(|&d| d as usize).collect(),
+            values: raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect(),
+            autoencoded,
+        }))
+    };
+    let plain = |name: &str, t: Option<FeatureMap>, width: usize| -> Result<Option<FeatureMap>, DecodeError> {
+        match t {
+            Some(t) if t.autoencoded => Err(fail(name, "only bev_features may be autoencoded".into())),
+            Some(t) if t.dims.len() != 2 || t.dims[1] != width => {
+                Err(fail(name, format!("shape {:?}, expected [N, {width}]", t.dims)))
+            }
+            t => Ok(t),
+        }
+    };
+    let points = plain("points", f32s("points")?, 4)?
+        .map(|t| t.values.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect());
+    let boxes = plain("boxes", f32s("boxes")?, 8)?.map(|t| {
+        t.values
+            .chunks_exact(8)
+            // A zero-score row stands for "no boxes" (no zero-length tensors on the wire).
+            .filter(|c| c[7] > 0.0)
+            .map(|c| Detection {
+                bbox: Box3 {
+                    x: c[0] as f64,
+                    y: c[1] as f64,
+                    z: c[2] as f64,
+                    l: c[3] as f64,
+                    w: c[4] as f64,
+                    h: c[5] as f64,
+                    yaw: c[6] as f64,
+                },
+                score: c[7] as f64,
+            })
+            .collect()
+    });
+    let bev_features = f32s("bev_features")?;
+    if let Some(t) = &bev_features
+        && t.dims.len() != 3
+    {
+        return Err(fail("bev_features", format!("shape {:?}, expected [C, H, W]", t.dims)));
+    }
+    let camera_features = f32s("camera_features")?;
+    let n_cams = m.header.camera_count.min(wire::MAX_CAMERAS as u32) as usize;
+    if let Some(t) = &camera_features
+        && (t.autoencoded || t.dims.len() != 4 || t.dims[0] != n_cams)
+    {
+        return Err(fail(
+            "camera_features",
+            format!("shape {:?}, expected [{n_cams} cameras, C2, H2, W2]", t.dims),
+        ));
+    }
+    Ok(Received {
+        sender: m.header.sender as usize,
+        pose: m.header.pose,
+        points,
+        bev_features,
+        camera_features,
+        cameras: m.header.cameras[..n_cams].to_vec(),
+        boxes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wire::{Header, TensorSpec};
+
+    fn message(parts: Vec<(TensorSpec, Vec<u8>)>, cameras: u32) -> Message {
+        let mut h = Header::new(9, 1, 4, 400_000, [1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        h.camera_count = cameras;
+        let specs: Vec<(TensorSpec, &[u8])> = parts.iter().map(|(s, b)| (s.clone(), b.as_slice())).collect();
+        Message::build(h, 0, &specs).unwrap()
+    }
+
+    fn f32_bytes(v: &[f32]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn every_tensor_decodes_through_its_codecs_and_bad_shapes_are_named() {
+        let latent: Vec<f32> = (0..2 * 3 * 4).map(|i| i as f32 * 0.5).collect();
+        let lz4 = channel_emulator::codec::Chain {
+            stages: vec![CodecId::Lz4],
+            zlib_level: 6,
+        }
+        .encode(&f32_bytes(&latent), DType::F32, &[2, 3, 4])
+        .unwrap();
+        let boxes = [
+            1.0, 2.0, 0.5, 4.0, 2.0, 1.5, 0.3, 0.9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ];
+        let m = message(
+            vec![
+                (
+                    TensorSpec {
+                        name: "bev_features".into(),
+                        dtype: DType::F32,
+                        shape: vec![2, 3, 4],
+                        codecs: vec![CodecId::Autoencoder, CodecId::Lz4],
+                        len: lz4.len() as u64,
+                        partial: false,
+                    },
+                    lz4,
+                ),
+                (TensorSpec::raw("boxes", DType::F32, &[2, 8]), f32_bytes(&boxes)),
+                (
+                    TensorSpec::raw("camera_features", DType::F32, &[1, 2, 1, 1]),
+                    f32_bytes(&[3.0, 4.0]),
+                ),
+            ],
+            1,
+        );
+        let r = decode(&m).unwrap();
+        let bev = r.bev_features.unwrap();
+        assert!(bev.autoencoded);
+        assert_eq!((bev.dims, bev.values), (vec![2, 3, 4], latent));
+        let b = r.boxes.unwrap();
+        assert_eq!(b.len(), 1, "the zero-score row means no box");
+        assert!((b[0].bbox.yaw - 0.3).abs() < 1e-6 && (b[0].score - 0.9).abs() < 1e-6);
+        assert_eq!(r.camera_features.unwrap().values, vec![3.0, 4.0]);
+        assert_eq!((r.cameras.len(), r.sender, r.points), (1, 1, None));
+        // Camera features for more cameras than the header calibrates: refused by name.
+        let bad = message(
+            vec![(
+                TensorSpec::raw("camera_features", DType::F32, &[2, 1, 1, 1]),
+                f32_bytes(&[1.0, 2.0]),
+            )],
+            1,
+        );
+        let e = decode(&bad).unwrap_err().to_string();
+        assert!(e.contains("camera_features") && e.contains("sender 1 frame 4"), "{e}");
+        let bad = message(
+            vec![(TensorSpec::raw("points", DType::F32, &[2, 3]), f32_bytes(&[0.0; 6]))],
+            0,
+        );
+        assert!(decode(&bad).unwrap_err().to_string().contains("points"));
+    }
+}

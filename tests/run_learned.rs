@@ -1,0 +1,130 @@
+//! `v2x run` with the learned architectures and late fusion over the wire:
+//! agents run their model stage (level-0 maps, camera features, boxes),
+//! the channel carries the tensors (the learned autoencoder at the sender,
+//! lossless stages in the emulator), the fusion server fuses what arrived.
+//! On a clean, fast link the result equals the single-process `v2x eval`
+//! of the same frames, bit for bit in AP.
+
+mod common;
+use common::{json, stderr, v2x};
+
+const FRAMES: &str = "3";
+
+fn run(out: &std::path::Path, sets: &[&str]) -> serde_json::Value {
+    let frames = format!("world.frames={FRAMES}");
+    let mut args = vec!["run", "scenarios/dair_like.toml", "--set", &frames];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = v2x(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    json(&out.join("report.json"))
+}
+
+fn eval(out: &std::path::Path, arch: &str, weights: Option<&str>) -> serde_json::Value {
+    let frames = format!("0..{FRAMES}");
+    let mut args = vec![
+        "eval",
+        "--arch",
+        arch,
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--frames",
+        &frames,
+        "--pictures",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    if let Some(w) = weights {
+        args.extend(["--weights", w]);
+    }
+    let o = v2x(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    json(&out.join("report.json"))
+}
+
+#[test]
+fn learned_archs_over_the_wire_score_what_the_single_process_eval_scores() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fast = "channel.default.rate_mbps=2000";
+    for arch in ["ptp", "coscoco", "late"] {
+        let d = format!("model.detector={arch}");
+        let r = run(&tmp.path().join(arch), &[&d, fast]);
+        assert_eq!(r["detection"]["arch"], arch);
+        assert_eq!(
+            r["ledger"]["per_link"]["rsu"]["delivered"], 3,
+            "{arch}: {}",
+            r["ledger"]
+        );
+        assert_eq!(r["detection"]["undecodable"], serde_json::json!([]));
+        let e = eval(&tmp.path().join(format!("eval_{arch}")), arch, None);
+        assert_eq!(r["detection"]["ap"]["ap50"], e["ap"]["ap50"], "{arch}");
+        assert_eq!(r["detection"]["ap"]["ap70"], e["ap"]["ap70"], "{arch}");
+        assert_eq!(r["detection"]["ap"]["num_gt"], e["ap"]["num_gt"], "{arch}");
+        // What crossed the channel: ptp's painted map, coscoco's map plus camera features, late's boxes.
+        let msgs = json(&tmp.path().join(arch).join("outcomes.json"));
+        let rsu_bytes: u64 = msgs
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|o| o["sender"] == 1)
+            .map(|o| o["bytes_on_air"].as_u64().unwrap())
+            .sum();
+        match arch {
+            // [64, 64, 64] f32 = 1 MiB per frame.
+            "ptp" => assert!(rsu_bytes > 3 * (1 << 20), "{rsu_bytes}"),
+            "coscoco" => assert!(rsu_bytes > 3 * (1 << 20) + 3 * 4096, "{rsu_bytes}"),
+            _ => assert!(rsu_bytes < 3 * 8192, "late sends boxes only: {rsu_bytes}"),
+        }
+    }
+    // The learned autoencoder on the RSU's link (lz4 after it) at the default
+    // 27 Mb/s: the latent makes the deadline the full map misses, and the AP is
+    // that of the single-process eval of the same codec model.
+    let ae = run(
+        &tmp.path().join("ae"),
+        &[
+            "model.detector=ptp",
+            r#"model.weights="models/dair_like/ptp_ae32.safetensors""#,
+            r#"channel.links.rsu.codec=["autoencoder", "lz4"]"#,
+        ],
+    );
+    assert_eq!(ae["ledger"]["per_link"]["rsu"]["delivered"], 3, "{}", ae["ledger"]);
+    assert!(ae["bytes_on_air"]["per_link"]["rsu"].as_u64().unwrap() < 3 * 40_000);
+    let e = eval(
+        &tmp.path().join("eval_ae"),
+        "ptp",
+        Some("models/dair_like/ptp_ae32.safetensors"),
+    );
+    assert_eq!(ae["detection"]["ap"]["ap50"], e["ap"]["ap50"]);
+    let plain = run(&tmp.path().join("plain"), &["model.detector=ptp"]);
+    assert_eq!(
+        plain["ledger"]["per_link"]["rsu"]["late"], 3,
+        "1 MiB at 27 Mb/s misses 100 ms"
+    );
+}
+
+#[test]
+fn an_autoencoder_link_without_a_trained_codec_is_one_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "model.detector=ptp",
+        "--set",
+        r#"channel.links.rsu.codec=["autoencoder"]"#,
+        "--set",
+        "world.frames=2",
+        "--out",
+        tmp.path().to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("autoencoder") && err.contains("ptp.safetensors") && err.contains("no trained codec"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
