@@ -165,6 +165,27 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Budget experiment: one `v2x run` per (variant, grid value); sweep.json, sweep.md, sweep_ap50.png.
+    Sweep {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// The swept key and its values, e.g. channel.default.rate_mbps=2,6,27,100.
+        #[arg(long, value_name = "KEY=V1,V2,...")]
+        grid: String,
+        /// A named set of overrides, `;`-separated, e.g. 'late:model.detector=late'
+        /// (repeat for several; default one variant, the scenario as given).
+        #[arg(long = "variant", value_name = "NAME:KEY=VALUE;...")]
+        variants: Vec<String>,
+        /// Override for every point.
+        #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
+        overrides: Vec<String>,
+        /// Transport between the processes: iceoryx2 or zenoh.
+        #[arg(long, default_value = "iceoryx2")]
+        transport: String,
+        /// Output directory (one run directory per point inside).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The paper's tables and figures on a family's val split: tables.md, results.json, fig5/fig6 PNGs.
     Tables {
         /// Scenario whose family's shipped weights and val split are used.
@@ -518,6 +539,32 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             };
             v2x::commands::sim::run(&args, |s| println!("{s}"))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Sweep {
+            scenario,
+            grid,
+            variants,
+            overrides,
+            transport,
+            out,
+        } => {
+            let interrupted = Arc::new(AtomicBool::new(false));
+            let flag = interrupted.clone();
+            ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))?;
+            let args = v2x::commands::sweep::SweepArgs {
+                scenario,
+                grid: v2x::commands::sweep::Grid::parse(&grid)?,
+                variants: variants
+                    .iter()
+                    .map(|v| v2x::commands::sweep::Variant::parse(v))
+                    .collect::<anyhow::Result<_>>()?,
+                overrides,
+                transport,
+                out: out.clone(),
+            };
+            v2x::commands::sweep::sweep(&args, interrupted, v2x::commands::run::eprint_line)?;
+            println!("sweep: {}", out.join("sweep.md").display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Run {

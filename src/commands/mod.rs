@@ -7,5 +7,6 @@ pub mod eval;
 pub mod plot;
 pub mod run;
 pub mod sim;
+pub mod sweep;
 pub mod tables;
 pub mod train;

@@ -1,0 +1,361 @@
+//! `v2x sweep`: the harness's budget experiment. One real multi-process
+//! `v2x run` per (variant, grid value), e.g. every detector against link
+//! rates; collects AP, bytes per frame and message fates into
+//! `sweep.json`, `sweep.md` and an AP50 chart.
+
+use crate::commands::plot::{Series, line_chart};
+use crate::commands::run::{RunArgs, run};
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// One named set of overrides (e.g. `ptp_ae32` = detector, weights, codec).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Variant {
+    pub name: String,
+    pub sets: Vec<String>,
+}
+
+impl Variant {
+    /// Parses `NAME:KEY=VALUE;KEY=VALUE...` (`;` separates overrides, so
+    /// values may hold commas, as TOML arrays do).
+    pub fn parse(text: &str) -> Result<Variant> {
+        let (name, rest) = text
+            .split_once(':')
+            .with_context(|| format!("--variant {text}: expected NAME:KEY=VALUE[;KEY=VALUE...]"))?;
+        let name = name.trim();
+        if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            bail!("--variant {text}: the name must be letters, digits, '_' or '-'");
+        }
+        let sets: Vec<String> = rest
+            .split(';')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(String::from)
+            .collect();
+        if let Some(bad) = sets.iter().find(|s| !s.contains('=')) {
+            bail!("--variant {text}: `{bad}` is not KEY=VALUE");
+        }
+        Ok(Variant {
+            name: name.to_string(),
+            sets,
+        })
+    }
+}
+
+/// The swept axis: one scenario key and its values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    pub key: String,
+    pub values: Vec<String>,
+}
+
+impl Grid {
+    /// Parses `KEY=V1,V2,...`.
+    pub fn parse(text: &str) -> Result<Grid> {
+        let (key, values) = text
+            .split_once('=')
+            .with_context(|| format!("--grid {text}: expected KEY=V1,V2,..."))?;
+        let values: Vec<String> = values
+            .split(',')
+            .map(str::trim)
+            .filter(|v| !v.is_empty())
+            .map(String::from)
+            .collect();
+        if key.trim().is_empty() || values.is_empty() {
+            bail!("--grid {text}: expected KEY=V1,V2,...");
+        }
+        Ok(Grid {
+            key: key.trim().to_string(),
+            values,
+        })
+    }
+}
+
+/// Arguments of `v2x sweep`.
+#[derive(Debug, Clone)]
+pub struct SweepArgs {
+    pub scenario: PathBuf,
+    pub grid: Grid,
+    pub variants: Vec<Variant>,
+    /// Overrides for every point.
+    pub overrides: Vec<String>,
+    pub transport: String,
+    pub out: PathBuf,
+}
+
+/// One point's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Point {
+    pub variant: String,
+    pub value: String,
+    pub ap30: Option<f64>,
+    pub ap50: Option<f64>,
+    pub ap70: Option<f64>,
+    /// Mean bytes on air per frame, all links.
+    pub bytes_per_frame: f64,
+    /// Fates of the partners' messages (every link but the ego's own).
+    pub delivered: u64,
+    pub late: u64,
+    pub lost: u64,
+    pub dropped: u64,
+    /// The slowest partner link's median latency (capture to arrival).
+    pub latency_p50_ms: Option<f64>,
+    /// The point's run directory (report.json and friends).
+    pub dir: String,
+}
+
+fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
+    let path = dir.join("report.json");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?)
+            .with_context(|| format!("{}: not JSON", path.display()))?;
+    let ap = |k: &str| r["detection"]["ap"][k].as_f64();
+    // Fates and latency of the partners' links (the ego's own message never goes on the air).
+    let ego = r["scenario"]["agents"]
+        .as_array()
+        .and_then(|a| a.iter().find(|a| a["ego"] == true))
+        .and_then(|a| a["name"].as_str())
+        .unwrap_or_default()
+        .to_string();
+    let partners = |block: &serde_json::Value| -> Vec<serde_json::Value> {
+        block
+            .as_object()
+            .map(|m| m.iter().filter(|(k, _)| **k != ego).map(|(_, v)| v.clone()).collect())
+            .unwrap_or_default()
+    };
+    let links = partners(&r["ledger"]["per_link"]);
+    let count = |k: &str| links.iter().filter_map(|l| l[k].as_u64()).sum::<u64>();
+    let latency = partners(&r["latency_ms"]["per_link"])
+        .iter()
+        .filter_map(|l| l["p50_ms"].as_f64())
+        .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
+    Ok(Point {
+        variant: variant.to_string(),
+        value: value.to_string(),
+        ap30: ap("ap30"),
+        ap50: ap("ap50"),
+        ap70: ap("ap70"),
+        bytes_per_frame: r["bytes_on_air"]["per_frame"].as_f64().unwrap_or(0.0),
+        delivered: count("delivered"),
+        late: count("late"),
+        lost: count("lost"),
+        dropped: count("dropped"),
+        latency_p50_ms: latency,
+        dir: dir.display().to_string(),
+    })
+}
+
+/// A file-system-safe directory name for a grid value.
+fn slug(v: &str) -> String {
+    v.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '.' || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// Runs every point; `progress` gets one line per point.
+pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMut(&str)) -> Result<Vec<Point>> {
+    let variants = if args.variants.is_empty() {
+        vec![Variant {
+            name: "base".into(),
+            sets: vec![],
+        }]
+    } else {
+        args.variants.clone()
+    };
+    if let Some(d) = variants
+        .iter()
+        .enumerate()
+        .find(|(i, v)| variants[..*i].iter().any(|o| o.name == v.name))
+    {
+        bail!("--variant {}: the name is used twice", d.1.name);
+    }
+    // Every point's scenario is validated before the first run starts.
+    for v in &variants {
+        for value in &args.grid.values {
+            let sets = overrides(args, v, value);
+            sim::scenario::load(&args.scenario, &sets)
+                .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+        }
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let mut points = Vec::new();
+    for v in &variants {
+        for value in &args.grid.values {
+            if interrupted.load(Ordering::Relaxed) {
+                bail!("interrupted after {} of the sweep's points", points.len());
+            }
+            let dir = args.out.join(&v.name).join(slug(value));
+            let run_args = RunArgs {
+                scenario: args.scenario.clone(),
+                overrides: overrides(args, v, value),
+                transport: args.transport.clone(),
+                time: "virtual".into(),
+                out: dir.clone(),
+                source: "sim".into(),
+                record: false,
+                kill_agent: None,
+                listen: None,
+                connect: vec![],
+            };
+            run(&run_args, interrupted.clone(), |_| {})
+                .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+            let p = point_of(&v.name, value, &dir)?;
+            progress(&format!(
+                "{} {}={}: AP50 {} at {:.0} bytes/frame ({} delivered, {} late, {} lost, {} dropped)",
+                v.name,
+                args.grid.key,
+                value,
+                p.ap50.map_or("-".into(), |a| format!("{a:.3}")),
+                p.bytes_per_frame,
+                p.delivered,
+                p.late,
+                p.lost,
+                p.dropped
+            ));
+            points.push(p);
+        }
+    }
+    write_outputs(args, &variants, &points)?;
+    Ok(points)
+}
+
+fn overrides(args: &SweepArgs, v: &Variant, value: &str) -> Vec<String> {
+    let mut sets = args.overrides.clone();
+    sets.extend(v.sets.iter().cloned());
+    sets.push(format!("{}={value}", args.grid.key));
+    sets
+}
+
+fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Result<()> {
+    let json = serde_json::json!({
+        "scenario": args.scenario.display().to_string(),
+        "grid": {"key": args.grid.key, "values": args.grid.values},
+        "overrides": args.overrides,
+        "variants": variants.iter().map(|v| serde_json::json!({"name": v.name, "sets": v.sets})).collect::<Vec<_>>(),
+        "points": points,
+    });
+    let path = args.out.join("sweep.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&json)?)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    let fmt = |a: Option<f64>| a.map_or("-".to_string(), |a| format!("{a:.3}"));
+    let mut md = format!(
+        "# Sweep of `{}` over {}\n\nEvery point is one `v2x run` (virtual time) of `{}`{}.\n\n",
+        args.grid.key,
+        args.grid.values.join(", "),
+        args.scenario.display(),
+        if args.overrides.is_empty() {
+            String::new()
+        } else {
+            format!(" with `--set {}`", args.overrides.join("` `--set "))
+        }
+    );
+    for v in variants {
+        md += &format!(
+            "- `{}`: {}\n",
+            v.name,
+            if v.sets.is_empty() {
+                "the scenario as given".to_string()
+            } else {
+                format!("`{}`", v.sets.join("`, `"))
+            }
+        );
+    }
+    md += &format!(
+        "\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        args.grid.key
+    );
+    for p in points {
+        md += &format!(
+            "| {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} | {} |\n",
+            p.variant,
+            p.value,
+            fmt(p.ap30),
+            fmt(p.ap50),
+            fmt(p.ap70),
+            p.bytes_per_frame,
+            p.delivered,
+            p.late,
+            p.lost,
+            p.dropped,
+            p.latency_p50_ms.map_or("-".into(), |l| format!("{l:.1}"))
+        );
+    }
+    let path = args.out.join("sweep.md");
+    std::fs::write(&path, md).with_context(|| format!("{}: cannot write", path.display()))?;
+    // The chart needs numeric grid values and a detector.
+    let numeric: Option<Vec<f64>> = args.grid.values.iter().map(|v| v.parse::<f64>().ok()).collect();
+    if let Some(xs) = numeric.filter(|xs| xs.iter().all(|x| *x > 0.0)) {
+        let log = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            / xs.iter().cloned().fold(f64::INFINITY, f64::min)
+            >= 20.0;
+        let series: Vec<Series> = variants
+            .iter()
+            .map(|v| Series {
+                name: v.name.clone(),
+                points: points
+                    .iter()
+                    .filter(|p| p.variant == v.name)
+                    .zip(&xs)
+                    .filter_map(|(p, &x)| p.ap50.map(|a| (if log { x.log10() } else { x }, a)))
+                    .collect(),
+            })
+            .filter(|s| !s.points.is_empty())
+            .collect();
+        if !series.is_empty() {
+            let x_label = if log {
+                format!("log10 {}", args.grid.key)
+            } else {
+                args.grid.key.clone()
+            };
+            line_chart(
+                &args.out.join("sweep_ap50.png"),
+                "AP50 per sweep point",
+                &x_label,
+                "AP50",
+                &series,
+            )?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn variants_and_grids_parse_and_bad_ones_are_named() {
+        let v = Variant::parse(r#"ptp_ae32:model.detector=ptp;channel.default.codec=["autoencoder", "lz4"]"#).unwrap();
+        assert_eq!(v.name, "ptp_ae32");
+        assert_eq!(
+            v.sets,
+            vec!["model.detector=ptp", r#"channel.default.codec=["autoencoder", "lz4"]"#]
+        );
+        assert!(
+            Variant::parse("no-colon")
+                .unwrap_err()
+                .to_string()
+                .contains("NAME:KEY=VALUE")
+        );
+        assert!(Variant::parse("a b:x=1").unwrap_err().to_string().contains("name"));
+        assert!(
+            Variant::parse("a:x")
+                .unwrap_err()
+                .to_string()
+                .contains("`x` is not KEY=VALUE")
+        );
+        let g = Grid::parse("channel.default.rate_mbps=2, 6,27").unwrap();
+        assert_eq!((g.key.as_str(), g.values.len()), ("channel.default.rate_mbps", 3));
+        assert!(Grid::parse("channel.default.rate_mbps=").is_err());
+        assert_eq!(slug(r#"["int8", "lz4"]"#), "__int8____lz4__");
+    }
+}

@@ -1,0 +1,71 @@
+//! `v2x sweep`: one real `v2x run` per (variant, grid value), results
+//! collected into sweep.json / sweep.md / sweep_ap50.png.
+
+mod common;
+use common::{json, stderr, v2x};
+
+#[test]
+fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sweep");
+    let o = v2x(&[
+        "sweep",
+        "scenarios/dair_like.toml",
+        "--grid",
+        "channel.default.rate_mbps=2,2000",
+        "--set",
+        "world.frames=2",
+        "--variant",
+        "late:model.detector=late",
+        "--variant",
+        "early:model.detector=early",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = json(&out.join("sweep.json"));
+    let points = s["points"].as_array().unwrap();
+    assert_eq!(points.len(), 4);
+    for p in points {
+        // Each point is its run: the sweep's figures are that report's.
+        let r = json(&std::path::Path::new(p["dir"].as_str().unwrap()).join("report.json"));
+        assert_eq!(p["ap50"], r["detection"]["ap"]["ap50"]);
+        assert_eq!(p["bytes_per_frame"], r["bytes_on_air"]["per_frame"]);
+        assert_eq!(r["scenario"]["world"]["frames"], 2);
+        assert_eq!(r["detection"]["arch"], p["variant"]);
+        let partner = &r["ledger"]["per_link"]["rsu"];
+        assert_eq!(p["delivered"], partner["delivered"]);
+        assert_eq!(p["late"], partner["late"]);
+    }
+    let at = |v: &str, rate: &str| points.iter().find(|p| p["variant"] == v && p["value"] == rate).unwrap();
+    // Boxes fit 2 Mb/s; half a megabyte of points does not.
+    assert_eq!(at("late", "2")["delivered"], 2);
+    assert_eq!(at("early", "2")["delivered"], 0);
+    assert_eq!(at("early", "2000")["delivered"], 2);
+    assert!(at("late", "2")["bytes_per_frame"].as_f64().unwrap() < 10_000.0);
+    assert!(at("early", "2000")["bytes_per_frame"].as_f64().unwrap() > 100_000.0);
+    let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert!(md.contains("| late | 2 |") && md.contains("| early | 2000 |"), "{md}");
+    assert!(std::fs::metadata(out.join("sweep_ap50.png")).unwrap().len() > 1000);
+}
+
+#[test]
+fn a_bad_sweep_point_is_refused_before_any_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sweep");
+    let o = v2x(&[
+        "sweep",
+        "scenarios/dair_like.toml",
+        "--grid",
+        "channel.default.rate_mbps=6,0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("channel.default.rate_mbps = 0") && err.contains("variant base"),
+        "{err}"
+    );
+    assert!(!out.join("base").exists(), "no point ran");
+}
