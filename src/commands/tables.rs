@@ -336,17 +336,28 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         ("f16 + lz4", vec![F16, Lz4]),
         ("int8 + zlib", vec![Int8, Zlib]),
     ];
+    let ap_of = |label: &str| t1.iter().find(|r| r.0 == label).and_then(|r| r.2.clone());
     let mut rows = Vec::new();
     for (name, stages) in chains {
+        let lossy = stages
+            .iter()
+            .any(|c| matches!(c, wire::CodecId::F16 | wire::CodecId::Int8));
         let chain = channel_emulator::codec::Chain { stages, zlib_level: 6 };
         let mut total = 0usize;
         for v in &maps {
             let raw: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
             total += chain.encode(&raw, wire::DType::F32, &shape)?.len();
         }
-        rows.push(json!({"codec": name, "bytes_per_agent_frame": total as f64 / maps.len() as f64}));
+        // A lossless chain keeps ptp's AP; a lossy one is scored on what the receiver decodes.
+        let ap = if lossy {
+            Some(ap_through_chain(m, samples, &chain)?)
+        } else {
+            ap_of("ptp")
+        };
+        rows.push(
+            json!({"codec": name, "bytes_per_agent_frame": total as f64 / maps.len() as f64, "ap": ap_json(&ap)}),
+        );
     }
-    let ap_of = |label: &str| t1.iter().find(|r| r.0 == label).and_then(|r| r.2.clone());
     let raw = shape.iter().product::<u32>() as f64 * 4.0;
     let mut learned = json!(null);
     if let Some(e) = entries.iter().find(|e| e.label == "ptp_ae32")
@@ -363,6 +374,55 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         "ptp_ap": ap_json(&ap_of("ptp")),
         "autoencoder": learned,
     }))
+}
+
+/// ptp's AP when every partner's level-0 map crosses `chain` (encoded at
+/// the sender, decoded at the receiver) before fusion, as in `v2x run`.
+fn ap_through_chain(
+    m: &perception::architectures::CoopDetector,
+    samples: &[Sample],
+    chain: &channel_emulator::codec::Chain,
+) -> Result<Evaluation> {
+    let dev = candle_core::Device::Cpu;
+    let mut frames = Vec::with_capacity(samples.len());
+    for s in samples {
+        let mut inputs = perception::coop_input::inference_inputs(s, &m.arch.training_mix(), &m.cfg.camera, &dev)?;
+        for a in inputs.iter_mut().filter(|a| !a.is_ego) {
+            let Some(map) = m.agent_features(a)?.level0 else {
+                continue;
+            };
+            let dims: Vec<u32> = map.dims()[1..].iter().map(|&d| d as u32).collect();
+            let raw: Vec<u8> = map
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect();
+            let back = channel_emulator::codec::decode(
+                &chain.encode(&raw, wire::DType::F32, &dims)?,
+                &chain.stages,
+                wire::DType::F32,
+                &dims,
+            )?;
+            let values: Vec<f32> = back
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect();
+            // ptp painted the map at the sender: its points and cameras stay there.
+            a.level0 = Some(candle_core::Tensor::from_vec(values, map.dims(), &dev)?);
+            a.points = None;
+            a.cameras.clear();
+        }
+        let ego = &s.agents[s.ego()];
+        frames.push(FrameDetections {
+            seed: s.seed,
+            frame: s.frame,
+            agent: ego.name.clone(),
+            detections: m.detect(&[inputs])?.remove(0),
+            gt: eval_gt(ego, &m.cfg.grid),
+        });
+    }
+    Ok(score(&frames))
 }
 
 fn compression_markdown(c: &serde_json::Value) -> String {
@@ -388,12 +448,7 @@ fn compression_markdown(c: &serde_json::Value) -> String {
     };
     for r in c["chains"].as_array().into_iter().flatten() {
         let name = r["codec"].as_str().unwrap_or("");
-        // Lossless chains keep the uncompressed AP; lossy ones were not re-scored.
-        let a = if name.starts_with("none") || name == "lz4" || name == "zlib" {
-            ap(&c["ptp_ap"])
-        } else {
-            "not scored | | ".into()
-        };
+        let a = ap(&r["ap"]);
         s += &format!(
             "| {name} | {:.0} | {a} |\n",
             r["bytes_per_agent_frame"].as_f64().unwrap_or(0.0)

@@ -1,0 +1,60 @@
+//! `v2x tables` on a few frames with the shipped dair_like weights of ptp
+//! and its ratio-32 codec: Table 1 rows, the sweeps, and the compression
+//! table, whose lossy chains are scored on what a receiver decodes.
+
+mod common;
+use common::{json, stderr, v2x};
+
+#[test]
+fn tables_score_models_and_lossy_chains_on_the_val_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("tables");
+    let val = tmp.path().join("val_img");
+    let o = v2x(&[
+        "tables",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--val",
+        val.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--noise",
+        "0,0.6",
+        "--only",
+        "ptp,ptp_ae32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = json(&out.join("results.json"));
+    let t1 = r["table1"].as_array().unwrap();
+    assert_eq!(t1.len(), 2, "{t1:?}");
+    let ptp = &t1.iter().find(|row| row["model"] == "ptp").unwrap()["ap"];
+    assert!(ptp["ap50"].as_f64().unwrap() > 0.3, "{ptp}");
+    let c = &r["compression"];
+    let chains = c["chains"].as_array().unwrap();
+    assert_eq!(chains.len(), 5);
+    for row in chains {
+        let name = row["codec"].as_str().unwrap();
+        let ap = &row["ap"];
+        assert!(ap["ap50"].is_number(), "{name}: every chain is scored");
+        if ["none (f32)", "lz4", "zlib"].contains(&name) {
+            assert_eq!(ap, ptp, "{name} is lossless");
+        } else {
+            // int8 / f16 move detections a little at most.
+            let d = (ap["ap50"].as_f64().unwrap() - ptp["ap50"].as_f64().unwrap()).abs();
+            assert!(d < 0.1, "{name}: {d}");
+        }
+        let bytes = row["bytes_per_agent_frame"].as_f64().unwrap();
+        assert!(bytes > 0.0 && bytes <= 64.0 * 64.0 * 64.0 * 4.0 + 64.0, "{name}: {bytes}");
+    }
+    assert_eq!(c["autoencoder"]["ratio"], 32);
+    assert!(c["autoencoder"]["ap"]["ap50"].is_number());
+    let fig6 = r["fig6_pose_noise"].as_array().unwrap();
+    assert_eq!(fig6[0]["points"].as_array().unwrap().len(), 2);
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains("int8 + zlib") && !md.contains("not scored"), "{md}");
+    for png in ["fig5_agents.png", "fig6_pose_noise.png"] {
+        assert!(std::fs::metadata(out.join(png)).unwrap().len() > 1000, "{png}");
+    }
+}
