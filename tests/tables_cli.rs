@@ -46,7 +46,10 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
             assert!(d < 0.1, "{name}: {d}");
         }
         let bytes = row["bytes_per_agent_frame"].as_f64().unwrap();
-        assert!(bytes > 0.0 && bytes <= 64.0 * 64.0 * 64.0 * 4.0 + 64.0, "{name}: {bytes}");
+        assert!(
+            bytes > 0.0 && bytes <= 64.0 * 64.0 * 64.0 * 4.0 + 64.0,
+            "{name}: {bytes}"
+        );
     }
     assert_eq!(c["autoencoder"]["ratio"], 32);
     assert!(c["autoencoder"]["ap"]["ap50"].is_number());

@@ -106,6 +106,12 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "ptp",
         PathBuf::from(format!("models/{weights_fam}/ptp_ae32.safetensors")),
     )?;
+    // The LiDAR-only baseline at ptp's training budget (Table 3's fair "no cross-modal" row).
+    add(
+        "pyramid_lidar_300",
+        "pyramid_lidar",
+        PathBuf::from(format!("models/{weights_fam}/pyramid_lidar_300.safetensors")),
+    )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
     // Evaluations an arch cannot run (e.g. a mix without a usable LiDAR), with the reason.
     let skipped = std::cell::RefCell::new(Vec::new());
@@ -198,8 +204,16 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         t2.push((arch.to_string(), row));
     }
     // Table 3.
+    let equal_budget = t1.iter().any(|r| r.0 == "pyramid_lidar_300" && r.2.is_some());
     let t3_rows = [
-        ("no cross-modal attention (pyramid_lidar)", "pyramid_lidar"),
+        if equal_budget {
+            (
+                "no cross-modal attention (pyramid_lidar, 300 steps like ptp)",
+                "pyramid_lidar_300",
+            )
+        } else {
+            ("no cross-modal attention (pyramid_lidar)", "pyramid_lidar")
+        },
         ("RG-Attn, no positional encoding", "ptp_pe_none"),
         ("RG-Attn, learnable encoding", "ptp"),
         ("RG-Attn, depth-height hybrid", "ptp_pe_depth_height"),
