@@ -53,14 +53,31 @@ pub struct Grid {
 }
 
 impl Grid {
-    /// Parses `KEY=V1,V2,...`.
+    /// Parses `KEY=V1,V2,...`; commas inside `[...]`, `{...}` or quotes
+    /// belong to the value (`pose_noise={ sigma_p_m = 0.4, sigma_r_deg = 0.4 },...`).
     pub fn parse(text: &str) -> Result<Grid> {
         let (key, values) = text
             .split_once('=')
             .with_context(|| format!("--grid {text}: expected KEY=V1,V2,..."))?;
-        let values: Vec<String> = values
-            .split(',')
-            .map(str::trim)
+        let mut parts = Vec::new();
+        let (mut depth, mut quoted, mut cur) = (0i32, false, String::new());
+        for c in values.chars() {
+            match c {
+                '"' => quoted = !quoted,
+                '[' | '{' if !quoted => depth += 1,
+                ']' | '}' if !quoted => depth -= 1,
+                ',' if !quoted && depth == 0 => {
+                    parts.push(std::mem::take(&mut cur));
+                    continue;
+                }
+                _ => {}
+            }
+            cur.push(c);
+        }
+        parts.push(cur);
+        let values: Vec<String> = parts
+            .iter()
+            .map(|v| v.trim())
             .filter(|v| !v.is_empty())
             .map(String::from)
             .collect();
@@ -356,6 +373,19 @@ mod tests {
         let g = Grid::parse("channel.default.rate_mbps=2, 6,27").unwrap();
         assert_eq!((g.key.as_str(), g.values.len()), ("channel.default.rate_mbps", 3));
         assert!(Grid::parse("channel.default.rate_mbps=").is_err());
+        let g = Grid::parse(
+            "channel.default.pose_noise={ sigma_p_m = 0.0, sigma_r_deg = 0.0 },{ sigma_p_m = 0.4, sigma_r_deg = 0.4 }",
+        )
+        .unwrap();
+        assert_eq!(
+            g.values,
+            vec![
+                "{ sigma_p_m = 0.0, sigma_r_deg = 0.0 }",
+                "{ sigma_p_m = 0.4, sigma_r_deg = 0.4 }"
+            ]
+        );
+        let g = Grid::parse(r#"channel.default.codec=["int8", "lz4"],["lz4"]"#).unwrap();
+        assert_eq!(g.values, vec![r#"["int8", "lz4"]"#, r#"["lz4"]"#]);
         assert_eq!(slug(r#"["int8", "lz4"]"#), "__int8____lz4__");
     }
 }
