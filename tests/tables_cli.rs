@@ -60,4 +60,51 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     for png in ["fig5_agents.png", "fig6_pose_noise.png"] {
         assert!(std::fs::metadata(out.join(png)).unwrap().len() > 1000, "{png}");
     }
+    // A second run reuses the cached evaluations (same frames, same weights):
+    // emptied detections in the cache show up as AP 0 instead of being recomputed.
+    let cache_path = out.join("evaluations.json");
+    let mut cache = json(&cache_path);
+    let keys: Vec<String> = cache.as_object().unwrap().keys().cloned().collect();
+    assert!(keys.len() >= 4, "{keys:?}");
+    let ptp_key = keys
+        .iter()
+        .find(|k| k.starts_with("ptp|LC+LC|0|None|"))
+        .unwrap()
+        .clone();
+    for f in cache[&ptp_key]["Frames"].as_array_mut().unwrap() {
+        f["detections"] = serde_json::json!([]);
+    }
+    std::fs::write(&cache_path, serde_json::to_vec(&cache).unwrap()).unwrap();
+    let o = v2x(&[
+        "tables",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--val",
+        val.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--noise",
+        "0,0.6",
+        "--only",
+        "ptp,ptp_ae32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let again = json(&out.join("results.json"));
+    let row = |r: &serde_json::Value, m: &str| {
+        r["table1"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["model"] == m)
+            .unwrap()["ap"]
+            .clone()
+    };
+    assert_eq!(
+        row(&again, "ptp")["ap50"],
+        0.0,
+        "the cached (emptied) evaluation was used"
+    );
+    assert_eq!(row(&again, "ptp_ae32"), row(&r, "ptp_ae32"));
 }

@@ -30,7 +30,7 @@ pub fn train_gt(agent: &AgentSample, grid: &GridSpec) -> Vec<Box3> {
 }
 
 /// One evaluated frame as written to detections.json.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct FrameDetections {
     pub seed: u64,
     pub frame: u64,

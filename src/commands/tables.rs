@@ -44,6 +44,16 @@ struct Entry {
     arch: String,
     weights: PathBuf,
     model: Model,
+    /// xxh3 of the weight file: evaluations cached on disk are keyed by it.
+    weights_hash: u64,
+}
+
+/// One evaluation as cached in `<out>/evaluations.json`: the scored frames,
+/// or why the model could not run.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+enum Cached {
+    Frames(Vec<FrameDetections>),
+    Skipped(serde_json::Value),
 }
 
 /// A Table 1 row: model label, sensor mix, AP (None: could not run).
@@ -83,11 +93,13 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             return Ok(());
         }
         let model = Model::load(arch, &weights).with_context(|| format!("loading {label}"))?;
+        let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read", weights.display()))?;
         entries.push(Entry {
             label: label.to_string(),
             arch: arch.to_string(),
             weights,
             model,
+            weights_hash: xxhash_rust::xxh3::xxh3_64(&bytes),
         });
         Ok(())
     };
@@ -122,7 +134,15 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     // The same evaluation asked twice (Table 2's LC+LC, Fig. 6 at sigma 0,
     // Fig. 5 with every agent are all Table 1 for some archs) runs once.
     let memo: std::cell::RefCell<std::collections::HashMap<String, Option<Evaluation>>> = Default::default();
-    let evaluate_once = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Option<Evaluation> {
+    // Evaluations of earlier invocations on the same frames with the same weights.
+    let cache_path = args.out.join("evaluations.json");
+    let disk: std::cell::RefCell<std::collections::BTreeMap<String, Cached>> = std::cell::RefCell::new(
+        std::fs::read(&cache_path)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default(),
+    );
+    let evaluate_once = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Cached {
         bar.set_message(format!("{} {} sigma {sigma}", e.label, mix.name()));
         let mut frames = Vec::with_capacity(samples.len());
         for s in &samples {
@@ -150,11 +170,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             let dets = match e.model.detect(&s, mix) {
                 Ok(d) => d,
                 Err(err) => {
-                    skipped
-                        .borrow_mut()
-                        .push(json!({"model": e.label, "mix": mix.name(), "sigma": sigma,
+                    return Cached::Skipped(json!({"model": e.label, "mix": mix.name(), "sigma": sigma,
                         "agents": agents, "reason": err.to_string()}));
-                    return None;
                 }
             };
             frames.push(FrameDetections {
@@ -165,8 +182,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
                 gt: eval_gt(ego, &e.model.cfg().grid),
             });
         }
-        bar.inc(1);
-        Some(score(&frames))
+        Cached::Frames(frames)
     };
     let run = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Option<Evaluation> {
         let agents = agents.filter(|&k| k < max_agents);
@@ -175,7 +191,26 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             bar.inc(1);
             return hit.clone();
         }
-        let result = evaluate_once(e, mix, sigma, agents);
+        let disk_key = format!("{key}|{:016x}|{}|{}", e.weights_hash, val_dir.display(), samples.len());
+        let cached = disk.borrow().get(&disk_key).cloned();
+        let fresh = cached.is_none();
+        let c = cached.unwrap_or_else(|| evaluate_once(e, mix, sigma, agents));
+        bar.inc(1);
+        let result = match &c {
+            Cached::Frames(frames) => Some(score(frames)),
+            Cached::Skipped(why) => {
+                skipped.borrow_mut().push(why.clone());
+                None
+            }
+        };
+        if fresh {
+            disk.borrow_mut().insert(disk_key, c);
+            // Written after every new evaluation, so an interrupted run keeps its work.
+            if let Ok(bytes) = serde_json::to_vec(&*disk.borrow()) {
+                let _ = std::fs::create_dir_all(&args.out);
+                let _ = std::fs::write(&cache_path, bytes);
+            }
+        }
         memo.borrow_mut().insert(key, result.clone());
         result
     };
