@@ -319,6 +319,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn model_card(
     args: &TrainArgs,
     cfg: &ModelConfig,

@@ -48,7 +48,13 @@ pub enum AgentError {
     #[error("{0}")]
     Setup(String),
     #[error(transparent)]
-    Encoder(#[from] agent::encoder::EncoderError),
+    Encoder(Box<agent::encoder::EncoderError>),
+}
+
+impl From<agent::encoder::EncoderError> for AgentError {
+    fn from(e: agent::encoder::EncoderError) -> Self {
+        AgentError::Encoder(Box::new(e))
+    }
 }
 
 /// Runs the agent until `finish` or end of input.

@@ -311,7 +311,7 @@ impl DetectorArch {
 }
 
 /// Model settings. The perception issues add fields here.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     /// Model size profile.
@@ -338,17 +338,6 @@ impl ModelConfig {
             (Some(s), _) => s.clone(),
             (None, DetectorArch::None) => vec![PayloadKind::LidarBev],
             (None, d) => d.needs().to_vec(),
-        }
-    }
-}
-
-impl Default for ModelConfig {
-    fn default() -> Self {
-        ModelConfig {
-            profile: Profile::default(),
-            share: None,
-            detector: DetectorArch::default(),
-            weights: None,
         }
     }
 }
