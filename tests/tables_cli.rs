@@ -10,22 +10,25 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("tables");
     let val = tmp.path().join("val_img");
-    let o = v2x(&[
-        "tables",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--val",
-        val.to_str().unwrap(),
-        "--frames",
-        "2",
-        "--noise",
-        "0,0.6",
-        "--only",
-        "ptp,ptp_ae32",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let tables = || {
+        let o = v2x(&[
+            "tables",
+            "--scenario",
+            "scenarios/dair_like.toml",
+            "--val",
+            val.to_str().unwrap(),
+            "--frames",
+            "2",
+            "--noise",
+            "0,0.6",
+            "--only",
+            "ptp,ptp_ae32",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    tables();
     let r = json(&out.join("results.json"));
     let t1 = r["table1"].as_array().unwrap();
     assert_eq!(t1.len(), 2, "{t1:?}");
@@ -75,22 +78,7 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         f["detections"] = serde_json::json!([]);
     }
     std::fs::write(&cache_path, serde_json::to_vec(&cache).unwrap()).unwrap();
-    let o = v2x(&[
-        "tables",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--val",
-        val.to_str().unwrap(),
-        "--frames",
-        "2",
-        "--noise",
-        "0,0.6",
-        "--only",
-        "ptp,ptp_ae32",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    tables();
     let again = json(&out.join("results.json"));
     let row = |r: &serde_json::Value, m: &str| {
         r["table1"]

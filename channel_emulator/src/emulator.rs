@@ -168,6 +168,13 @@ impl Emulator {
             wire::seal(&mut h, &payload);
             return Ok(Message { header: h, payload });
         }
+        // The autoencoder runs at the sender (it needs the model); here it is skipped.
+        let lossless: Vec<_> = chain
+            .stages
+            .iter()
+            .copied()
+            .filter(|c| matches!(c, wire::CodecId::Lz4 | wire::CodecId::Zlib))
+            .collect();
         let mut parts = Vec::new();
         for t in header.tensors() {
             let raw = &payload[t.offset as usize..(t.offset + t.len) as usize];
@@ -177,13 +184,6 @@ impl Emulator {
                 .codec_ids()
                 .iter()
                 .filter_map(|&c| wire::CodecId::from_u8(c))
-                .collect();
-            // The autoencoder runs at the sender (it needs the model); here it is skipped.
-            let lossless: Vec<_> = chain
-                .stages
-                .iter()
-                .copied()
-                .filter(|c| matches!(c, wire::CodecId::Lz4 | wire::CodecId::Zlib))
                 .collect();
             let (bytes, codecs) = if sender_codecs == [wire::CodecId::Autoencoder] {
                 // The sender's latent: the link's lossless stages still apply.

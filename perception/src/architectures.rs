@@ -310,7 +310,8 @@ impl CoopDetector {
     pub fn agent_features(&self, agent: &AgentInput) -> Result<AgentFeatures> {
         let dev = &self.device;
         let (lidar, cams) = self.roles(std::slice::from_ref(agent))[0];
-        let lidar = lidar && self.arch.cooperative() && agent.points.is_some();
+        // single_lc shares no map: its backbone runs whole at the ego.
+        let lidar = lidar && self.arch.cooperative();
         let fcam: Vec<Tensor> = match (&self.camera, cams) {
             (Some(enc), true) => agent
                 .cameras
@@ -410,8 +411,9 @@ impl CoopDetector {
         for f in frames {
             self.check(f).map_err(candle_core::Error::msg)?;
         }
-        // 1. LiDAR encoder on every raw cloud of the batch at once; `slot_of`
-        // numbers every LiDAR agent of the batch, `cloud_of` the raw ones.
+        // 1. LiDAR encoder on every raw cloud of the batch at once;
+        // `lidar_of[s][a]` is agent a's slot among the batch's LiDAR agents,
+        // `cloud_of[slot]` its index among the raw clouds (None: a received map).
         let mut clouds: Vec<&[[f32; 4]]> = Vec::new();
         let mut lidar_of: Vec<Vec<Option<usize>>> = Vec::new();
         let mut cloud_of: Vec<Option<usize>> = Vec::new();

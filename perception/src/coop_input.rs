@@ -208,37 +208,15 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
         let mut cameras = Vec::new();
         if m.camera {
             for c in &a.cameras {
-                let Some(image) = image_tensor(c, spec.camera, dev)? else {
-                    return Err(PerceptionError::Config(format!(
-                        "agent `{}` camera `{}`: the sample holds no image (build the dataset with --images)",
-                        a.name, c.name
-                    )));
-                };
-                let pose = optical_pose(c);
-                let pose = if aug == Augment::IDENTITY {
-                    pose
-                } else {
-                    let rec = CameraRecord {
-                        optical_to_agent: aug.extrinsic(&c.optical_to_agent),
-                        rgb: None,
-                        column_labels: None,
-                        ..c.clone()
-                    };
-                    optical_pose(&rec)
-                };
-                cameras.push(CameraInput {
-                    image: Some(image),
-                    features: None,
-                    optical_to_agent: pose,
-                    width: c.width as f64,
-                    fx: c.fx,
-                    cx: c.cx,
-                    column_labels: if spec.labels {
-                        crate::camera::column_targets(c, spec.camera.w2)
-                    } else {
-                        None
-                    },
-                });
+                cameras.push(camera_input(
+                    &a.name,
+                    c,
+                    spec.camera,
+                    dev,
+                    &aug,
+                    spec.labels,
+                    "the sample holds no image (build the dataset with --images)",
+                )?);
             }
         }
         let own_gt =
@@ -259,6 +237,50 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
     Ok(out)
 }
 
+/// One camera record as a model input: its image tensor, its extrinsic
+/// (augmented with `aug`) and, with `labels`, its per-column labels. A
+/// record without a picture is an error naming the agent, the camera and
+/// `missing` (why it has none).
+fn camera_input(
+    agent: &str,
+    c: &CameraRecord,
+    camera: &CameraSpec,
+    dev: &Device,
+    aug: &Augment,
+    labels: bool,
+    missing: &str,
+) -> Result<CameraInput> {
+    let Some(image) = image_tensor(c, camera, dev)? else {
+        return Err(PerceptionError::Config(format!(
+            "agent `{agent}` camera `{}`: {missing}",
+            c.name
+        )));
+    };
+    let pose = if *aug == Augment::IDENTITY {
+        optical_pose(c)
+    } else {
+        optical_pose(&CameraRecord {
+            optical_to_agent: aug.extrinsic(&c.optical_to_agent),
+            rgb: None,
+            column_labels: None,
+            ..c.clone()
+        })
+    };
+    Ok(CameraInput {
+        image: Some(image),
+        features: None,
+        optical_to_agent: pose,
+        width: c.width as f64,
+        fx: c.fx,
+        cx: c.cx,
+        column_labels: if labels {
+            crate::camera::column_targets(c, camera.w2)
+        } else {
+            None
+        },
+    })
+}
+
 /// One agent's own view of a capture, as its process has it (agent frame,
 /// no augmentation, no labels): what it encodes before the channel. The
 /// cameras are included when `cameras` and they were rendered.
@@ -274,21 +296,15 @@ pub fn agent_input_from_capture(
     if cameras {
         for k in &c.cameras {
             let rec = crate::sample::camera_record(k, None);
-            let Some(image) = image_tensor(&rec, camera, dev)? else {
-                return Err(PerceptionError::Config(format!(
-                    "agent `{name}` camera `{}`: the capture rendered no image",
-                    k.name
-                )));
-            };
-            inputs.push(CameraInput {
-                image: Some(image),
-                features: None,
-                optical_to_agent: optical_pose(&rec),
-                width: rec.width as f64,
-                fx: rec.fx,
-                cx: rec.cx,
-                column_labels: None,
-            });
+            inputs.push(camera_input(
+                name,
+                &rec,
+                camera,
+                dev,
+                &Augment::IDENTITY,
+                false,
+                "the capture rendered no image",
+            )?);
         }
     }
     Ok(AgentInput {

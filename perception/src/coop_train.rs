@@ -81,12 +81,7 @@ pub fn with_new_codec(base: &Path, arch: CoopArch, ratio: usize, seed: u64) -> R
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
     let mut model = model.with_codec(ratio, vb)?;
     crate::init::seeded_init(&vars, seed)?;
-    {
-        let data = vars.data().lock().expect("var map lock");
-        for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.")) {
-            crate::weights::set_var(var, &file, base, name)?;
-        }
-    }
+    set_all_but_codec(&vars, &file, base)?;
     model.frozen_base = true;
     Ok((model, vars))
 }
@@ -136,13 +131,19 @@ pub fn init_from(model: &CoopDetector, vars: &VarMap, path: &Path) -> Result<(us
             ("positional_encoding", model.pe.name()),
         ],
     )?;
+    Ok((set_all_but_codec(vars, &file, path)?, InitSource::SameArch))
+}
+
+/// Sets every variable but the codec's from the file (which must hold
+/// each one, shaped alike); returns how many were set.
+fn set_all_but_codec(vars: &VarMap, file: &crate::weights::WeightFile, path: &Path) -> Result<usize> {
     let data = vars.data().lock().expect("var map lock");
     let mut n = 0;
     for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.")) {
-        crate::weights::set_var(var, &file, path, name)?;
+        crate::weights::set_var(var, file, path, name)?;
         n += 1;
     }
-    Ok((n, InitSource::SameArch))
+    Ok(n)
 }
 
 /// Detections of the ego for one sample under a sensor mix.

@@ -234,8 +234,9 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         &scenario,
         std::path::Path::new(crate::processes::fusion::DEFAULT_WEIGHTS),
     )?;
-    // So do the agents' model stages (e.g. an autoencoder link needs a model with a codec).
-    for a in 0..scenario.agents.len() {
+    // The agents load the same file; what can fail only for them is an
+    // autoencoder link on a model without a codec, checked here once.
+    if let Some(a) = (0..scenario.agents.len()).find(|&a| agent::encoder::link_autoencodes(&scenario, a)) {
         agent::encoder::AgentEncoder::load(&scenario, a, &crate::processes::agent::weights_of(&scenario))?;
     }
     std::fs::create_dir_all(&args.out)

@@ -103,14 +103,7 @@ pub fn resolve_init(arch: &str, given: Option<&str>, scenario: &Path) -> Option<
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
         None if arch == "single_lidar" => None,
-        None => {
-            let own = PathBuf::from(format!("models/{}/single_lidar.safetensors", family(scenario)));
-            Some(if own.exists() {
-                own
-            } else {
-                PathBuf::from("models/single_lidar.safetensors")
-            })
-        }
+        None => Some(perception::zoo::default_weights("single_lidar", &family(scenario))),
     }
 }
 
