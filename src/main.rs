@@ -179,7 +179,7 @@ enum Command {
         /// Override for every point.
         #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
         overrides: Vec<String>,
-        /// Transport between the processes: iceoryx2 or zenoh.
+        /// Transport between the processes: iceoryx2, zenoh (network) or zenoh-shm.
         #[arg(long, default_value = "iceoryx2")]
         transport: String,
         /// Output directory (one run directory per point inside).
@@ -286,7 +286,7 @@ enum Command {
         /// Override a scenario field, e.g. --set channel.default.rate_mbps=6.
         #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
         overrides: Vec<String>,
-        /// Transport between the processes: iceoryx2 (shared memory) or zenoh.
+        /// Transport between the processes: iceoryx2 (shared memory), zenoh (network) or zenoh-shm (zenoh with shared memory on one host).
         #[arg(long, default_value = "iceoryx2")]
         transport: String,
         /// virtual (frames ticked by the orchestrator, reproducible) or realtime.

@@ -20,7 +20,7 @@ pub fn max_payload_bytes(scenario: &Scenario, agent: usize) -> usize {
     let a = &scenario.agents[agent];
     let cfg =
         perception::config::ModelConfig::by_name(scenario.model.profile.name()).expect("every profile has a config");
-    let shared = scenario.model.shared();
+    let shared = scenario.shared_by(agent);
     let bytes = |k: &PayloadKind| -> usize {
         match k {
             PayloadKind::RawPoints => a
@@ -88,7 +88,7 @@ pub fn fate_topic(scenario: &Scenario, run_id: u64) -> (String, TopicQos) {
 /// Shared memory the whole run reserves: every agent topic, `link` and
 /// `fate`, each subscribers x (buffer + 1) + 1 samples of its largest payload.
 pub fn shm_needed_bytes(scenario: &Scenario, run_id: u64) -> u64 {
-    let reserve = |q: &TopicQos| (q.subscribers * (q.buffer + 1) + 1) as u64 * q.max_payload as u64;
+    let reserve = |q: &TopicQos| q.samples() as u64 * q.max_payload as u64;
     let agents: u64 = (0..scenario.agents.len())
         .map(|a| reserve(&agent_topic(scenario, run_id, a).1))
         .sum();

@@ -106,6 +106,45 @@ fn learned_archs_over_the_wire_score_what_the_single_process_eval_scores() {
 }
 
 #[test]
+fn a_coop_detector_falls_back_to_the_single_agent_weights_when_no_partner_arrives() {
+    let tmp = tempfile::tempdir().unwrap();
+    // 1 MiB maps at the default 27 Mb/s miss the 100 ms deadline every frame.
+    let r = run(
+        &tmp.path().join("fb"),
+        &["model.detector=ptp", r#"model.fallback="single_lidar""#],
+    );
+    assert_eq!(r["ledger"]["per_link"]["rsu"]["late"], 3, "{}", r["ledger"]);
+    assert_eq!(r["detection"]["fallback_frames"], 3);
+    // The ego's points travel over its local link only: nothing more on the air.
+    assert_eq!(r["bytes_on_air"]["per_link"]["vehicle"], 0);
+    let e = eval(&tmp.path().join("eval_single"), "single_lidar", None);
+    assert_eq!(r["detection"]["ap"]["ap50"], e["ap"]["ap50"]);
+    assert_eq!(r["detection"]["ap"]["ap70"], e["ap"]["ap70"]);
+    // Where the maps arrive, the fallback stays out of the way.
+    let fast = run(
+        &tmp.path().join("fast"),
+        &[
+            "model.detector=ptp",
+            r#"model.fallback="single_lidar""#,
+            "channel.default.rate_mbps=2000",
+        ],
+    );
+    assert_eq!(fast["detection"]["fallback_frames"], 0);
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "model.detector=late",
+        "--set",
+        r#"model.fallback="single_lidar""#,
+        "--out",
+        tmp.path().join("bad").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("model.fallback"), "{}", stderr(&o));
+}
+
+#[test]
 fn an_autoencoder_link_without_a_trained_codec_is_one_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
     let o = v2x(&[

@@ -169,7 +169,7 @@ fn bad_run_arguments_fail_with_one_clear_line() {
     assert_eq!(o.status.code(), Some(1));
     assert_eq!(
         stderr(&o).trim(),
-        "error: unknown transport 'carrier-pigeon': expected iceoryx2 or zenoh"
+        "error: unknown transport 'carrier-pigeon': expected iceoryx2, zenoh or zenoh-shm"
     );
     let o = v2x(&[
         "run",
@@ -266,7 +266,7 @@ fn replaying_recorded_payloads_reproduces_the_run() {
 fn zenoh_carries_the_same_bytes_and_gives_the_same_report() {
     let tmp = tempfile::tempdir().unwrap();
     let mut reports = Vec::new();
-    for transport in ["iceoryx2", "zenoh"] {
+    for transport in ["iceoryx2", "zenoh", "zenoh-shm"] {
         let out = tmp.path().join(transport);
         let o = v2x(&[
             "run",
@@ -285,10 +285,9 @@ fn zenoh_carries_the_same_bytes_and_gives_the_same_report() {
         reports.push(r);
     }
     assert_eq!(reports[0]["ledger"]["total"], 32);
-    assert_eq!(
-        reports[0], reports[1],
-        "the transport changes nothing the link model sees"
-    );
+    for r in &reports[1..] {
+        assert_eq!(&reports[0], r, "the transport changes nothing the link model sees");
+    }
 }
 
 #[test]

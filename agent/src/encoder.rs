@@ -57,7 +57,7 @@ impl AgentEncoder {
     /// The model stage of `agent` when the scenario's payloads need one
     /// (`None` otherwise), loaded from `weights`.
     pub fn load(scenario: &Scenario, agent: usize, weights: &Path) -> Result<Option<AgentEncoder>, EncoderError> {
-        let share = scenario.model.shared();
+        let share = scenario.shared_by(agent);
         if !share.iter().any(|k| k.needs_model()) {
             return Ok(None);
         }

@@ -8,7 +8,10 @@
 //! - `late`: every sender's own boxes, merged in the ego frame.
 //! - learned archs: every sender's level-0 map (decoded by the model's
 //!   autoencoder when the link used it) and camera features with the
-//!   header's calibration, fused as `CoopDetector::forward` does.
+//!   header's calibration, fused as `CoopDetector::forward` does. With
+//!   `model.fallback = "single_lidar"`, a frame on which no partner's payload
+//!   arrived in time runs the single-agent weights on the ego's own points
+//!   instead (counted in [`FrameDetector::fallback_frames`]).
 
 use crate::received::{FeatureMap, Received};
 use candle_core::{Device, Tensor};
@@ -52,6 +55,9 @@ pub enum DetectionError {
 pub struct FrameDetector {
     arch: DetectorArch,
     model: Model,
+    /// Stands in for a cooperative model when no partner arrived.
+    fallback: Option<perception::detector::LidarDetector>,
+    fallback_frames: usize,
     sim: Simulator,
     ego: usize,
     names: Vec<String>,
@@ -95,9 +101,31 @@ impl FrameDetector {
                 expected,
             });
         }
+        let fallback = match scenario.model.fallback {
+            None => None,
+            Some(f) => {
+                let path = scenario
+                    .model
+                    .fallback_weights
+                    .as_ref()
+                    .map_or_else(|| weights_default.to_path_buf(), PathBuf::from);
+                let d = perception::detector::LidarDetector::load(&path, f.name())
+                    .map_err(|source| DetectionError::Weights { path, source })?;
+                if d.cfg.grid != model.cfg().grid {
+                    return Err(DetectionError::Payload {
+                        sender: "model.fallback_weights".into(),
+                        message: "the fallback's BEV grid differs from the detector's: both must score the same area"
+                            .into(),
+                    });
+                }
+                Some(d)
+            }
+        };
         Ok(Some(FrameDetector {
             arch: scenario.model.detector,
             model,
+            fallback,
+            fallback_frames: 0,
             sim: Simulator::new(scenario),
             ego: scenario.ego_index(),
             names: scenario.agents.iter().map(|a| a.name.clone()).collect(),
@@ -207,6 +235,18 @@ impl FrameDetector {
                 let refs: Vec<(&AgentSample, Vec<Detection>)> = agents.iter().map(|(a, b)| (a, b.clone())).collect();
                 perception::coop::merge_boxes(&d.cfg, &ego_s, &refs)
             }
+            (Some(e), Model::Coop(_))
+                if self.fallback.is_some()
+                    && !others().any(|r| r.bev_features.is_some() || r.camera_features.is_some()) =>
+            {
+                // No partner's payload arrived: the single-agent weights on the ego's points.
+                self.fallback_frames += 1;
+                let fallback = self.fallback.as_ref().expect("checked in the guard");
+                match &e.points {
+                    Some(p) => fallback.detect(&[p])?.remove(0),
+                    None => Vec::new(),
+                }
+            }
             (Some(e), Model::Coop(m)) => {
                 let ego_s = self.as_agent(e);
                 let mut inputs = vec![self.coop_input(m, e, &ego_s)?];
@@ -241,5 +281,10 @@ impl FrameDetector {
 
     pub fn arch(&self) -> &'static str {
         self.arch.name()
+    }
+
+    /// Frames on which the fallback detector stood in (no partner arrived).
+    pub fn fallback_frames(&self) -> usize {
+        self.fallback_frames
     }
 }

@@ -1,7 +1,7 @@
 //! `v2x bench transport` and `v2x bench codec`.
 //!
 //! transport: cross-process publish -> receive latency by payload size for
-//! iceoryx2 and zenoh (loopback TCP), twice: from just before `publish_with`
+//! iceoryx2, zenoh (loopback TCP) and zenoh with shared memory, twice: from just before `publish_with`
 //! (loan, zero, fill, seal, send) and "transport only" from just after the
 //! seal (`publish_stamped`), each to the receiver's callback holding the
 //! message; with `memcpy` of the same size and our own per-message O(n) work
@@ -80,15 +80,28 @@ pub fn peer(transport: &str, run_id: u64, size: usize, count: usize, listen: Opt
     Ok(())
 }
 
-fn run_pair(transport: &str, size: usize, count: usize, transport_only: bool) -> Result<Value> {
+/// What a benchmark message's clock covers.
+#[derive(Clone, Copy, PartialEq)]
+enum Timed {
+    /// Loan, zero, fill, seal, send: the whole publish path.
+    Full,
+    /// From just after the seal: the transport alone.
+    TransportOnly,
+    /// The transport alone, after the producer zeroed and hashed `usize`
+    /// bytes of its own memory: every size then starts from the cache state
+    /// an 8 MB message leaves, which isolates the transport's own size
+    /// dependence from the producer's memory traffic.
+    TransportOnlyAfterWork(usize),
+}
+
+fn run_pair(transport: &str, size: usize, count: usize, timed: Timed) -> Result<Value> {
     let kind = TransportKind::parse(transport).map_err(anyhow::Error::msg)?;
     let run_id = unix_ns() ^ size as u64;
-    let ep = match kind {
-        TransportKind::Zenoh => {
-            let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-            Some(format!("tcp/127.0.0.1:{port}"))
-        }
-        TransportKind::Iceoryx2 => None,
+    let ep = if kind.is_zenoh() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        Some(format!("tcp/127.0.0.1:{port}"))
+    } else {
+        None
     };
     let exe = std::env::current_exe()?;
     let mut args = vec![
@@ -124,22 +137,34 @@ fn run_pair(transport: &str, size: usize, count: usize, transport_only: bool) ->
         max_payload: size.max(1),
     };
     let mut publisher = node.publisher(&topic_name(run_id, "bench/ping"), qos)?;
-    std::thread::sleep(if kind == TransportKind::Zenoh {
+    std::thread::sleep(if kind.is_zenoh() {
         Duration::from_millis(1500)
     } else {
         Duration::from_millis(100)
     });
     let header = Header::new(run_id, 0, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    let mut scratch = match timed {
+        Timed::TransportOnlyAfterWork(bytes) => vec![0u8; bytes],
+        _ => Vec::new(),
+    };
     for _ in 0..count {
-        if transport_only {
-            // Stamp after the message is prepared and sealed: the transport alone.
-            let stamp = &mut |p: &mut [u8]| p[..8].copy_from_slice(&unix_ns().to_le_bytes());
-            publisher.publish_stamped(header, size.max(8), &mut |_| {}, stamp)?;
-        } else {
-            let stamp = unix_ns();
-            publisher.publish_with(header, size.max(8), &mut |p| {
-                p[..8].copy_from_slice(&stamp.to_le_bytes())
-            })?;
+        // Stamp after the message is prepared and sealed: the transport alone.
+        let stamp = &mut |p: &mut [u8]| p[..8].copy_from_slice(&unix_ns().to_le_bytes());
+        match timed {
+            Timed::Full => {
+                let stamp = unix_ns();
+                publisher.publish_with(header, size.max(8), &mut |p| {
+                    p[..8].copy_from_slice(&stamp.to_le_bytes())
+                })?;
+            }
+            Timed::TransportOnly => publisher.publish_stamped(header, size.max(8), &mut |_| {}, stamp)?,
+            Timed::TransportOnlyAfterWork(_) => {
+                let work = &mut |_: &mut [u8]| {
+                    scratch.iter_mut().for_each(|b| *b = 0);
+                    std::hint::black_box(xxhash_rust::xxh3::xxh3_64(&scratch));
+                };
+                publisher.publish_stamped(header, size.max(8), work, stamp)?
+            }
         }
         // Keep messages apart so each measures latency, not queueing.
         std::thread::sleep(Duration::from_millis(if size >= 1 << 20 { 20 } else { 2 }));
@@ -152,6 +177,9 @@ fn run_pair(transport: &str, size: usize, count: usize, transport_only: bool) ->
     if !status.success() {
         bail!("bench peer ({transport}, {size} B) failed: {status}");
     }
+    drop(publisher);
+    drop(node);
+    wire::transport::remove_shm_leftovers("v2x-bench")?;
     Ok(summary(lat))
 }
 
@@ -191,10 +219,13 @@ pub fn transport(count: usize) -> Result<Value> {
     for size in SIZES {
         let n = if size >= 1 << 20 { count.min(100) } else { count };
         let mut row = json!({ "size_bytes": size, "local": local_costs(size, 30) });
-        for t in ["iceoryx2", "zenoh"] {
-            row[t] = run_pair(t, size, n, false)?;
-            row[format!("{t}_transport_only")] = run_pair(t, size, n, true)?;
+        for t in ["iceoryx2", "zenoh", "zenoh-shm"] {
+            row[t] = run_pair(t, size, n, Timed::Full)?;
+            row[format!("{t}_transport_only")] = run_pair(t, size, n, Timed::TransportOnly)?;
         }
+        let largest = SIZES[SIZES.len() - 1];
+        row["iceoryx2_transport_only_after_8mb_work"] =
+            run_pair("iceoryx2", size, n, Timed::TransportOnlyAfterWork(largest))?;
         eprintln!("{row}");
         rows.push(row);
     }

@@ -213,6 +213,13 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         let w = perception::zoo::default_weights(scenario.model.detector.name(), &fam);
         scenario.model.weights = Some(w.to_string_lossy().into_owned());
     }
+    if let Some(f) = scenario.model.fallback
+        && scenario.model.fallback_weights.is_none()
+    {
+        let fam = crate::commands::train::family(&args.scenario);
+        let w = perception::zoo::default_weights(f.name(), &fam);
+        scenario.model.fallback_weights = Some(w.to_string_lossy().into_owned());
+    }
     let kill = match &args.kill_agent {
         None => None,
         Some(spec) => {
@@ -251,9 +258,9 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
             .as_nanos() as u64;
         t ^ ((std::process::id() as u64) << 32)
     };
-    // Creating a node removes shared-memory leftovers of crashed runs.
-    drop(wire::transport::iox::IoxNode::new("v2x-run")?);
-    if transport == wire::transport::TransportKind::Iceoryx2
+    // Shared-memory leftovers of crashed runs go first.
+    wire::transport::remove_shm_leftovers("v2x-run")?;
+    if transport.uses_shm()
         && let Some(free) = crate::topology::shm_available_bytes()
     {
         crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
@@ -276,7 +283,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     // zenoh: the fusion server listens, the channel connects to it and
     // listens for the agents, which connect to the channel.
     let (mut fusion_args, mut channel_args, mut agent_extra) = (common.clone(), common.clone(), Vec::new());
-    if transport == wire::transport::TransportKind::Zenoh {
+    if transport.is_zenoh() {
         let fusion_ep = free_endpoint()?;
         let channel_ep = match &args.listen {
             Some(ep) => ep.clone(),
@@ -314,7 +321,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
             &log,
         )?);
     }
-    let settle = if transport == wire::transport::TransportKind::Zenoh {
+    let settle = if transport.is_zenoh() {
         ZENOH_SETTLE
     } else {
         Duration::ZERO
@@ -336,8 +343,8 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     for a in &mut agents {
         statuses.push((a.name.clone(), a.close_and_wait(Duration::from_secs(10))));
     }
-    // A fresh node cleans up what killed children left in shared memory.
-    drop(wire::transport::iox::IoxNode::new("v2x-run")?);
+    // What killed (or exited) children left in shared memory goes too.
+    wire::transport::remove_shm_leftovers("v2x-run")?;
     let driven = result?;
     let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
     let report = build_report(&scenario, transport.name(), mode, &driven, &names)?;
@@ -724,7 +731,7 @@ fn build_report(
         "frames_assembled": d.fusion_report["frames_assembled"],
         "detection": match &d.fusion_report["detection"] {
             Value::Null => Value::Null,
-            v => json!({"arch": v["arch"], "ap": v["ap"], "undecodable": v["undecodable"]}),
+            v => json!({"arch": v["arch"], "ap": v["ap"], "undecodable": v["undecodable"], "fallback_frames": v["fallback_frames"]}),
         },
         "agents_down": d.down.iter().map(|(i, f, status)| json!({"agent": names[*i], "from_frame": f, "reason": "sender down", "status": status})).collect::<Vec<_>>(),
         "interrupted": d.interrupted,

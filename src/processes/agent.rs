@@ -79,7 +79,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     } else {
         sim::capture::SensorSelection::LIDAR_ONLY
     };
-    let share = cfg.scenario.model.shared();
+    let share = cfg.scenario.shared_by(cfg.agent);
     send_line(
         output,
         &Event::Ready {

@@ -81,7 +81,11 @@ impl Channel {
         Ok(())
     }
 
-    /// Publishes what is left and reports the totals.
+    /// Publishes what is left and reports the totals. The process then stays
+    /// up until the orchestrator closes its stdin, which it does after the
+    /// fusion server has reported: a publisher that exits right after its
+    /// last send can take undelivered messages with it (zenoh's unflushed
+    /// batches, the shared-memory pool a zenoh-shm receiver has yet to map).
     fn finish<W: Write + ?Sized>(&mut self, output: &mut W) -> Result<(), ProcessError> {
         self.publish_outputs()?;
         send_line(
@@ -162,7 +166,10 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                 }
             }
         });
-        realtime_loop(scenario, &mut ch, &rx, output)
+        realtime_loop(scenario, &mut ch, &rx, output)?;
+        // Stay up until the orchestrator closes stdin (see `Channel::finish`).
+        while rx.recv().is_ok() {}
+        Ok(())
     } else {
         virtual_loop(scenario, &mut ch, input, output)
     }
@@ -208,7 +215,10 @@ fn virtual_loop<R: BufRead + ?Sized, W: Write + ?Sized>(
             }
             Command::Finish { .. } => {
                 ch.emulator.drain();
-                return ch.finish(output);
+                ch.finish(output)?;
+                // Stay up until the orchestrator closes stdin (see `Channel::finish`).
+                while read_line::<Command, _>(input)?.is_some() {}
+                return Ok(());
             }
             other => {
                 return Err(ProcessError::Protocol(format!(

@@ -267,7 +267,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                     let detection = st
                         .detector
                         .as_ref()
-                        .map(|d| serde_json::json!({"arch": d.arch(), "ap": d.evaluation(), "frames": d.frames(), "undecodable": st.undecodable}));
+                        .map(|d| serde_json::json!({"arch": d.arch(), "ap": d.evaluation(), "frames": d.frames(), "undecodable": st.undecodable, "fallback_frames": d.fallback_frames()}));
                     let report = serde_json::json!({
                         "detection": detection,
                         "ledger": st.ledger.summary(&names),

@@ -14,7 +14,7 @@ pub struct ProcessArgs {
     /// Run id (hex), namespacing every topic of this run.
     #[arg(long, value_parser = parse_hex)]
     pub run_id: u64,
-    /// Transport backend: iceoryx2 or zenoh.
+    /// Transport backend: iceoryx2, zenoh or zenoh-shm.
     #[arg(long, default_value = "iceoryx2")]
     pub transport: String,
     /// zenoh: endpoints to listen on (e.g. tcp/0.0.0.0:7447).

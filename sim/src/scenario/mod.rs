@@ -292,4 +292,27 @@ mod tests {
             .is_ok()
         );
     }
+
+    #[test]
+    fn a_fallback_adds_the_egos_points_and_only_stands_in_for_learned_coop_detectors() {
+        use super::PayloadKind;
+        let s = parse(MINIMAL, &["model.detector=ptp", r#"model.fallback="single_lidar""#]).unwrap();
+        let ego = s.ego_index();
+        let partner = (ego + 1) % s.agents.len();
+        assert_eq!(s.shared_by(ego), vec![PayloadKind::BevFeatures, PayloadKind::RawPoints]);
+        assert_eq!(s.shared_by(partner), vec![PayloadKind::BevFeatures]);
+        // Without a fallback every agent sends the same.
+        let plain = parse(MINIMAL, &["model.detector=ptp"]).unwrap();
+        assert_eq!(plain.shared_by(ego), plain.shared_by(partner));
+        let err = parse(MINIMAL, &["model.detector=ptp", r#"model.fallback="early""#]).unwrap_err();
+        assert!(
+            err.contains("model.fallback = early") && err.contains("only single_lidar"),
+            "{err}"
+        );
+        let err = parse(MINIMAL, &["model.detector=late", r#"model.fallback="single_lidar""#]).unwrap_err();
+        assert!(
+            err.contains("model.fallback = single_lidar") && err.contains("model.detector = \"late\""),
+            "{err}"
+        );
+    }
 }

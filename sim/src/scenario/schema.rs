@@ -328,6 +328,18 @@ pub struct ModelConfig {
     /// scenario family, models/<family>/<arch>.safetensors, else models/<arch>.safetensors).
     #[serde(default)]
     pub weights: Option<String>,
+    /// What the fusion server detects with on a frame where no partner's
+    /// payload arrived in time for a cooperative learned detector: only
+    /// `single_lidar` (the ego's own points, which the ego then also sends
+    /// over its local link, never on the air). Without it such a frame runs
+    /// the cooperative model on the ego alone, which scores below a
+    /// single-agent model (it was trained with partners).
+    #[serde(default)]
+    pub fallback: Option<DetectorArch>,
+    /// Weight file of the fallback (default: the scenario family's shipped
+    /// single_lidar weights).
+    #[serde(default)]
+    pub fallback_weights: Option<String>,
 }
 
 impl ModelConfig {
@@ -343,6 +355,16 @@ impl ModelConfig {
 }
 
 impl Scenario {
+    /// The payloads agent `agent` sends: [`ModelConfig::shared`], plus the
+    /// raw points of the ego when a fallback detector runs on them.
+    pub fn shared_by(&self, agent: usize) -> Vec<PayloadKind> {
+        let mut kinds = self.model.shared();
+        if self.model.fallback.is_some() && agent == self.ego_index() && !kinds.contains(&PayloadKind::RawPoints) {
+            kinds.push(PayloadKind::RawPoints);
+        }
+        kinds
+    }
+
     /// Index of the ego agent (validation guarantees exactly one).
     pub fn ego_index(&self) -> usize {
         self.agents.iter().position(|a| a.ego).unwrap_or(0)

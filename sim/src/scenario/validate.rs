@@ -160,6 +160,28 @@ pub fn validate(s: &Scenario) -> Check {
             ),
         ));
     }
+    if let Some(f) = s.model.fallback {
+        if f != DetectorArch::SingleLidar {
+            return Err(fail(
+                "model.fallback",
+                f.name(),
+                "only single_lidar can stand in for a cooperative detector (it runs on the ego's own points)",
+            ));
+        }
+        if !matches!(
+            s.model.detector,
+            DetectorArch::PyramidLidar | DetectorArch::Ptp | DetectorArch::Coscoco | DetectorArch::Prgaf
+        ) {
+            return Err(fail(
+                "model.fallback",
+                f.name(),
+                format!(
+                    "applies to the learned cooperative detectors (pyramid_lidar, ptp, coscoco, prgaf); model.detector = \"{}\" already detects from the ego alone when no partner arrives",
+                    s.model.detector.name()
+                ),
+            ));
+        }
+    }
     validate_channel(s)
 }
 

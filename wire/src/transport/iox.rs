@@ -45,6 +45,14 @@ pub struct TopicQos {
     pub max_payload: usize,
 }
 
+impl TopicQos {
+    /// Samples a publisher keeps in shared memory: subscribers x (buffer +
+    /// borrowed) + one loaned.
+    pub fn samples(&self) -> usize {
+        self.subscribers * (self.buffer + 1) + 1
+    }
+}
+
 /// One iceoryx2 node per process. Creating it also removes the shared-memory
 /// leftovers of nodes of crashed processes (iceoryx2's dead-node cleanup).
 pub struct IoxNode {
@@ -200,7 +208,7 @@ impl Publisher for IoxPublisher {
     /// subscribers x (buffer + borrowed) + loaned samples, each of the
     /// expected largest payload.
     fn reserved_bytes(&self) -> u64 {
-        (self.qos.subscribers * (self.qos.buffer + 1) + 1) as u64 * self.qos.max_payload as u64
+        self.qos.samples() as u64 * self.qos.max_payload as u64
     }
 
     fn publish_stamped(

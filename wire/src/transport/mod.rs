@@ -5,7 +5,10 @@
 //!   receiver is woken by an event service through a WaitSet and reads the
 //!   sample in place.
 //! - [`zenoh_peer`]: zenoh in peer mode with explicit endpoints, for runs
-//!   across machines; the same header and payload bytes, framed.
+//!   across machines; the same header and payload bytes, framed. Two
+//!   flavours: `zenoh` (every byte through the network stack) and
+//!   `zenoh-shm` (same-host peers read the producer's shared-memory buffer
+//!   in place; other hosts get it over the network).
 //!
 //! Topics are namespaced by run id (`v2x/<run>/<topic>`), so concurrent runs
 //! and tests never see each other's messages.
@@ -46,7 +49,10 @@ pub enum TransportError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TransportKind {
     Iceoryx2,
+    /// zenoh over the network only (TCP, also on loopback).
     Zenoh,
+    /// zenoh with shared memory between peers of one host.
+    ZenohShm,
 }
 
 impl TransportKind {
@@ -55,7 +61,10 @@ impl TransportKind {
         match s {
             "iceoryx2" => Ok(TransportKind::Iceoryx2),
             "zenoh" => Ok(TransportKind::Zenoh),
-            other => Err(format!("unknown transport '{other}': expected iceoryx2 or zenoh")),
+            "zenoh-shm" => Ok(TransportKind::ZenohShm),
+            other => Err(format!(
+                "unknown transport '{other}': expected iceoryx2, zenoh or zenoh-shm"
+            )),
         }
     }
 
@@ -63,8 +72,29 @@ impl TransportKind {
         match self {
             TransportKind::Iceoryx2 => "iceoryx2",
             TransportKind::Zenoh => "zenoh",
+            TransportKind::ZenohShm => "zenoh-shm",
         }
     }
+
+    /// Whether processes find each other through zenoh endpoints.
+    pub fn is_zenoh(self) -> bool {
+        matches!(self, TransportKind::Zenoh | TransportKind::ZenohShm)
+    }
+
+    /// Whether publishers reserve shared memory (and /dev/shm must hold it).
+    pub fn uses_shm(self) -> bool {
+        matches!(self, TransportKind::Iceoryx2 | TransportKind::ZenohShm)
+    }
+}
+
+/// Removes shared-memory files that processes of earlier runs left behind
+/// (crashed, killed, or zenoh's, whose files outlive a clean exit): iceoryx2's
+/// dead-node cleanup runs when a node is created, zenoh's orphan cleanup
+/// removes `/dev/shm/*.zenoh` segments no live process holds.
+pub fn remove_shm_leftovers(name: &str) -> Result<(), TransportError> {
+    drop(iox::IoxNode::new(name)?);
+    zenoh::shm::cleanup_orphaned_shm_segments();
+    Ok(())
 }
 
 /// The full name of `topic` in run `run_id`.
@@ -139,7 +169,8 @@ impl Node {
     pub fn open(kind: TransportKind, name: &str, endpoints: &zenoh_peer::Endpoints) -> Result<Node, TransportError> {
         Ok(match kind {
             TransportKind::Iceoryx2 => Node::Iceoryx2(iox::IoxNode::new(name)?),
-            TransportKind::Zenoh => Node::Zenoh(zenoh_peer::ZenohSession::open(endpoints)?),
+            TransportKind::Zenoh => Node::Zenoh(zenoh_peer::ZenohSession::open(endpoints, false)?),
+            TransportKind::ZenohShm => Node::Zenoh(zenoh_peer::ZenohSession::open(endpoints, true)?),
         })
     }
 
@@ -147,7 +178,7 @@ impl Node {
     pub fn publisher(&self, topic: &str, qos: iox::TopicQos) -> Result<Box<dyn Publisher>, TransportError> {
         Ok(match self {
             Node::Iceoryx2(n) => Box::new(n.publisher(topic, qos)?),
-            Node::Zenoh(s) => Box::new(s.publisher(topic)?),
+            Node::Zenoh(s) => Box::new(s.publisher(topic, qos.max_payload, qos.samples())?),
         })
     }
 

@@ -6,15 +6,29 @@
 //! Publications use blocking congestion control (a slow receiver slows the
 //! sender rather than losing data, as with iceoryx2) and subscribers a FIFO
 //! channel.
+//!
+//! Two flavours ([`ZenohSession::open`]'s `shm`):
+//! - network (`zenoh`): shared memory off in the session, every byte goes
+//!   through the link (TCP on loopback or between machines);
+//! - shared memory (`zenoh-shm`): each publisher owns a POSIX shared-memory
+//!   pool; the producer writes the framed message straight into a buffer of
+//!   that pool and zenoh hands peers on the same host a reference to it,
+//!   which they read in place. Peers on other hosts (or without shared
+//!   memory) get the same bytes over the network, so one scenario runs on
+//!   one machine or several unchanged.
 
 use super::{Publisher, Subscriber, TransportError};
 use crate::header::{HEADER_BYTES, Header};
 use crate::message::{decode_frame, seal};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
+use zenoh::shm::{
+    Defragment, GarbageCollect, PosixShmProviderBackend, ShmProvider, ShmProviderBuilder, ZAllocError,
+    ZLayoutAllocError,
+};
 
 const BACKEND: &str = "zenoh";
 
@@ -37,12 +51,14 @@ pub struct Endpoints {
 /// One zenoh session per process.
 pub struct ZenohSession {
     session: zenoh::Session,
+    shm: bool,
 }
 
 impl ZenohSession {
-    /// Opens a peer session on exactly these endpoints. An endpoint to
-    /// connect to that does not answer within 5 s is an error.
-    pub fn open(endpoints: &Endpoints) -> Result<ZenohSession, TransportError> {
+    /// Opens a peer session on exactly these endpoints, with shared memory
+    /// (`shm`) or without. An endpoint to connect to that does not answer
+    /// within 5 s is an error.
+    pub fn open(endpoints: &Endpoints, shm: bool) -> Result<ZenohSession, TransportError> {
         let mut c = zenoh::Config::default();
         let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
         let describe = format!("listen {:?} connect {:?}", endpoints.listen, endpoints.connect);
@@ -54,24 +70,44 @@ impl ZenohSession {
         set("connect/exit_on_failure", "true")?;
         set("scouting/multicast/enabled", "false")?;
         set("scouting/gossip/enabled", "false")?;
+        // Without shm, zenoh must not move large payloads through shared
+        // memory behind our back: the network flavour measures the network.
+        set("transport/shared_memory/enabled", if shm { "true" } else { "false" })?;
+        if shm {
+            set("transport/shared_memory/mode", r#""init""#)?;
+            set("transport/shared_memory/transport_optimization/enabled", "false")?;
+        }
         let session = zenoh::open(c)
             .wait()
             .map_err(|e| setup_err("open session", &describe, e))?;
-        Ok(ZenohSession { session })
+        Ok(ZenohSession { session, shm })
     }
 
-    /// A publisher on `topic`.
-    pub fn publisher(&self, topic: &str) -> Result<ZenohPublisher, TransportError> {
+    /// A publisher on `topic`. With shared memory, its pool holds
+    /// `pool_slots` messages of `max_payload` bytes (it grows when a larger
+    /// message comes).
+    pub fn publisher(
+        &self,
+        topic: &str,
+        max_payload: usize,
+        pool_slots: usize,
+    ) -> Result<ZenohPublisher, TransportError> {
         let publisher = self
             .session
             .declare_publisher(topic.to_string())
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(|e| setup_err("declare publisher", topic, e))?;
+        let pool = if self.shm {
+            Some(ShmPool::new(topic, HEADER_BYTES + max_payload, pool_slots.max(1))?)
+        } else {
+            None
+        };
         Ok(ZenohPublisher {
             publisher,
             topic: topic.to_string(),
             buf: Vec::new(),
+            pool,
         })
     }
 
@@ -87,7 +123,112 @@ impl ZenohSession {
                 .map_err(|e| setup_err("declare subscriber", t, e))?;
             subs.push((t.clone(), s));
         }
-        Ok(ZenohSubscriber { subs, next: 0 })
+        Ok(ZenohSubscriber {
+            subs,
+            next: 0,
+            shm_received: 0,
+        })
+    }
+}
+
+/// How long a publisher waits for room in its shared-memory pool (receivers
+/// still holding every buffer) before the send fails.
+const POOL_WAIT: Duration = Duration::from_secs(10);
+
+/// How long a publisher going away waits for receivers to let go of its
+/// buffers: its pool is unlinked when it drops, and a message a receiver has
+/// not yet mapped would be lost.
+const DRAIN_WAIT: Duration = Duration::from_secs(3);
+
+/// A publisher's shared-memory pool: `slots` buffers of `slot_bytes`.
+struct ShmPool {
+    provider: ShmProvider<PosixShmProviderBackend>,
+    /// Bytes free in `provider` when no buffer is in use.
+    capacity: usize,
+    slot_bytes: usize,
+    slots: usize,
+    /// Pools replaced by a larger one; kept until the publisher goes, since
+    /// receivers may still read buffers in them.
+    retired: Vec<ShmProvider<PosixShmProviderBackend>>,
+    retired_bytes: usize,
+}
+
+impl ShmPool {
+    fn provider(topic: &str, bytes: usize) -> Result<ShmProvider<PosixShmProviderBackend>, TransportError> {
+        ShmProviderBuilder::default_backend(bytes)
+            .wait()
+            .map_err(|e| setup_err("create shared-memory pool", topic, e))
+    }
+
+    fn new(topic: &str, slot_bytes: usize, slots: usize) -> Result<ShmPool, TransportError> {
+        let provider = ShmPool::provider(topic, slot_bytes * slots)?;
+        Ok(ShmPool {
+            capacity: provider.available(),
+            provider,
+            slot_bytes,
+            slots,
+            retired: Vec::new(),
+            retired_bytes: 0,
+        })
+    }
+
+    /// Shared memory this pool (and the pools it replaced) reserve, bytes.
+    fn reserved_bytes(&self) -> u64 {
+        (self.slot_bytes * self.slots + self.retired_bytes) as u64
+    }
+
+    /// A zeroed buffer of `len` bytes in shared memory, waiting up to
+    /// [`POOL_WAIT`] for receivers to release buffers.
+    fn buffer(&mut self, topic: &str, len: usize) -> Result<zenoh::shm::ZShmMut, TransportError> {
+        if len > self.slot_bytes {
+            let slot_bytes = len.next_power_of_two();
+            let grown = ShmPool::provider(topic, slot_bytes * self.slots)?;
+            self.capacity = grown.available();
+            let old = std::mem::replace(&mut self.provider, grown);
+            self.retired.push(old);
+            self.retired_bytes += self.slot_bytes * self.slots;
+            self.slot_bytes = slot_bytes;
+        }
+        let full = |e: &dyn std::fmt::Display| TransportError::Send {
+            backend: BACKEND,
+            topic: topic.to_string(),
+            message: format!("shared-memory pool of {} x {} B: {e}", self.slots, self.slot_bytes),
+        };
+        let deadline = Instant::now() + POOL_WAIT;
+        loop {
+            match self
+                .provider
+                .alloc(len.max(1))
+                .with_policy::<Defragment<GarbageCollect>>()
+                .wait()
+            {
+                Ok(mut buf) => {
+                    buf.fill(0);
+                    return Ok(buf);
+                }
+                Err(ZLayoutAllocError::Alloc(ZAllocError::OutOfMemory | ZAllocError::NeedDefragment))
+                    if Instant::now() < deadline =>
+                {
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+                Err(e) => return Err(full(&e)),
+            }
+        }
+    }
+}
+
+impl Drop for ShmPool {
+    /// Waits (up to [`DRAIN_WAIT`]) until receivers have released every
+    /// buffer of the current pool, so the last messages are not lost.
+    fn drop(&mut self) {
+        let deadline = Instant::now() + DRAIN_WAIT;
+        while Instant::now() < deadline {
+            self.provider.garbage_collect();
+            if self.provider.available() >= self.capacity {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 }
 
@@ -95,51 +236,90 @@ impl ZenohSession {
 pub struct ZenohPublisher {
     publisher: zenoh::pubsub::Publisher<'static>,
     topic: String,
+    /// The network flavour's frame buffer, reused between messages.
     buf: Vec<u8>,
+    /// The shared-memory flavour's pool.
+    pool: Option<ShmPool>,
+}
+
+/// Writes one framed message into `frame` (zeroed, header + payload bytes):
+/// the producer fills the payload, the header is sealed over it.
+fn write_frame(
+    frame: &mut [u8],
+    mut header: Header,
+    fill: &mut dyn FnMut(&mut [u8]),
+    after_seal: &mut dyn FnMut(&mut [u8]),
+) {
+    let (head, payload) = frame.split_at_mut(HEADER_BYTES);
+    fill(payload);
+    header.payload_len = payload.len() as u64;
+    seal(&mut header, payload);
+    head.copy_from_slice(&header.to_bytes());
+    after_seal(payload);
 }
 
 impl Publisher for ZenohPublisher {
     fn publish_stamped(
         &mut self,
-        mut header: Header,
+        header: Header,
         payload_len: usize,
         fill: &mut dyn FnMut(&mut [u8]),
         after_seal: &mut dyn FnMut(&mut [u8]),
     ) -> Result<(), TransportError> {
-        self.buf.clear();
-        self.buf.resize(HEADER_BYTES + payload_len, 0);
-        let (head, payload) = self.buf.split_at_mut(HEADER_BYTES);
-        fill(payload);
-        header.payload_len = payload_len as u64;
-        seal(&mut header, payload);
-        head.copy_from_slice(&header.to_bytes());
-        after_seal(payload);
-        self.publisher
-            .put(self.buf.clone())
-            .wait()
-            .map_err(|e| TransportError::Send {
-                backend: BACKEND,
-                topic: self.topic.clone(),
-                message: e.to_string(),
-            })
+        let bytes: zenoh::bytes::ZBytes = match &mut self.pool {
+            Some(pool) => {
+                // Written in place in shared memory: no copy before the receiver reads it.
+                let mut frame = pool.buffer(&self.topic, HEADER_BYTES + payload_len)?;
+                write_frame(&mut frame[..HEADER_BYTES + payload_len], header, fill, after_seal);
+                frame.into()
+            }
+            None => {
+                self.buf.clear();
+                self.buf.resize(HEADER_BYTES + payload_len, 0);
+                write_frame(&mut self.buf, header, fill, after_seal);
+                // zenoh takes ownership; the next message gets a fresh buffer.
+                std::mem::take(&mut self.buf).into()
+            }
+        };
+        self.publisher.put(bytes).wait().map_err(|e| TransportError::Send {
+            backend: BACKEND,
+            topic: self.topic.clone(),
+            message: e.to_string(),
+        })
+    }
+
+    fn reserved_bytes(&self) -> u64 {
+        self.pool.as_ref().map_or(0, ShmPool::reserved_bytes)
     }
 }
 
 /// Hands a sample's header and payload to `on_message`. Bytes too short to
 /// hold a header come as an invalid (default) header, so the receiver
 /// rejects them rather than losing them.
-fn deliver(sample: &Sample, on_message: &mut dyn FnMut(&Header, &[u8])) {
+/// Returns whether the bytes were read in place in shared memory.
+fn deliver(sample: &Sample, on_message: &mut dyn FnMut(&Header, &[u8])) -> bool {
+    let in_shm = sample.payload().as_shm().is_some();
     let bytes = sample.payload().to_bytes();
     match decode_frame(&bytes) {
         Ok((h, p)) => on_message(&h, p),
         Err(_) => on_message(&Header::default(), &[]),
     }
+    in_shm
 }
 
 /// Receives framed messages from one or more keys.
 pub struct ZenohSubscriber {
     subs: Vec<(String, zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>)>,
     next: usize,
+    shm_received: u64,
+}
+
+impl ZenohSubscriber {
+    /// Messages so far that arrived as a reference to the sender's shared
+    /// memory rather than as bytes over the network.
+    pub fn shm_received(&self) -> u64 {
+        self.shm_received
+    }
 }
 
 impl Subscriber for ZenohSubscriber {
@@ -160,7 +340,7 @@ impl Subscriber for ZenohSubscriber {
                     message: e.to_string(),
                 })?;
                 if let Some(sample) = got {
-                    deliver(&sample, on_message);
+                    self.shm_received += deliver(&sample, on_message) as u64;
                     self.next = (i + 1) % n;
                     return Ok(true);
                 }
@@ -179,7 +359,7 @@ impl Subscriber for ZenohSubscriber {
                     message: e.to_string(),
                 })?;
             if let Some(sample) = got {
-                deliver(&sample, on_message);
+                self.shm_received += deliver(&sample, on_message) as u64;
                 return Ok(true);
             }
         }
@@ -191,27 +371,35 @@ mod tests {
     use super::*;
     use crate::message::validate;
 
-    #[test]
-    fn publish_and_receive_over_loopback_tcp() {
+    /// Sends one 70 KB message from one session to another over loopback
+    /// and returns it with how many messages came through shared memory.
+    fn round_trip(shm: bool) -> (Header, Vec<u8>, u64) {
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .unwrap()
             .local_addr()
             .unwrap()
             .port();
         let ep = format!("tcp/127.0.0.1:{port}");
-        let a = ZenohSession::open(&Endpoints {
-            listen: vec![ep.clone()],
-            connect: vec![],
-        })
+        let a = ZenohSession::open(
+            &Endpoints {
+                listen: vec![ep.clone()],
+                connect: vec![],
+            },
+            shm,
+        )
         .unwrap();
-        let b = ZenohSession::open(&Endpoints {
-            listen: vec![],
-            connect: vec![ep],
-        })
+        let b = ZenohSession::open(
+            &Endpoints {
+                listen: vec![],
+                connect: vec![ep],
+            },
+            shm,
+        )
         .unwrap();
         let topic = super::super::topic_name(port as u64, "unit/zenoh");
         let mut sub = a.subscriber(std::slice::from_ref(&topic)).unwrap();
-        let mut publisher = b.publisher(&topic).unwrap();
+        // A pool smaller than the message: the publisher grows it.
+        let mut publisher = b.publisher(&topic, 1 << 10, 2).unwrap();
         std::thread::sleep(Duration::from_millis(300)); // let the subscription propagate
         let header = Header::new(5, 1, 2, 200_000, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         publisher
@@ -219,12 +407,35 @@ mod tests {
                 p.iter_mut().enumerate().for_each(|(i, b)| *b = (i % 251) as u8)
             })
             .unwrap();
+        if shm {
+            assert_eq!(
+                publisher.reserved_bytes(),
+                2 * (HEADER_BYTES + (1 << 10)) as u64 + 2 * (1 << 17)
+            );
+        } else {
+            assert_eq!(publisher.reserved_bytes(), 0);
+        }
         let (h, p) = sub
             .receive(Duration::from_secs(5))
             .unwrap()
             .expect("message over zenoh");
+        (h, p, sub.shm_received())
+    }
+
+    #[test]
+    fn publish_and_receive_over_loopback_tcp() {
+        let (h, p, in_shm) = round_trip(false);
         validate(&h, &p, Some(5)).unwrap();
         assert_eq!((h.sender, h.frame, p.len(), p[300]), (1, 2, 70_000, (300 % 251) as u8));
+        assert_eq!(in_shm, 0, "the network flavour keeps shared memory off");
+    }
+
+    #[test]
+    fn shared_memory_flavour_hands_over_the_buffer_in_place() {
+        let (h, p, in_shm) = round_trip(true);
+        validate(&h, &p, Some(5)).unwrap();
+        assert_eq!((h.sender, h.frame, p.len(), p[300]), (1, 2, 70_000, (300 % 251) as u8));
+        assert_eq!(in_shm, 1, "same-host peers read the sender's shared memory");
     }
 
     #[test]
@@ -234,10 +445,13 @@ mod tests {
             .local_addr()
             .unwrap()
             .port();
-        let err = ZenohSession::open(&Endpoints {
-            listen: vec![],
-            connect: vec![format!("tcp/127.0.0.1:{port}")],
-        });
+        let err = ZenohSession::open(
+            &Endpoints {
+                listen: vec![],
+                connect: vec![format!("tcp/127.0.0.1:{port}")],
+            },
+            false,
+        );
         assert!(err.is_err(), "nothing listens on port {port}");
     }
 }
