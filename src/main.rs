@@ -103,17 +103,19 @@ enum Command {
     },
     /// Train a detector; writes the weights, a checkpoint, a log and a model card.
     Train {
-        /// Architecture: single_lidar, single_lc, pyramid_lidar, ptp, coscoco, prgaf.
+        /// Architecture: single_lidar, early (the single-agent detector on
+        /// every agent's merged cloud), single_lc, pyramid_lidar, ptp,
+        /// coscoco, prgaf.
         #[arg(long)]
         arch: String,
         /// Start weights: a single_lidar file (a cooperative arch takes its
-        /// encoder and head; single_lidar fine-tunes it) or a trained model of
+        /// encoder and head; single_lidar and early fine-tune it) or a trained model of
         /// the same arch (fine-tuning, e.g. on another family); `none`: from
         /// scratch. Default for cooperative archs: the family's single_lidar,
         /// else models/single_lidar.safetensors.
         #[arg(long)]
         init: Option<String>,
-        /// Cooperative archs: at most K agents per training sample (the ego
+        /// Cooperative archs and early: at most K agents per training sample (the ego
         /// plus partners drawn per step), for large fleets on small machines.
         #[arg(long)]
         max_agents: Option<usize>,

@@ -123,6 +123,69 @@ fn build_train_eval_round_trip_and_bad_weights() {
         assert!(r["ap"]["ap50"].as_f64().unwrap().is_finite());
     }
 
+    // Early fusion trained on the merged clouds, fine-tuned from those weights.
+    let early = p("m/early.safetensors");
+    let o = v2x(&[
+        "train",
+        "--arch",
+        "early",
+        "--init",
+        &weights,
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--profile",
+        "tiny",
+        "--steps",
+        "2",
+        "--batch",
+        "1",
+        "--val-samples",
+        "2",
+        "--data",
+        &p("train"),
+        "--val",
+        &p("val"),
+        "--out",
+        &early,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let card = std::fs::read_to_string(tmp.path().join("m/early.md")).unwrap();
+    assert!(
+        card.contains("early (tiny profile)") && card.contains("merged") && card.contains("fine-tuned from"),
+        "{card}"
+    );
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "early",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--weights",
+        &early,
+        "--frames",
+        "0..2",
+        "--pictures",
+        "0",
+        "--out",
+        &p("early_own"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The file says what it was trained for: single_lidar does not take it.
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "single_lidar",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--weights",
+        &early,
+        "--frames",
+        "0..1",
+        "--out",
+        &out,
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("early"), "{}", stderr(&o));
+
     // Bad input: a missing file, a file of another arch, garbage.
     let bad = |w: &str| {
         v2x(&[

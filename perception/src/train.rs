@@ -113,13 +113,38 @@ pub fn batch_indices(len: usize, batch: usize, seed: u64, step: u64) -> Vec<usiz
     out
 }
 
-/// Runs validation: detection on the first `n` val samples of the ego agent.
-pub fn validate(det: &LidarDetector, val: &Dataset, n: usize) -> Result<Vec<FrameDetections>> {
+/// What a LiDAR-only detector is trained (and validated) on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LidarInput {
+    /// The ego's own cloud: `single_lidar`, also late fusion's per-agent detector.
+    Ego,
+    /// Every LiDAR agent's cloud moved into the ego frame and merged: early
+    /// fusion, trained on what it runs on (denser clouds, an RSU's mounting
+    /// height) instead of reusing single-agent weights.
+    Merged,
+}
+
+impl LidarInput {
+    /// The `arch` metadata of weights trained on this input.
+    pub fn arch(self) -> &'static str {
+        match self {
+            LidarInput::Ego => "single_lidar",
+            LidarInput::Merged => "early",
+        }
+    }
+}
+
+/// Runs validation: detection on the first `n` val samples, on the ego's
+/// cloud or the merged one.
+pub fn validate(det: &LidarDetector, val: &Dataset, n: usize, input: LidarInput) -> Result<Vec<FrameDetections>> {
     let mut frames = Vec::new();
     for i in 0..n.min(val.len()) {
         let s = val.get(i)?;
         let ego = &s.agents[s.ego()];
-        let dets = det.detect(&[&ego.points])?.remove(0);
+        let dets = match input {
+            LidarInput::Ego => det.detect(&[&ego.points])?.remove(0),
+            LidarInput::Merged => crate::coop::early(det, &s)?,
+        };
         frames.push(FrameDetections {
             seed: s.seed,
             frame: s.frame,
@@ -178,11 +203,12 @@ pub struct Trainee<'a> {
     pub only: Option<&'a str>,
 }
 
-/// Trains `det` (whose variables live in `vars`) on `train`, starting from
-/// `resume` when given. Returns the final validation frames.
+/// Trains `det` (whose variables live in `vars`) on `train`'s `input`
+/// clouds, starting from `resume` when given. Returns the final validation
+/// frames.
 #[allow(clippy::too_many_arguments)]
 pub fn train_lidar(
-    arch: &str,
+    input: LidarInput,
     det: &LidarDetector,
     vars: &VarMap,
     train: &Dataset,
@@ -197,15 +223,30 @@ pub fn train_lidar(
         let mut clouds = Vec::with_capacity(idx.len());
         let mut gts: Vec<Vec<Box3>> = Vec::with_capacity(idx.len());
         for (k, &i) in idx.iter().enumerate() {
-            let s = train.get(i)?;
-            let mut ego = s.agents[s.ego()].clone();
+            let mut s = train.get(i)?;
             let aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
-            aug.points(&mut ego.points);
-            for g in &mut ego.gt {
-                g.bbox = aug.bbox(&g.bbox);
+            match input {
+                LidarInput::Ego => {
+                    let mut ego = s.agents[s.ego()].clone();
+                    aug.points(&mut ego.points);
+                    for g in &mut ego.gt {
+                        g.bbox = aug.bbox(&g.bbox);
+                    }
+                    gts.push(train_gt(&ego, &det.cfg.grid));
+                    clouds.push(ego.points);
+                }
+                LidarInput::Merged => {
+                    if let Some(max) = spec.max_agents {
+                        crate::coop_input::keep_agents(&mut s, max, &mut augment_rng(spec.seed ^ 0x5EED_A6E7, step, k));
+                    }
+                    // Augmenting the merged cloud in the ego frame is augmenting every agent alike.
+                    let mut cloud = crate::coop::merged_points(&s);
+                    aug.points(&mut cloud);
+                    let mix = crate::coop_input::SensorMix::FULL;
+                    gts.push(crate::coop_input::coop_train_gt(&s, &mix, false, &aug));
+                    clouds.push(cloud);
+                }
             }
-            gts.push(train_gt(&ego, &det.cfg.grid));
-            clouds.push(ego.points);
         }
         let refs: Vec<&[[f32; 4]]> = clouds.iter().map(|c| c.as_slice()).collect();
         let (loss, parts) = det.loss(&refs, &gts)?;
@@ -215,7 +256,8 @@ pub fn train_lidar(
             aux: Vec::new(),
         })
     };
-    let validate_fn = || validate(det, val, spec.val_samples);
+    let arch = input.arch();
+    let validate_fn = || validate(det, val, spec.val_samples, input);
     let meta = |step: u64| metadata(arch, det, step);
     let t = Trainee {
         vars,

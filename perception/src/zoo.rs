@@ -34,8 +34,9 @@ pub enum Model {
     Coop(Box<CoopDetector>),
 }
 
-/// The trained model an arch runs on: early and late fusion reuse the
-/// single-agent detector (not retrained on merged clouds).
+/// The trained model an arch falls back on: early and late fusion reuse the
+/// single-agent detector (early fusion's own merged-cloud weights come
+/// first where a family has them, see [`default_weights`]).
 pub fn weights_model(arch: &str) -> &str {
     match arch {
         "early" | "late" => "single_lidar",
@@ -46,7 +47,15 @@ pub fn weights_model(arch: &str) -> &str {
 /// The shipped weights of `arch` for a scenario family:
 /// `models/<family>/<model>.safetensors`, or `models/<model>.safetensors`
 /// (the first single_lidar, trained on dair_like) when only that exists.
+/// Early fusion takes `models/<family>/early.safetensors` (trained on
+/// merged clouds) when it exists, else the single-agent detector.
 pub fn default_weights(arch: &str, family: &str) -> PathBuf {
+    if arch == "early" {
+        let own = PathBuf::from(format!("models/{family}/early.safetensors"));
+        if own.exists() {
+            return own;
+        }
+    }
     let m = weights_model(arch);
     let per_family = PathBuf::from(format!("models/{family}/{m}.safetensors"));
     let shared = PathBuf::from(format!("models/{m}.safetensors"));
@@ -62,7 +71,15 @@ impl Model {
     pub fn load(arch: &str, path: &Path) -> Result<Model> {
         Ok(match arch {
             "single_lidar" => Model::SingleLidar(LidarDetector::load(path, "single_lidar")?),
-            "early" => Model::Early(LidarDetector::load(path, "single_lidar")?),
+            "early" => {
+                // Merged-cloud weights, or the single-agent detector on the merged cloud.
+                let file = crate::weights::read(path)?;
+                let trained_as = match file.metadata.get("arch").map(String::as_str) {
+                    Some("early") => "early",
+                    _ => "single_lidar",
+                };
+                Model::Early(LidarDetector::load(path, trained_as)?)
+            }
             "late" => Model::Late(LidarDetector::load(path, "single_lidar")?),
             other => {
                 let a = CoopArch::parse(other).ok_or_else(|| {

@@ -167,7 +167,18 @@ fn checkpoints_resume_exactly() {
     let run = |out: &Path, resume: Option<&Path>, steps: u64| {
         let (vars, det) = detector(&cfg);
         let s = perception::train::TrainSpec { steps, ..spec.clone() };
-        perception::train::train_lidar("single_lidar", &det, &vars, &train, &val, &s, out, resume, |_| {}).unwrap();
+        perception::train::train_lidar(
+            perception::train::LidarInput::Ego,
+            &det,
+            &vars,
+            &train,
+            &val,
+            &s,
+            out,
+            resume,
+            |_| {},
+        )
+        .unwrap();
         perception::weights::read(out).unwrap()
     };
     let straight = run(&tmp.path().join("a.safetensors"), None, 4);

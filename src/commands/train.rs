@@ -13,7 +13,15 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Architectures `v2x train` knows.
-pub const ARCHS: &[&str] = &["single_lidar", "single_lc", "pyramid_lidar", "ptp", "coscoco", "prgaf"];
+pub const ARCHS: &[&str] = &[
+    "single_lidar",
+    "early",
+    "single_lc",
+    "pyramid_lidar",
+    "ptp",
+    "coscoco",
+    "prgaf",
+];
 
 /// The scenario family name: the file stem (e.g. `dair_like`).
 pub fn family(scenario: &Path) -> String {
@@ -104,6 +112,15 @@ pub fn resolve_init(arch: &str, given: Option<&str>, scenario: &Path) -> Option<
         Some(p) => Some(PathBuf::from(p)),
         None if arch == "single_lidar" => None,
         None => Some(perception::zoo::default_weights("single_lidar", &family(scenario))),
+    }
+}
+
+/// What a LiDAR-only arch trains on: early fusion the merged clouds.
+fn lidar_input(arch: &str) -> perception::train::LidarInput {
+    if arch == "early" {
+        perception::train::LidarInput::Merged
+    } else {
+        perception::train::LidarInput::Ego
     }
 }
 
@@ -280,7 +297,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let frames = match &model {
         Model::Lidar(det) => train_lidar(
-            &args.arch,
+            lidar_input(&args.arch),
             det,
             &vars,
             &train_ds,
@@ -352,6 +369,9 @@ fn model_card(
         "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]\n"
     };
     s += match (coop, cams) {
+        (None, _) if args.arch == "early" => {
+            "- input: every agent's cloud moved into the ego frame (its true pose) and merged; training targets: vehicles with >= 1 point of any agent's LiDAR"
+        }
         (None, _) => "- training targets: vehicles with >= 1 point of the ego LiDAR",
         (Some(_), false) => {
             "- training targets: vehicles with >= 1 point of any agent's LiDAR; occupancy targets per agent: boxes its own LiDAR hit"
