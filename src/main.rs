@@ -309,6 +309,11 @@ enum Command {
         /// zenoh: extra endpoints every process connects to.
         #[arg(long)]
         connect: Vec<String>,
+        /// zenoh: start every agent process through this command, e.g.
+        /// "ssh host-b" or "ip netns exec host-b", so agents run on another
+        /// host (they connect to --listen, which must be reachable from there).
+        #[arg(long, value_name = "COMMAND")]
+        agent_launcher: Option<String>,
         /// Output directory for report.json and friends.
         #[arg(long)]
         out: PathBuf,
@@ -579,6 +584,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             kill_agent,
             listen,
             connect,
+            agent_launcher,
             out,
         } => {
             let interrupted = Arc::new(AtomicBool::new(false));
@@ -595,6 +601,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 kill_agent,
                 listen,
                 connect,
+                agent_launcher,
             };
             let outcome = v2x::commands::run::run(&args, interrupted, v2x::commands::run::eprint_line)?;
             println!("report: {}", outcome.report_path.display());

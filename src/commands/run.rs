@@ -62,6 +62,10 @@ pub struct RunArgs {
     pub listen: Option<String>,
     /// zenoh: extra endpoints every process connects to.
     pub connect: Vec<String>,
+    /// zenoh: a command every agent process is started through (`ssh host`,
+    /// `ip netns exec ns`), split on whitespace; the agents then run on
+    /// another host and connect to `listen`.
+    pub agent_launcher: Option<String>,
 }
 
 /// Time the zenoh sessions get to exchange their subscriptions before the
@@ -90,18 +94,30 @@ struct ChildProc {
 }
 
 impl ChildProc {
-    /// Starts `bin`; its stderr goes to `log` (failures also arrive as
-    /// `failed` events, which the orchestrator reports in one line).
-    fn spawn(bin: &Path, name: &str, args: &[String], log: &Path) -> Result<ChildProc> {
+    /// Starts `bin`, through `launcher` (a command and its arguments) when
+    /// given; its stderr goes to `log` (failures also arrive as `failed`
+    /// events, which the orchestrator reports in one line).
+    fn spawn(bin: &Path, name: &str, args: &[String], log: &Path, launcher: &[String]) -> Result<ChildProc> {
         let log_file = std::fs::File::create(log).with_context(|| format!("{}: cannot create log", log.display()))?;
-        let mut child = Proc::new(bin)
+        let mut command = match launcher.split_first() {
+            None => Proc::new(bin),
+            Some((program, rest)) => {
+                let mut c = Proc::new(program);
+                c.args(rest).arg(bin);
+                c
+            }
+        };
+        let mut child = command
             .args(args)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::from(log_file))
             .process_group(0)
             .spawn()
-            .with_context(|| format!("cannot start {}", bin.display()))?;
+            .with_context(|| match launcher.first() {
+                None => format!("cannot start {}", bin.display()),
+                Some(l) => format!("--agent-launcher: cannot start {l} (for {})", bin.display()),
+            })?;
         let stdout = child.stdout.take().expect("piped");
         let (tx, rx) = mpsc::channel();
         let who = name.to_string();
@@ -266,6 +282,17 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
         crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
             .map_err(anyhow::Error::msg)?;
     }
+    let launcher: Vec<String> = args
+        .agent_launcher
+        .as_deref()
+        .map(|l| l.split_whitespace().map(String::from).collect())
+        .unwrap_or_default();
+    if args.agent_launcher.is_some() && (launcher.is_empty() || !transport.is_zenoh()) {
+        bail!(
+            "--agent-launcher {:?}: needs a command and --transport zenoh or zenoh-shm (agents started elsewhere reach the channel over the network)",
+            args.agent_launcher.as_deref().unwrap_or_default()
+        );
+    }
     let dir = bin_dir()?;
     let (agent_bin, channel_bin, fusion_bin) = (
         find_bin(&dir, "v2x-agent")?,
@@ -303,8 +330,14 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     let started = Instant::now();
     let logs = args.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("{}: cannot create", logs.display()))?;
-    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args, &logs.join("fusion.log"))?;
-    let mut channel = ChildProc::spawn(&channel_bin, "v2x-channel", &channel_args, &logs.join("channel.log"))?;
+    let mut fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args, &logs.join("fusion.log"), &[])?;
+    let mut channel = ChildProc::spawn(
+        &channel_bin,
+        "v2x-channel",
+        &channel_args,
+        &logs.join("channel.log"),
+        &[],
+    )?;
     let mut agents = Vec::new();
     for (i, a) in scenario.agents.iter().enumerate() {
         let mut argv = common.clone();
@@ -319,6 +352,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
             &format!("v2x-agent[{}]", a.name),
             &argv,
             &log,
+            &launcher,
         )?);
     }
     let settle = if transport.is_zenoh() {

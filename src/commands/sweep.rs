@@ -222,6 +222,7 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                 kill_agent: None,
                 listen: None,
                 connect: vec![],
+                agent_launcher: None,
             };
             run(&run_args, interrupted.clone(), |_| {})
                 .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
