@@ -130,6 +130,13 @@ fn a_coop_detector_falls_back_to_the_single_agent_weights_when_no_partner_arrive
         ],
     );
     assert_eq!(fast["detection"]["fallback_frames"], 0);
+    // Early fusion likewise: 496 KB of raw points miss 100 ms at 27 Mb/s.
+    let early = run(
+        &tmp.path().join("early_fb"),
+        &["model.detector=early", r#"model.fallback="single_lidar""#],
+    );
+    assert_eq!(early["detection"]["fallback_frames"], 3);
+    assert_eq!(early["detection"]["ap"]["ap50"], e["ap"]["ap50"]);
     let o = v2x(&[
         "run",
         "scenarios/dair_like.toml",

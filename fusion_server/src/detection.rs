@@ -8,10 +8,12 @@
 //! - `late`: every sender's own boxes, merged in the ego frame.
 //! - learned archs: every sender's level-0 map (decoded by the model's
 //!   autoencoder when the link used it) and camera features with the
-//!   header's calibration, fused as `CoopDetector::forward` does. With
-//!   `model.fallback = "single_lidar"`, a frame on which no partner's payload
-//!   arrived in time runs the single-agent weights on the ego's own points
-//!   instead (counted in [`FrameDetector::fallback_frames`]).
+//!   header's calibration, fused as `CoopDetector::forward` does.
+//!
+//! With `model.fallback = "single_lidar"`, a frame on which no partner's
+//! payload arrived in time runs the single-agent weights on the ego's own
+//! points instead of early fusion or a learned arch on the ego alone
+//! (counted in [`FrameDetector::fallback_frames`]).
 
 use crate::received::{FeatureMap, Received};
 use candle_core::{Device, Tensor};
@@ -203,6 +205,15 @@ impl FrameDetector {
         })
     }
 
+    /// No partner's payload arrived: the single-agent weights on the ego's points.
+    fn run_fallback(&self, ego: &Received) -> Result<Vec<Detection>, DetectionError> {
+        let fallback = self.fallback.as_ref().expect("called only with a fallback");
+        Ok(match &ego.points {
+            Some(p) => fallback.detect(&[p])?.remove(0),
+            None => Vec::new(),
+        })
+    }
+
     /// Detects on frame `frame` from what arrived and records the result.
     /// Without the ego's own message (ego down) the frame has no detections.
     pub fn on_frame(&mut self, frame: u64, received: &[Received]) -> Result<&FrameDetections, DetectionError> {
@@ -216,6 +227,10 @@ impl FrameDetector {
                 Some(p) => d.detect(&[p])?.remove(0),
                 None => Vec::new(),
             },
+            (Some(e), Model::Early(_)) if self.fallback.is_some() && !others().any(|r| r.points.is_some()) => {
+                self.fallback_frames += 1;
+                self.run_fallback(e)?
+            }
             (Some(e), Model::Early(d)) => {
                 let mut agents = vec![self.as_agent(e)];
                 agents.extend(others().filter(|r| r.points.is_some()).map(|r| self.as_agent(r)));
@@ -239,13 +254,8 @@ impl FrameDetector {
                 if self.fallback.is_some()
                     && !others().any(|r| r.bev_features.is_some() || r.camera_features.is_some()) =>
             {
-                // No partner's payload arrived: the single-agent weights on the ego's points.
                 self.fallback_frames += 1;
-                let fallback = self.fallback.as_ref().expect("checked in the guard");
-                match &e.points {
-                    Some(p) => fallback.detect(&[p])?.remove(0),
-                    None => Vec::new(),
-                }
+                self.run_fallback(e)?
             }
             (Some(e), Model::Coop(m)) => {
                 let ego_s = self.as_agent(e);

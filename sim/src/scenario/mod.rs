@@ -314,5 +314,6 @@ mod tests {
             err.contains("model.fallback = single_lidar") && err.contains("model.detector = \"late\""),
             "{err}"
         );
+        assert!(parse(MINIMAL, &["model.detector=early", r#"model.fallback="single_lidar""#]).is_ok());
     }
 }

@@ -329,11 +329,12 @@ pub struct ModelConfig {
     #[serde(default)]
     pub weights: Option<String>,
     /// What the fusion server detects with on a frame where no partner's
-    /// payload arrived in time for a cooperative learned detector: only
-    /// `single_lidar` (the ego's own points, which the ego then also sends
-    /// over its local link, never on the air). Without it such a frame runs
-    /// the cooperative model on the ego alone, which scores below a
-    /// single-agent model (it was trained with partners).
+    /// payload arrived in time for a detector trained with partners
+    /// (early fusion on its merged-cloud weights, the learned cooperative
+    /// archs): only `single_lidar` (the ego's own points, which the ego then
+    /// also sends over its local link, never on the air). Without it such a
+    /// frame runs that detector on the ego alone, which scores below a
+    /// single-agent model.
     #[serde(default)]
     pub fallback: Option<DetectorArch>,
     /// Weight file of the fallback (default: the scenario family's shipped

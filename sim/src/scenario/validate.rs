@@ -170,13 +170,17 @@ pub fn validate(s: &Scenario) -> Check {
         }
         if !matches!(
             s.model.detector,
-            DetectorArch::PyramidLidar | DetectorArch::Ptp | DetectorArch::Coscoco | DetectorArch::Prgaf
+            DetectorArch::Early
+                | DetectorArch::PyramidLidar
+                | DetectorArch::Ptp
+                | DetectorArch::Coscoco
+                | DetectorArch::Prgaf
         ) {
             return Err(fail(
                 "model.fallback",
                 f.name(),
                 format!(
-                    "applies to the learned cooperative detectors (pyramid_lidar, ptp, coscoco, prgaf); model.detector = \"{}\" already detects from the ego alone when no partner arrives",
+                    "applies to the detectors trained with partners (early, pyramid_lidar, ptp, coscoco, prgaf); model.detector = \"{}\" already detects from the ego alone when no partner arrives",
                     s.model.detector.name()
                 ),
             ));
