@@ -57,9 +57,28 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
     let dets = json(&tmp.path().join("early/detections.json"));
     assert_eq!(dets.as_array().unwrap().len(), 4);
     // At the default 27 Mb/s the RSU's ~0.5 MB clouds miss the 100 ms deadline, so
-    // they are not fused and early fusion scores what the ego alone does.
+    // they are not fused: early fusion's weights run on the ego's cloud alone,
+    // exactly the single-process evaluation of the ego-only mix.
     assert_eq!(early["ledger"]["per_link"]["rsu"]["late"], 4);
-    assert_eq!(early["detection"]["ap"], single["detection"]["ap"]);
+    let ev = tmp.path().join("eval_early_alone");
+    let o = v2x(&[
+        "eval",
+        "--arch",
+        "early",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--frames",
+        "0..4",
+        "--mix",
+        "L",
+        "--pictures",
+        "0",
+        "--out",
+        ev.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let early_alone = json(&ev.join("report.json"))["ap"].clone();
+    assert_eq!(early["detection"]["ap"], early_alone);
     // A fast link delivers them in time: early fusion then sees the RSU's
     // points and matches the single-process early evaluation.
     let fast = run(
@@ -94,14 +113,19 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
         "the RSU's points changed the result"
     );
 
-    // A link that loses everything: early fusion falls back to the ego's own
-    // points, so it scores exactly what single_lidar does.
-    let cut = run(
-        &tmp.path().join("cut"),
-        "early",
-        &["--set", r#"channel.links.rsu.loss={ kind = "bernoulli", p = 1.0 }"#],
-    );
+    // A link that loses everything: early fusion runs on the ego's own points;
+    // with model.fallback on the single-agent weights, so it scores exactly
+    // what single_lidar does.
+    let lose_all = r#"channel.links.rsu.loss={ kind = "bernoulli", p = 1.0 }"#;
+    let cut = run(&tmp.path().join("cut"), "early", &["--set", lose_all]);
     assert_eq!(cut["ledger"]["per_link"]["rsu"]["lost"], 4);
+    assert_eq!(cut["detection"]["ap"], early_alone);
+    let cut = run(
+        &tmp.path().join("cut_fallback"),
+        "early",
+        &["--set", lose_all, "--set", r#"model.fallback="single_lidar""#],
+    );
+    assert_eq!(cut["detection"]["fallback_frames"], 4);
     assert_eq!(cut["detection"]["ap"]["ap50"], single["detection"]["ap"]["ap50"]);
 }
 
