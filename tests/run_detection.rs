@@ -4,7 +4,7 @@
 //! nothing.
 
 mod common;
-use common::{json, stderr, v2x};
+use common::{eval_dair, json, stderr, v2x};
 
 fn run(out: &std::path::Path, detector: &str, extra: &[&str]) -> serde_json::Value {
     let mut args = vec![
@@ -36,22 +36,7 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
     }
     assert_eq!(early["detection"]["arch"], "early");
     // The single-process evaluation of the same frames gives the same AP.
-    let ev = tmp.path().join("eval");
-    let o = v2x(&[
-        "eval",
-        "--arch",
-        "single_lidar",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--frames",
-        "0..4",
-        "--pictures",
-        "0",
-        "--out",
-        ev.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let e = json(&ev.join("report.json"));
+    let e = eval_dair(&tmp.path().join("eval"), "single_lidar", "0..4", &[]);
     assert_eq!(e["ap"]["ap50"], single["detection"]["ap"]["ap50"]);
     assert_eq!(e["ap"]["num_gt"], single["detection"]["ap"]["num_gt"]);
     let dets = json(&tmp.path().join("early/detections.json"));
@@ -60,24 +45,7 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
     // they are not fused: early fusion's weights run on the ego's cloud alone,
     // exactly the single-process evaluation of the ego-only mix.
     assert_eq!(early["ledger"]["per_link"]["rsu"]["late"], 4);
-    let ev = tmp.path().join("eval_early_alone");
-    let o = v2x(&[
-        "eval",
-        "--arch",
-        "early",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--frames",
-        "0..4",
-        "--mix",
-        "L",
-        "--pictures",
-        "0",
-        "--out",
-        ev.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let early_alone = json(&ev.join("report.json"))["ap"].clone();
+    let early_alone = eval_dair(&tmp.path().join("eval_early_alone"), "early", "0..4", &["--mix", "L"])["ap"].clone();
     assert_eq!(early["detection"]["ap"], early_alone);
     // A fast link delivers them in time: early fusion then sees the RSU's
     // points and matches the single-process early evaluation.
@@ -87,22 +55,7 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
         &["--set", "channel.default.rate_mbps=2000"],
     );
     assert_eq!(fast["ledger"]["per_link"]["rsu"]["delivered"], 4);
-    let ev = tmp.path().join("eval_early");
-    let o = v2x(&[
-        "eval",
-        "--arch",
-        "early",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--frames",
-        "0..4",
-        "--pictures",
-        "0",
-        "--out",
-        ev.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let e = json(&ev.join("report.json"));
+    let e = eval_dair(&tmp.path().join("eval_early"), "early", "0..4", &[]);
     let (a, b) = (
         e["ap"]["ap50"].as_f64().unwrap(),
         fast["detection"]["ap"]["ap50"].as_f64().unwrap(),

@@ -6,7 +6,7 @@
 //! of the same frames, bit for bit in AP.
 
 mod common;
-use common::{json, stderr, v2x};
+use common::{eval_dair, json, stderr, v2x};
 
 const FRAMES: &str = "3";
 
@@ -24,25 +24,8 @@ fn run(out: &std::path::Path, sets: &[&str]) -> serde_json::Value {
 
 fn eval(out: &std::path::Path, arch: &str, weights: Option<&str>) -> serde_json::Value {
     let frames = format!("0..{FRAMES}");
-    let mut args = vec![
-        "eval",
-        "--arch",
-        arch,
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--frames",
-        &frames,
-        "--pictures",
-        "0",
-        "--out",
-        out.to_str().unwrap(),
-    ];
-    if let Some(w) = weights {
-        args.extend(["--weights", w]);
-    }
-    let o = v2x(&args);
-    assert!(o.status.success(), "{}", stderr(&o));
-    json(&out.join("report.json"))
+    let extra: Vec<&str> = weights.map(|w| vec!["--weights", w]).unwrap_or_default();
+    eval_dair(out, arch, &frames, &extra)
 }
 
 #[test]

@@ -3,7 +3,7 @@
 //! evaluated on frames of an unseen world; bad weights fail cleanly.
 
 mod common;
-use common::{json, stderr, v2x};
+use common::{eval_dair, json, stderr, v2x};
 
 #[test]
 fn build_train_eval_round_trip_and_bad_weights() {
@@ -154,22 +154,8 @@ fn build_train_eval_round_trip_and_bad_weights() {
         card.contains("early (tiny profile)") && card.contains("merged") && card.contains("fine-tuned from"),
         "{card}"
     );
-    let o = v2x(&[
-        "eval",
-        "--arch",
-        "early",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--weights",
-        &early,
-        "--frames",
-        "0..2",
-        "--pictures",
-        "0",
-        "--out",
-        &p("early_own"),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let own = eval_dair(&tmp.path().join("early_own"), "early", "0..2", &["--weights", &early]);
+    assert_eq!(own["arch"], "early");
     // The file says what it was trained for: single_lidar does not take it.
     let o = v2x(&[
         "eval",

@@ -205,15 +205,6 @@ impl FrameDetector {
         })
     }
 
-    /// No partner's payload arrived: the single-agent weights on the ego's points.
-    fn run_fallback(&self, ego: &Received) -> Result<Vec<Detection>, DetectionError> {
-        let fallback = self.fallback.as_ref().expect("called only with a fallback");
-        Ok(match &ego.points {
-            Some(p) => fallback.detect(&[p])?.remove(0),
-            None => Vec::new(),
-        })
-    }
-
     /// Detects on frame `frame` from what arrived and records the result.
     /// Without the ego's own message (ego down) the frame has no detections.
     pub fn on_frame(&mut self, frame: u64, received: &[Received]) -> Result<&FrameDetections, DetectionError> {
@@ -221,16 +212,26 @@ impl FrameDetector {
         let gt = eval_gt(&truth.agents[self.ego], &self.model.cfg().grid);
         let ego = received.iter().find(|r| r.sender == self.ego);
         let others = || received.iter().filter(|r| r.sender != self.ego);
+        // With a fallback, a frame no partner contributed to runs the single-agent weights.
+        let partner_arrived = match &self.model {
+            Model::Early(_) => others().any(|r| r.points.is_some()),
+            Model::Coop(_) => others().any(|r| r.bev_features.is_some() || r.camera_features.is_some()),
+            Model::SingleLidar(_) | Model::Late(_) => true,
+        };
+        let stand_in = self.fallback.as_ref().filter(|_| !partner_arrived);
         let detections: Vec<Detection> = match (ego, &self.model) {
             (None, _) => Vec::new(),
+            (Some(e), _) if stand_in.is_some() => {
+                self.fallback_frames += 1;
+                match (&e.points, stand_in) {
+                    (Some(p), Some(fallback)) => fallback.detect(&[p])?.remove(0),
+                    _ => Vec::new(),
+                }
+            }
             (Some(e), Model::SingleLidar(d)) => match &e.points {
                 Some(p) => d.detect(&[p])?.remove(0),
                 None => Vec::new(),
             },
-            (Some(e), Model::Early(_)) if self.fallback.is_some() && !others().any(|r| r.points.is_some()) => {
-                self.fallback_frames += 1;
-                self.run_fallback(e)?
-            }
             (Some(e), Model::Early(d)) => {
                 let mut agents = vec![self.as_agent(e)];
                 agents.extend(others().filter(|r| r.points.is_some()).map(|r| self.as_agent(r)));
@@ -249,13 +250,6 @@ impl FrameDetector {
                     .collect();
                 let refs: Vec<(&AgentSample, Vec<Detection>)> = agents.iter().map(|(a, b)| (a, b.clone())).collect();
                 perception::coop::merge_boxes(&d.cfg, &ego_s, &refs)
-            }
-            (Some(e), Model::Coop(_))
-                if self.fallback.is_some()
-                    && !others().any(|r| r.bev_features.is_some() || r.camera_features.is_some()) =>
-            {
-                self.fallback_frames += 1;
-                self.run_fallback(e)?
             }
             (Some(e), Model::Coop(m)) => {
                 let ego_s = self.as_agent(e);

@@ -222,19 +222,24 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, mut progress: impl FnMu
     let transport = wire::transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
     let mode = TimeMode::parse(&args.time)?;
     let mut scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
-    // Without model.weights the detector uses the shipped weights of the
-    // scenario's family; the resolved scenario the processes read names them.
+    // Without model.weights (model.fallback_weights) the detector (its
+    // fallback) uses the shipped weights of the scenario's family; the
+    // resolved scenario the processes read names them.
+    let fam = crate::commands::train::family(&args.scenario);
+    let shipped = |arch: sim::scenario::DetectorArch| {
+        Some(
+            perception::zoo::default_weights(arch.name(), &fam)
+                .to_string_lossy()
+                .into_owned(),
+        )
+    };
     if scenario.model.detector != sim::scenario::DetectorArch::None && scenario.model.weights.is_none() {
-        let fam = crate::commands::train::family(&args.scenario);
-        let w = perception::zoo::default_weights(scenario.model.detector.name(), &fam);
-        scenario.model.weights = Some(w.to_string_lossy().into_owned());
+        scenario.model.weights = shipped(scenario.model.detector);
     }
     if let Some(f) = scenario.model.fallback
         && scenario.model.fallback_weights.is_none()
     {
-        let fam = crate::commands::train::family(&args.scenario);
-        let w = perception::zoo::default_weights(f.name(), &fam);
-        scenario.model.fallback_weights = Some(w.to_string_lossy().into_owned());
+        scenario.model.fallback_weights = shipped(f);
     }
     let kill = match &args.kill_agent {
         None => None,

@@ -22,3 +22,24 @@ pub fn json(path: &Path) -> Value {
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
+
+/// `v2x eval` of `arch` on `frames` (A..B) of dair_like without pictures,
+/// plus `extra` arguments; asserts success and returns its report.json.
+pub fn eval_dair(out: &Path, arch: &str, frames: &str, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "eval",
+        "--arch",
+        arch,
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--frames",
+        frames,
+        "--pictures",
+        "0",
+    ];
+    args.extend(extra);
+    args.extend(["--out", out.to_str().unwrap()]);
+    let o = v2x(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    json(&out.join("report.json"))
+}
