@@ -236,6 +236,11 @@ enum Command {
         /// Pose error of the other agents: sigma_p (m) = sigma_r (deg), Gaussian, seeded per frame.
         #[arg(long, default_value_t = 0.0)]
         pose_noise: f64,
+        /// Diagnostic: drop every partner point outside that partner's own
+        /// BEV grid before fusion, so early fusion covers only what a
+        /// partner's feature map (intermediate) or detections (late) cover.
+        #[arg(long)]
+        crop_partners: bool,
         #[arg(long)]
         out: PathBuf,
     },
@@ -410,11 +415,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             pictures,
             mix,
             pose_noise,
+            crop_partners,
             out,
         } => {
             let args = v2x::commands::eval::EvalArgs {
                 mix,
                 pose_noise,
+                crop_partners,
                 arch,
                 scenario,
                 overrides,

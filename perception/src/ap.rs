@@ -25,6 +25,9 @@ pub struct FrameMatches {
     /// (score, is_tp) per detection.
     pub scored: Vec<(f64, bool)>,
     pub num_gt: usize,
+    /// Per GT box (input order): the score of the detection that claimed it
+    /// as a true positive, None when no detection did.
+    pub gt_matched_by: Vec<Option<f64>>,
 }
 
 /// Greedy matching of one frame: detections in descending score take the
@@ -35,6 +38,7 @@ pub fn match_frame(detections: &[Detection], gt: &[Box3], threshold: f64) -> Fra
     // Stable sort: equal scores keep their input order, as numpy's argsort does for the reference.
     order.sort_by(|&a, &b| detections[b].score.total_cmp(&detections[a].score));
     let mut taken = vec![false; gt.len()];
+    let mut gt_matched_by = vec![None; gt.len()];
     let mut scored = Vec::with_capacity(detections.len());
     for i in order {
         let d = &detections[i];
@@ -50,6 +54,7 @@ pub fn match_frame(detections: &[Detection], gt: &[Box3], threshold: f64) -> Fra
         let tp = match best {
             Some((j, iou)) if iou >= threshold => {
                 taken[j] = true;
+                gt_matched_by[j] = Some(d.score);
                 true
             }
             _ => false,
@@ -59,6 +64,7 @@ pub fn match_frame(detections: &[Detection], gt: &[Box3], threshold: f64) -> Fra
     FrameMatches {
         scored,
         num_gt: gt.len(),
+        gt_matched_by,
     }
 }
 

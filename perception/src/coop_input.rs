@@ -350,6 +350,20 @@ pub fn apply_pose_noise(s: &mut Sample, offsets: &[[f64; 3]]) {
     }
 }
 
+/// Drops every partner point outside that partner's own BEV grid (its own
+/// frame), the ego's points kept. A partner's feature map and its own
+/// detections cover only that grid, while its raw points reach as far as its
+/// LiDAR does; cropping gives early fusion the coverage of intermediate and
+/// late fusion (the diagnostic behind `v2x eval --crop-partners`).
+pub fn crop_partner_points(s: &mut Sample, grid: &crate::config::GridSpec) {
+    let ego = s.ego();
+    for (i, a) in s.agents.iter_mut().enumerate() {
+        if i != ego {
+            a.points.retain(|p| grid.contains(p[0] as f64, p[1] as f64));
+        }
+    }
+}
+
 /// Keeps the ego and at most `max - 1` partners drawn at random (order
 /// kept): training on large fleets at the cost of small ones. Pyramid
 /// fusion's softmax over agents makes a model trained this way run on any
@@ -405,6 +419,7 @@ pub fn boxes_in_agent(boxes: &[Box3], ego_from_agent: &Isometry3<f64>) -> Vec<Bo
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sample::fixtures::{agent, gt};
     use nalgebra::Point3;
 
     #[test]
@@ -418,34 +433,24 @@ mod tests {
         assert!(SensorMix::parse("L+L+L").is_none());
     }
 
-    fn agent(name: &str, ego: bool, pose: [f64; 4], gt: Vec<crate::sample::GtRecord>) -> crate::sample::AgentSample {
-        crate::sample::AgentSample {
-            name: name.into(),
-            is_rsu: !ego,
-            ego,
-            pose,
-            points: vec![[1.0, 0.0, 0.0, 0.0]],
-            has_lidar: true,
-            gt,
-            cameras: vec![],
+    #[test]
+    fn crop_keeps_partner_points_inside_their_own_grid_only() {
+        let grid = crate::config::ModelConfig::cpu().grid;
+        let far = [80.0, 0.0, 0.0, 0.0];
+        let mut s = Sample {
+            seed: 1,
+            frame: 0,
+            agents: vec![
+                agent("ego", true, [0.0; 4], vec![]),
+                agent("rsu", false, [30.0, 0.0, 0.0, 0.0], vec![]),
+            ],
+        };
+        for a in &mut s.agents {
+            a.points.push(far);
         }
-    }
-
-    fn gt(id: u32, x: f64, own_points: u32, evaluable: bool) -> crate::sample::GtRecord {
-        crate::sample::GtRecord {
-            bbox: Box3 {
-                x,
-                y: 0.0,
-                z: 0.8,
-                l: 4.0,
-                w: 1.8,
-                h: 1.5,
-                yaw: 0.0,
-            },
-            id,
-            evaluable,
-            own_points,
-        }
+        crop_partner_points(&mut s, &grid);
+        assert_eq!(s.agents[0].points, vec![[1.0, 0.0, 0.0, 0.0], far]);
+        assert_eq!(s.agents[1].points, vec![[1.0, 0.0, 0.0, 0.0]]);
     }
 
     #[test]

@@ -30,6 +30,7 @@ pub mod rg_attn;
 pub mod sample;
 pub mod sampler;
 pub mod train;
+pub mod visibility;
 pub mod warp;
 pub mod weights;
 pub mod zoo;

@@ -211,3 +211,41 @@ fn column_labels(img: &sim::camera::CameraImage, wf: &WorldFrame) -> Vec<u8> {
         })
         .collect()
 }
+
+/// Hand-made samples for unit tests.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use crate::boxes::Box3;
+
+    /// An agent with one point at (1, 0, 0) and the given GT records.
+    pub fn agent(name: &str, ego: bool, pose: [f64; 4], gt: Vec<super::GtRecord>) -> super::AgentSample {
+        super::AgentSample {
+            name: name.into(),
+            is_rsu: !ego,
+            ego,
+            pose,
+            points: vec![[1.0, 0.0, 0.0, 0.0]],
+            has_lidar: true,
+            gt,
+            cameras: vec![],
+        }
+    }
+
+    /// A 4 x 1.8 m car record at (x, 0) of the agent's frame.
+    pub fn gt(id: u32, x: f64, own_points: u32, evaluable: bool) -> super::GtRecord {
+        super::GtRecord {
+            bbox: Box3 {
+                x,
+                y: 0.0,
+                z: 0.8,
+                l: 4.0,
+                w: 1.8,
+                h: 1.5,
+                yaw: 0.0,
+            },
+            id,
+            evaluable,
+            own_points,
+        }
+    }
+}

@@ -1,13 +1,13 @@
 //! `v2x eval`: runs a trained detector on the frames of a scenario as given
 //! (so `--set world.seed=N` evaluates on unseen worlds) and writes
-//! `report.json` (the AP block), `detections.json` (boxes and GT per frame,
+//! `report.json` (the AP block, recall by LiDAR visibility), `detections.json` (boxes and GT per frame,
 //! ego frame) and `bev_*.png` pictures of predictions against GT.
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use perception::boxes::Box3;
 use perception::config::ModelConfig;
-use perception::coop_input::{SensorMix, apply_pose_noise};
+use perception::coop_input::{SensorMix, apply_pose_noise, crop_partner_points};
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::capture_sample;
 use perception::zoo::Model;
@@ -30,6 +30,9 @@ pub struct EvalArgs {
     pub mix: Option<String>,
     /// Pose error of the other agents: sigma_p (m) = sigma_r (deg), Gaussian.
     pub pose_noise: f64,
+    /// Crop every partner's points to its own BEV grid (diagnostic, see
+    /// `perception::coop_input::crop_partner_points`).
+    pub crop_partners: bool,
     pub out: PathBuf,
 }
 
@@ -96,11 +99,15 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} frames {per_sec}").expect("static template"),
     );
     let mut frames = Vec::with_capacity(n);
+    let mut visibility = Vec::with_capacity(n);
     let mut forward_s = Vec::with_capacity(n);
     for f in range.clone() {
         let mut s = capture_sample(&simulator, f, model.uses_cameras());
         let offsets = pose_offsets(args.pose_noise, scenario.world.seed, s.agents.len(), f);
         apply_pose_noise(&mut s, &offsets);
+        if args.crop_partners {
+            crop_partner_points(&mut s, &cfg.grid);
+        }
         let ego = &s.agents[s.ego()];
         let t = Instant::now();
         let dets = model
@@ -114,6 +121,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
             detections: dets,
             gt: eval_gt(ego, &cfg.grid),
         };
+        visibility.push(perception::visibility::gt_visibility(&s, &cfg.grid));
         if pictures.contains(&f) {
             let path = args.out.join(format!("bev_{f:06}.png"));
             let pts = if args.arch == "single_lidar" {
@@ -128,6 +136,8 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     }
     bar.finish_and_clear();
     let e = score(&frames);
+    let recall =
+        perception::visibility::recall_by_visibility(&frames, &visibility, perception::visibility::TARGET_PRECISION);
     let per_frame: Vec<serde_json::Value> = frames
         .iter()
         .map(|f| {
@@ -150,6 +160,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         "profile": cfg.profile,
         "mix": mix.name(),
         "pose_noise": {"sigma_p_m": args.pose_noise, "sigma_r_deg": args.pose_noise},
+        "partners_cropped_to_own_grid": args.crop_partners,
         "scenario": args.scenario,
         "overrides": args.overrides,
         "seed": scenario.world.seed,
@@ -157,6 +168,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         "gt_rule": "vehicles seen by any sensor of any agent (>= 1 LiDAR point or >= 30 camera pixels), centre inside the grid",
         "detector_ms_median": median_ms,
         "ap": e,
+        "recall_by_visibility": recall,
         "per_frame": per_frame,
     });
     write_json(&args.out.join("report.json"), &report)?;
