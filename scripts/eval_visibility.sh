@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Where does early fusion win? Recall by LiDAR visibility (report.json's
-# `recall_by_visibility`) of the shipped dair_like models on unseen worlds,
+# `recall_by_visibility`) of a family's shipped models on unseen worlds,
 # plus early fusion with every partner's points cropped to that partner's own
 # BEV grid (`--crop-partners`, the coverage a feature map or late fusion's
 # detections have). Prints the two tables docs/results.md quotes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 V2X="${V2X:-cargo run --release --}"
+SCENARIO="${SCENARIO:-scenarios/dair_like.toml}"
+FAMILY="$(basename "$SCENARIO" .toml)"
 SEEDS="${SEEDS:-101 202}"
+FRAMES="${FRAMES:-}"   # e.g. 0..30; empty: all of world.frames
 ROWS="early early_cropped late pyramid_lidar prgaf"
 for seed in $SEEDS; do
   for row in $ROWS; do
@@ -15,19 +18,19 @@ for seed in $SEEDS; do
       early_cropped) args=(--arch early --crop-partners) ;;
       *) args=(--arch "$row") ;;
     esac
-    $V2X eval "${args[@]}" --scenario scenarios/dair_like.toml --set world.seed="$seed" --pictures 0 \
-      --out "out/vis/s$seed/$row" > /dev/null
+    $V2X eval "${args[@]}" --scenario "$SCENARIO" --set world.seed="$seed" ${FRAMES:+--frames "$FRAMES"} \
+      --pictures 0 --out "out/vis/$FAMILY/s$seed/$row" > /dev/null
   done
 done
-python3 - "$SEEDS" "$ROWS" <<'PY'
+python3 - "$FAMILY" "$SEEDS" "$ROWS" <<'PY'
 import json, sys
-seeds, rows = sys.argv[1].split(), sys.argv[2].split()
+family, seeds, rows = sys.argv[1], sys.argv[2].split(), sys.argv[3].split()
 
 def pooled(row, group):
     """Recall per stratum over all seeds, weighted by GT count."""
     acc, ap = {}, [0.0, 0.0]
     for s in seeds:
-        r = json.load(open(f"out/vis/s{s}/{row}/report.json"))
+        r = json.load(open(f"out/vis/{family}/s{s}/{row}/report.json"))
         ap[0] += r["ap"]["ap50"] / len(seeds)
         ap[1] += r["ap"]["ap70"] / len(seeds)
         for k, x in r["recall_by_visibility"][group].items():
