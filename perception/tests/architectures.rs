@@ -379,7 +379,7 @@ fn detecting_from_what_agents_send_equals_detecting_from_raw_inputs() {
         let (_, m) = model(arch);
         for mix in ["LC+LC", "LC+C", "LC+L"] {
             let raw = inputs(s, mix, false);
-            let direct = m.forward(&[raw.clone()], false, None).unwrap().head.cls;
+            let direct = m.forward(std::slice::from_ref(&raw), false, None).unwrap().head.cls;
             let sent = as_received(&m, &raw, |t| t.clone());
             if arch.cooperative() {
                 assert!(
@@ -408,11 +408,11 @@ fn detecting_from_what_agents_send_equals_detecting_from_raw_inputs() {
     perception::init::seeded_init(&vars, 3).unwrap();
     let codec = m.codec.clone().unwrap();
     let raw = inputs(s, "LC+LC", false);
-    let direct = m.forward(&[raw.clone()], false, None).unwrap().head.cls;
+    let direct = m.forward(std::slice::from_ref(&raw), false, None).unwrap().head.cls;
     let sent = as_received(&m, &raw, |t| {
         codec.decode(&codec.encode(t, false).unwrap(), false).unwrap()
     });
-    let via = m.forward(&[sent.clone()], false, None).unwrap().head.cls;
+    let via = m.forward(std::slice::from_ref(&sent), false, None).unwrap().head.cls;
     assert!(max_diff(&direct, &via) < 1e-4, "{}", max_diff(&direct, &via));
     // And the codec matters: the uncoded map gives another answer.
     let plain = m

@@ -1,7 +1,8 @@
 //! The `v2x-fusion` process loop: receives `link` messages and `fate`
-//! outcomes, keeps the ledger, assembles frames and, until the perception
-//! models exist, measures what each frame's received payloads hold (decoded
-//! through the link's codecs, exactly as a receiver would).
+//! outcomes, keeps the ledger, assembles frames, runs the scenario's
+//! detector on what arrived by each frame's deadline, and records what the
+//! received payloads hold (decoded through the link's codecs, exactly as a
+//! receiver would).
 
 use super::ProcessError;
 use crate::topology;
@@ -43,9 +44,14 @@ pub struct FrameRecord {
     pub senders: Vec<SenderInFrame>,
 }
 
+/// A tensor's dims and decoded bytes; None when the message lacks it.
+type DecodedTensor = Option<(Vec<u32>, Vec<u8>)>;
+
 /// Counts decoded payload content (BEV occupancy and points) of a message.
-fn measure(m: &Message) -> Result<(Option<u64>, Option<u64>), String> {
-    let decode = |name: &str| -> Result<Option<(Vec<u32>, Vec<u8>)>, String> {
+/// `known_points`: the point count when the detector already decoded the
+/// message (its points are not decoded a second time).
+fn measure(m: &Message, known_points: Option<Option<u64>>) -> Result<(Option<u64>, Option<u64>), String> {
+    let decode = |name: &str| -> Result<DecodedTensor, String> {
         let Some((desc, bytes)) = m.tensor(name) else {
             return Ok(None);
         };
@@ -62,7 +68,10 @@ fn measure(m: &Message) -> Result<(Option<u64>, Option<u64>), String> {
             .filter(|c| f32::from_le_bytes((*c).try_into().unwrap()) > 0.0)
             .count() as u64
     });
-    let points = decode("points")?.map(|(dims, _)| dims[0] as u64);
+    let points = match known_points {
+        Some(n) => n,
+        None => decode("points")?.map(|(dims, _)| dims[0] as u64),
+    };
     Ok((bev, points))
 }
 
@@ -70,7 +79,8 @@ fn measure(m: &Message) -> Result<(Option<u64>, Option<u64>), String> {
 pub const DEFAULT_WEIGHTS: &str = "models/single_lidar.safetensors";
 
 enum Incoming {
-    Link(Message),
+    /// Boxed: a message header is large next to an outcome.
+    Link(Box<Message>),
     Fate(Outcome),
 }
 
@@ -98,7 +108,7 @@ impl FusionState {
             }
             Incoming::Link(m) => {
                 self.links += 1;
-                self.messages.insert((m.header.sender as usize, m.header.frame), m);
+                self.messages.insert((m.header.sender as usize, m.header.frame), *m);
             }
         }
         Ok(())
@@ -137,15 +147,19 @@ impl FusionState {
                     Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
                         // Only messages that arrived by the deadline are fused:
                         // late ones are in the ledger but came after the frame was due.
+                        let mut known_points = None;
                         if self.detector.is_some() && fate == &Some(Fate::Delivered) {
                             // A message whose tensors cannot be decoded is not fused, and the report says why.
                             match fusion_server::received::decode(&m) {
-                                Ok(r) => received.push(r),
+                                Ok(r) => {
+                                    known_points = Some(r.points.as_ref().map(|p| p.len() as u64));
+                                    received.push(r);
+                                }
                                 Err(e) => self.undecodable.push(e.to_string()),
                             }
                         }
                         // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
-                        measure(&m).unwrap_or((None, None))
+                        measure(&m, known_points).unwrap_or((None, None))
                     }
                     _ => (None, None),
                 };
@@ -227,7 +241,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
                         Some((_, json)) => serde_json::from_slice::<Outcome>(json)
                             .map(Incoming::Fate)
                             .map_err(|e| e.to_string()),
-                        None => Ok(Incoming::Link(m)),
+                        None => Ok(Incoming::Link(Box::new(m))),
                     }
                 }
             };

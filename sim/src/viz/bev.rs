@@ -28,7 +28,7 @@ impl BevView {
     }
 
     /// Picture coordinates of a point in the view agent's frame.
-    fn to_px(&self, p: &Point3<f64>) -> [f64; 2] {
+    fn pixel_of(&self, p: &Point3<f64>) -> [f64; 2] {
         let c = self.size() as f64 / 2.0;
         [c - p.y * self.pixels_per_m, c - p.x * self.pixels_per_m]
     }
@@ -84,7 +84,7 @@ pub fn draw_bev(
     let footprint_px = |corners: [[f64; 2]; 4]| -> Vec<[f64; 2]> {
         corners
             .iter()
-            .map(|c| view.to_px(&(world_to_view * Point3::new(c[0], c[1], 0.0))))
+            .map(|c| view.pixel_of(&(world_to_view * Point3::new(c[0], c[1], 0.0))))
             .collect()
     };
     for o in wf.objects.iter().filter(|o| o.class == ObjectClass::Building) {
@@ -97,7 +97,7 @@ pub fn draw_bev(
         let sensor_to_view: Isometry3<f64> = world_to_view * cap.pose * l.sensor_to_agent;
         for p in &l.cloud.points {
             let q = sensor_to_view * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            let [px, py] = view.to_px(&q);
+            let [px, py] = view.pixel_of(&q);
             let col = if q.z < 0.15 { [90, 90, 100] } else { height_color(q.z) };
             canvas.put(px as i64, py as i64, col);
         }
@@ -128,7 +128,7 @@ pub fn draw_bev(
     // Agents: marker and camera FOV wedges.
     for (i, a) in scenario.agents.iter().enumerate() {
         let agent_to_view = world_to_view * wf.agent_poses[i];
-        let c = view.to_px(&(agent_to_view * Point3::origin()));
+        let c = view.pixel_of(&(agent_to_view * Point3::origin()));
         let r = 5.0;
         canvas.fill_polygon(
             &[[c[0] - r, c[1]], [c[0], c[1] - r], [c[0] + r, c[1]], [c[0], c[1] + r]],
@@ -141,7 +141,7 @@ pub fn draw_bev(
             for s in [-half, half] {
                 let dir = agent_to_view.rotation * mount.rotation * Vector3::new(s.cos(), s.sin(), 0.0);
                 let end = apex + Vector3::new(dir.x, dir.y, 0.0).normalize() * 25.0;
-                canvas.line(view.to_px(&apex), view.to_px(&end), [240, 220, 40]);
+                canvas.line(view.pixel_of(&apex), view.pixel_of(&end), [240, 220, 40]);
             }
         }
     }

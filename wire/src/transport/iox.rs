@@ -241,9 +241,12 @@ impl Publisher for IoxPublisher {
     }
 }
 
+/// An iceoryx2 subscriber of framed messages: a slice of bytes behind our header.
+type FramedSubscriber = RawSubscriber<ipc::Service, [u8], Header>;
+
 /// Receives from one or more topics, woken by their event services.
 pub struct IoxSubscriber {
-    subs: Vec<(String, RawSubscriber<ipc::Service, [u8], Header>)>,
+    subs: Vec<(String, FramedSubscriber)>,
     listeners: Vec<Listener<ipc::Service>>,
     waitset: WaitSet<ipc::Service>,
     next: usize,
