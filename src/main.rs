@@ -158,7 +158,7 @@ enum Command {
         #[arg(long, default_value_t = 2000)]
         train_samples: usize,
         /// Validation samples (built when missing, and scored).
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, default_value_t = v2x::commands::train::DEFAULT_VAL_SAMPLES)]
         val_samples: usize,
         /// Validate every N steps.
         #[arg(long, default_value_t = 500)]

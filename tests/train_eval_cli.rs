@@ -55,6 +55,9 @@ fn build_train_eval_round_trip_and_bad_weights() {
         card.contains("single_lidar (tiny profile)") && card.contains("AP50"),
         "{card}"
     );
+    // The card's command reproduces the run, dataset flags included.
+    let data_flags = format!(" --data {} --val {} --val-samples 2 --out", p("train"), p("val"));
+    assert!(card.contains(&data_flags), "{card}");
     let log = std::fs::read_to_string(tmp.path().join("m/tiny.log.jsonl")).unwrap();
     assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
 

@@ -124,6 +124,25 @@ fn lidar_input(arch: &str) -> perception::train::LidarInput {
     }
 }
 
+/// Validation samples `v2x train` builds and scores unless told otherwise.
+pub const DEFAULT_VAL_SAMPLES: usize = 100;
+
+/// The dataset flags of a card's command line that were given explicitly or
+/// differ from their defaults (the command must reproduce the run).
+fn data_flags(args: &TrainArgs) -> String {
+    let mut s = String::new();
+    if let Some(d) = &args.data {
+        s += &format!(" --data {}", d.display());
+    }
+    if let Some(v) = &args.val {
+        s += &format!(" --val {}", v.display());
+    }
+    if args.val_samples != DEFAULT_VAL_SAMPLES {
+        s += &format!(" --val-samples {}", args.val_samples);
+    }
+    s
+}
+
 /// Runs `v2x train` and writes the weights and the model card.
 pub fn train(args: &TrainArgs) -> Result<()> {
     if !ARCHS.contains(&args.arch.as_str()) {
@@ -406,7 +425,7 @@ fn model_card(
     s += "\n";
     s += "## Training\n";
     s += &format!(
-        "- command: `v2x train --arch {}{}{}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {} --out {}`\n",
+        "- command: `v2x train --arch {}{}{}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {}{} --out {}`\n",
         args.arch,
         match (&args.autoencoder, coop) {
             (Some(r), _) => format!(" --autoencoder {r}"),
@@ -427,6 +446,7 @@ fn model_card(
         args.batch,
         args.lr,
         args.seed,
+        data_flags(args),
         args.out.display()
     );
     s += "- AdamW (weight decay 0.01), warm-up then x0.1 at 70% and 90% of the steps, global-norm clip 10\n";
