@@ -11,13 +11,23 @@ SCENARIO="${SCENARIO:-scenarios/dair_like.toml}"
 FAMILY="$(basename "$SCENARIO" .toml)"
 SEEDS="${SEEDS:-101 202}"
 FRAMES="${FRAMES:-}"   # e.g. 0..30; empty: all of world.frames
-ROWS="early early_cropped late pyramid_lidar prgaf"
+# Extra rows for weights that are not shipped, as label=arch:weights, e.g.
+# EXTRA="pyramid_T10=pyramid_lidar:out/experiments/opv2v_pyramid_T10.safetensors"
+EXTRA="${EXTRA:-}"
+ROWS="${ROWS:-early early_cropped late pyramid_lidar prgaf}"
+for e in $EXTRA; do ROWS="$ROWS ${e%%=*}"; done
 for seed in $SEEDS; do
   for row in $ROWS; do
     case "$row" in
       early_cropped) args=(--arch early --crop-partners) ;;
       *) args=(--arch "$row") ;;
     esac
+    for e in $EXTRA; do
+      if [ "${e%%=*}" = "$row" ]; then
+        spec="${e#*=}"
+        args=(--arch "${spec%%:*}" --weights "${spec#*:}")
+      fi
+    done
     $V2X eval "${args[@]}" --scenario "$SCENARIO" --set world.seed="$seed" ${FRAMES:+--frames "$FRAMES"} \
       --pictures 0 --out "out/vis/$FAMILY/s$seed/$row" > /dev/null
   done

@@ -119,6 +119,11 @@ enum Command {
         /// plus partners drawn per step), for large fleets on small machines.
         #[arg(long)]
         max_agents: Option<usize>,
+        /// Cooperative archs: softmax temperature of the pyramid fusion's
+        /// agent weights (HEAL: 1.0, at most e / (e + n - 1) of a cell's
+        /// weight for an agent that alone sees it).
+        #[arg(long)]
+        fusion_temperature: Option<f64>,
         /// RG-Attn positional encoding: none, learnable, depth_height.
         #[arg(long, default_value = "learnable")]
         pe: String,
@@ -438,6 +443,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             arch,
             init,
             max_agents,
+            fusion_temperature,
             pe,
             autoencoder,
             base,
@@ -460,6 +466,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 arch,
                 init,
                 max_agents,
+                fusion_temperature,
                 pe,
                 autoencoder,
                 base,

@@ -60,6 +60,55 @@ fn build_train_eval_round_trip_and_bad_weights() {
     assert!(card.contains(&data_flags), "{card}");
     let log = std::fs::read_to_string(tmp.path().join("m/tiny.log.jsonl")).unwrap();
     assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
+    // A camera arch refuses a dataset built without images, naming it.
+    let train_dir = p("train");
+    let ptp_args = |extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = [
+            "train",
+            "--arch",
+            "ptp",
+            "--scenario",
+            "scenarios/dair_like.toml",
+            "--profile",
+            "tiny",
+            "--steps",
+            "1",
+            "--batch",
+            "1",
+            "--val-samples",
+            "2",
+            "--data",
+            &train_dir,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a.extend(["--out".to_string(), p("m/ptp.safetensors")]);
+        a
+    };
+    let args = ptp_args(&["--val", &p("val")]);
+    let o = v2x(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains(&train_dir) && err.contains("without camera images"),
+        "{err}"
+    );
+    // --fusion-temperature needs an arch with pyramid fusion.
+    let o = v2x(&[
+        "train",
+        "--arch",
+        "single_lc",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--fusion-temperature",
+        "10",
+        "--out",
+        &p("m/lc.safetensors"),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--fusion-temperature"), "{}", stderr(&o));
 
     let out = p("eval");
     let o = v2x(&[

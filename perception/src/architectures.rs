@@ -228,6 +228,20 @@ impl CoopDetector {
         })
     }
 
+    /// Sets the pyramid fusion's softmax temperature (see
+    /// [`PyramidFusion::temperature`]); archs without fusion ignore it.
+    pub fn with_fusion_temperature(mut self, t: f64) -> CoopDetector {
+        if let Some(f) = self.fusion.as_mut() {
+            f.temperature = t;
+        }
+        self
+    }
+
+    /// The pyramid fusion's softmax temperature (None: no fusion).
+    pub fn fusion_temperature(&self) -> Option<f64> {
+        self.fusion.as_ref().map(|f| f.temperature)
+    }
+
     /// Adds the learned channel codec (variables under `codec.`) at `ratio`.
     pub fn with_codec(mut self, ratio: usize, vb: VarBuilder) -> Result<CoopDetector> {
         if !self.arch.cooperative() {

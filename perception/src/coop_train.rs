@@ -27,6 +27,13 @@ pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String
     if let Some(c) = &model.codec {
         m.insert("autoencoder_ratio".into(), c.ratio.to_string());
     }
+    // Written only when it differs from HEAL's, so older files read the same.
+    if let Some(t) = model
+        .fusion_temperature()
+        .filter(|&t| t != crate::pyramid::DEFAULT_TEMPERATURE)
+    {
+        m.insert("fusion_temperature".into(), t.to_string());
+    }
     m
 }
 
@@ -48,6 +55,13 @@ fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> 
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
     let mut model = CoopDetector::new(&cfg, arch, pe, vb.clone())?;
+    if let Some(t) = meta("fusion_temperature") {
+        let t: f64 = t.parse().map_err(|_| PerceptionError::WeightsFormat {
+            path: path.to_path_buf(),
+            reason: format!("fusion_temperature `{t}` is not a number"),
+        })?;
+        model = model.with_fusion_temperature(t);
+    }
     if let Some(r) = meta("autoencoder_ratio") {
         let ratio: usize = r.parse().map_err(|_| PerceptionError::WeightsFormat {
             path: path.to_path_buf(),

@@ -16,9 +16,16 @@ use candle_nn::{Linear, VarBuilder};
 /// Occupancy supervision weights per level (the reference's).
 pub const OCCUPANCY_WEIGHTS: [f64; 3] = [0.4, 0.2, 0.1];
 
+/// The softmax temperature of HEAL's fusion.
+pub const DEFAULT_TEMPERATURE: f64 = 1.0;
+
 /// The fusion module (its per-agent encoder is the detector's backbone).
 #[derive(Debug, Clone)]
 pub struct PyramidFusion {
+    /// Agents are weighted by softmax(temperature x score). HEAL's 1.0
+    /// gives an agent that alone sees a cell at most e / (e + n - 1) of
+    /// the weight; a larger value lets it take nearly all of it.
+    pub temperature: f64,
     occ: Vec<Linear>,
     ups: Vec<LevelUp>,
     shrink: ConvBnRelu,
@@ -42,6 +49,7 @@ impl PyramidFusion {
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(PyramidFusion {
+            temperature: DEFAULT_TEMPERATURE,
             occ,
             ups: LevelUp::for_levels(levels, up_channels, &vb)?,
             shrink: ConvBnRelu::new(up_channels * levels.len(), out_channels, 3, 1, vb.pp("shrink"))?,
@@ -90,12 +98,7 @@ impl PyramidFusion {
                     }
                 }
             }
-            // Softmax over agents of the scores, cells with score 0 (not covered) excluded.
-            let s = Tensor::cat(&scores, 0)?; // [A, 1, H, W]
-            let covered = s.gt(0.0)?.to_dtype(s.dtype())?;
-            let e = (s.exp()? * covered)?;
-            let denom = (e.sum_keepdim(0)? + 1e-12)?;
-            let wts = e.broadcast_div(&denom)?;
+            let wts = agent_weights(&Tensor::cat(&scores, 0)?, self.temperature)?;
             let f = Tensor::cat(&feats, 0)?; // [A, C, H, W]
             fused_levels.push(f.broadcast_mul(&wts)?.sum_keepdim(0)?);
         }
@@ -106,6 +109,16 @@ impl PyramidFusion {
             .collect::<Result<Vec<_>>>()?;
         Ok((self.shrink.forward_t(&Tensor::cat(&ups, 1)?, train)?, logits))
     }
+}
+
+/// Every agent's weight per cell, [A, 1, H, W] from scores [A, 1, H, W]:
+/// softmax over agents of `temperature` x score, cells where an agent's
+/// score is 0 (outside its warped map) excluded from its softmax.
+pub fn agent_weights(scores: &Tensor, temperature: f64) -> Result<Tensor> {
+    let covered = scores.gt(0.0)?.to_dtype(scores.dtype())?;
+    let e = ((scores * temperature)?.exp()? * covered)?;
+    let denom = (e.sum_keepdim(0)? + 1e-12)?;
+    e.broadcast_div(&denom)
 }
 
 /// Occupancy targets of a level: 1 where the cell centre lies inside a GT
@@ -268,6 +281,25 @@ mod tests {
         }
         for (name, v) in vars.data().lock().unwrap().iter().filter(|(n, _)| n.starts_with("occ")) {
             assert!(g.get(v.as_tensor()).is_some(), "no gradient for {name}");
+        }
+    }
+
+    #[test]
+    fn temperature_lets_the_one_agent_that_sees_a_cell_take_its_weight() {
+        let dev = Device::Cpu;
+        // Two agents, two cells: cell 0 seen by agent 0 only (score 1 vs
+        // the floor 1e-4), cell 1 outside agent 1's map (score 0).
+        let s = Tensor::from_vec(vec![1.0001f32, 1.0001, 1e-4, 0.0], (2, 1, 1, 2), &dev).unwrap();
+        let w = |t: f64| -> Vec<f32> { agent_weights(&s, t).unwrap().flatten_all().unwrap().to_vec1().unwrap() };
+        let heal = w(DEFAULT_TEMPERATURE);
+        let e = std::f32::consts::E;
+        assert!((heal[0] - e / (e + 1.0)).abs() < 1e-4, "{heal:?}");
+        assert!((heal[1] - 1.0).abs() < 1e-6 && heal[3] == 0.0, "{heal:?}");
+        let sharp = w(10.0);
+        assert!(sharp[0] > 0.9999 && sharp[2] < 1e-4, "{sharp:?}");
+        // Weights sum to one per cell at any temperature.
+        for v in [heal, sharp] {
+            assert!((v[0] + v[2] - 1.0).abs() < 1e-6 && (v[1] + v[3] - 1.0).abs() < 1e-6);
         }
     }
 

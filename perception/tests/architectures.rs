@@ -236,6 +236,18 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     let (back, _) = perception::coop_train::load(&other, CoopArch::Ptp).unwrap();
     assert_eq!(back.pe, PositionalEncoding::Learnable);
     assert!(perception::coop_train::load(&other, CoopArch::Prgaf).is_err());
+    assert_eq!(
+        back.fusion_temperature(),
+        Some(perception::pyramid::DEFAULT_TEMPERATURE)
+    );
+    // A non-default fusion temperature survives the round trip.
+    let sharp = dir.join("sharp.safetensors");
+    let m10 = m.clone().with_fusion_temperature(10.0);
+    let meta = perception::coop_train::coop_metadata(&m10, 0);
+    assert_eq!(meta.get("fusion_temperature").map(String::as_str), Some("10"));
+    perception::weights::save(&vars, &Default::default(), &meta, &sharp).unwrap();
+    let (back10, _) = perception::coop_train::load(&sharp, CoopArch::Ptp).unwrap();
+    assert_eq!(back10.fusion_temperature(), Some(10.0));
     // init_from: a single_lidar file sets the encoder only, a same-arch file every tensor.
     use perception::coop_train::{InitSource, init_from};
     let (fresh_vars, fresh) = model(CoopArch::Ptp);

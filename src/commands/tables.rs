@@ -106,7 +106,9 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     for &arch in perception::zoo::ARCHS {
         add(arch, arch, default_weights(arch, &weights_fam))?;
     }
-    for pe in ["none", "depth_height"] {
+    // Table 3's ablations; `ptp_pe_learnable` is the learnable row trained
+    // like them where the shipped ptp had another recipe (opv2v_like).
+    for pe in ["none", "learnable", "depth_height"] {
         add(
             &format!("ptp_pe_{pe}"),
             "ptp",
@@ -118,11 +120,11 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "ptp",
         PathBuf::from(format!("models/{weights_fam}/ptp_ae32.safetensors")),
     )?;
-    // The LiDAR-only baseline at ptp's training budget (Table 3's fair "no cross-modal" row).
+    // The LiDAR-only pyramid trained like the ablations (Table 3's fair "no cross-modal" row).
     add(
-        "pyramid_lidar_300",
+        "pyramid_lidar_pe_budget",
         "pyramid_lidar",
-        PathBuf::from(format!("models/{weights_fam}/pyramid_lidar_300.safetensors")),
+        PathBuf::from(format!("models/{weights_fam}/pyramid_lidar_pe_budget.safetensors")),
     )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
     // Evaluations an arch cannot run (e.g. a mix without a usable LiDAR), with the reason.
@@ -239,18 +241,22 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         t2.push((arch.to_string(), row));
     }
     // Table 3.
-    let equal_budget = t1.iter().any(|r| r.0 == "pyramid_lidar_300" && r.2.is_some());
+    let evaluated = |label: &str| t1.iter().any(|r| r.0 == label && r.2.is_some());
     let t3_rows = [
-        if equal_budget {
+        if evaluated("pyramid_lidar_pe_budget") {
             (
-                "no cross-modal attention (pyramid_lidar, 300 steps like ptp)",
-                "pyramid_lidar_300",
+                "no cross-modal attention (pyramid_lidar trained like the ablations)",
+                "pyramid_lidar_pe_budget",
             )
         } else {
             ("no cross-modal attention (pyramid_lidar)", "pyramid_lidar")
         },
         ("RG-Attn, no positional encoding", "ptp_pe_none"),
-        ("RG-Attn, learnable encoding", "ptp"),
+        if evaluated("ptp_pe_learnable") {
+            ("RG-Attn, learnable encoding", "ptp_pe_learnable")
+        } else {
+            ("RG-Attn, learnable encoding", "ptp")
+        },
         ("RG-Attn, depth-height hybrid", "ptp_pe_depth_height"),
     ];
     let t3: Vec<(String, Option<Evaluation>)> = t3_rows

@@ -62,6 +62,12 @@ pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, 
                 family(scenario)
             );
         }
+        if images && !ds.meta.images {
+            bail!(
+                "{}: built without camera images, which this arch needs; build it with `v2x dataset build --images` or pass another --data/--val",
+                dir.display()
+            );
+        }
         return Ok(ds);
     }
     let spec = BuildSpec {
@@ -84,6 +90,8 @@ pub struct TrainArgs {
     /// Cooperative training: at most this many agents per sample.
     pub max_agents: Option<usize>,
     pub pe: String,
+    /// Pyramid fusion's softmax temperature (None: HEAL's 1.0).
+    pub fusion_temperature: Option<f64>,
     /// Train only a channel codec at this ratio on `base`.
     pub autoencoder: Option<usize>,
     pub base: Option<PathBuf>,
@@ -157,6 +165,9 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let fam = family(&args.scenario);
     let coop = perception::architectures::CoopArch::parse(&args.arch);
     let images = coop.is_some_and(|a| a.uses_cameras());
+    if args.fusion_temperature.is_some() && coop.is_none_or(|a| !a.cooperative()) {
+        bail!("--fusion-temperature: {} has no pyramid fusion", args.arch);
+    }
     let suffix = if images { "_img" } else { "" };
     let data = args
         .data
@@ -235,7 +246,13 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             Model::Lidar(Box::new(det))
         }
         (Some(arch), None) => {
-            let m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
+            let mut m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
+            if let Some(t) = args.fusion_temperature {
+                if m.fusion_temperature().is_none() || !(t > 0.0 && t.is_finite()) {
+                    bail!("--fusion-temperature {t}: needs a positive value and an arch with pyramid fusion");
+                }
+                m = m.with_fusion_temperature(t);
+            }
             perception::init::seeded_init(&vars, args.seed)?;
             if let Some(init) = &args.init {
                 let (n, src) = perception::coop_train::init_from(&m, &vars, init)?;
@@ -418,6 +435,9 @@ fn model_card(
             s += &format!("- at most {k} agents per training sample (the ego and partners drawn per step)\n");
         }
         s += &format!("- RG-Attn positional encoding: {}\n", args.pe);
+        if let Some(t) = args.fusion_temperature {
+            s += &format!("- pyramid fusion weights: softmax over agents of {t} x occupancy score (HEAL: 1)\n");
+        }
     }
     if coop.is_none() {
         s += init_note;
@@ -439,7 +459,11 @@ fn model_card(
         },
         args.max_agents
             .map(|k| format!(" --max-agents {k}"))
-            .unwrap_or_default(),
+            .unwrap_or_default()
+            + &args
+                .fusion_temperature
+                .map(|t| format!(" --fusion-temperature {t}"))
+                .unwrap_or_default(),
         args.scenario.display(),
         args.profile,
         args.steps,
