@@ -62,33 +62,27 @@ fn build_train_eval_round_trip_and_bad_weights() {
     assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
     // A camera arch refuses a dataset built without images, naming it.
     let train_dir = p("train");
-    let ptp_args = |extra: &[&str]| -> Vec<String> {
-        let mut a: Vec<String> = [
-            "train",
-            "--arch",
-            "ptp",
-            "--scenario",
-            "scenarios/dair_like.toml",
-            "--profile",
-            "tiny",
-            "--steps",
-            "1",
-            "--batch",
-            "1",
-            "--val-samples",
-            "2",
-            "--data",
-            &train_dir,
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        a.extend(extra.iter().map(|s| s.to_string()));
-        a.extend(["--out".to_string(), p("m/ptp.safetensors")]);
-        a
-    };
-    let args = ptp_args(&["--val", &p("val")]);
-    let o = v2x(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = v2x(&[
+        "train",
+        "--arch",
+        "ptp",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--profile",
+        "tiny",
+        "--steps",
+        "1",
+        "--batch",
+        "1",
+        "--val-samples",
+        "2",
+        "--data",
+        &train_dir,
+        "--val",
+        &p("val"),
+        "--out",
+        &p("m/ptp.safetensors"),
+    ]);
     assert!(!o.status.success());
     let err = stderr(&o);
     assert!(

@@ -219,20 +219,20 @@ impl FrameDetector {
             Model::SingleLidar(_) | Model::Late(_) => true,
         };
         let stand_in = self.fallback.as_ref().filter(|_| !partner_arrived);
-        let detections: Vec<Detection> = match (ego, &self.model) {
-            (None, _) => Vec::new(),
-            (Some(e), _) if stand_in.is_some() => {
+        let detections: Vec<Detection> = match (ego, &self.model, stand_in) {
+            (None, _, _) => Vec::new(),
+            (Some(e), _, Some(fallback)) => {
                 self.fallback_frames += 1;
-                match (&e.points, stand_in) {
-                    (Some(p), Some(fallback)) => fallback.detect(&[p])?.remove(0),
-                    _ => Vec::new(),
+                match &e.points {
+                    Some(p) => fallback.detect(&[p])?.remove(0),
+                    None => Vec::new(),
                 }
             }
-            (Some(e), Model::SingleLidar(d)) => match &e.points {
+            (Some(e), Model::SingleLidar(d), None) => match &e.points {
                 Some(p) => d.detect(&[p])?.remove(0),
                 None => Vec::new(),
             },
-            (Some(e), Model::Early(d)) => {
+            (Some(e), Model::Early(d), None) => {
                 let mut agents = vec![self.as_agent(e)];
                 agents.extend(others().filter(|r| r.points.is_some()).map(|r| self.as_agent(r)));
                 let s = Sample {
@@ -242,7 +242,7 @@ impl FrameDetector {
                 };
                 perception::coop::early(d, &s)?
             }
-            (Some(e), Model::Late(d)) => {
+            (Some(e), Model::Late(d), None) => {
                 let ego_s = self.as_agent(e);
                 let agents: Vec<(AgentSample, Vec<Detection>)> = std::iter::once(e)
                     .chain(others())
@@ -251,7 +251,7 @@ impl FrameDetector {
                 let refs: Vec<(&AgentSample, Vec<Detection>)> = agents.iter().map(|(a, b)| (a, b.clone())).collect();
                 perception::coop::merge_boxes(&d.cfg, &ego_s, &refs)
             }
-            (Some(e), Model::Coop(m)) => {
+            (Some(e), Model::Coop(m), None) => {
                 let ego_s = self.as_agent(e);
                 let mut inputs = vec![self.coop_input(m, e, &ego_s)?];
                 for r in others() {

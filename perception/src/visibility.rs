@@ -7,8 +7,7 @@
 //! precision at IoU 0.5. This is the diagnostic behind "where does early
 //! fusion win over intermediate fusion" in docs/results.md.
 
-use crate::ap::match_frame;
-use crate::boxes::Detection;
+use crate::ap::{FrameMatches, match_frame};
 use crate::config::GridSpec;
 use crate::eval::FrameDetections;
 use crate::sample::Sample;
@@ -111,10 +110,13 @@ pub const TARGET_PRECISION: f64 = 0.8;
 /// The lowest score at which the pooled detections still have precision
 /// >= `target` at IoU 0.5 (infinite when none does).
 pub fn operating_score(frames: &[FrameDetections], target: f64) -> f64 {
-    let mut all: Vec<(f64, bool)> = frames
-        .iter()
-        .flat_map(|f| match_frame(&f.detections, &f.gt, 0.5).scored)
-        .collect();
+    let m50: Vec<FrameMatches> = frames.iter().map(|f| match_frame(&f.detections, &f.gt, 0.5)).collect();
+    operating_score_of(&m50, target)
+}
+
+/// [`operating_score`] from the frames' matches at IoU 0.5.
+fn operating_score_of(m50: &[FrameMatches], target: f64) -> f64 {
+    let mut all: Vec<(f64, bool)> = m50.iter().flat_map(|m| m.scored.iter().copied()).collect();
     all.sort_by(|a, b| b.0.total_cmp(&a.0));
     let (mut tp, mut threshold) = (0usize, f64::INFINITY);
     for (k, (score, is_tp)) in all.iter().enumerate() {
@@ -137,14 +139,18 @@ pub fn recall_by_visibility(
     visibility: &[Vec<GtVisibility>],
     target: f64,
 ) -> VisibilityRecall {
-    let threshold = operating_score(frames, target);
+    // The IoU-0.5 matching serves both the operating point and the recall.
+    let m50: Vec<FrameMatches> = frames.iter().map(|f| match_frame(&f.detections, &f.gt, 0.5)).collect();
+    let threshold = operating_score_of(&m50, target);
     // Per stratum: (gt, hit at 0.5, hit at 0.7).
     let mut by_source: BTreeMap<String, (usize, usize, usize)> = BTreeMap::new();
     let mut by_points: BTreeMap<String, (usize, usize, usize)> = BTreeMap::new();
     let mut by_partner_grid: BTreeMap<String, (usize, usize, usize)> = BTreeMap::new();
-    for (f, vis) in frames.iter().zip(visibility) {
-        let hits = |t: f64| recalled(&f.detections, f, t, threshold);
-        let (h50, h70) = (hits(0.5), hits(0.7));
+    for ((f, m50), vis) in frames.iter().zip(&m50).zip(visibility) {
+        let (h50, h70) = (
+            recalled(m50, threshold),
+            recalled(&match_frame(&f.detections, &f.gt, 0.7), threshold),
+        );
         for (j, v) in vis.iter().enumerate() {
             let mut strata = vec![(&mut by_source, v.source()), (&mut by_points, v.points_bucket())];
             if let Some(key) = v.partner_grid() {
@@ -181,10 +187,9 @@ pub fn recall_by_visibility(
     }
 }
 
-/// Per GT box of `f`: claimed at IoU `t` by a detection scoring >= `threshold`.
-fn recalled(dets: &[Detection], f: &FrameDetections, t: f64, threshold: f64) -> Vec<bool> {
-    match_frame(dets, &f.gt, t)
-        .gt_matched_by
+/// Per GT box of a frame's matches: claimed by a detection scoring >= `threshold`.
+fn recalled(m: &FrameMatches, threshold: f64) -> Vec<bool> {
+    m.gt_matched_by
         .iter()
         .map(|m| m.is_some_and(|s| s >= threshold))
         .collect()
@@ -193,7 +198,7 @@ fn recalled(dets: &[Detection], f: &FrameDetections, t: f64, threshold: f64) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::boxes::Box3;
+    use crate::boxes::{Box3, Detection};
 
     fn car(x: f64) -> Box3 {
         Box3 {

@@ -165,8 +165,13 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     let fam = family(&args.scenario);
     let coop = perception::architectures::CoopArch::parse(&args.arch);
     let images = coop.is_some_and(|a| a.uses_cameras());
-    if args.fusion_temperature.is_some() && coop.is_none_or(|a| !a.cooperative()) {
-        bail!("--fusion-temperature: {} has no pyramid fusion", args.arch);
+    if let Some(t) = args.fusion_temperature {
+        if coop.is_none_or(|a| !a.cooperative()) {
+            bail!("--fusion-temperature: {} has no pyramid fusion", args.arch);
+        }
+        if !(t > 0.0 && t.is_finite()) {
+            bail!("--fusion-temperature {t}: needs a positive, finite value");
+        }
     }
     let suffix = if images { "_img" } else { "" };
     let data = args
@@ -248,9 +253,6 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         (Some(arch), None) => {
             let mut m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
             if let Some(t) = args.fusion_temperature {
-                if m.fusion_temperature().is_none() || !(t > 0.0 && t.is_finite()) {
-                    bail!("--fusion-temperature {t}: needs a positive value and an arch with pyramid fusion");
-                }
                 m = m.with_fusion_temperature(t);
             }
             perception::init::seeded_init(&vars, args.seed)?;
