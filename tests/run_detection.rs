@@ -4,17 +4,17 @@
 //! nothing.
 
 mod common;
-use common::{eval_dair, json, stderr, v2x};
+use common::{eval_dair, json, run_dair, stderr, v2x};
 
 fn run(out: &std::path::Path, detector: &str, extra: &[&str]) -> serde_json::Value {
-    let mut args = vec![
-        "run",
-        "scenarios/dair_like.toml",
+    let mut args = vec!["run", common::DAIR];
+    args.extend(common::HARNESS_ONLY);
+    args.extend([
         "--set",
         "world.frames=4",
         "--set",
         r#"model.share=["raw_points"]"#,
-    ];
+    ]);
     let d = format!("model.detector={detector}");
     args.extend(["--set", &d]);
     args.extend(extra);
@@ -85,9 +85,7 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
 #[test]
 fn a_detector_without_points_to_run_on_is_a_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         r#"model.share=["lidar_bev"]"#,
         "--set",
@@ -98,9 +96,7 @@ fn a_detector_without_points_to_run_on_is_a_clear_error() {
     assert!(!o.status.success());
     let err = stderr(&o);
     assert!(err.contains("model.detector") && err.contains("raw_points"), "{err}");
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         r#"model.share=["raw_points"]"#,
         "--set",

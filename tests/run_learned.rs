@@ -6,13 +6,15 @@
 //! of the same frames, bit for bit in AP.
 
 mod common;
-use common::{eval_dair, json, stderr, v2x};
+use common::{eval_dair, json, run_dair, stderr, v2x};
 
 const FRAMES: &str = "3";
 
 fn run(out: &std::path::Path, sets: &[&str]) -> serde_json::Value {
     let frames = format!("world.frames={FRAMES}");
-    let mut args = vec!["run", "scenarios/dair_like.toml", "--set", &frames];
+    let mut args = vec!["run", common::DAIR];
+    args.extend(common::HARNESS_ONLY);
+    args.extend(["--set", &frames]);
     for s in sets {
         args.extend(["--set", s]);
     }
@@ -120,9 +122,7 @@ fn a_coop_detector_falls_back_to_the_single_agent_weights_when_no_partner_arrive
     );
     assert_eq!(early["detection"]["fallback_frames"], 3);
     assert_eq!(early["detection"]["ap"]["ap50"], e["ap"]["ap50"]);
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "model.detector=late",
         "--set",
@@ -137,9 +137,7 @@ fn a_coop_detector_falls_back_to_the_single_agent_weights_when_no_partner_arrive
 #[test]
 fn an_autoencoder_link_without_a_trained_codec_is_one_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "model.detector=ptp",
         "--set",

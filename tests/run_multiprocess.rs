@@ -2,7 +2,7 @@
 //! iceoryx2 in virtual time.
 
 mod common;
-use common::{json, stderr, v2x};
+use common::{json, run_dair, stderr, v2x};
 use serde_json::Value;
 use std::process::Command;
 
@@ -78,9 +78,7 @@ fn four_agents_thirty_frames_every_message_accounted_and_reproducible() {
 fn a_constrained_lossy_link_still_accounts_for_every_message() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("lossy");
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "world.frames=40",
         "--set",
@@ -158,9 +156,7 @@ fn bad_run_arguments_fail_with_one_clear_line() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("o");
     let out = out.to_str().unwrap();
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--transport",
         "carrier-pigeon",
         "--out",
@@ -171,9 +167,7 @@ fn bad_run_arguments_fail_with_one_clear_line() {
         stderr(&o).trim(),
         "error: unknown transport 'carrier-pigeon': expected iceoryx2, zenoh or zenoh-shm"
     );
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "channel.links.bus.rate_mbps=3",
         "--out",
@@ -184,9 +178,7 @@ fn bad_run_arguments_fail_with_one_clear_line() {
         stderr(&o).trim(),
         "error: scenarios/dair_like.toml: channel.links.bus = table: names no agent (agents: vehicle, rsu)"
     );
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--transport",
         "zenoh",
         "--connect",
@@ -203,7 +195,7 @@ fn bad_run_arguments_fail_with_one_clear_line() {
         err.starts_with("error: v2x-") && err.contains("tcp/127.0.0.1:9"),
         "{err}"
     );
-    let o = v2x(&["run", "scenarios/dair_like.toml", "--kill-agent", "bus:3", "--out", out]);
+    let o = run_dair(&["--kill-agent", "bus:3", "--out", out]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no agent named bus"), "{}", stderr(&o));
 }
@@ -213,9 +205,7 @@ fn replaying_recorded_payloads_reproduces_the_run() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("rec");
     let lossy = r#"channel.default.loss={ kind = "gilbert_elliott", p_gb = 0.05, p_bg = 0.3, loss_good = 0.0, loss_bad = 0.3 }"#;
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "world.frames=12",
         "--set",
@@ -227,9 +217,7 @@ fn replaying_recorded_payloads_reproduces_the_run() {
     assert!(o.status.success(), "{}", stderr(&o));
     let replay = tmp.path().join("replay");
     let source = format!("replay:{}", rec.join("payloads").display());
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "world.frames=12",
         "--set",
@@ -248,9 +236,7 @@ fn replaying_recorded_payloads_reproduces_the_run() {
         std::fs::read(rec.join("frames.json")).unwrap(),
         std::fs::read(replay.join("frames.json")).unwrap()
     );
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--source",
         "replay:/nonexistent",
         "--set",
@@ -295,9 +281,9 @@ fn ctrl_c_stops_the_run_and_still_writes_the_report() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("int");
     let mut child = Command::new(env!("CARGO_BIN_EXE_v2x"))
+        .args(["run", common::DAIR])
+        .args(common::HARNESS_ONLY)
         .args([
-            "run",
-            "scenarios/dair_like.toml",
             "--set",
             "world.frames=100000",
             "--out",
@@ -334,9 +320,7 @@ fn ctrl_c_stops_the_run_and_still_writes_the_report() {
 fn partial_delivery_delivers_masked_messages_end_to_end() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("partial");
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "world.frames=20",
         "--set",

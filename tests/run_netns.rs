@@ -93,7 +93,8 @@ fn agents_on_another_host_reach_the_channel_over_the_network() {
     let launcher = format!("ip netns exec {}", hosts.b);
     let listen = format!("tcp/{}:7447", hosts.addr_a);
     let o = Command::new("ip")
-        .args(["netns", "exec", &hosts.a, v2x, "run", "scenarios/dair_like.toml"])
+        .args(["netns", "exec", &hosts.a, v2x, "run", common::DAIR])
+        .args(common::HARNESS_ONLY)
         .args([
             "--transport",
             "zenoh",
@@ -115,7 +116,9 @@ fn agents_on_another_host_reach_the_channel_over_the_network() {
     // The same run with every process on one host gives the same report.
     let local = tmp.path().join("local");
     let o = Command::new(v2x)
-        .args(["run", "scenarios/dair_like.toml", "--transport", "zenoh"])
+        .args(["run", common::DAIR])
+        .args(common::HARNESS_ONLY)
+        .args(["--transport", "zenoh"])
         .args(["--set", frames, "--out", local.to_str().unwrap()])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
@@ -123,7 +126,9 @@ fn agents_on_another_host_reach_the_channel_over_the_network() {
     assert_eq!(run_report(&o, &local), remote_report);
     // A launcher only makes sense with a network transport.
     let o = Command::new(v2x)
-        .args(["run", "scenarios/dair_like.toml", "--agent-launcher", &launcher])
+        .args(["run", common::DAIR])
+        .args(common::HARNESS_ONLY)
+        .args(["--agent-launcher", &launcher])
         .args(["--out", tmp.path().join("bad").to_str().unwrap()])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()

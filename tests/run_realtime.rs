@@ -2,15 +2,13 @@
 //! their arrival time, and the communication stress test.
 
 mod common;
-use common::{json, stderr, v2x};
+use common::{json, run_dair, stderr, v2x};
 
 #[test]
 fn realtime_run_delivers_with_link_latency_on_the_clock() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("rt");
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
+    let o = run_dair(&[
         "--set",
         "world.frames=20",
         "--time",

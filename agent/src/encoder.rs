@@ -10,9 +10,9 @@
 use candle_core::{Device, Tensor};
 use perception::zoo::Model;
 use sim::capture::AgentCapture;
-use sim::scenario::channel::CodecName;
+
 use sim::scenario::{PayloadKind, Scenario};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use wire::{CodecId, DType, TensorSpec};
 
 /// Values per box on the wire: x, y, z, l, w, h, yaw, score.
@@ -50,17 +50,20 @@ pub fn link_autoencodes(scenario: &Scenario, agent: usize) -> bool {
             .link_for(&a.name)
             .codec
             .first()
-            .is_some_and(|c| *c == CodecName::Autoencoder)
+            .is_some_and(|c| *c == CodecId::Autoencoder)
 }
 
 impl AgentEncoder {
     /// The model stage of `agent` when the scenario's payloads need one
     /// (`None` otherwise), loaded from `weights`.
-    pub fn load(scenario: &Scenario, agent: usize, weights: &Path) -> Result<Option<AgentEncoder>, EncoderError> {
+    /// The weights are the scenario's detector's (`perception::zoo::detector_weights`).
+    pub fn load(scenario: &Scenario, agent: usize) -> Result<Option<AgentEncoder>, EncoderError> {
         let share = scenario.shared_by(agent);
         if !share.iter().any(|k| k.needs_model()) {
             return Ok(None);
         }
+        let weights = perception::zoo::detector_weights(&scenario.model);
+        let weights = weights.as_path();
         let a = &scenario.agents[agent];
         let arch = scenario.model.detector;
         let model = Model::load(arch.name(), weights).map_err(|source| EncoderError::Weights {

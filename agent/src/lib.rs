@@ -1,8 +1,11 @@
 //! The `v2x-agent` process's logic: regenerates its own sensor data for each
-//! frame from (scenario, agent, frame) with `sim`, builds the payload and
-//! publishes it. The binary (`src/bin/v2x-agent.rs` of the root package) only
-//! parses arguments.
+//! frame from (scenario, agent, frame) with `sim`, runs the model stage
+//! (`encoder`), builds the payload (`payload`, `bev_raster`), sizes it
+//! (`sizing`) and records or replays it (`recording`). The process loop
+//! (`src/processes/agent.rs` of the root package) only moves the bytes.
 
 pub mod bev_raster;
 pub mod encoder;
 pub mod payload;
+pub mod recording;
+pub mod sizing;

@@ -49,6 +49,14 @@ pub struct Chain {
 }
 
 impl Chain {
+    /// The chain a link's settings name.
+    pub fn of_link(l: &sim::scenario::channel::ResolvedLink) -> Chain {
+        Chain {
+            stages: l.codec.clone(),
+            zlib_level: l.zlib_level,
+        }
+    }
+
     /// No coding.
     pub fn none() -> Chain {
         Chain {

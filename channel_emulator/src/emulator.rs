@@ -10,11 +10,10 @@
 //! with its outcome.
 
 use crate::codec::{Chain, CodecError};
-use crate::config::{codec_chain, link_params};
 use crate::fate::{Fate, Outcome};
 use crate::link::{LinkModel, Submission};
 use crate::pose_noise;
-use sim::scenario::Scenario;
+use sim::scenario::channel::ResolvedChannel;
 use std::collections::BTreeMap;
 use wire::{DType, HEADER_BYTES, Header, Message, TensorSpec, validate};
 
@@ -41,25 +40,18 @@ pub struct Emulator {
 }
 
 impl Emulator {
-    /// One link per scenario agent (the ego's own link is unused but kept so
-    /// indices match agent indices).
-    pub fn new(scenario: &Scenario, run_id: u64) -> Emulator {
-        let links: Vec<_> = scenario
-            .agents
-            .iter()
-            .map(|a| scenario.channel.link_for(&a.name))
-            .collect();
+    /// One link per agent of `channel` (the ego's own link is unused but
+    /// kept so indices match agent indices); `seed` (the world's) seeds every
+    /// draw of the link model and the pose noise.
+    pub fn new(channel: &ResolvedChannel, seed: u64, run_id: u64) -> Emulator {
+        let links = &channel.links;
         Emulator {
-            model: LinkModel::new(
-                links.iter().map(link_params).collect(),
-                scenario.channel.shared_medium_mbps.map(|m| m * 1e6),
-                scenario.world.seed,
-            ),
-            chains: links.iter().map(codec_chain).collect(),
+            model: LinkModel::new(links.clone(), channel.shared_medium_mbps.map(|m| m * 1e6), seed),
+            chains: links.iter().map(Chain::of_link).collect(),
             noise: links.iter().map(|l| l.pose_noise).collect(),
-            seed: scenario.world.seed,
+            seed,
             run_id,
-            ego: scenario.ego_index(),
+            ego: channel.ego,
             in_flight: BTreeMap::new(),
             immediate: Vec::new(),
             next_rejected_seq: 1 << 62,
@@ -345,17 +337,25 @@ fn noisy_pose(p: &[f64; 7], off: pose_noise::PoseOffset) -> [f64; 7] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sim::scenario::Scenario;
     use std::path::Path;
 
     fn scenario(sets: &[&str]) -> Scenario {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
-        sim::scenario::load(&file, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+        // The shipped link's codec off: these tests set their own.
+        let base = ["channel.default.codec=[]"];
+        let sets: Vec<String> = base.iter().chain(sets).map(|s| s.to_string()).collect();
+        sim::scenario::load(&file, &sets).unwrap()
+    }
+
+    fn emulator(s: &Scenario) -> Emulator {
+        Emulator::new(&s.resolved_channel(), s.world.seed, 5)
     }
 
     #[test]
     fn the_egos_own_message_is_delivered_locally_without_bytes_on_air() {
         let s = scenario(&["channel.default.latency_ms=50"]);
-        let mut e = Emulator::new(&s, 5);
+        let mut e = emulator(&s);
         let m = bev_message(5, 0, 2);
         assert_eq!(e.on_message(200_000.0, &m.header, &m.payload, 2), Some(0));
         let out = e.poll().unwrap();
@@ -372,7 +372,7 @@ mod tests {
             r#"channel.default.loss={ kind = "bernoulli", p = 0.2 }"#,
             "channel.default.partial_delivery=true",
         ]);
-        let mut e = Emulator::new(&s, 5);
+        let mut e = emulator(&s);
         let mut checked = 0;
         for f in 0..20 {
             let m = bev_message(5, 1, f);
@@ -427,7 +427,7 @@ mod tests {
     #[test]
     fn codec_shrinks_bytes_on_air_and_receiver_decodes_what_was_sent() {
         let s = scenario(&[r#"channel.default.codec=["int8", "zlib"]"#]);
-        let mut e = Emulator::new(&s, 5);
+        let mut e = emulator(&s);
         let m = bev_message(5, 1, 0);
         let on_air = e.on_message(0.0, &m.header, &m.payload, 2).unwrap();
         assert!(
@@ -454,7 +454,7 @@ mod tests {
     #[test]
     fn an_autoencoded_latent_gets_the_links_lossless_stages_and_other_tensors_skip_the_autoencoder() {
         let s = scenario(&[r#"channel.default.codec=["autoencoder", "lz4"]"#, "model.detector=ptp"]);
-        let mut e = Emulator::new(&s, 5);
+        let mut e = emulator(&s);
         let latent: Vec<u8> = (0..4 * 8 * 8).flat_map(|i| ((i % 5) as f32).to_le_bytes()).collect();
         let points: Vec<u8> = (0..3 * 4).flat_map(|i| (i as f32).to_le_bytes()).collect();
         let m = Message::build(
@@ -509,7 +509,7 @@ mod tests {
     #[test]
     fn corrupt_and_foreign_messages_are_rejected_with_a_reason() {
         let s = scenario(&[]);
-        let mut e = Emulator::new(&s, 5);
+        let mut e = emulator(&s);
         let mut m = bev_message(5, 1, 0);
         m.payload[100] ^= 0xff;
         assert_eq!(e.on_message(0.0, &m.header, &m.payload, 2), None);
@@ -527,7 +527,7 @@ mod tests {
             "channel.default.pose_noise.sigma_p_m=0.5",
             "channel.default.pose_noise.sigma_r_deg=1.0",
         ]);
-        let mut e = Emulator::new(&s, 5);
+        let mut e = emulator(&s);
         let m = bev_message(5, 1, 4);
         e.on_message(0.0, &m.header, &m.payload, 2).unwrap();
         e.drain();

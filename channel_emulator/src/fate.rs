@@ -1,6 +1,11 @@
-//! What happened to a message on its link.
+//! What happened to a message on its link, and how a fate travels from the
+//! channel emulator to the fusion server (a message on the `fate` topic).
 
 use serde::{Deserialize, Serialize};
+use wire::{DType, Header, Message, TensorSpec};
+
+/// The tensor of a fate-topic message that holds the outcome (JSON bytes).
+pub const OUTCOME_TENSOR: &str = "outcome";
 
 /// The one fate every (sender, frame) message gets.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -100,5 +105,58 @@ impl Outcome {
             tx_end_us: None,
             lost_fragments: Vec::new(),
         }
+    }
+}
+
+impl Outcome {
+    /// This outcome as a message on the fate topic: the header names the
+    /// sender and frame, one u8 tensor holds the outcome as JSON.
+    pub fn to_message(&self, run_id: u64) -> Message {
+        let json = serde_json::to_vec(self).expect("outcomes serialise");
+        let header = Header::new(
+            run_id,
+            self.sender as u32,
+            self.frame,
+            self.capture_time_us,
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        );
+        Message::build(
+            header,
+            0,
+            &[(TensorSpec::raw(OUTCOME_TENSOR, DType::U8, &[json.len() as u32]), &json)],
+        )
+        .expect("a small u8 tensor always fits")
+    }
+
+    /// The outcome a validated message carries: `None` for a message without
+    /// an outcome tensor (a link message), an error naming what is wrong
+    /// when the tensor does not hold an outcome.
+    pub fn from_message(m: &Message) -> Option<Result<Outcome, String>> {
+        let (_, json) = m.tensor(OUTCOME_TENSOR)?;
+        Some(serde_json::from_slice::<Outcome>(json).map_err(|e| format!("fate message: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fate_travels_as_a_message_and_back() {
+        let mut o = Outcome::unsent(7, 1, 42, Fate::Dropped, "queue overflow", 4_200_000, 4_200_100);
+        o.lost_fragments = vec![3, 5];
+        let m = o.to_message(0xABC);
+        wire::validate(&m.header, &m.payload, Some(0xABC)).unwrap();
+        assert_eq!((m.header.sender, m.header.frame), (1, 42));
+        assert_eq!(Outcome::from_message(&m), Some(Ok(o)));
+        let link = Message::build(Header::new(0xABC, 1, 42, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), 0, &[]).unwrap();
+        assert_eq!(Outcome::from_message(&link), None);
+        let junk = Message::build(
+            Header::new(0xABC, 1, 42, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            0,
+            &[(TensorSpec::raw(OUTCOME_TENSOR, DType::U8, &[3]), b"{x}")],
+        )
+        .unwrap();
+        assert!(Outcome::from_message(&junk).unwrap().unwrap_err().starts_with("fate message: "));
     }
 }

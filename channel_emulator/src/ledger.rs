@@ -2,7 +2,7 @@
 //! latency, summed per link and in total for the report.
 
 use crate::fate::{Fate, Outcome};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
 /// A fate was recorded twice for the same message.
@@ -16,7 +16,7 @@ pub struct DuplicateFate {
 }
 
 /// Fate counts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct FateCounts {
     pub delivered: u64,
     pub late: u64,
@@ -43,7 +43,7 @@ impl FateCounts {
 }
 
 /// Latency statistics of arrived (delivered or late) messages, milliseconds.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct LatencyStats {
     pub count: u64,
     pub p50_ms: f64,
@@ -53,7 +53,7 @@ pub struct LatencyStats {
 }
 
 /// One link's (or the total's) figures.
-#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct LinkSummary {
     pub ledger: FateCounts,
     pub bytes_on_air: u64,
@@ -61,7 +61,7 @@ pub struct LinkSummary {
 }
 
 /// The ledger's report block.
-#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct LedgerSummary {
     pub total: LinkSummary,
     /// Keyed by sender name.

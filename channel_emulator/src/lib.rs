@@ -4,7 +4,6 @@
 //! I/O) is filled by the communication issue's process work.
 
 pub mod codec;
-pub mod config;
 pub mod emulator;
 pub mod fate;
 pub mod ledger;

@@ -22,7 +22,7 @@ use crate::loss::LossState;
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use sim::rng::{SimRng, Stream, stream_rng};
-use sim::scenario::channel::{DropPolicy, Jitter, LossModel};
+use sim::scenario::channel::{DropPolicy, Jitter, ResolvedLink};
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap, VecDeque};
 
@@ -39,36 +39,6 @@ pub fn sample_jitter<R: Rng>(j: &Jitter, rng: &mut R) -> f64 {
             let u: f64 = rng.random::<f64>().max(1e-300);
             xm / u.powf(1.0 / shape) - xm
         }
-    }
-}
-
-/// Physical settings of one link.
-#[derive(Debug, Clone, PartialEq)]
-pub struct LinkParams {
-    pub rate_bps: f64,
-    pub latency_us: f64,
-    pub jitter: Jitter,
-    pub loss: LossModel,
-    pub mtu_bytes: u32,
-    pub fragment_overhead_bytes: u32,
-    pub queue_bytes: u64,
-    pub drop_policy: DropPolicy,
-    pub frame_budget_bytes: Option<u64>,
-    pub deadline_us: u64,
-    pub partial_delivery: bool,
-    pub reorder: bool,
-}
-
-impl LinkParams {
-    /// Fragments a message of `payload` bytes needs.
-    pub fn fragments(&self, payload: u64) -> u64 {
-        let per = (self.mtu_bytes.saturating_sub(self.fragment_overhead_bytes)).max(1) as u64;
-        payload.div_ceil(per).max(1)
-    }
-
-    /// Bytes on the air for a message of `payload` bytes: payload plus a header per fragment.
-    pub fn bytes_on_air(&self, payload: u64) -> u64 {
-        payload + self.fragments(payload) * self.fragment_overhead_bytes as u64
     }
 }
 
@@ -99,7 +69,7 @@ struct InFlight {
 
 #[derive(Debug)]
 struct Link {
-    params: LinkParams,
+    params: ResolvedLink,
     queue: VecDeque<Queued>,
     queued_bytes: u64,
     current: Option<InFlight>,
@@ -125,7 +95,7 @@ const EPS_BITS: f64 = 1e-6;
 impl LinkModel {
     /// One link per sender (index = sender), an optional shared medium
     /// capacity in bits per second, and the seed of every draw.
-    pub fn new(links: Vec<LinkParams>, medium_bps: Option<f64>, seed: u64) -> LinkModel {
+    pub fn new(links: Vec<ResolvedLink>, medium_bps: Option<f64>, seed: u64) -> LinkModel {
         let links = links
             .into_iter()
             .enumerate()
@@ -156,7 +126,7 @@ impl LinkModel {
     }
 
     /// The parameters of `sender`'s link.
-    pub fn params(&self, sender: usize) -> &LinkParams {
+    pub fn params(&self, sender: usize) -> &ResolvedLink {
         &self.links[sender].params
     }
 
@@ -264,7 +234,7 @@ impl LinkModel {
             .iter()
             .map(|l| {
                 if l.current.is_some() {
-                    l.params.rate_bps / 1e6
+                    l.params.rate_bps() / 1e6
                 } else {
                     0.0
                 }
@@ -366,7 +336,7 @@ impl LinkModel {
         // The first fragment carries the message header: without it nothing can be used.
         let header_lost = first_lost == Some(0);
         let jitter_ms = sample_jitter(&p.jitter, &mut link.rng);
-        let mut arrival = now + (p.latency_us + jitter_ms * 1000.0).max(0.0);
+        let mut arrival = now + (p.latency_us() + jitter_ms * 1000.0).max(0.0);
         if !p.reorder {
             arrival = arrival.max(link.last_arrival_us);
         }
@@ -400,14 +370,14 @@ impl LinkModel {
         } else {
             link.last_arrival_us = arrival;
             let arrival_us = arrival.ceil() as u64;
-            let late = arrival_us > c.q.sub.capture_time_us + p.deadline_us;
+            let late = arrival_us > c.q.sub.capture_time_us + p.deadline_us();
             Outcome {
                 fate: if late { Fate::Late } else { Fate::Delivered },
                 reason: match (late, lost > 0) {
                     (true, _) => Some(format!(
                         "arrived {} us after capture, deadline {} us",
                         arrival_us - c.q.sub.capture_time_us,
-                        p.deadline_us
+                        p.deadline_us()
                     )),
                     (false, true) => Some(format!("partial: {lost} of {fragments} fragments lost")),
                     _ => None,
@@ -437,22 +407,17 @@ impl LinkModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sim::scenario::channel::LossModel;
 
-    fn params(rate_mbps: f64) -> LinkParams {
-        LinkParams {
-            rate_bps: rate_mbps * 1e6,
-            latency_us: 0.0,
-            jitter: Jitter::None,
-            loss: LossModel::None,
-            mtu_bytes: 1500,
-            fragment_overhead_bytes: 0,
-            queue_bytes: 100_000_000,
-            drop_policy: DropPolicy::DropNewest,
-            frame_budget_bytes: None,
-            deadline_us: 100_000,
-            partial_delivery: false,
-            reorder: false,
+    fn params(rate_mbps: f64) -> ResolvedLink {
+        sim::scenario::channel::LinkSpec {
+            rate_mbps: Some(rate_mbps),
+            latency_ms: Some(0.0),
+            fragment_overhead_bytes: Some(0),
+            queue_bytes: Some(100_000_000),
+            ..Default::default()
         }
+        .resolve()
     }
 
     fn sub(sender: usize, frame: u64, bytes: u64) -> Submission {
@@ -474,8 +439,8 @@ mod tests {
     fn serialization_delay_is_bits_over_rate() {
         // 125 000 bytes = 1 Mbit at 10 Mb/s: 100 ms, plus 5 ms latency.
         let mut p = params(10.0);
-        p.latency_us = 5_000.0;
-        p.deadline_us = 1_000_000;
+        p.latency_ms = 5.0;
+        p.deadline_ms = 1000.0;
         let mut m = LinkModel::new(vec![p], None, 1);
         m.submit(0.0, sub(0, 0, 125_000));
         let out = drain(&mut m);
@@ -518,7 +483,7 @@ mod tests {
     fn queue_overflow_drops_by_policy_and_records_it() {
         let mut p = params(1.0);
         p.queue_bytes = 250_000;
-        p.deadline_us = u64::MAX / 2;
+        p.deadline_ms = 1e12;
         for policy in [DropPolicy::DropNewest, DropPolicy::DropOldest] {
             p.drop_policy = policy;
             let mut m = LinkModel::new(vec![p.clone()], None, 1);
@@ -608,9 +573,9 @@ mod tests {
     #[test]
     fn no_reordering_unless_allowed() {
         let mut p = params(1000.0);
-        p.latency_us = 20_000.0;
+        p.latency_ms = 20.0;
         p.jitter = Jitter::Uniform { ms: 15.0 };
-        p.deadline_us = 1_000_000;
+        p.deadline_ms = 1000.0;
         for reorder in [false, true] {
             p.reorder = reorder;
             let mut m = LinkModel::new(vec![p.clone()], None, 4);

@@ -26,7 +26,7 @@ use perception::sample::{AgentSample, Sample, capture_sample};
 use perception::zoo::Model;
 use sim::capture::Simulator;
 use sim::scenario::{DetectorArch, Scenario};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Why detection could not start or run.
 #[derive(Debug, thiserror::Error)]
@@ -60,6 +60,9 @@ pub struct FrameDetector {
     /// Stands in for a cooperative model when no partner arrived.
     fallback: Option<perception::detector::LidarDetector>,
     fallback_frames: usize,
+    /// With a fallback: the single-agent weights on the ego's own points on
+    /// every frame, so a run reports the ego-alone AP on the same frames.
+    ego_alone: Vec<FrameDetections>,
     sim: Simulator,
     ego: usize,
     names: Vec<String>,
@@ -80,16 +83,12 @@ fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
 
 impl FrameDetector {
     /// Loads the detector the scenario asks for (`None` when it asks for none).
-    pub fn new(scenario: &Scenario, weights_default: &Path) -> Result<Option<FrameDetector>, DetectionError> {
+    /// The weights are the scenario's (`perception::zoo::detector_weights`).
+    pub fn new(scenario: &Scenario) -> Result<Option<FrameDetector>, DetectionError> {
         if scenario.model.detector == DetectorArch::None {
             return Ok(None);
         }
-        let path = scenario
-            .model
-            .weights
-            .as_ref()
-            .map(PathBuf::from)
-            .unwrap_or_else(|| weights_default.to_path_buf());
+        let path = perception::zoo::detector_weights(&scenario.model);
         let model = Model::load(scenario.model.detector.name(), &path).map_err(|source| DetectionError::Weights {
             path: path.clone(),
             source,
@@ -106,11 +105,7 @@ impl FrameDetector {
         let fallback = match scenario.model.fallback {
             None => None,
             Some(f) => {
-                let path = scenario
-                    .model
-                    .fallback_weights
-                    .as_ref()
-                    .map_or_else(|| weights_default.to_path_buf(), PathBuf::from);
+                let path = perception::zoo::fallback_weights(&scenario.model);
                 let d = perception::detector::LidarDetector::load(&path, f.name())
                     .map_err(|source| DetectionError::Weights { path, source })?;
                 if d.cfg.grid != model.cfg().grid {
@@ -128,6 +123,7 @@ impl FrameDetector {
             model,
             fallback,
             fallback_frames: 0,
+            ego_alone: Vec::new(),
             sim: Simulator::new(scenario),
             ego: scenario.ego_index(),
             names: scenario.agents.iter().map(|a| a.name.clone()).collect(),
@@ -219,14 +215,17 @@ impl FrameDetector {
             Model::SingleLidar(_) | Model::Late(_) => true,
         };
         let stand_in = self.fallback.as_ref().filter(|_| !partner_arrived);
+        // The ego alone, on every frame a fallback exists for.
+        let alone: Option<Vec<Detection>> = match (&self.fallback, ego) {
+            (Some(fallback), Some(Received { points: Some(p), .. })) => Some(fallback.detect(&[p])?.remove(0)),
+            (Some(_), _) => Some(Vec::new()),
+            (None, _) => None,
+        };
         let detections: Vec<Detection> = match (ego, &self.model, stand_in) {
             (None, _, _) => Vec::new(),
-            (Some(e), _, Some(fallback)) => {
+            (Some(_), _, Some(_)) => {
                 self.fallback_frames += 1;
-                match &e.points {
-                    Some(p) => fallback.detect(&[p])?.remove(0),
-                    None => Vec::new(),
-                }
+                alone.clone().unwrap_or_default()
             }
             (Some(e), Model::SingleLidar(d), None) => match &e.points {
                 Some(p) => d.detect(&[p])?.remove(0),
@@ -264,6 +263,15 @@ impl FrameDetector {
                 }
             }
         };
+        if let Some(alone) = alone {
+            self.ego_alone.push(FrameDetections {
+                seed: truth.seed,
+                frame,
+                agent: self.names[self.ego].clone(),
+                detections: alone,
+                gt: gt.clone(),
+            });
+        }
         self.frames.push(FrameDetections {
             seed: truth.seed,
             frame,
@@ -285,6 +293,12 @@ impl FrameDetector {
 
     pub fn arch(&self) -> &'static str {
         self.arch.name()
+    }
+
+    /// AP of the single-agent fallback on the ego's own points over the same
+    /// frames (`None` without a fallback).
+    pub fn ego_alone(&self) -> Option<Evaluation> {
+        self.fallback.as_ref().map(|_| score(&self.ego_alone))
     }
 
     /// Frames on which the fallback detector stood in (no partner arrived).

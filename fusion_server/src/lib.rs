@@ -1,8 +1,12 @@
-//! The `v2x-fusion` process's logic: assembles each frame from every
-//! sender's fate and hands complete frames to the architecture (filled by the
-//! RG-Attn issue) and the evaluation (`detection`: the detector the scenario
-//! names, run on what arrived and scored against ground truth).
+//! The fusion server's logic, sans-IO: the ledger and the frame assembler
+//! (`server`: fates and messages in, assembled frames out), the detector
+//! the scenario names run on what arrived by each frame's deadline and
+//! scored against ground truth the server computes itself (`detection`,
+//! `received`), and the run's reports as types (`report`). The `v2x-fusion`
+//! process is a thin loop around [`server::FusionServer`].
 
 pub mod assembler;
 pub mod detection;
 pub mod received;
+pub mod report;
+pub mod server;

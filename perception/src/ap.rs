@@ -4,7 +4,7 @@
 //! sorted globally by score, VOC all-points interpolation.
 
 use crate::boxes::{Box3, Detection, bev_iou};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// IoU thresholds the field reports.
 pub const THRESHOLDS: [f64; 3] = [0.3, 0.5, 0.7];
@@ -102,7 +102,7 @@ pub fn average_precision(frames: &[FrameMatches]) -> f64 {
 }
 
 /// AP at 0.3 / 0.5 / 0.7 with the counts behind it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ApBlock {
     pub ap30: f64,
     pub ap50: f64,
@@ -138,7 +138,7 @@ pub fn in_range_bucket(frame: &FrameResult, lo: f64, hi: f64) -> FrameResult {
 
 /// The full evaluation report block: overall AP, AP per range bucket, and
 /// OpenCOOD's key names for the same numbers.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
     pub ap30: f64,
     pub ap50: f64,
@@ -150,11 +150,11 @@ pub struct Evaluation {
     pub by_range: std::collections::BTreeMap<String, ApBlock>,
     pub opencood: OpenCoodKeys,
     /// How detections were pooled before the PR curve (always "global").
-    pub sort: &'static str,
+    pub sort: String,
 }
 
 /// The same numbers under OpenCOOD's `eval.yaml` names.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct OpenCoodKeys {
     pub ap30: f64,
     pub ap_50: f64,
@@ -189,7 +189,7 @@ pub fn evaluate(frames: &[FrameResult]) -> Evaluation {
             ap_50: all.ap50,
             ap_70: all.ap70,
         },
-        sort: "global",
+        sort: "global".into(),
     }
 }
 

@@ -66,6 +66,36 @@ pub fn default_weights(arch: &str, family: &str) -> PathBuf {
     }
 }
 
+/// The weight file a scenario's detector (or fallback) runs on when nothing
+/// resolved `model.weights` (`model.fallback_weights`): the first shipped
+/// single-agent model.
+pub const UNRESOLVED_WEIGHTS: &str = "models/single_lidar.safetensors";
+
+/// Fills a scenario's unset `model.weights` and `model.fallback_weights`
+/// with the shipped weights of its family ([`default_weights`]), so every
+/// process of a run reads the same files from the resolved scenario.
+pub fn resolve_scenario_weights(s: &mut sim::Scenario, family: &str) {
+    let shipped = |arch: sim::scenario::DetectorArch| default_weights(arch.name(), family).to_string_lossy().into_owned();
+    if s.model.detector != sim::scenario::DetectorArch::None && s.model.weights.is_none() {
+        s.model.weights = Some(shipped(s.model.detector));
+    }
+    if let Some(f) = s.model.fallback
+        && s.model.fallback_weights.is_none()
+    {
+        s.model.fallback_weights = Some(shipped(f));
+    }
+}
+
+/// The detector's weight file of a scenario.
+pub fn detector_weights(m: &sim::scenario::ModelConfig) -> PathBuf {
+    PathBuf::from(m.weights.as_deref().unwrap_or(UNRESOLVED_WEIGHTS))
+}
+
+/// The fallback detector's weight file of a scenario.
+pub fn fallback_weights(m: &sim::scenario::ModelConfig) -> PathBuf {
+    PathBuf::from(m.fallback_weights.as_deref().unwrap_or(UNRESOLVED_WEIGHTS))
+}
+
 impl Model {
     /// Loads `arch` from `path`, checking the file is for that model.
     pub fn load(arch: &str, path: &Path) -> Result<Model> {

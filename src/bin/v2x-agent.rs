@@ -1,7 +1,8 @@
 //! `v2x-agent`: one vehicle or roadside unit. Spawned by `v2x run`.
 
 use clap::Parser;
-use v2x::processes::agent::{AgentConfig, Source, run};
+use agent::recording::Source;
+use v2x::processes::agent::{AgentConfig, run};
 use v2x::processes::shell::{ProcessArgs, main_with};
 
 #[derive(Parser)]
@@ -14,7 +15,7 @@ struct Cli {
     agent: usize,
     /// `sim` (sense the world) or `replay:DIR` (publish recorded payloads).
     #[arg(long, default_value = "sim")]
-    source: String,
+    source: Source,
     /// Record every published message under this directory.
     #[arg(long)]
     record: Option<std::path::PathBuf>,
@@ -30,18 +31,11 @@ fn main() -> std::process::ExitCode {
                 scenario.agents.len()
             ));
         }
-        let source = match cli.source.as_str() {
-            "sim" => Source::Sim,
-            s => match s.strip_prefix("replay:") {
-                Some(dir) => Source::Replay(dir.into()),
-                None => return Err(format!("--source {s}: expected sim or replay:DIR")),
-            },
-        };
         let cfg = AgentConfig {
             scenario: scenario.clone(),
             agent: cli.agent,
             run_id: cli.common.run_id,
-            source,
+            source: cli.source.clone(),
             record: cli.record.clone(),
         };
         run(&cfg, &cli.common, input, output).map_err(|e| e.to_string())

@@ -16,9 +16,9 @@ use std::io::{BufRead, BufReader, Write};
 use std::process::{Command as Proc, Stdio};
 use std::time::{Duration, Instant};
 use wire::Header;
-use wire::transport::iox::TopicQos;
-use wire::transport::zenoh_peer::Endpoints;
-use wire::transport::{Node, TransportKind, topic_name};
+use transport::iox::TopicQos;
+use transport::zenoh_peer::Endpoints;
+use transport::{Node, TransportKind, topic_name};
 
 /// Payload sizes of the transport benchmark.
 pub const SIZES: [usize; 4] = [64, 64 << 10, 1 << 20, 8 << 20];
@@ -179,7 +179,7 @@ fn run_pair(transport: &str, size: usize, count: usize, timed: Timed) -> Result<
     }
     drop(publisher);
     drop(node);
-    wire::transport::remove_shm_leftovers("v2x-bench")?;
+    transport::remove_shm_leftovers("v2x-bench")?;
     Ok(summary(lat))
 }
 
@@ -339,7 +339,7 @@ pub fn emulator(reps: usize) -> Result<Value> {
         let s = sim::scenario::load(&file, &sets)?;
         let mut times = Vec::new();
         for rep in 0..reps {
-            let mut e = Emulator::new(&s, 9);
+            let mut e = Emulator::new(&s.resolved_channel(), s.world.seed, 9);
             let mut h = m.header;
             h.frame = rep as u64;
             wire::seal(&mut h, &m.payload);

@@ -5,34 +5,44 @@
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use perception::boxes::Box3;
-use perception::config::ModelConfig;
 use perception::coop_input::{SensorMix, apply_pose_noise, crop_partner_points};
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::capture_sample;
 use perception::zoo::Model;
-use sim::viz::Canvas;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Arguments of `v2x eval`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
+    #[arg(long)]
     pub arch: String,
+    #[arg(long)]
     pub scenario: PathBuf,
+    #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
     pub overrides: Vec<String>,
+    /// Weight file (default models/<family>/<arch>.safetensors, family = the scenario's file stem).
+    #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Frames A..B (default: all of world.frames).
+    /// Frames A..B with B excluded (default: all of world.frames).
+    #[arg(long)]
     pub frames: Option<String>,
-    /// How many BEV pictures to write (evenly spread over the frames).
+    /// BEV pictures to write.
+    #[arg(long, default_value_t = 4)]
     pub pictures: usize,
-    /// Sensor mix (`LC+L`, ...); None: every agent with every sensor the arch uses.
+    /// Sensor mix: the ego's modality, then every other agent's (LC, LC+L,
+    /// LC+C, LC+LC, L+L, ...). Default: every agent with every sensor the arch uses.
+    #[arg(long)]
     pub mix: Option<String>,
-    /// Pose error of the other agents: sigma_p (m) = sigma_r (deg), Gaussian.
+    /// Pose error of the other agents: sigma_p (m) = sigma_r (deg), Gaussian, seeded per frame.
+    #[arg(long, default_value_t = 0.0)]
     pub pose_noise: f64,
-    /// Crop every partner's points to its own BEV grid (diagnostic, see
-    /// `perception::coop_input::crop_partner_points`).
+    /// Diagnostic: drop every partner point outside that partner's own
+    /// BEV grid before fusion, so early fusion covers only what a
+    /// partner's feature map (intermediate) or detections (late) cover.
+    #[arg(long)]
     pub crop_partners: bool,
+    #[arg(long)]
     pub out: PathBuf,
 }
 
@@ -129,7 +139,11 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
             } else {
                 perception::coop::merged_points(&s)
             };
-            draw(&cfg, &pts, &fd, &path)?;
+            let layer = crate::commands::bev_picture::Layer {
+                detections: &fd.detections,
+                colour: crate::commands::bev_picture::DETECTION_COLOUR,
+            };
+            crate::commands::bev_picture::draw(&cfg.grid, &pts, &fd.gt, &[layer], &path)?;
         }
         frames.push(fd);
         bar.inc(1);
@@ -182,33 +196,4 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     let text = serde_json::to_string_pretty(v)?;
     std::fs::write(path, text).with_context(|| format!("{}: cannot write", path.display()))
-}
-
-/// Picture of one frame: points (grey), GT (green), predictions (red, with a
-/// heading tick and brightness by score); x forward is up.
-fn draw(cfg: &ModelConfig, points: &[[f32; 4]], fd: &FrameDetections, path: &Path) -> Result<()> {
-    let ppm = 6.0;
-    let g = cfg.grid;
-    let (w, h) = (((g.y_max - g.y_min) * ppm) as u32, ((g.x_max - g.x_min) * ppm) as u32);
-    let to_px = |x: f64, y: f64| [(g.y_max - y) * ppm, (g.x_max - x) * ppm];
-    let mut c = Canvas::new(w, h, [12, 12, 16]);
-    for p in points {
-        let [u, v] = to_px(p[0] as f64, p[1] as f64);
-        c.put(u as i64, v as i64, [110, 110, 110]);
-    }
-    let outline = |c: &mut Canvas, b: &Box3, col: [u8; 3]| {
-        let pts: Vec<[f64; 2]> = b.corners().iter().map(|p| to_px(p[0], p[1])).collect();
-        c.polygon(&pts, col);
-        let (s, co) = b.yaw.sin_cos();
-        let front = to_px(b.x + co * b.l / 2.0, b.y + s * b.l / 2.0);
-        c.line(to_px(b.x, b.y), front, col);
-    };
-    for b in &fd.gt {
-        outline(&mut c, b, [40, 220, 90]);
-    }
-    for d in &fd.detections {
-        let k = (0.4 + 0.6 * d.score).min(1.0);
-        outline(&mut c, &d.bbox, [(255.0 * k) as u8, (50.0 * k) as u8, (50.0 * k) as u8]);
-    }
-    sim::viz::write_rgb_png(path, w, h, &c.rgb).with_context(|| format!("{}: cannot write", path.display()))
 }

@@ -5,6 +5,7 @@
 
 use crate::commands::plot::{Series, line_chart};
 use crate::commands::run::{RunArgs, run};
+use fusion_server::report::RunReport;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -52,6 +53,22 @@ pub struct Grid {
     pub values: Vec<String>,
 }
 
+impl std::str::FromStr for Grid {
+    type Err = String;
+
+    fn from_str(text: &str) -> std::result::Result<Grid, String> {
+        Grid::parse(text).map_err(|e| format!("{e:#}"))
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = String;
+
+    fn from_str(text: &str) -> std::result::Result<Variant, String> {
+        Variant::parse(text).map_err(|e| format!("{e:#}"))
+    }
+}
+
 impl Grid {
     /// Parses `KEY=V1,V2,...`; commas inside `[...]`, `{...}` or quotes
     /// belong to the value (`pose_noise={ sigma_p_m = 0.4, sigma_r_deg = 0.4 },...`).
@@ -92,14 +109,25 @@ impl Grid {
 }
 
 /// Arguments of `v2x sweep`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct SweepArgs {
+    /// Scenario file (TOML).
     pub scenario: PathBuf,
+    /// The swept key and its values, e.g. channel.default.rate_mbps=2,6,27,100.
+    #[arg(long, value_name = "KEY=V1,V2,...")]
     pub grid: Grid,
+    /// A named set of overrides, `;`-separated, e.g. 'late:model.detector=late'
+    /// (repeat for several; default one variant, the scenario as given).
+    #[arg(long = "variant", value_name = "NAME:KEY=VALUE;...")]
     pub variants: Vec<Variant>,
-    /// Overrides for every point.
+    /// Override for every point.
+    #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
     pub overrides: Vec<String>,
+    /// Transport between the processes: iceoryx2, zenoh (network) or zenoh-shm.
+    #[arg(long, default_value = "iceoryx2")]
     pub transport: String,
+    /// Output directory (one run directory per point inside).
+    #[arg(long)]
     pub out: PathBuf,
 }
 
@@ -125,41 +153,35 @@ pub struct Point {
 }
 
 fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
-    let path = dir.join("report.json");
-    let r: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?)
-            .with_context(|| format!("{}: not JSON", path.display()))?;
-    let ap = |k: &str| r["detection"]["ap"][k].as_f64();
+    let r = RunReport::read(&dir.join("report.json")).map_err(anyhow::Error::msg)?;
+    let ap = |k: fn(&perception::ap::Evaluation) -> f64| r.detection.as_ref().map(|d| k(&d.ap));
     // Fates and latency of the partners' links (the ego's own message never goes on the air).
-    let ego = r["scenario"]["agents"]
+    let ego = r.scenario["agents"]
         .as_array()
         .and_then(|a| a.iter().find(|a| a["ego"] == true))
         .and_then(|a| a["name"].as_str())
         .unwrap_or_default()
         .to_string();
-    let partners = |block: &serde_json::Value| -> Vec<serde_json::Value> {
-        block
-            .as_object()
-            .map(|m| m.iter().filter(|(k, _)| **k != ego).map(|(_, v)| v.clone()).collect())
-            .unwrap_or_default()
-    };
-    let links = partners(&r["ledger"]["per_link"]);
-    let count = |k: &str| links.iter().filter_map(|l| l[k].as_u64()).sum::<u64>();
-    let latency = partners(&r["latency_ms"]["per_link"])
+    let links: Vec<_> = r.ledger.per_link.iter().filter(|(k, _)| **k != ego).map(|(_, v)| v).collect();
+    let count = |k: fn(&channel_emulator::ledger::FateCounts) -> u64| links.iter().map(|l| k(l)).sum::<u64>();
+    let latency = r
+        .latency_ms
+        .per_link
         .iter()
-        .filter_map(|l| l["p50_ms"].as_f64())
+        .filter(|(k, _)| **k != ego)
+        .map(|(_, l)| l.p50_ms)
         .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
     Ok(Point {
         variant: variant.to_string(),
         value: value.to_string(),
-        ap30: ap("ap30"),
-        ap50: ap("ap50"),
-        ap70: ap("ap70"),
-        bytes_per_frame: r["bytes_on_air"]["per_frame"].as_f64().unwrap_or(0.0),
-        delivered: count("delivered"),
-        late: count("late"),
-        lost: count("lost"),
-        dropped: count("dropped"),
+        ap30: ap(|e| e.ap30),
+        ap50: ap(|e| e.ap50),
+        ap70: ap(|e| e.ap70),
+        bytes_per_frame: r.bytes_on_air.per_frame,
+        delivered: count(|c| c.delivered),
+        late: count(|c| c.late),
+        lost: count(|c| c.lost),
+        dropped: count(|c| c.dropped),
         latency_p50_ms: latency,
         dir: dir.display().to_string(),
     })
@@ -211,20 +233,13 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                 bail!("interrupted after {} of the sweep's points", points.len());
             }
             let dir = args.out.join(&v.name).join(slug(value));
-            let run_args = RunArgs {
-                scenario: args.scenario.clone(),
-                overrides: overrides(args, v, value),
-                transport: args.transport.clone(),
-                time: "virtual".into(),
-                out: dir.clone(),
-                source: "sim".into(),
-                record: false,
-                kill_agent: None,
-                listen: None,
-                connect: vec![],
-                agent_launcher: None,
-            };
-            run(&run_args, interrupted.clone(), |_| {})
+            let run_args = RunArgs::new(
+                args.scenario.clone(),
+                overrides(args, v, value),
+                args.transport.clone(),
+                dir.clone(),
+            );
+            run(&run_args, interrupted.clone(), &mut |_| {})
                 .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
             let p = point_of(&v.name, value, &dir)?;
             progress(&format!(

@@ -21,21 +21,29 @@ use serde_json::json;
 use std::path::{Path, PathBuf};
 
 /// Arguments of `v2x tables`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct TablesArgs {
+    /// Scenario whose family's shipped weights and val split are used.
+    #[arg(long)]
     pub scenario: PathBuf,
     /// Validation set with images (default data/<family>/val_img, built when missing).
+    #[arg(long)]
     pub val: Option<PathBuf>,
-    /// Validation frames used (the first ones).
+    /// Validation frames used.
+    #[arg(long, default_value_t = 100)]
     pub frames: usize,
-    /// Pose-noise levels of Fig. 6: sigma_p (m) = sigma_r (deg).
+    /// Pose-noise levels of Fig. 6, sigma_p (m) = sigma_r (deg).
+    #[arg(long, value_delimiter = ',', default_value = "0,0.2,0.4,0.6")]
     pub noise: Vec<f64>,
-    /// Use the shipped weights of this family instead of the scenario's own
-    /// (cross-family generalisation; the tables say so).
+    /// Use the shipped weights of this family (cross-family generalisation).
+    #[arg(long)]
     pub models_from: Option<String>,
-    /// Only these models (labels as in Table 1); None: all with weights.
+    /// Only these models, comma-separated (labels of Table 1).
+    #[arg(long, value_delimiter = ',')]
     pub only: Option<Vec<String>>,
-    pub out: PathBuf,
+    /// Output directory (default out/tables/<family>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// A model in the tables: its label, arch and weight file.
@@ -72,6 +80,7 @@ pub const SWEEP_ARCHS: &[&str] = &["early", "late", "pyramid_lidar", "ptp", "cos
 
 /// Runs every table; returns results.json's value.
 pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
+    let out = &args.out.clone().unwrap_or_else(|| default_out(&args.scenario));
     let fam = family(&args.scenario);
     let weights_fam = args.models_from.clone().unwrap_or_else(|| fam.clone());
     let val_dir = args
@@ -137,7 +146,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     // Fig. 5 with every agent are all Table 1 for some archs) runs once.
     let memo: std::cell::RefCell<std::collections::HashMap<String, Option<Evaluation>>> = Default::default();
     // Evaluations of earlier invocations on the same frames with the same weights.
-    let cache_path = args.out.join("evaluations.json");
+    let cache_path = out.join("evaluations.json");
     let disk: std::cell::RefCell<std::collections::BTreeMap<String, Cached>> = std::cell::RefCell::new(
         std::fs::read(&cache_path)
             .ok()
@@ -209,7 +218,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             disk.borrow_mut().insert(disk_key, c);
             // Written after every new evaluation, so an interrupted run keeps its work.
             if let Ok(bytes) = serde_json::to_vec(&*disk.borrow()) {
-                let _ = std::fs::create_dir_all(&args.out);
+                let _ = std::fs::create_dir_all(&out);
                 let _ = std::fs::write(&cache_path, bytes);
             }
         }
@@ -280,7 +289,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         fig5.push((arch.to_string(), pts));
     }
     bar.finish_and_clear();
-    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
     let series = |rows: &[SweepLine], pick: fn(&Evaluation) -> f64| -> Vec<Series> {
         rows.iter()
             .map(|(name, pts)| Series {
@@ -293,14 +302,14 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             .collect()
     };
     line_chart(
-        &args.out.join("fig6_pose_noise.png"),
+        &out.join("fig6_pose_noise.png"),
         &format!("{fam}: AP50 vs pose noise"),
         "sigma_p (m) = sigma_r (deg)",
         "AP50",
         &series(&fig6, |e| e.ap50),
     )?;
     line_chart(
-        &args.out.join("fig5_agents.png"),
+        &out.join("fig5_agents.png"),
         &format!("{fam}: AP50 vs agents"),
         "agents taking part",
         "AP50",
@@ -310,8 +319,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let compression = compression(&entries, &samples, &t1)?;
     let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
     md += &compression_markdown(&compression);
-    std::fs::write(args.out.join("tables.md"), &md)
-        .with_context(|| format!("{}: cannot write tables.md", args.out.display()))?;
+    std::fs::write(out.join("tables.md"), &md)
+        .with_context(|| format!("{}: cannot write tables.md", out.display()))?;
     let result = json!({
         "family": fam,
         "weights_family": weights_fam,
@@ -328,8 +337,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "payload_bytes": payloads,
         "compression": compression,
     });
-    std::fs::write(args.out.join("results.json"), serde_json::to_string_pretty(&result)?)
-        .with_context(|| format!("{}: cannot write results.json", args.out.display()))?;
+    std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&result)?)
+        .with_context(|| format!("{}: cannot write results.json", out.display()))?;
     Ok(result)
 }
 

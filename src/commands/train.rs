@@ -80,34 +80,122 @@ pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, 
 }
 
 /// Arguments of `v2x train`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
+    /// Architecture: single_lidar, early (the single-agent detector on
+    /// every agent's merged cloud), single_lc, pyramid_lidar, ptp,
+    /// coscoco, prgaf.
+    #[arg(long)]
     pub arch: String,
-    /// Start weights: for a cooperative arch a single_lidar file (encoder
-    /// and head) or a trained model of the same arch (fine-tuning); for
-    /// single_lidar a single_lidar file. `None`: seeded initialisation.
-    pub init: Option<PathBuf>,
-    /// Cooperative training: at most this many agents per sample.
+    /// Start weights: a single_lidar file (a cooperative arch takes its
+    /// encoder and head; single_lidar and early fine-tune it) or a trained model of
+    /// the same arch (fine-tuning, e.g. on another family); `none`: from
+    /// scratch. Default for cooperative archs: the family's single_lidar,
+    /// else models/single_lidar.safetensors.
+    #[arg(long)]
+    pub init: Option<String>,
+    /// Cooperative archs and early: at most K agents per training sample (the ego
+    /// plus partners drawn per step), for large fleets on small machines.
+    #[arg(long)]
     pub max_agents: Option<usize>,
-    pub pe: String,
-    /// Pyramid fusion's softmax temperature (None: HEAL's 1.0).
+    /// Cooperative archs: softmax temperature of the pyramid fusion's
+    /// agent weights (HEAL: 1.0, at most e / (e + n - 1) of a cell's
+    /// weight for an agent that alone sees it).
+    #[arg(long)]
     pub fusion_temperature: Option<f64>,
-    /// Train only a channel codec at this ratio on `base`.
+    /// RG-Attn positional encoding: none, learnable, depth_height.
+    #[arg(long, default_value = "learnable")]
+    pub pe: String,
+    /// Train the learned channel codec at this ratio (2, 4, 8, 16, 32) on
+    /// a trained model (--base), the model frozen.
+    #[arg(long)]
     pub autoencoder: Option<usize>,
+    /// The trained model the codec is added to (default models/<family>/<arch>.safetensors).
+    #[arg(long)]
     pub base: Option<PathBuf>,
+    /// Scenario whose family the data comes from.
+    #[arg(long)]
     pub scenario: PathBuf,
+    /// Model profile: cpu or paper.
+    #[arg(long, default_value = "cpu")]
     pub profile: String,
+    /// Optimizer steps (the shipped single_lidar used the default 2000).
+    #[arg(long, default_value_t = 2000)]
     pub steps: u64,
+    #[arg(long, default_value_t = 4)]
     pub batch: usize,
+    #[arg(long, default_value_t = 2e-3)]
     pub lr: f64,
+    #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Resume from a checkpoint written by an earlier run (OUT with extension .ckpt.safetensors).
+    #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Training dataset directory (default data/<family>/train, or train_img
+    /// for camera archs; built when missing).
+    #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Validation dataset directory (default data/<family>/val, built when missing).
+    #[arg(long)]
     pub val: Option<PathBuf>,
+    /// Samples to build when the training set is missing.
+    #[arg(long, default_value_t = 2000)]
     pub train_samples: usize,
+    /// Validation samples (built when missing, and scored).
+    #[arg(long, default_value_t = DEFAULT_VAL_SAMPLES)]
     pub val_samples: usize,
+    /// Validate every N steps.
+    #[arg(long, default_value_t = 500)]
     pub val_every: u64,
+    /// Output weights (.safetensors); the card goes beside it as .md.
+    #[arg(long)]
     pub out: PathBuf,
+}
+
+/// Arguments of `v2x dataset build`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BuildArgs {
+    /// Scenario file (TOML); its world seed is the base the split's seeds are derived from.
+    pub scenario: PathBuf,
+    #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
+    pub overrides: Vec<String>,
+    /// train or val (disjoint worlds).
+    #[arg(long)]
+    pub split: String,
+    /// Samples to build.
+    #[arg(long)]
+    pub frames: usize,
+    /// Samples taken from each world (evenly spaced over its frames).
+    #[arg(long, default_value_t = 10)]
+    pub per_world: usize,
+    /// Keep camera images and per-column labels (large).
+    #[arg(long)]
+    pub images: bool,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `v2x dataset build`: the dataset cache `args` describe.
+pub fn build(args: &BuildArgs) -> Result<Dataset> {
+    let split = match args.split.as_str() {
+        "train" => Split::Train,
+        "val" => Split::Val,
+        other => anyhow::bail!("--split {other}: must be train or val"),
+    };
+    let spec = BuildSpec {
+        split,
+        samples: args.frames,
+        per_world: args.per_world,
+        images: args.images,
+    };
+    build_dataset(&args.scenario, &args.overrides, &spec, &args.out)
+}
+
+impl TrainArgs {
+    /// The start weights `--init` names (see [`resolve_init`]).
+    pub fn init_weights(&self) -> Option<PathBuf> {
+        resolve_init(&self.arch, self.init.as_deref(), &self.scenario)
+    }
 }
 
 /// The start weights `--init` names: `none`, a path, or (absent) the
@@ -188,7 +276,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             args.pe
         )
     })?;
-    if let Some(init) = args.init.as_ref()
+    if let Some(init) = args.init_weights().as_ref()
         && !init.exists()
     {
         bail!(
@@ -237,7 +325,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         (None, None) => {
             let det = LidarDetector::new(&cfg, vb)?;
             perception::init::seeded_init(&vars, args.seed)?;
-            if let Some(init) = &args.init {
+            if let Some(init) = &args.init_weights() {
                 let file = perception::weights::read(init)?;
                 perception::weights::load_into(
                     &vars,
@@ -256,7 +344,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
                 m = m.with_fusion_temperature(t);
             }
             perception::init::seeded_init(&vars, args.seed)?;
-            if let Some(init) = &args.init {
+            if let Some(init) = &args.init_weights() {
                 let (n, src) = perception::coop_train::init_from(&m, &vars, init)?;
                 println!("initialised {n} tensors from {}", init.display());
                 init_note = match src {
@@ -454,7 +542,7 @@ fn model_card(
             (None, Some(_)) => format!(" --pe {}", args.pe),
             (None, None) => String::new(),
         },
-        match (&args.autoencoder, &args.init) {
+        match (&args.autoencoder, &args.init_weights()) {
             (None, Some(i)) => format!(" --init {}", i.display()),
             (None, None) if coop.is_some() => " --init none".to_string(),
             _ => String::new(),

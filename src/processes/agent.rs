@@ -1,27 +1,19 @@
 //! The `v2x-agent` process loop: on each `tick f` command, produce frame f (from
-//! the simulator, or from a recording) and publish it on `agent/<index>`.
+//! the simulator through `agent`'s payload and model stage, or from a
+//! recording, `agent::recording`) and publish it on `agent/<index>`.
 
 use super::shell::ProcessArgs;
 use crate::topology;
 use agent::encoder::AgentEncoder;
 use agent::payload::Outgoing;
+use agent::recording::{RecordingError, Source, record, replay};
 use sim::Simulator;
 use sim::scenario::Scenario;
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
 use wire::control::{Command, Event, read_line, send_line};
-use wire::transport::TransportError;
-use wire::{HEADER_BYTES, Message};
-
-/// Where an agent's payloads come from.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Source {
-    /// Sense the simulated world.
-    Sim,
-    /// Replay framed messages recorded by an earlier run from this directory
-    /// (`<dir>/<agent name>/frame_NNNNNN.v2x`).
-    Replay(PathBuf),
-}
+use transport::TransportError;
+use wire::HEADER_BYTES;
 
 /// What an agent process needs.
 #[derive(Debug, Clone)]
@@ -41,8 +33,8 @@ pub enum AgentError {
     Transport(#[from] TransportError),
     #[error("control channel: {0}")]
     Control(#[from] std::io::Error),
-    #[error("{path}: {message}")]
-    Replay { path: PathBuf, message: String },
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
     #[error("payload: {0}")]
     Payload(#[from] wire::WireError),
     #[error("{0}")]
@@ -71,7 +63,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     let sim = (cfg.source == Source::Sim).then(|| Simulator::new(&cfg.scenario));
     // The model stage (late fusion's boxes, the learned archs' features), loaded before readiness.
     let encoder = match &sim {
-        Some(_) => AgentEncoder::load(&cfg.scenario, cfg.agent, &weights_of(&cfg.scenario))?,
+        Some(_) => AgentEncoder::load(&cfg.scenario, cfg.agent)?,
         None => None,
     };
     let selection = if encoder.as_ref().is_some_and(AgentEncoder::uses_cameras) {
@@ -128,73 +120,4 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
         }
     }
     Ok(())
-}
-
-/// The weight file the scenario's detector runs on (`v2x run` resolves the
-/// family default into `model.weights`).
-pub fn weights_of(scenario: &Scenario) -> PathBuf {
-    scenario
-        .model
-        .weights
-        .as_ref()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(super::fusion::DEFAULT_WEIGHTS))
-}
-
-fn recording_path(dir: &std::path::Path, agent: &str, frame: u64) -> PathBuf {
-    dir.join(agent).join(format!("frame_{frame:06}.v2x"))
-}
-
-fn record(dir: &std::path::Path, agent: &str, m: &Message) -> Result<(), AgentError> {
-    let path = recording_path(dir, agent, m.header.frame);
-    let err = |e: std::io::Error| AgentError::Replay {
-        path: path.clone(),
-        message: e.to_string(),
-    };
-    std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(err)?;
-    std::fs::write(&path, m.encode()).map_err(err)
-}
-
-/// Loads the recorded message for `frame` (recordings shorter than the run
-/// are cycled) and re-labels it for this run: run id, frame, capture time,
-/// checksum.
-fn replay(dir: &std::path::Path, agent: &str, frame: u64, run_id: u64, time_us: u64) -> Result<Message, AgentError> {
-    let agent_dir = dir.join(agent);
-    let mut path = recording_path(dir, agent, frame);
-    if !path.exists() {
-        let recorded = std::fs::read_dir(&agent_dir)
-            .map_err(|e| AgentError::Replay {
-                path: agent_dir.clone(),
-                message: e.to_string(),
-            })?
-            .filter(|e| {
-                e.as_ref()
-                    .is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".v2x"))
-            })
-            .count() as u64;
-        if recorded == 0 {
-            return Err(AgentError::Replay {
-                path: agent_dir,
-                message: "no recorded frames".into(),
-            });
-        }
-        path = recording_path(dir, agent, frame % recorded);
-    }
-    let bytes = std::fs::read(&path).map_err(|e| AgentError::Replay {
-        path: path.clone(),
-        message: e.to_string(),
-    })?;
-    let m = Message::decode(&bytes, None).map_err(|e| AgentError::Replay {
-        path: path.clone(),
-        message: format!("corrupt recording: {e}"),
-    })?;
-    let mut header = m.header;
-    header.run_id = run_id;
-    header.frame = frame;
-    header.capture_time_us = time_us;
-    wire::seal(&mut header, &m.payload);
-    Ok(Message {
-        header,
-        payload: m.payload,
-    })
 }

@@ -11,49 +11,11 @@ use std::collections::BTreeMap;
 use std::io::{BufRead, Write};
 use std::time::Duration;
 use wire::control::{Command, Event, read_line, send_line};
-use wire::transport::{Publisher, Subscriber};
-use wire::{DType, Header, Message, TensorSpec};
+use transport::{Publisher, Subscriber};
+use wire::Header;
 
 /// How long to wait for a message an agent reported as sent.
 const RECEIVE_TIMEOUT: Duration = Duration::from_secs(30);
-
-/// Peak resident memory of this process (VmHWM), bytes; 0 where unknown.
-pub fn peak_rss_bytes() -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
-        })
-        .map_or(0, |kb| kb * 1024)
-}
-
-/// Microseconds since the Unix epoch.
-pub fn unix_us() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros() as u64)
-}
-
-/// Encodes an outcome as a message on the fate topic: the header names the
-/// sender and frame, one u8 tensor holds the outcome as JSON.
-pub fn fate_message(run_id: u64, o: &channel_emulator::fate::Outcome) -> Message {
-    let json = serde_json::to_vec(o).expect("outcomes serialise");
-    let header = Header::new(
-        run_id,
-        o.sender as u32,
-        o.frame,
-        o.capture_time_us,
-        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-    );
-    Message::build(
-        header,
-        0,
-        &[(TensorSpec::raw("outcome", DType::U8, &[json.len() as u32]), &json)],
-    )
-    .expect("a small u8 tensor always fits")
-}
 
 struct Channel {
     emulator: Emulator,
@@ -74,7 +36,7 @@ impl Channel {
                 self.link.publish(m.header, &m.payload)?;
                 self.links += 1;
             }
-            let f = fate_message(self.run_id, &outcome);
+            let f = outcome.to_message(self.run_id);
             self.fate.publish(f.header, &f.payload)?;
             self.fates += 1;
         }
@@ -93,7 +55,7 @@ impl Channel {
             &Event::Drained {
                 fates: self.fates,
                 links: self.links,
-                peak_rss_bytes: peak_rss_bytes(),
+                peak_rss_bytes: super::host::peak_rss_bytes(),
             },
         )?;
         Ok(())
@@ -140,7 +102,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
     let link = node.publisher(&link_topic, link_qos)?;
     let fate = node.publisher(&fate_topic, fate_qos)?;
     let mut ch = Channel {
-        emulator: Emulator::new(scenario, run_id),
+        emulator: Emulator::new(&scenario.resolved_channel(), scenario.world.seed, run_id),
         run_id,
         senders: scenario.agents.len(),
         subscriber: node.subscriber(&agents)?,
@@ -247,7 +209,7 @@ fn realtime_loop<W: Write + ?Sized>(
             )));
         }
     };
-    let now_us = || unix_us().saturating_sub(epoch) as f64;
+    let now_us = || super::host::unix_us().saturating_sub(epoch) as f64;
     let mut received = 0u64;
     // (sender, frame) pairs already given a fate by message or by "sender down":
     // a message racing its sender's death must not get a second fate.

@@ -6,13 +6,14 @@
 pub mod agent;
 pub mod channel;
 pub mod fusion;
+pub mod host;
 pub mod shell;
 
 /// A process loop failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ProcessError {
     #[error(transparent)]
-    Transport(#[from] wire::transport::TransportError),
+    Transport(#[from] transport::TransportError),
     #[error("control channel: {0}")]
     Control(#[from] std::io::Error),
     #[error("{0}")]

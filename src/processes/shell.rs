@@ -27,13 +27,13 @@ pub struct ProcessArgs {
 
 impl ProcessArgs {
     /// Opens the transport these arguments name.
-    pub fn node(&self, name: &str) -> Result<wire::transport::Node, String> {
-        let kind = wire::transport::TransportKind::parse(&self.transport)?;
-        let endpoints = wire::transport::zenoh_peer::Endpoints {
+    pub fn node(&self, name: &str) -> Result<transport::Node, String> {
+        let kind = transport::TransportKind::parse(&self.transport)?;
+        let endpoints = transport::zenoh_peer::Endpoints {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
         };
-        wire::transport::Node::open(kind, name, &endpoints).map_err(|e| e.to_string())
+        transport::Node::open(kind, name, &endpoints).map_err(|e| e.to_string())
     }
 }
 
@@ -51,7 +51,7 @@ pub fn main_with(
     let mut input = std::io::BufReader::new(std::io::stdin());
     let mut output = std::io::stdout();
     let result = (|| -> Result<(), String> {
-        wire::transport::TransportKind::parse(&args.transport)?;
+        transport::TransportKind::parse(&args.transport)?;
         let scenario = sim::scenario::load(&args.scenario, &[]).map_err(|e| e.to_string())?;
         body(&scenario, &mut input, &mut output)
     })();

@@ -14,6 +14,29 @@ pub fn v2x(args: &[&str]) -> Output {
         .expect("v2x runs")
 }
 
+/// The shipped dair_like scenario.
+pub const DAIR: &str = "scenarios/dair_like.toml";
+
+/// Overrides that turn off the shipped scenarios' main-job settings (a
+/// cooperative detector, its single-agent fallback, an int8 + lz4 link), so
+/// a test of the harness itself runs raw links and no detector.
+pub const HARNESS_ONLY: [&str; 6] = [
+    "--set",
+    "model.detector=none",
+    "--set",
+    "model.fallback=none",
+    "--set",
+    "channel.default.codec=[]",
+];
+
+/// `v2x run` of the shipped dair_like scenario with [`HARNESS_ONLY`], then `args`.
+pub fn run_dair(args: &[&str]) -> Output {
+    let mut all = vec!["run", DAIR];
+    all.extend(HARNESS_ONLY);
+    all.extend(args);
+    v2x(&all)
+}
+
 /// Parses a JSON file, naming it when it is missing.
 pub fn json(path: &Path) -> Value {
     serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()

@@ -1,13 +1,12 @@
 //! The fixed-size message header.
 //!
 //! `Header` is `#[repr(C)]` with explicit padding fields, so it can travel as
-//! an iceoryx2 user header in shared memory unchanged, and its little-endian
+//! an iceoryx2 user header in shared memory unchanged (the `transport` crate
+//! marks it so), and its little-endian
 //! byte form (`to_bytes` / `from_bytes`) is fully defined for zenoh and for
 //! recordings. The header describes the byte slice that follows it: the
 //! sender, the frame, the sender's pose, camera calibration and up to
 //! [`MAX_TENSORS`] tensors with dtype, shape, codec chain and byte range.
-
-use iceoryx2::prelude::ZeroCopySend;
 
 /// First bytes of every message.
 pub const MAGIC: [u8; 4] = *b"V2XW";
@@ -39,7 +38,7 @@ pub mod modality {
 }
 
 /// Calibration of one camera of the sender.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[repr(C)]
 pub struct CameraCalib {
     pub width: u32,
@@ -51,7 +50,7 @@ pub struct CameraCalib {
 }
 
 /// Description of one tensor in the payload.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[repr(C)]
 pub struct TensorDesc {
     /// UTF-8 name, NUL-padded (e.g. "bev", "points", "cam0").
@@ -72,8 +71,7 @@ pub struct TensorDesc {
 }
 
 /// The message header.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("v2x::wire::Header")]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[repr(C)]
 pub struct Header {
     pub magic: [u8; 4],

@@ -3,14 +3,14 @@
 //! header as user header and the payload written into a loaned sample) and
 //! zenoh (header bytes followed by the payload). Every receiver validates
 //! before it trusts: a malformed message is a typed [`WireError`], never a
-//! panic.
+//! panic. This crate is the format only; the `transport` crate moves the
+//! bytes, so the sans-IO crates build without iceoryx2 or zenoh.
 
 pub mod control;
 mod error;
 mod header;
 mod message;
 mod tensor;
-pub mod transport;
 
 pub use error::WireError;
 pub use header::*;

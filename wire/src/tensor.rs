@@ -34,8 +34,10 @@ impl DType {
     }
 }
 
-/// One codec stage. Ids are part of the wire format; never renumber.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+/// One codec stage: its id in tensor descriptors (part of the wire format;
+/// never renumber) and its name in scenario files (`codec = ["int8", "lz4"]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 #[repr(u8)]
 pub enum CodecId {
     /// f32 -> IEEE half precision.
@@ -46,7 +48,7 @@ pub enum CodecId {
     Lz4 = 3,
     /// zlib / DEFLATE (lossless).
     Zlib = 4,
-    /// Learned channel autoencoder (filled by the perception issue).
+    /// The model's learned channel autoencoder (runs at the sender, see `agent::encoder`).
     Autoencoder = 5,
 }
 
@@ -62,6 +64,13 @@ impl CodecId {
         })
     }
 
+    /// Whether the stage changes values (quantisation, the learned codec)
+    /// rather than only their encoding.
+    pub fn is_lossy(self) -> bool {
+        matches!(self, CodecId::F16 | CodecId::Int8 | CodecId::Autoencoder)
+    }
+
+    /// The name scenario files and reports use.
     pub fn name(self) -> &'static str {
         match self {
             CodecId::F16 => "f16",

@@ -17,6 +17,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+pub use wire::CodecId;
 
 /// Delay variation added to a link's fixed latency.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
@@ -85,17 +86,6 @@ pub struct PoseNoise {
     pub distribution: NoiseDistribution,
 }
 
-/// Codec stage names as written in scenario files.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CodecName {
-    F16,
-    Int8,
-    Lz4,
-    Zlib,
-    Autoencoder,
-}
-
 /// Settings of one link. In `[channel.default]` every field has a default;
 /// in `[channel.links.<agent>]` only the fields given override the default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -124,7 +114,7 @@ pub struct LinkSpec {
     pub reorder: Option<bool>,
     pub pose_noise: Option<PoseNoise>,
     /// Codec chain applied to tensors, lossy stage first (default none).
-    pub codec: Option<Vec<CodecName>>,
+    pub codec: Option<Vec<CodecId>>,
     /// zlib level 0..=9 (default 6).
     pub zlib_level: Option<u32>,
 }
@@ -144,7 +134,9 @@ pub struct ChannelConfig {
     pub links: BTreeMap<String, LinkSpec>,
 }
 
-/// A link's settings with every default applied.
+/// A link's settings with every default applied: the one link configuration
+/// the link model (channel emulator) and the frame assembler (fusion server)
+/// both read, with the unit conversions they share.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ResolvedLink {
     pub rate_mbps: f64,
@@ -160,8 +152,49 @@ pub struct ResolvedLink {
     pub partial_delivery: bool,
     pub reorder: bool,
     pub pose_noise: PoseNoise,
-    pub codec: Vec<CodecName>,
+    pub codec: Vec<CodecId>,
     pub zlib_level: u32,
+}
+
+impl ResolvedLink {
+    /// Link rate, bits per second.
+    pub fn rate_bps(&self) -> f64 {
+        self.rate_mbps * 1e6
+    }
+
+    /// Fixed one-way latency, microseconds.
+    pub fn latency_us(&self) -> f64 {
+        self.latency_ms * 1e3
+    }
+
+    /// The deadline, microseconds after capture, rounded to the nearest
+    /// microsecond: the one conversion the link model (late or not) and the
+    /// frame assembler (when to stop waiting) share.
+    pub fn deadline_us(&self) -> u64 {
+        (self.deadline_ms * 1e3).round() as u64
+    }
+
+    /// Fragments a message of `payload` bytes needs.
+    pub fn fragments(&self, payload: u64) -> u64 {
+        let per = (self.mtu_bytes.saturating_sub(self.fragment_overhead_bytes)).max(1) as u64;
+        payload.div_ceil(per).max(1)
+    }
+
+    /// Bytes on the air for a message of `payload` bytes: payload plus a header per fragment.
+    pub fn bytes_on_air(&self, payload: u64) -> u64 {
+        payload + self.fragments(payload) * self.fragment_overhead_bytes as u64
+    }
+}
+
+/// Every link of a run resolved, in agent order (the ego's own link is kept
+/// so indices match agent indices, though its data never goes on the air).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ResolvedChannel {
+    pub links: Vec<ResolvedLink>,
+    /// Capacity of a medium all links share, megabits per second.
+    pub shared_medium_mbps: Option<f64>,
+    /// The receiving agent's index.
+    pub ego: usize,
 }
 
 impl LinkSpec {
@@ -242,9 +275,30 @@ mod tests {
         let rsu = cfg.link_for("rsu");
         assert_eq!((rsu.rate_mbps, rsu.latency_ms), (6.0, 20.0));
         assert_eq!(rsu.loss, LossModel::Bernoulli { p: 0.1 });
-        assert_eq!(rsu.codec, vec![CodecName::Int8, CodecName::Lz4]);
+        assert_eq!(rsu.codec, vec![CodecId::Int8, CodecId::Lz4]);
         let car = cfg.link_for("car");
         assert_eq!((car.rate_mbps, car.loss), (27.0, LossModel::None));
         assert_eq!(ChannelConfig::default().link_for("x").deadline_ms, 100.0);
+    }
+
+    #[test]
+    fn units_are_converted_once() {
+        let l = LinkSpec {
+            rate_mbps: Some(6.0),
+            latency_ms: Some(100.0),
+            deadline_ms: Some(150.0004),
+            mtu_bytes: Some(1500),
+            fragment_overhead_bytes: Some(52),
+            ..Default::default()
+        }
+        .resolve();
+        assert_eq!(l.rate_bps(), 6e6);
+        assert_eq!(l.latency_us(), 100_000.0);
+        // Rounded, not truncated: 150000.4 us.
+        assert_eq!(l.deadline_us(), 150_000);
+        assert_eq!(LinkSpec { deadline_ms: Some(0.0015), ..Default::default() }.resolve().deadline_us(), 2);
+        assert_eq!((l.fragments(1448), l.fragments(1449)), (1, 2));
+        assert_eq!(l.bytes_on_air(10_000), 10_000 + 7 * 52);
+        assert_eq!(l.bytes_on_air(0), 52);
     }
 }

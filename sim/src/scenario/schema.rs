@@ -335,12 +335,18 @@ pub struct ModelConfig {
     /// also sends over its local link, never on the air). Without it such a
     /// frame runs that detector on the ego alone, which scores below a
     /// single-agent model.
-    #[serde(default)]
+    /// `"none"` reads as no fallback, so `--set model.fallback=none` turns
+    /// off a scenario's fallback.
+    #[serde(default, deserialize_with = "no_fallback_is_none")]
     pub fallback: Option<DetectorArch>,
     /// Weight file of the fallback (default: the scenario family's shipped
     /// single_lidar weights).
     #[serde(default)]
     pub fallback_weights: Option<String>,
+}
+
+fn no_fallback_is_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<DetectorArch>, D::Error> {
+    Ok(Option::<DetectorArch>::deserialize(d)?.filter(|a| *a != DetectorArch::None))
 }
 
 impl ModelConfig {
@@ -374,6 +380,15 @@ impl Scenario {
     /// Index of the agent called `name`.
     pub fn agent_index(&self, name: &str) -> Option<usize> {
         self.agents.iter().position(|a| a.name == name)
+    }
+
+    /// Every agent's link to the ego with its defaults and overrides applied.
+    pub fn resolved_channel(&self) -> super::channel::ResolvedChannel {
+        super::channel::ResolvedChannel {
+            links: self.agents.iter().map(|a| self.channel.link_for(&a.name)).collect(),
+            shared_medium_mbps: self.channel.shared_medium_mbps,
+            ego: self.ego_index(),
+        }
     }
 
     /// Simulated capture time of `frame`, microseconds since the run started.

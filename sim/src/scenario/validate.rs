@@ -1,7 +1,7 @@
 //! Range and consistency checks of a typed scenario. The first failure is
 //! reported with its field path, the offending value and the rule.
 
-use super::channel::{CodecName, Jitter, LinkSpec, LossModel};
+use super::channel::{CodecId, Jitter, LinkSpec, LossModel};
 use super::schema::*;
 use crate::roads::RoadNetwork;
 
@@ -180,7 +180,7 @@ pub fn validate(s: &Scenario) -> Check {
                 "model.fallback",
                 f.name(),
                 format!(
-                    "applies to the detectors trained with partners (early, pyramid_lidar, ptp, coscoco, prgaf); model.detector = \"{}\" already detects from the ego alone when no partner arrives",
+                    "applies to the detectors trained with partners (early, pyramid_lidar, ptp, coscoco, prgaf); model.detector = \"{}\" already detects from the ego alone when no partner arrives (set model.fallback=none)",
                     s.model.detector.name()
                 ),
             ));
@@ -208,7 +208,7 @@ fn validate_channel(s: &Scenario) -> Check {
         validate_link(&p, spec)?;
     }
     // The learned autoencoder compresses the learned BEV features, with the detector's own codec.
-    let autoencodes = |l: &LinkSpec| l.codec.as_ref().and_then(|c| c.first()) == Some(&CodecName::Autoencoder);
+    let autoencodes = |l: &LinkSpec| l.codec.as_ref().and_then(|c| c.first()) == Some(&CodecId::Autoencoder);
     let first = std::iter::once(("channel.default".to_string(), &c.default))
         .chain(c.links.iter().map(|(n, l)| (format!("channel.links.{n}"), l)))
         .find(|(_, l)| autoencodes(l));
@@ -293,7 +293,7 @@ fn validate_link(p: &str, l: &LinkSpec) -> Check {
         if chain.len() > 4 {
             return Err(fail(format!("{p}.codec"), format!("{chain:?}"), "at most 4 stages"));
         }
-        let lossy = |c: &CodecName| matches!(c, CodecName::F16 | CodecName::Int8 | CodecName::Autoencoder);
+        let lossy = |c: &CodecId| c.is_lossy();
         if chain.iter().skip(1).any(lossy) {
             return Err(fail(
                 format!("{p}.codec"),

@@ -16,7 +16,7 @@
 pub mod iox;
 pub mod zenoh_peer;
 
-use crate::header::Header;
+use wire::Header;
 use std::time::Duration;
 
 /// A transport operation failed.

@@ -10,9 +10,8 @@
 //! shared memory a publisher reserves is therefore bounded and known
 //! ([`IoxPublisher::reserved_bytes`]).
 
-use super::{Publisher, Subscriber, TransportError};
-use crate::header::Header;
-use crate::message::seal;
+use crate::{Publisher, Subscriber, TransportError};
+use wire::{Header, seal};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -22,6 +21,23 @@ use iceoryx2::prelude::*;
 use std::time::Duration;
 
 const BACKEND: &str = "iceoryx2";
+
+/// The wire header as iceoryx2's user header. The format crate knows no
+/// transport, so the shared-memory marker lives on this wrapper.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(transparent)]
+pub struct IoxHeader(pub Header);
+
+// SAFETY: `Header` is `#[repr(C)]`, `Copy`, holds only integers, floats and
+// arrays of them (no pointers, references or heap data), and every process
+// of a run is built from the same code, so the layout matches on both sides
+// of the shared memory. `repr(transparent)` gives the wrapper that layout.
+#[allow(unsafe_code)]
+unsafe impl ZeroCopySend for IoxHeader {
+    unsafe fn type_name() -> &'static str {
+        "v2x::wire::Header"
+    }
+}
 
 fn setup_err(what: &'static str, topic: &str, e: impl std::fmt::Debug) -> TransportError {
     TransportError::Setup {
@@ -79,7 +95,7 @@ impl IoxNode {
         topic: &str,
         qos: &TopicQos,
     ) -> Result<
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], Header>,
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], IoxHeader>,
         TransportError,
     > {
         let name: ServiceName = topic.try_into().map_err(|e| setup_err("name service", topic, e))?;
@@ -90,7 +106,7 @@ impl IoxNode {
                 .node
                 .service_builder(&name)
                 .publish_subscribe::<[u8]>()
-                .user_header::<Header>()
+                .user_header::<IoxHeader>()
                 .max_publishers(qos.publishers)
                 .max_subscribers(qos.subscribers)
                 .subscriber_max_buffer_size(qos.buffer)
@@ -197,7 +213,7 @@ impl IoxNode {
 
 /// Publishes on one topic.
 pub struct IoxPublisher {
-    publisher: RawPublisher<ipc::Service, [u8], Header>,
+    publisher: RawPublisher<ipc::Service, [u8], IoxHeader>,
     notifier: Notifier<ipc::Service>,
     topic: String,
     qos: TopicQos,
@@ -234,7 +250,7 @@ impl Publisher for IoxPublisher {
         header.payload_len = payload_len as u64;
         seal(&mut header, payload);
         after_seal(payload);
-        *sample.user_header_mut() = header;
+        *sample.user_header_mut() = IoxHeader(header);
         sample.send().map_err(|e| send_err(&e))?;
         self.notifier.notify().map_err(|e| send_err(&e))?;
         Ok(())
@@ -242,7 +258,7 @@ impl Publisher for IoxPublisher {
 }
 
 /// An iceoryx2 subscriber of framed messages: a slice of bytes behind our header.
-type FramedSubscriber = RawSubscriber<ipc::Service, [u8], Header>;
+type FramedSubscriber = RawSubscriber<ipc::Service, [u8], IoxHeader>;
 
 /// Receives from one or more topics, woken by their event services.
 pub struct IoxSubscriber {
@@ -266,7 +282,7 @@ impl IoxSubscriber {
             })?;
             if let Some(sample) = sample {
                 // A slice of one byte carries an empty payload (loans are never empty).
-                let header = *sample.user_header();
+                let header = sample.user_header().0;
                 let len = (header.payload_len as usize).min(sample.payload().len());
                 let payload = if header.payload_len == 0 {
                     &sample.payload()[..0]
@@ -333,13 +349,12 @@ impl Subscriber for IoxSubscriber {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::header::Header;
-    use crate::message::validate;
+    use wire::{Header, validate};
 
     #[test]
     fn publish_and_receive_in_one_process() {
         let run = std::process::id() as u64 ^ 0xA5A5;
-        let topic = super::super::topic_name(run, "unit/iox");
+        let topic = crate::topic_name(run, "unit/iox");
         let node = IoxNode::new("unit-iox").unwrap();
         let qos = TopicQos {
             publishers: 1,

@@ -17,9 +17,8 @@
 //!   memory) get the same bytes over the network, so one scenario runs on
 //!   one machine or several unchanged.
 
-use super::{Publisher, Subscriber, TransportError};
-use crate::header::{HEADER_BYTES, Header};
-use crate::message::{decode_frame, seal};
+use crate::{Publisher, Subscriber, TransportError};
+use wire::{HEADER_BYTES, Header, decode_frame, seal};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannelHandler;
@@ -369,7 +368,7 @@ impl Subscriber for ZenohSubscriber {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::message::validate;
+    use wire::validate;
 
     /// Sends one 70 KB message from one session to another over loopback
     /// and returns it with how many messages came through shared memory.
@@ -396,7 +395,7 @@ mod tests {
             shm,
         )
         .unwrap();
-        let topic = super::super::topic_name(port as u64, "unit/zenoh");
+        let topic = crate::topic_name(port as u64, "unit/zenoh");
         let mut sub = a.subscriber(std::slice::from_ref(&topic)).unwrap();
         // A pool smaller than the message: the publisher grows it.
         let mut publisher = b.publisher(&topic, 1 << 10, 2).unwrap();

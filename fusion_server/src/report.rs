@@ -1,0 +1,310 @@
+//! The run's reports as types: what the fusion server sends the orchestrator
+//! at the end ([`FusionReport`]) and the `report.json` a run writes
+//! ([`RunReport`]), which `v2x run` prints a summary of and `v2x sweep`
+//! reads back. Written through `serde_json::Value`, so keys come out sorted
+//! as they always have.
+
+use channel_emulator::fate::{Fate, Outcome};
+use channel_emulator::ledger::{FateCounts, LatencyStats, LedgerSummary};
+use perception::ap::Evaluation;
+use perception::eval::FrameDetections;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// What one sender contributed to an assembled frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SenderInFrame {
+    pub agent: String,
+    /// `None` when the message was still travelling at the deadline.
+    pub fate: Option<Fate>,
+    /// BEV cells with at least one point, after decoding.
+    pub bev_cells: Option<u64>,
+    /// Points received, after decoding.
+    pub points: Option<u64>,
+}
+
+/// One assembled frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameRecord {
+    pub frame: u64,
+    pub by_deadline: bool,
+    pub senders: Vec<SenderInFrame>,
+}
+
+/// The detector's results at the fusion server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectionReport {
+    pub arch: String,
+    pub ap: Evaluation,
+    /// Every frame's detections and ground truth (written to detections.json).
+    pub frames: Vec<FrameDetections>,
+    /// Delivered messages the detector could not decode, with the reason.
+    pub undecodable: Vec<String>,
+    /// Frames on which the single-agent fallback stood in.
+    pub fallback_frames: usize,
+    /// With a fallback: its AP on the ego's own points over the same frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ego_alone: Option<Evaluation>,
+}
+
+/// The fusion server's report block, sent to the orchestrator at `finish`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FusionReport {
+    pub detection: Option<DetectionReport>,
+    pub ledger: LedgerSummary,
+    pub frames_assembled: u64,
+    pub frames: Vec<FrameRecord>,
+    pub outcomes: Vec<Outcome>,
+}
+
+/// How a run's frames were clocked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TimeMode {
+    /// The orchestrator ticks frames; arrival times are simulated; reproducible.
+    Virtual,
+    /// Agents are ticked on the wall clock and the emulator holds messages
+    /// until their arrival time.
+    Realtime,
+}
+
+impl TimeMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            TimeMode::Virtual => "virtual",
+            TimeMode::Realtime => "realtime",
+        }
+    }
+}
+
+impl std::str::FromStr for TimeMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<TimeMode, String> {
+        match s {
+            "virtual" => Ok(TimeMode::Virtual),
+            "realtime" => Ok(TimeMode::Realtime),
+            other => Err(format!("unknown time mode '{other}': expected virtual or realtime")),
+        }
+    }
+}
+
+/// Fates of the run: the total's counts, their sum, and each link's counts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LedgerBlock {
+    #[serde(flatten)]
+    pub counts: FateCounts,
+    /// Every fate recorded.
+    pub total: u64,
+    /// Keyed by sender name.
+    pub per_link: BTreeMap<String, FateCounts>,
+}
+
+/// Bytes on the air, in total, per link and per ticked frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BytesOnAir {
+    pub total: u64,
+    pub per_link: BTreeMap<String, u64>,
+    pub per_frame: f64,
+    pub mbit_per_frame: f64,
+    /// 0 when nothing went on the air.
+    pub log2_bytes_per_frame: f64,
+    /// Bytes sent over the span from the first transmission start to the
+    /// last transmission end, megabits per second.
+    pub throughput_mbps: f64,
+}
+
+/// Latency of arrived messages, milliseconds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LatencyBlock {
+    pub p50: f64,
+    pub p95: f64,
+    pub max: f64,
+    pub per_link: BTreeMap<String, LatencyStats>,
+}
+
+/// The detector's scores in report.json (its frames go to detections.json).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectionSummary {
+    pub arch: String,
+    pub ap: Evaluation,
+    pub undecodable: Vec<String>,
+    pub fallback_frames: usize,
+    /// With a fallback: its AP on the ego's own points over the same frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ego_alone: Option<Evaluation>,
+}
+
+/// An agent that went down during the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentDown {
+    pub agent: String,
+    pub from_frame: u64,
+    /// Always "sender down".
+    pub reason: String,
+    /// Its exit status as the orchestrator saw it.
+    pub status: String,
+}
+
+/// Versions of the code and the wire format that produced a report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Versions {
+    pub v2x: String,
+    pub wire: u16,
+}
+
+/// `report.json` of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunReport {
+    /// Frames the orchestrator ticked.
+    pub frames: u64,
+    pub transport: String,
+    pub time_mode: TimeMode,
+    pub ledger: LedgerBlock,
+    pub bytes_on_air: BytesOnAir,
+    pub latency_ms: LatencyBlock,
+    pub frames_assembled: u64,
+    pub detection: Option<DetectionSummary>,
+    pub agents_down: Vec<AgentDown>,
+    pub interrupted: bool,
+    /// The resolved scenario the run used.
+    pub scenario: serde_json::Value,
+    pub versions: Versions,
+}
+
+/// What the orchestrator adds to the fusion server's report.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunFacts {
+    pub frames_ticked: u64,
+    pub transport: String,
+    pub time_mode: TimeMode,
+    pub agents_down: Vec<AgentDown>,
+    pub interrupted: bool,
+    pub scenario: serde_json::Value,
+}
+
+impl RunReport {
+    /// The run's report from the fusion server's block and the orchestrator's facts.
+    pub fn new(fusion: &FusionReport, facts: RunFacts) -> RunReport {
+        let ledger = &fusion.ledger;
+        let total = &ledger.total;
+        let frames = facts.frames_ticked.max(1) as f64;
+        let per_frame = total.bytes_on_air as f64 / frames;
+        let sent: Vec<(u64, u64, u64)> = fusion
+            .outcomes
+            .iter()
+            .filter_map(|o| Some((o.tx_start_us?, o.tx_end_us?, o.bytes_on_air)))
+            .collect();
+        let throughput_mbps = match (sent.iter().map(|s| s.0).min(), sent.iter().map(|s| s.1).max()) {
+            (Some(a), Some(b)) if b > a => sent.iter().map(|s| s.2).sum::<u64>() as f64 * 8.0 / (b - a) as f64,
+            _ => 0.0,
+        };
+        RunReport {
+            frames: facts.frames_ticked,
+            transport: facts.transport,
+            time_mode: facts.time_mode,
+            ledger: LedgerBlock {
+                counts: total.ledger,
+                total: total.ledger.total(),
+                per_link: ledger.per_link.iter().map(|(k, v)| (k.clone(), v.ledger)).collect(),
+            },
+            bytes_on_air: BytesOnAir {
+                total: total.bytes_on_air,
+                per_link: ledger.per_link.iter().map(|(k, v)| (k.clone(), v.bytes_on_air)).collect(),
+                per_frame,
+                mbit_per_frame: per_frame * 8.0 / 1e6,
+                log2_bytes_per_frame: if per_frame > 0.0 { per_frame.log2() } else { 0.0 },
+                throughput_mbps,
+            },
+            latency_ms: LatencyBlock {
+                p50: total.latency.p50_ms,
+                p95: total.latency.p95_ms,
+                max: total.latency.max_ms,
+                per_link: ledger.per_link.iter().map(|(k, v)| (k.clone(), v.latency)).collect(),
+            },
+            frames_assembled: fusion.frames_assembled,
+            detection: fusion.detection.as_ref().map(|d| DetectionSummary {
+                arch: d.arch.clone(),
+                ap: d.ap.clone(),
+                undecodable: d.undecodable.clone(),
+                fallback_frames: d.fallback_frames,
+                ego_alone: d.ego_alone.clone(),
+            }),
+            agents_down: facts.agents_down,
+            interrupted: facts.interrupted,
+            scenario: facts.scenario,
+            versions: Versions {
+                v2x: env!("CARGO_PKG_VERSION").to_string(),
+                wire: wire::VERSION,
+            },
+        }
+    }
+
+    /// Reads a report.json, naming the file when it cannot.
+    pub fn read(path: &std::path::Path) -> Result<RunReport, String> {
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        serde_json::from_slice(&bytes).map_err(|e| format!("{}: not a run report: {e}", path.display()))
+    }
+}
+
+/// Pretty JSON with sorted keys (through `serde_json::Value`, whose maps are
+/// ordered), as every report of this project is written.
+pub fn to_sorted_json<T: Serialize>(v: &T) -> serde_json::Result<Vec<u8>> {
+    serde_json::to_vec_pretty(&serde_json::to_value(v)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_modes_parse_by_name() {
+        assert_eq!("virtual".parse(), Ok(TimeMode::Virtual));
+        assert_eq!("realtime".parse::<TimeMode>().map(TimeMode::name), Ok("realtime"));
+        assert_eq!(
+            "wall".parse::<TimeMode>(),
+            Err("unknown time mode 'wall': expected virtual or realtime".to_string())
+        );
+    }
+
+    #[test]
+    fn the_run_report_sums_the_ledger_and_measures_throughput() {
+        let mut a = Outcome::unsent(0, 1, 0, Fate::Delivered, "", 0, 0);
+        (a.reason, a.bytes_on_air, a.tx_start_us, a.tx_end_us) = (None, 1_000, Some(0), Some(1_000));
+        let mut b = a.clone();
+        (b.frame, b.tx_start_us, b.tx_end_us) = (1, Some(3_000), Some(4_000));
+        let mut ledger = channel_emulator::ledger::Ledger::new();
+        ledger.record(a.clone()).unwrap();
+        ledger.record(b.clone()).unwrap();
+        let names = vec!["ego".to_string(), "rsu".to_string()];
+        let fusion = FusionReport {
+            detection: None,
+            ledger: ledger.summary(&names),
+            frames_assembled: 2,
+            frames: Vec::new(),
+            outcomes: vec![a, b],
+        };
+        let r = RunReport::new(
+            &fusion,
+            RunFacts {
+                frames_ticked: 2,
+                transport: "iceoryx2".into(),
+                time_mode: TimeMode::Virtual,
+                agents_down: Vec::new(),
+                interrupted: false,
+                scenario: serde_json::Value::Null,
+            },
+        );
+        assert_eq!((r.ledger.counts.delivered, r.ledger.total), (2, 2));
+        assert_eq!(r.ledger.per_link["rsu"].delivered, 2);
+        assert_eq!((r.bytes_on_air.total, r.bytes_on_air.per_frame), (2_000, 1_000.0));
+        // 16 000 bits over 4 000 us.
+        assert_eq!(r.bytes_on_air.throughput_mbps, 4.0);
+        assert_eq!(r.bytes_on_air.log2_bytes_per_frame, 1_000f64.log2());
+        let json = to_sorted_json(&r).unwrap();
+        let back: RunReport = serde_json::from_slice(&json).unwrap();
+        assert_eq!(back, r);
+        let text = String::from_utf8(json).unwrap();
+        assert!(text.find("\"bytes_on_air\"").unwrap() < text.find("\"detection\"").unwrap(), "keys sorted");
+    }
+}

@@ -1,0 +1,174 @@
+//! The fusion server's books, sans-IO: fates and link messages in, assembled
+//! frames (with the detector run on what arrived by each frame's deadline)
+//! and the fusion report out. The `v2x-fusion` process only moves messages
+//! from the transport into [`FusionServer`] and answers the orchestrator.
+
+use crate::assembler::FrameAssembler;
+use crate::detection::{DetectionError, FrameDetector};
+use crate::report::{DetectionReport, FrameRecord, FusionReport, SenderInFrame};
+use channel_emulator::fate::{Fate, Outcome};
+use channel_emulator::ledger::{DuplicateFate, Ledger};
+use sim::scenario::Scenario;
+use std::collections::BTreeMap;
+use wire::{CodecId, DType, Message};
+
+/// A tensor's dims and decoded bytes; None when the message lacks it.
+type DecodedTensor = Option<(Vec<u32>, Vec<u8>)>;
+
+/// Counts decoded payload content (BEV occupancy and points) of a message.
+/// `known_points`: the point count when the detector already decoded the
+/// message (its points are not decoded a second time).
+fn measure(m: &Message, known_points: Option<Option<u64>>) -> Result<(Option<u64>, Option<u64>), String> {
+    let decode = |name: &str| -> Result<DecodedTensor, String> {
+        let Some((desc, bytes)) = m.tensor(name) else {
+            return Ok(None);
+        };
+        let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+        let dtype = DType::from_u8(desc.dtype).ok_or("bad dtype")?;
+        let raw =
+            channel_emulator::codec::decode(bytes, &stages, dtype, desc.dims()).map_err(|e| format!("{name}: {e}"))?;
+        Ok(Some((desc.dims().to_vec(), raw)))
+    };
+    let bev = decode("bev")?.map(|(dims, raw)| {
+        let plane = (dims[1] * dims[2]) as usize;
+        raw[..plane * 4]
+            .chunks_exact(4)
+            .filter(|c| f32::from_le_bytes((*c).try_into().unwrap()) > 0.0)
+            .count() as u64
+    });
+    let points = match known_points {
+        Some(n) => n,
+        None => decode("points")?.map(|(dims, _)| dims[0] as u64),
+    };
+    Ok((bev, points))
+}
+
+/// The detector failed on an assembled frame.
+#[derive(Debug, thiserror::Error)]
+#[error("detection on frame {frame}: {error}")]
+pub struct FrameError {
+    pub frame: u64,
+    pub error: DetectionError,
+}
+
+/// The fusion server of one run: ledger, frame assembler, the messages
+/// waiting for their frame, and the detector.
+pub struct FusionServer {
+    ledger: Ledger,
+    assembler: FrameAssembler,
+    messages: BTreeMap<(usize, u64), Message>,
+    links: u64,
+    frames: Vec<FrameRecord>,
+    names: Vec<String>,
+    detector: Option<FrameDetector>,
+    /// Delivered messages the detector could not decode, with the reason.
+    undecodable: Vec<String>,
+}
+
+impl FusionServer {
+    /// The server of `scenario`'s run; frames are due at the ego link's deadline.
+    pub fn new(scenario: &Scenario, detector: Option<FrameDetector>) -> FusionServer {
+        let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
+        let channel = scenario.resolved_channel();
+        let period_us = 1e6 / scenario.world.frame_rate_hz;
+        let deadline_us = channel.links[channel.ego].deadline_us();
+        FusionServer {
+            ledger: Ledger::new(),
+            assembler: FrameAssembler::new(names.len(), scenario.world.frames, period_us, deadline_us),
+            messages: BTreeMap::new(),
+            links: 0,
+            frames: Vec::new(),
+            names,
+            detector,
+            undecodable: Vec::new(),
+        }
+    }
+
+    /// A message's fate, from the channel's fate topic.
+    pub fn on_fate(&mut self, o: Outcome) -> Result<(), DuplicateFate> {
+        self.assembler.on_outcome(&o);
+        self.ledger.record(o)
+    }
+
+    /// A message as received at the ego, from the channel's link topic.
+    pub fn on_link(&mut self, m: Message) {
+        self.links += 1;
+        self.messages.insert((m.header.sender as usize, m.header.frame), m);
+    }
+
+    /// Fates recorded so far.
+    pub fn fates(&self) -> u64 {
+        self.ledger.len() as u64
+    }
+
+    /// Link messages received so far.
+    pub fn links(&self) -> u64 {
+        self.links
+    }
+
+    /// Assembles and detects every frame complete at `now_us`.
+    pub fn assemble(&mut self, now_us: u64) -> Result<(), FrameError> {
+        while let Some(done) = self.assembler.poll_complete(now_us) {
+            let mut senders = Vec::new();
+            let mut received = Vec::new();
+            for (s, fate) in done.fates.iter().enumerate() {
+                let (bev_cells, points) = match self.messages.remove(&(s, done.frame)) {
+                    Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
+                        // Only messages that arrived by the deadline are fused:
+                        // late ones are in the ledger but came after the frame was due.
+                        let mut known_points = None;
+                        if self.detector.is_some() && fate == &Some(Fate::Delivered) {
+                            // A message whose tensors cannot be decoded is not fused, and the report says why.
+                            match crate::received::decode(&m) {
+                                Ok(r) => {
+                                    known_points = Some(r.points.as_ref().map(|p| p.len() as u64));
+                                    received.push(r);
+                                }
+                                Err(e) => self.undecodable.push(e.to_string()),
+                            }
+                        }
+                        // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
+                        measure(&m, known_points).unwrap_or((None, None))
+                    }
+                    _ => (None, None),
+                };
+                senders.push(SenderInFrame {
+                    agent: self.names[s].clone(),
+                    fate: fate.clone(),
+                    bev_cells,
+                    points,
+                });
+            }
+            if let Some(d) = self.detector.as_mut() {
+                d.on_frame(done.frame, &received).map_err(|error| FrameError {
+                    frame: done.frame,
+                    error,
+                })?;
+            }
+            self.frames.push(FrameRecord {
+                frame: done.frame,
+                by_deadline: done.by_deadline,
+                senders,
+            });
+        }
+        Ok(())
+    }
+
+    /// Everything the server knows, for the run report.
+    pub fn report(&self) -> FusionReport {
+        FusionReport {
+            detection: self.detector.as_ref().map(|d| DetectionReport {
+                arch: d.arch().to_string(),
+                ap: d.evaluation(),
+                frames: d.frames().to_vec(),
+                undecodable: self.undecodable.clone(),
+                fallback_frames: d.fallback_frames(),
+                ego_alone: d.ego_alone(),
+            }),
+            ledger: self.ledger.summary(&self.names),
+            frames_assembled: self.assembler.assembled(),
+            frames: self.frames.clone(),
+            outcomes: self.ledger.outcomes().cloned().collect(),
+        }
+    }
+}

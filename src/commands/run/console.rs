@@ -1,0 +1,136 @@
+//! What a person sees of a run on the terminal: a progress bar while frames
+//! tick (or, with `--verbose`, one line per frame) on stderr, and at the end
+//! a short summary on stdout: accuracy next to the ego alone, bytes on the
+//! air, fates per link, latency, and the files written.
+
+use super::RunOutcome;
+use super::drive::RunEvent;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::fmt::Write as _;
+
+/// The run's progress display.
+pub struct Console {
+    bar: Option<ProgressBar>,
+}
+
+impl Console {
+    /// A progress bar, or plain lines with `verbose`.
+    pub fn new(verbose: bool) -> Console {
+        let bar = (!verbose).then(|| {
+            ProgressBar::new(0).with_style(
+                ProgressStyle::with_template("run [{bar:30}] {pos}/{len} frames {per_sec} {msg}")
+                    .expect("static template"),
+            )
+        });
+        Console { bar }
+    }
+
+    /// Takes one event of the run.
+    pub fn on_event(&mut self, e: RunEvent) {
+        match (&self.bar, e) {
+            (Some(bar), RunEvent::Frame { frame, frames, .. }) => {
+                bar.set_length(frames);
+                bar.set_position(frame + 1);
+            }
+            (None, RunEvent::Frame { line: Some(line), .. }) => eprintln!("{line}"),
+            (None, RunEvent::Frame { line: None, .. }) => {}
+            // Shown even where the bar is hidden (stderr not a terminal).
+            (Some(bar), RunEvent::Note(line)) => bar.suspend(|| eprintln!("{line}")),
+            (None, RunEvent::Note(line)) => eprintln!("{line}"),
+        }
+    }
+
+    /// Clears the bar.
+    pub fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+fn kb(bytes: f64) -> String {
+    if bytes >= 1e6 {
+        format!("{:.2} MB", bytes / 1e6)
+    } else {
+        format!("{:.1} KB", bytes / 1e3)
+    }
+}
+
+/// The end-of-run summary.
+pub fn summary(o: &RunOutcome) -> String {
+    let r = &o.report;
+    let mut s = String::new();
+    let ego = r.scenario["agents"]
+        .as_array()
+        .and_then(|a| a.iter().find(|a| a["ego"] == true))
+        .and_then(|a| a["name"].as_str())
+        .unwrap_or_default()
+        .to_string();
+    let _ = writeln!(
+        s,
+        "{} frames, {} over {} ({} time)",
+        r.frames,
+        r.scenario["world"]["layout"].as_str().unwrap_or("world"),
+        r.transport,
+        r.time_mode.name()
+    );
+    match &r.detection {
+        Some(d) => {
+            let _ = writeln!(
+                s,
+                "{:<14} AP30 {:.3}  AP50 {:.3}  AP70 {:.3}  ({} frames, {} ground-truth vehicles)",
+                d.arch, d.ap.ap30, d.ap.ap50, d.ap.ap70, d.ap.frames, d.ap.num_gt
+            );
+            if let Some(alone) = &d.ego_alone {
+                let _ = writeln!(
+                    s,
+                    "{:<14} AP30 {:.3}  AP50 {:.3}  AP70 {:.3}  (same frames, the ego's own LiDAR)",
+                    "ego alone", alone.ap30, alone.ap50, alone.ap70
+                );
+            }
+            if d.fallback_frames > 0 {
+                let _ = writeln!(
+                    s,
+                    "  the single-agent fallback stood in on {} frames (no partner arrived)",
+                    d.fallback_frames
+                );
+            }
+            if !d.undecodable.is_empty() {
+                let _ = writeln!(s, "  {} delivered messages could not be decoded", d.undecodable.len());
+            }
+        }
+        None => {
+            let _ = writeln!(s, "no detector (model.detector = \"none\"): ledger and bytes only");
+        }
+    }
+    let b = &r.bytes_on_air;
+    let _ = writeln!(
+        s,
+        "on the air     {} per frame ({:.3} Mb), {:.1} Mb/s achieved",
+        kb(b.per_frame),
+        b.mbit_per_frame,
+        b.throughput_mbps
+    );
+    for (link, c) in &r.ledger.per_link {
+        if *link == ego {
+            continue;
+        }
+        let lat = &r.latency_ms.per_link[link];
+        let _ = writeln!(
+            s,
+            "link {:<9} {} delivered, {} late, {} lost, {} dropped, {} rejected; latency p50 {:.1} ms, p95 {:.1} ms",
+            link, c.delivered, c.late, c.lost, c.dropped, c.rejected, lat.p50_ms, lat.p95_ms
+        );
+    }
+    for d in &r.agents_down {
+        let _ = writeln!(s, "agent {} went down from frame {} ({})", d.agent, d.from_frame, d.status);
+    }
+    if r.interrupted {
+        let _ = writeln!(s, "interrupted: the report covers the frames run so far");
+    }
+    let _ = writeln!(s, "wrote");
+    for p in &o.written {
+        let _ = writeln!(s, "  {}", p.display());
+    }
+    s
+}

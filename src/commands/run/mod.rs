@@ -1,0 +1,231 @@
+//! `v2x run`: spawn one agent process per scenario agent, one channel
+//! emulator and one fusion server, tick frames, and write the run's report.
+//!
+//! - [`spawn`]: the processes and their control pipes;
+//! - [`drive`]: readiness, ticking (virtual or realtime), agents going down,
+//!   the closing handshake;
+//! - [`output`]: report.json and friends, the picture;
+//! - [`console`]: the progress bar and the end-of-run summary.
+//!
+//! The orchestrator only orchestrates (JSON lines on each child's
+//! stdin/stdout); payloads travel between the children over the transport.
+//! Children run in their own process group, so Ctrl-C reaches only the
+//! orchestrator, which then stops ticking, lets the children finish and still
+//! writes the report. An agent that dies mid-run is recorded as down: its
+//! remaining frames are lost with reason "sender down" and the run goes on.
+
+pub mod console;
+pub mod drive;
+pub mod output;
+pub mod spawn;
+
+use anyhow::{Context, Result, bail};
+use drive::Progress;
+use fusion_server::report::{AgentDown, RunFacts, RunReport, TimeMode};
+use spawn::{Processes, SpawnPlan, ZENOH_SETTLE};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+/// Arguments of `v2x run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Scenario file (TOML).
+    pub scenario: PathBuf,
+    /// Override a scenario field, e.g. --set channel.default.rate_mbps=6.
+    #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
+    pub overrides: Vec<String>,
+    /// Transport between the processes: iceoryx2 (shared memory), zenoh (network) or zenoh-shm (zenoh with shared memory on one host).
+    #[arg(long, default_value = "iceoryx2")]
+    pub transport: String,
+    /// virtual (frames ticked by the orchestrator, reproducible) or realtime.
+    #[arg(long, default_value = "virtual")]
+    pub time: String,
+    /// Payload source of every agent: sim, or replay:DIR (recorded by --record).
+    #[arg(long, default_value = "sim")]
+    pub source: String,
+    /// Record every agent's published messages under DIR/payloads.
+    #[arg(long)]
+    pub record: bool,
+    /// Fault injection: kill agent NAME (SIGKILL) at frame F, as NAME:F.
+    #[arg(long, value_name = "NAME:FRAME")]
+    pub kill_agent: Option<String>,
+    /// zenoh: endpoint the channel emulator listens on (e.g. tcp/0.0.0.0:7447), for agents elsewhere.
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// zenoh: extra endpoints every process connects to.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// zenoh: start every agent process through this command, e.g.
+    /// "ssh host-b" or "ip netns exec host-b", so agents run on another
+    /// host (they connect to --listen, which must be reachable from there).
+    #[arg(long, value_name = "COMMAND")]
+    pub agent_launcher: Option<String>,
+    /// One line per frame instead of a progress bar.
+    #[arg(long)]
+    pub verbose: bool,
+    /// Output directory for report.json and friends.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl RunArgs {
+    /// The arguments of a plain virtual-time run of `scenario` with `overrides` into `out`.
+    pub fn new(scenario: PathBuf, overrides: Vec<String>, transport: String, out: PathBuf) -> RunArgs {
+        RunArgs {
+            scenario,
+            overrides,
+            transport,
+            time: TimeMode::Virtual.name().into(),
+            source: "sim".into(),
+            record: false,
+            kill_agent: None,
+            listen: None,
+            connect: Vec::new(),
+            agent_launcher: None,
+            verbose: false,
+            out,
+        }
+    }
+}
+
+/// What a finished run tells its caller.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    pub report_path: PathBuf,
+    pub report: RunReport,
+    /// Every file the run wrote, in the order the summary lists them.
+    pub written: Vec<PathBuf>,
+    pub agents_down: usize,
+    pub interrupted: bool,
+}
+
+/// Parses `--kill-agent NAME:FRAME` against the scenario's agents.
+fn kill_spec(spec: &str, scenario: &sim::Scenario) -> Result<(usize, u64)> {
+    let (name, frame) = spec
+        .rsplit_once(':')
+        .with_context(|| format!("--kill-agent {spec}: expected NAME:FRAME"))?;
+    let idx = scenario
+        .agent_index(name)
+        .with_context(|| format!("--kill-agent {spec}: no agent named {name}"))?;
+    let frame: u64 = frame
+        .parse()
+        .with_context(|| format!("--kill-agent {spec}: bad frame"))?;
+    Ok((idx, frame))
+}
+
+/// A run id no other run on this machine has (time and process id).
+fn new_run_id() -> u64 {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_nanos() as u64;
+    t ^ ((std::process::id() as u64) << 32)
+}
+
+/// Runs the scenario; `progress` hears of every frame.
+pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress) -> Result<RunOutcome> {
+    let transport = transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
+    let mode: TimeMode = args.time.parse().map_err(anyhow::Error::msg)?;
+    let mut scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
+    // The detector's and the fallback's weights, resolved into the scenario the processes read.
+    perception::zoo::resolve_scenario_weights(&mut scenario, &crate::commands::train::family(&args.scenario));
+    let kill = args.kill_agent.as_deref().map(|k| kill_spec(k, &scenario)).transpose()?;
+    // The fusion server loads the detector; check its weights here so a bad
+    // file is one clear error before any process starts.
+    fusion_server::detection::FrameDetector::new(&scenario)?;
+    // The agents load the same file; what can fail only for them is an
+    // autoencoder link on a model without a codec, checked here once.
+    if let Some(a) = (0..scenario.agents.len()).find(|&a| agent::encoder::link_autoencodes(&scenario, a)) {
+        agent::encoder::AgentEncoder::load(&scenario, a)?;
+    }
+    let launcher: Vec<String> = args
+        .agent_launcher
+        .as_deref()
+        .map(|l| l.split_whitespace().map(String::from).collect())
+        .unwrap_or_default();
+    if args.agent_launcher.is_some() && (launcher.is_empty() || !transport.is_zenoh()) {
+        bail!(
+            "--agent-launcher {:?}: needs a command and --transport zenoh or zenoh-shm (agents started elsewhere reach the channel over the network)",
+            args.agent_launcher.as_deref().unwrap_or_default()
+        );
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create output directory", args.out.display()))?;
+    let resolved = args.out.join("scenario.toml");
+    std::fs::write(&resolved, toml::to_string_pretty(&scenario)?)
+        .with_context(|| format!("{}: cannot write", resolved.display()))?;
+    let run_id = new_run_id();
+    // Shared-memory leftovers of crashed runs go first.
+    transport::remove_shm_leftovers("v2x-run")?;
+    if transport.uses_shm()
+        && let Some(free) = crate::topology::shm_available_bytes()
+    {
+        crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
+            .map_err(anyhow::Error::msg)?;
+    }
+    let started = Instant::now();
+    let mut procs = Processes::spawn(&SpawnPlan {
+        scenario: &scenario,
+        resolved: &resolved,
+        run_id,
+        transport,
+        time: mode,
+        source: &args.source,
+        record: args.record.then(|| args.out.join("payloads")),
+        listen: args.listen.as_deref(),
+        connect: &args.connect,
+        launcher: &launcher,
+        logs: &args.out.join("logs"),
+    })?;
+    let settle = if transport.is_zenoh() {
+        ZENOH_SETTLE
+    } else {
+        Duration::ZERO
+    };
+    let result = drive::drive(&scenario, mode, kill, settle, &mut procs, &interrupted, progress);
+    // Whatever happened, every child is stopped before we return.
+    let statuses = procs.close_all();
+    // What killed (or exited) children left in shared memory goes too.
+    transport::remove_shm_leftovers("v2x-run")?;
+    let driven = result?;
+    let report = RunReport::new(
+        &driven.fusion_report,
+        RunFacts {
+            frames_ticked: driven.frames_ticked,
+            transport: transport.name().to_string(),
+            time_mode: mode,
+            agents_down: driven
+                .down
+                .iter()
+                .map(|(i, f, status)| AgentDown {
+                    agent: scenario.agents[*i].name.clone(),
+                    from_frame: *f,
+                    reason: "sender down".into(),
+                    status: status.clone(),
+                })
+                .collect(),
+            interrupted: driven.interrupted,
+            scenario: serde_json::to_value(&scenario)?,
+        },
+    );
+    let written = output::write(
+        &args.out,
+        &scenario,
+        &report,
+        &driven,
+        &output::RunInfo {
+            run_id,
+            wall_time_s: started.elapsed().as_secs_f64(),
+            statuses,
+        },
+    )?;
+    Ok(RunOutcome {
+        report_path: args.out.join("report.json"),
+        report,
+        written,
+        agents_down: driven.down.len(),
+        interrupted: driven.interrupted,
+    })
+}

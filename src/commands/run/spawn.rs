@@ -1,0 +1,270 @@
+//! Starting a run's processes: the binaries beside `v2x`, each child with
+//! piped stdin/stdout for the control protocol (a thread turns its stdout
+//! into events), its stderr in `DIR/logs`, its own process group, and the
+//! zenoh endpoints that join them.
+
+use anyhow::{Context, Result, bail};
+use std::io::BufReader;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command as Proc, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use wire::control::{Command, Event, send_line};
+
+/// How long a child may take to answer one command.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Time the zenoh sessions get to exchange their subscriptions before the
+/// first frame (a publication before that is not routed).
+pub const ZENOH_SETTLE: Duration = Duration::from_millis(1500);
+
+/// A free loopback TCP endpoint for zenoh.
+pub fn free_endpoint() -> Result<String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
+/// One spawned process and its control pipes.
+pub struct ChildProc {
+    pub name: String,
+    pub child: Child,
+    stdin: Option<ChildStdin>,
+    events: mpsc::Receiver<Option<Event>>,
+}
+
+impl ChildProc {
+    /// Starts `bin`, through `launcher` (a command and its arguments) when
+    /// given; its stderr goes to `log` (failures also arrive as `failed`
+    /// events, which the orchestrator reports in one line).
+    pub fn spawn(bin: &Path, name: &str, args: &[String], log: &Path, launcher: &[String]) -> Result<ChildProc> {
+        let log_file = std::fs::File::create(log).with_context(|| format!("{}: cannot create log", log.display()))?;
+        let mut command = match launcher.split_first() {
+            None => Proc::new(bin),
+            Some((program, rest)) => {
+                let mut c = Proc::new(program);
+                c.args(rest).arg(bin);
+                c
+            }
+        };
+        let mut child = command
+            .args(args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::from(log_file))
+            .process_group(0)
+            .spawn()
+            .with_context(|| match launcher.first() {
+                None => format!("cannot start {}", bin.display()),
+                Some(l) => format!("--agent-launcher: cannot start {l} (for {})", bin.display()),
+            })?;
+        let stdout = child.stdout.take().expect("piped");
+        let (tx, rx) = mpsc::channel();
+        let who = name.to_string();
+        std::thread::spawn(move || {
+            let mut r = BufReader::new(stdout);
+            loop {
+                match wire::control::read_line::<Event, _>(&mut r) {
+                    Ok(Some(e)) => {
+                        if tx.send(Some(e)).is_err() {
+                            return;
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        eprintln!("{who}: {e}");
+                        break;
+                    }
+                }
+            }
+            let _ = tx.send(None);
+        });
+        Ok(ChildProc {
+            name: name.to_string(),
+            stdin: child.stdin.take(),
+            child,
+            events: rx,
+        })
+    }
+
+    pub fn send(&mut self, cmd: &Command) -> Result<()> {
+        let stdin = self
+            .stdin
+            .as_mut()
+            .with_context(|| format!("{}: already finished", self.name))?;
+        send_line(stdin, cmd).with_context(|| format!("{}: cannot send {cmd:?} (process gone?)", self.name))
+    }
+
+    /// The next event; `Ok(None)` when the process closed its output.
+    pub fn next(&mut self) -> Result<Option<Event>> {
+        match self.events.recv_timeout(ANSWER_TIMEOUT) {
+            Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
+            Ok(e) => Ok(e),
+            Err(_) => bail!("{}: no answer within {ANSWER_TIMEOUT:?}", self.name),
+        }
+    }
+
+    /// An event if one is waiting; `Ok(Some(None))` when the process closed its output.
+    pub fn try_next(&mut self) -> Result<Option<Option<Event>>> {
+        match self.events.try_recv() {
+            Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
+            Ok(e) => Ok(Some(e)),
+            Err(mpsc::TryRecvError::Empty) => Ok(None),
+            Err(mpsc::TryRecvError::Disconnected) => Ok(Some(None)),
+        }
+    }
+
+    pub fn expect(&mut self, what: &str) -> Result<Event> {
+        self.next()?
+            .with_context(|| format!("{}: exited while we waited for {what}", self.name))
+    }
+
+    pub fn close_and_wait(&mut self, grace: Duration) -> String {
+        self.stdin = None;
+        let start = Instant::now();
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => return status.to_string(),
+                Ok(None) if start.elapsed() < grace => std::thread::sleep(Duration::from_millis(20)),
+                _ => {
+                    let _ = self.child.kill();
+                    return self
+                        .child
+                        .wait()
+                        .map(|s| format!("{s} (killed after {grace:?})"))
+                        .unwrap_or_default();
+                }
+            }
+        }
+    }
+}
+
+/// The directory holding the process binaries (next to this executable).
+pub fn bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("cannot locate the v2x executable")?;
+    Ok(exe.parent().context("executable has no directory")?.to_path_buf())
+}
+
+pub fn find_bin(dir: &Path, name: &str) -> Result<PathBuf> {
+    let p = dir.join(name);
+    if p.is_file() {
+        Ok(p)
+    } else {
+        bail!(
+            "cannot find {name} in {} (build the whole workspace: cargo build --release)",
+            dir.display()
+        )
+    }
+}
+
+/// How to start a run's processes.
+pub struct SpawnPlan<'a> {
+    pub scenario: &'a sim::Scenario,
+    /// The resolved scenario file every process reads.
+    pub resolved: &'a Path,
+    pub run_id: u64,
+    pub transport: transport::TransportKind,
+    pub time: fusion_server::report::TimeMode,
+    /// `sim` or `replay:DIR`, for every agent.
+    pub source: &'a str,
+    /// Where agents record their messages, if they do.
+    pub record: Option<PathBuf>,
+    /// zenoh: the endpoint the channel listens on for agents (default a free loopback port).
+    pub listen: Option<&'a str>,
+    /// zenoh: extra endpoints every process connects to.
+    pub connect: &'a [String],
+    /// The command every agent is started through (empty: directly).
+    pub launcher: &'a [String],
+    /// `DIR/logs`, one stderr log per process.
+    pub logs: &'a Path,
+}
+
+/// Every process of a run.
+pub struct Processes {
+    pub fusion: ChildProc,
+    pub channel: ChildProc,
+    pub agents: Vec<ChildProc>,
+}
+
+impl Processes {
+    /// Starts the fusion server, the channel emulator and one agent per
+    /// scenario agent. zenoh: the fusion server listens, the channel
+    /// connects to it and listens for the agents, which connect to the channel.
+    pub fn spawn(plan: &SpawnPlan) -> Result<Processes> {
+        let dir = bin_dir()?;
+        let (agent_bin, channel_bin, fusion_bin) = (
+            find_bin(&dir, "v2x-agent")?,
+            find_bin(&dir, "v2x-channel")?,
+            find_bin(&dir, "v2x-fusion")?,
+        );
+        let common = vec![
+            "--scenario".to_string(),
+            plan.resolved.display().to_string(),
+            "--run-id".into(),
+            format!("{:x}", plan.run_id),
+            "--transport".into(),
+            plan.transport.name().to_string(),
+        ];
+        let (mut fusion_args, mut channel_args, mut agent_extra) = (common.clone(), common.clone(), Vec::new());
+        if plan.transport.is_zenoh() {
+            let fusion_ep = free_endpoint()?;
+            let channel_ep = match plan.listen {
+                Some(ep) => ep.to_string(),
+                None => free_endpoint()?,
+            };
+            let agent_ep = channel_ep.replace("0.0.0.0", "127.0.0.1");
+            fusion_args.extend(["--listen".into(), fusion_ep.clone()]);
+            channel_args.extend(["--listen".into(), channel_ep, "--connect".into(), fusion_ep]);
+            agent_extra.extend(["--connect".into(), agent_ep]);
+            for ep in plan.connect {
+                for list in [&mut fusion_args, &mut channel_args, &mut agent_extra] {
+                    list.extend(["--connect".into(), ep.clone()]);
+                }
+            }
+        }
+        channel_args.extend(["--time".into(), plan.time.name().to_string()]);
+        std::fs::create_dir_all(plan.logs).with_context(|| format!("{}: cannot create", plan.logs.display()))?;
+        let fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args, &plan.logs.join("fusion.log"), &[])?;
+        let channel = ChildProc::spawn(
+            &channel_bin,
+            "v2x-channel",
+            &channel_args,
+            &plan.logs.join("channel.log"),
+            &[],
+        )?;
+        let mut agents = Vec::new();
+        for (i, a) in plan.scenario.agents.iter().enumerate() {
+            let mut argv = common.clone();
+            argv.extend(["--agent".into(), i.to_string(), "--source".into(), plan.source.to_string()]);
+            argv.extend(agent_extra.iter().cloned());
+            if let Some(dir) = &plan.record {
+                argv.extend(["--record".into(), dir.display().to_string()]);
+            }
+            let log = plan.logs.join(format!("agent-{}.log", a.name));
+            agents.push(ChildProc::spawn(
+                &agent_bin,
+                &format!("v2x-agent[{}]", a.name),
+                &argv,
+                &log,
+                plan.launcher,
+            )?);
+        }
+        Ok(Processes {
+            fusion,
+            channel,
+            agents,
+        })
+    }
+
+    /// Stops every child (closing its stdin, killing it after a grace
+    /// period) and returns each one's exit status.
+    pub fn close_all(&mut self) -> Vec<(String, String)> {
+        let grace = Duration::from_secs(10);
+        let mut statuses = vec![("v2x-fusion".to_string(), self.fusion.close_and_wait(grace))];
+        statuses.push(("v2x-channel".into(), self.channel.close_and_wait(grace)));
+        for a in &mut self.agents {
+            statuses.push((a.name.clone(), a.close_and_wait(grace)));
+        }
+        statuses
+    }
+}
