@@ -24,16 +24,17 @@ use crate::anchors::{Targets, anchors, assign};
 use crate::boxes::{Box3, Detection};
 use crate::camera::{COLUMN_CLASSES, CameraEncoder, ColumnHead};
 use crate::config::{ModelConfig, cumulative_strides};
-use crate::coop_input::AgentInput;
+use crate::coop_input::{AgentInput, CameraInput};
 use crate::head::{AnchorHead, HeadOutput, LossParts, detection_loss, postprocess};
 use crate::losses::focal_loss_sum;
 use crate::pillars::pillarise;
 use crate::pointpillar::{BevBackbone, PillarFeatureNet, PillarTensors};
-use crate::pyramid::{OCCUPANCY_WEIGHTS, PyramidFusion, occupancy_targets};
+use crate::pyramid::{OCCUPANCY_WEIGHTS, OccupancyLogits, PyramidFusion, occupancy_targets};
 use crate::rg_attn::{DropoutMask, PositionalEncoding, RgAttn, SectorCamera, SectorGeometry, SectorSamplers};
 use crate::warp::{BevGeometry, warp_sampler};
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
+use nalgebra::Isometry3;
 
 /// Attention heads of every RG-Attn (the paper's 8).
 pub const RG_HEADS: usize = 8;
@@ -95,14 +96,46 @@ impl CoopArch {
         !matches!(self, CoopArch::SingleLc)
     }
 
-    /// Pyramid levels that get RG-Attn before fusion (per agent).
-    fn intra_levels(self, n: usize) -> Vec<usize> {
+    /// Where the arch runs RG-Attn (see [`RgPlacement`]).
+    fn rg_placement(self) -> RgPlacement {
         match self {
-            CoopArch::Ptp => vec![0],
-            CoopArch::Prgaf => (0..n).collect(),
-            _ => Vec::new(),
+            CoopArch::SingleLc => RgPlacement::EgoBev,
+            CoopArch::PyramidLidar => RgPlacement::Nowhere,
+            CoopArch::Ptp => RgPlacement::OwnLevel0,
+            CoopArch::Prgaf => RgPlacement::OwnLevels,
+            CoopArch::CosCoco => RgPlacement::FusedMap,
         }
     }
+
+    /// Pyramid levels that get RG-Attn before fusion (per agent).
+    fn intra_levels(self, n: usize) -> Vec<usize> {
+        match self.rg_placement() {
+            RgPlacement::OwnLevel0 => vec![0],
+            RgPlacement::OwnLevels => (0..n).collect(),
+            RgPlacement::Nowhere | RgPlacement::EgoBev | RgPlacement::FusedMap => Vec::new(),
+        }
+    }
+}
+
+/// Where an arch runs RG-Attn (the paper's Fig. 4): the one thing that tells
+/// the learned archs' forward passes apart. Everything else in
+/// [`CoopDetector::forward`] is shared: the encoders, the channel codec on
+/// the partners' level-0 maps, pyramid fusion and the head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RgPlacement {
+    /// pyramid_lidar: no cameras, so no RG-Attn.
+    Nowhere,
+    /// single_lc: the ego's cameras onto its own F_bev; no cooperation.
+    EgoBev,
+    /// ptp: each LiDAR+camera agent's own cameras onto its own level-0 map,
+    /// before pyramid fusion (a partner paints before it sends).
+    OwnLevel0,
+    /// prgaf: each LiDAR+camera agent's own cameras onto every one of its
+    /// own pyramid levels, before pyramid fusion.
+    OwnLevels,
+    /// coscoco: every camera of every agent (camera-only agents included)
+    /// onto the fused ego map, after pyramid fusion.
+    FusedMap,
 }
 
 /// One RG-Attn with the BEV grid it works on.
@@ -175,10 +208,10 @@ impl CoopDetector {
                 pool,
             })
         };
-        let rg = match arch {
-            CoopArch::PyramidLidar => Vec::new(),
-            CoopArch::SingleLc | CoopArch::CosCoco => vec![site(c1, strides[0], 1, "rg".into())?],
-            CoopArch::Ptp | CoopArch::Prgaf => arch
+        let rg = match arch.rg_placement() {
+            RgPlacement::Nowhere => Vec::new(),
+            RgPlacement::EgoBev | RgPlacement::FusedMap => vec![site(c1, strides[0], 1, "rg".into())?],
+            RgPlacement::OwnLevel0 | RgPlacement::OwnLevels => arch
                 .intra_levels(cfg.levels.len())
                 .into_iter()
                 .map(|l| {
@@ -322,7 +355,6 @@ impl CoopDetector {
     /// Feeding these back as [`AgentInput::level0`] and
     /// [`CameraInput::features`] gives the same detections as raw inputs.
     pub fn agent_features(&self, agent: &AgentInput) -> Result<AgentFeatures> {
-        let dev = &self.device;
         let (lidar, cams) = self.roles(std::slice::from_ref(agent))[0];
         // single_lc shares no map: its backbone runs whole at the ego.
         let lidar = lidar && self.arch.cooperative();
@@ -334,19 +366,13 @@ impl CoopDetector {
                 .collect::<Result<_>>()?,
             _ => Vec::new(),
         };
+        // The level-0 step of `forward` for one raw cloud, through the same methods.
         let level0 = match agent.points.as_deref().filter(|_| lidar) {
             None => None,
             Some(points) => {
-                let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, &[points]);
-                let canvas = self.pfn.forward_t(&PillarTensors::new(&batch, dev)?, false)?;
+                let canvas = self.pillar_canvas(&[points], false)?;
                 let base = self.backbone.level_t(0, &canvas, false)?;
-                let mut x = base.clone();
-                if let Some(site) = self.intra_site(0) {
-                    for (f, cam) in fcam.iter().zip(&agent.cameras) {
-                        x = (x + self.rg_camera(site, &base, f, cam, &nalgebra::Isometry3::identity(), None)?)?;
-                    }
-                }
-                Some(x)
+                Some(self.paint_own(0, &base, fcam.iter().zip(&agent.cameras), None)?)
             }
         };
         let share_cameras = matches!(self.arch, CoopArch::CosCoco | CoopArch::Prgaf | CoopArch::SingleLc);
@@ -357,7 +383,7 @@ impl CoopDetector {
     }
 
     /// F_cam [1, C2, H2, W2] of one camera: received, or encoded from its image.
-    fn camera_features(&self, enc: &CameraEncoder, cam: &crate::coop_input::CameraInput) -> Result<Tensor> {
+    fn camera_features(&self, enc: &CameraEncoder, cam: &CameraInput) -> Result<Tensor> {
         match (&cam.features, &cam.image) {
             (Some(f), _) => Ok(f.clone()),
             (None, Some(img)) => enc.forward_t(&img.unsqueeze(0)?, false),
@@ -379,8 +405,8 @@ impl CoopDetector {
         site: &RgSite,
         map: &Tensor,
         fcam: &Tensor,
-        cam: &crate::coop_input::CameraInput,
-        target_from_agent: &nalgebra::Isometry3<f64>,
+        cam: &CameraInput,
+        target_from_agent: &Isometry3<f64>,
         drop: Option<&mut DropoutMask>,
     ) -> Result<Tensor> {
         let (_, _, _, w2) = fcam.dims4()?;
@@ -405,29 +431,102 @@ impl CoopDetector {
         site.attn.fuse(map, &f, &samplers, drop)
     }
 
+    /// `map` plus the RG-Attn residual of every camera in `cams` (F_cam, the
+    /// camera, its agent's pose in the map's frame), added in the order
+    /// given (which fixes the dropout draws and the float sums). Every
+    /// camera attends to `map` as it came in, not to what the cameras
+    /// before it added.
+    fn paint<'c>(
+        &self,
+        site: &RgSite,
+        map: &Tensor,
+        cams: impl IntoIterator<Item = (&'c Tensor, &'c CameraInput, &'c Isometry3<f64>)>,
+        mut drop: Option<&mut DropoutMask>,
+    ) -> Result<Tensor> {
+        let mut out = map.clone();
+        for (fcam, cam, pose) in cams {
+            out = (out + self.rg_camera(site, map, fcam, cam, pose, drop.as_deref_mut())?)?;
+        }
+        Ok(out)
+    }
+
+    /// One agent's own map at pyramid level `l` with its own cameras painted
+    /// in, in its own frame: the intra-agent RG-Attn of ptp (level 0) and
+    /// prgaf (every level). Levels without a site come back as they are.
+    /// The sender ([`Self::agent_features`]) and the receiver
+    /// ([`Self::forward`] on raw inputs) both paint through here, so a
+    /// received map matches one the ego would have painted itself.
+    fn paint_own<'c>(
+        &self,
+        l: usize,
+        map: &Tensor,
+        cams: impl IntoIterator<Item = (&'c Tensor, &'c CameraInput)>,
+        drop: Option<&mut DropoutMask>,
+    ) -> Result<Tensor> {
+        let Some(site) = self.intra_site(l) else {
+            return Ok(map.clone());
+        };
+        let own = Isometry3::identity();
+        self.paint(site, map, cams.into_iter().map(|(f, c)| (f, c, &own)), drop)
+    }
+
     /// The forward pass over a batch of frames (each a list of agents, ego first).
     /// Agents may bring raw inputs or what crossed the channel
     /// ([`Self::agent_features`]); the codec runs only on raw inputs (it
     /// stands for the channel, which received features already went through).
+    ///
+    /// One method per step. The archs share every step but the RG-Attn
+    /// sites (`RgPlacement`): single_lc paints the ego's F_bev and stops
+    /// there; ptp and prgaf paint each agent's own levels before fusion
+    /// (`own_rg`); coscoco paints the fused map (`co_coloring`);
+    /// pyramid_lidar paints nothing.
     pub fn forward(
         &self,
         frames: &[Vec<AgentInput>],
         train: bool,
         mut drop: Option<&mut DropoutMask>,
     ) -> Result<CoopOutput> {
-        let dev = &self.device;
         let codec_train = train;
         let train = train && !self.frozen_base;
         if self.frozen_base {
             drop = None;
         }
+        let batch = self.batch(frames)?;
+        let canvas = (!batch.clouds.is_empty())
+            .then(|| self.pillar_canvas(&batch.clouds, train))
+            .transpose()?;
+        let cams = self.encode_cameras(&batch, train)?;
+        // single_lc: the ego alone, RG-Attn on its own F_bev, no fusion.
+        if !self.arch.cooperative() {
+            let maps = self.ego_bev(&batch, &cams, canvas, train, drop)?;
+            return self.head_output(maps, vec![Vec::new(); frames.len()], cams.columns, None, Vec::new());
+        }
+        let x = self.level0_maps(&batch, canvas.as_ref(), train)?;
+        // ptp, prgaf: each agent's cameras onto its own level 0.
+        let x = self.own_rg(0, x, &batch, &cams, drop.as_deref_mut())?;
+        let shared = self.partner_maps(&batch, &x)?;
+        let (x, codec_mse) = self.channel_codec(&batch, x, codec_train)?;
+        // prgaf: each agent's cameras onto each of its coarser levels too.
+        let levels = self.pyramid_levels(x, &batch, &cams, train, drop.as_deref_mut())?;
+        let mut maps = Vec::with_capacity(frames.len());
+        let mut occupancy = Vec::with_capacity(frames.len());
+        for s in 0..frames.len() {
+            let (map, occ) = self.pyramid_fusion(&batch, s, &levels, train)?;
+            // coscoco: every camera onto the fused map.
+            maps.push(self.co_coloring(&batch, s, &cams, map, drop.as_deref_mut())?);
+            occupancy.push(occ);
+        }
+        self.head_output(maps, occupancy, cams.columns, codec_mse, shared)
+    }
+
+    /// Which agents of every frame take part (checked: each frame has a
+    /// LiDAR the arch can use) and where each LiDAR agent sits in the
+    /// batched tensors, so that the encoders run once over the whole batch.
+    fn batch<'a>(&self, frames: &'a [Vec<AgentInput>]) -> Result<Batch<'a>> {
         let roles: Vec<Vec<(bool, bool)>> = frames.iter().map(|f| self.roles(f)).collect();
         for f in frames {
             self.check(f).map_err(candle_core::Error::msg)?;
         }
-        // 1. LiDAR encoder on every raw cloud of the batch at once;
-        // `lidar_of[s][a]` is agent a's slot among the batch's LiDAR agents,
-        // `cloud_of[slot]` its index among the raw clouds (None: a received map).
         let mut clouds: Vec<&[[f32; 4]]> = Vec::new();
         let mut lidar_of: Vec<Vec<Option<usize>>> = Vec::new();
         let mut cloud_of: Vec<Option<usize>> = Vec::new();
@@ -450,19 +549,33 @@ impl CoopDetector {
             }
             lidar_of.push(v);
         }
-        let canvas = if clouds.is_empty() {
-            None
-        } else {
-            let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, &clouds);
-            Some(self.pfn.forward_t(&PillarTensors::new(&batch, dev)?, train)?)
-        };
-        // 2. Camera encoder on every used image of the batch at once; received features as they are.
+        Ok(Batch {
+            frames,
+            roles,
+            lidar_of,
+            cloud_of,
+            clouds,
+        })
+    }
+
+    /// The PFN's pseudo-image canvas of raw clouds, batched in their order.
+    /// A sender ([`Self::agent_features`]) runs it on its one cloud.
+    fn pillar_canvas(&self, clouds: &[&[[f32; 4]]], train: bool) -> Result<Tensor> {
+        let batch = pillarise(&self.cfg.grid, self.cfg.max_points_per_pillar, clouds);
+        self.pfn.forward_t(&PillarTensors::new(&batch, &self.device)?, train)
+    }
+
+    /// The camera encoder on every used image of the batch at once;
+    /// received features as they are. The column head's logits come along
+    /// when every used camera brought an image with labels and the pass
+    /// trains.
+    fn encode_cameras(&self, batch: &Batch, train: bool) -> Result<CameraFeatures> {
         let mut images = Vec::new();
         let mut cams_of: Vec<Vec<Vec<usize>>> = Vec::new();
         let mut source: Vec<std::result::Result<usize, Tensor>> = Vec::new();
         let mut labels: Vec<u32> = Vec::new();
         let mut all_labelled = true;
-        for (f, r) in frames.iter().zip(&roles) {
+        for (f, r) in batch.frames.iter().zip(&batch.roles) {
             let mut v = Vec::new();
             for (a, &(_, c)) in f.iter().zip(r) {
                 let mut ks = Vec::new();
@@ -508,155 +621,205 @@ impl CoopDetector {
                 Err(t) => Ok(t),
             })
             .collect::<Result<_>>()?;
-        let ident = nalgebra::Isometry3::identity();
-        // 3. Per-agent levels (with intra-agent RG-Attn for ptp / prgaf).
-        let mut fused_maps = Vec::with_capacity(frames.len());
-        let mut occupancy = Vec::with_capacity(frames.len());
-        let mut codec_mse = None;
-        let mut shared = Vec::new();
-        if !self.arch.cooperative() {
-            let canvas = canvas.expect("checked: the ego brings points");
-            let (_, bev) = self.backbone.forward_t(&canvas, train)?;
-            for (s, f) in frames.iter().enumerate() {
-                let ego = f.iter().position(|a| a.is_ego).unwrap_or(0);
-                let slot = lidar_of[s][ego].expect("checked: the ego has a LiDAR");
-                let base = bev.narrow(0, cloud_of[slot].expect("single_lc: raw points"), 1)?;
-                let mut out = base.clone();
-                for (k, cam) in cams_of[s][ego].iter().zip(&f[ego].cameras) {
-                    out = (out + self.rg_camera(&self.rg[0], &base, &fcams[*k], cam, &ident, drop.as_deref_mut())?)?;
-                }
-                fused_maps.push(out);
-                occupancy.push(Vec::new());
-            }
-        } else {
-            // Level 0 of every raw cloud, then every LiDAR agent's level-0 map by slot.
-            let x0 = match &canvas {
-                Some(c) => Some(self.backbone.level_t(0, c, train)?),
-                None => None,
-            };
-            let mut per: Vec<Tensor> = Vec::with_capacity(cloud_of.len());
-            let mut raw: Vec<bool> = Vec::with_capacity(cloud_of.len());
-            for (s, f) in frames.iter().enumerate() {
-                for (a, agent) in f.iter().enumerate() {
-                    let Some(slot) = lidar_of[s][a] else { continue };
-                    debug_assert_eq!(slot, per.len());
-                    match cloud_of[slot] {
-                        Some(c) => {
-                            per.push(x0.as_ref().expect("raw clouds were encoded").narrow(0, c, 1)?);
-                            raw.push(true);
-                        }
-                        None => {
-                            per.push(agent.level0.clone().expect("a received level-0 map"));
-                            raw.push(false);
-                        }
-                    }
-                }
-            }
-            let mut levels: Vec<Tensor> = Vec::new();
-            let mut x = Tensor::cat(&per, 0)?;
-            for l in 0..self.backbone.num_levels() {
-                if l > 0 {
-                    x = self.backbone.level_t(l, &x, train)?;
-                }
-                if let Some(site) = self.intra_site(l) {
-                    let mut per = Vec::with_capacity(cloud_of.len());
-                    for n in 0..cloud_of.len() {
-                        per.push(x.narrow(0, n, 1)?);
-                    }
-                    for (s, f) in frames.iter().enumerate() {
-                        for (a, agent) in f.iter().enumerate() {
-                            let Some(n) = lidar_of[s][a] else { continue };
-                            if l == 0 && !raw[n] {
-                                // A received level-0 map was painted by its sender.
-                                continue;
-                            }
-                            let base = per[n].clone();
-                            for (k, cam) in cams_of[s][a].iter().zip(&agent.cameras) {
-                                per[n] = (&per[n]
-                                    + self.rg_camera(site, &base, &fcams[*k], cam, &ident, drop.as_deref_mut())?)?;
-                            }
-                        }
-                    }
-                    x = Tensor::cat(&per, 0)?;
-                }
-                if l == 0 {
-                    for (s, f) in frames.iter().enumerate() {
-                        for (a, agent) in f.iter().enumerate() {
-                            if let Some(n) = lidar_of[s][a].filter(|_| !agent.is_ego) {
-                                shared.push(x.narrow(0, n, 1)?);
-                            }
-                        }
-                    }
-                }
-                if l == 0
-                    && let Some(codec) = &self.codec
-                {
-                    // What crosses the channel: every non-ego agent's level-0 map, through the codec.
-                    let mut per = Vec::with_capacity(cloud_of.len());
-                    let mut errs = Vec::new();
-                    for n in 0..cloud_of.len() {
-                        per.push(x.narrow(0, n, 1)?);
-                    }
-                    for (s, f) in frames.iter().enumerate() {
-                        for (a, agent) in f.iter().enumerate() {
-                            let Some(n) = lidar_of[s][a] else { continue };
-                            if agent.is_ego || !raw[n] {
-                                continue;
-                            }
-                            let sent = per[n].detach();
-                            let back = codec.decode(&codec.encode(&sent, codec_train)?, codec_train)?;
-                            errs.push((&back - &sent)?.sqr()?.mean_all()?);
-                            per[n] = back;
-                        }
-                    }
-                    if !errs.is_empty() {
-                        let k = errs.len() as f64;
-                        codec_mse = Some((Tensor::stack(&errs, 0)?.sum_all()? / k)?);
-                    }
-                    x = Tensor::cat(&per, 0)?;
-                }
-                levels.push(x.clone());
-            }
-            let strides = cumulative_strides(&self.cfg.levels);
-            let fusion = self.fusion.as_ref().expect("cooperative archs have a fusion");
-            for (s, f) in frames.iter().enumerate() {
-                let mut per_agent = Vec::new();
-                let mut warps = Vec::new();
-                for (a, agent) in f.iter().enumerate() {
-                    let Some(n) = lidar_of[s][a] else { continue };
-                    per_agent.push(levels.iter().map(|t| t.narrow(0, n, 1)).collect::<Result<Vec<_>>>()?);
-                    warps.push(if agent.is_ego {
-                        vec![None; strides.len()]
-                    } else {
-                        let src = agent.ego_from_agent.inverse();
-                        strides
-                            .iter()
-                            .map(|&st| warp_sampler(&BevGeometry::of(&self.cfg.grid, st), &src, dev).map(Some))
-                            .collect::<Result<Vec<_>>>()?
-                    });
-                }
-                let (mut map, occ) = fusion.forward(&per_agent, &warps, train)?;
-                if self.arch == CoopArch::CosCoco {
-                    let base = map.clone();
-                    for (a, agent) in f.iter().enumerate() {
-                        for (k, cam) in cams_of[s][a].iter().zip(&agent.cameras) {
-                            map = (map
-                                + self.rg_camera(
-                                    &self.rg[0],
-                                    &base,
-                                    &fcams[*k],
-                                    cam,
-                                    &agent.ego_from_agent,
-                                    drop.as_deref_mut(),
-                                )?)?;
-                        }
-                    }
-                }
-                fused_maps.push(map);
-                occupancy.push(occ);
-            }
+        Ok(CameraFeatures {
+            cams_of,
+            fcams,
+            columns,
+        })
+    }
+
+    /// single_lc, which does not cooperate: the ego's whole backbone (its
+    /// own neck, no pyramid fusion), then RG-Attn of the ego's cameras on
+    /// that F_bev.
+    fn ego_bev(
+        &self,
+        batch: &Batch,
+        cams: &CameraFeatures,
+        canvas: Option<Tensor>,
+        train: bool,
+        mut drop: Option<&mut DropoutMask>,
+    ) -> Result<Vec<Tensor>> {
+        let canvas = canvas.expect("checked: the ego brings points");
+        let (_, bev) = self.backbone.forward_t(&canvas, train)?;
+        let own = Isometry3::identity();
+        let mut maps = Vec::with_capacity(batch.frames.len());
+        for (s, f) in batch.frames.iter().enumerate() {
+            let ego = f.iter().position(|a| a.is_ego).unwrap_or(0);
+            let slot = batch.lidar_of[s][ego].expect("checked: the ego has a LiDAR");
+            let base = bev.narrow(0, batch.cloud_of[slot].expect("single_lc: raw points"), 1)?;
+            let ego_cams = cams.of_agent(s, ego, &f[ego]).map(|(fc, c)| (fc, c, &own));
+            maps.push(self.paint(&self.rg[0], &base, ego_cams, drop.as_deref_mut())?);
         }
-        let head = self.head.forward(&Tensor::cat(&fused_maps, 0)?)?;
+        Ok(maps)
+    }
+
+    /// Every LiDAR agent's level-0 map [slots, C0, H, W] by slot: backbone
+    /// level 0 on the raw clouds' canvas (one pass), or the map it sent.
+    fn level0_maps(&self, batch: &Batch, canvas: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let x0 = match canvas {
+            Some(c) => Some(self.backbone.level_t(0, c, train)?),
+            None => None,
+        };
+        let mut per: Vec<Tensor> = Vec::with_capacity(batch.cloud_of.len());
+        for (_, _, agent, slot) in batch.lidar_agents() {
+            debug_assert_eq!(slot, per.len());
+            per.push(match batch.cloud_of[slot] {
+                Some(c) => x0.as_ref().expect("raw clouds were encoded").narrow(0, c, 1)?,
+                None => agent.level0.clone().expect("a received level-0 map"),
+            });
+        }
+        Tensor::cat(&per, 0)
+    }
+
+    /// Intra-agent RG-Attn at pyramid level `l` (ptp: level 0; prgaf: every
+    /// level; other archs: `x` as it is): each LiDAR+camera agent's own
+    /// cameras onto its own slot of `x` ([`Self::paint_own`]). A received
+    /// level-0 map is left alone: its sender painted it.
+    fn own_rg(
+        &self,
+        l: usize,
+        x: Tensor,
+        batch: &Batch,
+        cams: &CameraFeatures,
+        mut drop: Option<&mut DropoutMask>,
+    ) -> Result<Tensor> {
+        if self.intra_site(l).is_none() {
+            return Ok(x);
+        }
+        let mut per = (0..batch.cloud_of.len())
+            .map(|n| x.narrow(0, n, 1))
+            .collect::<Result<Vec<_>>>()?;
+        for (s, a, agent, n) in batch.lidar_agents() {
+            if l == 0 && batch.cloud_of[n].is_none() {
+                continue;
+            }
+            per[n] = self.paint_own(l, &per[n], cams.of_agent(s, a, agent), drop.as_deref_mut())?;
+        }
+        Tensor::cat(&per, 0)
+    }
+
+    /// What every non-ego LiDAR agent puts on the channel: its slot of the
+    /// (painted) level-0 maps, before the codec ([`CoopOutput::shared`]).
+    fn partner_maps(&self, batch: &Batch, x: &Tensor) -> Result<Vec<Tensor>> {
+        batch
+            .lidar_agents()
+            .filter(|(_, _, agent, _)| !agent.is_ego)
+            .map(|(_, _, _, n)| x.narrow(0, n, 1))
+            .collect()
+    }
+
+    /// The channel, when the model has a codec: every non-ego agent's raw
+    /// level-0 map through encode and decode, with the mean squared
+    /// reconstruction error over them. The codec sees the maps detached, so
+    /// its loss trains only the codec; received maps already crossed.
+    fn channel_codec(&self, batch: &Batch, x: Tensor, train: bool) -> Result<(Tensor, Option<Tensor>)> {
+        let Some(codec) = &self.codec else {
+            return Ok((x, None));
+        };
+        let mut per = (0..batch.cloud_of.len())
+            .map(|n| x.narrow(0, n, 1))
+            .collect::<Result<Vec<_>>>()?;
+        let mut errs = Vec::new();
+        for (_, _, agent, n) in batch.lidar_agents() {
+            if agent.is_ego || batch.cloud_of[n].is_none() {
+                continue;
+            }
+            let sent = per[n].detach();
+            let back = codec.decode(&codec.encode(&sent, train)?, train)?;
+            errs.push((&back - &sent)?.sqr()?.mean_all()?);
+            per[n] = back;
+        }
+        let codec_mse = if errs.is_empty() {
+            None
+        } else {
+            let k = errs.len() as f64;
+            Some((Tensor::stack(&errs, 0)?.sum_all()? / k)?)
+        };
+        Ok((Tensor::cat(&per, 0)?, codec_mse))
+    }
+
+    /// Every LiDAR agent's pyramid: level 0 as given, then each coarser
+    /// backbone level on the one before, with intra-agent RG-Attn at every
+    /// level (prgaf; [`Self::own_rg`]). All agents run in one batch.
+    fn pyramid_levels(
+        &self,
+        x0: Tensor,
+        batch: &Batch,
+        cams: &CameraFeatures,
+        train: bool,
+        mut drop: Option<&mut DropoutMask>,
+    ) -> Result<Vec<Tensor>> {
+        let mut levels = vec![x0];
+        for l in 1..self.backbone.num_levels() {
+            let x = self.backbone.level_t(l, &levels[l - 1], train)?;
+            levels.push(self.own_rg(l, x, batch, cams, drop.as_deref_mut())?);
+        }
+        Ok(levels)
+    }
+
+    /// Frame `s`'s pyramid fusion: its LiDAR agents' levels, partners warped
+    /// into the ego frame, fused by occupancy weights and run through the
+    /// neck. Returns the fused map [1, C1, H, W] and the occupancy logits
+    /// per agent and level.
+    fn pyramid_fusion(
+        &self,
+        batch: &Batch,
+        s: usize,
+        levels: &[Tensor],
+        train: bool,
+    ) -> Result<(Tensor, OccupancyLogits)> {
+        let strides = cumulative_strides(&self.cfg.levels);
+        let fusion = self.fusion.as_ref().expect("cooperative archs have a fusion");
+        let mut per_agent = Vec::new();
+        let mut warps = Vec::new();
+        for (a, agent) in batch.frames[s].iter().enumerate() {
+            let Some(n) = batch.lidar_of[s][a] else { continue };
+            per_agent.push(levels.iter().map(|t| t.narrow(0, n, 1)).collect::<Result<Vec<_>>>()?);
+            warps.push(if agent.is_ego {
+                vec![None; strides.len()]
+            } else {
+                let src = agent.ego_from_agent.inverse();
+                strides
+                    .iter()
+                    .map(|&st| warp_sampler(&BevGeometry::of(&self.cfg.grid, st), &src, &self.device).map(Some))
+                    .collect::<Result<Vec<_>>>()?
+            });
+        }
+        fusion.forward(&per_agent, &warps, train)
+    }
+
+    /// coscoco's Co-Coloring (other archs: `map` as it is): RG-Attn of every
+    /// camera of every agent of frame `s`, camera-only agents included, onto
+    /// the fused ego map, each camera posed through its agent's
+    /// `ego_from_agent`.
+    fn co_coloring(
+        &self,
+        batch: &Batch,
+        s: usize,
+        cams: &CameraFeatures,
+        map: Tensor,
+        drop: Option<&mut DropoutMask>,
+    ) -> Result<Tensor> {
+        if self.arch.rg_placement() != RgPlacement::FusedMap {
+            return Ok(map);
+        }
+        let all = batch.frames[s].iter().enumerate().flat_map(|(a, agent)| {
+            cams.of_agent(s, a, agent)
+                .map(move |(fc, c)| (fc, c, &agent.ego_from_agent))
+        });
+        self.paint(&self.rg[0], &map, all, drop)
+    }
+
+    /// The detection head on every frame's final map, batched, and the pass's outputs.
+    fn head_output(
+        &self,
+        maps: Vec<Tensor>,
+        occupancy: Vec<OccupancyLogits>,
+        columns: Option<(Tensor, Vec<u32>)>,
+        codec_mse: Option<Tensor>,
+        shared: Vec<Tensor>,
+    ) -> Result<CoopOutput> {
+        let head = self.head.forward(&Tensor::cat(&maps, 0)?)?;
         Ok(CoopOutput {
             head,
             occupancy,
@@ -739,4 +902,51 @@ pub struct CoopLossParts {
     pub column: f64,
     pub column_accuracy: f64,
     pub codec_mse: f64,
+}
+
+/// One forward pass's frames and where each agent sits in its batched
+/// tensors ([`CoopDetector::forward`] runs every encoder once per batch).
+struct Batch<'a> {
+    frames: &'a [Vec<AgentInput>],
+    /// `roles[s][a]`: (LiDAR taken part, cameras used) of agent a of frame s.
+    roles: Vec<Vec<(bool, bool)>>,
+    /// `lidar_of[s][a]`: agent a's slot among the batch's LiDAR agents.
+    lidar_of: Vec<Vec<Option<usize>>>,
+    /// `cloud_of[slot]`: the slot's index among the raw clouds (None: a received map).
+    cloud_of: Vec<Option<usize>>,
+    /// The raw clouds, in the order the PFN sees them.
+    clouds: Vec<&'a [[f32; 4]]>,
+}
+
+impl<'a> Batch<'a> {
+    /// (frame, agent index, agent, slot) of every LiDAR agent, in slot order.
+    fn lidar_agents(&self) -> impl Iterator<Item = (usize, usize, &'a AgentInput, usize)> + '_ {
+        self.frames.iter().enumerate().flat_map(move |(s, f)| {
+            f.iter()
+                .enumerate()
+                .filter_map(move |(a, agent)| self.lidar_of[s][a].map(|n| (s, a, agent, n)))
+        })
+    }
+}
+
+/// The batch's F_cam after the camera encoder step.
+struct CameraFeatures {
+    /// `cams_of[s][a]`: indices into `fcams` of agent a's used cameras, in its camera order.
+    cams_of: Vec<Vec<Vec<usize>>>,
+    /// F_cam [1, C2, H2, W2] per used camera of the batch.
+    fcams: Vec<Tensor>,
+    /// Column logits and labels ([`CoopOutput::columns`]).
+    columns: Option<(Tensor, Vec<u32>)>,
+}
+
+impl CameraFeatures {
+    /// (F_cam, camera) of agent a of frame s's used cameras, in its camera order.
+    fn of_agent<'c>(
+        &'c self,
+        s: usize,
+        a: usize,
+        agent: &'c AgentInput,
+    ) -> impl Iterator<Item = (&'c Tensor, &'c CameraInput)> + 'c {
+        self.cams_of[s][a].iter().map(|&k| &self.fcams[k]).zip(&agent.cameras)
+    }
 }
