@@ -258,8 +258,11 @@ fn build_train_eval_round_trip_and_bad_weights() {
         "--out",
         &out,
     ]);
+    // clap names the value and lists every architecture (the one `DetectorArch` enum).
     assert!(
-        !o.status.success() && stderr(&o).contains("unknown architecture"),
+        !o.status.success()
+            && stderr(&o).contains("invalid value 'ptp_nonexistent' for '--arch <ARCH>'")
+            && stderr(&o).contains("possible values: single_lidar, early, late, single_lc, pyramid_lidar, ptp, coscoco, prgaf"),
         "{}",
         stderr(&o)
     );

@@ -66,7 +66,7 @@ impl AgentEncoder {
         let weights = weights.as_path();
         let a = &scenario.agents[agent];
         let arch = scenario.model.detector;
-        let model = Model::load(arch.name(), weights).map_err(|source| EncoderError::Weights {
+        let model = Model::load(arch, weights).map_err(|source| EncoderError::Weights {
             path: weights.to_path_buf(),
             source,
         })?;

@@ -6,14 +6,7 @@ use crate::bev_raster::{BevGrid, rasterise};
 use nalgebra::Isometry3;
 use sim::capture::AgentCapture;
 use sim::scenario::PayloadKind;
-use wire::{CameraCalib, DType, Header, MAX_CAMERAS, PayloadLayout, TensorSpec, WireError, modality};
-
-/// Pose as the header's [x, y, z, qx, qy, qz, qw].
-pub fn pose7(p: &Isometry3<f64>) -> [f64; 7] {
-    let t = p.translation.vector;
-    let q = p.rotation.coords;
-    [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
-}
+use wire::{CameraCalib, DType, Header, MAX_CAMERAS, PayloadLayout, Pose, TensorSpec, WireError, modality};
 
 /// One tensor and how to write it.
 #[derive(Debug, Clone)]
@@ -50,7 +43,7 @@ impl Outgoing {
             capture.agent as u32,
             capture.frame,
             capture.time_us,
-            pose7(&capture.pose),
+            Pose::from_isometry(&capture.pose),
         );
         let cams = &capture.cameras[..capture.cameras.len().min(MAX_CAMERAS)];
         base.camera_count = cams.len() as u32;
@@ -60,7 +53,7 @@ impl Outgoing {
                 width: k.width,
                 height: k.height,
                 intrinsics: [k.fx, k.fy, k.cx, k.cy],
-                optical_to_agent: pose7(&c.optical_to_agent),
+                optical_to_agent: Pose::from_isometry(&c.optical_to_agent),
             };
         }
         let mut specs = Vec::new();
@@ -164,6 +157,6 @@ mod tests {
         assert!(counts > 1000.0, "BEV holds the points in range: {counts}");
         let (pts, _) = m.tensor("points").unwrap();
         assert_eq!(pts.dims()[0] as usize, cap.lidar.as_ref().unwrap().cloud.len());
-        assert_eq!(m.header.pose, pose7(&cap.pose));
+        assert_eq!(m.header.pose, Pose::from_isometry(&cap.pose));
     }
 }

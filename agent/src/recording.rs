@@ -116,7 +116,7 @@ mod tests {
         // Frame 3 of a two-frame recording is recorded frame 1, labelled frame 3 of run 9.
         let m = replay(dir.path(), "rsu", 3, 9, 300_000).unwrap();
         wire::validate(&m.header, &m.payload, Some(9)).unwrap();
-        assert_eq!((m.header.frame, m.header.capture_time_us, m.header.pose[0]), (3, 300_000, 1.0));
+        assert_eq!((m.header.frame, m.header.capture_time_us, m.header.pose.0[0]), (3, 300_000, 1.0));
         assert_eq!(m.tensor("bev").unwrap().1, &[1u8; 12][..]);
         let missing = replay(dir.path(), "car", 0, 9, 0).unwrap_err();
         assert_eq!(missing.path, dir.path().join("car"));

@@ -326,12 +326,11 @@ impl Emulator {
 }
 
 /// The header pose with x, y and yaw offsets applied (the rotation gains a yaw about z).
-fn noisy_pose(p: &[f64; 7], off: pose_noise::PoseOffset) -> [f64; 7] {
-    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(p[6], p[3], p[4], p[5]));
-    let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), off.dyaw) * q;
-    let c = q.coords;
-    [p[0] + off.dx, p[1] + off.dy, p[2], c.x, c.y, c.z, c.w]
+fn noisy_pose(p: &wire::Pose, off: pose_noise::PoseOffset) -> wire::Pose {
+    use nalgebra::{UnitQuaternion, Vector3};
+    let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), off.dyaw) * p.rotation();
+    let [x, y, z] = p.translation();
+    wire::Pose::from_parts([x + off.dx, y + off.dy, z], &q)
 }
 
 #[cfg(test)]
@@ -533,9 +532,9 @@ mod tests {
         e.drain();
         let got = e.poll().unwrap().message.unwrap();
         let off = pose_noise::draw(&s.channel.link_for("rsu").pose_noise, s.world.seed, 1, 4);
-        assert!((got.header.pose[0] - (1.0 + off.dx)).abs() < 1e-12);
-        assert!((got.header.pose[1] - (2.0 + off.dy)).abs() < 1e-12);
-        let yaw = 2.0 * got.header.pose[5].atan2(got.header.pose[6]);
+        assert!((got.header.pose.0[0] - (1.0 + off.dx)).abs() < 1e-12);
+        assert!((got.header.pose.0[1] - (2.0 + off.dy)).abs() < 1e-12);
+        let yaw = 2.0 * got.header.pose.0[5].atan2(got.header.pose.0[6]);
         assert!((yaw - off.dyaw).abs() < 1e-9);
         assert_eq!(got.payload, m.payload, "the payload is untouched without a codec");
     }

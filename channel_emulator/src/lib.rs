@@ -1,7 +1,11 @@
-//! The channel emulator: a sans-IO link model (messages and time in, fates
-//! and arrival times out) with codecs, pose noise, bandwidth and queueing,
-//! latency, loss and deadlines. The `v2x-channel` process shell (transport
-//! I/O) is filled by the communication issue's process work.
+//! The channel emulator, sans-IO: received messages and time in, what the
+//! receiver gets and every message's fate out. Codecs (`codec`), loss and
+//! pose-noise models, the link model (`link`: bandwidth and queueing,
+//! latency, loss, deadlines over `sim`'s resolved link settings), the
+//! emulator core (`emulator`), the fate and its message on the `fate` topic
+//! (`fate`), and the ledger. The `v2x-channel` process
+//! (`src/processes/channel.rs` of the root package) only moves messages
+//! between the transport and [`emulator::Emulator`].
 
 pub mod codec;
 pub mod emulator;

@@ -17,7 +17,6 @@
 
 use crate::received::{FeatureMap, Received};
 use candle_core::{Device, Tensor};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use perception::ap::Evaluation;
 use perception::boxes::Detection;
 use perception::coop_input::{AgentInput, CameraInput};
@@ -69,14 +68,6 @@ pub struct FrameDetector {
     frames: Vec<FrameDetections>,
 }
 
-/// Agent -> world of a header pose [x, y, z, qx, qy, qz, qw].
-fn isometry(p: &[f64; 7]) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(p[0], p[1], p[2]),
-        UnitQuaternion::from_quaternion(Quaternion::new(p[6], p[3], p[4], p[5])),
-    )
-}
-
 fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
     Tensor::from_slice(&f.values, f.dims.as_slice(), &Device::Cpu)
 }
@@ -89,7 +80,7 @@ impl FrameDetector {
             return Ok(None);
         }
         let path = perception::zoo::detector_weights(&scenario.model);
-        let model = Model::load(scenario.model.detector.name(), &path).map_err(|source| DetectionError::Weights {
+        let model = Model::load(scenario.model.detector, &path).map_err(|source| DetectionError::Weights {
             path: path.clone(),
             source,
         })?;
@@ -137,10 +128,10 @@ impl FrameDetector {
             is_rsu: false,
             ego: r.sender == self.ego,
             pose: [
-                r.pose[0],
-                r.pose[1],
-                r.pose[2],
-                isometry(&r.pose).rotation.euler_angles().2,
+                r.pose.0[0],
+                r.pose.0[1],
+                r.pose.0[2],
+                r.pose.rotation().euler_angles().2,
             ],
             points: r.points.clone().unwrap_or_default(),
             has_lidar: r.points.is_some(),
@@ -180,7 +171,7 @@ impl FrameDetector {
                 cameras.push(CameraInput {
                     image: None,
                     features: Some(all.narrow(0, k, 1)?),
-                    optical_to_agent: isometry(&c.optical_to_agent),
+                    optical_to_agent: c.optical_to_agent.to_isometry(),
                     width: c.width as f64,
                     fx: c.intrinsics[0],
                     cx: c.intrinsics[2],
@@ -299,6 +290,11 @@ impl FrameDetector {
     /// frames (`None` without a fallback).
     pub fn ego_alone(&self) -> Option<Evaluation> {
         self.fallback.as_ref().map(|_| score(&self.ego_alone))
+    }
+
+    /// The fallback's detections on the ego's own points, every frame so far.
+    pub fn ego_alone_frames(&self) -> &[FrameDetections] {
+        &self.ego_alone
     }
 
     /// Frames on which the fallback detector stood in (no partner arrived).

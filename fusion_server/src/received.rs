@@ -20,8 +20,8 @@ pub struct FeatureMap {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Received {
     pub sender: usize,
-    /// The header's pose [x, y, z, qx, qy, qz, qw] (agent -> world, as transmitted).
-    pub pose: [f64; 7],
+    /// The header's pose (agent -> world, as transmitted).
+    pub pose: wire::Pose,
     /// Agent-frame points [x, y, z, intensity] (`raw_points`).
     pub points: Option<Vec<[f32; 4]>>,
     /// The level-0 BEV map [C, H, W] of a learned arch (`bev_features`).

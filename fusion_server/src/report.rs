@@ -45,6 +45,9 @@ pub struct DetectionReport {
     /// With a fallback: its AP on the ego's own points over the same frames.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ego_alone: Option<Evaluation>,
+    /// With a fallback: its detections on the ego's own points, every frame.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ego_alone_frames: Vec<FrameDetections>,
 }
 
 /// The fusion server's report block, sent to the orchestrator at `finish`.

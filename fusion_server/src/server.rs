@@ -48,7 +48,8 @@ fn measure(m: &Message, known_points: Option<Option<u64>>) -> Result<(Option<u64
 #[error("detection on frame {frame}: {error}")]
 pub struct FrameError {
     pub frame: u64,
-    pub error: DetectionError,
+    /// Boxed: a detection error is large next to the `Ok` unit.
+    pub error: Box<DetectionError>,
 }
 
 /// The fusion server of one run: ledger, frame assembler, the messages
@@ -142,7 +143,7 @@ impl FusionServer {
             if let Some(d) = self.detector.as_mut() {
                 d.on_frame(done.frame, &received).map_err(|error| FrameError {
                     frame: done.frame,
-                    error,
+                    error: Box::new(error),
                 })?;
             }
             self.frames.push(FrameRecord {
@@ -164,6 +165,7 @@ impl FusionServer {
                 undecodable: self.undecodable.clone(),
                 fallback_frames: d.fallback_frames(),
                 ego_alone: d.ego_alone(),
+                ego_alone_frames: d.ego_alone_frames().to_vec(),
             }),
             ledger: self.ledger.summary(&self.names),
             frames_assembled: self.assembler.assembled(),

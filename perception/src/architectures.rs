@@ -20,6 +20,7 @@
 //! initialise it); all agents share one encoder, as in the paper's
 //! homogeneous-encoder setting.
 
+use sim::scenario::DetectorArch;
 use crate::anchors::{Targets, anchors, assign};
 use crate::boxes::{Box3, Detection};
 use crate::camera::{COLUMN_CLASSES, CameraEncoder, ColumnHead};
@@ -41,7 +42,8 @@ pub const RG_HEADS: usize = 8;
 /// Weight of the camera encoder's per-column auxiliary loss.
 pub const COLUMN_LOSS_WEIGHT: f64 = 0.2;
 
-/// The learned architectures.
+/// The learned architectures: the subset of [`DetectorArch`] that
+/// `CoopDetector` implements (the baselines run on `LidarDetector`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CoopArch {
     SingleLc,
@@ -60,18 +62,30 @@ impl CoopArch {
         CoopArch::Prgaf,
     ];
 
-    pub fn name(self) -> &'static str {
+    /// The project-wide architecture this learned model is.
+    pub fn arch(self) -> DetectorArch {
         match self {
-            CoopArch::SingleLc => "single_lc",
-            CoopArch::PyramidLidar => "pyramid_lidar",
-            CoopArch::Ptp => "ptp",
-            CoopArch::CosCoco => "coscoco",
-            CoopArch::Prgaf => "prgaf",
+            CoopArch::SingleLc => DetectorArch::SingleLc,
+            CoopArch::PyramidLidar => DetectorArch::PyramidLidar,
+            CoopArch::Ptp => DetectorArch::Ptp,
+            CoopArch::CosCoco => DetectorArch::Coscoco,
+            CoopArch::Prgaf => DetectorArch::Prgaf,
         }
     }
 
+    /// The learned model of `arch`, if it is one (the baselines reuse the single-agent detector).
+    pub fn of(arch: DetectorArch) -> Option<CoopArch> {
+        Self::ALL.into_iter().find(|a| a.arch() == arch)
+    }
+
+    /// The name in weight metadata and file names (`DetectorArch::name`).
+    pub fn name(self) -> &'static str {
+        self.arch().name()
+    }
+
+    /// The learned model called `name`.
     pub fn parse(name: &str) -> Option<CoopArch> {
-        Self::ALL.into_iter().find(|a| a.name() == name)
+        DetectorArch::parse(name).and_then(CoopArch::of)
     }
 
     pub fn uses_cameras(self) -> bool {

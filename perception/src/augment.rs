@@ -7,7 +7,7 @@
 //! mirrored or rescaled images, so [`Augment::rotation_only`] is used there.
 
 use crate::boxes::Box3;
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 
 /// Augmentation ranges.
@@ -83,23 +83,16 @@ impl Augment {
         }
     }
 
-    /// A camera's optical -> agent pose (translation, quaternion w x y z as in
-    /// [`crate::sample::CameraRecord`]) after the augmentation, so that the
+    /// A camera's optical -> agent pose after the augmentation, so that the
     /// moved points still project where the image shows them. Only defined
     /// for rotation-only draws (flip and scale have no rigid equivalent).
-    pub fn extrinsic(&self, pose: &[f64; 7]) -> [f64; 7] {
+    pub fn extrinsic(&self, pose: &wire::Pose) -> wire::Pose {
         debug_assert!(!self.flip && self.scale == 1.0, "only rotations keep images consistent");
-        let iso = Isometry3::from_parts(
-            Translation3::new(pose[0], pose[1], pose[2]),
-            UnitQuaternion::from_quaternion(Quaternion::new(pose[3], pose[4], pose[5], pose[6])),
-        );
         let moved = Isometry3::from_parts(
             Translation3::identity(),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), self.rotation),
-        ) * iso;
-        let t = moved.translation.vector;
-        let q = moved.rotation.quaternion();
-        [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
+        ) * pose.to_isometry();
+        wire::Pose::from_isometry(&moved)
     }
 
     pub fn bbox(&self, b: &Box3) -> Box3 {
@@ -133,13 +126,8 @@ mod tests {
         // A camera 1 m ahead, 1.6 m up, looking along +x (optical z = agent x).
         let q = UnitQuaternion::from_matrix(&nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0));
         let qq = q.quaternion();
-        let cam = [1.0, 0.0, 1.6, qq.w, qq.i, qq.j, qq.k];
-        let to_iso = |p: &[f64; 7]| {
-            Isometry3::from_parts(
-                Translation3::new(p[0], p[1], p[2]),
-                UnitQuaternion::from_quaternion(Quaternion::new(p[3], p[4], p[5], p[6])),
-            )
-        };
+        let cam = wire::Pose([1.0, 0.0, 1.6, qq.i, qq.j, qq.k, qq.w]);
+        let to_iso = |p: &wire::Pose| p.to_isometry();
         let pt = [[12.0f32, 2.5, 0.7, 0.0]];
         let mut moved = pt;
         a.points(&mut moved);

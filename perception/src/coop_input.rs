@@ -11,7 +11,7 @@ use crate::coop::{ego_from, move_box};
 use crate::error::{PerceptionError, Result};
 use crate::sample::{CameraRecord, Sample};
 use candle_core::{Device, Tensor};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 /// The sensors an agent contributes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -145,11 +145,7 @@ pub struct AgentInput {
 
 /// A camera record's pose as an isometry.
 pub fn optical_pose(c: &CameraRecord) -> Isometry3<f64> {
-    let p = c.optical_to_agent;
-    Isometry3::from_parts(
-        Translation3::new(p[0], p[1], p[2]),
-        UnitQuaternion::from_quaternion(Quaternion::new(p[3], p[4], p[5], p[6])),
-    )
+    c.optical_to_agent.to_isometry()
 }
 
 /// The rigid transform a relative pose becomes when both frames get the

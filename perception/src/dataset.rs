@@ -15,7 +15,8 @@ use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 /// Current cache format.
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: camera poses are `wire::Pose` (quaternion x, y, z, w; 1 stored w, x, y, z).
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Which split a dataset is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

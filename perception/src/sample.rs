@@ -30,8 +30,8 @@ pub const COLUMN_DISTRACTOR: u8 = 2;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraRecord {
     pub name: String,
-    /// Optical frame -> agent frame: translation then unit quaternion (w, x, y, z).
-    pub optical_to_agent: [f64; 7],
+    /// Optical frame -> agent frame.
+    pub optical_to_agent: wire::Pose,
     pub width: u32,
     pub height: u32,
     pub fx: f64,
@@ -163,11 +163,9 @@ pub fn points_in_agent_frame(l: &sim::capture::LidarCapture) -> Vec<[f32; 4]> {
 /// A camera capture as a sample record: calibration, the picture when it
 /// was rendered, and (given the world frame) per-column labels.
 pub fn camera_record(k: &sim::capture::CameraCapture, wf: Option<&WorldFrame>) -> CameraRecord {
-    let t = k.optical_to_agent.translation.vector;
-    let q = k.optical_to_agent.rotation.quaternion();
     CameraRecord {
         name: k.name.clone(),
-        optical_to_agent: [t.x, t.y, t.z, q.w, q.i, q.j, q.k],
+        optical_to_agent: wire::Pose::from_isometry(&k.optical_to_agent),
         width: k.intrinsics.width,
         height: k.intrinsics.height,
         fx: k.intrinsics.fx,

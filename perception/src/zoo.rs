@@ -9,19 +9,8 @@ use crate::coop_input::SensorMix;
 use crate::detector::LidarDetector;
 use crate::error::{PerceptionError, Result};
 use crate::sample::Sample;
+use sim::scenario::DetectorArch;
 use std::path::{Path, PathBuf};
-
-/// Every evaluable architecture, baselines first.
-pub const ARCHS: &[&str] = &[
-    "single_lidar",
-    "early",
-    "late",
-    "single_lc",
-    "pyramid_lidar",
-    "ptp",
-    "coscoco",
-    "prgaf",
-];
 
 /// A loaded model.
 pub enum Model {
@@ -37,9 +26,9 @@ pub enum Model {
 /// The trained model an arch falls back on: early and late fusion reuse the
 /// single-agent detector (early fusion's own merged-cloud weights come
 /// first where a family has them, see [`default_weights`]).
-pub fn weights_model(arch: &str) -> &str {
+pub fn weights_model(arch: DetectorArch) -> DetectorArch {
     match arch {
-        "early" | "late" => "single_lidar",
+        DetectorArch::Early | DetectorArch::Late => DetectorArch::SingleLidar,
         a => a,
     }
 }
@@ -49,14 +38,14 @@ pub fn weights_model(arch: &str) -> &str {
 /// (the first single_lidar, trained on dair_like) when only that exists.
 /// Early fusion takes `models/<family>/early.safetensors` (trained on
 /// merged clouds) when it exists, else the single-agent detector.
-pub fn default_weights(arch: &str, family: &str) -> PathBuf {
-    if arch == "early" {
+pub fn default_weights(arch: DetectorArch, family: &str) -> PathBuf {
+    if arch == DetectorArch::Early {
         let own = PathBuf::from(format!("models/{family}/early.safetensors"));
         if own.exists() {
             return own;
         }
     }
-    let m = weights_model(arch);
+    let m = weights_model(arch).name();
     let per_family = PathBuf::from(format!("models/{family}/{m}.safetensors"));
     let shared = PathBuf::from(format!("models/{m}.safetensors"));
     if !per_family.exists() && shared.exists() {
@@ -75,8 +64,8 @@ pub const UNRESOLVED_WEIGHTS: &str = "models/single_lidar.safetensors";
 /// with the shipped weights of its family ([`default_weights`]), so every
 /// process of a run reads the same files from the resolved scenario.
 pub fn resolve_scenario_weights(s: &mut sim::Scenario, family: &str) {
-    let shipped = |arch: sim::scenario::DetectorArch| default_weights(arch.name(), family).to_string_lossy().into_owned();
-    if s.model.detector != sim::scenario::DetectorArch::None && s.model.weights.is_none() {
+    let shipped = |arch: DetectorArch| default_weights(arch, family).to_string_lossy().into_owned();
+    if s.model.detector != DetectorArch::None && s.model.weights.is_none() {
         s.model.weights = Some(shipped(s.model.detector));
     }
     if let Some(f) = s.model.fallback
@@ -98,10 +87,10 @@ pub fn fallback_weights(m: &sim::scenario::ModelConfig) -> PathBuf {
 
 impl Model {
     /// Loads `arch` from `path`, checking the file is for that model.
-    pub fn load(arch: &str, path: &Path) -> Result<Model> {
+    pub fn load(arch: DetectorArch, path: &Path) -> Result<Model> {
         Ok(match arch {
-            "single_lidar" => Model::SingleLidar(LidarDetector::load(path, "single_lidar")?),
-            "early" => {
+            DetectorArch::SingleLidar => Model::SingleLidar(LidarDetector::load(path, "single_lidar")?),
+            DetectorArch::Early => {
                 // Merged-cloud weights, or the single-agent detector on the merged cloud.
                 let file = crate::weights::read(path)?;
                 let trained_as = match file.metadata.get("arch").map(String::as_str) {
@@ -110,10 +99,14 @@ impl Model {
                 };
                 Model::Early(LidarDetector::load(path, trained_as)?)
             }
-            "late" => Model::Late(LidarDetector::load(path, "single_lidar")?),
+            DetectorArch::Late => Model::Late(LidarDetector::load(path, "single_lidar")?),
             other => {
-                let a = CoopArch::parse(other).ok_or_else(|| {
-                    PerceptionError::Config(format!("unknown architecture `{other}` (known: {})", ARCHS.join(", ")))
+                let a = CoopArch::of(other).ok_or_else(|| {
+                    PerceptionError::Config(format!(
+                        "`{}` is not a model (known: {})",
+                        other.name(),
+                        DetectorArch::known()
+                    ))
                 })?;
                 Model::Coop(Box::new(crate::coop_train::load(path, a)?.0))
             }

@@ -9,6 +9,7 @@ use perception::coop_input::{SensorMix, apply_pose_noise, crop_partner_points};
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::capture_sample;
 use perception::zoo::Model;
+use sim::scenario::DetectorArch;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -16,7 +17,7 @@ use std::time::Instant;
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
     #[arg(long)]
-    pub arch: String,
+    pub arch: DetectorArch,
     #[arg(long)]
     pub scenario: PathBuf,
     #[arg(long = "set", value_name = "KEY.PATH=VALUE")]
@@ -46,22 +47,20 @@ pub struct EvalArgs {
     pub out: PathBuf,
 }
 
-/// Architectures `v2x eval` runs.
-pub const EVAL_ARCHS: &[&str] = perception::zoo::ARCHS;
-
 /// Loads the model of an arch (the per-family default weights unless given).
-pub fn load_model(arch: &str, scenario: &Path, weights: Option<&Path>) -> Result<(Model, PathBuf)> {
-    if !EVAL_ARCHS.contains(&arch) {
-        bail!("--arch {arch}: unknown architecture (known: {})", EVAL_ARCHS.join(", "));
+pub fn load_model(arch: DetectorArch, scenario: &Path, weights: Option<&Path>) -> Result<(Model, PathBuf)> {
+    if arch == DetectorArch::None {
+        bail!("--arch none: unknown architecture (known: {})", DetectorArch::known());
     }
     let path = weights
         .map(Path::to_path_buf)
         .unwrap_or_else(|| perception::zoo::default_weights(arch, &crate::commands::train::family(scenario)));
     if !path.exists() {
         bail!(
-            "{}: no weights for `{arch}` (train them with `v2x train --arch {}` or pass --weights)",
+            "{}: no weights for `{}` (train them with `v2x train --arch {}` or pass --weights)",
             path.display(),
-            perception::zoo::weights_model(arch)
+            arch.name(),
+            perception::zoo::weights_model(arch).name()
         );
     }
     Ok((Model::load(arch, &path)?, path))
@@ -88,7 +87,7 @@ pub fn pose_offsets(sigma: f64, seed: u64, agents: usize, frame: u64) -> Vec<[f6
 
 /// Runs the evaluation; returns the report JSON.
 pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
-    let (model, weights) = load_model(&args.arch, &args.scenario, args.weights.as_deref())?;
+    let (model, weights) = load_model(args.arch, &args.scenario, args.weights.as_deref())?;
     let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
     let mix = match &args.mix {
         Some(m) => SensorMix::parse(m).with_context(|| format!("--mix {m}: expected e.g. LC, LC+L, LC+C, L+L"))?,
@@ -134,7 +133,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         visibility.push(perception::visibility::gt_visibility(&s, &cfg.grid));
         if pictures.contains(&f) {
             let path = args.out.join(format!("bev_{f:06}.png"));
-            let pts = if args.arch == "single_lidar" {
+            let pts = if args.arch == DetectorArch::SingleLidar {
                 ego.points.clone()
             } else {
                 perception::coop::merged_points(&s)
@@ -169,7 +168,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     forward_s.sort_by(f64::total_cmp);
     let median_ms = forward_s.get(forward_s.len() / 2).copied().unwrap_or(0.0) * 1e3;
     let report = serde_json::json!({
-        "arch": args.arch,
+        "arch": args.arch.name(),
         "weights": weights,
         "profile": cfg.profile,
         "mix": mix.name(),

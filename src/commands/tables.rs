@@ -17,6 +17,7 @@ use perception::dataset::Split;
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::Sample;
 use perception::zoo::{Model, default_weights};
+use sim::scenario::DetectorArch;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -49,7 +50,7 @@ pub struct TablesArgs {
 /// A model in the tables: its label, arch and weight file.
 struct Entry {
     label: String,
-    arch: String,
+    arch: DetectorArch,
     weights: PathBuf,
     model: Model,
     /// xxh3 of the weight file: evaluations cached on disk are keyed by it.
@@ -74,9 +75,22 @@ type SweepLine = (String, Vec<(f64, Option<Evaluation>)>);
 /// Mixes of Table 2, in the paper's order.
 pub const TABLE2_MIXES: &[&str] = &["L", "LC", "LC+C", "LC+L", "LC+LC"];
 /// Archs of Table 2.
-pub const TABLE2_ARCHS: &[&str] = &["late", "pyramid_lidar", "ptp", "coscoco", "prgaf"];
+pub const TABLE2_ARCHS: &[DetectorArch] = &[
+    DetectorArch::Late,
+    DetectorArch::PyramidLidar,
+    DetectorArch::Ptp,
+    DetectorArch::Coscoco,
+    DetectorArch::Prgaf,
+];
 /// Archs of the sweeps (Fig. 5 and 6).
-pub const SWEEP_ARCHS: &[&str] = &["early", "late", "pyramid_lidar", "ptp", "coscoco", "prgaf"];
+pub const SWEEP_ARCHS: &[DetectorArch] = &[
+    DetectorArch::Early,
+    DetectorArch::Late,
+    DetectorArch::PyramidLidar,
+    DetectorArch::Ptp,
+    DetectorArch::Coscoco,
+    DetectorArch::Prgaf,
+];
 
 /// Runs every table; returns results.json's value.
 pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
@@ -93,7 +107,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     // Every model with weights for this family; ablation variants of ptp beside them.
     let mut entries = Vec::new();
     let mut missing = Vec::new();
-    let mut add = |label: &str, arch: &str, weights: PathBuf| -> Result<()> {
+    let mut add = |label: &str, arch: DetectorArch, weights: PathBuf| -> Result<()> {
         if args.only.as_ref().is_some_and(|o| !o.iter().any(|x| x == label)) {
             return Ok(());
         }
@@ -105,34 +119,34 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read", weights.display()))?;
         entries.push(Entry {
             label: label.to_string(),
-            arch: arch.to_string(),
+            arch,
             weights,
             model,
             weights_hash: xxhash_rust::xxh3::xxh3_64(&bytes),
         });
         Ok(())
     };
-    for &arch in perception::zoo::ARCHS {
-        add(arch, arch, default_weights(arch, &weights_fam))?;
+    for arch in DetectorArch::EVALUABLE {
+        add(arch.name(), arch, default_weights(arch, &weights_fam))?;
     }
     // Table 3's ablations; `ptp_pe_learnable` is the learnable row trained
     // like them where the shipped ptp had another recipe (opv2v_like).
     for pe in ["none", "learnable", "depth_height"] {
         add(
             &format!("ptp_pe_{pe}"),
-            "ptp",
+            DetectorArch::Ptp,
             PathBuf::from(format!("models/{weights_fam}/ptp_pe_{pe}.safetensors")),
         )?;
     }
     add(
         "ptp_ae32",
-        "ptp",
+        DetectorArch::Ptp,
         PathBuf::from(format!("models/{weights_fam}/ptp_ae32.safetensors")),
     )?;
     // The LiDAR-only pyramid trained like the ablations (Table 3's fair "no cross-modal" row).
     add(
         "pyramid_lidar_pe_budget",
-        "pyramid_lidar",
+        DetectorArch::PyramidLidar,
         PathBuf::from(format!("models/{weights_fam}/pyramid_lidar_pe_budget.safetensors")),
     )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
@@ -218,7 +232,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             disk.borrow_mut().insert(disk_key, c);
             // Written after every new evaluation, so an interrupted run keeps its work.
             if let Ok(bytes) = serde_json::to_vec(&*disk.borrow()) {
-                let _ = std::fs::create_dir_all(&out);
+                let _ = std::fs::create_dir_all(out);
                 let _ = std::fs::write(&cache_path, bytes);
             }
         }
@@ -239,7 +253,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     // Table 2.
     let mut t2 = Vec::new();
     for &arch in TABLE2_ARCHS {
-        let Some(e) = find(arch) else { continue };
+        let Some(e) = find(arch.name()) else { continue };
         let row: Vec<(String, Option<Evaluation>)> = TABLE2_MIXES
             .iter()
             .map(|m| {
@@ -247,7 +261,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
                 (m.to_string(), run(e, &mix, 0.0, None))
             })
             .collect();
-        t2.push((arch.to_string(), row));
+        t2.push((arch.name().to_string(), row));
     }
     // Table 3.
     let evaluated = |label: &str| t1.iter().any(|r| r.0 == label && r.2.is_some());
@@ -279,17 +293,17 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let mut fig6 = Vec::new();
     let mut fig5 = Vec::new();
     for &arch in SWEEP_ARCHS {
-        let Some(e) = find(arch) else { continue };
+        let Some(e) = find(arch.name()) else { continue };
         let mix = e.model.default_mix();
         let pts: Vec<(f64, Option<Evaluation>)> = args.noise.iter().map(|&s| (s, run(e, &mix, s, None))).collect();
-        fig6.push((arch.to_string(), pts));
+        fig6.push((arch.name().to_string(), pts));
         let pts: Vec<(f64, Option<Evaluation>)> = (1..=max_agents)
             .map(|k| (k as f64, run(e, &mix, 0.0, Some(k))))
             .collect();
-        fig5.push((arch.to_string(), pts));
+        fig5.push((arch.name().to_string(), pts));
     }
     bar.finish_and_clear();
-    std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let series = |rows: &[SweepLine], pick: fn(&Evaluation) -> f64| -> Vec<Series> {
         rows.iter()
             .map(|(name, pts)| Series {
@@ -326,7 +340,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "weights_family": weights_fam,
         "val": val_dir,
         "frames": n,
-        "models": entries.iter().map(|e| json!({"label": e.label, "arch": e.arch, "weights": e.weights})).collect::<Vec<_>>(),
+        "models": entries.iter().map(|e| json!({"label": e.label, "arch": e.arch.name(), "weights": e.weights})).collect::<Vec<_>>(),
         "missing": missing,
         "skipped": skipped.borrow().clone(),
         "table1": t1.iter().map(|(l, m, e)| json!({"model": l, "mix": m, "ap": ap(e)})).collect::<Vec<_>>(),

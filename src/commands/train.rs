@@ -9,19 +9,9 @@ use perception::config::ModelConfig;
 use perception::dataset::{BuildSpec, Dataset, Split};
 use perception::detector::LidarDetector;
 use perception::train::{TrainEvent, TrainSpec, train_lidar};
+use sim::scenario::DetectorArch;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// Architectures `v2x train` knows.
-pub const ARCHS: &[&str] = &[
-    "single_lidar",
-    "early",
-    "single_lc",
-    "pyramid_lidar",
-    "ptp",
-    "coscoco",
-    "prgaf",
-];
 
 /// The scenario family name: the file stem (e.g. `dair_like`).
 pub fn family(scenario: &Path) -> String {
@@ -86,7 +76,7 @@ pub struct TrainArgs {
     /// every agent's merged cloud), single_lc, pyramid_lidar, ptp,
     /// coscoco, prgaf.
     #[arg(long)]
-    pub arch: String,
+    pub arch: DetectorArch,
     /// Start weights: a single_lidar file (a cooperative arch takes its
     /// encoder and head; single_lidar and early fine-tune it) or a trained model of
     /// the same arch (fine-tuning, e.g. on another family); `none`: from
@@ -194,7 +184,7 @@ pub fn build(args: &BuildArgs) -> Result<Dataset> {
 impl TrainArgs {
     /// The start weights `--init` names (see [`resolve_init`]).
     pub fn init_weights(&self) -> Option<PathBuf> {
-        resolve_init(&self.arch, self.init.as_deref(), &self.scenario)
+        resolve_init(self.arch, self.init.as_deref(), &self.scenario)
     }
 }
 
@@ -202,18 +192,18 @@ impl TrainArgs {
 /// default: `single_lidar` of the scenario's family (else
 /// `models/single_lidar.safetensors`) for a cooperative arch, nothing for
 /// `single_lidar` itself.
-pub fn resolve_init(arch: &str, given: Option<&str>, scenario: &Path) -> Option<PathBuf> {
+pub fn resolve_init(arch: DetectorArch, given: Option<&str>, scenario: &Path) -> Option<PathBuf> {
     match given {
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
-        None if arch == "single_lidar" => None,
-        None => Some(perception::zoo::default_weights("single_lidar", &family(scenario))),
+        None if arch == DetectorArch::SingleLidar => None,
+        None => Some(perception::zoo::default_weights(DetectorArch::SingleLidar, &family(scenario))),
     }
 }
 
 /// What a LiDAR-only arch trains on: early fusion the merged clouds.
-fn lidar_input(arch: &str) -> perception::train::LidarInput {
-    if arch == "early" {
+fn lidar_input(arch: DetectorArch) -> perception::train::LidarInput {
+    if arch == DetectorArch::Early {
         perception::train::LidarInput::Merged
     } else {
         perception::train::LidarInput::Ego
@@ -241,21 +231,26 @@ fn data_flags(args: &TrainArgs) -> String {
 
 /// Runs `v2x train` and writes the weights and the model card.
 pub fn train(args: &TrainArgs) -> Result<()> {
-    if !ARCHS.contains(&args.arch.as_str()) {
+    if matches!(args.arch, DetectorArch::Late | DetectorArch::None) {
         bail!(
-            "--arch {}: unknown architecture (known: {})",
-            args.arch,
-            ARCHS.join(", ")
+            "--arch {}: nothing to train (late fusion runs the single_lidar detector on every agent); trainable: {}",
+            args.arch.name(),
+            DetectorArch::EVALUABLE
+                .iter()
+                .filter(|a| **a != DetectorArch::Late)
+                .map(|a| a.name())
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     let cfg = ModelConfig::by_name(&args.profile)
         .with_context(|| format!("--profile {}: unknown profile (cpu or paper)", args.profile))?;
     let fam = family(&args.scenario);
-    let coop = perception::architectures::CoopArch::parse(&args.arch);
+    let coop = perception::architectures::CoopArch::of(args.arch);
     let images = coop.is_some_and(|a| a.uses_cameras());
     if let Some(t) = args.fusion_temperature {
         if coop.is_none_or(|a| !a.cooperative()) {
-            bail!("--fusion-temperature: {} has no pyramid fusion", args.arch);
+            bail!("--fusion-temperature: {} has no pyramid fusion", args.arch.name());
         }
         if !(t > 0.0 && t.is_finite()) {
             bail!("--fusion-temperature {t}: needs a positive, finite value");
@@ -304,7 +299,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     }
     let mut init_note = "- initialised from scratch (seeded)\n".to_string();
     let model = match (coop, args.autoencoder) {
-        (None, Some(_)) => bail!("--autoencoder: {} shares no BEV map to compress", args.arch),
+        (None, Some(_)) => bail!("--autoencoder: {} shares no BEV map to compress", args.arch.name()),
         (Some(arch), Some(ratio)) => {
             let base = args
                 .base
@@ -423,7 +418,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     };
     let frames = match &model {
         Model::Lidar(det) => train_lidar(
-            lidar_input(&args.arch),
+            lidar_input(args.arch),
             det,
             &vars,
             &train_ds,
@@ -467,7 +462,7 @@ fn model_card(
     init_note: &str,
 ) -> String {
     let mut s = String::new();
-    s += &format!("# {} ({} profile)\n\n", args.arch, cfg.profile);
+    s += &format!("# {} ({} profile)\n\n", args.arch.name(), cfg.profile);
     s += "Written by `v2x train` at the end of training.\n\n";
     s += "## Data\n";
     s += &format!(
@@ -485,7 +480,7 @@ fn model_card(
         val.meta.seeds.len(),
         args.val_samples.min(val.len())
     );
-    let coop = perception::architectures::CoopArch::parse(&args.arch);
+    let coop = perception::architectures::CoopArch::of(args.arch);
     let cams = coop.is_some_and(|a| a.uses_cameras());
     s += if cams {
         "- augmentation: rotation in [-45, 45] deg only (applied to every agent in its own frame, relative poses conjugated, camera extrinsics rotated); images unchanged\n"
@@ -495,7 +490,7 @@ fn model_card(
         "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]\n"
     };
     s += match (coop, cams) {
-        (None, _) if args.arch == "early" => {
+        (None, _) if args.arch == DetectorArch::Early => {
             "- input: every agent's cloud moved into the ego frame (its true pose) and merged; training targets: vehicles with >= 1 point of any agent's LiDAR"
         }
         (None, _) => "- training targets: vehicles with >= 1 point of the ego LiDAR",
@@ -536,7 +531,7 @@ fn model_card(
     s += "## Training\n";
     s += &format!(
         "- command: `v2x train --arch {}{}{}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {}{} --out {}`\n",
-        args.arch,
+        args.arch.name(),
         match (&args.autoencoder, coop) {
             (Some(r), _) => format!(" --autoencoder {r}"),
             (None, Some(_)) => format!(" --pe {}", args.pe),

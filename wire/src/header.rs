@@ -8,6 +8,8 @@
 //! sender, the frame, the sender's pose, camera calibration and up to
 //! [`MAX_TENSORS`] tensors with dtype, shape, codec chain and byte range.
 
+use crate::pose::Pose;
+
 /// First bytes of every message.
 pub const MAGIC: [u8; 4] = *b"V2XW";
 /// Wire format version; bumped on any layout change.
@@ -45,8 +47,8 @@ pub struct CameraCalib {
     pub height: u32,
     /// fx, fy, cx, cy in pixels.
     pub intrinsics: [f64; 4],
-    /// Optical frame (OpenCV) -> agent frame: x, y, z, qx, qy, qz, qw.
-    pub optical_to_agent: [f64; 7],
+    /// Optical frame (OpenCV) -> agent frame.
+    pub optical_to_agent: Pose,
 }
 
 /// Description of one tensor in the payload.
@@ -86,8 +88,8 @@ pub struct Header {
     pub frame: u64,
     /// Capture time, microseconds since the run's frame 0.
     pub capture_time_us: u64,
-    /// Sender agent frame -> world as sent: x, y, z, qx, qy, qz, qw.
-    pub pose: [f64; 7],
+    /// Sender agent frame -> world as sent.
+    pub pose: Pose,
     pub camera_count: u32,
     pub tensor_count: u32,
     pub cameras: [CameraCalib; MAX_CAMERAS],
@@ -136,13 +138,13 @@ impl CameraCalib {
         width: 0,
         height: 0,
         intrinsics: [0.0; 4],
-        optical_to_agent: [0.0; 7],
+        optical_to_agent: Pose([0.0; 7]),
     };
 }
 
 impl Header {
     /// A header with no cameras and no tensors.
-    pub fn new(run_id: u64, sender: u32, frame: u64, capture_time_us: u64, pose: [f64; 7]) -> Header {
+    pub fn new(run_id: u64, sender: u32, frame: u64, capture_time_us: u64, pose: impl Into<Pose>) -> Header {
         Header {
             magic: MAGIC,
             version: VERSION,
@@ -152,7 +154,7 @@ impl Header {
             run_id,
             frame,
             capture_time_us,
-            pose,
+            pose: pose.into(),
             camera_count: 0,
             tensor_count: 0,
             cameras: [CameraCalib::EMPTY; MAX_CAMERAS],
@@ -186,14 +188,14 @@ impl Header {
         w.u64(self.run_id);
         w.u64(self.frame);
         w.u64(self.capture_time_us);
-        self.pose.iter().for_each(|&v| w.f64(v));
+        self.pose.0.iter().for_each(|&v| w.f64(v));
         w.u32(self.camera_count);
         w.u32(self.tensor_count);
         for c in &self.cameras {
             w.u32(c.width);
             w.u32(c.height);
             c.intrinsics.iter().for_each(|&v| w.f64(v));
-            c.optical_to_agent.iter().for_each(|&v| w.f64(v));
+            c.optical_to_agent.0.iter().for_each(|&v| w.f64(v));
         }
         for t in &self.tensors {
             w.bytes(&t.name);
@@ -222,14 +224,14 @@ impl Header {
         h.run_id = r.u64();
         h.frame = r.u64();
         h.capture_time_us = r.u64();
-        h.pose = std::array::from_fn(|_| r.f64());
+        h.pose = Pose(std::array::from_fn(|_| r.f64()));
         h.camera_count = r.u32();
         h.tensor_count = r.u32();
         for c in h.cameras.iter_mut() {
             c.width = r.u32();
             c.height = r.u32();
             c.intrinsics = std::array::from_fn(|_| r.f64());
-            c.optical_to_agent = std::array::from_fn(|_| r.f64());
+            c.optical_to_agent = Pose(std::array::from_fn(|_| r.f64()));
         }
         for t in h.tensors.iter_mut() {
             t.name = r.array();
@@ -303,7 +305,7 @@ mod tests {
             width: 320,
             height: 240,
             intrinsics: [160.0, 160.0, 160.0, 120.0],
-            optical_to_agent: [1.0, 0.0, 1.6, 0.5, -0.5, 0.5, -0.5],
+            optical_to_agent: Pose([1.0, 0.0, 1.6, 0.5, -0.5, 0.5, -0.5]),
         };
         h.tensor_count = 1;
         h.tensors[0].name[..3].copy_from_slice(b"bev");

@@ -10,9 +10,11 @@ pub mod control;
 mod error;
 mod header;
 mod message;
+mod pose;
 mod tensor;
 
 pub use error::WireError;
 pub use header::*;
 pub use message::*;
+pub use pose::Pose;
 pub use tensor::{CodecId, DType};

@@ -126,11 +126,6 @@ pub fn seal(header: &mut Header, payload: &[u8]) {
     header.checksum = checksum(header, payload);
 }
 
-fn unit_pose(p: &[f64; 7]) -> bool {
-    let n2: f64 = p[3..].iter().map(|q| q * q).sum();
-    p.iter().all(|v| v.is_finite()) && (n2 - 1.0).abs() < 1e-6
-}
-
 /// Checks every field and length of a message before use. `expected_run`
 /// rejects messages of other runs when given.
 pub fn validate(header: &Header, payload: &[u8], expected_run: Option<u64>) -> Result<(), WireError> {
@@ -183,7 +178,7 @@ pub fn validate(header: &Header, payload: &[u8], expected_run: Option<u64>) -> R
             actual: payload.len() as u64,
         });
     }
-    if !unit_pose(&header.pose) {
+    if !header.pose.is_valid() {
         return Err(WireError::BadPose);
     }
     for (index, c) in header.cameras().iter().enumerate() {
@@ -194,7 +189,7 @@ pub fn validate(header: &Header, payload: &[u8], expected_run: Option<u64>) -> R
         if !c.intrinsics.iter().all(|v| v.is_finite()) || c.intrinsics[0] <= 0.0 || c.intrinsics[1] <= 0.0 {
             return Err(bad("intrinsics must be finite with positive focal lengths"));
         }
-        if !unit_pose(&c.optical_to_agent) {
+        if !c.optical_to_agent.is_valid() {
             return Err(bad("extrinsics are not finite or not a unit quaternion"));
         }
     }
@@ -360,7 +355,7 @@ mod tests {
             width: 320,
             height: 240,
             intrinsics: [160.0, 160.0, 160.0, 120.0],
-            optical_to_agent: [1.0, 0.0, 1.6, 0.5, -0.5, 0.5, -0.5],
+            optical_to_agent: crate::Pose([1.0, 0.0, 1.6, 0.5, -0.5, 0.5, -0.5]),
         };
         let bev: Vec<u8> = (0..2 * 4 * 8).flat_map(|i| (i as f32 * 0.5).to_le_bytes()).collect();
         let pts: Vec<u8> = (0..3 * 4).flat_map(|i| (i as f32).to_le_bytes()).collect();
@@ -426,7 +421,7 @@ mod tests {
             tamper(&|h| h.tensor_count = 9),
             Err(WireError::TooMany { .. })
         ));
-        assert!(matches!(tamper(&|h| h.pose[6] = 2.0), Err(WireError::BadPose)));
+        assert!(matches!(tamper(&|h| h.pose.0[6] = 2.0), Err(WireError::BadPose)));
         assert!(matches!(
             tamper(&|h| h.cameras[0].width = 0),
             Err(WireError::BadCamera { index: 0, .. })

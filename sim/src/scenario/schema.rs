@@ -247,12 +247,18 @@ impl PayloadKind {
     }
 }
 
-/// What the fusion server of `v2x run` detects with, on what it received.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+/// Every architecture of the project, the one type every crate and every
+/// `--arch` flag names it by: what the fusion server of `v2x run` detects
+/// with (`model.detector`), what `v2x train` / `v2x eval` / `v2x tables`
+/// take. Its `name()` is the spelling in scenario files, weight metadata and
+/// model file names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum DetectorArch {
     /// No detection: the run reports the ledger and payload contents only.
     #[default]
+    #[value(skip)]
     None,
     /// The ego's own points only (no cooperation; the baseline).
     SingleLidar,
@@ -287,6 +293,30 @@ impl DetectorArch {
             DetectorArch::Coscoco => "coscoco",
             DetectorArch::Prgaf => "prgaf",
         }
+    }
+
+    /// Every architecture that detects, baselines first.
+    pub const EVALUABLE: [DetectorArch; 8] = [
+        DetectorArch::SingleLidar,
+        DetectorArch::Early,
+        DetectorArch::Late,
+        DetectorArch::SingleLc,
+        DetectorArch::PyramidLidar,
+        DetectorArch::Ptp,
+        DetectorArch::Coscoco,
+        DetectorArch::Prgaf,
+    ];
+
+    /// The architecture called `name` (see [`DetectorArch::name`]).
+    pub fn parse(name: &str) -> Option<DetectorArch> {
+        std::iter::once(DetectorArch::None)
+            .chain(DetectorArch::EVALUABLE)
+            .find(|a| a.name() == name)
+    }
+
+    /// The names of every architecture that detects, comma-separated (for messages).
+    pub fn known() -> String {
+        DetectorArch::EVALUABLE.map(DetectorArch::name).join(", ")
     }
 
     /// The payloads every agent must share for this detector.

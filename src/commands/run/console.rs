@@ -129,8 +129,13 @@ pub fn summary(o: &RunOutcome) -> String {
         let _ = writeln!(s, "interrupted: the report covers the frames run so far");
     }
     let _ = writeln!(s, "wrote");
+    let arch = r.detection.as_ref().map_or("", |d| d.arch.as_str());
     for p in &o.written {
-        let _ = writeln!(s, "  {}", p.display());
+        let legend = match p.extension().and_then(|e| e.to_str()) {
+            Some("png") => format!("  (the frame where {arch} gained most: green ground truth, blue the ego alone, red {arch})"),
+            _ => String::new(),
+        };
+        let _ = writeln!(s, "  {}{legend}", p.display());
     }
     s
 }

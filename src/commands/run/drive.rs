@@ -189,7 +189,7 @@ fn tick_virtual(
             if !st.alive[i] {
                 continue;
             }
-            match a.next() {
+            match a.next_event() {
                 Ok(Some(Event::Sent { frame, .. })) if frame == f => {
                     senders.push(i);
                     st.sent[i] += 1;
@@ -248,7 +248,7 @@ fn collect_sent(
                 break;
             }
             let ev = match until {
-                Some(_) => Some(a.next()?),
+                Some(_) => Some(a.next_event()?),
                 None => a.try_next()?,
             };
             match ev {

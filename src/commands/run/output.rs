@@ -1,12 +1,14 @@
 //! What a finished run writes into its directory: `report.json` (the typed
 //! [`RunReport`]), `frames.json` (every assembled frame), `outcomes.json`
 //! (every message's fate), `detections.json` (per-frame detections and
-//! ground truth, with a detector) and `run.json` (run id, wall time,
-//! shared memory, exit statuses).
+//! ground truth, with a detector), `bev_frame_NNNNNN.png` (the picture of
+//! the frame where cooperation gained most: ground truth, the fused
+//! detections and the ego alone) and `run.json` (run id, wall time, shared
+//! memory, exit statuses).
 
 use super::drive::Driven;
 use anyhow::{Context, Result};
-use fusion_server::report::{RunReport, to_sorted_json};
+use fusion_server::report::{DetectionReport, RunReport, to_sorted_json};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -18,6 +20,51 @@ pub struct RunInfo {
     pub statuses: Vec<(String, String)>,
 }
 
+/// True positives at IoU 0.5 of one frame's detections.
+fn true_positives(d: &perception::eval::FrameDetections) -> usize {
+    perception::ap::match_frame(&d.detections, &d.gt, 0.5)
+        .scored
+        .iter()
+        .filter(|x| x.1)
+        .count()
+}
+
+/// The index of the frame to draw: where the fused detections found the
+/// most true positives (IoU 0.5) beyond the ego alone, or, without an
+/// ego-alone run, the most true positives; the earliest such frame.
+fn picture_frame(d: &DetectionReport) -> Option<usize> {
+    let gain = |i: usize| {
+        let alone = d.ego_alone_frames.get(i).map_or(0, true_positives) as i64;
+        true_positives(&d.frames[i]) as i64 - alone
+    };
+    (0..d.frames.len()).rev().max_by_key(|&i| gain(i))
+}
+
+/// Draws frame index `f`: the points every LiDAR agent saw, moved into the
+/// ego frame (regenerated from the scenario, as the fusion server's ground
+/// truth is), the ground truth, the ego alone (blue) and the fused
+/// detections (red).
+fn draw_frame(scenario: &sim::Scenario, d: &DetectionReport, f: usize, path: &Path) -> Result<()> {
+    use crate::commands::bev_picture::{COMPARISON_COLOUR, DETECTION_COLOUR, Layer, draw};
+    let cfg = perception::config::ModelConfig::by_name(scenario.model.profile.name())
+        .context("the scenario's model profile has no configuration")?;
+    let fd = &d.frames[f];
+    let sample = perception::sample::capture_sample(&sim::Simulator::new(scenario), fd.frame, false);
+    let points = perception::coop::merged_points(&sample);
+    let mut layers = Vec::new();
+    if let Some(alone) = d.ego_alone_frames.get(f) {
+        layers.push(Layer {
+            detections: &alone.detections,
+            colour: COMPARISON_COLOUR,
+        });
+    }
+    layers.push(Layer {
+        detections: &fd.detections,
+        colour: DETECTION_COLOUR,
+    });
+    draw(&cfg.grid, &points, &fd.gt, &layers, path)
+}
+
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::write(path, bytes).with_context(|| format!("{}: cannot write", path.display()))
 }
@@ -25,24 +72,29 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Writes every output file into `out`; returns their paths, report first.
 pub fn write(
     out: &Path,
-    _scenario: &sim::Scenario,
+    scenario: &sim::Scenario,
     report: &RunReport,
     driven: &Driven,
     info: &RunInfo,
 ) -> Result<Vec<PathBuf>> {
     let fusion = &driven.fusion_report;
     let mut written = Vec::new();
-    let mut put = |name: &str, bytes: Vec<u8>| -> Result<()> {
+    let put = |written: &mut Vec<PathBuf>, name: &str, bytes: Vec<u8>| -> Result<()> {
         let path = out.join(name);
         write_file(&path, &bytes)?;
         written.push(path);
         Ok(())
     };
-    put("report.json", to_sorted_json(report)?)?;
-    put("frames.json", to_sorted_json(&fusion.frames)?)?;
-    put("outcomes.json", to_sorted_json(&fusion.outcomes)?)?;
+    put(&mut written, "report.json", to_sorted_json(report)?)?;
+    put(&mut written, "frames.json", to_sorted_json(&fusion.frames)?)?;
+    put(&mut written, "outcomes.json", to_sorted_json(&fusion.outcomes)?)?;
     if let Some(d) = &fusion.detection {
-        put("detections.json", to_sorted_json(&d.frames)?)?;
+        put(&mut written, "detections.json", to_sorted_json(&d.frames)?)?;
+        if let Some(f) = picture_frame(d) {
+            let path = out.join(format!("bev_frame_{:06}.png", d.frames[f].frame));
+            draw_frame(scenario, d, f, &path)?;
+            written.push(path);
+        }
     }
     let run_info = json!({
         "run_id": format!("{:016x}", info.run_id),
@@ -51,6 +103,6 @@ pub fn write(
         "channel_peak_rss_bytes": driven.channel_peak_rss,
         "exit_status": info.statuses.iter().map(|(n, s)| json!({"process": n, "status": s})).collect::<Vec<_>>(),
     });
-    put("run.json", serde_json::to_vec_pretty(&run_info)?)?;
+    put(&mut written, "run.json", serde_json::to_vec_pretty(&run_info)?)?;
     Ok(written)
 }

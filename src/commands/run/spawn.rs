@@ -96,7 +96,7 @@ impl ChildProc {
     }
 
     /// The next event; `Ok(None)` when the process closed its output.
-    pub fn next(&mut self) -> Result<Option<Event>> {
+    pub fn next_event(&mut self) -> Result<Option<Event>> {
         match self.events.recv_timeout(ANSWER_TIMEOUT) {
             Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
             Ok(e) => Ok(e),
@@ -115,7 +115,7 @@ impl ChildProc {
     }
 
     pub fn expect(&mut self, what: &str) -> Result<Event> {
-        self.next()?
+        self.next_event()?
             .with_context(|| format!("{}: exited while we waited for {what}", self.name))
     }
 
