@@ -9,12 +9,7 @@ use common::{eval_dair, json, run_dair, stderr, v2x};
 fn run(out: &std::path::Path, detector: &str, extra: &[&str]) -> serde_json::Value {
     let mut args = vec!["run", common::DAIR];
     args.extend(common::HARNESS_ONLY);
-    args.extend([
-        "--set",
-        "world.frames=4",
-        "--set",
-        r#"model.share=["raw_points"]"#,
-    ]);
+    args.extend(["--set", "world.frames=4", "--set", r#"model.share=["raw_points"]"#]);
     let d = format!("model.detector={detector}");
     args.extend(["--set", &d]);
     args.extend(extra);

@@ -156,23 +156,13 @@ fn bad_run_arguments_fail_with_one_clear_line() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("o");
     let out = out.to_str().unwrap();
-    let o = run_dair(&[
-        "--transport",
-        "carrier-pigeon",
-        "--out",
-        out,
-    ]);
+    let o = run_dair(&["--transport", "carrier-pigeon", "--out", out]);
     assert_eq!(o.status.code(), Some(1));
     assert_eq!(
         stderr(&o).trim(),
         "error: unknown transport 'carrier-pigeon': expected iceoryx2, zenoh or zenoh-shm"
     );
-    let o = run_dair(&[
-        "--set",
-        "channel.links.bus.rate_mbps=3",
-        "--out",
-        out,
-    ]);
+    let o = run_dair(&["--set", "channel.links.bus.rate_mbps=3", "--out", out]);
     assert_eq!(o.status.code(), Some(1));
     assert_eq!(
         stderr(&o).trim(),
@@ -283,12 +273,7 @@ fn ctrl_c_stops_the_run_and_still_writes_the_report() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_v2x"))
         .args(["run", common::DAIR])
         .args(common::HARNESS_ONLY)
-        .args([
-            "--set",
-            "world.frames=100000",
-            "--out",
-            out.to_str().unwrap(),
-        ])
+        .args(["--set", "world.frames=100000", "--out", out.to_str().unwrap()])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())

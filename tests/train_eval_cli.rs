@@ -262,7 +262,8 @@ fn build_train_eval_round_trip_and_bad_weights() {
     assert!(
         !o.status.success()
             && stderr(&o).contains("invalid value 'ptp_nonexistent' for '--arch <ARCH>'")
-            && stderr(&o).contains("possible values: single_lidar, early, late, single_lc, pyramid_lidar, ptp, coscoco, prgaf"),
+            && stderr(&o)
+                .contains("possible values: single_lidar, early, late, single_lc, pyramid_lidar, ptp, coscoco, prgaf"),
         "{}",
         stderr(&o)
     );

@@ -29,6 +29,16 @@ impl std::str::FromStr for Source {
     }
 }
 
+impl std::fmt::Display for Source {
+    /// The spelling `FromStr` reads (what `v2x run` passes to each agent).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Source::Sim => write!(f, "sim"),
+            Source::Replay(dir) => write!(f, "replay:{}", dir.display()),
+        }
+    }
+}
+
 /// A recording could not be written or read.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{}: {message}", path.display())]
@@ -116,7 +126,10 @@ mod tests {
         // Frame 3 of a two-frame recording is recorded frame 1, labelled frame 3 of run 9.
         let m = replay(dir.path(), "rsu", 3, 9, 300_000).unwrap();
         wire::validate(&m.header, &m.payload, Some(9)).unwrap();
-        assert_eq!((m.header.frame, m.header.capture_time_us, m.header.pose.0[0]), (3, 300_000, 1.0));
+        assert_eq!(
+            (m.header.frame, m.header.capture_time_us, m.header.pose.0[0]),
+            (3, 300_000, 1.0)
+        );
         assert_eq!(m.tensor("bev").unwrap().1, &[1u8; 12][..]);
         let missing = replay(dir.path(), "car", 0, 9, 0).unwrap_err();
         assert_eq!(missing.path, dir.path().join("car"));
@@ -131,5 +144,7 @@ mod tests {
         assert_eq!("replay:out/a".parse(), Ok(Source::Replay(PathBuf::from("out/a"))));
         assert!("replay:".parse::<Source>().is_err());
         assert!("file".parse::<Source>().is_err());
+        let replay: Source = "replay:out/a".parse().unwrap();
+        assert_eq!(replay.to_string().parse(), Ok(replay));
     }
 }

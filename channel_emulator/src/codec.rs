@@ -57,14 +57,6 @@ impl Chain {
         }
     }
 
-    /// No coding.
-    pub fn none() -> Chain {
-        Chain {
-            stages: Vec::new(),
-            zlib_level: 6,
-        }
-    }
-
     /// Checks the chain is well formed for a tensor of `dtype`.
     pub fn check(&self, dtype: DType) -> Result<(), CodecError> {
         let name = || self.stages.iter().map(|c| c.name()).collect::<Vec<_>>().join("+");

@@ -279,7 +279,7 @@ impl Emulator {
     /// (header first), p = MTU - fragment header.
     fn mask_lost_fragments(&self, m: Message, sender: usize, lost: &[u32]) -> Message {
         let params = self.model.params(sender);
-        let per = (params.mtu_bytes - params.fragment_overhead_bytes).max(1) as usize;
+        let per = params.mtu_bytes.saturating_sub(params.fragment_overhead_bytes).max(1) as usize;
         let fragments = params.fragments((HEADER_BYTES + m.payload.len()) as u64) as usize;
         let mut payload = m.payload;
         let mut mask = vec![1u8; fragments];
@@ -314,9 +314,22 @@ impl Emulator {
                 (spec, payload[a..b].to_vec())
             })
             .collect();
-        parts.push((TensorSpec::raw("mask", DType::U8, &[fragments as u32]), mask));
+        // A message that already carries every tensor slot has no room for
+        // the mask: its damaged tensors are still flagged partial.
+        if parts.len() < wire::MAX_TENSORS {
+            parts.push((TensorSpec::raw("mask", DType::U8, &[fragments as u32]), mask));
+        }
         let specs: Vec<(TensorSpec, &[u8])> = parts.iter().map(|(s, b)| (s.clone(), b.as_slice())).collect();
-        Message::build(m.header, m.header.modality, &specs).expect("the original layout plus a mask fits")
+        match Message::build(m.header, m.header.modality, &specs) {
+            Ok(masked) => masked,
+            // Cannot happen for a layout that passed validation; the zeroed
+            // payload still goes out, resealed, rather than a panic.
+            Err(_) => {
+                let mut header = m.header;
+                wire::seal(&mut header, &payload);
+                Message { header, payload }
+            }
+        }
     }
 
     /// Messages whose fate is still open.
@@ -409,6 +422,44 @@ mod tests {
             checked += out.outcome.partial as u32;
         }
         assert!(checked > 5, "20% fragment loss makes most messages partial ({checked})");
+    }
+
+    #[test]
+    fn a_partial_message_with_every_tensor_slot_taken_is_flagged_without_a_mask() {
+        // Regression: eight tensors plus the mask made nine, and the emulator panicked.
+        let s = scenario(&[
+            r#"channel.default.loss={ kind = "bernoulli", p = 0.3 }"#,
+            "channel.default.partial_delivery=true",
+        ]);
+        let mut e = emulator(&s);
+        let data = vec![7u8; 20_000];
+        let names: Vec<String> = (0..wire::MAX_TENSORS).map(|i| format!("t{i}")).collect();
+        let mut partial = 0;
+        for f in 0..10 {
+            let parts: Vec<(TensorSpec, &[u8])> = names
+                .iter()
+                .map(|n| (TensorSpec::raw(n, DType::U8, &[20_000]), &data[..]))
+                .collect();
+            let m = Message::build(Header::new(5, 1, f, f * 100_000, wire::Pose::IDENTITY), 0, &parts).unwrap();
+            e.on_message(f as f64 * 100_000.0, &m.header, &m.payload, 2).unwrap();
+            e.drain();
+            let out = e.poll().unwrap();
+            let Some(got) = out.message.filter(|_| out.outcome.partial) else {
+                continue;
+            };
+            partial += 1;
+            validate(&got.header, &got.payload, Some(5)).unwrap();
+            assert!(got.tensor("mask").is_none(), "no slot left for a mask");
+            assert_eq!(got.header.tensors().len(), wire::MAX_TENSORS);
+            assert!(
+                got.header.tensors().iter().any(|t| t.flags & 1 == 1),
+                "damage is flagged"
+            );
+        }
+        assert!(
+            partial > 0,
+            "30% fragment loss over 110 fragments makes partial messages"
+        );
     }
 
     fn bev_message(run: u64, sender: u32, frame: u64) -> Message {

@@ -118,7 +118,7 @@ impl Outcome {
             self.sender as u32,
             self.frame,
             self.capture_time_us,
-            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            wire::Pose::IDENTITY,
         );
         Message::build(
             header,
@@ -149,14 +149,19 @@ mod tests {
         wire::validate(&m.header, &m.payload, Some(0xABC)).unwrap();
         assert_eq!((m.header.sender, m.header.frame), (1, 42));
         assert_eq!(Outcome::from_message(&m), Some(Ok(o)));
-        let link = Message::build(Header::new(0xABC, 1, 42, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), 0, &[]).unwrap();
+        let link = Message::build(Header::new(0xABC, 1, 42, 0, wire::Pose::IDENTITY), 0, &[]).unwrap();
         assert_eq!(Outcome::from_message(&link), None);
         let junk = Message::build(
-            Header::new(0xABC, 1, 42, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            Header::new(0xABC, 1, 42, 0, wire::Pose::IDENTITY),
             0,
             &[(TensorSpec::raw(OUTCOME_TENSOR, DType::U8, &[3]), b"{x}")],
         )
         .unwrap();
-        assert!(Outcome::from_message(&junk).unwrap().unwrap_err().starts_with("fate message: "));
+        assert!(
+            Outcome::from_message(&junk)
+                .unwrap()
+                .unwrap_err()
+                .starts_with("fate message: ")
+        );
     }
 }

@@ -213,7 +213,11 @@ impl RunReport {
             },
             bytes_on_air: BytesOnAir {
                 total: total.bytes_on_air,
-                per_link: ledger.per_link.iter().map(|(k, v)| (k.clone(), v.bytes_on_air)).collect(),
+                per_link: ledger
+                    .per_link
+                    .iter()
+                    .map(|(k, v)| (k.clone(), v.bytes_on_air))
+                    .collect(),
                 per_frame,
                 mbit_per_frame: per_frame * 8.0 / 1e6,
                 log2_bytes_per_frame: if per_frame > 0.0 { per_frame.log2() } else { 0.0 },
@@ -241,6 +245,16 @@ impl RunReport {
                 wire: wire::VERSION,
             },
         }
+    }
+
+    /// The ego agent's name (from the resolved scenario).
+    pub fn ego_name(&self) -> String {
+        self.scenario["agents"]
+            .as_array()
+            .and_then(|a| a.iter().find(|a| a["ego"] == true))
+            .and_then(|a| a["name"].as_str())
+            .unwrap_or_default()
+            .to_string()
     }
 
     /// Reads a report.json, naming the file when it cannot.
@@ -308,6 +322,9 @@ mod tests {
         let back: RunReport = serde_json::from_slice(&json).unwrap();
         assert_eq!(back, r);
         let text = String::from_utf8(json).unwrap();
-        assert!(text.find("\"bytes_on_air\"").unwrap() < text.find("\"detection\"").unwrap(), "keys sorted");
+        assert!(
+            text.find("\"bytes_on_air\"").unwrap() < text.find("\"detection\"").unwrap(),
+            "keys sorted"
+        );
     }
 }

@@ -29,12 +29,17 @@ fn measure(m: &Message, known_points: Option<Option<u64>>) -> Result<(Option<u64
             channel_emulator::codec::decode(bytes, &stages, dtype, desc.dims()).map_err(|e| format!("{name}: {e}"))?;
         Ok(Some((desc.dims().to_vec(), raw)))
     };
-    let bev = decode("bev")?.map(|(dims, raw)| {
-        let plane = (dims[1] * dims[2]) as usize;
-        raw[..plane * 4]
-            .chunks_exact(4)
-            .filter(|c| f32::from_le_bytes((*c).try_into().unwrap()) > 0.0)
-            .count() as u64
+    // The first plane of a [C, H, W] raster; any other shape holds no occupancy to count.
+    let bev = decode("bev")?.and_then(|(dims, raw)| {
+        let [_, h, w] = dims[..] else { return None };
+        let plane = (h as usize).checked_mul(w as usize)?.checked_mul(4)?;
+        let first = raw.get(..plane)?;
+        Some(
+            first
+                .chunks_exact(4)
+                .filter(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) > 0.0)
+                .count() as u64,
+        )
     });
     let points = match known_points {
         Some(n) => n,
@@ -172,5 +177,27 @@ impl FusionServer {
             frames: self.frames.clone(),
             outcomes: self.ledger.outcomes().cloned().collect(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wire::{Header, Pose, TensorSpec};
+
+    fn message(shape: &[u32], values: &[f32]) -> Message {
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let spec = TensorSpec::raw("bev", DType::F32, shape);
+        Message::build(Header::new(1, 1, 0, 0, Pose::IDENTITY), 0, &[(spec, &bytes)]).unwrap()
+    }
+
+    #[test]
+    fn bev_occupancy_counts_the_first_plane_and_other_shapes_count_nothing() {
+        let m = message(&[2, 2, 2], &[1.0, 0.0, 2.0, 0.0, 9.0, 9.0, 9.0, 9.0]);
+        assert_eq!(measure(&m, None), Ok((Some(2), None)));
+        // Regression: an f32 [4] "bev" indexed dims[1] and panicked the fusion server.
+        let m = message(&[4], &[1.0, 1.0, 1.0, 1.0]);
+        assert_eq!(measure(&m, None), Ok((None, None)));
+        assert_eq!(measure(&m, Some(Some(7))), Ok((None, Some(7))));
     }
 }

@@ -20,7 +20,6 @@
 //! initialise it); all agents share one encoder, as in the paper's
 //! homogeneous-encoder setting.
 
-use sim::scenario::DetectorArch;
 use crate::anchors::{Targets, anchors, assign};
 use crate::boxes::{Box3, Detection};
 use crate::camera::{COLUMN_CLASSES, CameraEncoder, ColumnHead};
@@ -36,6 +35,7 @@ use crate::warp::{BevGeometry, warp_sampler};
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use nalgebra::Isometry3;
+use sim::scenario::DetectorArch;
 
 /// Attention heads of every RG-Attn (the paper's 8).
 pub const RG_HEADS: usize = 8;
@@ -81,11 +81,6 @@ impl CoopArch {
     /// The name in weight metadata and file names (`DetectorArch::name`).
     pub fn name(self) -> &'static str {
         self.arch().name()
-    }
-
-    /// The learned model called `name`.
-    pub fn parse(name: &str) -> Option<CoopArch> {
-        DetectorArch::parse(name).and_then(CoopArch::of)
     }
 
     pub fn uses_cameras(self) -> bool {

@@ -7,7 +7,7 @@ use crate::augment::Augment;
 use crate::boxes::Box3;
 use crate::camera::image_tensor;
 use crate::config::CameraSpec;
-use crate::coop::{ego_from, move_box};
+use crate::coop::ego_from;
 use crate::error::{PerceptionError, Result};
 use crate::sample::{CameraRecord, Sample};
 use candle_core::{Device, Tensor};
@@ -404,12 +404,6 @@ pub fn coop_train_gt(s: &Sample, mix: &SensorMix, with_cameras: bool, aug: &Augm
         .filter(|g| hit.contains(&g.id) || (with_cameras && g.evaluable))
         .map(|g| aug.bbox(&g.bbox))
         .collect()
-}
-
-/// Moves ego-frame boxes into an agent's frame.
-pub fn boxes_in_agent(boxes: &[Box3], ego_from_agent: &Isometry3<f64>) -> Vec<Box3> {
-    let inv = ego_from_agent.inverse();
-    boxes.iter().map(|b| move_box(b, &inv)).collect()
 }
 
 #[cfg(test)]

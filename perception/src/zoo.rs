@@ -58,7 +58,7 @@ pub fn default_weights(arch: DetectorArch, family: &str) -> PathBuf {
 /// The weight file a scenario's detector (or fallback) runs on when nothing
 /// resolved `model.weights` (`model.fallback_weights`): the first shipped
 /// single-agent model.
-pub const UNRESOLVED_WEIGHTS: &str = "models/single_lidar.safetensors";
+const UNRESOLVED_WEIGHTS: &str = "models/single_lidar.safetensors";
 
 /// Fills a scenario's unset `model.weights` and `model.fallback_weights`
 /// with the shipped weights of its family ([`default_weights`]), so every

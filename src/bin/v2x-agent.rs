@@ -1,7 +1,7 @@
 //! `v2x-agent`: one vehicle or roadside unit. Spawned by `v2x run`.
 
-use clap::Parser;
 use agent::recording::Source;
+use clap::Parser;
 use v2x::processes::agent::{AgentConfig, run};
 use v2x::processes::shell::{ProcessArgs, main_with};
 

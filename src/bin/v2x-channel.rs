@@ -1,6 +1,7 @@
 //! `v2x-channel`: the channel emulator process. Spawned by `v2x run`.
 
 use clap::Parser;
+use fusion_server::report::TimeMode;
 use v2x::processes::shell::{ProcessArgs, main_with};
 
 #[derive(Parser)]
@@ -13,17 +14,13 @@ struct Cli {
     common: ProcessArgs,
     /// virtual (ticked by the orchestrator) or realtime (on the wall clock).
     #[arg(long, default_value = "virtual")]
-    time: String,
+    time: TimeMode,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     main_with(&cli.common, |scenario, input, output| {
-        let realtime = match cli.time.as_str() {
-            "virtual" => false,
-            "realtime" => true,
-            other => return Err(format!("--time {other}: expected virtual or realtime")),
-        };
+        let realtime = cli.time == TimeMode::Realtime;
         v2x::processes::channel::run(scenario, &cli.common, realtime, input, output).map_err(|e| e.to_string())
     })
 }

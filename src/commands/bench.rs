@@ -15,10 +15,10 @@ use serde_json::{Value, json};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command as Proc, Stdio};
 use std::time::{Duration, Instant};
-use wire::Header;
 use transport::iox::TopicQos;
 use transport::zenoh_peer::Endpoints;
 use transport::{Node, TransportKind, topic_name};
+use wire::Header;
 
 /// Payload sizes of the transport benchmark.
 pub const SIZES: [usize; 4] = [64, 64 << 10, 1 << 20, 8 << 20];

@@ -67,11 +67,7 @@ pub fn run(args: &SimArgs, mut print: impl FnMut(&FrameSummary)) -> Result<Vec<F
             s.spawn(move || {
                 loop {
                     let f = next.fetch_add(1, Ordering::Relaxed);
-                    if f >= end
-                        || tx
-                            .send((f, export_frame(simulator, f, &args.out, &options)))
-                            .is_err()
-                    {
+                    if f >= end || tx.send((f, export_frame(simulator, f, &args.out, &options))).is_err() {
                         break;
                     }
                 }

@@ -5,8 +5,8 @@
 
 use crate::commands::plot::{Series, line_chart};
 use crate::commands::run::{RunArgs, run};
-use fusion_server::report::RunReport;
 use anyhow::{Context, Result, bail};
+use fusion_server::report::RunReport;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -156,13 +156,14 @@ fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
     let r = RunReport::read(&dir.join("report.json")).map_err(anyhow::Error::msg)?;
     let ap = |k: fn(&perception::ap::Evaluation) -> f64| r.detection.as_ref().map(|d| k(&d.ap));
     // Fates and latency of the partners' links (the ego's own message never goes on the air).
-    let ego = r.scenario["agents"]
-        .as_array()
-        .and_then(|a| a.iter().find(|a| a["ego"] == true))
-        .and_then(|a| a["name"].as_str())
-        .unwrap_or_default()
-        .to_string();
-    let links: Vec<_> = r.ledger.per_link.iter().filter(|(k, _)| **k != ego).map(|(_, v)| v).collect();
+    let ego = r.ego_name();
+    let links: Vec<_> = r
+        .ledger
+        .per_link
+        .iter()
+        .filter(|(k, _)| **k != ego)
+        .map(|(_, v)| v)
+        .collect();
     let count = |k: fn(&channel_emulator::ledger::FateCounts) -> u64| links.iter().map(|l| k(l)).sum::<u64>();
     let latency = r
         .latency_ms

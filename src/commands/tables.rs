@@ -17,8 +17,8 @@ use perception::dataset::Split;
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::Sample;
 use perception::zoo::{Model, default_weights};
-use sim::scenario::DetectorArch;
 use serde_json::json;
+use sim::scenario::DetectorArch;
 use std::path::{Path, PathBuf};
 
 /// Arguments of `v2x tables`.
@@ -333,8 +333,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let compression = compression(&entries, &samples, &t1)?;
     let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
     md += &compression_markdown(&compression);
-    std::fs::write(out.join("tables.md"), &md)
-        .with_context(|| format!("{}: cannot write tables.md", out.display()))?;
+    std::fs::write(out.join("tables.md"), &md).with_context(|| format!("{}: cannot write tables.md", out.display()))?;
     let result = json!({
         "family": fam,
         "weights_family": weights_fam,

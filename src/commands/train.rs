@@ -197,7 +197,10 @@ pub fn resolve_init(arch: DetectorArch, given: Option<&str>, scenario: &Path) ->
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
         None if arch == DetectorArch::SingleLidar => None,
-        None => Some(perception::zoo::default_weights(DetectorArch::SingleLidar, &family(scenario))),
+        None => Some(perception::zoo::default_weights(
+            DetectorArch::SingleLidar,
+            &family(scenario),
+        )),
     }
 }
 

@@ -11,9 +11,9 @@ use sim::Simulator;
 use sim::scenario::Scenario;
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
-use wire::control::{Command, Event, read_line, send_line};
 use transport::TransportError;
 use wire::HEADER_BYTES;
+use wire::control::{Command, Event, read_line, send_line};
 
 /// What an agent process needs.
 #[derive(Debug, Clone)]

@@ -10,9 +10,9 @@ use sim::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::io::{BufRead, Write};
 use std::time::Duration;
-use wire::control::{Command, Event, read_line, send_line};
 use transport::{Publisher, Subscriber};
 use wire::Header;
+use wire::control::{Command, Event, read_line, send_line};
 
 /// How long to wait for a message an agent reported as sent.
 const RECEIVE_TIMEOUT: Duration = Duration::from_secs(30);

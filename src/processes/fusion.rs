@@ -68,8 +68,7 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
 ) -> Result<(), ProcessError> {
     let run_id = args.run_id;
     // Before readiness: a bad weight file fails the handshake, not frame 0.
-    let detector = FrameDetector::new(scenario)
-        .map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    let detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
     let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
     let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
     // The receiving thread owns its iceoryx2 ports (they are single-threaded)
@@ -134,7 +133,9 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
             match cmd {
                 Command::Time { now_us, fates, links } => {
                     pump(&mut server, &rx, fates, links)?;
-                    server.assemble(now_us).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+                    server
+                        .assemble(now_us)
+                        .map_err(|e| ProcessError::Protocol(e.to_string()))?;
                 }
                 Command::Finish { fates, links } => {
                     pump(&mut server, &rx, fates, links)?;

@@ -11,7 +11,6 @@
 //! ([`IoxPublisher::reserved_bytes`]).
 
 use crate::{Publisher, Subscriber, TransportError};
-use wire::{Header, seal};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -19,6 +18,7 @@ use iceoryx2::port::publisher::Publisher as RawPublisher;
 use iceoryx2::port::subscriber::Subscriber as RawSubscriber;
 use iceoryx2::prelude::*;
 use std::time::Duration;
+use wire::{Header, seal};
 
 const BACKEND: &str = "iceoryx2";
 

@@ -16,8 +16,8 @@
 pub mod iox;
 pub mod zenoh_peer;
 
-use wire::Header;
 use std::time::Duration;
+use wire::Header;
 
 /// A transport operation failed.
 #[derive(Debug, thiserror::Error)]

@@ -18,8 +18,8 @@
 //!   one machine or several unchanged.
 
 use crate::{Publisher, Subscriber, TransportError};
-use wire::{HEADER_BYTES, Header, decode_frame, seal};
 use std::time::{Duration, Instant};
+use wire::{HEADER_BYTES, Header, decode_frame, seal};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::qos::CongestionControl;

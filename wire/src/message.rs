@@ -313,11 +313,6 @@ impl Message {
             .find(|t| t.name_str() == Some(name))
             .map(|t| (t, &self.payload[t.offset as usize..(t.offset + t.len) as usize]))
     }
-
-    /// Bytes the framed message occupies.
-    pub fn framed_len(&self) -> usize {
-        HEADER_BYTES + self.payload.len()
-    }
 }
 
 /// Header bytes followed by the payload.

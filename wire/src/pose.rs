@@ -83,6 +83,9 @@ mod tests {
         assert!(p.is_valid() && Pose::IDENTITY.is_valid() && !Pose::default().is_valid());
         assert!(!Pose([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]).is_valid());
         assert!(!Pose([f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).is_valid());
-        assert_eq!(serde_json::to_string(&Pose::IDENTITY).unwrap(), "[0.0,0.0,0.0,0.0,0.0,0.0,1.0]");
+        assert_eq!(
+            serde_json::to_string(&Pose::IDENTITY).unwrap(),
+            "[0.0,0.0,0.0,0.0,0.0,0.0,1.0]"
+        );
     }
 }

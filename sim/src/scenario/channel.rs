@@ -296,7 +296,15 @@ mod tests {
         assert_eq!(l.latency_us(), 100_000.0);
         // Rounded, not truncated: 150000.4 us.
         assert_eq!(l.deadline_us(), 150_000);
-        assert_eq!(LinkSpec { deadline_ms: Some(0.0015), ..Default::default() }.resolve().deadline_us(), 2);
+        assert_eq!(
+            LinkSpec {
+                deadline_ms: Some(0.0015),
+                ..Default::default()
+            }
+            .resolve()
+            .deadline_us(),
+            2
+        );
         assert_eq!((l.fragments(1448), l.fragments(1449)), (1, 2));
         assert_eq!(l.bytes_on_air(10_000), 10_000 + 7 * 52);
         assert_eq!(l.bytes_on_air(0), 52);

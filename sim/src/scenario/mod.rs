@@ -315,5 +315,19 @@ mod tests {
             "{err}"
         );
         assert!(parse(MINIMAL, &["model.detector=early", r#"model.fallback="single_lidar""#]).is_ok());
+        assert!(err.contains("(set model.fallback=none)"), "{err}");
+        // "none" turns a fallback off: late fusion then validates, and the
+        // resolved scenario has no fallback at all.
+        let off = parse(
+            MINIMAL,
+            &[
+                "model.detector=late",
+                r#"model.fallback="single_lidar""#,
+                "model.fallback=none",
+            ],
+        )
+        .unwrap();
+        assert_eq!(off.model.fallback, None);
+        assert_eq!(off.shared_by(ego), off.shared_by(partner));
     }
 }

@@ -19,7 +19,7 @@ pub struct Scenario {
     /// Communication settings: every sender's link to the ego.
     #[serde(default)]
     pub channel: super::channel::ChannelConfig,
-    /// Perception model settings (filled by the perception issues).
+    /// What agents share and what the fusion server detects with.
     #[serde(default)]
     pub model: ModelConfig,
 }
@@ -307,13 +307,6 @@ impl DetectorArch {
         DetectorArch::Prgaf,
     ];
 
-    /// The architecture called `name` (see [`DetectorArch::name`]).
-    pub fn parse(name: &str) -> Option<DetectorArch> {
-        std::iter::once(DetectorArch::None)
-            .chain(DetectorArch::EVALUABLE)
-            .find(|a| a.name() == name)
-    }
-
     /// The names of every architecture that detects, comma-separated (for messages).
     pub fn known() -> String {
         DetectorArch::EVALUABLE.map(DetectorArch::name).join(", ")
@@ -340,7 +333,7 @@ impl DetectorArch {
     }
 }
 
-/// Model settings. The perception issues add fields here.
+/// Model settings: the detector, its weights and fallback, what agents share.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {

@@ -60,12 +60,7 @@ fn kb(bytes: f64) -> String {
 pub fn summary(o: &RunOutcome) -> String {
     let r = &o.report;
     let mut s = String::new();
-    let ego = r.scenario["agents"]
-        .as_array()
-        .and_then(|a| a.iter().find(|a| a["ego"] == true))
-        .and_then(|a| a["name"].as_str())
-        .unwrap_or_default()
-        .to_string();
+    let ego = r.ego_name();
     let _ = writeln!(
         s,
         "{} frames, {} over {} ({} time)",
@@ -123,7 +118,11 @@ pub fn summary(o: &RunOutcome) -> String {
         );
     }
     for d in &r.agents_down {
-        let _ = writeln!(s, "agent {} went down from frame {} ({})", d.agent, d.from_frame, d.status);
+        let _ = writeln!(
+            s,
+            "agent {} went down from frame {} ({})",
+            d.agent, d.from_frame, d.status
+        );
     }
     if r.interrupted {
         let _ = writeln!(s, "interrupted: the report covers the frames run so far");
@@ -132,7 +131,9 @@ pub fn summary(o: &RunOutcome) -> String {
     let arch = r.detection.as_ref().map_or("", |d| d.arch.as_str());
     for p in &o.written {
         let legend = match p.extension().and_then(|e| e.to_str()) {
-            Some("png") => format!("  (the frame where {arch} gained most: green ground truth, blue the ego alone, red {arch})"),
+            Some("png") => {
+                format!("  (the frame where {arch} gained most: green ground truth, blue the ego alone, red {arch})")
+            }
             _ => String::new(),
         };
         let _ = writeln!(s, "  {}{legend}", p.display());

@@ -115,8 +115,9 @@ pub fn drive(
     };
     fusion.send(&Command::Finish { fates, links })?;
     let fusion_report = match fusion.expect("report")? {
-        Event::Report { report } => serde_json::from_value(report)
-            .map_err(|e| anyhow::anyhow!("v2x-fusion: the report does not parse: {e}"))?,
+        Event::Report { report } => {
+            serde_json::from_value(report).map_err(|e| anyhow::anyhow!("v2x-fusion: the report does not parse: {e}"))?
+        }
         other => bail!("v2x-fusion: expected report, got {other:?}"),
     };
     Ok(Driven {
@@ -154,7 +155,10 @@ impl Ticking {
         self.alive[i] = false;
         // Its output ended, so it is exiting; a process that lingers is killed.
         let status = a.close_and_wait(Duration::from_secs(5));
-        progress(RunEvent::Note(&format!("agent {} went down at frame {frame}: {status}", a.name)));
+        progress(RunEvent::Note(&format!(
+            "agent {} went down at frame {frame}: {status}",
+            a.name
+        )));
         self.down.push((i, frame, status));
     }
 }

@@ -19,6 +19,7 @@ pub mod drive;
 pub mod output;
 pub mod spawn;
 
+use agent::recording::Source;
 use anyhow::{Context, Result, bail};
 use drive::Progress;
 use fusion_server::report::{AgentDown, RunFacts, RunReport, TimeMode};
@@ -41,10 +42,10 @@ pub struct RunArgs {
     pub transport: String,
     /// virtual (frames ticked by the orchestrator, reproducible) or realtime.
     #[arg(long, default_value = "virtual")]
-    pub time: String,
+    pub time: TimeMode,
     /// Payload source of every agent: sim, or replay:DIR (recorded by --record).
     #[arg(long, default_value = "sim")]
-    pub source: String,
+    pub source: Source,
     /// Record every agent's published messages under DIR/payloads.
     #[arg(long)]
     pub record: bool,
@@ -77,8 +78,8 @@ impl RunArgs {
             scenario,
             overrides,
             transport,
-            time: TimeMode::Virtual.name().into(),
-            source: "sim".into(),
+            time: TimeMode::Virtual,
+            source: Source::Sim,
             record: false,
             kill_agent: None,
             listen: None,
@@ -127,11 +128,15 @@ fn new_run_id() -> u64 {
 /// Runs the scenario; `progress` hears of every frame.
 pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress) -> Result<RunOutcome> {
     let transport = transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
-    let mode: TimeMode = args.time.parse().map_err(anyhow::Error::msg)?;
+    let mode = args.time;
     let mut scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
     // The detector's and the fallback's weights, resolved into the scenario the processes read.
     perception::zoo::resolve_scenario_weights(&mut scenario, &crate::commands::train::family(&args.scenario));
-    let kill = args.kill_agent.as_deref().map(|k| kill_spec(k, &scenario)).transpose()?;
+    let kill = args
+        .kill_agent
+        .as_deref()
+        .map(|k| kill_spec(k, &scenario))
+        .transpose()?;
     // The fusion server loads the detector; check its weights here so a bad
     // file is one clear error before any process starts.
     fusion_server::detection::FrameDetector::new(&scenario)?;
@@ -172,7 +177,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         run_id,
         transport,
         time: mode,
-        source: &args.source,
+        source: &args.source.to_string(),
         record: args.record.then(|| args.out.join("payloads")),
         listen: args.listen.as_deref(),
         connect: &args.connect,

@@ -224,7 +224,13 @@ impl Processes {
         }
         channel_args.extend(["--time".into(), plan.time.name().to_string()]);
         std::fs::create_dir_all(plan.logs).with_context(|| format!("{}: cannot create", plan.logs.display()))?;
-        let fusion = ChildProc::spawn(&fusion_bin, "v2x-fusion", &fusion_args, &plan.logs.join("fusion.log"), &[])?;
+        let fusion = ChildProc::spawn(
+            &fusion_bin,
+            "v2x-fusion",
+            &fusion_args,
+            &plan.logs.join("fusion.log"),
+            &[],
+        )?;
         let channel = ChildProc::spawn(
             &channel_bin,
             "v2x-channel",
@@ -235,7 +241,12 @@ impl Processes {
         let mut agents = Vec::new();
         for (i, a) in plan.scenario.agents.iter().enumerate() {
             let mut argv = common.clone();
-            argv.extend(["--agent".into(), i.to_string(), "--source".into(), plan.source.to_string()]);
+            argv.extend([
+                "--agent".into(),
+                i.to_string(),
+                "--source".into(),
+                plan.source.to_string(),
+            ]);
             argv.extend(agent_extra.iter().cloned());
             if let Some(dir) = &plan.record {
                 argv.extend(["--record".into(), dir.display().to_string()]);
