@@ -22,51 +22,15 @@ struct Cli {
 #[derive(Subcommand)]
 enum BenchWhat {
     /// Cross-process publish -> receive latency by payload size (iceoryx2, zenoh, memcpy).
-    Transport {
-        /// Messages per size (large sizes use at most 100).
-        #[arg(long, default_value_t = 300)]
-        count: usize,
-        /// Write the figures as JSON here too.
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Transport(v2x::commands::bench::TransportBenchArgs),
     /// The channel emulator's own cost per 8 MB message (codec none and lz4).
-    Emulator {
-        #[arg(long, default_value_t = 30)]
-        reps: usize,
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Emulator(v2x::commands::bench::EmulatorBenchArgs),
     /// The cpu detector's cost per frame and per training step (and the upsampling choice).
-    Detector {
-        #[arg(long, default_value = "scenarios/dair_like.toml")]
-        scenario: PathBuf,
-        #[arg(long, default_value_t = 10)]
-        frames: u64,
-        /// Trained weights (default: freshly initialised; cost does not depend on the values).
-        #[arg(long)]
-        weights: Option<PathBuf>,
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Detector(v2x::commands::bench_detector::DetectorBenchArgs),
     /// RG-Attn vs naive cross-attention, and per-frame latency of every learned arch.
-    Archs {
-        #[arg(long, default_value = "scenarios/dair_like.toml")]
-        scenario: PathBuf,
-        #[arg(long, default_value_t = 7)]
-        reps: usize,
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Archs(v2x::commands::bench_archs::ArchsBenchArgs),
     /// Throughput and ratio of every codec chain on real BEV tensors and points.
-    Codec {
-        #[arg(long, default_value = "scenarios/dair_like.toml")]
-        scenario: PathBuf,
-        #[arg(long, default_value_t = 10)]
-        frames: u64,
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Codec(v2x::commands::bench::CodecBenchArgs),
 }
 
 #[derive(Subcommand)]
@@ -97,18 +61,7 @@ enum Command {
     },
     /// Receiving side of `v2x bench transport` (spawned by it).
     #[command(hide = true)]
-    BenchPeer {
-        #[arg(long)]
-        transport: String,
-        #[arg(long, value_parser = |s: &str| u64::from_str_radix(s, 16))]
-        run_id: u64,
-        #[arg(long)]
-        size: usize,
-        #[arg(long)]
-        count: usize,
-        #[arg(long)]
-        listen: Option<String>,
-    },
+    BenchPeer(v2x::commands::bench::PeerArgs),
     /// Simulate frames of a scenario: camera PNGs, a BEV PNG and gt.json per frame.
     Sim(v2x::commands::sim::SimArgs),
     /// Run a scenario as separate processes: agents -> channel emulator -> fusion server.
@@ -169,52 +122,37 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {
-            what: BenchWhat::Transport { count, out },
+            what: BenchWhat::Transport(args),
         } => {
-            write_json(&out, &v2x::commands::bench::transport(count)?)?;
+            write_json(&args.out, &v2x::commands::bench::transport(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {
-            what: BenchWhat::Emulator { reps, out },
+            what: BenchWhat::Emulator(args),
         } => {
-            write_json(&out, &v2x::commands::bench::emulator(reps)?)?;
+            write_json(&args.out, &v2x::commands::bench::emulator(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {
-            what: BenchWhat::Archs { scenario, reps, out },
+            what: BenchWhat::Archs(args),
         } => {
-            write_json(&out, &v2x::commands::bench_archs::archs(&scenario, reps)?)?;
+            write_json(&args.out, &v2x::commands::bench_archs::archs(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {
-            what:
-                BenchWhat::Detector {
-                    scenario,
-                    frames,
-                    weights,
-                    out,
-                },
+            what: BenchWhat::Detector(args),
         } => {
-            write_json(
-                &out,
-                &v2x::commands::bench_detector::detector(&scenario, frames, weights.as_deref())?,
-            )?;
+            write_json(&args.out, &v2x::commands::bench_detector::detector(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {
-            what: BenchWhat::Codec { scenario, frames, out },
+            what: BenchWhat::Codec(args),
         } => {
-            write_json(&out, &v2x::commands::bench::codec(&scenario, frames)?)?;
+            write_json(&args.out, &v2x::commands::bench::codec(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::BenchPeer {
-            transport,
-            run_id,
-            size,
-            count,
-            listen,
-        } => {
-            v2x::commands::bench::peer(&transport, run_id, size, count, listen)?;
+        Command::BenchPeer(args) => {
+            v2x::commands::bench::peer(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Sim(args) => {

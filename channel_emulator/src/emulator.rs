@@ -14,7 +14,7 @@ use crate::fate::{Fate, Outcome};
 use crate::link::{LinkModel, Submission};
 use crate::pose_noise;
 use sim::scenario::channel::ResolvedChannel;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use wire::{DType, HEADER_BYTES, Header, Message, TensorSpec, validate};
 
 /// What the emulator emits.
@@ -37,6 +37,10 @@ pub struct Emulator {
     in_flight: BTreeMap<u64, Message>,
     immediate: Vec<Output>,
     next_rejected_seq: u64,
+    /// (sender, frame) pairs given to the emulator by [`Emulator::offer`] or
+    /// [`Emulator::sender_down_from`]: in realtime a message racing its
+    /// sender's death must not get a second fate.
+    claimed: BTreeSet<(usize, u64)>,
 }
 
 impl Emulator {
@@ -55,6 +59,7 @@ impl Emulator {
             in_flight: BTreeMap::new(),
             immediate: Vec::new(),
             next_rejected_seq: 1 << 62,
+            claimed: BTreeSet::new(),
         }
     }
 
@@ -243,6 +248,34 @@ impl Emulator {
         });
     }
 
+    /// Realtime: takes a message unless its (sender, frame) already has a
+    /// fate coming (a duplicate, or its sender was declared down first).
+    /// Returns whether it was taken.
+    pub fn offer(&mut self, now_us: f64, header: &Header, payload: Vec<u8>, senders: usize) -> bool {
+        if !self.claimed.insert((header.sender as usize, header.frame)) {
+            return false;
+        }
+        self.on_message_owned(now_us, header, payload, senders);
+        true
+    }
+
+    /// Realtime: `sender` is down for `frames`; each frame that has no
+    /// message yet gets the fate "sender down" (`frame_time` gives its
+    /// capture time).
+    pub fn sender_down_from(
+        &mut self,
+        sender: usize,
+        frames: std::ops::Range<u64>,
+        frame_time: impl Fn(u64) -> u64,
+        now_us: f64,
+    ) {
+        for f in frames {
+            if self.claimed.insert((sender, f)) {
+                self.sender_down(sender, f, frame_time(f), now_us);
+            }
+        }
+    }
+
     /// Runs the link model up to `t_us`.
     pub fn advance_to(&mut self, t_us: f64) {
         self.model.advance_to(t_us);
@@ -422,6 +455,36 @@ mod tests {
             checked += out.outcome.partial as u32;
         }
         assert!(checked > 5, "20% fragment loss makes most messages partial ({checked})");
+    }
+
+    #[test]
+    fn a_message_racing_its_senders_death_gets_one_fate() {
+        let s = scenario(&[]);
+        let mut e = emulator(&s);
+        let m = bev_message(5, 1, 0);
+        assert!(e.offer(0.0, &m.header, m.payload.clone(), 2));
+        assert!(
+            !e.offer(1.0, &m.header, m.payload.clone(), 2),
+            "a duplicate is not taken"
+        );
+        // Down from frame 0: frame 0 already has a message, frames 1 and 2 are lost.
+        e.sender_down_from(1, 0..3, |f| f * 100_000, 2.0);
+        let late = bev_message(5, 1, 2);
+        assert!(
+            !e.offer(3.0, &late.header, late.payload, 2),
+            "frame 2 already has its fate"
+        );
+        e.drain();
+        let mut fates = Vec::new();
+        while let Some(o) = e.poll() {
+            fates.push((o.outcome.frame, o.outcome.fate, o.outcome.reason));
+        }
+        fates.sort_by_key(|f| f.0);
+        assert_eq!(fates.len(), 3, "{fates:?}");
+        assert_eq!((fates[0].0, &fates[0].1), (0, &Fate::Delivered));
+        for f in &fates[1..] {
+            assert_eq!((&f.1, f.2.as_deref()), (&Fate::Lost, Some("sender down")));
+        }
     }
 
     #[test]

@@ -97,7 +97,7 @@ impl FrameDetector {
             None => None,
             Some(f) => {
                 let path = perception::zoo::fallback_weights(&scenario.model);
-                let d = perception::detector::LidarDetector::load(&path, f.name())
+                let d = perception::detector::LidarDetector::load(&path, f)
                     .map_err(|source| DetectionError::Weights { path, source })?;
                 if d.cfg.grid != model.cfg().grid {
                     return Err(DetectionError::Payload {
@@ -282,8 +282,8 @@ impl FrameDetector {
         &self.frames
     }
 
-    pub fn arch(&self) -> &'static str {
-        self.arch.name()
+    pub fn arch(&self) -> DetectorArch {
+        self.arch
     }
 
     /// AP of the single-agent fallback on the ego's own points over the same

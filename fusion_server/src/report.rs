@@ -34,7 +34,7 @@ pub struct FrameRecord {
 /// The detector's results at the fusion server.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DetectionReport {
-    pub arch: String,
+    pub arch: sim::scenario::DetectorArch,
     pub ap: Evaluation,
     /// Every frame's detections and ground truth (written to detections.json).
     pub frames: Vec<FrameDetections>,
@@ -129,7 +129,7 @@ pub struct LatencyBlock {
 /// The detector's scores in report.json (its frames go to detections.json).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DetectionSummary {
-    pub arch: String,
+    pub arch: sim::scenario::DetectorArch,
     pub ap: Evaluation,
     pub undecodable: Vec<String>,
     pub fallback_frames: usize,
@@ -171,7 +171,7 @@ pub struct RunReport {
     pub agents_down: Vec<AgentDown>,
     pub interrupted: bool,
     /// The resolved scenario the run used.
-    pub scenario: serde_json::Value,
+    pub scenario: sim::Scenario,
     pub versions: Versions,
 }
 
@@ -183,7 +183,7 @@ pub struct RunFacts {
     pub time_mode: TimeMode,
     pub agents_down: Vec<AgentDown>,
     pub interrupted: bool,
-    pub scenario: serde_json::Value,
+    pub scenario: sim::Scenario,
 }
 
 impl RunReport {
@@ -231,7 +231,7 @@ impl RunReport {
             },
             frames_assembled: fusion.frames_assembled,
             detection: fusion.detection.as_ref().map(|d| DetectionSummary {
-                arch: d.arch.clone(),
+                arch: d.arch,
                 ap: d.ap.clone(),
                 undecodable: d.undecodable.clone(),
                 fallback_frames: d.fallback_frames,
@@ -247,14 +247,9 @@ impl RunReport {
         }
     }
 
-    /// The ego agent's name (from the resolved scenario).
-    pub fn ego_name(&self) -> String {
-        self.scenario["agents"]
-            .as_array()
-            .and_then(|a| a.iter().find(|a| a["ego"] == true))
-            .and_then(|a| a["name"].as_str())
-            .unwrap_or_default()
-            .to_string()
+    /// The ego agent's name.
+    pub fn ego_name(&self) -> &str {
+        &self.scenario.agents[self.scenario.ego_index()].name
     }
 
     /// Reads a report.json, naming the file when it cannot.
@@ -309,7 +304,11 @@ mod tests {
                 time_mode: TimeMode::Virtual,
                 agents_down: Vec::new(),
                 interrupted: false,
-                scenario: serde_json::Value::Null,
+                scenario: sim::scenario::load(
+                    &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+                    &[],
+                )
+                .unwrap(),
             },
         );
         assert_eq!((r.ledger.counts.delivered, r.ledger.total), (2, 2));
@@ -326,5 +325,6 @@ mod tests {
             text.find("\"bytes_on_air\"").unwrap() < text.find("\"detection\"").unwrap(),
             "keys sorted"
         );
+        assert_eq!(back.ego_name(), "vehicle");
     }
 }

@@ -164,7 +164,7 @@ impl FusionServer {
     pub fn report(&self) -> FusionReport {
         FusionReport {
             detection: self.detector.as_ref().map(|d| DetectionReport {
-                arch: d.arch().to_string(),
+                arch: d.arch(),
                 ap: d.evaluation(),
                 frames: d.frames().to_vec(),
                 undecodable: self.undecodable.clone(),

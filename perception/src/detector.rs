@@ -34,8 +34,10 @@ impl LidarDetector {
     }
 
     /// Builds the detector a weight file describes (profile from its
-    /// metadata) and fills it, checking that the file is for `arch`.
-    pub fn load(path: &std::path::Path, arch: &str) -> crate::error::Result<LidarDetector> {
+    /// metadata) and fills it, checking that the file is for `arch`
+    /// (`single_lidar`, or `early` for weights trained on merged clouds).
+    pub fn load(path: &std::path::Path, arch: sim::scenario::DetectorArch) -> crate::error::Result<LidarDetector> {
+        let arch = arch.name();
         let file = crate::weights::read(path)?;
         let profile = file.metadata.get("profile").cloned().unwrap_or_else(|| "cpu".into());
         let cfg = ModelConfig::by_name(&profile).ok_or_else(|| crate::error::PerceptionError::WeightsFormat {

@@ -40,19 +40,34 @@ pub fn weights_model(arch: DetectorArch) -> DetectorArch {
 /// merged clouds) when it exists, else the single-agent detector.
 pub fn default_weights(arch: DetectorArch, family: &str) -> PathBuf {
     if arch == DetectorArch::Early {
-        let own = PathBuf::from(format!("models/{family}/early.safetensors"));
+        let own = family_file(family, DetectorArch::Early.name());
         if own.exists() {
             return own;
         }
     }
     let m = weights_model(arch).name();
-    let per_family = PathBuf::from(format!("models/{family}/{m}.safetensors"));
+    let per_family = family_file(family, m);
     let shared = PathBuf::from(format!("models/{m}.safetensors"));
     if !per_family.exists() && shared.exists() {
         shared
     } else {
         per_family
     }
+}
+
+/// The scenario family of a scenario file: its stem (`scenarios/dair_like.toml`
+/// -> `dair_like`); datasets live in `data/<family>/`, weights in `models/<family>/`.
+pub fn family(scenario: &Path) -> String {
+    scenario
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scenario".into())
+}
+
+/// The shipped weight file `name` of a family: `models/<family>/<name>.safetensors`
+/// (an arch's name, or a named variant such as `ptp_pe_none`).
+pub fn family_file(family: &str, name: &str) -> PathBuf {
+    PathBuf::from(format!("models/{family}/{name}.safetensors"))
 }
 
 /// The weight file a scenario's detector (or fallback) runs on when nothing
@@ -89,17 +104,17 @@ impl Model {
     /// Loads `arch` from `path`, checking the file is for that model.
     pub fn load(arch: DetectorArch, path: &Path) -> Result<Model> {
         Ok(match arch {
-            DetectorArch::SingleLidar => Model::SingleLidar(LidarDetector::load(path, "single_lidar")?),
+            DetectorArch::SingleLidar => Model::SingleLidar(LidarDetector::load(path, DetectorArch::SingleLidar)?),
             DetectorArch::Early => {
                 // Merged-cloud weights, or the single-agent detector on the merged cloud.
                 let file = crate::weights::read(path)?;
                 let trained_as = match file.metadata.get("arch").map(String::as_str) {
-                    Some("early") => "early",
-                    _ => "single_lidar",
+                    Some("early") => DetectorArch::Early,
+                    _ => DetectorArch::SingleLidar,
                 };
                 Model::Early(LidarDetector::load(path, trained_as)?)
             }
-            DetectorArch::Late => Model::Late(LidarDetector::load(path, "single_lidar")?),
+            DetectorArch::Late => Model::Late(LidarDetector::load(path, DetectorArch::SingleLidar)?),
             other => {
                 let a = CoopArch::of(other).ok_or_else(|| {
                     PerceptionError::Config(format!(

@@ -13,6 +13,7 @@
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
 use std::io::{BufRead, BufReader, Write};
+use std::path::PathBuf;
 use std::process::{Command as Proc, Stdio};
 use std::time::{Duration, Instant};
 use transport::iox::TopicQos;
@@ -41,9 +42,31 @@ fn summary(mut v: Vec<f64>) -> Value {
     json!({ "n": v.len(), "p50_us": percentile(&v, 0.5), "p95_us": percentile(&v, 0.95), "max_us": v.last().copied().unwrap_or(f64::NAN) })
 }
 
+/// Arguments of the hidden `v2x bench-peer` (the receiving side `v2x bench transport` spawns).
+#[derive(Debug, Clone, clap::Args)]
+pub struct PeerArgs {
+    #[arg(long)]
+    pub transport: String,
+    #[arg(long, value_parser = |s: &str| u64::from_str_radix(s, 16))]
+    pub run_id: u64,
+    #[arg(long)]
+    pub size: usize,
+    #[arg(long)]
+    pub count: usize,
+    #[arg(long)]
+    pub listen: Option<String>,
+}
+
 /// The receiving side (a separate process): prints `ready`, then one latency
 /// (microseconds) per message, then exits after `count` messages.
-pub fn peer(transport: &str, run_id: u64, size: usize, count: usize, listen: Option<String>) -> Result<()> {
+pub fn peer(args: &PeerArgs) -> Result<()> {
+    let (transport, run_id, size, count, listen) = (
+        args.transport.as_str(),
+        args.run_id,
+        args.size,
+        args.count,
+        args.listen.clone(),
+    );
     let kind = TransportKind::parse(transport).map_err(anyhow::Error::msg)?;
     let eps = Endpoints {
         listen: listen.into_iter().collect(),
@@ -213,8 +236,20 @@ fn local_costs(size: usize, reps: usize) -> Value {
     json!({ "memcpy_p50_us": memcpy, "zero_p50_us": zero, "xxh3_p50_us": hash })
 }
 
+/// Arguments of `v2x bench transport`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TransportBenchArgs {
+    /// Messages per size (large sizes use at most 100).
+    #[arg(long, default_value_t = 300)]
+    pub count: usize,
+    /// Write the figures as JSON here too.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
 /// `v2x bench transport`.
-pub fn transport(count: usize) -> Result<Value> {
+pub fn transport(args: &TransportBenchArgs) -> Result<Value> {
+    let count = args.count;
     let mut rows = Vec::new();
     for size in SIZES {
         let n = if size >= 1 << 20 { count.min(100) } else { count };
@@ -232,8 +267,20 @@ pub fn transport(count: usize) -> Result<Value> {
     Ok(json!({ "machine_cores": std::thread::available_parallelism().map_or(0, |n| n.get()), "rows": rows }))
 }
 
+/// Arguments of `v2x bench codec`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CodecBenchArgs {
+    #[arg(long, default_value = "scenarios/dair_like.toml")]
+    pub scenario: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    pub frames: u64,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
 /// `v2x bench codec`: every chain on BEV tensors and raw points of dair_like frames.
-pub fn codec(scenario: &std::path::Path, frames: u64) -> Result<Value> {
+pub fn codec(args: &CodecBenchArgs) -> Result<Value> {
+    let (scenario, frames) = (args.scenario.as_path(), args.frames);
     use channel_emulator::codec::{Chain, decode};
     use wire::{CodecId, DType};
     let s = sim::scenario::load(scenario, &[])?;
@@ -313,9 +360,19 @@ pub fn codec(scenario: &std::path::Path, frames: u64) -> Result<Value> {
     Ok(json!({ "messages": bevs.len(), "rows": rows }))
 }
 
+/// Arguments of `v2x bench emulator`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EmulatorBenchArgs {
+    #[arg(long, default_value_t = 30)]
+    pub reps: usize,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
 /// `v2x bench emulator`: the channel emulator's own cost per message (validate,
 /// encode, reseal, link model, release) for an 8 MB tensor, codec none and lz4.
-pub fn emulator(reps: usize) -> Result<Value> {
+pub fn emulator(args: &EmulatorBenchArgs) -> Result<Value> {
+    let reps = args.reps;
     use channel_emulator::emulator::Emulator;
     use wire::{DType, Message, TensorSpec};
     let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/dair_like.toml");

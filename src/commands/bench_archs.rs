@@ -17,7 +17,7 @@ use perception::rg_attn::{PositionalEncoding, RgAttn, SectorCamera, SectorGeomet
 use perception::sample::capture_sample;
 use perception::warp::BevGeometry;
 use serde_json::{Value, json};
-use std::path::Path;
+use std::path::PathBuf;
 use std::time::Instant;
 
 fn ms<T>(f: impl FnOnce() -> Result<T>) -> Result<f64> {
@@ -32,8 +32,20 @@ fn median(v: &[f64]) -> f64 {
     v[v.len() / 2]
 }
 
+/// Arguments of `v2x bench archs`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ArchsBenchArgs {
+    #[arg(long, default_value = "scenarios/dair_like.toml")]
+    pub scenario: PathBuf,
+    #[arg(long, default_value_t = 7)]
+    pub reps: usize,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
 /// Runs the benchmark with `reps` repetitions per measurement.
-pub fn archs(scenario: &Path, reps: usize) -> Result<Value> {
+pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
+    let (scenario, reps) = (args.scenario.as_path(), args.reps);
     let cfg = ModelConfig::cpu();
     let dev = Device::Cpu;
     let reps = reps.max(1);

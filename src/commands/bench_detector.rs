@@ -10,7 +10,7 @@ use perception::config::ModelConfig;
 use perception::detector::LidarDetector;
 use perception::sample::capture_sample;
 use serde_json::{Value, json};
-use std::path::Path;
+use std::path::PathBuf;
 use std::time::Instant;
 
 fn time<T>(f: impl FnOnce() -> Result<T>) -> Result<(f64, T)> {
@@ -19,11 +19,26 @@ fn time<T>(f: impl FnOnce() -> Result<T>) -> Result<(f64, T)> {
     Ok((t.elapsed().as_secs_f64() * 1e3, v))
 }
 
+/// Arguments of `v2x bench detector`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DetectorBenchArgs {
+    #[arg(long, default_value = "scenarios/dair_like.toml")]
+    pub scenario: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    pub frames: u64,
+    /// Trained weights (default: freshly initialised; cost does not depend on the values).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
 /// Runs the detector benchmark on `frames` frames of `scenario`.
-pub fn detector(scenario: &Path, frames: u64, weights: Option<&Path>) -> Result<Value> {
+pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
+    let (scenario, frames, weights) = (args.scenario.as_path(), args.frames, args.weights.as_deref());
     let sc = sim::scenario::load(scenario, &[])?;
     let det = match weights {
-        Some(w) => perception::detector::LidarDetector::load(w, "single_lidar")?,
+        Some(w) => perception::detector::LidarDetector::load(w, sim::scenario::DetectorArch::SingleLidar)?,
         None => {
             let vars = VarMap::new();
             let det = LidarDetector::new(

@@ -54,7 +54,7 @@ pub fn load_model(arch: DetectorArch, scenario: &Path, weights: Option<&Path>) -
     }
     let path = weights
         .map(Path::to_path_buf)
-        .unwrap_or_else(|| perception::zoo::default_weights(arch, &crate::commands::train::family(scenario)));
+        .unwrap_or_else(|| perception::zoo::default_weights(arch, &perception::zoo::family(scenario)));
     if !path.exists() {
         bail!(
             "{}: no weights for `{}` (train them with `v2x train --arch {}` or pass --weights)",

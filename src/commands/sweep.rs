@@ -156,7 +156,7 @@ fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
     let r = RunReport::read(&dir.join("report.json")).map_err(anyhow::Error::msg)?;
     let ap = |k: fn(&perception::ap::Evaluation) -> f64| r.detection.as_ref().map(|d| k(&d.ap));
     // Fates and latency of the partners' links (the ego's own message never goes on the air).
-    let ego = r.ego_name();
+    let ego = r.ego_name().to_string();
     let links: Vec<_> = r
         .ledger
         .per_link

@@ -8,7 +8,7 @@
 
 use crate::commands::eval::pose_offsets;
 use crate::commands::plot::{Series, line_chart};
-use crate::commands::train::{family, open_or_build};
+use crate::commands::train::open_or_build;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use perception::ap::Evaluation;
@@ -16,6 +16,7 @@ use perception::coop_input::{SensorMix, apply_pose_noise};
 use perception::dataset::Split;
 use perception::eval::{FrameDetections, eval_gt, score};
 use perception::sample::Sample;
+use perception::zoo::family;
 use perception::zoo::{Model, default_weights};
 use serde_json::json;
 use sim::scenario::DetectorArch;
@@ -135,19 +136,19 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         add(
             &format!("ptp_pe_{pe}"),
             DetectorArch::Ptp,
-            PathBuf::from(format!("models/{weights_fam}/ptp_pe_{pe}.safetensors")),
+            perception::zoo::family_file(&weights_fam, &format!("ptp_pe_{pe}")),
         )?;
     }
     add(
         "ptp_ae32",
         DetectorArch::Ptp,
-        PathBuf::from(format!("models/{weights_fam}/ptp_ae32.safetensors")),
+        perception::zoo::family_file(&weights_fam, "ptp_ae32"),
     )?;
     // The LiDAR-only pyramid trained like the ablations (Table 3's fair "no cross-modal" row).
     add(
         "pyramid_lidar_pe_budget",
         DetectorArch::PyramidLidar,
-        PathBuf::from(format!("models/{weights_fam}/pyramid_lidar_pe_budget.safetensors")),
+        perception::zoo::family_file(&weights_fam, "pyramid_lidar_pe_budget"),
     )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
     // Evaluations an arch cannot run (e.g. a mix without a usable LiDAR), with the reason.

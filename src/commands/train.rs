@@ -9,17 +9,10 @@ use perception::config::ModelConfig;
 use perception::dataset::{BuildSpec, Dataset, Split};
 use perception::detector::LidarDetector;
 use perception::train::{TrainEvent, TrainSpec, train_lidar};
+use perception::zoo::family;
 use sim::scenario::DetectorArch;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// The scenario family name: the file stem (e.g. `dair_like`).
-pub fn family(scenario: &Path) -> String {
-    scenario
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "scenario".into())
-}
 
 /// Builds a dataset split with a progress bar.
 pub fn build_dataset(scenario: &Path, overrides: &[String], spec: &BuildSpec, out: &Path) -> Result<Dataset> {
@@ -307,7 +300,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             let base = args
                 .base
                 .clone()
-                .unwrap_or_else(|| PathBuf::from(format!("models/{fam}/{}.safetensors", arch.name())));
+                .unwrap_or_else(|| perception::zoo::family_file(&fam, arch.name()));
             if !base.exists() {
                 bail!(
                     "--base {}: no such weight file (train {} first)",

@@ -211,9 +211,6 @@ fn realtime_loop<W: Write + ?Sized>(
     };
     let now_us = || super::host::unix_us().saturating_sub(epoch) as f64;
     let mut received = 0u64;
-    // (sender, frame) pairs already given a fate by message or by "sender down":
-    // a message racing its sender's death must not get a second fate.
-    let mut seen = std::collections::BTreeSet::new();
     let mut finish_after: Option<u64> = None;
     loop {
         let now = now_us();
@@ -222,9 +219,7 @@ fn realtime_loop<W: Write + ?Sized>(
         });
         if let Some((h, p)) = ch.subscriber.receive(wait)? {
             received += 1;
-            if seen.insert((h.sender as usize, h.frame)) {
-                ch.emulator.on_message_owned(now_us(), &h, p, ch.senders);
-            }
+            ch.emulator.offer(now_us(), &h, p, ch.senders);
         }
         // The emulator really holds each message until its arrival time.
         ch.emulator.advance_to(now_us());
@@ -232,11 +227,9 @@ fn realtime_loop<W: Write + ?Sized>(
         while let Ok(cmd) = commands.try_recv() {
             match cmd {
                 Command::Down { sender, from_frame } => {
-                    for f in from_frame..scenario.world.frames {
-                        if seen.insert((sender, f)) {
-                            ch.emulator.sender_down(sender, f, scenario.frame_time_us(f), now_us());
-                        }
-                    }
+                    let frames = from_frame..scenario.world.frames;
+                    ch.emulator
+                        .sender_down_from(sender, frames, |f| scenario.frame_time_us(f), now_us());
                 }
                 Command::Finish { fates: sent, .. } => finish_after = Some(sent),
                 other => {

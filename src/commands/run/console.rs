@@ -60,12 +60,12 @@ fn kb(bytes: f64) -> String {
 pub fn summary(o: &RunOutcome) -> String {
     let r = &o.report;
     let mut s = String::new();
-    let ego = r.ego_name();
+    let ego = r.ego_name().to_string();
     let _ = writeln!(
         s,
         "{} frames, {} over {} ({} time)",
         r.frames,
-        r.scenario["world"]["layout"].as_str().unwrap_or("world"),
+        r.scenario.world.layout.name(),
         r.transport,
         r.time_mode.name()
     );
@@ -74,7 +74,12 @@ pub fn summary(o: &RunOutcome) -> String {
             let _ = writeln!(
                 s,
                 "{:<14} AP30 {:.3}  AP50 {:.3}  AP70 {:.3}  ({} frames, {} ground-truth vehicles)",
-                d.arch, d.ap.ap30, d.ap.ap50, d.ap.ap70, d.ap.frames, d.ap.num_gt
+                d.arch.name(),
+                d.ap.ap30,
+                d.ap.ap50,
+                d.ap.ap70,
+                d.ap.frames,
+                d.ap.num_gt
             );
             if let Some(alone) = &d.ego_alone {
                 let _ = writeln!(
@@ -128,7 +133,7 @@ pub fn summary(o: &RunOutcome) -> String {
         let _ = writeln!(s, "interrupted: the report covers the frames run so far");
     }
     let _ = writeln!(s, "wrote");
-    let arch = r.detection.as_ref().map_or("", |d| d.arch.as_str());
+    let arch = r.detection.as_ref().map_or("", |d| d.arch.name());
     for p in &o.written {
         let legend = match p.extension().and_then(|e| e.to_str()) {
             Some("png") => {

@@ -131,7 +131,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     let mode = args.time;
     let mut scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
     // The detector's and the fallback's weights, resolved into the scenario the processes read.
-    perception::zoo::resolve_scenario_weights(&mut scenario, &crate::commands::train::family(&args.scenario));
+    perception::zoo::resolve_scenario_weights(&mut scenario, &perception::zoo::family(&args.scenario));
     let kill = args
         .kill_agent
         .as_deref()
@@ -212,7 +212,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
                 })
                 .collect(),
             interrupted: driven.interrupted,
-            scenario: serde_json::to_value(&scenario)?,
+            scenario: scenario.clone(),
         },
     );
     let written = output::write(
