@@ -31,6 +31,10 @@ enum BenchWhat {
     Archs(v2x::commands::bench_archs::ArchsBenchArgs),
     /// Throughput and ratio of every codec chain on real BEV tensors and points.
     Codec(v2x::commands::bench::CodecBenchArgs),
+    /// One model's inference or training step repeated for a sampling profiler.
+    Profile(v2x::commands::bench_profile::ProfileBenchArgs),
+    /// candle's matmul peak and the backbone's 3x3 convolutions, in one run.
+    Kernels(v2x::commands::bench_profile::KernelsBenchArgs),
 }
 
 #[derive(Subcommand)]
@@ -149,6 +153,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
             what: BenchWhat::Codec(args),
         } => {
             write_json(&args.out, &v2x::commands::bench::codec(&args)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what: BenchWhat::Profile(args),
+        } => {
+            write_json(&args.out, &v2x::commands::bench_profile::profile(&args)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what: BenchWhat::Kernels(args),
+        } => {
+            write_json(&args.out, &v2x::commands::bench_profile::kernels(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::BenchPeer(args) => {

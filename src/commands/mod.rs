@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_archs;
 pub mod bench_detector;
+pub mod bench_profile;
 pub mod bev_picture;
 pub mod eval;
 pub mod plot;
