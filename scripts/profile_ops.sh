@@ -8,7 +8,8 @@
 # thread-pool closures). Prints one markdown table per run and the
 # kernels benchmark (matmul peak, the backbone's convolutions).
 #
-# Usage: scripts/profile_ops.sh [SECONDS]   (default 20 s per run)
+# Usage: [KERNELS=candle|fast] scripts/profile_ops.sh [SECONDS]
+# (default 20 s per run, the models' default fast convolutions)
 # Needs `perf` (linux-perf) and a release build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -64,7 +65,8 @@ for arch in single_lidar pyramid_lidar ptp prgaf; do
   for mode in forward train; do
     json="$TMP/$arch-$mode.json"
     perf record -q -F 199 --call-graph dwarf,16384 -o "$TMP/perf.data" -- \
-      "$V2X" bench profile --arch "$arch" --mode "$mode" --seconds "$SECONDS_PER_RUN" > "$json" 2> /dev/null
+      "$V2X" bench profile --arch "$arch" --mode "$mode" --kernels "${KERNELS:-fast}" \
+      --seconds "$SECONDS_PER_RUN" > "$json" 2> /dev/null
     p50=$(grep -o '"p50_ms": [0-9.]*' "$json" | awk '{print $2}')
     steps=$(grep -o '"steps": [0-9]*' "$json" | awk '{print $2}')
     echo

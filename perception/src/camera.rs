@@ -37,9 +37,10 @@ impl ResBlock {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self
-            .bn
-            .forward_t(&self.conv.forward(&self.a.forward_t(x, train)?)?, train)?;
+        let y = self.bn.forward_t(
+            &crate::fast_conv::forward(&self.conv, &self.a.forward_t(x, train)?)?,
+            train,
+        )?;
         (y + x)?.relu()
     }
 }

@@ -10,7 +10,7 @@ use candle_core::{ModuleT, Result, Tensor};
 use candle_nn::{BatchNorm, Init, VarBuilder};
 
 /// Convolution (k x k, stride s, same padding, no bias) + batch norm + ReLU
-/// on NCHW maps (candle's conv2d: its forward is the fast im2col path).
+/// on NCHW maps (the convolution on `fast_conv`'s selected path).
 #[derive(Debug, Clone)]
 pub struct ConvBnRelu {
     conv: candle_nn::Conv2d,
@@ -31,8 +31,9 @@ impl ConvBnRelu {
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        use candle_core::Module;
-        self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
+        self.bn
+            .forward_t(&crate::fast_conv::forward(&self.conv, x)?, train)?
+            .relu()
     }
 }
 

@@ -17,6 +17,7 @@ pub mod dataset;
 pub mod detector;
 pub mod error;
 pub mod eval;
+pub mod fast_conv;
 pub mod head;
 pub mod init;
 pub mod layers;

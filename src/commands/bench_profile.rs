@@ -19,6 +19,7 @@ use perception::augment::Augment;
 use perception::config::ModelConfig;
 use perception::coop_input::{InputSpec, agent_inputs, coop_train_gt, inference_inputs};
 use perception::detector::LidarDetector;
+use perception::fast_conv::Kernels;
 use perception::rg_attn::PositionalEncoding;
 use perception::sample::{Sample, capture_sample};
 use serde_json::{Value, json};
@@ -49,6 +50,9 @@ pub struct ProfileBenchArgs {
     pub seconds: f64,
     #[arg(long, default_value = "scenarios/dair_like.toml")]
     pub scenario: PathBuf,
+    /// The models' convolutions: candle's conv2d or im2col + gemm.
+    #[arg(long, value_enum, default_value = "fast")]
+    pub kernels: Kernels,
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -85,6 +89,7 @@ type Step<'a> = Box<dyn FnMut() -> Result<()> + 'a>;
 
 /// Runs `args.mode` of `args.arch` in a loop for `args.seconds`.
 pub fn profile(args: &ProfileBenchArgs) -> Result<Value> {
+    perception::fast_conv::set_kernels(args.kernels);
     let cfg = ModelConfig::cpu();
     let dev = Device::Cpu;
     let sc = sim::scenario::load(&args.scenario, &[])?;
@@ -180,6 +185,7 @@ pub fn profile(args: &ProfileBenchArgs) -> Result<Value> {
     Ok(json!({
         "arch": args.arch.name(),
         "mode": format!("{:?}", args.mode).to_lowercase(),
+        "kernels": format!("{:?}", args.kernels).to_lowercase(),
         "profile": cfg.profile,
         "agents": samples[0].agents.len(),
         "steps": n,
@@ -232,12 +238,33 @@ pub fn kernels(args: &KernelsBenchArgs) -> Result<Value> {
             conv.forward(x.as_tensor())?.sum_all()?.backward()?;
             Ok(())
         })?;
+        // The same convolution on the im2col + gemm path, interleaved in this run.
+        let weight = conv.weight();
+        let fast_fwd_ms = time_ms(reps, || {
+            perception::fast_conv::conv2d(x.as_tensor(), weight, stride, 1)?;
+            Ok(())
+        })?;
+        let fast_train_ms = time_ms(reps, || {
+            perception::fast_conv::conv2d(x.as_tensor(), weight, stride, 1)?
+                .sum_all()?
+                .backward()?;
+            Ok(())
+        })?;
         let flops = conv_flops(2, c_prev, c, h_out, w_out);
+        let gflops = |f: f64, ms: f64| f / (ms * 1e-3) / 1e9;
         rows.push(json!({
             "level": i, "input": [2, c_prev, h, w], "output": [2, c, h_out, w_out], "stride": stride,
-            "forward_ms": fwd_ms, "forward_gflops": flops / (fwd_ms * 1e-3) / 1e9,
-            // Backward: the input and the weight gradients, each one forward's FLOPs.
-            "forward_backward_ms": train_ms, "forward_backward_gflops": 3.0 * flops / (train_ms * 1e-3) / 1e9,
+            "candle": {
+                "forward_ms": fwd_ms, "forward_gflops": gflops(flops, fwd_ms),
+                // Backward: the input and the weight gradients, each one forward's FLOPs.
+                "forward_backward_ms": train_ms, "forward_backward_gflops": gflops(3.0 * flops, train_ms),
+            },
+            "fast": {
+                "forward_ms": fast_fwd_ms, "forward_gflops": gflops(flops, fast_fwd_ms),
+                "forward_backward_ms": fast_train_ms, "forward_backward_gflops": gflops(3.0 * flops, fast_train_ms),
+            },
+            "speedup_forward": fwd_ms / fast_fwd_ms,
+            "speedup_forward_backward": train_ms / fast_train_ms,
         }));
         (h, w, c_prev) = (h_out, w_out, c);
     }
