@@ -39,6 +39,12 @@ pub struct ArchsBenchArgs {
     pub scenario: PathBuf,
     #[arg(long, default_value_t = 7)]
     pub reps: usize,
+    /// The models' convolutions: candle's conv2d or im2col + gemm.
+    #[arg(long, value_enum, default_value = "fast")]
+    pub kernels: perception::fast_conv::Kernels,
+    /// Measure both kernel paths, interleaved per frame, and print candle / fast per arch.
+    #[arg(long)]
+    pub compare: bool,
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -123,21 +129,47 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
         perception::init::seeded_init(&vars, 1)?;
         models.push((m, vars));
     }
-    // Archs interleaved within each frame, so load from other processes
-    // spreads over all of them alike and the ratios stay meaningful.
-    let mut times: Vec<Vec<f64>> = vec![Vec::new(); models.len()];
+    // Archs (and, with --compare, kernel paths) interleaved within each
+    // frame, so load from other processes spreads over all of them alike
+    // and the ratios stay meaningful.
+    use perception::fast_conv::{Kernels, set_kernels};
+    let paths: Vec<Kernels> = if args.compare {
+        vec![Kernels::Candle, Kernels::Fast]
+    } else {
+        vec![args.kernels]
+    };
+    let mut times: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); models.len()]; paths.len()];
     for s in &samples {
-        for ((m, _), t) in models.iter().zip(times.iter_mut()) {
+        for (i, (m, _)) in models.iter().enumerate() {
             let inputs = inference_inputs(s, &m.arch.training_mix(), &cfg.camera, &dev)?;
-            t.push(ms(|| Ok(m.detect(&[inputs])?))?);
+            for (p, &k) in paths.iter().enumerate() {
+                set_kernels(k);
+                times[p][i].push(ms(|| Ok(m.detect(std::slice::from_ref(&inputs))?))?);
+            }
         }
     }
+    set_kernels(args.kernels);
+    // The last path measured is the reported one (fast with --compare).
     let mut per_arch = serde_json::Map::new();
     let mut medians = std::collections::BTreeMap::new();
-    for ((m, _), t) in models.iter().zip(times) {
+    for ((m, _), t) in models.iter().zip(times.last().cloned().unwrap_or_default()) {
         medians.insert(m.arch.name(), median(&t));
         per_arch.insert(m.arch.name().into(), summary(t));
     }
+    let compare = args.compare.then(|| {
+        let candle: serde_json::Map<String, Value> = models
+            .iter()
+            .zip(&times[0])
+            .map(|((m, _), t)| {
+                let c = median(t);
+                (
+                    m.arch.name().to_string(),
+                    json!({"candle_p50_ms": c, "fast_p50_ms": medians[m.arch.name()], "candle_over_fast": c / medians[m.arch.name()]}),
+                )
+            })
+            .collect();
+        Value::Object(candle)
+    });
     Ok(json!({
         "profile": cfg.profile,
         "threads": super::train::rayon_threads(),
@@ -148,7 +180,9 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
             "naive_full_cross_attention_ms": summary(naive_ms.clone()),
             "naive_over_rg_attn": median(&naive_ms) / median(&rg_ms),
         },
+        "kernels": if args.compare { "fast".to_string() } else { format!("{:?}", args.kernels).to_lowercase() },
         "frame_latency_ms": per_arch,
         "prgaf_over_ptp": medians["prgaf"] / medians["ptp"],
+        "kernels_compared": compare,
     }))
 }

@@ -29,12 +29,21 @@ pub struct DetectorBenchArgs {
     /// Trained weights (default: freshly initialised; cost does not depend on the values).
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// The detector's convolutions: candle's conv2d or im2col + gemm.
+    #[arg(long, value_enum, default_value = "fast")]
+    pub kernels: perception::fast_conv::Kernels,
+    /// Also measure the other kernel path, interleaved, for forward, detect
+    /// and the training step, and print candle / fast.
+    #[arg(long)]
+    pub compare: bool,
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
 /// Runs the detector benchmark on `frames` frames of `scenario`.
 pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
+    use perception::fast_conv::{Kernels, set_kernels};
+    set_kernels(args.kernels);
     let (scenario, frames, weights) = (args.scenario.as_path(), args.frames, args.weights.as_deref());
     let sc = sim::scenario::load(scenario, &[])?;
     let det = match weights {
@@ -77,15 +86,48 @@ pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
         .map(|s| perception::eval::train_gt(&s.agents[s.ego()], &det.cfg.grid))
         .collect();
     let mut steps = Vec::new();
-    for k in 0..3.min(samples.len()) {
+    let step = |k: usize| -> Result<f64> {
         let batch: Vec<&[[f32; 4]]> = (0..4).map(|i| clouds[(k + i) % clouds.len()]).collect();
         let gt: Vec<_> = (0..4).map(|i| gts[(k + i) % gts.len()].clone()).collect();
-        let (t, _) = time(|| {
+        Ok(time(|| {
             let (loss, _) = tdet.loss(&batch, &gt)?;
             Ok(loss.backward()?)
-        })?;
-        steps.push(t);
+        })?
+        .0)
+    };
+    for k in 0..3.min(samples.len()) {
+        steps.push(step(k)?);
     }
+    // --compare: candle's and our convolutions interleaved, frame by frame.
+    let compared = if args.compare {
+        let (mut fc, mut ff, mut dc, mut df, mut sc_, mut sf) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        for (k, c) in clouds.iter().enumerate() {
+            for (kern, f, d) in [(Kernels::Candle, &mut fc, &mut dc), (Kernels::Fast, &mut ff, &mut df)] {
+                set_kernels(kern);
+                f.push(time(|| Ok(det.forward(&[c], false)?))?.0);
+                d.push(time(|| Ok(det.detect(&[c])?))?.0);
+            }
+            if k < 3 {
+                set_kernels(Kernels::Candle);
+                sc_.push(step(k)?);
+                set_kernels(Kernels::Fast);
+                sf.push(step(k)?);
+            }
+        }
+        set_kernels(args.kernels);
+        let m = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        Some(json!({
+            "forward_p50_ms": {"candle": m(&fc), "fast": m(&ff), "candle_over_fast": m(&fc) / m(&ff)},
+            "detect_p50_ms": {"candle": m(&dc), "fast": m(&df), "candle_over_fast": m(&dc) / m(&df)},
+            "train_step_b4_p50_ms": {"candle": m(&sc_), "fast": m(&sf), "candle_over_fast": m(&sc_) / m(&sf)},
+        }))
+    } else {
+        None
+    };
     // Upsampling by 4 of [4, 128, 16, 32] to 32 channels: ours vs conv_transpose2d.
     let dev = Device::Cpu;
     let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 128, 16, 32), &dev)?)?;
@@ -122,6 +164,8 @@ pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
         "train_steps_per_s_b4": 1e3 / med(&steps),
         "upsample_x4_fwd_bwd_ms": {"matmul_pixel_shuffle": summary(ours.clone()), "candle_conv_transpose2d": summary(theirs.clone()),
             "speedup": med(&theirs) / med(&ours)},
+        "kernels": format!("{:?}", args.kernels).to_lowercase(),
+        "kernels_compared": compared,
     }))
 }
 
