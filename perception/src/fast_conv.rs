@@ -40,6 +40,16 @@ pub fn set_kernels(k: Kernels) {
     );
 }
 
+impl Kernels {
+    /// The name `--kernels` takes and reports print.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Candle => "candle",
+            Kernels::Fast => "fast",
+        }
+    }
+}
+
 /// The convolution path in use (default [`Kernels::Fast`]).
 pub fn kernels() -> Kernels {
     match KERNELS.load(Ordering::Relaxed) {

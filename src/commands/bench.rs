@@ -30,6 +30,24 @@ fn unix_ns() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
+/// The middle value (upper middle for an even count) of timings; NaN when there are none.
+pub(crate) fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// How the models' convolutions are measured: one path, or both interleaved.
+#[derive(Debug, Clone, clap::Args)]
+pub struct KernelChoice {
+    /// The models' convolutions: candle's conv2d or im2col + gemm.
+    #[arg(long, value_enum, default_value = "fast")]
+    pub kernels: perception::fast_conv::Kernels,
+    /// Measure both kernel paths, interleaved in the same run, and print candle / fast.
+    #[arg(long)]
+    pub compare: bool,
+}
+
 pub(crate) fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;

@@ -6,6 +6,7 @@
 //! prgaf / ptp ratio. Weights are freshly initialised: cost does not depend
 //! on their values.
 
+use super::bench::median;
 use super::bench_detector::summary;
 use anyhow::Result;
 use candle_core::{D, DType, Device, Module, Tensor};
@@ -26,12 +27,6 @@ fn ms<T>(f: impl FnOnce() -> Result<T>) -> Result<f64> {
     Ok(t.elapsed().as_secs_f64() * 1e3)
 }
 
-fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 /// Arguments of `v2x bench archs`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ArchsBenchArgs {
@@ -39,12 +34,8 @@ pub struct ArchsBenchArgs {
     pub scenario: PathBuf,
     #[arg(long, default_value_t = 7)]
     pub reps: usize,
-    /// The models' convolutions: candle's conv2d or im2col + gemm.
-    #[arg(long, value_enum, default_value = "fast")]
-    pub kernels: perception::fast_conv::Kernels,
-    /// Measure both kernel paths, interleaved per frame, and print candle / fast per arch.
-    #[arg(long)]
-    pub compare: bool,
+    #[command(flatten)]
+    pub kernels: super::bench::KernelChoice,
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -133,10 +124,10 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
     // frame, so load from other processes spreads over all of them alike
     // and the ratios stay meaningful.
     use perception::fast_conv::{Kernels, set_kernels};
-    let paths: Vec<Kernels> = if args.compare {
+    let paths: Vec<Kernels> = if args.kernels.compare {
         vec![Kernels::Candle, Kernels::Fast]
     } else {
-        vec![args.kernels]
+        vec![args.kernels.kernels]
     };
     let mut times: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); models.len()]; paths.len()];
     for s in &samples {
@@ -148,7 +139,7 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
             }
         }
     }
-    set_kernels(args.kernels);
+    set_kernels(args.kernels.kernels);
     // The last path measured is the reported one (fast with --compare).
     let mut per_arch = serde_json::Map::new();
     let mut medians = std::collections::BTreeMap::new();
@@ -156,7 +147,7 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
         medians.insert(m.arch.name(), median(&t));
         per_arch.insert(m.arch.name().into(), summary(t));
     }
-    let compare = args.compare.then(|| {
+    let compare = args.kernels.compare.then(|| {
         let candle: serde_json::Map<String, Value> = models
             .iter()
             .zip(&times[0])
@@ -180,7 +171,7 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
             "naive_full_cross_attention_ms": summary(naive_ms.clone()),
             "naive_over_rg_attn": median(&naive_ms) / median(&rg_ms),
         },
-        "kernels": if args.compare { "fast".to_string() } else { format!("{:?}", args.kernels).to_lowercase() },
+        "kernels": if args.kernels.compare { Kernels::Fast } else { args.kernels.kernels }.name(),
         "frame_latency_ms": per_arch,
         "prgaf_over_ptp": medians["prgaf"] / medians["ptp"],
         "kernels_compared": compare,

@@ -29,13 +29,9 @@ pub struct DetectorBenchArgs {
     /// Trained weights (default: freshly initialised; cost does not depend on the values).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// The detector's convolutions: candle's conv2d or im2col + gemm.
-    #[arg(long, value_enum, default_value = "fast")]
-    pub kernels: perception::fast_conv::Kernels,
-    /// Also measure the other kernel path, interleaved, for forward, detect
-    /// and the training step, and print candle / fast.
-    #[arg(long)]
-    pub compare: bool,
+    /// With --compare: forward, detect and the training step on both paths.
+    #[command(flatten)]
+    pub kernels: super::bench::KernelChoice,
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -43,7 +39,7 @@ pub struct DetectorBenchArgs {
 /// Runs the detector benchmark on `frames` frames of `scenario`.
 pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
     use perception::fast_conv::{Kernels, set_kernels};
-    set_kernels(args.kernels);
+    set_kernels(args.kernels.kernels);
     let (scenario, frames, weights) = (args.scenario.as_path(), args.frames, args.weights.as_deref());
     let sc = sim::scenario::load(scenario, &[])?;
     let det = match weights {
@@ -99,7 +95,7 @@ pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
         steps.push(step(k)?);
     }
     // --compare: candle's and our convolutions interleaved, frame by frame.
-    let compared = if args.compare {
+    let compared = if args.kernels.compare {
         let (mut fc, mut ff, mut dc, mut df, mut sc_, mut sf) = (vec![], vec![], vec![], vec![], vec![], vec![]);
         for (k, c) in clouds.iter().enumerate() {
             for (kern, f, d) in [(Kernels::Candle, &mut fc, &mut dc), (Kernels::Fast, &mut ff, &mut df)] {
@@ -114,12 +110,8 @@ pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
                 sf.push(step(k)?);
             }
         }
-        set_kernels(args.kernels);
-        let m = |v: &[f64]| {
-            let mut v = v.to_vec();
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
+        set_kernels(args.kernels.kernels);
+        let m = super::bench::median;
         Some(json!({
             "forward_p50_ms": {"candle": m(&fc), "fast": m(&ff), "candle_over_fast": m(&fc) / m(&ff)},
             "detect_p50_ms": {"candle": m(&dc), "fast": m(&df), "candle_over_fast": m(&dc) / m(&df)},
@@ -147,11 +139,7 @@ pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
         ours.push(time(|| Ok(up.upsample(x.as_tensor())?.sqr()?.sum_all()?.backward()?))?.0);
         theirs.push(time(|| Ok(ct.forward(x.as_tensor())?.sqr()?.sum_all()?.backward()?))?.0);
     }
-    let med = |v: &[f64]| {
-        let mut v = v.to_vec();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
+    let med = super::bench::median;
     Ok(json!({
         "profile": det.cfg.profile,
         "frames": clouds.len(),
@@ -164,7 +152,7 @@ pub fn detector(args: &DetectorBenchArgs) -> Result<Value> {
         "train_steps_per_s_b4": 1e3 / med(&steps),
         "upsample_x4_fwd_bwd_ms": {"matmul_pixel_shuffle": summary(ours.clone()), "candle_conv_transpose2d": summary(theirs.clone()),
             "speedup": med(&theirs) / med(&ours)},
-        "kernels": format!("{:?}", args.kernels).to_lowercase(),
+        "kernels": args.kernels.kernels.name(),
         "kernels_compared": compared,
     }))
 }

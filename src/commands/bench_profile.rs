@@ -11,6 +11,7 @@
 //!
 //! Weights are freshly initialised: the cost does not depend on their values.
 
+use super::bench::median;
 use anyhow::{Result, bail};
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -67,11 +68,6 @@ pub struct KernelsBenchArgs {
     pub out: Option<PathBuf>,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 /// Milliseconds `f` takes, median over `reps` calls after one warm-up.
 fn time_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     f()?;
@@ -81,7 +77,7 @@ fn time_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
         f()?;
         t.push(s.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(median(t))
+    Ok(median(&t))
 }
 
 /// The step to repeat.
@@ -185,11 +181,11 @@ pub fn profile(args: &ProfileBenchArgs) -> Result<Value> {
     Ok(json!({
         "arch": args.arch.name(),
         "mode": format!("{:?}", args.mode).to_lowercase(),
-        "kernels": format!("{:?}", args.kernels).to_lowercase(),
+        "kernels": args.kernels.name(),
         "profile": cfg.profile,
         "agents": samples[0].agents.len(),
         "steps": n,
-        "p50_ms": median(times),
+        "p50_ms": median(&times),
     }))
 }
 

@@ -115,7 +115,8 @@ pub fn summary(o: &RunOutcome) -> String {
         if *link == ego {
             continue;
         }
-        let lat = &r.latency_ms.per_link[link];
+        // Both maps come from the ledger's per-link summary, so they share keys.
+        let lat = r.latency_ms.per_link.get(link).copied().unwrap_or_default();
         let _ = writeln!(
             s,
             "link {:<9} {} delivered, {} late, {} lost, {} dropped, {} rejected; latency p50 {:.1} ms, p95 {:.1} ms",
