@@ -1,8 +1,190 @@
 //! Realtime runs: wall-clock ticking, the emulator holding messages until
-//! their arrival time, and the communication stress test.
+//! their arrival time, stages that skip frames while busy, streaming AP,
+//! and the communication stress test.
 
 mod common;
-use common::{json, run_dair, stderr, v2x};
+use common::{DAIR, json, run_dair, stderr, v2x};
+use serde_json::Value;
+use std::path::Path;
+
+/// A 12-frame realtime run of dair_like with the single-agent detector
+/// (fast here) and the given extra compute delays; returns (report, frames).
+fn slow_run(out: &Path, agent_delay_ms: u32, fusion_delay_ms: u32) -> (Value, Vec<Value>) {
+    let agent = format!("compute.agent_delay_ms={agent_delay_ms}");
+    let fusion = format!("compute.fusion_delay_ms={fusion_delay_ms}");
+    let o = v2x(&[
+        "run",
+        DAIR,
+        "--time",
+        "realtime",
+        "--set",
+        "world.frames=12",
+        "--set",
+        "model.detector=single_lidar",
+        "--set",
+        "model.fallback=none",
+        "--set",
+        &agent,
+        "--set",
+        &fusion,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let frames = json(&out.join("frames.json")).as_array().unwrap().clone();
+    (json(&out.join("report.json")), frames)
+}
+
+/// Frames detected on, in order.
+fn detected(frames: &[Value]) -> Vec<u64> {
+    frames
+        .iter()
+        .filter(|f| f["skipped"].is_null())
+        .map(|f| f["frame"].as_u64().unwrap())
+        .collect()
+}
+
+/// The streaming sources recomputed from frames.json: for each frame, the
+/// newest detected frame no later than it whose output was ready by its due
+/// time (capture + the 100 ms deadline).
+fn expected_sources(frames: &[Value]) -> Vec<Option<u64>> {
+    let ready: Vec<(u64, u64)> = frames
+        .iter()
+        .filter(|f| f["skipped"].is_null())
+        .map(|f| (f["frame"].as_u64().unwrap(), f["finished_us"].as_u64().unwrap()))
+        .collect();
+    (0..frames.len() as u64)
+        .map(|f| {
+            let due = f * 100_000 + 100_000;
+            ready
+                .iter()
+                .filter(|&&(g, t)| g <= f && t <= due)
+                .map(|&(g, _)| g)
+                .max()
+        })
+        .collect()
+}
+
+#[test]
+fn a_slow_agent_skips_frames_and_every_frame_keeps_one_fate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (r, frames) = slow_run(&tmp.path().join("rt"), 250, 0);
+    // Each frame takes an agent over 250 ms: two more frames come due meanwhile,
+    // so at most every other frame is produced (but the last, 11: no newer
+    // frame comes due after it).
+    let outcomes = json(&tmp.path().join("rt/outcomes.json"));
+    let outcomes = outcomes.as_array().unwrap();
+    assert_eq!(r["ledger"]["total"], 24, "one fate per (sender, frame)");
+    for sender in [0, 1] {
+        let mine: Vec<&Value> = outcomes.iter().filter(|o| o["sender"] == sender).collect();
+        let mut fates: Vec<u64> = mine.iter().map(|o| o["frame"].as_u64().unwrap()).collect();
+        fates.sort_unstable();
+        assert_eq!(fates, (0..12).collect::<Vec<_>>(), "sender {sender}");
+        let produced: Vec<u64> = mine
+            .iter()
+            .filter(|o| o["fate"] != "skipped")
+            .map(|o| o["frame"].as_u64().unwrap())
+            .collect();
+        assert_eq!(produced[0], 0, "frame 0 finds the agent free");
+        assert!(
+            produced.windows(2).all(|w| w[1] - w[0] >= 2 || w[1] == 11),
+            "sender {sender} produced {produced:?}"
+        );
+        for o in mine.iter().filter(|o| o["fate"] == "skipped") {
+            assert_eq!(o["reason"], "compute busy");
+            assert_eq!(o["bytes_on_air"], 0);
+        }
+        let skipped = mine.len() - produced.len();
+        assert!(skipped >= 5, "sender {sender} skipped {skipped} of 12");
+    }
+    let vehicle_skipped = r["ledger"]["per_link"]["vehicle"]["skipped"].as_u64().unwrap();
+    assert_eq!(r["compute"]["agents"]["vehicle"]["skipped"], vehicle_skipped);
+    let limiting = &r["compute"]["limiting_stage"];
+    assert!(limiting["stage"].as_str().unwrap().starts_with("agent "), "{limiting}");
+    assert!(limiting["p50_ms"].as_f64().unwrap() >= 250.0, "{limiting}");
+    assert_eq!(limiting["limits_frame_rate"], true);
+    // The server detects only on frames with the ego's own data (and, when
+    // two such complete at once, as at the end, on the newer).
+    let own: Vec<u64> = outcomes
+        .iter()
+        .filter(|o| o["sender"] == 0 && o["fate"] == "delivered")
+        .map(|o| o["frame"].as_u64().unwrap())
+        .collect();
+    for f in &frames {
+        let has_own = own.contains(&f["frame"].as_u64().unwrap());
+        match (has_own, f["skipped"].as_str()) {
+            (true, None) | (true, Some("compute busy")) | (false, Some("no data of the ego's own")) => {}
+            other => panic!("{other:?}: {f}"),
+        }
+    }
+    let done = detected(&frames);
+    // Streaming AP: frames 0 and 1 are due (at 100 and 200 ms) before the
+    // first output can be ready (over 250 ms); each frame is scored with the
+    // newest output ready when it was due.
+    let st = &r["detection"]["streaming"];
+    let sources: Vec<Option<u64>> = st["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["source"].as_u64())
+        .collect();
+    assert_eq!(sources, expected_sources(&frames));
+    assert_eq!(sources[..2], [None, None]);
+    let none = sources.iter().filter(|s| s.is_none()).count();
+    assert_eq!(st["frames_without_output"], none);
+    assert_eq!(st["ap"]["frames"], 12);
+    assert!(done.len() >= 4, "{done:?}");
+    assert_eq!(r["detection"]["ap"]["frames"], done.len());
+    assert_eq!(r["detection"]["frames_detected"], done.len());
+}
+
+#[test]
+fn a_slow_fusion_server_detects_on_the_newest_complete_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (r, frames) = slow_run(&tmp.path().join("rt"), 0, 250);
+    assert_eq!(frames.len(), 12);
+    let done = detected(&frames);
+    assert_eq!(done[0], 0);
+    // As with a slow agent: at most every other frame, but the last.
+    assert!(
+        done.windows(2).all(|w| w[1] - w[0] >= 2 || w[1] == 11),
+        "detected {done:?}"
+    );
+    let busy: Vec<&Value> = frames.iter().filter(|f| !f["skipped"].is_null()).collect();
+    assert!(busy.len() >= 5, "{} frames skipped", busy.len());
+    for f in &busy {
+        assert_eq!(f["skipped"], "compute busy");
+        assert!(f["compute_us"].is_null() && f["finished_us"].is_null());
+        // The frame's messages still have their fates: the agents were not busy.
+        assert!(
+            f["senders"].as_array().unwrap().iter().all(|s| !s["fate"].is_null()),
+            "{f}"
+        );
+    }
+    for f in frames.iter().filter(|f| f["skipped"].is_null()) {
+        assert!(f["compute_us"].as_u64().unwrap() >= 250_000, "{f}");
+    }
+    assert_eq!(r["ledger"]["skipped"], 0, "no agent skipped");
+    assert_eq!(r["compute"]["fusion"]["skipped"], busy.len());
+    let limiting = &r["compute"]["limiting_stage"];
+    assert_eq!(limiting["stage"], "fusion");
+    assert_eq!(limiting["limits_frame_rate"], true);
+    let st = &r["detection"]["streaming"];
+    let sources: Vec<Option<u64>> = st["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["source"].as_u64())
+        .collect();
+    assert_eq!(sources, expected_sources(&frames));
+    assert_eq!(sources[..2], [None, None], "no output is ready before 250 ms");
+    // Every scored output is at least 100 ms old: none is ready by its own frame's due time.
+    for f in st["frames"].as_array().unwrap() {
+        if let Some(age) = f["age_ms"].as_f64() {
+            assert!(age >= 100.0, "{f}");
+        }
+    }
+}
 
 #[test]
 fn realtime_run_delivers_with_link_latency_on_the_clock() {
@@ -81,7 +263,7 @@ fn stress_eight_replaying_agents_through_a_limited_medium() {
     let r = json(&out.join("report.json"));
     let l = &r["ledger"];
     assert_eq!(l["total"], 8 * 100, "every message accounted");
-    let sum: u64 = ["delivered", "late", "lost", "dropped", "rejected"]
+    let sum: u64 = ["delivered", "late", "lost", "dropped", "rejected", "skipped"]
         .iter()
         .map(|k| l[k].as_u64().unwrap())
         .sum();

@@ -1,11 +1,13 @@
 //! The `v2x-agent` process's logic: regenerates its own sensor data for each
 //! frame from (scenario, agent, frame) with `sim`, runs the model stage
 //! (`encoder`), builds the payload (`payload`, `bev_raster`), sizes it
-//! (`sizing`) and records or replays it (`recording`). The process loop
+//! (`sizing`) and records or replays it (`recording`); `pacing` picks the
+//! frame to work on (the newest due; older ones are skipped when busy). The process loop
 //! (`src/processes/agent.rs` of the root package) only moves the bytes.
 
 pub mod bev_raster;
 pub mod encoder;
+pub mod pacing;
 pub mod payload;
 pub mod recording;
 pub mod sizing;

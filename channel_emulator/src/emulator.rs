@@ -248,6 +248,29 @@ impl Emulator {
         });
     }
 
+    /// Realtime: `sender` skipped frame `frame` (it was busy with an earlier
+    /// one): the frame gets the fate "skipped", reason "compute busy", unless
+    /// it has a fate coming already.
+    pub fn sender_skipped(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64) {
+        if !self.claimed.insert((sender, frame)) {
+            return;
+        }
+        let seq = self.next_rejected_seq;
+        self.next_rejected_seq += 1;
+        self.immediate.push(Output {
+            outcome: Outcome::unsent(
+                seq,
+                sender,
+                frame,
+                Fate::Skipped,
+                crate::fate::COMPUTE_BUSY,
+                capture_time_us,
+                now_us.ceil() as u64,
+            ),
+            message: None,
+        });
+    }
+
     /// Realtime: takes a message unless its (sender, frame) already has a
     /// fate coming (a duplicate, or its sender was declared down first).
     /// Returns whether it was taken.
@@ -485,6 +508,27 @@ mod tests {
         for f in &fates[1..] {
             assert_eq!((&f.1, f.2.as_deref()), (&Fate::Lost, Some("sender down")));
         }
+    }
+
+    #[test]
+    fn a_skipped_frame_gets_one_skipped_fate_and_a_later_message_for_it_none() {
+        let s = scenario(&[]);
+        let mut e = emulator(&s);
+        e.sender_skipped(1, 4, 400_000, 650_000.0);
+        e.sender_skipped(1, 4, 400_000, 660_000.0);
+        let m = bev_message(5, 1, 4);
+        assert!(!e.offer(670_000.0, &m.header, m.payload, 2), "frame 4 has its fate");
+        e.drain();
+        let o = e.poll().expect("one fate").outcome;
+        assert_eq!(
+            (o.sender, o.frame, &o.fate, o.reason.as_deref()),
+            (1, 4, &Fate::Skipped, Some("compute busy"))
+        );
+        assert_eq!(
+            (o.capture_time_us, o.submit_time_us, o.bytes_on_air),
+            (400_000, 650_000, 0)
+        );
+        assert!(e.poll().is_none(), "a second skip of the same frame is ignored");
     }
 
     #[test]

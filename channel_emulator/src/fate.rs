@@ -7,6 +7,9 @@ use wire::{DType, Header, Message, TensorSpec};
 /// The tensor of a fate-topic message that holds the outcome (JSON bytes).
 pub const OUTCOME_TENSOR: &str = "outcome";
 
+/// Why a frame was skipped: its stage was busy with an earlier one.
+pub const COMPUTE_BUSY: &str = "compute busy";
+
 /// The one fate every (sender, frame) message gets.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -21,11 +24,22 @@ pub enum Fate {
     Dropped,
     /// Corrupt or unauthenticated: failed validation or decoding.
     Rejected,
+    /// Never produced: in realtime the sender was still busy with an earlier
+    /// frame when this one was due and went on with a newer one (reason
+    /// "compute busy").
+    Skipped,
 }
 
 impl Fate {
     /// Every fate, in report order.
-    pub const ALL: [Fate; 5] = [Fate::Delivered, Fate::Late, Fate::Lost, Fate::Dropped, Fate::Rejected];
+    pub const ALL: [Fate; 6] = [
+        Fate::Delivered,
+        Fate::Late,
+        Fate::Lost,
+        Fate::Dropped,
+        Fate::Rejected,
+        Fate::Skipped,
+    ];
 
     pub fn name(&self) -> &'static str {
         match self {
@@ -34,6 +48,7 @@ impl Fate {
             Fate::Lost => "lost",
             Fate::Dropped => "dropped",
             Fate::Rejected => "rejected",
+            Fate::Skipped => "skipped",
         }
     }
 

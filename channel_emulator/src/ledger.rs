@@ -23,6 +23,9 @@ pub struct FateCounts {
     pub lost: u64,
     pub dropped: u64,
     pub rejected: u64,
+    /// Frames a busy sender never produced (realtime).
+    #[serde(default)]
+    pub skipped: u64,
 }
 
 impl FateCounts {
@@ -33,13 +36,19 @@ impl FateCounts {
             Fate::Lost => self.lost += 1,
             Fate::Dropped => self.dropped += 1,
             Fate::Rejected => self.rejected += 1,
+            Fate::Skipped => self.skipped += 1,
         }
     }
 
     /// All fates together.
     pub fn total(&self) -> u64 {
-        self.delivered + self.late + self.lost + self.dropped + self.rejected
+        self.delivered + self.late + self.lost + self.dropped + self.rejected + self.skipped
     }
+}
+
+/// The nearest-rank percentile `p` (0..=1) of ascending, non-empty `sorted`.
+pub fn nearest_rank(sorted: &[u64], p: f64) -> u64 {
+    sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
 }
 
 /// Latency statistics of arrived (delivered or late) messages, milliseconds.
@@ -135,8 +144,7 @@ impl Ledger {
             }
             lat.sort_unstable();
             if !lat.is_empty() {
-                // Nearest-rank percentiles.
-                let pct = |p: f64| lat[((p * lat.len() as f64).ceil() as usize).clamp(1, lat.len()) - 1] as f64 / 1e3;
+                let pct = |p: f64| nearest_rank(&lat, p) as f64 / 1e3;
                 s.latency = LatencyStats {
                     count: lat.len() as u64,
                     p50_ms: pct(0.50),
@@ -211,7 +219,8 @@ mod tests {
                 late: 1,
                 lost: 1,
                 dropped: 1,
-                rejected: 0
+                rejected: 0,
+                skipped: 0
             }
         );
         // Car latencies 1..=10 ms: p50 = 5 ms, p95 = 10 ms.

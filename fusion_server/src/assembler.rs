@@ -1,9 +1,12 @@
 //! The frame assembler, sans-IO: fates and time in, complete frames out.
 //!
 //! Frame f is complete when every live sender has a fate for it, or once its
-//! deadline (capture time + deadline) has passed: a message still travelling
-//! then is not waited for (it will be late and may serve a later frame as
-//! stale data). A sender declared down gets a "lost" fate, reason
+//! deadline (capture time + deadline) has passed and the ego's own message
+//! has its fate: a partner's message still travelling then is not waited
+//! for (it will be late and may serve a later frame as stale data), but the
+//! ego's own data is (a car fuses once its own sensors are processed; in
+//! realtime that can take longer than the deadline). At the end of a run
+//! (`now_us = u64::MAX`) every frame completes. A sender declared down gets a "lost" fate, reason
 //! "sender down", for every frame from then on, so its absence never stalls
 //! assembly. Frames complete in order.
 
@@ -30,6 +33,7 @@ struct Slot {
 #[derive(Debug, Clone)]
 pub struct FrameAssembler {
     senders: usize,
+    ego: usize,
     frames: u64,
     deadline_us: u64,
     frame_period_us: f64,
@@ -39,9 +43,11 @@ pub struct FrameAssembler {
 }
 
 impl FrameAssembler {
-    pub fn new(senders: usize, frames: u64, frame_period_us: f64, deadline_us: u64) -> FrameAssembler {
+    /// Sender `ego` is the ego agent (its own data is waited for).
+    pub fn new(senders: usize, ego: usize, frames: u64, frame_period_us: f64, deadline_us: u64) -> FrameAssembler {
         FrameAssembler {
             senders,
+            ego,
             frames,
             deadline_us,
             frame_period_us,
@@ -90,7 +96,8 @@ impl FrameAssembler {
         let deadline = self.deadline_us;
         let slot = self.slot(f).clone();
         let all = slot.fates.iter().all(|x| x.is_some());
-        let expired = now_us >= slot.capture_time_us + deadline;
+        let own = slot.fates.get(self.ego).is_none_or(|x| x.is_some());
+        let expired = now_us >= slot.capture_time_us + deadline && (own || now_us == u64::MAX);
         if !(all || expired) {
             return None;
         }
@@ -101,6 +108,11 @@ impl FrameAssembler {
             fates: slot.fates,
             by_deadline: !all,
         })
+    }
+
+    /// The ego's sender index.
+    pub fn ego(&self) -> usize {
+        self.ego
     }
 
     /// Frames assembled so far.
@@ -135,7 +147,7 @@ mod tests {
 
     #[test]
     fn frames_complete_in_order_on_all_fates_or_deadline() {
-        let mut a = FrameAssembler::new(2, 3, 100_000.0, 100_000);
+        let mut a = FrameAssembler::new(2, 0, 3, 100_000.0, 100_000);
         a.on_outcome(&o(0, 1, Fate::Delivered));
         a.on_outcome(&o(1, 1, Fate::Lost));
         assert_eq!(
@@ -154,8 +166,26 @@ mod tests {
     }
 
     #[test]
+    fn the_deadline_waits_for_the_egos_own_data_until_the_run_ends() {
+        let mut a = FrameAssembler::new(2, 0, 2, 100_000.0, 100_000);
+        a.on_outcome(&o(1, 0, Fate::Delivered));
+        assert_eq!(
+            a.poll_complete(250_000),
+            None,
+            "the ego's frame 0 is still being computed"
+        );
+        a.on_outcome(&o(0, 0, Fate::Delivered));
+        let f0 = a.poll_complete(260_000).unwrap();
+        assert_eq!((f0.frame, f0.by_deadline), (0, false));
+        // Frame 1 never gets the ego's data: it completes when the run ends.
+        assert_eq!(a.poll_complete(1_000_000), None);
+        let f1 = a.poll_complete(u64::MAX).unwrap();
+        assert_eq!((f1.frame, f1.by_deadline, f1.fates), (1, true, vec![None, None]));
+    }
+
+    #[test]
     fn a_dead_sender_never_stalls_assembly() {
-        let mut a = FrameAssembler::new(2, 4, 100_000.0, 1_000_000);
+        let mut a = FrameAssembler::new(2, 0, 4, 100_000.0, 1_000_000);
         a.on_outcome(&o(0, 0, Fate::Delivered));
         a.on_outcome(&o(1, 0, Fate::Delivered));
         assert_eq!(a.poll_complete(0).unwrap().frame, 0);

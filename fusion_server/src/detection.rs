@@ -16,8 +16,9 @@
 //! (counted in [`FrameDetector::fallback_frames`]).
 
 use crate::received::{FeatureMap, Received};
+use crate::report::{DetectionReport, FrameRecord};
+use crate::streaming::{DueFrame, ReadyOutput, StreamingReport};
 use candle_core::{Device, Tensor};
-use perception::ap::Evaluation;
 use perception::boxes::Detection;
 use perception::coop_input::{AgentInput, CameraInput};
 use perception::eval::{FrameDetections, eval_gt, score};
@@ -25,6 +26,7 @@ use perception::sample::{AgentSample, Sample, capture_sample};
 use perception::zoo::Model;
 use sim::capture::Simulator;
 use sim::scenario::{DetectorArch, Scenario};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 /// Why detection could not start or run.
@@ -52,20 +54,38 @@ pub enum DetectionError {
     Perception(#[from] perception::error::PerceptionError),
 }
 
-/// The server-side detector and its scores so far.
+/// One frame's output: the detections and, when measured, the ego alone's.
+#[derive(Debug, Clone)]
+struct Detected {
+    frame: u64,
+    detections: Vec<Detection>,
+    alone: Option<Vec<Detection>>,
+}
+
+/// A frame's ground truth as the detector is scored on it, and the ego's
+/// pose then (both computed from the scenario, never from what travelled).
+#[derive(Debug, Clone)]
+pub struct FrameTruth {
+    pub gt: Vec<perception::boxes::Box3>,
+    pub ego_to_world: nalgebra::Isometry3<f64>,
+}
+
+/// The server-side detector and its outputs so far.
 pub struct FrameDetector {
     arch: DetectorArch,
     model: Model,
     /// Stands in for a cooperative model when no partner arrived.
     fallback: Option<perception::detector::LidarDetector>,
     fallback_frames: usize,
-    /// With a fallback: the single-agent weights on the ego's own points on
-    /// every frame, so a run reports the ego-alone AP on the same frames.
-    ego_alone: Vec<FrameDetections>,
+    /// With a fallback: also run the single-agent weights on the ego's own
+    /// points on every frame, so a run reports the ego-alone AP on the same
+    /// frames (off in realtime, where it would take the server's time).
+    measure_ego_alone: bool,
     sim: Simulator,
+    seed: u64,
     ego: usize,
     names: Vec<String>,
-    frames: Vec<FrameDetections>,
+    outputs: Vec<Detected>,
 }
 
 fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
@@ -112,14 +132,22 @@ impl FrameDetector {
         Ok(Some(FrameDetector {
             arch: scenario.model.detector,
             model,
+            measure_ego_alone: fallback.is_some(),
             fallback,
             fallback_frames: 0,
-            ego_alone: Vec::new(),
             sim: Simulator::new(scenario),
+            seed: scenario.world.seed,
             ego: scenario.ego_index(),
             names: scenario.agents.iter().map(|a| a.name.clone()).collect(),
-            frames: Vec::new(),
+            outputs: Vec::new(),
         }))
+    }
+
+    /// Stops measuring the ego alone on every frame (a realtime server
+    /// spends its time on the scenario's detector only); the fallback still
+    /// stands in where no partner arrived.
+    pub fn skip_ego_alone(&mut self) {
+        self.measure_ego_alone = false;
     }
 
     fn as_agent(&self, r: &Received) -> AgentSample {
@@ -192,11 +220,10 @@ impl FrameDetector {
         })
     }
 
-    /// Detects on frame `frame` from what arrived and records the result.
-    /// Without the ego's own message (ego down) the frame has no detections.
-    pub fn on_frame(&mut self, frame: u64, received: &[Received]) -> Result<&FrameDetections, DetectionError> {
-        let truth = capture_sample(&self.sim, frame, false);
-        let gt = eval_gt(&truth.agents[self.ego], &self.model.cfg().grid);
+    /// Detects on frame `frame` from what arrived and records the output
+    /// (scored against the ground truth at report time). Without the ego's
+    /// own message (ego down) the frame has no detections.
+    pub fn on_frame(&mut self, frame: u64, received: &[Received]) -> Result<(), DetectionError> {
         let ego = received.iter().find(|r| r.sender == self.ego);
         let others = || received.iter().filter(|r| r.sender != self.ego);
         // With a fallback, a frame no partner contributed to runs the single-agent weights.
@@ -206,8 +233,9 @@ impl FrameDetector {
             Model::SingleLidar(_) | Model::Late(_) => true,
         };
         let stand_in = self.fallback.as_ref().filter(|_| !partner_arrived);
-        // The ego alone, on every frame a fallback exists for.
+        // The ego alone: on every frame a fallback exists for while measured, else where it stands in.
         let alone: Option<Vec<Detection>> = match (&self.fallback, ego) {
+            (Some(_), _) if !self.measure_ego_alone && stand_in.is_none() => None,
             (Some(fallback), Some(Received { points: Some(p), .. })) => Some(fallback.detect(&[p])?.remove(0)),
             (Some(_), _) => Some(Vec::new()),
             (None, _) => None,
@@ -226,7 +254,7 @@ impl FrameDetector {
                 let mut agents = vec![self.as_agent(e)];
                 agents.extend(others().filter(|r| r.points.is_some()).map(|r| self.as_agent(r)));
                 let s = Sample {
-                    seed: truth.seed,
+                    seed: self.seed,
                     frame,
                     agents,
                 };
@@ -254,47 +282,96 @@ impl FrameDetector {
                 }
             }
         };
-        if let Some(alone) = alone {
-            self.ego_alone.push(FrameDetections {
-                seed: truth.seed,
-                frame,
-                agent: self.names[self.ego].clone(),
-                detections: alone,
-                gt: gt.clone(),
-            });
-        }
-        self.frames.push(FrameDetections {
-            seed: truth.seed,
+        self.outputs.push(Detected {
             frame,
-            agent: self.names[self.ego].clone(),
             detections,
-            gt,
+            alone: alone.filter(|_| self.measure_ego_alone),
         });
-        Ok(self.frames.last().expect("just pushed"))
-    }
-
-    /// AP over every frame so far.
-    pub fn evaluation(&self) -> Evaluation {
-        score(&self.frames)
-    }
-
-    pub fn frames(&self) -> &[FrameDetections] {
-        &self.frames
+        Ok(())
     }
 
     pub fn arch(&self) -> DetectorArch {
         self.arch
     }
 
-    /// AP of the single-agent fallback on the ego's own points over the same
-    /// frames (`None` without a fallback).
-    pub fn ego_alone(&self) -> Option<Evaluation> {
-        self.fallback.as_ref().map(|_| score(&self.ego_alone))
+    /// The ground truth of frame `frame` and the ego's pose.
+    pub fn truth(&self, frame: u64) -> FrameTruth {
+        let truth = capture_sample(&self.sim, frame, false);
+        let ego = &truth.agents[self.ego];
+        FrameTruth {
+            gt: eval_gt(ego, &self.model.cfg().grid),
+            ego_to_world: perception::coop::agent_to_world(ego),
+        }
     }
 
-    /// The fallback's detections on the ego's own points, every frame so far.
-    pub fn ego_alone_frames(&self) -> &[FrameDetections] {
-        &self.ego_alone
+    /// The detection report of a run whose assembled frames are `assembled`:
+    /// every output scored against its frame's ground truth, the ego alone
+    /// where measured, and with `streaming` (realtime) the streaming AP of
+    /// every assembled frame, each due `deadline_us` after its capture.
+    pub fn report(
+        &self,
+        assembled: &[FrameRecord],
+        deadline_us: u64,
+        streaming: bool,
+        undecodable: Vec<String>,
+    ) -> DetectionReport {
+        let truth: BTreeMap<u64, FrameTruth> = assembled.iter().map(|r| (r.frame, self.truth(r.frame))).collect();
+        let agent = &self.names[self.ego];
+        let scored = |frame: u64, detections: &[Detection]| FrameDetections {
+            seed: self.seed,
+            frame,
+            agent: agent.clone(),
+            detections: detections.to_vec(),
+            gt: truth.get(&frame).map_or_else(|| self.truth(frame).gt, |t| t.gt.clone()),
+        };
+        let frames: Vec<FrameDetections> = self.outputs.iter().map(|o| scored(o.frame, &o.detections)).collect();
+        let ego_alone_frames: Vec<FrameDetections> = self
+            .outputs
+            .iter()
+            .filter_map(|o| Some(scored(o.frame, o.alone.as_ref()?)))
+            .collect();
+        let streaming = streaming.then(|| {
+            let ready: BTreeMap<u64, u64> = assembled
+                .iter()
+                .filter_map(|r| Some((r.frame, r.finished_us?)))
+                .collect();
+            let outputs: Vec<ReadyOutput> = self
+                .outputs
+                .iter()
+                .filter_map(|o| {
+                    Some(ReadyOutput {
+                        frame: o.frame,
+                        ready_us: *ready.get(&o.frame)?,
+                        detections: &o.detections,
+                    })
+                })
+                .collect();
+            let due: Vec<DueFrame> = assembled
+                .iter()
+                .map(|r| {
+                    let t = &truth[&r.frame];
+                    let capture_us = self.sim.scenario().frame_time_us(r.frame);
+                    DueFrame {
+                        frame: r.frame,
+                        capture_us,
+                        due_us: capture_us + deadline_us,
+                        gt: t.gt.clone(),
+                        ego_to_world: t.ego_to_world,
+                    }
+                })
+                .collect();
+            StreamingReport::new(crate::streaming::stream(&due, &outputs, self.seed, agent))
+        });
+        DetectionReport {
+            arch: self.arch,
+            ap: score(&frames),
+            frames,
+            undecodable,
+            fallback_frames: self.fallback_frames,
+            ego_alone: (self.fallback.is_some() && self.measure_ego_alone).then(|| score(&ego_alone_frames)),
+            ego_alone_frames,
+            streaming,
+        }
     }
 
     /// Frames on which the fallback detector stood in (no partner arrived).

@@ -2,11 +2,14 @@
 //! (`server`: fates and messages in, assembled frames out), the detector
 //! the scenario names run on what arrived by each frame's deadline and
 //! scored against ground truth the server computes itself (`detection`,
-//! `received`), and the run's reports as types (`report`). The `v2x-fusion`
+//! `received`), the run's reports as types (`report`), where compute time went
+//! (`compute`) and streaming AP (`streaming`). The `v2x-fusion`
 //! process is a thin loop around [`server::FusionServer`].
 
 pub mod assembler;
+pub mod compute;
 pub mod detection;
 pub mod received;
 pub mod report;
 pub mod server;
+pub mod streaming;

@@ -4,6 +4,8 @@
 //! reads back. Written through `serde_json::Value`, so keys come out sorted
 //! as they always have.
 
+use crate::compute::ComputeBlock;
+use crate::streaming::StreamingReport;
 use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::{FateCounts, LatencyStats, LedgerSummary};
 use perception::ap::Evaluation;
@@ -29,6 +31,17 @@ pub struct FrameRecord {
     pub frame: u64,
     pub by_deadline: bool,
     pub senders: Vec<SenderInFrame>,
+    /// Realtime: why the server did not detect on the frame ("compute
+    /// busy": it went on with a newer complete frame; "no data of the ego's
+    /// own": the ego agent skipped or lost it, so the last output stands).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skipped: Option<String>,
+    /// Realtime: decoding, fusion and detection of the frame, microseconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compute_us: Option<u64>,
+    /// Realtime: when the detection output was ready, microseconds of run time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub finished_us: Option<u64>,
 }
 
 /// The detector's results at the fusion server.
@@ -48,6 +61,9 @@ pub struct DetectionReport {
     /// With a fallback: its detections on the ego's own points, every frame.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ego_alone_frames: Vec<FrameDetections>,
+    /// Realtime: streaming AP over every assembled frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub streaming: Option<StreamingReport>,
 }
 
 /// The fusion server's report block, sent to the orchestrator at `finish`.
@@ -58,6 +74,9 @@ pub struct FusionReport {
     pub frames_assembled: u64,
     pub frames: Vec<FrameRecord>,
     pub outcomes: Vec<Outcome>,
+    /// Decoding, fusion and detection per detected frame, microseconds.
+    #[serde(default)]
+    pub detect_us: Vec<u64>,
 }
 
 /// How a run's frames were clocked.
@@ -136,6 +155,13 @@ pub struct DetectionSummary {
     /// With a fallback: its AP on the ego's own points over the same frames.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ego_alone: Option<Evaluation>,
+    /// Frames the detector ran on (`ap` scores these).
+    #[serde(default)]
+    pub frames_detected: usize,
+    /// Realtime: streaming AP over every assembled frame (`ap` scores only
+    /// the frames detected on, each against its own output).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub streaming: Option<StreamingReport>,
 }
 
 /// An agent that went down during the run.
@@ -170,6 +196,11 @@ pub struct RunReport {
     pub detection: Option<DetectionSummary>,
     pub agents_down: Vec<AgentDown>,
     pub interrupted: bool,
+    /// Realtime: compute time per stage and the stage that limits the frame
+    /// rate. (A virtual-time run writes it to run.json instead: wall-clock
+    /// measurements would make its report irreproducible.)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compute: Option<ComputeBlock>,
     /// The resolved scenario the run used.
     pub scenario: sim::Scenario,
     pub versions: Versions,
@@ -184,6 +215,8 @@ pub struct RunFacts {
     pub agents_down: Vec<AgentDown>,
     pub interrupted: bool,
     pub scenario: sim::Scenario,
+    /// Where the run's compute time went ([`ComputeBlock::of_run`]).
+    pub compute: ComputeBlock,
 }
 
 impl RunReport {
@@ -236,7 +269,10 @@ impl RunReport {
                 undecodable: d.undecodable.clone(),
                 fallback_frames: d.fallback_frames,
                 ego_alone: d.ego_alone.clone(),
+                frames_detected: d.frames.len(),
+                streaming: d.streaming.clone(),
             }),
+            compute: (facts.time_mode == TimeMode::Realtime).then_some(facts.compute),
             agents_down: facts.agents_down,
             interrupted: facts.interrupted,
             scenario: facts.scenario,
@@ -295,6 +331,7 @@ mod tests {
             frames_assembled: 2,
             frames: Vec::new(),
             outcomes: vec![a, b],
+            detect_us: Vec::new(),
         };
         let r = RunReport::new(
             &fusion,
@@ -304,6 +341,7 @@ mod tests {
                 time_mode: TimeMode::Virtual,
                 agents_down: Vec::new(),
                 interrupted: false,
+                compute: ComputeBlock::default(),
                 scenario: sim::scenario::load(
                     &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
                     &[],

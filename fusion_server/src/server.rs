@@ -5,7 +5,7 @@
 
 use crate::assembler::FrameAssembler;
 use crate::detection::{DetectionError, FrameDetector};
-use crate::report::{DetectionReport, FrameRecord, FusionReport, SenderInFrame};
+use crate::report::{FrameRecord, FusionReport, SenderInFrame};
 use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::{DuplicateFate, Ledger};
 use sim::scenario::Scenario;
@@ -57,9 +57,23 @@ pub struct FrameError {
     pub error: Box<DetectionError>,
 }
 
+/// Why a realtime server did not detect on a frame that has no data of the ego's own.
+pub const NO_OWN_DATA: &str = "no data of the ego's own";
+
+/// A realtime server's clock: run time in microseconds (since the run's epoch).
+pub type RunClock = Box<dyn FnMut() -> u64 + Send>;
+
 /// The fusion server of one run: ledger, frame assembler, the messages
 /// waiting for their frame, and the detector.
 pub struct FusionServer {
+    /// Realtime: the clock that stamps each output; with it, the server
+    /// detects only on the newest complete frame (older ones are skipped).
+    clock: Option<RunClock>,
+    /// Added to every detected frame's work (scenario `compute.fusion_delay_ms`).
+    extra_compute: std::time::Duration,
+    deadline_us: u64,
+    /// Decoding, fusion and detection per detected frame, microseconds.
+    detect_us: Vec<u64>,
     ledger: Ledger,
     assembler: FrameAssembler,
     messages: BTreeMap<(usize, u64), Message>,
@@ -79,14 +93,36 @@ impl FusionServer {
         let period_us = 1e6 / scenario.world.frame_rate_hz;
         let deadline_us = channel.links[channel.ego].deadline_us();
         FusionServer {
+            clock: None,
+            extra_compute: std::time::Duration::from_secs_f64(scenario.compute.fusion_delay_ms / 1e3),
+            deadline_us,
+            detect_us: Vec::new(),
             ledger: Ledger::new(),
-            assembler: FrameAssembler::new(names.len(), scenario.world.frames, period_us, deadline_us),
+            assembler: FrameAssembler::new(
+                names.len(),
+                scenario.ego_index(),
+                scenario.world.frames,
+                period_us,
+                deadline_us,
+            ),
             messages: BTreeMap::new(),
             links: 0,
             frames: Vec::new(),
             names,
             detector,
             undecodable: Vec::new(),
+        }
+    }
+
+    /// The realtime server: like a car's computer it never queues frames.
+    /// When it is free it detects on the newest complete frame and records
+    /// the older complete ones as skipped ("compute busy"); `clock` stamps
+    /// when each output is ready, for the streaming AP. It does not measure
+    /// the ego alone (that would take its time).
+    pub fn set_realtime(&mut self, clock: RunClock) {
+        self.clock = Some(clock);
+        if let Some(d) = self.detector.as_mut() {
+            d.skip_ego_alone();
         }
     }
 
@@ -112,49 +148,92 @@ impl FusionServer {
         self.links
     }
 
-    /// Assembles and detects every frame complete at `now_us`.
+    /// Assembles and detects every frame complete at `now_us` (realtime:
+    /// only the newest; the others are skipped).
     pub fn assemble(&mut self, now_us: u64) -> Result<(), FrameError> {
+        let mut complete = Vec::new();
         while let Some(done) = self.assembler.poll_complete(now_us) {
+            complete.push(done);
+        }
+        let ego = self.assembler.ego();
+        let own = |d: &crate::assembler::AssembledFrame| d.fates[ego].as_ref().is_some_and(Fate::arrives);
+        // Realtime: detect on the newest complete frame with the ego's own data.
+        let newest = complete.iter().rposition(own).unwrap_or(0);
+        for (k, done) in complete.into_iter().enumerate() {
+            // Realtime: a frame without the ego's own data is no frame to
+            // detect on (its agent skipped or lost it); the last output stands.
+            let own_data = own(&done);
+            let realtime = self.clock.is_some() && self.detector.is_some();
+            let why_skipped = match (realtime, own_data, k < newest) {
+                (false, _, _) => None,
+                (true, false, _) => Some(NO_OWN_DATA),
+                (true, true, true) => Some(channel_emulator::fate::COMPUTE_BUSY),
+                (true, true, false) => None,
+            };
+            let skip = why_skipped.is_some();
+            let started = std::time::Instant::now();
             let mut senders = Vec::new();
             let mut received = Vec::new();
+            let mut measured = Vec::new();
             for (s, fate) in done.fates.iter().enumerate() {
-                let (bev_cells, points) = match self.messages.remove(&(s, done.frame)) {
-                    Some(m) if fate.as_ref().is_some_and(Fate::arrives) => {
-                        // Only messages that arrived by the deadline are fused:
-                        // late ones are in the ledger but came after the frame was due.
-                        let mut known_points = None;
-                        if self.detector.is_some() && fate == &Some(Fate::Delivered) {
-                            // A message whose tensors cannot be decoded is not fused, and the report says why.
-                            match crate::received::decode(&m) {
-                                Ok(r) => {
-                                    known_points = Some(r.points.as_ref().map(|p| p.len() as u64));
-                                    received.push(r);
-                                }
-                                Err(e) => self.undecodable.push(e.to_string()),
-                            }
+                let mut known_points = None;
+                let message = self.messages.remove(&(s, done.frame));
+                // Only messages that arrived by the deadline are fused: late
+                // ones are in the ledger but came after the frame was due.
+                let arrived = message.filter(|_| fate.as_ref().is_some_and(Fate::arrives));
+                if let Some(m) = &arrived
+                    && !skip
+                    && self.detector.is_some()
+                    && fate == &Some(Fate::Delivered)
+                {
+                    // A message whose tensors cannot be decoded is not fused, and the report says why.
+                    match crate::received::decode(m) {
+                        Ok(r) => {
+                            known_points = Some(r.points.as_ref().map(|p| p.len() as u64));
+                            received.push(r);
                         }
-                        // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
-                        measure(&m, known_points).unwrap_or((None, None))
+                        Err(e) => self.undecodable.push(e.to_string()),
                     }
-                    _ => (None, None),
-                };
+                }
+                measured.push((arrived.filter(|_| !skip), known_points));
                 senders.push(SenderInFrame {
                     agent: self.names[s].clone(),
                     fate: fate.clone(),
-                    bev_cells,
-                    points,
+                    bev_cells: None,
+                    points: None,
                 });
             }
-            if let Some(d) = self.detector.as_mut() {
+            let mut compute_us = None;
+            let mut finished_us = None;
+            if !skip && let Some(d) = self.detector.as_mut() {
                 d.on_frame(done.frame, &received).map_err(|error| FrameError {
                     frame: done.frame,
                     error: Box::new(error),
                 })?;
+                if self.clock.is_some() {
+                    std::thread::sleep(self.extra_compute);
+                }
+                let took = started.elapsed().as_micros() as u64;
+                self.detect_us.push(took);
+                // Wall-clock facts stay out of a virtual-time run's frames, which are reproducible.
+                if let Some(clock) = self.clock.as_mut() {
+                    (compute_us, finished_us) = (Some(took), Some(clock()));
+                }
+            }
+            // Counting what arrived is the report's work, after the output is out.
+            for (sender, (m, known_points)) in senders.iter_mut().zip(measured) {
+                if let Some(m) = m {
+                    // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
+                    (sender.bev_cells, sender.points) = measure(&m, known_points).unwrap_or((None, None));
+                }
             }
             self.frames.push(FrameRecord {
                 frame: done.frame,
                 by_deadline: done.by_deadline,
                 senders,
+                skipped: why_skipped.map(str::to_string),
+                compute_us,
+                finished_us,
             });
         }
         Ok(())
@@ -163,17 +242,17 @@ impl FusionServer {
     /// Everything the server knows, for the run report.
     pub fn report(&self) -> FusionReport {
         FusionReport {
-            detection: self.detector.as_ref().map(|d| DetectionReport {
-                arch: d.arch(),
-                ap: d.evaluation(),
-                frames: d.frames().to_vec(),
-                undecodable: self.undecodable.clone(),
-                fallback_frames: d.fallback_frames(),
-                ego_alone: d.ego_alone(),
-                ego_alone_frames: d.ego_alone_frames().to_vec(),
+            detection: self.detector.as_ref().map(|d| {
+                d.report(
+                    &self.frames,
+                    self.deadline_us,
+                    self.clock.is_some(),
+                    self.undecodable.clone(),
+                )
             }),
             ledger: self.ledger.summary(&self.names),
             frames_assembled: self.assembler.assembled(),
+            detect_us: self.detect_us.clone(),
             frames: self.frames.clone(),
             outcomes: self.ledger.outcomes().cloned().collect(),
         }

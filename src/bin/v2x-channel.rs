@@ -19,8 +19,8 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    main_with(&cli.common, |scenario, input, output| {
+    main_with(&cli.common, |scenario, commands, output| {
         let realtime = cli.time == TimeMode::Realtime;
-        v2x::processes::channel::run(scenario, &cli.common, realtime, input, output).map_err(|e| e.to_string())
+        v2x::processes::channel::run(scenario, &cli.common, realtime, commands, output).map_err(|e| e.to_string())
     })
 }

@@ -1,19 +1,22 @@
-//! The `v2x-agent` process loop: on each `tick f` command, produce frame f (from
-//! the simulator through `agent`'s payload and model stage, or from a
-//! recording, `agent::recording`) and publish it on `agent/<index>`.
+//! The `v2x-agent` process loop: on `tick f` commands, produce the newest
+//! frame ticked (from the simulator through `agent`'s payload and model
+//! stage, or from a recording, `agent::recording`) and publish it on
+//! `agent/<index>`; frames that came due while busy are reported skipped.
 
-use super::shell::ProcessArgs;
+use super::shell::{CommandQueue, ProcessArgs};
 use crate::topology;
 use agent::encoder::AgentEncoder;
+use agent::pacing::FramePacer;
 use agent::payload::Outgoing;
 use agent::recording::{RecordingError, Source, record, replay};
 use sim::Simulator;
 use sim::scenario::Scenario;
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::path::PathBuf;
+use std::time::{Duration, Instant};
 use transport::TransportError;
 use wire::HEADER_BYTES;
-use wire::control::{Command, Event, read_line, send_line};
+use wire::control::{Command, Event, send_line};
 
 /// What an agent process needs.
 #[derive(Debug, Clone)]
@@ -49,11 +52,13 @@ impl From<agent::encoder::EncoderError> for AgentError {
     }
 }
 
-/// Runs the agent until `finish` or end of input.
-pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
+/// Runs the agent until `finish` or end of input. When free it works on
+/// the newest frame ticked (`agent::pacing`); older ticked frames it has not
+/// started are reported `skipped` (realtime, compute busy).
+pub fn run<W: Write + ?Sized>(
     cfg: &AgentConfig,
     args: &ProcessArgs,
-    input: &mut R,
+    commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), AgentError> {
     let name = &cfg.scenario.agents[cfg.agent].name;
@@ -72,51 +77,87 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
         sim::capture::SensorSelection::LIDAR_ONLY
     };
     let share = cfg.scenario.shared_by(cfg.agent);
+    let delay = Duration::from_secs_f64(cfg.scenario.compute.agent_delay_ms / 1e3);
     send_line(
         output,
         &Event::Ready {
             shm_bytes: publisher.reserved_bytes(),
         },
     )?;
-    while let Some(cmd) = read_line::<Command, _>(input)? {
+    let mut pacer = FramePacer::new();
+    // Ticks go to the pacer; `finish` or the end of input ends the loop.
+    let take = |cmd: Command, pacer: &mut FramePacer| -> Result<bool, AgentError> {
         match cmd {
             Command::Tick { frame } => {
-                let bytes = match (&sim, &cfg.source) {
-                    (Some(sim), _) => {
-                        // Cameras are rendered only for a model that encodes them; calibration always travels.
-                        let capture = sim.capture_agent_with(cfg.agent, frame, selection);
-                        let learned = match &encoder {
-                            Some(e) => e.encode(&capture)?,
-                            None => Vec::new(),
-                        };
-                        let out = Outgoing::new(&capture, cfg.run_id, &share, learned)?;
-                        publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
-                        if let Some(dir) = &cfg.record {
-                            record(dir, name, &out.to_message())?;
-                        }
-                        out.layout.payload_len()
-                    }
-                    (None, Source::Replay(dir)) => {
-                        let m = replay(dir, name, frame, cfg.run_id, cfg.scenario.frame_time_us(frame))?;
-                        publisher.publish(m.header, &m.payload)?;
-                        m.payload.len()
-                    }
-                    (None, Source::Sim) => unreachable!("a simulator exists for the sim source"),
+                pacer.tick(frame);
+                Ok(true)
+            }
+            Command::Finish { .. } => Ok(false),
+            other => Err(AgentError::Control(std::io::Error::other(format!(
+                "agents do not take {other:?}"
+            )))),
+        }
+    };
+    loop {
+        if pacer.pending() == 0 {
+            let Some(cmd) = commands.recv()? else { break };
+            if !take(cmd, &mut pacer)? {
+                break;
+            }
+        }
+        // Everything that came due while this agent was busy.
+        let mut more = true;
+        while more && let Some(cmd) = commands.try_recv()? {
+            more = take(cmd, &mut pacer)?;
+        }
+        let Some(work) = pacer.take_newest() else {
+            if more {
+                continue;
+            }
+            break;
+        };
+        for frame in work.skipped {
+            send_line(output, &Event::Skipped { frame })?;
+        }
+        let frame = work.frame;
+        let started = Instant::now();
+        let (bytes, capture_us) = match (&sim, &cfg.source) {
+            (Some(sim), _) => {
+                // Cameras are rendered only for a model that encodes them; calibration always travels.
+                let capture = sim.capture_agent_with(cfg.agent, frame, selection);
+                let captured = started.elapsed();
+                let learned = match &encoder {
+                    Some(e) => e.encode(&capture)?,
+                    None => Vec::new(),
                 };
-                send_line(
-                    output,
-                    &Event::Sent {
-                        frame,
-                        bytes: (HEADER_BYTES + bytes) as u64,
-                    },
-                )?;
+                let out = Outgoing::new(&capture, cfg.run_id, &share, learned)?;
+                std::thread::sleep(delay);
+                publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
+                if let Some(dir) = &cfg.record {
+                    record(dir, name, &out.to_message())?;
+                }
+                (out.layout.payload_len(), captured)
             }
-            Command::Finish { .. } => break,
-            other => {
-                return Err(AgentError::Control(std::io::Error::other(format!(
-                    "agents do not take {other:?}"
-                ))));
+            (None, Source::Replay(dir)) => {
+                let m = replay(dir, name, frame, cfg.run_id, cfg.scenario.frame_time_us(frame))?;
+                std::thread::sleep(delay);
+                publisher.publish(m.header, &m.payload)?;
+                (m.payload.len(), Duration::ZERO)
             }
+            (None, Source::Sim) => unreachable!("a simulator exists for the sim source"),
+        };
+        let micros = |d: Duration| d.as_micros() as u64;
+        send_line(
+            output,
+            &Event::Sent {
+                frame,
+                bytes: (HEADER_BYTES + bytes) as u64,
+                capture_us: micros(capture_us),
+                encode_us: micros(started.elapsed().saturating_sub(capture_us)),
+            },
+        )?;
+        if !more {
+            break;
         }
     }
     Ok(())

@@ -3,16 +3,16 @@
 //! `link` and every message's fate on `fate`.
 
 use super::ProcessError;
-use super::shell::ProcessArgs;
+use super::shell::{CommandQueue, ProcessArgs};
 use crate::topology;
 use channel_emulator::emulator::{Emulator, Output};
 use sim::scenario::Scenario;
 use std::collections::BTreeMap;
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::time::Duration;
 use transport::{Publisher, Subscriber};
 use wire::Header;
-use wire::control::{Command, Event, read_line, send_line};
+use wire::control::{Command, Event, send_line};
 
 /// How long to wait for a message an agent reported as sent.
 const RECEIVE_TIMEOUT: Duration = Duration::from_secs(30);
@@ -83,13 +83,13 @@ impl Channel {
 
 /// Runs the channel emulator until `finish`: in virtual time, frame by
 /// frame as the orchestrator ticks; in realtime, on the wall clock, holding
-/// every message until its arrival time. In realtime, commands are read from
-/// the process's stdin by a thread (they must be taken while waiting for data).
-pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
+/// every message until its arrival time (it looks at the commands waiting
+/// between receiving data).
+pub fn run<W: Write + ?Sized>(
     scenario: &Scenario,
     args: &ProcessArgs,
     realtime: bool,
-    input: &mut R,
+    commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), ProcessError> {
     let run_id = args.run_id;
@@ -119,31 +119,22 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
         },
     )?;
     if realtime {
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut stdin = std::io::BufReader::new(std::io::stdin());
-            while let Ok(Some(cmd)) = read_line::<Command, _>(&mut stdin) {
-                if tx.send(cmd).is_err() {
-                    break;
-                }
-            }
-        });
-        realtime_loop(scenario, &mut ch, &rx, output)?;
+        realtime_loop(scenario, &mut ch, commands, output)?;
         // Stay up until the orchestrator closes stdin (see `Channel::finish`).
-        while rx.recv().is_ok() {}
+        while commands.recv()?.is_some() {}
         Ok(())
     } else {
-        virtual_loop(scenario, &mut ch, input, output)
+        virtual_loop(scenario, &mut ch, commands, output)
     }
 }
 
-fn virtual_loop<R: BufRead + ?Sized, W: Write + ?Sized>(
+fn virtual_loop<W: Write + ?Sized>(
     scenario: &Scenario,
     ch: &mut Channel,
-    input: &mut R,
+    commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), ProcessError> {
-    while let Some(cmd) = read_line::<Command, _>(input)? {
+    while let Some(cmd) = commands.recv()? {
         match cmd {
             Command::Frame {
                 frame,
@@ -179,7 +170,7 @@ fn virtual_loop<R: BufRead + ?Sized, W: Write + ?Sized>(
                 ch.emulator.drain();
                 ch.finish(output)?;
                 // Stay up until the orchestrator closes stdin (see `Channel::finish`).
-                while read_line::<Command, _>(input)?.is_some() {}
+                while commands.recv()?.is_some() {}
                 return Ok(());
             }
             other => {
@@ -198,11 +189,11 @@ const REALTIME_POLL: Duration = Duration::from_millis(2);
 fn realtime_loop<W: Write + ?Sized>(
     scenario: &Scenario,
     ch: &mut Channel,
-    commands: &std::sync::mpsc::Receiver<Command>,
+    commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), ProcessError> {
-    let epoch = match commands.recv() {
-        Ok(Command::Start { epoch_unix_us }) => epoch_unix_us,
+    let epoch = match commands.recv()? {
+        Some(Command::Start { epoch_unix_us }) => epoch_unix_us,
         other => {
             return Err(ProcessError::Protocol(format!(
                 "the realtime channel expected start, got {other:?}"
@@ -224,12 +215,16 @@ fn realtime_loop<W: Write + ?Sized>(
         // The emulator really holds each message until its arrival time.
         ch.emulator.advance_to(now_us());
         ch.publish_outputs()?;
-        while let Ok(cmd) = commands.try_recv() {
+        while let Some(cmd) = commands.try_recv()? {
             match cmd {
                 Command::Down { sender, from_frame } => {
                     let frames = from_frame..scenario.world.frames;
                     ch.emulator
                         .sender_down_from(sender, frames, |f| scenario.frame_time_us(f), now_us());
+                }
+                Command::Skipped { sender, frame } => {
+                    ch.emulator
+                        .sender_skipped(sender, frame, scenario.frame_time_us(frame), now_us());
                 }
                 Command::Finish { fates: sent, .. } => finish_after = Some(sent),
                 other => {

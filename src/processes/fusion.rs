@@ -2,20 +2,21 @@
 //! and `fate` outcomes off the transport; the loop feeds them to
 //! [`FusionServer`] (ledger, assembler, detector) as the orchestrator's
 //! `time` commands say how many to wait for, and sends its report at
-//! `finish`.
+//! `finish`. In realtime (`start` first) the server never queues: `time`
+//! commands that came while it was busy count as one, the newest.
 
 use super::ProcessError;
-use super::shell::ProcessArgs;
+use super::shell::{CommandQueue, ProcessArgs};
 use crate::topology;
 use channel_emulator::fate::Outcome;
 use fusion_server::detection::FrameDetector;
 use fusion_server::server::FusionServer;
 use sim::scenario::Scenario;
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, mpsc};
 use std::time::Duration;
-use wire::control::{Command, Event, read_line, send_line};
+use wire::control::{Command, Event, send_line};
 use wire::{Header, Message};
 
 const PUMP_TIMEOUT: Duration = Duration::from_secs(30);
@@ -59,11 +60,11 @@ fn pump(
     Ok(())
 }
 
-/// Runs the fusion server in virtual time until `finish`.
-pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
+/// Runs the fusion server until `finish`.
+pub fn run<W: Write + ?Sized>(
     scenario: &Scenario,
     args: &ProcessArgs,
-    input: &mut R,
+    commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), ProcessError> {
     let run_id = args.run_id;
@@ -129,28 +130,46 @@ pub fn run<R: BufRead + ?Sized, W: Write + ?Sized>(
 
     let mut server = FusionServer::new(scenario, detector);
     let result = (|| -> Result<(), ProcessError> {
-        while let Some(cmd) = read_line::<Command, _>(input)? {
-            match cmd {
-                Command::Time { now_us, fates, links } => {
-                    pump(&mut server, &rx, fates, links)?;
-                    server
-                        .assemble(now_us)
-                        .map_err(|e| ProcessError::Protocol(e.to_string()))?;
+        let mut realtime = false;
+        while let Some(first) = commands.recv()? {
+            let mut waiting = vec![first];
+            while let Some(c) = commands.try_recv()? {
+                waiting.push(c);
+            }
+            for (k, cmd) in waiting.iter().cloned().enumerate() {
+                // Realtime: a time command followed by another is stale, the
+                // later one covers it. (Virtual time takes each: what is
+                // assembled must not depend on how fast this process is.)
+                let covered = matches!(waiting.get(k + 1), Some(Command::Time { .. }));
+                if realtime && covered && matches!(cmd, Command::Time { .. }) {
+                    continue;
                 }
-                Command::Finish { fates, links } => {
-                    pump(&mut server, &rx, fates, links)?;
-                    server
-                        .assemble(u64::MAX)
-                        .map_err(|e| ProcessError::Protocol(e.to_string()))?;
-                    let report =
-                        serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
-                    send_line(output, &Event::Report { report })?;
-                    return Ok(());
-                }
-                other => {
-                    return Err(ProcessError::Protocol(format!(
-                        "the fusion server does not take {other:?}"
-                    )));
+                match cmd {
+                    Command::Start { epoch_unix_us } => {
+                        realtime = true;
+                        server.set_realtime(Box::new(move || super::host::unix_us().saturating_sub(epoch_unix_us)));
+                    }
+                    Command::Time { now_us, fates, links } => {
+                        pump(&mut server, &rx, fates, links)?;
+                        server
+                            .assemble(now_us)
+                            .map_err(|e| ProcessError::Protocol(e.to_string()))?;
+                    }
+                    Command::Finish { fates, links } => {
+                        pump(&mut server, &rx, fates, links)?;
+                        server
+                            .assemble(u64::MAX)
+                            .map_err(|e| ProcessError::Protocol(e.to_string()))?;
+                        let report =
+                            serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+                        send_line(output, &Event::Report { report })?;
+                        return Ok(());
+                    }
+                    other => {
+                        return Err(ProcessError::Protocol(format!(
+                            "the fusion server does not take {other:?}"
+                        )));
+                    }
                 }
             }
         }

@@ -1,9 +1,51 @@
-//! What every spawned process shares: its command-line arguments and how it
-//! reports a fatal error to the orchestrator.
+//! What every spawned process shares: its command-line arguments, the
+//! queue its commands arrive on, and how it reports a fatal error to the
+//! orchestrator.
 
 use clap::Args;
 use std::path::PathBuf;
-use wire::control::{Event, send_line};
+use std::sync::mpsc;
+use wire::control::{Command, Event, read_line, send_line};
+
+/// The orchestrator's commands, read from the process's stdin by a thread
+/// of their own so a loop can look at what is waiting without blocking (a
+/// realtime loop takes the newest frame, and the channel keeps receiving).
+pub struct CommandQueue {
+    rx: mpsc::Receiver<std::io::Result<Command>>,
+}
+
+impl CommandQueue {
+    /// Reads `input` line by line on a new thread until it ends or fails.
+    pub fn spawn<R: std::io::BufRead + Send + 'static>(mut input: R) -> CommandQueue {
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            loop {
+                let line = read_line::<Command, _>(&mut input);
+                let end = !matches!(line, Ok(Some(_)));
+                if let Some(item) = line.transpose()
+                    && tx.send(item).is_err()
+                {
+                    return;
+                }
+                if end {
+                    return;
+                }
+            }
+        });
+        CommandQueue { rx }
+    }
+
+    /// The next command, waiting for it; `None` once the input has ended.
+    pub fn recv(&self) -> std::io::Result<Option<Command>> {
+        self.rx.recv().ok().transpose()
+    }
+
+    /// The next command if one is waiting (`None` when none is, or the input
+    /// has ended: the next [`CommandQueue::recv`] tells which).
+    pub fn try_recv(&self) -> std::io::Result<Option<Command>> {
+        self.rx.try_recv().ok().transpose()
+    }
+}
 
 /// Arguments every process takes from `v2x run`.
 #[derive(Debug, Clone, Args)]
@@ -41,19 +83,19 @@ fn parse_hex(s: &str) -> Result<u64, String> {
     u64::from_str_radix(s, 16).map_err(|e| format!("run id {s:?}: {e}"))
 }
 
-/// Loads the scenario and checks the transport, then runs `body` on stdin/stdout.
-/// A failure is reported as a `failed` event and on stderr, with exit status 1.
+/// Loads the scenario and checks the transport, then runs `body` on the
+/// commands of stdin and stdout. A failure is reported as a `failed` event
+/// and on stderr, with exit status 1.
 pub fn main_with(
     args: &ProcessArgs,
-    body: impl FnOnce(&sim::Scenario, &mut dyn std::io::BufRead, &mut dyn std::io::Write) -> Result<(), String>,
+    body: impl FnOnce(&sim::Scenario, &CommandQueue, &mut dyn std::io::Write) -> Result<(), String>,
 ) -> std::process::ExitCode {
-    // Not `stdin.lock()`: a realtime loop reads stdin from its own thread.
-    let mut input = std::io::BufReader::new(std::io::stdin());
+    let commands = CommandQueue::spawn(std::io::BufReader::new(std::io::stdin()));
     let mut output = std::io::stdout();
     let result = (|| -> Result<(), String> {
         transport::TransportKind::parse(&args.transport)?;
         let scenario = sim::scenario::load(&args.scenario, &[]).map_err(|e| e.to_string())?;
-        body(&scenario, &mut input, &mut output)
+        body(&scenario, &commands, &mut output)
     })();
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

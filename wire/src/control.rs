@@ -24,11 +24,14 @@ pub enum Command {
     /// Fusion: wait for `fates` fates and `links` link messages in total, then
     /// assemble every frame complete at `now_us`.
     Time { now_us: u64, fates: u64, links: u64 },
-    /// Realtime channel: the run's clock starts at this wall-clock instant
-    /// (microseconds since the Unix epoch); frame f is captured at start + t_f.
+    /// Realtime channel and fusion server: the run's clock starts at this
+    /// wall-clock instant (microseconds since the Unix epoch); frame f is
+    /// captured at start + t_f.
     Start { epoch_unix_us: u64 },
     /// Realtime channel: `sender` is down from frame `from_frame` on.
     Down { sender: usize, from_frame: u64 },
+    /// Realtime channel: `sender` skipped frame `frame` (compute busy).
+    Skipped { sender: usize, frame: u64 },
     /// Channel: drain the link model and publish what is left (realtime: once
     /// `fates` messages, the number the agents sent, have been received, and in
     /// real time). Fusion: wait for `fates` / `links` in total, then report.
@@ -42,8 +45,20 @@ pub enum Command {
 pub enum Event {
     /// Ports are up; `shm_bytes` is the shared memory this process's publishers reserve.
     Ready { shm_bytes: u64 },
-    /// An agent published frame `frame` (`bytes` = header + payload).
-    Sent { frame: u64, bytes: u64 },
+    /// An agent published frame `frame` (`bytes` = header + payload) after
+    /// `capture_us` of sensor simulation and `encode_us` of payload and model
+    /// work (the compute delay of the scenario included).
+    Sent {
+        frame: u64,
+        bytes: u64,
+        #[serde(default)]
+        capture_us: u64,
+        #[serde(default)]
+        encode_us: u64,
+    },
+    /// An agent skipped frame `frame`: it was still busy with an earlier one
+    /// when the frame was due, and went on with the newest frame instead.
+    Skipped { frame: u64 },
     /// The channel handled a frame command; totals published so far.
     FrameDone { frame: u64, fates: u64, links: u64 },
     /// The channel drained; totals published and its peak resident memory.
@@ -97,7 +112,13 @@ mod tests {
             },
         )
         .unwrap();
-        send_line(&mut buf, &Event::Sent { frame: 3, bytes: 99 }).unwrap();
+        let sent = Event::Sent {
+            frame: 3,
+            bytes: 99,
+            capture_us: 7,
+            encode_us: 11,
+        };
+        send_line(&mut buf, &sent).unwrap();
         let mut r = std::io::BufReader::new(&buf[..]);
         let c: Command = read_line(&mut r).unwrap().unwrap();
         assert_eq!(
@@ -110,7 +131,7 @@ mod tests {
             }
         );
         let e: Event = read_line(&mut r).unwrap().unwrap();
-        assert_eq!(e, Event::Sent { frame: 3, bytes: 99 });
+        assert_eq!(e, sent);
         assert!(read_line::<Command, _>(&mut r).unwrap().is_none());
         assert!(read_line::<Command, _>(&mut std::io::BufReader::new(&b"{\"cmd\":\"nope\"}\n"[..])).is_err());
     }

@@ -22,6 +22,32 @@ pub struct Scenario {
     /// What agents share and what the fusion server detects with.
     #[serde(default)]
     pub model: ModelConfig,
+    /// Extra compute time per frame, to emulate slower computers.
+    #[serde(default, skip_serializing_if = "ComputeConfig::is_default")]
+    pub compute: ComputeConfig,
+}
+
+/// A fixed compute delay added to every frame's work, so a run can emulate
+/// a computer slower than this one (and a test can make an agent or the
+/// fusion server deliberately busy). It matters in realtime runs, where a
+/// stage still busy when the next frame is due skips frames; in virtual
+/// time it only slows the run down.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ComputeConfig {
+    /// Added to every agent's work on each frame it produces (after encoding, before publishing), milliseconds.
+    #[serde(default)]
+    pub agent_delay_ms: f64,
+    /// Added to the fusion server's work on each frame it detects on, milliseconds.
+    #[serde(default)]
+    pub fusion_delay_ms: f64,
+}
+
+impl ComputeConfig {
+    /// No extra delay anywhere (left out of a written scenario).
+    pub fn is_default(&self) -> bool {
+        *self == ComputeConfig::default()
+    }
 }
 
 /// Road layout families.

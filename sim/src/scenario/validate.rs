@@ -57,6 +57,8 @@ pub fn validate(s: &Scenario) -> Check {
     float_in("world.traffic_density", w.traffic_density, 0.0, 120.0)?;
     float_in("world.roadside_density", w.roadside_density, 0.0, 150.0)?;
     float_in("world.distractor_share", w.distractor_share, 0.0, 1.0)?;
+    float_in("compute.agent_delay_ms", s.compute.agent_delay_ms, 0.0, 60_000.0)?;
+    float_in("compute.fusion_delay_ms", s.compute.fusion_delay_ms, 0.0, 60_000.0)?;
 
     if s.agents.is_empty() || s.agents.len() > 16 {
         return Err(fail("agents", s.agents.len(), "must hold 1..=16 agents"));

@@ -81,6 +81,13 @@ pub fn summary(o: &RunOutcome) -> String {
                 d.ap.frames,
                 d.ap.num_gt
             );
+            if let Some(st) = &d.streaming {
+                let _ = writeln!(
+                    s,
+                    "{:<14} AP30 {:.3}  AP50 {:.3}  AP70 {:.3}  (every frame vs the newest output ready when it was due; {} frames with none, outputs {:.0} ms old on average)",
+                    "streaming", st.ap.ap30, st.ap.ap50, st.ap.ap70, st.frames_without_output, st.mean_age_ms
+                );
+            }
             if let Some(alone) = &d.ego_alone {
                 let _ = writeln!(
                     s,
@@ -123,6 +130,46 @@ pub fn summary(o: &RunOutcome) -> String {
             link, c.delivered, c.late, c.lost, c.dropped, c.rejected, lat.p50_ms, lat.p95_ms
         );
     }
+    let c = &o.compute;
+    for (name, a) in &c.agents {
+        let skipped = r.ledger.per_link.get(name).map_or(0, |l| l.skipped);
+        let _ = writeln!(
+            s,
+            "agent {:<8} busy p50 {:.1} ms, p95 {:.1} ms per frame (sensor simulation {:.1}, encoding {:.1}){}",
+            name,
+            a.busy.p50_ms,
+            a.busy.p95_ms,
+            a.capture.p50_ms,
+            a.encode.p50_ms,
+            if skipped > 0 {
+                format!("; skipped {skipped} frames (compute busy)")
+            } else {
+                String::new()
+            }
+        );
+    }
+    if c.fusion.detect.count > 0 {
+        let _ = writeln!(
+            s,
+            "fusion server  p50 {:.1} ms, p95 {:.1} ms per frame (decode, fuse, detect){}",
+            c.fusion.detect.p50_ms,
+            c.fusion.detect.p95_ms,
+            if c.fusion.skipped > 0 {
+                format!("; skipped {} frames (compute busy)", c.fusion.skipped)
+            } else {
+                String::new()
+            }
+        );
+    }
+    let l = &c.limiting_stage;
+    let _ = writeln!(
+        s,
+        "slowest stage  {} at {:.1} ms per frame: {} the {:.0} ms frame period",
+        l.stage,
+        l.p50_ms,
+        if l.limits_frame_rate { "over" } else { "within" },
+        c.frame_period_ms
+    );
     for d in &r.agents_down {
         let _ = writeln!(
             s,

@@ -5,6 +5,7 @@
 
 use super::spawn::{ChildProc, Processes};
 use anyhow::{Result, bail};
+use fusion_server::compute::AgentTimes;
 use fusion_server::report::{FusionReport, TimeMode};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -36,6 +37,8 @@ pub struct Driven {
     pub shm_bytes: u64,
     pub channel_peak_rss: u64,
     pub fusion_report: FusionReport,
+    /// Per agent: what each frame cost it, and the frames it skipped.
+    pub agent_times: Vec<AgentTimes>,
 }
 
 /// Waits for every process's readiness, ticks every frame, then finishes the
@@ -70,6 +73,8 @@ pub fn drive(
     let mut state = Ticking {
         alive: vec![true; agents.len()],
         sent: vec![0; agents.len()],
+        reported: vec![0; agents.len()],
+        times: vec![AgentTimes::default(); agents.len()],
         down: Vec::new(),
         frames_ticked: 0,
         interrupted: false,
@@ -127,6 +132,7 @@ pub fn drive(
         shm_bytes,
         channel_peak_rss,
         fusion_report,
+        agent_times: state.times,
     })
 }
 
@@ -135,12 +141,23 @@ struct Ticking {
     alive: Vec<bool>,
     /// Frames each agent reported as sent.
     sent: Vec<u64>,
+    /// Frames each agent reported as sent or skipped.
+    reported: Vec<u64>,
+    times: Vec<AgentTimes>,
     down: Vec<(usize, u64, String)>,
     frames_ticked: u64,
     interrupted: bool,
 }
 
 impl Ticking {
+    /// Agent `i` published a frame.
+    fn on_sent(&mut self, i: usize, capture_us: u64, encode_us: u64) {
+        self.sent[i] += 1;
+        self.reported[i] += 1;
+        self.times[i].capture_us.push(capture_us);
+        self.times[i].encode_us.push(encode_us);
+    }
+
     /// Fault injection: SIGKILL the chosen agent when frame `f` comes.
     fn inject_kill(&self, kill: Option<(usize, u64)>, f: u64, agents: &mut [ChildProc]) {
         if let Some((k, kf)) = kill
@@ -194,9 +211,14 @@ fn tick_virtual(
                 continue;
             }
             match a.next_event() {
-                Ok(Some(Event::Sent { frame, .. })) if frame == f => {
+                Ok(Some(Event::Sent {
+                    frame,
+                    capture_us,
+                    encode_us,
+                    ..
+                })) if frame == f => {
                     senders.push(i);
-                    st.sent[i] += 1;
+                    st.on_sent(i, capture_us, encode_us);
                 }
                 Ok(Some(other)) => bail!("{}: expected sent {f}, got {other:?}", a.name),
                 // Output ended without a `failed` event: the process crashed or was killed.
@@ -236,9 +258,11 @@ fn tick_virtual(
     Ok(st.sent.iter().sum())
 }
 
-/// Takes the agents' `sent` events (realtime): what is waiting, or with
-/// `until` = n, blocking until every live agent reported n frames. An agent
-/// whose output ends is down from its first unsent frame; the channel is told.
+/// Takes the agents' `sent` and `skipped` events (realtime): what is
+/// waiting, or with `until` = n, blocking until every live agent reported n
+/// frames. A skipped frame is passed on to the channel, which gives it its
+/// fate; an agent whose output ends is down from its first unreported
+/// frame, and the channel is told.
 fn collect_sent(
     st: &mut Ticking,
     agents: &mut [ChildProc],
@@ -248,7 +272,7 @@ fn collect_sent(
 ) -> Result<()> {
     for (i, a) in agents.iter_mut().enumerate() {
         while st.alive[i] {
-            if until.is_some_and(|t| st.sent[i] >= t) {
+            if until.is_some_and(|t| st.reported[i] >= t) {
                 break;
             }
             let ev = match until {
@@ -257,10 +281,17 @@ fn collect_sent(
             };
             match ev {
                 None => break,
-                Some(Some(Event::Sent { .. })) => st.sent[i] += 1,
+                Some(Some(Event::Sent {
+                    capture_us, encode_us, ..
+                })) => st.on_sent(i, capture_us, encode_us),
+                Some(Some(Event::Skipped { frame })) => {
+                    st.reported[i] += 1;
+                    st.times[i].skipped += 1;
+                    channel.send(&Command::Skipped { sender: i, frame })?;
+                }
                 Some(Some(other)) => bail!("{}: unexpected {other:?}", a.name),
                 Some(None) => {
-                    let from = st.sent[i];
+                    let from = st.reported[i];
                     st.mark_down(i, from, a, progress);
                     channel.send(&Command::Down {
                         sender: i,
@@ -288,6 +319,7 @@ fn tick_realtime(
 ) -> Result<u64> {
     let epoch = crate::processes::host::unix_us() + 300_000;
     channel.send(&Command::Start { epoch_unix_us: epoch })?;
+    fusion.send(&Command::Start { epoch_unix_us: epoch })?;
     for f in 0..scenario.world.frames {
         if interrupted.load(Ordering::Relaxed) {
             st.interrupted = true;
@@ -301,7 +333,7 @@ fn tick_realtime(
         st.inject_kill(kill, f, agents);
         for (i, a) in agents.iter_mut().enumerate() {
             if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
-                let from = st.sent[i];
+                let from = st.reported[i];
                 st.mark_down(i, from, a, progress);
                 channel.send(&Command::Down {
                     sender: i,

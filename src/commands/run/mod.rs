@@ -22,6 +22,7 @@ pub mod spawn;
 use agent::recording::Source;
 use anyhow::{Context, Result, bail};
 use drive::Progress;
+use fusion_server::compute::ComputeBlock;
 use fusion_server::report::{AgentDown, RunFacts, RunReport, TimeMode};
 use spawn::{Processes, SpawnPlan, ZENOH_SETTLE};
 use std::path::PathBuf;
@@ -96,6 +97,8 @@ impl RunArgs {
 pub struct RunOutcome {
     pub report_path: PathBuf,
     pub report: RunReport,
+    /// Where compute time went (in report.json for realtime runs, run.json always).
+    pub compute: ComputeBlock,
     /// Every file the run wrote, in the order the summary lists them.
     pub written: Vec<PathBuf>,
     pub agents_down: usize,
@@ -195,6 +198,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     // What killed (or exited) children left in shared memory goes too.
     transport::remove_shm_leftovers("v2x-run")?;
     let driven = result?;
+    let compute = ComputeBlock::of_run(&scenario, &driven.agent_times, &driven.fusion_report);
     let report = RunReport::new(
         &driven.fusion_report,
         RunFacts {
@@ -213,6 +217,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
                 .collect(),
             interrupted: driven.interrupted,
             scenario: scenario.clone(),
+            compute: compute.clone(),
         },
     );
     let written = output::write(
@@ -221,6 +226,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         &report,
         &driven,
         &output::RunInfo {
+            compute: compute.clone(),
             run_id,
             wall_time_s: started.elapsed().as_secs_f64(),
             statuses,
@@ -229,6 +235,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     Ok(RunOutcome {
         report_path: args.out.join("report.json"),
         report,
+        compute,
         written,
         agents_down: driven.down.len(),
         interrupted: driven.interrupted,

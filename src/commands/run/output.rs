@@ -4,7 +4,7 @@
 //! ground truth, with a detector), `bev_frame_NNNNNN.png` (the picture of
 //! the frame where cooperation gained most: ground truth, the fused
 //! detections and the ego alone) and `run.json` (run id, wall time, shared
-//! memory, exit statuses).
+//! memory, exit statuses, where compute time went).
 
 use super::drive::Driven;
 use anyhow::{Context, Result};
@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 
 /// Facts about the run itself, for run.json.
 pub struct RunInfo {
+    /// Where compute time went (wall-clock measurements).
+    pub compute: fusion_server::compute::ComputeBlock,
     pub run_id: u64,
     pub wall_time_s: f64,
     /// (process, exit status).
@@ -101,6 +103,7 @@ pub fn write(
         "wall_time_s": info.wall_time_s,
         "shm_reserved_bytes": driven.shm_bytes,
         "channel_peak_rss_bytes": driven.channel_peak_rss,
+        "compute": info.compute,
         "exit_status": info.statuses.iter().map(|(n, s)| json!({"process": n, "status": s})).collect::<Vec<_>>(),
     });
     put(&mut written, "run.json", serde_json::to_vec_pretty(&run_info)?)?;
