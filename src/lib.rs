@@ -5,3 +5,10 @@ pub mod commands;
 pub mod frame_range;
 pub mod processes;
 pub mod topology;
+
+/// Every binary of the package (the `v2x` CLI and the processes it spawns)
+/// allocates through mimalloc, which serves the models' large short-lived
+/// tensors from reused memory more often than glibc's allocator does
+/// (docs/benchmarks.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -30,7 +30,7 @@ use crate::losses::focal_loss_sum;
 use crate::pillars::pillarise;
 use crate::pointpillar::{BevBackbone, PillarFeatureNet, PillarTensors};
 use crate::pyramid::{OCCUPANCY_WEIGHTS, OccupancyLogits, PyramidFusion, occupancy_targets};
-use crate::rg_attn::{DropoutMask, PositionalEncoding, RgAttn, SectorCamera, SectorGeometry, SectorSamplers};
+use crate::rg_attn::{DropoutMask, PositionalEncoding, RgAttn, SectorCamera, SectorGeometry};
 use crate::warp::{BevGeometry, warp_sampler};
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -187,6 +187,8 @@ pub struct CoopDetector {
     pub codec: Option<crate::autoencoder::ChannelAutoencoder>,
     /// Everything but the codec runs in inference mode (codec training).
     pub frozen_base: bool,
+    /// RG-Attn's sector samplers by geometry.
+    samplers: crate::rg_attn::SamplerCache,
 }
 
 /// A forward pass's outputs.
@@ -267,6 +269,7 @@ impl CoopDetector {
             device: vb.device().clone(),
             codec: None,
             frozen_base: false,
+            samplers: Default::default(),
         })
     }
 
@@ -431,7 +434,7 @@ impl CoopDetector {
             // R of the sampling configuration: half the BEV diagonal.
             self.cfg.grid.half_diagonal(),
         );
-        let samplers = SectorSamplers::new(geom, &site.bev, &self.device)?;
+        let samplers = self.samplers.get(geom, &site.bev, &self.device)?;
         let f = if site.pool > 1 {
             fcam.avg_pool2d(site.pool)?
         } else {

@@ -37,10 +37,14 @@ impl ResBlock {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn.forward_t(
-            &crate::fast_conv::forward(&self.conv, &self.a.forward_t(x, train)?)?,
-            train,
-        )?;
+        let a = self.a.forward_t(x, train)?;
+        let y = if !train && crate::fast_conv::kernels() == crate::fast_conv::Kernels::Fast {
+            // Inference: the batch norm folded into the convolution.
+            let (conv, shift) = crate::layers::fold_conv_bn(&self.conv, &self.bn)?;
+            crate::fast_conv::forward_inference(&conv, &a)?.broadcast_add(&shift)?
+        } else {
+            self.bn.forward_t(&crate::fast_conv::forward(&self.conv, &a)?, train)?
+        };
         (y + x)?.relu()
     }
 }

@@ -10,9 +10,17 @@
 //! matmul's backward is two gemms, the unfolding's backward folds the
 //! column gradient back (`Col2Im`, a scatter-add).
 //!
+//! At inference ([`conv2d_inference`]) the output columns are split into
+//! chunks whose unfolding (512 KB) stays in cache between the copy and the
+//! gemm, the chunks run in parallel and each is filled in order without
+//! zeroing it first; the models also fold batch norm into the kernel there
+//! (`layers::fold_conv_bn`).
+//!
 //! [`Kernels`] picks this path or candle's for every convolution of the
-//! models (`set_kernels`); the two agree within float rounding (tests
-//! below, forward and gradients, odd sizes and strides).
+//! models (`set_kernels`), and with it the other fast paths (batch norm
+//! folded at inference, the fused bilinear sampler); they agree within
+//! float rounding (tests below and beside each, forward and gradients, odd
+//! sizes and strides).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -58,7 +66,8 @@ pub fn kernels() -> Kernels {
     }
 }
 
-/// Geometry of one convolution's unfolding.
+/// Geometry of one convolution's unfolding: output columns `col0 ..
+/// col0 + cols` (all of them, or one chunk, [`conv2d_inference`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Unfold {
     c: usize,
@@ -67,6 +76,8 @@ struct Unfold {
     k: usize,
     stride: usize,
     pad: usize,
+    col0: usize,
+    cols: usize,
 }
 
 impl Unfold {
@@ -77,13 +88,32 @@ impl Unfold {
         )
     }
 
+    /// Every output column (the whole unfolding).
+    fn all(c: usize, h: usize, w: usize, k: usize, stride: usize, pad: usize) -> Unfold {
+        let mut u = Unfold {
+            c,
+            h,
+            w,
+            k,
+            stride,
+            pad,
+            col0: 0,
+            cols: 0,
+        };
+        let (ho, wo) = u.out();
+        u.cols = ho * wo;
+        u
+    }
+
     /// Calls `f(column offset, input offset, n)` for every run of `n`
-    /// consecutive output columns of channel `c` (rows `c k k ..`) whose
-    /// input lies inside the image (padding contributes zeros): input
-    /// offsets advance by `stride` along a run, column offsets by 1.
+    /// consecutive output columns of channel `c` (rows `c k k ..`, columns
+    /// counted from `col0`) whose input lies inside the image (padding
+    /// contributes zeros): input offsets advance by `stride` along a run,
+    /// column offsets by 1.
     fn runs(&self, c: usize, mut f: impl FnMut(usize, usize, usize)) {
         let (ho, wo) = self.out();
-        let l = ho * wo;
+        let l = self.cols;
+        let (c0, c1) = (self.col0, self.col0 + self.cols);
         let (s, p) = (self.stride as isize, self.pad as isize);
         for ky in 0..self.k {
             for kx in 0..self.k {
@@ -94,16 +124,22 @@ impl Unfold {
                 if lo >= hi {
                     continue;
                 }
-                for oy in 0..ho {
+                for oy in c0 / wo..ho.min(c1.div_ceil(wo)) {
                     let iy = (oy * self.stride + ky) as isize - p;
                     if iy < 0 || iy >= self.h as isize {
                         continue;
                     }
-                    let ix0 = (lo * s + kx as isize - p) as usize;
+                    // The run's output columns, clipped to this unfolding's range.
+                    let start = (oy * wo + lo as usize).max(c0);
+                    let end = (oy * wo + hi as usize).min(c1);
+                    if start >= end {
+                        continue;
+                    }
+                    let ix = (start - oy * wo) as isize * s + kx as isize - p;
                     f(
-                        row + oy * wo + lo as usize,
-                        (c * self.h + iy as usize) * self.w + ix0,
-                        (hi - lo) as usize,
+                        row + start - c0,
+                        (c * self.h + iy as usize) * self.w + ix as usize,
+                        end - start,
                     );
                 }
             }
@@ -133,9 +169,32 @@ impl CustomOp1 for Im2Col {
         let u = self.0;
         let x = f32_slice("im2col", s, l)?;
         let b = l.shape().dims()[0];
-        let (ho, wo) = u.out();
-        let (rows, cols) = (u.c * u.k * u.k, ho * wo);
+        let (rows, cols) = (u.c * u.k * u.k, u.cols);
         let per_in = u.c * u.h * u.w;
+        let (ho, wo) = u.out();
+        let copy = |o: &mut Vec<f32>, xi: &[f32], src: usize, len: usize| {
+            if u.stride == 1 {
+                o.extend_from_slice(&xi[src..src + len]);
+            } else {
+                o.extend((0..len).map(|i| xi[src + i * u.stride]));
+            }
+        };
+        if u.cols < ho * wo {
+            // A chunk (conv2d_inference runs the chunks in parallel): filled
+            // in order, only the padding written as zeros, no memset first.
+            let mut out = Vec::with_capacity(b * rows * cols);
+            for n in 0..b {
+                let xi = &x[n * per_in..(n + 1) * per_in];
+                for c in 0..u.c {
+                    u.runs(c, |dst, src, len| {
+                        out.resize(n * rows * cols + dst, 0.0);
+                        copy(&mut out, xi, src, len);
+                    });
+                }
+            }
+            out.resize(b * rows * cols, 0.0);
+            return Ok((CpuStorage::F32(out), Shape::from((b, rows, cols))));
+        }
         let mut out = vec![0f32; b * rows * cols];
         let per_c = u.k * u.k * cols;
         // Every (sample, channel) fills its own rows: in parallel.
@@ -172,8 +231,7 @@ impl CustomOp1 for Col2Im {
         let u = self.0;
         let g = f32_slice("col2im", s, l)?;
         let b = l.shape().dims()[0];
-        let (ho, wo) = u.out();
-        let per_col = u.c * u.k * u.k * ho * wo;
+        let per_col = u.c * u.k * u.k * u.cols;
         let per_in = u.c * u.h * u.w;
         let mut out = vec![0f32; b * per_in];
         let plane = u.h * u.w;
@@ -201,22 +259,68 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Res
     if x.dtype() != candle_core::DType::F32 || kh != kw || c != c_in || h + 2 * padding < kh || w + 2 * padding < kw {
         return x.conv2d(weight, padding, stride, 1, 1);
     }
-    let u = Unfold {
-        c,
-        h,
-        w,
-        k: kh,
-        stride,
-        pad: padding,
-    };
+    let u = Unfold::all(c, h, w, kh, stride, padding);
     let (ho, wo) = u.out();
     let cols = x.contiguous()?.apply_op1(Im2Col(u))?;
     let kernel = weight.reshape((c_out, c * kh * kw))?;
     kernel.broadcast_matmul(&cols)?.reshape((b, c_out, ho, wo))
 }
 
+/// Floats of unfolded input per chunk of [`conv2d_inference`]: 512 KB,
+/// which stays in a core's L2 cache between the unfolding and the gemm.
+const CHUNK_FLOATS: usize = 1 << 17;
+
+/// [`conv2d`] for inference: the output columns in chunks, each unfolded
+/// and multiplied on its own (the chunks in parallel), so the unfolded
+/// input never grows past the cache (the whole unfolding of a 3 x 3
+/// convolution is nine times its input: 28 MB for the fusion's 96-channel
+/// neck). Gradients are right but not fast (each chunk folds back into a
+/// whole input gradient): training takes [`conv2d`].
+pub fn conv2d_inference(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    let (c_out, c_in, kh, kw) = weight.dims4()?;
+    let (b, c, h, w) = x.dims4()?;
+    if x.dtype() != candle_core::DType::F32 || kh != kw || c != c_in || h + 2 * padding < kh || w + 2 * padding < kw {
+        return x.conv2d(weight, padding, stride, 1, 1);
+    }
+    let whole = Unfold::all(c, h, w, kh, stride, padding);
+    let (ho, wo) = whole.out();
+    let rows = c * kh * kw;
+    let chunk = (CHUNK_FLOATS / (rows * b)).max(256).next_multiple_of(16);
+    if chunk >= whole.cols {
+        return conv2d(x, weight, stride, padding);
+    }
+    let x = x.contiguous()?;
+    let kernel = weight.reshape((c_out, rows))?;
+    let starts: Vec<usize> = (0..whole.cols).step_by(chunk).collect();
+    let parts = starts
+        .par_iter()
+        .map(|&col0| {
+            let u = Unfold {
+                col0,
+                cols: chunk.min(whole.cols - col0),
+                ..whole
+            };
+            kernel.broadcast_matmul(&x.apply_op1(Im2Col(u))?)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&parts, 2)?.reshape((b, c_out, ho, wo))
+}
+
 /// A candle `Conv2d` module's forward on the selected path (bias added when it has one).
 pub fn forward(conv: &candle_nn::Conv2d, x: &Tensor) -> Result<Tensor> {
+    forward_with(conv, x, conv2d)
+}
+
+/// [`forward`] at inference: the fast path chunked ([`conv2d_inference`]).
+pub fn forward_inference(conv: &candle_nn::Conv2d, x: &Tensor) -> Result<Tensor> {
+    forward_with(conv, x, conv2d_inference)
+}
+
+fn forward_with(
+    conv: &candle_nn::Conv2d,
+    x: &Tensor,
+    fast: fn(&Tensor, &Tensor, usize, usize) -> Result<Tensor>,
+) -> Result<Tensor> {
     use candle_core::Module;
     let cfg = conv.config();
     let (_, _, kh, kw) = conv.weight().dims4()?;
@@ -225,7 +329,7 @@ pub fn forward(conv: &candle_nn::Conv2d, x: &Tensor) -> Result<Tensor> {
     if kernels() == Kernels::Candle || pointwise || cfg.dilation != 1 || cfg.groups != 1 {
         return conv.forward(x);
     }
-    let y = conv2d(x, conv.weight(), cfg.stride, cfg.padding)?;
+    let y = fast(x, conv.weight(), cfg.stride, cfg.padding)?;
     match conv.bias() {
         None => Ok(y),
         Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?),
@@ -287,6 +391,46 @@ mod tests {
     }
 
     #[test]
+    fn the_chunked_inference_path_equals_candles_conv2d_forward_and_gradients() {
+        let dev = Device::Cpu;
+        // Shapes whose unfolding exceeds a chunk: several chunks, the last
+        // one partial, chunk edges inside output rows, strides 1 and 2.
+        for (b, ci, co, h, w, k, s, p) in [
+            (1, 64, 5, 37, 29, 3, 1, 1),
+            (2, 40, 3, 61, 47, 3, 2, 1),
+            (1, 20, 4, 70, 66, 5, 1, 2),
+        ] {
+            let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap()).unwrap();
+            let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
+            let rows = ci * k * k;
+            let (ho, wo) = Unfold::all(ci, h, w, k, s, p).out();
+            assert!(
+                ho * wo > (CHUNK_FLOATS / (rows * b)).max(256),
+                "case {:?} is chunked",
+                (b, ci, h, w)
+            );
+            let fast = conv2d_inference(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
+            let reference = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
+            assert_eq!(fast.dims(), reference.dims());
+            assert!(
+                max_diff(&fast, &reference) < 1e-3,
+                "forward {:?}",
+                (b, ci, co, h, w, k, s, p)
+            );
+            let g = Tensor::randn(0f32, 1.0, fast.dims(), &dev).unwrap();
+            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &wt] {
+                assert!(
+                    max_diff(gf.get(v).unwrap(), gr.get(v).unwrap()) < 1e-2,
+                    "gradient {:?}",
+                    (b, ci, h, w)
+                );
+            }
+        }
+    }
+
+    #[test]
     fn other_shapes_and_dtypes_fall_back_or_fail_with_the_op_named() {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (1, 2, 5, 5), &dev)
@@ -299,14 +443,7 @@ mod tests {
             .unwrap();
         // f64 goes to candle's conv2d.
         assert_eq!(conv2d(&x, &w, 1, 1).unwrap().dims(), &[1, 3, 5, 5]);
-        let bad = Im2Col(Unfold {
-            c: 2,
-            h: 5,
-            w: 5,
-            k: 3,
-            stride: 1,
-            pad: 1,
-        });
+        let bad = Im2Col(Unfold::all(2, 5, 5, 3, 1, 1));
         let err = x.apply_op1_no_bwd(&bad).unwrap_err().to_string();
         assert!(err.contains("im2col: only f32"), "{err}");
     }

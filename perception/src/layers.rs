@@ -6,8 +6,53 @@
 //! followed by a pixel shuffle, which runs forward and backward through the
 //! multi-threaded gemm.
 
+use crate::fast_conv::{Kernels, kernels};
 use candle_core::{ModuleT, Result, Tensor};
 use candle_nn::{BatchNorm, Init, VarBuilder};
+
+/// Batch norm at inference (running statistics) is an affine map per
+/// channel, `scale x + shift`; folded into the linear map before it, the
+/// kernel's output-channel rows are scaled and only the shift is left to
+/// add. Returns (scale, shift), [C] each.
+pub fn bn_affine(bn: &BatchNorm) -> Result<(Tensor, Tensor)> {
+    let std = (bn.running_var().detach() + bn.eps())?.sqrt()?;
+    let mean = bn.running_mean().detach();
+    match bn.weight_and_bias() {
+        Some((w, b)) => {
+            let scale = w.broadcast_div(&std)?;
+            let shift = (b - (mean * &scale)?)?;
+            Ok((scale, shift))
+        }
+        None => {
+            let scale = std.recip()?;
+            let shift = (mean * &scale)?.neg()?;
+            Ok((scale, shift))
+        }
+    }
+}
+
+/// `conv` followed by inference-mode `bn`, as one convolution with the
+/// batch norm folded into its kernel; returns it and the per-channel shift
+/// still to add ([1, C, 1, 1]).
+pub fn fold_conv_bn(conv: &candle_nn::Conv2d, bn: &BatchNorm) -> Result<(candle_nn::Conv2d, Tensor)> {
+    let (scale, shift) = bn_affine(bn)?;
+    let c = scale.elem_count();
+    let weight = conv.weight().broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
+    let bias = match conv.bias() {
+        Some(b) => ((b * &scale)? + &shift)?,
+        None => shift,
+    };
+    Ok((
+        candle_nn::Conv2d::new(weight, None, *conv.config()),
+        bias.reshape((1, c, 1, 1))?,
+    ))
+}
+
+/// Whether a pass folds batch norm into the convolutions: at inference on
+/// the fast kernels (the candle path stays the unfused reference).
+fn folds(train: bool) -> bool {
+    !train && kernels() == Kernels::Fast
+}
 
 /// Convolution (k x k, stride s, same padding, no bias) + batch norm + ReLU
 /// on NCHW maps (the convolution on `fast_conv`'s selected path).
@@ -31,6 +76,12 @@ impl ConvBnRelu {
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if folds(train) {
+            let (conv, shift) = fold_conv_bn(&self.conv, &self.bn)?;
+            return crate::fast_conv::forward_inference(&conv, x)?
+                .broadcast_add(&shift)?
+                .relu();
+        }
         self.bn
             .forward_t(&crate::fast_conv::forward(&self.conv, x)?, train)?
             .relu()
@@ -69,12 +120,17 @@ impl UpBnRelu {
 
     /// NCHW in, NCHW out.
     pub fn upsample(&self, x: &Tensor) -> Result<Tensor> {
+        self.upsample_with(x, &self.weight)
+    }
+
+    /// [`Self::upsample`] with another weight of the same shape.
+    fn upsample_with(&self, x: &Tensor, weight: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
         let f = self.factor;
         x.permute((0, 2, 3, 1))?
             .contiguous()?
             .reshape((b * h * w, c))?
-            .matmul(&self.weight.t()?)?
+            .matmul(&weight.t()?)?
             .reshape((b, h, w, f, f, self.cout))?
             .permute((0, 5, 1, 3, 2, 4))?
             .contiguous()?
@@ -82,6 +138,13 @@ impl UpBnRelu {
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if folds(train) {
+            // Weight rows are (fy, fx, cout): each output channel's rows scaled.
+            let (scale, shift) = bn_affine(&self.bn)?;
+            let rows = scale.repeat(self.factor * self.factor)?.reshape(((), 1))?;
+            let y = self.upsample_with(x, &self.weight.broadcast_mul(&rows)?)?;
+            return y.broadcast_add(&shift.reshape((1, self.cout, 1, 1))?)?.relu();
+        }
         self.bn.forward_t(&self.upsample(x)?, train)?.relu()
     }
 }
@@ -126,6 +189,56 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device, Module};
     use candle_nn::VarMap;
+
+    /// A batch norm with running statistics and an affine part far from the identity.
+    fn trained_bn(c: usize, vb: &VarBuilder, dev: &Device) -> BatchNorm {
+        let r = |lo: f32, hi: f32| Tensor::rand(lo, hi, c, dev).unwrap();
+        let _ = vb;
+        BatchNorm::new(c, r(-1.0, 1.0), r(0.2, 3.0), r(0.5, 2.0), r(-0.5, 0.5), 1e-3).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn folded_batch_norm_equals_conv_then_bn_at_inference() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &dev);
+        for (cin, cout, k, stride, h, w) in [(3, 5, 3, 1, 9, 13), (4, 6, 3, 2, 10, 11), (6, 3, 1, 1, 7, 5)] {
+            let mut layer = ConvBnRelu::new(cin, cout, k, stride, vb.pp(format!("c{cin}{k}"))).unwrap();
+            layer.bn = trained_bn(cout, &vb, &dev);
+            let x = Tensor::randn(0f32, 1.0, (2, cin, h, w), &dev).unwrap();
+            let folded = layer.forward_t(&x, false).unwrap();
+            let reference = layer
+                .bn
+                .forward_t(&layer.conv.forward(&x).unwrap(), false)
+                .unwrap()
+                .relu()
+                .unwrap();
+            assert!(max_diff(&folded, &reference) < 1e-4, "{:?}", (cin, cout, k, stride));
+            // Training uses the batch statistics: never folded.
+            assert!(max_diff(&layer.forward_t(&x, true).unwrap(), &folded) > 1e-2);
+        }
+        let mut up = UpBnRelu::new(3, 4, 2, vb.pp("up")).unwrap();
+        up.bn = trained_bn(4, &vb, &dev);
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 3, 5), &dev).unwrap();
+        let reference = up
+            .bn
+            .forward_t(&up.upsample(&x).unwrap(), false)
+            .unwrap()
+            .relu()
+            .unwrap();
+        assert!(max_diff(&up.forward_t(&x, false).unwrap(), &reference) < 1e-4);
+    }
 
     #[test]
     fn pixel_shuffle_upsampling_matches_conv_transpose2d() {

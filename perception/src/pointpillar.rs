@@ -67,7 +67,17 @@ impl PillarFeatureNet {
         let canvas = if p.num_points < 2 || p.num_pillars == 0 {
             canvas
         } else {
-            let f = self.bn.forward_t(&self.linear.forward(&p.features)?, train)?.relu()?;
+            let f = if !train && crate::fast_conv::kernels() == crate::fast_conv::Kernels::Fast {
+                // Inference: the batch norm folded into the linear layer.
+                let (scale, shift) = crate::layers::bn_affine(&self.bn)?;
+                let w = self.linear.weight().broadcast_mul(&scale.reshape(((), 1))?)?;
+                p.features
+                    .matmul(&w.t()?)?
+                    .broadcast_add(&shift.reshape((1, ()))?)?
+                    .relu()?
+            } else {
+                self.bn.forward_t(&self.linear.forward(&p.features)?, train)?.relu()?
+            };
             // Empty slots select a zero row; after ReLU every value is >= 0, so it never wins the max.
             let f = Tensor::cat(&[&f, &Tensor::zeros((1, self.channels), DType::F32, dev)?], 0)?;
             let per_pillar = f

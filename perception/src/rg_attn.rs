@@ -176,6 +176,55 @@ impl SectorSamplers {
     }
 }
 
+/// The sector samplers of recent geometries, most recently used first: a
+/// camera painting its own agent's map (ptp, prgaf, single_lc) has the same
+/// geometry on every frame, so its samplers are built once and reused. A
+/// clone starts empty.
+#[derive(Debug, Default)]
+pub struct SamplerCache {
+    entries: std::sync::Mutex<Vec<(SectorGeometry, BevGeometry, std::sync::Arc<SectorSamplers>)>>,
+}
+
+/// Geometries a [`SamplerCache`] keeps (a few cameras per agent, a few levels).
+const SAMPLER_CACHE_ENTRIES: usize = 16;
+
+impl Clone for SamplerCache {
+    fn clone(&self) -> SamplerCache {
+        SamplerCache::default()
+    }
+}
+
+impl SamplerCache {
+    /// The samplers of `geometry` on `bev`, built on first use.
+    pub fn get(
+        &self,
+        geometry: SectorGeometry,
+        bev: &BevGeometry,
+        dev: &Device,
+    ) -> Result<std::sync::Arc<SectorSamplers>> {
+        let mut entries = self.entries.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(i) = entries.iter().position(|(g, b, _)| g == &geometry && b == bev) {
+            let hit = entries.remove(i);
+            let samplers = hit.2.clone();
+            entries.insert(0, hit);
+            return Ok(samplers);
+        }
+        let samplers = std::sync::Arc::new(SectorSamplers::new(geometry.clone(), bev, dev)?);
+        entries.insert(0, (geometry, *bev, samplers.clone()));
+        entries.truncate(SAMPLER_CACHE_ENTRIES);
+        Ok(samplers)
+    }
+
+    /// Geometries held.
+    pub fn len(&self) -> usize {
+        self.entries.lock().map_or(0, |e| e.len())
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 /// Camera position of a sector's apex, for callers holding an agent pose chain.
 pub fn optical_to_target(target_from_agent: &Isometry3<f64>, optical_to_agent: &Isometry3<f64>) -> Isometry3<f64> {
     target_from_agent * optical_to_agent
@@ -451,6 +500,38 @@ mod tests {
             .fold((0, 0f32), |a, (i, &x)| if x > a.1 { (i, x) } else { a });
         let _ = s;
         (i / w2, i % w2, m)
+    }
+
+    #[test]
+    fn the_sampler_cache_builds_each_geometry_once() {
+        let dev = Device::Cpu;
+        let g = BevGeometry {
+            x_min: -10.0,
+            y_min: -10.0,
+            cell_m: 1.0,
+            width: 20,
+            height: 20,
+        };
+        let cache = SamplerCache::default();
+        let a = cache
+            .get(SectorGeometry::new(&camera(0.0, 0.0, 0.0), 10, 16, 14.3), &g, &dev)
+            .unwrap();
+        let b = cache
+            .get(SectorGeometry::new(&camera(0.0, 0.0, 0.0), 10, 16, 14.3), &g, &dev)
+            .unwrap();
+        assert!(std::sync::Arc::ptr_eq(&a, &b), "the same geometry is built once");
+        let c = cache
+            .get(SectorGeometry::new(&camera(1.0, 0.0, 0.0), 10, 16, 14.3), &g, &dev)
+            .unwrap();
+        assert!(!std::sync::Arc::ptr_eq(&a, &c), "another pose is another geometry");
+        assert_eq!(cache.len(), 2);
+        for k in 0..20 {
+            cache
+                .get(SectorGeometry::new(&camera(k as f64, 1.0, 0.0), 10, 16, 14.3), &g, &dev)
+                .unwrap();
+        }
+        assert_eq!(cache.len(), SAMPLER_CACHE_ENTRIES, "bounded");
+        assert!(cache.clone().is_empty());
     }
 
     #[test]

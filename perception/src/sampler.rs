@@ -1,10 +1,19 @@
 //! A differentiable bilinear sampler with precomputed corner indices and
 //! weights (candle has no `grid_sample`). When the sampling positions are
 //! fixed by geometry (a pose warp, a polar sector) the indices and weights
-//! are computed once and reused every forward pass; gradients flow to the
-//! features through `index_select` (whose backward is `index_add`).
+//! are computed once and reused every forward pass.
+//!
+//! On the fast kernels (`fast_conv::kernels`) sampling is one custom op,
+//! the four weighted corner reads of every position in a single pass (the
+//! NCHW form reads each channel plane in place, no channels-last copy), and
+//! its backward scatters the gradient back with the same weights. candle's
+//! reference path (four `index_select`s, weights and sums, whose backward
+//! is `index_add`) is what the tests compare it with.
 
-use candle_core::{Device, Result, Tensor};
+use crate::fast_conv::{Kernels, kernels};
+use candle_core::{CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::Arc;
 
 /// What happens to samples that fall outside the source map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,9 +31,134 @@ pub struct BilinearSampler {
     idx: [Tensor; 4],
     /// Four [N, 1] corner weights (zero for corners outside the map).
     weights: [Tensor; 4],
+    /// The same corners for the fused op: per position, four (index, weight).
+    corners: Arc<Corners>,
     pub positions: usize,
     pub src_h: usize,
     pub src_w: usize,
+}
+
+/// Every position's four corner indices and weights.
+#[derive(Debug)]
+struct Corners {
+    idx: Vec<[u32; 4]>,
+    w: Vec<[f32; 4]>,
+    /// Cells of the source map.
+    cells: usize,
+}
+
+fn f32_input<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{op}: only f32 is supported");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{op}: the input {:?} must be contiguous", l.shape()),
+    }
+}
+
+/// Channels-last [cells, C] -> [N, C] (`planes: false`) or planes
+/// [B, C, cells] -> [B, C, N] (`planes: true`).
+struct Gather {
+    corners: Arc<Corners>,
+    planes: bool,
+}
+
+/// The transpose of [`Gather`]: [N, C] -> [cells, C] or [B, C, N] -> [B, C, cells],
+/// each value added into its four corners with their weights.
+struct Scatter {
+    corners: Arc<Corners>,
+    planes: bool,
+}
+
+impl CustomOp1 for Gather {
+    fn name(&self) -> &'static str {
+        "bilinear-gather"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_input("bilinear-gather", s, l)?;
+        let k = &self.corners;
+        let n = k.idx.len();
+        let dims = l.shape().dims();
+        if self.planes {
+            let planes = x.len() / k.cells;
+            let mut out = vec![0f32; planes * n];
+            out.par_chunks_mut(n).zip(x.par_chunks(k.cells)).for_each(|(o, p)| {
+                for ((v, i), w) in o.iter_mut().zip(&k.idx).zip(&k.w) {
+                    *v = w[0] * p[i[0] as usize]
+                        + w[1] * p[i[1] as usize]
+                        + w[2] * p[i[2] as usize]
+                        + w[3] * p[i[3] as usize];
+                }
+            });
+            let mut shape = dims[..dims.len() - 1].to_vec();
+            shape.push(n);
+            Ok((CpuStorage::F32(out), Shape::from(shape)))
+        } else {
+            let c = dims[1];
+            let mut out = vec![0f32; n * c];
+            out.par_chunks_mut(c).enumerate().for_each(|(j, o)| {
+                for q in 0..4 {
+                    let (i, w) = (k.idx[j][q] as usize, k.w[j][q]);
+                    if w != 0.0 {
+                        o.iter_mut().zip(&x[i * c..(i + 1) * c]).for_each(|(v, a)| *v += w * a);
+                    }
+                }
+            });
+            Ok((CpuStorage::F32(out), Shape::from((n, c))))
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let back = Scatter {
+            corners: self.corners.clone(),
+            planes: self.planes,
+        };
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&back)?))
+    }
+}
+
+impl CustomOp1 for Scatter {
+    fn name(&self) -> &'static str {
+        "bilinear-scatter"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_input("bilinear-scatter", s, l)?;
+        let k = &self.corners;
+        let n = k.idx.len();
+        let dims = l.shape().dims();
+        if self.planes {
+            let planes = g.len() / n;
+            let mut out = vec![0f32; planes * k.cells];
+            out.par_chunks_mut(k.cells).zip(g.par_chunks(n)).for_each(|(o, gp)| {
+                for ((v, i), w) in gp.iter().zip(&k.idx).zip(&k.w) {
+                    for q in 0..4 {
+                        o[i[q] as usize] += w[q] * v;
+                    }
+                }
+            });
+            let mut shape = dims[..dims.len() - 1].to_vec();
+            shape.push(k.cells);
+            Ok((CpuStorage::F32(out), Shape::from(shape)))
+        } else {
+            let c = dims[1];
+            let mut out = vec![0f32; k.cells * c];
+            for (j, gr) in g.chunks(c).enumerate() {
+                for q in 0..4 {
+                    let (i, w) = (k.idx[j][q] as usize, k.w[j][q]);
+                    if w != 0.0 {
+                        out[i * c..(i + 1) * c]
+                            .iter_mut()
+                            .zip(gr)
+                            .for_each(|(v, a)| *v += w * a);
+                    }
+                }
+            }
+            Ok((CpuStorage::F32(out), Shape::from((k.cells, c))))
+        }
+    }
 }
 
 impl BilinearSampler {
@@ -67,7 +201,13 @@ impl BilinearSampler {
         }
         let mk_i = |v: &Vec<u32>| Tensor::from_slice(v, n, dev);
         let mk_w = |v: &Vec<f32>| Tensor::from_slice(v, (n, 1), dev);
+        let corners = Arc::new(Corners {
+            idx: (0..n).map(|j| [idx[0][j], idx[1][j], idx[2][j], idx[3][j]]).collect(),
+            w: (0..n).map(|j| [wts[0][j], wts[1][j], wts[2][j], wts[3][j]]).collect(),
+            cells: src_h * src_w,
+        });
         Ok(BilinearSampler {
+            corners,
             idx: [mk_i(&idx[0])?, mk_i(&idx[1])?, mk_i(&idx[2])?, mk_i(&idx[3])?],
             weights: [mk_w(&wts[0])?, mk_w(&wts[1])?, mk_w(&wts[2])?, mk_w(&wts[3])?],
             positions: n,
@@ -78,6 +218,22 @@ impl BilinearSampler {
 
     /// Samples a channels-last flattened map [H*W, C] -> [N, C].
     pub fn sample_flat(&self, map: &Tensor) -> Result<Tensor> {
+        if self.fused(map) {
+            return map.contiguous()?.apply_op1(Gather {
+                corners: self.corners.clone(),
+                planes: false,
+            });
+        }
+        self.sample_flat_reference(map)
+    }
+
+    /// Whether the fused op takes `map` (f32 on the fast kernels).
+    fn fused(&self, map: &Tensor) -> bool {
+        kernels() == Kernels::Fast && map.dtype() == candle_core::DType::F32
+    }
+
+    /// [`Self::sample_flat`] as four `index_select`s, weights and sums.
+    fn sample_flat_reference(&self, map: &Tensor) -> Result<Tensor> {
         let mut out: Option<Tensor> = None;
         for k in 0..4 {
             let term = map.index_select(&self.idx[k], 0)?.broadcast_mul(&self.weights[k])?;
@@ -92,9 +248,28 @@ impl BilinearSampler {
     /// Samples an NCHW map [B, C, H, W] -> [B, C, N].
     pub fn sample_nchw(&self, map: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = map.dims4()?;
+        if (h, w) != (self.src_h, self.src_w) {
+            candle_core::bail!(
+                "bilinear sampler: a {h} x {w} map for a sampler of {} x {}",
+                self.src_h,
+                self.src_w
+            );
+        }
+        if self.fused(map) {
+            return map.contiguous()?.reshape((b, c, h * w))?.apply_op1(Gather {
+                corners: self.corners.clone(),
+                planes: true,
+            });
+        }
+        self.sample_nchw_reference(map)
+    }
+
+    /// [`Self::sample_nchw`] through channels-last [`Self::sample_flat_reference`].
+    fn sample_nchw_reference(&self, map: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = map.dims4()?;
         let flat = map.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
         let per: Vec<Tensor> = (0..b)
-            .map(|i| self.sample_flat(&flat.narrow(0, i * h * w, h * w)?))
+            .map(|i| self.sample_flat_reference(&flat.narrow(0, i * h * w, h * w)?))
             .collect::<Result<_>>()?;
         Tensor::stack(&per, 0)?.permute((0, 2, 1))?.contiguous()
     }
@@ -104,6 +279,57 @@ impl BilinearSampler {
 mod tests {
     use super::*;
     use candle_core::Var;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn the_fused_op_equals_the_index_select_path_forward_and_gradients() {
+        let dev = Device::Cpu;
+        let (h, w) = (7, 11);
+        // Positions inside, on the edges and outside the map, both borders.
+        let pos: Vec<[f64; 2]> = (0..60)
+            .map(|i| [(i as f64 * 0.37) % 13.0 - 1.0, (i as f64 * 0.61) % 9.0 - 1.0])
+            .collect();
+        for border in [Border::Zeros, Border::Clamp] {
+            let s = BilinearSampler::new(h, w, &pos, border, &dev).unwrap();
+            let planes = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev).unwrap()).unwrap();
+            let fused = s.sample_nchw(planes.as_tensor()).unwrap();
+            let reference = s.sample_nchw_reference(planes.as_tensor()).unwrap();
+            assert_eq!(fused.dims(), &[2, 3, 60]);
+            assert!(max_diff(&fused, &reference) < 1e-5);
+            let g = Tensor::randn(0f32, 1.0, fused.dims(), &dev).unwrap();
+            let gf = (fused * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(max_diff(gf.get(&planes).unwrap(), gr.get(&planes).unwrap()) < 1e-5);
+
+            let flat = Var::from_tensor(&Tensor::randn(0f32, 1.0, (h * w, 5), &dev).unwrap()).unwrap();
+            let fused = s.sample_flat(flat.as_tensor()).unwrap();
+            let reference = s.sample_flat_reference(flat.as_tensor()).unwrap();
+            assert!(max_diff(&fused, &reference) < 1e-5);
+            let g = Tensor::randn(0f32, 1.0, fused.dims(), &dev).unwrap();
+            let gf = (fused * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            assert!(max_diff(gf.get(&flat).unwrap(), gr.get(&flat).unwrap()) < 1e-5);
+        }
+        // A map of the wrong size is an error naming the sampler, not a wrong read.
+        let s = BilinearSampler::new(h, w, &pos, Border::Zeros, &dev).unwrap();
+        let wrong = Tensor::zeros((1, 1, h, w + 1), candle_core::DType::F32, &dev).unwrap();
+        assert!(
+            s.sample_nchw(&wrong)
+                .unwrap_err()
+                .to_string()
+                .contains("bilinear sampler")
+        );
+    }
 
     #[test]
     fn matches_hand_values_and_handles_borders() {
