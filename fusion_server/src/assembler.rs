@@ -6,7 +6,10 @@
 //! for (it will be late and may serve a later frame as stale data), but the
 //! ego's own data is (a car fuses once its own sensors are processed; in
 //! realtime that can take longer than the deadline). At the end of a run
-//! (`now_us = u64::MAX`) every frame completes. A sender declared down gets a "lost" fate, reason
+//! (`now_us = u64::MAX`) every frame completes. A detector that uses the
+//! ego's data alone does not wait for partners at all
+//! ([`FrameAssembler::ego_only`]; realtime only: virtual-time frames keep
+//! recording every fate due by then). A sender declared down gets a "lost" fate, reason
 //! "sender down", for every frame from then on, so its absence never stalls
 //! assembly. Frames complete in order.
 
@@ -34,6 +37,8 @@ struct Slot {
 pub struct FrameAssembler {
     senders: usize,
     ego: usize,
+    /// Complete once the ego's own fate is known (partners not waited for).
+    ego_only: bool,
     frames: u64,
     deadline_us: u64,
     frame_period_us: f64,
@@ -48,6 +53,7 @@ impl FrameAssembler {
         FrameAssembler {
             senders,
             ego,
+            ego_only: false,
             frames,
             deadline_us,
             frame_period_us,
@@ -95,8 +101,8 @@ impl FrameAssembler {
         let f = self.next;
         let deadline = self.deadline_us;
         let slot = self.slot(f).clone();
-        let all = slot.fates.iter().all(|x| x.is_some());
         let own = slot.fates.get(self.ego).is_none_or(|x| x.is_some());
+        let all = slot.fates.iter().all(|x| x.is_some()) || (self.ego_only && own);
         let expired = now_us >= slot.capture_time_us + deadline && (own || now_us == u64::MAX);
         if !(all || expired) {
             return None;
@@ -108,6 +114,12 @@ impl FrameAssembler {
             fates: slot.fates,
             by_deadline: !all,
         })
+    }
+
+    /// Completes frames once the ego's own data has its fate, without
+    /// waiting for partners (for a detector that never uses theirs).
+    pub fn ego_only(&mut self) {
+        self.ego_only = true;
     }
 
     /// The ego's sender index.
@@ -181,6 +193,19 @@ mod tests {
         assert_eq!(a.poll_complete(1_000_000), None);
         let f1 = a.poll_complete(u64::MAX).unwrap();
         assert_eq!((f1.frame, f1.by_deadline, f1.fates), (1, true, vec![None, None]));
+    }
+
+    #[test]
+    fn an_ego_only_assembler_does_not_wait_for_partners() {
+        let mut a = FrameAssembler::new(2, 0, 2, 100_000.0, 100_000);
+        a.ego_only();
+        a.on_outcome(&o(0, 0, Fate::Delivered));
+        let f0 = a.poll_complete(10_000).unwrap();
+        assert_eq!(
+            (f0.frame, f0.by_deadline, f0.fates),
+            (0, false, vec![Some(Fate::Delivered), None])
+        );
+        assert_eq!(a.poll_complete(150_000), None, "frame 1 waits for the ego's data");
     }
 
     #[test]

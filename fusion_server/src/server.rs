@@ -119,10 +119,15 @@ impl FusionServer {
     /// the older complete ones as skipped ("compute busy"); `clock` stamps
     /// when each output is ready, for the streaming AP. It does not measure
     /// the ego alone (that would take its time).
+    /// A detector that uses the ego's data alone (single_lidar) does not
+    /// wait for partners' messages either.
     pub fn set_realtime(&mut self, clock: RunClock) {
         self.clock = Some(clock);
         if let Some(d) = self.detector.as_mut() {
             d.skip_ego_alone();
+            if d.arch() == sim::scenario::DetectorArch::SingleLidar {
+                self.assembler.ego_only();
+            }
         }
     }
 

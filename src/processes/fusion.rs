@@ -2,11 +2,12 @@
 //! and `fate` outcomes off the transport; the loop feeds them to
 //! [`FusionServer`] (ledger, assembler, detector) as the orchestrator's
 //! `time` commands say how many to wait for, and sends its report at
-//! `finish`. In realtime (`start` first) the server never queues: `time`
-//! commands that came while it was busy count as one, the newest.
+//! `finish`. In realtime (`start` first) the wall clock paces it instead:
+//! it takes every fate and message as it comes and assembles what is
+//! complete at once (`FusionServer` never queues frames).
 
 use super::ProcessError;
-use super::shell::{CommandQueue, ProcessArgs};
+use super::shell::{CommandQueue, ProcessArgs, Waiting};
 use crate::topology;
 use channel_emulator::fate::Outcome;
 use fusion_server::detection::FrameDetector;
@@ -130,47 +131,19 @@ pub fn run<W: Write + ?Sized>(
 
     let mut server = FusionServer::new(scenario, detector);
     let result = (|| -> Result<(), ProcessError> {
-        let mut realtime = false;
-        while let Some(first) = commands.recv()? {
-            let mut waiting = vec![first];
-            while let Some(c) = commands.try_recv()? {
-                waiting.push(c);
-            }
-            for (k, cmd) in waiting.iter().cloned().enumerate() {
-                // Realtime: a time command followed by another is stale, the
-                // later one covers it. (Virtual time takes each: what is
-                // assembled must not depend on how fast this process is.)
-                let covered = matches!(waiting.get(k + 1), Some(Command::Time { .. }));
-                if realtime && covered && matches!(cmd, Command::Time { .. }) {
-                    continue;
+        // Virtual time: every command in order (what is assembled must not
+        // depend on how fast this process is); `start` switches to realtime.
+        while let Some(cmd) = commands.recv()? {
+            match cmd {
+                Command::Start { epoch_unix_us } => {
+                    return realtime_loop(&mut server, &rx, commands, output, epoch_unix_us);
                 }
-                match cmd {
-                    Command::Start { epoch_unix_us } => {
-                        realtime = true;
-                        server.set_realtime(Box::new(move || super::host::unix_us().saturating_sub(epoch_unix_us)));
-                    }
-                    Command::Time { now_us, fates, links } => {
-                        pump(&mut server, &rx, fates, links)?;
-                        server
-                            .assemble(now_us)
-                            .map_err(|e| ProcessError::Protocol(e.to_string()))?;
-                    }
-                    Command::Finish { fates, links } => {
-                        pump(&mut server, &rx, fates, links)?;
-                        server
-                            .assemble(u64::MAX)
-                            .map_err(|e| ProcessError::Protocol(e.to_string()))?;
-                        let report =
-                            serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
-                        send_line(output, &Event::Report { report })?;
-                        return Ok(());
-                    }
-                    other => {
-                        return Err(ProcessError::Protocol(format!(
-                            "the fusion server does not take {other:?}"
-                        )));
-                    }
+                Command::Time { now_us, fates, links } => {
+                    pump(&mut server, &rx, fates, links)?;
+                    assemble(&mut server, now_us)?;
                 }
+                Command::Finish { fates, links } => return finish(&mut server, &rx, fates, links, output),
+                other => return Err(unexpected(&other)),
             }
         }
         Ok(())
@@ -178,4 +151,71 @@ pub fn run<W: Write + ?Sized>(
     stop.store(true, Ordering::Relaxed);
     let _ = receiver.join();
     result
+}
+
+fn unexpected(cmd: &Command) -> ProcessError {
+    ProcessError::Protocol(format!("the fusion server does not take {cmd:?}"))
+}
+
+fn assemble(server: &mut FusionServer, now_us: u64) -> Result<(), ProcessError> {
+    server
+        .assemble(now_us)
+        .map_err(|e| ProcessError::Protocol(e.to_string()))
+}
+
+/// Waits for the run's last fates and messages, assembles what is left and reports.
+fn finish<W: Write + ?Sized>(
+    server: &mut FusionServer,
+    rx: &mpsc::Receiver<Result<Incoming, String>>,
+    fates: u64,
+    links: u64,
+    output: &mut W,
+) -> Result<(), ProcessError> {
+    pump(server, rx, fates, links)?;
+    assemble(server, u64::MAX)?;
+    let report = serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    send_line(output, &Event::Report { report })?;
+    Ok(())
+}
+
+/// Longest wait for a message before the realtime loop looks at the clock again.
+const REALTIME_POLL: Duration = Duration::from_millis(2);
+
+/// Realtime: the wall clock paces the server, not the orchestrator's `time`
+/// commands. Every fate and message is taken as it comes and the frames
+/// complete by then are assembled at once, so an output is ready as soon
+/// as its frame's data and the detector allow.
+fn realtime_loop<W: Write + ?Sized>(
+    server: &mut FusionServer,
+    rx: &mpsc::Receiver<Result<Incoming, String>>,
+    commands: &CommandQueue,
+    output: &mut W,
+    epoch_unix_us: u64,
+) -> Result<(), ProcessError> {
+    let clock = move || super::host::unix_us().saturating_sub(epoch_unix_us);
+    server.set_realtime(Box::new(clock));
+    loop {
+        loop {
+            match commands.poll()? {
+                Waiting::Nothing => break,
+                Waiting::Ended => return Ok(()),
+                Waiting::Command(Command::Time { .. }) => {}
+                Waiting::Command(Command::Finish { fates, links }) => return finish(server, rx, fates, links, output),
+                Waiting::Command(other) => return Err(unexpected(&other)),
+            }
+        }
+        match rx.recv_timeout(REALTIME_POLL) {
+            Ok(item) => {
+                take(server, item)?;
+                while let Ok(item) = rx.try_recv() {
+                    take(server, item)?;
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                return Err(ProcessError::Protocol("receiver thread died".into()));
+            }
+        }
+        assemble(server, clock())?;
+    }
 }

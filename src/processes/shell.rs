@@ -45,6 +45,23 @@ impl CommandQueue {
     pub fn try_recv(&self) -> std::io::Result<Option<Command>> {
         self.rx.try_recv().ok().transpose()
     }
+
+    /// What is waiting, without blocking: a command, nothing yet, or the end of input.
+    pub fn poll(&self) -> std::io::Result<Waiting> {
+        match self.rx.try_recv() {
+            Ok(line) => Ok(Waiting::Command(line?)),
+            Err(mpsc::TryRecvError::Empty) => Ok(Waiting::Nothing),
+            Err(mpsc::TryRecvError::Disconnected) => Ok(Waiting::Ended),
+        }
+    }
+}
+
+/// What [`CommandQueue::poll`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Waiting {
+    Command(Command),
+    Nothing,
+    Ended,
 }
 
 /// Arguments every process takes from `v2x run`.
