@@ -294,6 +294,19 @@ impl FrameDetector {
         self.arch
     }
 
+    /// Runs the model (and the fallback) once on frame 0 of the scenario
+    /// from raw sensor data, so that a realtime run's first frame does not
+    /// pay for first use (allocations, the thread pool, sampler caches): a
+    /// car's computer is warm before it drives. Nothing is recorded.
+    pub fn warm_up(&self) -> Result<(), DetectionError> {
+        let sample = capture_sample(&self.sim, 0, self.model.uses_cameras());
+        self.model.detect(&sample, &self.model.default_mix())?;
+        if let Some(f) = &self.fallback {
+            f.detect(&[&sample.agents[self.ego].points])?;
+        }
+        Ok(())
+    }
+
     /// The ground truth of frame `frame` and the ego's pose.
     pub fn truth(&self, frame: u64) -> FrameTruth {
         let truth = capture_sample(&self.sim, frame, false);

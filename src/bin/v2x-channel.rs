@@ -12,15 +12,12 @@ use v2x::processes::shell::{ProcessArgs, main_with};
 struct Cli {
     #[command(flatten)]
     common: ProcessArgs,
-    /// virtual (ticked by the orchestrator) or realtime (on the wall clock).
-    #[arg(long, default_value = "virtual")]
-    time: TimeMode,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     main_with(&cli.common, |scenario, commands, output| {
-        let realtime = cli.time == TimeMode::Realtime;
+        let realtime = cli.common.time == TimeMode::Realtime;
         v2x::processes::channel::run(scenario, &cli.common, realtime, commands, output).map_err(|e| e.to_string())
     })
 }

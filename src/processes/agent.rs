@@ -76,6 +76,10 @@ pub fn run<W: Write + ?Sized>(
     } else {
         sim::capture::SensorSelection::LIDAR_ONLY
     };
+    if let (Some(sim), Some(e), fusion_server::report::TimeMode::Realtime) = (&sim, &encoder, args.time) {
+        // The first encoding pays for first use (allocation, caches): not on frame 0's clock.
+        e.encode(&sim.capture_agent_with(cfg.agent, 0, selection))?;
+    }
     let share = cfg.scenario.shared_by(cfg.agent);
     let delay = Duration::from_secs_f64(cfg.scenario.compute.agent_delay_ms / 1e3);
     send_line(

@@ -71,6 +71,13 @@ pub fn run<W: Write + ?Sized>(
     let run_id = args.run_id;
     // Before readiness: a bad weight file fails the handshake, not frame 0.
     let detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    if args.time == fusion_server::report::TimeMode::Realtime
+        && let Some(d) = &detector
+    {
+        // The first inference pays for first use (allocation, caches): not on frame 0's clock.
+        d.warm_up()
+            .map_err(|e| ProcessError::Protocol(format!("warming the detector up: {e}")))?;
+    }
     let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
     let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
     // The receiving thread owns its iceoryx2 ports (they are single-threaded)

@@ -82,6 +82,10 @@ pub struct ProcessArgs {
     /// zenoh: endpoints to connect to.
     #[arg(long)]
     pub connect: Vec<String>,
+    /// virtual (ticked by the orchestrator) or realtime (on the wall clock;
+    /// the models are warmed up before readiness).
+    #[arg(long, default_value = "virtual")]
+    pub time: fusion_server::report::TimeMode,
 }
 
 impl ProcessArgs {

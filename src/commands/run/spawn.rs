@@ -204,6 +204,8 @@ impl Processes {
             format!("{:x}", plan.run_id),
             "--transport".into(),
             plan.transport.name().to_string(),
+            "--time".into(),
+            plan.time.name().to_string(),
         ];
         let (mut fusion_args, mut channel_args, mut agent_extra) = (common.clone(), common.clone(), Vec::new());
         if plan.transport.is_zenoh() {
@@ -222,7 +224,6 @@ impl Processes {
                 }
             }
         }
-        channel_args.extend(["--time".into(), plan.time.name().to_string()]);
         std::fs::create_dir_all(plan.logs).with_context(|| format!("{}: cannot create", plan.logs.display()))?;
         let fusion = ChildProc::spawn(
             &fusion_bin,
