@@ -36,6 +36,9 @@ pub struct ArchsBenchArgs {
     pub reps: usize,
     #[command(flatten)]
     pub kernels: super::bench::KernelChoice,
+    /// With --compare: training steps (loss + backward, batch 2) per arch and path.
+    #[arg(long, default_value_t = 3)]
+    pub train_reps: usize,
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -139,6 +142,25 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
             }
         }
     }
+    // With --compare, one training step per arch and path, interleaved the same way.
+    let mut train: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); models.len()]; paths.len()];
+    if args.kernels.compare {
+        let batches = models
+            .iter()
+            .map(|(m, _)| super::bench_profile::train_batch(&samples[..2.min(samples.len())], m.arch, &cfg, &dev))
+            .collect::<Result<Vec<_>>>()?;
+        for _ in 0..args.train_reps.max(1) {
+            for (i, ((m, _), (frames, gts))) in models.iter().zip(&batches).enumerate() {
+                for (p, &k) in paths.iter().enumerate() {
+                    set_kernels(k);
+                    train[p][i].push(ms(|| {
+                        let (loss, _) = m.loss(frames, gts, None)?;
+                        Ok(loss.backward()?)
+                    })?);
+                }
+            }
+        }
+    }
     set_kernels(args.kernels.kernels);
     // The last path measured is the reported one (fast with --compare).
     let mut per_arch = serde_json::Map::new();
@@ -150,12 +172,18 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
     let compare = args.kernels.compare.then(|| {
         let candle: serde_json::Map<String, Value> = models
             .iter()
-            .zip(&times[0])
-            .map(|((m, _), t)| {
-                let c = median(t);
+            .enumerate()
+            .map(|(i, (m, _))| {
+                let c = median(&times[0][i]);
+                let (tc, tf) = (median(&train[0][i]), median(&train[1][i]));
                 (
                     m.arch.name().to_string(),
-                    json!({"candle_p50_ms": c, "fast_p50_ms": medians[m.arch.name()], "candle_over_fast": c / medians[m.arch.name()]}),
+                    json!({
+                        "candle_p50_ms": c,
+                        "fast_p50_ms": medians[m.arch.name()],
+                        "candle_over_fast": c / medians[m.arch.name()],
+                        "train_step_b2": {"candle_p50_ms": tc, "fast_p50_ms": tf, "candle_over_fast": tc / tf},
+                    }),
                 )
             })
             .collect();

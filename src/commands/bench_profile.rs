@@ -138,25 +138,7 @@ pub fn profile(args: &ProfileBenchArgs) -> Result<Value> {
                     })
                 }
                 ProfileMode::Train => {
-                    let spec = InputSpec {
-                        mix,
-                        augment: Augment::IDENTITY,
-                        camera: &cfg.camera,
-                        labels: true,
-                    };
-                    let frames: Vec<_> = samples[..2]
-                        .iter()
-                        .map(|s| agent_inputs(s, &spec, &dev))
-                        .collect::<std::result::Result<_, _>>()?;
-                    let gts: Vec<_> = samples[..2]
-                        .iter()
-                        .map(|s| {
-                            coop_train_gt(s, &mix, arch.uses_cameras(), &Augment::IDENTITY)
-                                .into_iter()
-                                .filter(|b| cfg.grid.contains(b.x, b.y))
-                                .collect()
-                        })
-                        .collect();
+                    let (frames, gts) = train_batch(&samples[..2], arch, &cfg, &dev)?;
                     Box::new(move || {
                         let (loss, _) = m.loss(&frames, &gts, None)?;
                         loss.backward()?;
@@ -187,6 +169,35 @@ pub fn profile(args: &ProfileBenchArgs) -> Result<Value> {
         "steps": n,
         "p50_ms": median(&times),
     }))
+}
+
+/// A cooperative arch's training batch from `samples` (one frame each):
+/// every agent's inputs with labels, no augmentation, and the training
+/// targets inside the grid.
+pub(crate) type TrainBatch = (Vec<Vec<perception::coop_input::AgentInput>>, Vec<Vec<perception::boxes::Box3>>);
+
+pub(crate) fn train_batch(samples: &[Sample], arch: CoopArch, cfg: &ModelConfig, dev: &Device) -> Result<TrainBatch> {
+    let mix = arch.training_mix();
+    let spec = InputSpec {
+        mix,
+        augment: Augment::IDENTITY,
+        camera: &cfg.camera,
+        labels: true,
+    };
+    let frames = samples
+        .iter()
+        .map(|s| agent_inputs(s, &spec, dev))
+        .collect::<std::result::Result<_, _>>()?;
+    let gts = samples
+        .iter()
+        .map(|s| {
+            coop_train_gt(s, &mix, arch.uses_cameras(), &Augment::IDENTITY)
+                .into_iter()
+                .filter(|b| cfg.grid.contains(b.x, b.y))
+                .collect()
+        })
+        .collect();
+    Ok((frames, gts))
 }
 
 /// Multiply-adds of a 3x3 convolution, as FLOPs: 2 C_in C_out 9 H_out W_out per sample.
