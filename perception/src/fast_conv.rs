@@ -10,6 +10,12 @@
 //! matmul's backward is two gemms, the unfolding's backward folds the
 //! column gradient back (`Col2Im`, a scatter-add).
 //!
+//! A convolution whose unfolding exceeds 4 MB (training batches) runs as
+//! one custom op over chunks of output columns, forward and backward
+//! (`ChunkedConv`), so no allocation outgrows a chunk or the convolution's
+//! input and output: tens of MB per step otherwise come fresh (and zeroed)
+//! from the kernel.
+//!
 //! At inference ([`conv2d_inference`]) the output columns are split into
 //! chunks whose unfolding (512 KB) stays in cache between the copy and the
 //! gemm, the chunks run in parallel and each is filled in order without
@@ -157,6 +163,50 @@ fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     }
 }
 
+/// The unfolding of `b` samples of `x` for `u`'s columns, [b, C k k, cols],
+/// written in order: only the padding is written as zeros, nothing is
+/// zeroed first.
+fn unfold_in_order(u: &Unfold, x: &[f32], b: usize) -> Vec<f32> {
+    let (rows, cols) = (u.c * u.k * u.k, u.cols);
+    let per_in = u.c * u.h * u.w;
+    let mut out = Vec::with_capacity(b * rows * cols);
+    for n in 0..b {
+        let xi = &x[n * per_in..(n + 1) * per_in];
+        for c in 0..u.c {
+            u.runs(c, |dst, src, len| {
+                out.resize(n * rows * cols + dst, 0.0);
+                if u.stride == 1 {
+                    out.extend_from_slice(&xi[src..src + len]);
+                } else {
+                    out.extend((0..len).map(|i| xi[src + i * u.stride]));
+                }
+            });
+        }
+    }
+    out.resize(b * rows * cols, 0.0);
+    out
+}
+
+/// Adds the column gradient `g` [b, C k k, cols] of `u`'s columns into the
+/// input gradient `dx` [b, C, H, W] (the fold, the unfolding's transpose).
+fn fold_into(u: &Unfold, g: &[f32], b: usize, dx: &mut [f32]) {
+    let per_col = u.c * u.k * u.k * u.cols;
+    let plane = u.h * u.w;
+    dx.par_chunks_mut(plane).enumerate().for_each(|(j, o)| {
+        let (n, c) = (j / u.c, j % u.c);
+        if n >= b {
+            return;
+        }
+        let gi = &g[n * per_col..(n + 1) * per_col];
+        let base = c * plane;
+        u.runs(c, |col, dst, len| {
+            for i in 0..len {
+                o[dst - base + i * u.stride] += gi[col + i];
+            }
+        });
+    });
+}
+
 /// [B, C, H, W] -> [B, C k k, H_out W_out].
 struct Im2Col(Unfold);
 
@@ -172,28 +222,10 @@ impl CustomOp1 for Im2Col {
         let (rows, cols) = (u.c * u.k * u.k, u.cols);
         let per_in = u.c * u.h * u.w;
         let (ho, wo) = u.out();
-        let copy = |o: &mut Vec<f32>, xi: &[f32], src: usize, len: usize| {
-            if u.stride == 1 {
-                o.extend_from_slice(&xi[src..src + len]);
-            } else {
-                o.extend((0..len).map(|i| xi[src + i * u.stride]));
-            }
-        };
         if u.cols < ho * wo {
-            // A chunk (conv2d_inference runs the chunks in parallel): filled
-            // in order, only the padding written as zeros, no memset first.
-            let mut out = Vec::with_capacity(b * rows * cols);
-            for n in 0..b {
-                let xi = &x[n * per_in..(n + 1) * per_in];
-                for c in 0..u.c {
-                    u.runs(c, |dst, src, len| {
-                        out.resize(n * rows * cols + dst, 0.0);
-                        copy(&mut out, xi, src, len);
-                    });
-                }
-            }
-            out.resize(b * rows * cols, 0.0);
-            return Ok((CpuStorage::F32(out), Shape::from((b, rows, cols))));
+            // A chunk (the chunked paths run chunks in parallel): filled in
+            // order, only the padding written as zeros, no memset first.
+            return Ok((CpuStorage::F32(unfold_in_order(&u, x, b)), Shape::from((b, rows, cols))));
         }
         let mut out = vec![0f32; b * rows * cols];
         let per_c = u.k * u.k * cols;
@@ -261,10 +293,112 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Res
     }
     let u = Unfold::all(c, h, w, kh, stride, padding);
     let (ho, wo) = u.out();
+    let rows = c * kh * kw;
+    if b * rows * u.cols > TRAIN_CHUNK_FLOATS {
+        // Larger than a chunk: one op over chunks, forward and backward.
+        let chunk = (TRAIN_CHUNK_FLOATS / (rows * b)).max(256).next_multiple_of(16);
+        let op = ChunkedConv { whole: u, chunk, c_out };
+        return x
+            .contiguous()?
+            .apply_op2(&weight.reshape((c_out, rows))?.contiguous()?, op);
+    }
     let cols = x.contiguous()?.apply_op1(Im2Col(u))?;
-    let kernel = weight.reshape((c_out, c * kh * kw))?;
+    let kernel = weight.reshape((c_out, rows))?;
     kernel.broadcast_matmul(&cols)?.reshape((b, c_out, ho, wo))
 }
+
+/// A whole convolution as one op over chunks of output columns, for
+/// training: forward and backward unfold one chunk at a time, so no
+/// allocation is larger than a chunk or the convolution's input and output
+/// (the whole unfolding of a training batch runs to tens of MB, which the
+/// allocator takes from and returns to the kernel, zeroed page by page, on
+/// every step). Arguments x [B, C, H, W] and the kernel [C_out, C k k].
+struct ChunkedConv {
+    whole: Unfold,
+    chunk: usize,
+    c_out: usize,
+}
+
+impl ChunkedConv {
+    /// The chunks' unfoldings.
+    fn chunks(&self) -> Vec<Unfold> {
+        (0..self.whole.cols)
+            .step_by(self.chunk)
+            .map(|col0| Unfold {
+                col0,
+                cols: self.chunk.min(self.whole.cols - col0),
+                ..self.whole
+            })
+            .collect()
+    }
+}
+
+impl candle_core::CustomOp2 for ChunkedConv {
+    fn name(&self) -> &'static str {
+        "chunked-conv2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice("chunked-conv2d", s1, l1)?;
+        let w = f32_slice("chunked-conv2d", s2, l2)?;
+        let b = l1.shape().dims()[0];
+        let rows = self.whole.c * self.whole.k * self.whole.k;
+        let n = self.whole.cols;
+        let kernel = Tensor::from_slice(w, (self.c_out, rows), &candle_core::Device::Cpu)?;
+        let parts = self
+            .chunks()
+            .par_iter()
+            .map(|u| {
+                let cols = Tensor::from_vec(unfold_in_order(u, x, b), (b, rows, u.cols), &candle_core::Device::Cpu)?;
+                kernel.broadcast_matmul(&cols)?.flatten_all()?.to_vec1::<f32>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut out = vec![0f32; b * self.c_out * n];
+        for (u, part) in self.chunks().iter().zip(&parts) {
+            for (r, src) in part.chunks_exact(u.cols).enumerate() {
+                out[r * n + u.col0..r * n + u.col0 + u.cols].copy_from_slice(src);
+            }
+        }
+        let (ho, wo) = self.whole.out();
+        Ok((CpuStorage::F32(out), Shape::from((b, self.c_out, ho, wo))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, _, _, _) = x.dims4()?;
+        let rows = self.whole.c * self.whole.k * self.whole.k;
+        let n = self.whole.cols;
+        let x = x.contiguous()?;
+        let grad = grad.contiguous()?.reshape((b, self.c_out, n))?;
+        let kernel_t = w.reshape((self.c_out, rows))?.t()?.contiguous()?;
+        // Per chunk: the kernel's gradient and the columns' gradient.
+        let parts = self
+            .chunks()
+            .par_iter()
+            .map(|u| {
+                let cols = x.apply_op1_no_bwd(&Im2Col(*u))?;
+                let g = grad.narrow(2, u.col0, u.cols)?.contiguous()?;
+                let dw = g.matmul(&cols.transpose(1, 2)?)?.sum(0)?;
+                let dcols = kernel_t.broadcast_matmul(&g)?.flatten_all()?.to_vec1::<f32>()?;
+                Ok((dw, dcols))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut dx = vec![0f32; x.elem_count()];
+        let mut dw: Option<Tensor> = None;
+        for (u, (dw_k, dcols)) in self.chunks().iter().zip(parts) {
+            fold_into(u, &dcols, b, &mut dx);
+            dw = Some(match dw {
+                None => dw_k,
+                Some(d) => (d + dw_k)?,
+            });
+        }
+        let dx = Tensor::from_vec(dx, x.dims(), x.device())?;
+        let dw = dw.expect("at least one chunk").reshape(w.dims())?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// Floats of unfolded input per chunk of [`conv2d`] in training: 4 MB.
+const TRAIN_CHUNK_FLOATS: usize = 1 << 20;
 
 /// Floats of unfolded input per chunk of [`conv2d_inference`]: 512 KB,
 /// which stays in a core's L2 cache between the unfolding and the gemm.
@@ -426,6 +560,39 @@ mod tests {
                     "gradient {:?}",
                     (b, ci, h, w)
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn the_chunked_training_op_equals_candles_conv2d_forward_and_gradients() {
+        let dev = Device::Cpu;
+        // Unfoldings over a training chunk (4 MB): several chunks, strides 1 and 2.
+        for (b, ci, co, h, w, k, s, p) in [(2, 64, 8, 70, 66, 3, 1, 1), (3, 48, 5, 91, 85, 3, 2, 1)] {
+            let (ho, wo) = Unfold::all(ci, h, w, k, s, p).out();
+            assert!(
+                b * ci * k * k * ho * wo > 2 * TRAIN_CHUNK_FLOATS,
+                "case {:?} is chunked",
+                (b, ci, h, w)
+            );
+            let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap()).unwrap();
+            let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
+            let fast = conv2d(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
+            let reference = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
+            assert_eq!(fast.dims(), reference.dims());
+            assert!(
+                max_diff(&fast, &reference) < 1e-3,
+                "forward {:?}",
+                (b, ci, co, h, w, k, s, p)
+            );
+            let g = Tensor::randn(0f32, 1.0, fast.dims(), &dev).unwrap();
+            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &wt] {
+                let (a, r) = (gf.get(v).unwrap(), gr.get(v).unwrap());
+                // Kernel gradients sum ~10^5 products: relative tolerance.
+                let scale = r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+                assert!(max_diff(a, r) / scale < 1e-4, "gradient {:?}", (b, ci, h, w));
             }
         }
     }

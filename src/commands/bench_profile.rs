@@ -174,7 +174,10 @@ pub fn profile(args: &ProfileBenchArgs) -> Result<Value> {
 /// A cooperative arch's training batch from `samples` (one frame each):
 /// every agent's inputs with labels, no augmentation, and the training
 /// targets inside the grid.
-pub(crate) type TrainBatch = (Vec<Vec<perception::coop_input::AgentInput>>, Vec<Vec<perception::boxes::Box3>>);
+pub(crate) type TrainBatch = (
+    Vec<Vec<perception::coop_input::AgentInput>>,
+    Vec<Vec<perception::boxes::Box3>>,
+);
 
 pub(crate) fn train_batch(samples: &[Sample], arch: CoopArch, cfg: &ModelConfig, dev: &Device) -> Result<TrainBatch> {
     let mix = arch.training_mix();
