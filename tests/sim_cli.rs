@@ -186,3 +186,15 @@ fn set_overrides_reach_the_world() {
     assert_eq!(u32::from_be_bytes(png[16..20].try_into().unwrap()), 64);
     assert_eq!(u32::from_be_bytes(png[20..24].try_into().unwrap()), 48);
 }
+
+#[test]
+fn an_endless_or_huge_scenario_file_is_a_clear_error_not_a_memory_blowup() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = v2x(&["sim", "/dev/zero", "--out", tmp.path().to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("/dev/zero: cannot read: larger than the 4 MiB such a file may be"),
+        "{}",
+        stderr(&o)
+    );
+}

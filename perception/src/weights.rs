@@ -59,8 +59,12 @@ pub struct WeightFile {
 }
 
 /// Reads a weight file.
+/// The largest weight file read (the shipped ones are 1-3 MB; the paper
+/// profile's are larger).
+pub const MAX_WEIGHT_BYTES: u64 = 1 << 30;
+
 pub fn read(path: &Path) -> Result<WeightFile> {
-    let bytes = std::fs::read(path).map_err(io_at(path))?;
+    let bytes = sim::files::read_bounded(path, MAX_WEIGHT_BYTES).map_err(io_at(path))?;
     let format = |reason: String| PerceptionError::WeightsFormat {
         path: path.to_path_buf(),
         reason,

@@ -14,6 +14,7 @@
 pub mod camera;
 pub mod capture;
 pub mod export;
+pub mod files;
 pub mod frame_truth;
 pub mod frames;
 pub mod ground_truth;

@@ -48,12 +48,18 @@ pub enum ScenarioError {
     BadOverride { arg: String, message: String },
 }
 
+/// The largest scenario file read (shipped ones are a few KB).
+pub const MAX_SCENARIO_BYTES: u64 = 4 << 20;
+
 /// Reads, overrides and validates a scenario file.
 pub fn load(file: &Path, overrides: &[String]) -> Result<Scenario, ScenarioError> {
-    let text = std::fs::read_to_string(file).map_err(|source| ScenarioError::Io {
+    let io = |source| ScenarioError::Io {
         file: file.to_path_buf(),
         source,
-    })?;
+    };
+    let bytes = crate::files::read_bounded(file, MAX_SCENARIO_BYTES).map_err(io)?;
+    let text = String::from_utf8(bytes)
+        .map_err(|e| io(std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string())))?;
     from_toml_str(&text, file, overrides)
 }
 
@@ -169,6 +175,25 @@ mod tests {
             parse(&text, &[]).unwrap_err(),
             "scenarios/x.toml: agents[1].lidar.beams = 0: must be 1..=512"
         );
+    }
+
+    #[test]
+    fn a_link_is_checked_after_merging_with_the_default() {
+        // Regression: each table alone was valid, the merged link put 66.9 MB
+        // on the air per 67 KB message.
+        let err = parse(
+            MINIMAL,
+            &[
+                "channel.default.fragment_overhead_bytes=1000",
+                "channel.links.rsu.mtu_bytes=500",
+            ],
+        )
+        .unwrap_err();
+        assert!(
+            err.contains("channel.links.rsu = fragment_overhead_bytes 1000 with mtu_bytes 500: the fragment overhead"),
+            "{err}"
+        );
+        assert!(parse(MINIMAL, &["channel.default.fragment_overhead_bytes=1000"]).is_ok());
     }
 
     #[test]

@@ -209,6 +209,22 @@ fn validate_channel(s: &Scenario) -> Check {
         }
         validate_link(&p, spec)?;
     }
+    // A link table overrides the default one field by field: the merged
+    // link must hold together too (an overhead from the default, an MTU from
+    // the link's own table).
+    for a in &s.agents {
+        let l = c.link_for(&a.name);
+        if l.fragment_overhead_bytes >= l.mtu_bytes {
+            return Err(fail(
+                format!("channel.links.{}", a.name),
+                format!(
+                    "fragment_overhead_bytes {} with mtu_bytes {}",
+                    l.fragment_overhead_bytes, l.mtu_bytes
+                ),
+                "the fragment overhead (here or in channel.default) must be below the link's mtu_bytes",
+            ));
+        }
+    }
     // The learned autoencoder compresses the learned BEV features, with the detector's own codec.
     let autoencodes = |l: &LinkSpec| l.codec.as_ref().and_then(|c| c.first()) == Some(&CodecId::Autoencoder);
     let first = std::iter::once(("channel.default".to_string(), &c.default))
