@@ -35,7 +35,8 @@ pub struct Emulator {
     run_id: u64,
     ego: usize,
     in_flight: BTreeMap<u64, Message>,
-    immediate: Vec<Output>,
+    /// Fates decided at once (rejections, sender down, skipped), in order.
+    immediate: std::collections::VecDeque<Output>,
     next_rejected_seq: u64,
     /// (sender, frame) pairs given to the emulator by [`Emulator::offer`] or
     /// [`Emulator::sender_down_from`]: in realtime a message racing its
@@ -57,7 +58,7 @@ impl Emulator {
             run_id,
             ego: channel.ego,
             in_flight: BTreeMap::new(),
-            immediate: Vec::new(),
+            immediate: std::collections::VecDeque::new(),
             next_rejected_seq: 1 << 62,
             claimed: BTreeSet::new(),
         }
@@ -71,7 +72,7 @@ impl Emulator {
     fn rejected(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64, reason: String) {
         let seq = self.next_rejected_seq;
         self.next_rejected_seq += 1;
-        self.immediate.push(Output {
+        self.immediate.push_back(Output {
             outcome: Outcome::unsent(
                 seq,
                 sender,
@@ -112,7 +113,7 @@ impl Emulator {
             // The ego's own data never goes on the air: delivered locally, as is.
             let seq = self.next_rejected_seq;
             self.next_rejected_seq += 1;
-            self.immediate.push(Output {
+            self.immediate.push_back(Output {
                 outcome: Outcome {
                     arrival_time_us: Some(t.max(now_us.ceil() as u64)),
                     total_latency_us: Some((now_us.ceil() as u64).saturating_sub(t)),
@@ -234,7 +235,7 @@ impl Emulator {
     pub fn sender_down(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64) {
         let seq = self.next_rejected_seq;
         self.next_rejected_seq += 1;
-        self.immediate.push(Output {
+        self.immediate.push_back(Output {
             outcome: Outcome::unsent(
                 seq,
                 sender,
@@ -257,7 +258,7 @@ impl Emulator {
         }
         let seq = self.next_rejected_seq;
         self.next_rejected_seq += 1;
-        self.immediate.push(Output {
+        self.immediate.push_back(Output {
             outcome: Outcome::unsent(
                 seq,
                 sender,
@@ -317,8 +318,8 @@ impl Emulator {
 
     /// The next output due: rejections and sender-down fates first, then link outcomes in time order.
     pub fn poll(&mut self) -> Option<Output> {
-        if !self.immediate.is_empty() {
-            return Some(self.immediate.remove(0));
+        if let Some(o) = self.immediate.pop_front() {
+            return Some(o);
         }
         let outcome = self.model.poll_output()?;
         let mut message = self.in_flight.remove(&outcome.seq).filter(|_| outcome.fate.arrives());

@@ -72,6 +72,7 @@ pub struct FusionServer {
     /// Added to every detected frame's work (scenario `compute.fusion_delay_ms`).
     extra_compute: std::time::Duration,
     deadline_us: u64,
+    total_frames: u64,
     /// Decoding, fusion and detection per detected frame, microseconds.
     detect_us: Vec<u64>,
     ledger: Ledger,
@@ -96,6 +97,7 @@ impl FusionServer {
             clock: None,
             extra_compute: std::time::Duration::from_secs_f64(scenario.compute.fusion_delay_ms / 1e3),
             deadline_us,
+            total_frames: scenario.world.frames,
             detect_us: Vec::new(),
             ledger: Ledger::new(),
             assembler: FrameAssembler::new(
@@ -138,9 +140,21 @@ impl FusionServer {
     }
 
     /// A message as received at the ego, from the channel's link topic.
+    /// Only a message that can still be fused is kept: one for a frame not
+    /// yet assembled, of the run's frames and senders (a late one is in the
+    /// ledger; anything else was never sent by the run), so the waiting
+    /// messages never outgrow the frames in flight.
     pub fn on_link(&mut self, m: Message) {
         self.links += 1;
-        self.messages.insert((m.header.sender as usize, m.header.frame), m);
+        let (sender, frame) = (m.header.sender as usize, m.header.frame);
+        if sender < self.names.len() && frame >= self.assembler.assembled() && frame < self.total_frames {
+            self.messages.insert((sender, frame), m);
+        }
+    }
+
+    /// Messages waiting for their frame.
+    pub fn waiting(&self) -> usize {
+        self.messages.len()
     }
 
     /// Fates recorded so far.
@@ -241,6 +255,9 @@ impl FusionServer {
                 finished_us,
             });
         }
+        // Messages of frames assembled by now cannot be fused any more.
+        let next = self.assembler.assembled();
+        self.messages.retain(|&(_, f), _| f >= next);
         Ok(())
     }
 
@@ -273,6 +290,32 @@ mod tests {
         let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         let spec = TensorSpec::raw("bev", DType::F32, shape);
         Message::build(Header::new(1, 1, 0, 0, Pose::IDENTITY), 0, &[(spec, &bytes)]).unwrap()
+    }
+
+    #[test]
+    fn messages_that_can_never_be_fused_are_not_kept() {
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &["world.frames=3".to_string()],
+        )
+        .unwrap();
+        let mut server = FusionServer::new(&s, None);
+        let at =
+            |sender: u32, frame: u64| Message::build(Header::new(1, sender, frame, 0, Pose::IDENTITY), 0, &[]).unwrap();
+        server.on_link(at(1, 0));
+        // Beyond the run's frames, an unknown sender: counted, not kept.
+        server.on_link(at(1, 3));
+        server.on_link(at(1 << 20, 1));
+        assert_eq!((server.links(), server.waiting()), (3, 1));
+        // Frame 0 completes by its deadline (the ego's own data in, the RSU's
+        // still travelling); its message and any later one for it go.
+        server
+            .on_fate(Outcome::unsent(0, 0, 0, Fate::Delivered, "local (ego)", 0, 0))
+            .unwrap();
+        server.assemble(100_000).unwrap();
+        assert_eq!(server.frames.len(), 1);
+        server.on_link(at(1, 0));
+        assert_eq!(server.waiting(), 0);
     }
 
     #[test]

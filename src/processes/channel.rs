@@ -61,7 +61,11 @@ impl Channel {
         Ok(())
     }
 
-    /// Receives until frame `frame` of `sender` is in the stash.
+    /// Receives until frame `frame` of `sender` is in the stash. Only
+    /// messages of this frame or the next are kept while waiting (agents
+    /// send frame f after tick f, and frame f+1 is ticked after frame f is
+    /// done): anything else on the topic was never asked for and is not
+    /// let grow the stash.
     fn wait_for(&mut self, sender: usize, frame: u64) -> Result<(Header, Vec<u8>), ProcessError> {
         let deadline = std::time::Instant::now() + RECEIVE_TIMEOUT;
         loop {
@@ -74,7 +78,9 @@ impl Channel {
                     "no message from agent {sender} for frame {frame} within {RECEIVE_TIMEOUT:?}"
                 )));
             }
-            if let Some((h, p)) = self.subscriber.receive(left)? {
+            if let Some((h, p)) = self.subscriber.receive(left)?
+                && (frame..=frame + 1).contains(&h.frame)
+            {
                 self.stash.insert((h.sender as usize, h.frame), (h, p));
             }
         }
@@ -152,6 +158,8 @@ fn virtual_loop<W: Write + ?Sized>(
                 for (h, p) in got {
                     ch.emulator.on_message_owned(now, &h, p, ch.senders);
                 }
+                // Frame f is done: nothing of it or before can be asked for again.
+                ch.stash.retain(|&(_, f), _| f > frame);
                 for &s in &down {
                     ch.emulator.sender_down(s, frame, scenario.frame_time_us(frame), now);
                 }

@@ -38,27 +38,54 @@ fn take(server: &mut FusionServer, item: Result<Incoming, String>) -> Result<(),
     }
 }
 
-/// Blocks until the counts the channel reported, then takes whatever else is already here.
-fn pump(
-    server: &mut FusionServer,
-    rx: &mpsc::Receiver<Result<Incoming, String>>,
-    fates: u64,
-    links: u64,
-) -> Result<(), ProcessError> {
-    while server.fates() < fates || server.links() < links {
-        let item = rx.recv_timeout(PUMP_TIMEOUT).map_err(|_| {
-            ProcessError::Protocol(format!(
-                "waited {PUMP_TIMEOUT:?} for {fates} fates / {links} links, have {} / {}",
-                server.fates(),
-                server.links()
-            ))
-        })?;
-        take(server, item)?;
+/// Virtual time: takes exactly the fates and link messages the channel had
+/// published when it reported its counts, in their order on each topic.
+/// Whatever arrived beyond them is held for the next count: taking it now
+/// would let what a frame is assembled with depend on how fast the
+/// processes ran (a late fate known or not), and virtual-time runs are
+/// reproducible.
+#[derive(Default)]
+struct Pump {
+    fates: std::collections::VecDeque<Outcome>,
+    links: std::collections::VecDeque<Message>,
+}
+
+impl Pump {
+    /// Blocks until the server has `fates` fates and `links` link messages.
+    fn to(
+        &mut self,
+        server: &mut FusionServer,
+        rx: &mpsc::Receiver<Result<Incoming, String>>,
+        fates: u64,
+        links: u64,
+    ) -> Result<(), ProcessError> {
+        loop {
+            while server.fates() < fates
+                && let Some(o) = self.fates.pop_front()
+            {
+                server.on_fate(o).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+            }
+            while server.links() < links
+                && let Some(m) = self.links.pop_front()
+            {
+                server.on_link(m);
+            }
+            if server.fates() >= fates && server.links() >= links {
+                return Ok(());
+            }
+            let item = rx.recv_timeout(PUMP_TIMEOUT).map_err(|_| {
+                ProcessError::Protocol(format!(
+                    "waited {PUMP_TIMEOUT:?} for {fates} fates / {links} links, have {} / {}",
+                    server.fates(),
+                    server.links()
+                ))
+            })?;
+            match item.map_err(ProcessError::Protocol)? {
+                Incoming::Fate(o) => self.fates.push_back(o),
+                Incoming::Link(m) => self.links.push_back(*m),
+            }
+        }
     }
-    while let Ok(item) = rx.try_recv() {
-        take(server, item)?;
-    }
-    Ok(())
 }
 
 /// Runs the fusion server until `finish`.
@@ -137,19 +164,20 @@ pub fn run<W: Write + ?Sized>(
     send_line(output, &Event::Ready { shm_bytes: 0 })?;
 
     let mut server = FusionServer::new(scenario, detector);
+    let mut pump = Pump::default();
     let result = (|| -> Result<(), ProcessError> {
         // Virtual time: every command in order (what is assembled must not
         // depend on how fast this process is); `start` switches to realtime.
         while let Some(cmd) = commands.recv()? {
             match cmd {
                 Command::Start { epoch_unix_us } => {
-                    return realtime_loop(&mut server, &rx, commands, output, epoch_unix_us);
+                    return realtime_loop(&mut server, &mut pump, &rx, commands, output, epoch_unix_us);
                 }
                 Command::Time { now_us, fates, links } => {
-                    pump(&mut server, &rx, fates, links)?;
+                    pump.to(&mut server, &rx, fates, links)?;
                     assemble(&mut server, now_us)?;
                 }
-                Command::Finish { fates, links } => return finish(&mut server, &rx, fates, links, output),
+                Command::Finish { fates, links } => return finish(&mut server, &mut pump, &rx, fates, links, output),
                 other => return Err(unexpected(&other)),
             }
         }
@@ -173,12 +201,13 @@ fn assemble(server: &mut FusionServer, now_us: u64) -> Result<(), ProcessError> 
 /// Waits for the run's last fates and messages, assembles what is left and reports.
 fn finish<W: Write + ?Sized>(
     server: &mut FusionServer,
+    pump: &mut Pump,
     rx: &mpsc::Receiver<Result<Incoming, String>>,
     fates: u64,
     links: u64,
     output: &mut W,
 ) -> Result<(), ProcessError> {
-    pump(server, rx, fates, links)?;
+    pump.to(server, rx, fates, links)?;
     assemble(server, u64::MAX)?;
     let report = serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
     send_line(output, &Event::Report { report })?;
@@ -194,6 +223,7 @@ const REALTIME_POLL: Duration = Duration::from_millis(2);
 /// as its frame's data and the detector allow.
 fn realtime_loop<W: Write + ?Sized>(
     server: &mut FusionServer,
+    pump: &mut Pump,
     rx: &mpsc::Receiver<Result<Incoming, String>>,
     commands: &CommandQueue,
     output: &mut W,
@@ -207,7 +237,9 @@ fn realtime_loop<W: Write + ?Sized>(
                 Waiting::Nothing => break,
                 Waiting::Ended => return Ok(()),
                 Waiting::Command(Command::Time { .. }) => {}
-                Waiting::Command(Command::Finish { fates, links }) => return finish(server, rx, fates, links, output),
+                Waiting::Command(Command::Finish { fates, links }) => {
+                    return finish(server, pump, rx, fates, links, output);
+                }
                 Waiting::Command(other) => return Err(unexpected(&other)),
             }
         }
