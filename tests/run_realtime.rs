@@ -283,3 +283,44 @@ fn stress_eight_replaying_agents_through_a_limited_medium() {
     // Queues hold at most 6 MB per link (48 MB); the rest is code and buffers.
     assert!(rss < 400 << 20, "emulator peak RSS {rss} bytes");
 }
+
+#[test]
+fn a_killed_agent_in_realtime_gets_its_sender_down_fates_as_its_frames_come_due() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("rt");
+    let o = run_dair(&[
+        "--set",
+        "world.frames=20",
+        "--time",
+        "realtime",
+        "--kill-agent",
+        "rsu:5",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    let r = json(&out.join("report.json"));
+    assert_eq!(r["ledger"]["total"], 40, "one fate per (sender, frame)");
+    let outcomes = json(&out.join("outcomes.json"));
+    let down: Vec<&Value> = outcomes
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["sender"] == 1 && o["reason"] == "sender down")
+        .collect();
+    assert!(down.len() >= 14, "frames 5.. (or 6..) of 20 are down: {}", down.len());
+    for o in &down {
+        assert_eq!(o["fate"], "lost");
+        // Decided when its frame came due, not all at once when the agent died.
+        assert!(
+            o["submit_time_us"].as_u64().unwrap() >= o["capture_time_us"].as_u64().unwrap(),
+            "{o}"
+        );
+    }
+    let last = down
+        .iter()
+        .map(|o| o["submit_time_us"].as_u64().unwrap())
+        .max()
+        .unwrap();
+    assert!(last >= 1_900_000, "frame 19's fate came at {last} us");
+}

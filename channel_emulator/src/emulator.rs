@@ -42,6 +42,10 @@ pub struct Emulator {
     /// [`Emulator::sender_down_from`]: in realtime a message racing its
     /// sender's death must not get a second fate.
     claimed: BTreeSet<(usize, u64)>,
+    /// Realtime: senders that are down, with the next frame whose "sender
+    /// down" fate is still to come (fates come as their frames come due,
+    /// not all at once: a long run would hold one per remaining frame).
+    down: BTreeMap<usize, u64>,
 }
 
 impl Emulator {
@@ -61,6 +65,7 @@ impl Emulator {
             immediate: std::collections::VecDeque::new(),
             next_rejected_seq: 1 << 62,
             claimed: BTreeSet::new(),
+            down: BTreeMap::new(),
         }
     }
 
@@ -283,17 +288,25 @@ impl Emulator {
         true
     }
 
-    /// Realtime: `sender` is down for `frames`; each frame that has no
-    /// message yet gets the fate "sender down" (`frame_time` gives its
-    /// capture time).
-    pub fn sender_down_from(
-        &mut self,
-        sender: usize,
-        frames: std::ops::Range<u64>,
-        frame_time: impl Fn(u64) -> u64,
-        now_us: f64,
-    ) {
-        for f in frames {
+    /// Realtime: `sender` is down from frame `from_frame` on. Each of its
+    /// frames gets the fate "sender down" when it comes due
+    /// ([`Emulator::down_fates_until`]) unless it has a message already.
+    pub fn sender_down_from(&mut self, sender: usize, from_frame: u64) {
+        self.down.entry(sender).or_insert(from_frame);
+    }
+
+    /// Realtime: the "sender down" fates of every down sender's frames
+    /// below `frames` captured by `until_us` (`frame_time` gives a frame's
+    /// capture time), decided at `now_us`.
+    pub fn down_fates_until(&mut self, until_us: f64, frames: u64, frame_time: impl Fn(u64) -> u64, now_us: f64) {
+        let mut due = Vec::new();
+        for (&sender, next) in self.down.iter_mut() {
+            while *next < frames && frame_time(*next) as f64 <= until_us {
+                due.push((sender, *next));
+                *next += 1;
+            }
+        }
+        for (sender, f) in due {
             if self.claimed.insert((sender, f)) {
                 self.sender_down(sender, f, frame_time(f), now_us);
             }
@@ -491,8 +504,12 @@ mod tests {
             !e.offer(1.0, &m.header, m.payload.clone(), 2),
             "a duplicate is not taken"
         );
-        // Down from frame 0: frame 0 already has a message, frames 1 and 2 are lost.
-        e.sender_down_from(1, 0..3, |f| f * 100_000, 2.0);
+        // Down from frame 0: frame 0 already has a message, frames 1 and 2 are
+        // lost as they come due (frame 2 at 200 ms).
+        e.sender_down_from(1, 0);
+        e.down_fates_until(150_000.0, 3, |f| f * 100_000, 150_000.0);
+        assert_eq!(e.immediate.len(), 1, "only frame 1 is due at 150 ms");
+        e.down_fates_until(f64::INFINITY, 3, |f| f * 100_000, 160_000.0);
         let late = bev_message(5, 1, 2);
         assert!(
             !e.offer(3.0, &late.header, late.payload, 2),

@@ -221,15 +221,14 @@ fn realtime_loop<W: Write + ?Sized>(
             ch.emulator.offer(now_us(), &h, p, ch.senders);
         }
         // The emulator really holds each message until its arrival time.
-        ch.emulator.advance_to(now_us());
+        let now = now_us();
+        ch.emulator.advance_to(now);
+        ch.emulator
+            .down_fates_until(now, scenario.world.frames, |f| scenario.frame_time_us(f), now);
         ch.publish_outputs()?;
         while let Some(cmd) = commands.try_recv()? {
             match cmd {
-                Command::Down { sender, from_frame } => {
-                    let frames = from_frame..scenario.world.frames;
-                    ch.emulator
-                        .sender_down_from(sender, frames, |f| scenario.frame_time_us(f), now_us());
-                }
+                Command::Down { sender, from_frame } => ch.emulator.sender_down_from(sender, from_frame),
                 Command::Skipped { sender, frame } => {
                     ch.emulator
                         .sender_skipped(sender, frame, scenario.frame_time_us(frame), now_us());
@@ -243,6 +242,10 @@ fn realtime_loop<W: Write + ?Sized>(
             }
         }
         if finish_after.is_some_and(|sent| received >= sent) && ch.emulator.pending() == 0 {
+            // Frames not yet due when the run stopped (interrupted) get their fates now.
+            let now = now_us();
+            ch.emulator
+                .down_fates_until(f64::INFINITY, scenario.world.frames, |f| scenario.frame_time_us(f), now);
             return ch.finish(output);
         }
     }
