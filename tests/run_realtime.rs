@@ -65,6 +65,16 @@ fn expected_sources(frames: &[Value]) -> Vec<Option<u64>> {
         .collect()
 }
 
+/// Per frame of report.json's streaming block, the frame whose output stood in.
+fn streaming_sources(st: &Value) -> Vec<Option<u64>> {
+    st["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["source"].as_u64())
+        .collect()
+}
+
 #[test]
 fn a_slow_agent_skips_frames_and_every_frame_keeps_one_fate() {
     let tmp = tempfile::tempdir().unwrap();
@@ -122,12 +132,7 @@ fn a_slow_agent_skips_frames_and_every_frame_keeps_one_fate() {
     // first output can be ready (over 250 ms); each frame is scored with the
     // newest output ready when it was due.
     let st = &r["detection"]["streaming"];
-    let sources: Vec<Option<u64>> = st["frames"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| f["source"].as_u64())
-        .collect();
+    let sources = streaming_sources(st);
     assert_eq!(sources, expected_sources(&frames));
     assert_eq!(sources[..2], [None, None]);
     let none = sources.iter().filter(|s| s.is_none()).count();
@@ -170,12 +175,7 @@ fn a_slow_fusion_server_detects_on_the_newest_complete_frame() {
     assert_eq!(limiting["stage"], "fusion");
     assert_eq!(limiting["limits_frame_rate"], true);
     let st = &r["detection"]["streaming"];
-    let sources: Vec<Option<u64>> = st["frames"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| f["source"].as_u64())
-        .collect();
+    let sources = streaming_sources(st);
     assert_eq!(sources, expected_sources(&frames));
     assert_eq!(sources[..2], [None, None], "no output is ready before 250 ms");
     // Every scored output is at least 100 ms old: none is ready by its own frame's due time.

@@ -153,7 +153,8 @@ impl Unfold {
     }
 }
 
-fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+/// A custom op's contiguous f32 input, or an error naming the op and shape.
+pub(crate) fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         candle_core::bail!("{op}: only f32 is supported");
     };
@@ -475,22 +476,41 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
+    use crate::test_support::max_abs_diff as max_diff;
+
+    /// (batch, c_in, c_out, h, w, k, stride, padding).
+    type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
+
+    /// `fast` against candle's `conv2d` on `case`: the forward within
+    /// `forward_tol`, and both gradients of the same upstream gradient
+    /// through both paths accepted by `gradients_agree(fast, reference)`.
+    fn check_against_candle(
+        fast: fn(&Tensor, &Tensor, usize, usize) -> Result<Tensor>,
+        case: Case,
+        forward_tol: f32,
+        gradients_agree: impl Fn(&Tensor, &Tensor) -> bool,
+    ) {
+        let dev = Device::Cpu;
+        let (b, ci, co, h, w, k, s, p) = case;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap()).unwrap();
+        let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
+        let out = fast(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
+        let reference = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
+        assert_eq!(out.dims(), reference.dims());
+        assert!(max_diff(&out, &reference) < forward_tol, "forward {case:?}");
+        let g = Tensor::randn(0f32, 1.0, out.dims(), &dev).unwrap();
+        let gf = (out * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&x, &wt] {
+            assert!(
+                gradients_agree(gf.get(v).unwrap(), gr.get(v).unwrap()),
+                "gradient {case:?}"
+            );
+        }
     }
 
     #[test]
     fn im2col_gemm_equals_candles_conv2d_forward_and_gradients() {
-        let dev = Device::Cpu;
         // (batch, c_in, c_out, h, w, k, stride, padding): odd sizes, strides,
         // 1x1 and 5x5 kernels (candle's own backward fails when a strided
         // convolution has one odd and one even side, so the reference
@@ -502,31 +522,13 @@ mod tests {
             (2, 6, 3, 8, 6, 1, 1, 0),
             (1, 5, 7, 11, 11, 3, 3, 0),
         ];
-        for (b, ci, co, h, w, k, s, p) in cases {
-            let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap()).unwrap();
-            let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
-            let fast = conv2d(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
-            let reference = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
-            assert_eq!(fast.dims(), reference.dims());
-            assert!(
-                max_diff(&fast, &reference) < 1e-4,
-                "forward {:?}",
-                (b, ci, co, h, w, k, s, p)
-            );
-            // The same upstream gradient through both paths.
-            let g = Tensor::randn(0f32, 1.0, fast.dims(), &dev).unwrap();
-            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &wt] {
-                let (a, r) = (gf.get(v).unwrap(), gr.get(v).unwrap());
-                assert!(max_diff(a, r) < 1e-3, "gradient {:?}", (b, ci, co, h, w, k, s, p));
-            }
+        for case in cases {
+            check_against_candle(conv2d, case, 1e-4, |a, r| max_diff(a, r) < 1e-3);
         }
     }
 
     #[test]
     fn the_chunked_inference_path_equals_candles_conv2d_forward_and_gradients() {
-        let dev = Device::Cpu;
         // Shapes whose unfolding exceeds a chunk: several chunks, the last
         // one partial, chunk edges inside output rows, strides 1 and 2.
         for (b, ci, co, h, w, k, s, p) in [
@@ -534,8 +536,6 @@ mod tests {
             (2, 40, 3, 61, 47, 3, 2, 1),
             (1, 20, 4, 70, 66, 5, 1, 2),
         ] {
-            let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap()).unwrap();
-            let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
             let rows = ci * k * k;
             let (ho, wo) = Unfold::all(ci, h, w, k, s, p).out();
             assert!(
@@ -543,30 +543,14 @@ mod tests {
                 "case {:?} is chunked",
                 (b, ci, h, w)
             );
-            let fast = conv2d_inference(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
-            let reference = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
-            assert_eq!(fast.dims(), reference.dims());
-            assert!(
-                max_diff(&fast, &reference) < 1e-3,
-                "forward {:?}",
-                (b, ci, co, h, w, k, s, p)
-            );
-            let g = Tensor::randn(0f32, 1.0, fast.dims(), &dev).unwrap();
-            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &wt] {
-                assert!(
-                    max_diff(gf.get(v).unwrap(), gr.get(v).unwrap()) < 1e-2,
-                    "gradient {:?}",
-                    (b, ci, h, w)
-                );
-            }
+            check_against_candle(conv2d_inference, (b, ci, co, h, w, k, s, p), 1e-3, |a, r| {
+                max_diff(a, r) < 1e-2
+            });
         }
     }
 
     #[test]
     fn the_chunked_training_op_equals_candles_conv2d_forward_and_gradients() {
-        let dev = Device::Cpu;
         // Unfoldings over a training chunk (4 MB): several chunks, strides 1 and 2.
         for (b, ci, co, h, w, k, s, p) in [(2, 64, 8, 70, 66, 3, 1, 1), (3, 48, 5, 91, 85, 3, 2, 1)] {
             let (ho, wo) = Unfold::all(ci, h, w, k, s, p).out();
@@ -575,25 +559,11 @@ mod tests {
                 "case {:?} is chunked",
                 (b, ci, h, w)
             );
-            let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap()).unwrap();
-            let wt = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
-            let fast = conv2d(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
-            let reference = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
-            assert_eq!(fast.dims(), reference.dims());
-            assert!(
-                max_diff(&fast, &reference) < 1e-3,
-                "forward {:?}",
-                (b, ci, co, h, w, k, s, p)
-            );
-            let g = Tensor::randn(0f32, 1.0, fast.dims(), &dev).unwrap();
-            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &wt] {
-                let (a, r) = (gf.get(v).unwrap(), gr.get(v).unwrap());
+            check_against_candle(conv2d, (b, ci, co, h, w, k, s, p), 1e-3, |a, r| {
                 // Kernel gradients sum ~10^5 products: relative tolerance.
                 let scale = r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
-                assert!(max_diff(a, r) / scale < 1e-4, "gradient {:?}", (b, ci, h, w));
-            }
+                max_diff(a, r) / scale < 1e-4
+            });
         }
     }
 

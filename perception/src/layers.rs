@@ -197,16 +197,7 @@ mod tests {
         BatchNorm::new(c, r(-1.0, 1.0), r(0.2, 3.0), r(0.5, 2.0), r(-0.5, 0.5), 1e-3).unwrap()
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::test_support::max_abs_diff as max_diff;
 
     #[test]
     fn folded_batch_norm_equals_conv_then_bn_at_inference() {
@@ -267,14 +258,7 @@ mod tests {
         );
         let want = ct.forward(&x).unwrap();
         assert_eq!(ours.dims(), want.dims());
-        let diff = (ours - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_diff(&ours, &want);
         assert!(diff < 1e-4, "{diff}");
     }
 }

@@ -35,3 +35,6 @@ pub mod visibility;
 pub mod warp;
 pub mod weights;
 pub mod zoo;
+
+#[cfg(test)]
+mod test_support;

@@ -216,14 +216,7 @@ mod tests {
                 false,
             )
             .unwrap();
-        let d = (&alone - &twice)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_support::max_abs_diff(&alone, &twice);
         assert!(d < 1e-5, "{d}");
         // Another agent 500 m away covers no ego cell: it is excluded everywhere.
         let far = ground_pose(500.0, 0.0, 0.0);

@@ -10,7 +10,7 @@
 //! reference path (four `index_select`s, weights and sums, whose backward
 //! is `index_add`) is what the tests compare it with.
 
-use crate::fast_conv::{Kernels, kernels};
+use crate::fast_conv::{Kernels, f32_slice, kernels};
 use candle_core::{CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -47,16 +47,6 @@ struct Corners {
     cells: usize,
 }
 
-fn f32_input<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("{op}: only f32 is supported");
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("{op}: the input {:?} must be contiguous", l.shape()),
-    }
-}
-
 /// Channels-last [cells, C] -> [N, C] (`planes: false`) or planes
 /// [B, C, cells] -> [B, C, N] (`planes: true`).
 struct Gather {
@@ -77,7 +67,7 @@ impl CustomOp1 for Gather {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_input("bilinear-gather", s, l)?;
+        let x = f32_slice("bilinear-gather", s, l)?;
         let k = &self.corners;
         let n = k.idx.len();
         let dims = l.shape().dims();
@@ -125,7 +115,7 @@ impl CustomOp1 for Scatter {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = f32_input("bilinear-scatter", s, l)?;
+        let g = f32_slice("bilinear-scatter", s, l)?;
         let k = &self.corners;
         let n = k.idx.len();
         let dims = l.shape().dims();
@@ -218,6 +208,14 @@ impl BilinearSampler {
 
     /// Samples a channels-last flattened map [H*W, C] -> [N, C].
     pub fn sample_flat(&self, map: &Tensor) -> Result<Tensor> {
+        match map.dims() {
+            &[cells, _] if cells == self.src_h * self.src_w => {}
+            other => candle_core::bail!(
+                "bilinear sampler: a {other:?} map for a sampler of {} x {} cells",
+                self.src_h,
+                self.src_w
+            ),
+        }
         if self.fused(map) {
             return map.contiguous()?.apply_op1(Gather {
                 corners: self.corners.clone(),
@@ -280,16 +278,7 @@ mod tests {
     use super::*;
     use candle_core::Var;
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::test_support::max_abs_diff as max_diff;
 
     #[test]
     fn the_fused_op_equals_the_index_select_path_forward_and_gradients() {

@@ -96,14 +96,7 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (1, 3, geom.height, geom.width), &Device::Cpu).unwrap();
         let s = warp_sampler(&geom, &Isometry3::identity(), &Device::Cpu).unwrap();
         let y = warp(&x, &s).unwrap();
-        let d = (y - x)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_support::max_abs_diff(&y, &x);
         assert!(d < 1e-6);
     }
 

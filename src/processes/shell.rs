@@ -43,7 +43,10 @@ impl CommandQueue {
     /// The next command if one is waiting (`None` when none is, or the input
     /// has ended: the next [`CommandQueue::recv`] tells which).
     pub fn try_recv(&self) -> std::io::Result<Option<Command>> {
-        self.rx.try_recv().ok().transpose()
+        Ok(match self.poll()? {
+            Waiting::Command(c) => Some(c),
+            Waiting::Nothing | Waiting::Ended => None,
+        })
     }
 
     /// What is waiting, without blocking: a command, nothing yet, or the end of input.
