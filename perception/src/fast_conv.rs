@@ -111,6 +111,29 @@ impl Unfold {
         u
     }
 
+    /// Rows of the unfolding: C k k.
+    fn rows(&self) -> usize {
+        self.c * self.k * self.k
+    }
+
+    /// Columns per chunk so that `b` samples' chunk of unfolding holds
+    /// about `floats` values (at least 256 columns, a multiple of 16).
+    fn chunk_cols(&self, b: usize, floats: usize) -> usize {
+        (floats / (self.rows() * b)).max(256).next_multiple_of(16)
+    }
+
+    /// This unfolding's columns in chunks of `chunk`, the last one partial.
+    fn chunks(&self, chunk: usize) -> Vec<Unfold> {
+        (self.col0..self.col0 + self.cols)
+            .step_by(chunk)
+            .map(|col0| Unfold {
+                col0,
+                cols: chunk.min(self.col0 + self.cols - col0),
+                ..*self
+            })
+            .collect()
+    }
+
     /// Calls `f(column offset, input offset, n)` for every run of `n`
     /// consecutive output columns of channel `c` (rows `c k k ..`, columns
     /// counted from `col0`) whose input lies inside the image (padding
@@ -264,40 +287,38 @@ impl CustomOp1 for Col2Im {
         let u = self.0;
         let g = f32_slice("col2im", s, l)?;
         let b = l.shape().dims()[0];
-        let per_col = u.c * u.k * u.k * u.cols;
-        let per_in = u.c * u.h * u.w;
-        let mut out = vec![0f32; b * per_in];
-        let plane = u.h * u.w;
-        // Every (sample, channel) sums into its own input plane: in parallel.
-        out.par_chunks_mut(plane).enumerate().for_each(|(j, o)| {
-            let (n, c) = (j / u.c, j % u.c);
-            let gi = &g[n * per_col..(n + 1) * per_col];
-            let base = c * plane;
-            u.runs(c, |col, dst, len| {
-                for i in 0..len {
-                    o[dst - base + i * u.stride] += gi[col + i];
-                }
-            });
-        });
+        let mut out = vec![0f32; b * u.c * u.h * u.w];
+        fold_into(&u, g, b, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((b, u.c, u.h, u.w))))
     }
+}
+
+/// The unfolding of the convolution of `x` [B, C, H, W] by `weight`
+/// [C_out, C, k, k] when the fast path takes it: f32, a square kernel, the
+/// channels agreeing and the kernel fitting the padded input. `None`:
+/// candle's `conv2d` must.
+fn fast_unfolding(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Option<Unfold>> {
+    let (_, c_in, kh, kw) = weight.dims4()?;
+    let (_, c, h, w) = x.dims4()?;
+    if x.dtype() != candle_core::DType::F32 || kh != kw || c != c_in || h + 2 * padding < kh || w + 2 * padding < kw {
+        return Ok(None);
+    }
+    Ok(Some(Unfold::all(c, h, w, kh, stride, padding)))
 }
 
 /// A k x k convolution without bias, `x` [B, C, H, W] (f32), `weight`
 /// [C_out, C, k, k], square stride and zero padding: im2col + gemm. Other
 /// dtypes, non-square kernels or a dilation go to candle's `conv2d`.
 pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
-    let (c_out, c_in, kh, kw) = weight.dims4()?;
-    let (b, c, h, w) = x.dims4()?;
-    if x.dtype() != candle_core::DType::F32 || kh != kw || c != c_in || h + 2 * padding < kh || w + 2 * padding < kw {
+    let Some(u) = fast_unfolding(x, weight, stride, padding)? else {
         return x.conv2d(weight, padding, stride, 1, 1);
-    }
-    let u = Unfold::all(c, h, w, kh, stride, padding);
+    };
+    let (c_out, b) = (weight.dims()[0], x.dims()[0]);
     let (ho, wo) = u.out();
-    let rows = c * kh * kw;
+    let rows = u.rows();
     if b * rows * u.cols > TRAIN_CHUNK_FLOATS {
         // Larger than a chunk: one op over chunks, forward and backward.
-        let chunk = (TRAIN_CHUNK_FLOATS / (rows * b)).max(256).next_multiple_of(16);
+        let chunk = u.chunk_cols(b, TRAIN_CHUNK_FLOATS);
         let op = ChunkedConv { whole: u, chunk, c_out };
         return x
             .contiguous()?
@@ -323,14 +344,7 @@ struct ChunkedConv {
 impl ChunkedConv {
     /// The chunks' unfoldings.
     fn chunks(&self) -> Vec<Unfold> {
-        (0..self.whole.cols)
-            .step_by(self.chunk)
-            .map(|col0| Unfold {
-                col0,
-                cols: self.chunk.min(self.whole.cols - col0),
-                ..self.whole
-            })
-            .collect()
+        self.whole.chunks(self.chunk)
     }
 }
 
@@ -412,31 +426,21 @@ const CHUNK_FLOATS: usize = 1 << 17;
 /// neck). Gradients are right but not fast (each chunk folds back into a
 /// whole input gradient): training takes [`conv2d`].
 pub fn conv2d_inference(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
-    let (c_out, c_in, kh, kw) = weight.dims4()?;
-    let (b, c, h, w) = x.dims4()?;
-    if x.dtype() != candle_core::DType::F32 || kh != kw || c != c_in || h + 2 * padding < kh || w + 2 * padding < kw {
+    let Some(whole) = fast_unfolding(x, weight, stride, padding)? else {
         return x.conv2d(weight, padding, stride, 1, 1);
-    }
-    let whole = Unfold::all(c, h, w, kh, stride, padding);
+    };
+    let (c_out, b) = (weight.dims()[0], x.dims()[0]);
     let (ho, wo) = whole.out();
-    let rows = c * kh * kw;
-    let chunk = (CHUNK_FLOATS / (rows * b)).max(256).next_multiple_of(16);
+    let chunk = whole.chunk_cols(b, CHUNK_FLOATS);
     if chunk >= whole.cols {
         return conv2d(x, weight, stride, padding);
     }
     let x = x.contiguous()?;
-    let kernel = weight.reshape((c_out, rows))?;
-    let starts: Vec<usize> = (0..whole.cols).step_by(chunk).collect();
-    let parts = starts
+    let kernel = weight.reshape((c_out, whole.rows()))?;
+    let parts = whole
+        .chunks(chunk)
         .par_iter()
-        .map(|&col0| {
-            let u = Unfold {
-                col0,
-                cols: chunk.min(whole.cols - col0),
-                ..whole
-            };
-            kernel.broadcast_matmul(&x.apply_op1(Im2Col(u))?)
-        })
+        .map(|u| kernel.broadcast_matmul(&x.apply_op1(Im2Col(*u))?))
         .collect::<Result<Vec<_>>>()?;
     Tensor::cat(&parts, 2)?.reshape((b, c_out, ho, wo))
 }

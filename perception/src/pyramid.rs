@@ -227,14 +227,7 @@ mod tests {
         let (with_far, logits) = fusion
             .forward(&[ego.clone(), maps(&dev, 1.0)], &[vec![None, None], w], false)
             .unwrap();
-        let d = (&alone - &with_far)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::test_support::max_abs_diff(&alone, &with_far);
         assert!(d < 1e-5, "{d}");
         assert_eq!(logits.len(), 2);
         assert_eq!(logits[1][1].dims(), &[1, 1, 4, 8]);
