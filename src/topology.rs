@@ -5,11 +5,17 @@
 //! - `agent/<i>`: agent i -> channel emulator, one message per frame.
 //! - `link`: channel emulator -> fusion server, messages as received at the ego.
 //! - `fate`: channel emulator -> fusion server, one outcome per (sender, frame).
+//!
+//! Each topic is one stream with its own key (`wire::auth`); a process holds
+//! only the keys of the streams it publishes or reads: agent i its own, the
+//! channel every agent's plus `link` and `fate`, the fusion server `link`
+//! and `fate`.
 
 use agent::sizing::max_payload_bytes;
 use sim::scenario::Scenario;
 use transport::iox::TopicQos;
 use transport::topic_name;
+use wire::auth::Stream;
 
 /// Agent `agent`'s topic: one publisher, one subscriber, two frames deep.
 pub fn agent_topic(scenario: &Scenario, run_id: u64, agent: usize) -> (String, TopicQos) {
@@ -49,6 +55,20 @@ pub fn fate_topic(scenario: &Scenario, run_id: u64) -> (String, TopicQos) {
             max_payload: 4096,
         },
     )
+}
+
+/// The streams whose keys the channel holds: every agent's (to check
+/// what it receives), `link` and `fate` (to seal what it sends).
+pub fn channel_streams(scenario: &Scenario) -> Vec<Stream> {
+    (0..scenario.agents.len() as u32)
+        .map(Stream::Agent)
+        .chain([Stream::Link, Stream::Fate])
+        .collect()
+}
+
+/// The streams whose keys the fusion server holds: the two it reads.
+pub fn fusion_streams() -> Vec<Stream> {
+    vec![Stream::Link, Stream::Fate]
 }
 
 /// Shared memory the whole run reserves: every agent topic, `link` and

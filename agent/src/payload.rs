@@ -123,13 +123,15 @@ impl Outgoing {
         }
     }
 
-    /// Header and payload as owned values (for recording and tests).
+    /// Header and payload as owned values (for recording and tests;
+    /// unsealed: a publisher numbers and authenticates what it sends).
     pub fn to_message(&self) -> wire::Message {
         let mut payload = vec![0u8; self.layout.payload_len()];
         self.write(&mut payload);
-        let mut header = self.layout.header;
-        wire::seal(&mut header, &payload);
-        wire::Message { header, payload }
+        wire::Message {
+            header: self.layout.header,
+            payload,
+        }
     }
 }
 

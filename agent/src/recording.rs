@@ -63,8 +63,9 @@ pub fn record(dir: &Path, agent: &str, m: &Message) -> Result<(), RecordingError
 }
 
 /// Loads the recorded message for `frame` (recordings shorter than the run
-/// are cycled) and re-labels it for this run: run id, frame, capture time,
-/// checksum.
+/// are cycled) and re-labels it for this run: run id, frame, capture time
+/// (the publisher gives it this run's sequence number and MAC; recordings
+/// are checked for their structure only).
 pub fn replay(dir: &Path, agent: &str, frame: u64, run_id: u64, time_us: u64) -> Result<Message, RecordingError> {
     let agent_dir = dir.join(agent);
     let mut path = recording_path(dir, agent, frame);
@@ -99,7 +100,6 @@ pub fn replay(dir: &Path, agent: &str, frame: u64, run_id: u64, time_us: u64) ->
     header.run_id = run_id;
     header.frame = frame;
     header.capture_time_us = time_us;
-    wire::seal(&mut header, &m.payload);
     Ok(Message {
         header,
         payload: m.payload,

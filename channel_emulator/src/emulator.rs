@@ -5,7 +5,8 @@
 //! Per received message: validate (a malformed one is "rejected" with the
 //! decoder's reason), encode each tensor with the link's codec chain (bytes
 //! on the air shrink accordingly), add the link's pose noise to the
-//! transmitted sender pose, reseal, and hand it to the link model. When the
+//! transmitted sender pose, and hand it to the link model (the channel's
+//! publisher seals what goes out). When the
 //! link model decides its fate, an arriving message is released together
 //! with its outcome.
 
@@ -168,7 +169,6 @@ impl Emulator {
             // No codec: the payload goes on as it is; only the pose changes.
             let mut h = *header;
             h.pose = noisy_pose(&header.pose, off);
-            wire::seal(&mut h, &payload);
             return Ok(Message { header: h, payload });
         }
         // The autoencoder runs at the sender (it needs the model); here it is skipped.
@@ -393,12 +393,11 @@ impl Emulator {
         match Message::build(m.header, m.header.modality, &specs) {
             Ok(masked) => masked,
             // Cannot happen for a layout that passed validation; the zeroed
-            // payload still goes out, resealed, rather than a panic.
-            Err(_) => {
-                let mut header = m.header;
-                wire::seal(&mut header, &payload);
-                Message { header, payload }
-            }
+            // payload still goes out rather than a panic.
+            Err(_) => Message {
+                header: m.header,
+                payload,
+            },
         }
     }
 
@@ -682,17 +681,18 @@ mod tests {
     }
 
     #[test]
-    fn corrupt_and_foreign_messages_are_rejected_with_a_reason() {
+    fn malformed_and_foreign_messages_are_rejected_with_a_reason() {
+        // (Authentication is the channel process's, before the emulator: these are authentic.)
         let s = scenario(&[]);
         let mut e = emulator(&s);
         let mut m = bev_message(5, 1, 0);
-        m.payload[100] ^= 0xff;
+        m.header.tensors[0].shape[0] += 1;
         assert_eq!(e.on_message(0.0, &m.header, &m.payload, 2), None);
         let other_run = bev_message(6, 1, 1);
         assert_eq!(e.on_message(0.0, &other_run.header, &other_run.payload, 2), None);
         let a = e.poll().unwrap().outcome;
         assert_eq!(a.fate, Fate::Rejected);
-        assert!(a.reason.unwrap().contains("checksum mismatch"));
+        assert!(a.reason.unwrap().contains("raw F32 elements"), "the tensor's size no longer matches");
         assert!(e.poll().unwrap().outcome.reason.unwrap().contains("run"));
     }
 

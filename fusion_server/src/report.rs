@@ -12,6 +12,7 @@ use perception::ap::Evaluation;
 use perception::eval::FrameDetections;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use wire::auth::RejectionCounts;
 
 /// What one sender contributed to an assembled frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,6 +78,9 @@ pub struct FusionReport {
     /// Decoding, fusion and detection per detected frame, microseconds.
     #[serde(default)]
     pub detect_us: Vec<u64>,
+    /// Messages on `link` and `fate` that failed authentication.
+    #[serde(default)]
+    pub rejected: RejectionCounts,
 }
 
 /// How a run's frames were clocked.
@@ -201,6 +205,9 @@ pub struct RunReport {
     /// measurements would make its report irreproducible.)
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub compute: Option<ComputeBlock>,
+    /// How messages were authenticated, and every one that failed.
+    #[serde(default)]
+    pub security: SecurityBlock,
     /// The resolved scenario the run used.
     pub scenario: sim::Scenario,
     pub versions: Versions,
@@ -217,7 +224,34 @@ pub struct RunFacts {
     pub scenario: sim::Scenario,
     /// Where the run's compute time went ([`ComputeBlock::of_run`]).
     pub compute: ComputeBlock,
+    /// Agent messages the channel rejected.
+    pub channel_rejected: RejectionCounts,
 }
+
+/// report.json's `security` block: every message of the run carries a MAC
+/// under its stream's key (`wire::auth`); a message that fails (bad MAC,
+/// replay, wrong sender for its topic, malformed) is counted here by
+/// stream and reason. Its sender and frame are only claims, so it has no
+/// ledger entry: a forger cannot touch a genuine message's fate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SecurityBlock {
+    /// How messages are authenticated.
+    pub mac: String,
+    /// Every rejected message, channel and fusion server together.
+    pub rejected: RejectionCounts,
+}
+
+impl Default for SecurityBlock {
+    fn default() -> SecurityBlock {
+        SecurityBlock {
+            mac: MAC_SCHEME.to_string(),
+            rejected: RejectionCounts::default(),
+        }
+    }
+}
+
+/// What `SecurityBlock::mac` says.
+pub const MAC_SCHEME: &str = "keyed BLAKE3 (128-bit tag) per stream, replay window of 64";
 
 impl RunReport {
     /// The run's report from the fusion server's block and the orchestrator's facts.
@@ -273,6 +307,14 @@ impl RunReport {
                 streaming: d.streaming.clone(),
             }),
             compute: (facts.time_mode == TimeMode::Realtime).then_some(facts.compute),
+            security: {
+                let mut rejected = facts.channel_rejected.clone();
+                rejected.merge(&fusion.rejected);
+                SecurityBlock {
+                    mac: MAC_SCHEME.to_string(),
+                    rejected,
+                }
+            },
             agents_down: facts.agents_down,
             interrupted: facts.interrupted,
             scenario: facts.scenario,
@@ -332,6 +374,7 @@ mod tests {
             frames: Vec::new(),
             outcomes: vec![a, b],
             detect_us: Vec::new(),
+            rejected: RejectionCounts::default(),
         };
         let r = RunReport::new(
             &fusion,
@@ -342,6 +385,7 @@ mod tests {
                 agents_down: Vec::new(),
                 interrupted: false,
                 compute: ComputeBlock::default(),
+                channel_rejected: RejectionCounts::default(),
                 scenario: sim::scenario::load(
                     &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
                     &[],

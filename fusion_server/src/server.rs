@@ -10,7 +10,8 @@ use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::{DuplicateFate, Ledger};
 use sim::scenario::Scenario;
 use std::collections::BTreeMap;
-use wire::{CodecId, DType, Message};
+use wire::auth::{Rejection, RejectionCounts};
+use wire::{CodecId, DType, Header, Message};
 
 /// A tensor's dims and decoded bytes; None when the message lacks it.
 type DecodedTensor = Option<(Vec<u32>, Vec<u8>)>;
@@ -84,6 +85,8 @@ pub struct FusionServer {
     detector: Option<FrameDetector>,
     /// Delivered messages the detector could not decode, with the reason.
     undecodable: Vec<String>,
+    /// Messages on `link` and `fate` that failed authentication.
+    rejected: RejectionCounts,
 }
 
 impl FusionServer {
@@ -113,6 +116,7 @@ impl FusionServer {
             names,
             detector,
             undecodable: Vec::new(),
+            rejected: RejectionCounts::default(),
         }
     }
 
@@ -134,6 +138,13 @@ impl FusionServer {
     }
 
     /// A message's fate, from the channel's fate topic.
+    /// A message on `stream` failed authentication: counted, not used. Past
+    /// `auth::MAX_REJECTED` the error to stop the run with.
+    pub fn on_rejected(&mut self, stream: &str, header: &Header, why: &Rejection) -> Result<(), String> {
+        self.rejected.record(stream, header, why);
+        self.rejected.over_limit().map_or(Ok(()), Err)
+    }
+
     pub fn on_fate(&mut self, o: Outcome) -> Result<(), DuplicateFate> {
         self.assembler.on_outcome(&o);
         self.ledger.record(o)
@@ -277,6 +288,7 @@ impl FusionServer {
             detect_us: self.detect_us.clone(),
             frames: self.frames.clone(),
             outcomes: self.ledger.outcomes().cloned().collect(),
+            rejected: self.rejected.clone(),
         }
     }
 }
@@ -284,7 +296,7 @@ impl FusionServer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wire::{Header, Pose, TensorSpec};
+    use wire::{Pose, TensorSpec};
 
     fn message(shape: &[u32], values: &[f32]) -> Message {
         let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();

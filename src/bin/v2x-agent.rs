@@ -23,7 +23,7 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    main_with(&cli.common, |scenario, commands, output| {
+    main_with(&cli.common, |scenario, keys, commands, output| {
         if cli.agent >= scenario.agents.len() {
             return Err(format!(
                 "--agent {}: the scenario has {} agents",
@@ -38,6 +38,6 @@ fn main() -> std::process::ExitCode {
             source: cli.source.clone(),
             record: cli.record.clone(),
         };
-        run(&cfg, &cli.common, commands, output).map_err(|e| e.to_string())
+        run(&cfg, &cli.common, keys, commands, output).map_err(|e| e.to_string())
     })
 }

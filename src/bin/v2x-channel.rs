@@ -16,8 +16,8 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    main_with(&cli.common, |scenario, commands, output| {
+    main_with(&cli.common, |scenario, keys, commands, output| {
         let realtime = cli.common.time == TimeMode::Realtime;
-        v2x::processes::channel::run(scenario, &cli.common, realtime, commands, output).map_err(|e| e.to_string())
+        v2x::processes::channel::run(scenario, &cli.common, keys, realtime, commands, output).map_err(|e| e.to_string())
     })
 }

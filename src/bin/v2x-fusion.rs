@@ -15,7 +15,7 @@ struct Cli {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    main_with(&cli.common, |scenario, commands, output| {
-        v2x::processes::fusion::run(scenario, &cli.common, commands, output).map_err(|e| e.to_string())
+    main_with(&cli.common, |scenario, keys, commands, output| {
+        v2x::processes::fusion::run(scenario, &cli.common, keys, commands, output).map_err(|e| e.to_string())
     })
 }

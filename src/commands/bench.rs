@@ -5,7 +5,8 @@
 //! (loan, zero, fill, seal, send) and "transport only" from just after the
 //! seal (`publish_stamped`), each to the receiver's callback holding the
 //! message; with `memcpy` of the same size and our own per-message O(n) work
-//! (zeroing the loan, xxh3 checksum) measured beside it in the same run.
+//! (zeroing the loan, the keyed BLAKE3 MAC, and the xxh3 checksum it
+//! replaced) measured beside it in the same run.
 //!
 //! codec: encode/decode throughput and ratio of every codec chain on real BEV
 //! tensors (and raw points) produced by the simulator.
@@ -20,6 +21,7 @@ use transport::iox::TopicQos;
 use transport::zenoh_peer::Endpoints;
 use transport::{Node, TransportKind, topic_name};
 use wire::Header;
+use wire::auth::Sealer;
 
 /// Payload sizes of the transport benchmark.
 pub const SIZES: [usize; 4] = [64, 64 << 10, 1 << 20, 8 << 20];
@@ -104,7 +106,7 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
     let mut got = 0;
     while got < count {
         let mut lat = None;
-        sub.receive_with(Duration::from_secs(10), &mut |_h, p| {
+        sub.receive_with(Duration::from_secs(10), &mut |_, _h, p| {
             let now = unix_ns();
             let sent = u64::from_le_bytes(p[..8].try_into().unwrap_or([0; 8]));
             lat = Some(now.saturating_sub(sent) as f64 / 1e3);
@@ -177,7 +179,7 @@ fn run_pair(transport: &str, size: usize, count: usize, timed: Timed) -> Result<
         buffer: 4,
         max_payload: size.max(1),
     };
-    let mut publisher = node.publisher(&topic_name(run_id, "bench/ping"), qos)?;
+    let mut publisher = node.publisher(&topic_name(run_id, "bench/ping"), qos, Sealer::new(bench_key(run_id)))?;
     std::thread::sleep(if kind.is_zenoh() {
         Duration::from_millis(1500)
     } else {
@@ -224,8 +226,15 @@ fn run_pair(transport: &str, size: usize, count: usize, timed: Timed) -> Result<
     Ok(summary(lat))
 }
 
+/// The key of the benchmark's stream (the peer does not check it: it
+/// measures the transport).
+fn bench_key(run_id: u64) -> wire::auth::StreamKey {
+    wire::auth::RunSecret::from_bytes([0x5a; 32]).stream_key(run_id, wire::auth::Stream::Agent(0))
+}
+
 /// Time of work proportional to the size, per message, in this process:
-/// memcpy, zeroing a buffer, xxh3 over it.
+/// memcpy, zeroing a buffer, the keyed BLAKE3 MAC of a message and the
+/// xxh3 checksum it replaced.
 fn local_costs(size: usize, reps: usize) -> Value {
     let src = vec![7u8; size];
     let mut dst = vec![0u8; size];
@@ -251,7 +260,12 @@ fn local_costs(size: usize, reps: usize) -> Value {
     let hash = time(&mut || {
         std::hint::black_box(xxhash_rust::xxh3::xxh3_64(&src));
     });
-    json!({ "memcpy_p50_us": memcpy, "zero_p50_us": zero, "xxh3_p50_us": hash })
+    let key = bench_key(1);
+    let header = Header::new(1, 0, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    let mac = time(&mut || {
+        std::hint::black_box(wire::auth::mac(&key, &header, &src));
+    });
+    json!({ "memcpy_p50_us": memcpy, "zero_p50_us": zero, "xxh3_p50_us": hash, "mac_p50_us": mac, "mac_over_xxh3": mac / hash })
 }
 
 /// Arguments of `v2x bench transport`.
@@ -388,7 +402,7 @@ pub struct EmulatorBenchArgs {
 }
 
 /// `v2x bench emulator`: the channel emulator's own cost per message (validate,
-/// encode, reseal, link model, release) for an 8 MB tensor, codec none and lz4.
+/// encode, link model, release) for an 8 MB tensor, codec none and lz4.
 pub fn emulator(args: &EmulatorBenchArgs) -> Result<Value> {
     let reps = args.reps;
     use channel_emulator::emulator::Emulator;
@@ -417,7 +431,6 @@ pub fn emulator(args: &EmulatorBenchArgs) -> Result<Value> {
             let mut e = Emulator::new(&s.resolved_channel(), s.world.seed, 9);
             let mut h = m.header;
             h.frame = rep as u64;
-            wire::seal(&mut h, &m.payload);
             let payload = m.payload.clone();
             let t = Instant::now();
             e.on_message_owned(0.0, &h, payload, 2).context("message rejected")?;

@@ -16,6 +16,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use transport::TransportError;
 use wire::HEADER_BYTES;
+use wire::auth::{Keys, Sealer, Stream};
 use wire::control::{Command, Event, send_line};
 
 /// What an agent process needs.
@@ -58,13 +59,17 @@ impl From<agent::encoder::EncoderError> for AgentError {
 pub fn run<W: Write + ?Sized>(
     cfg: &AgentConfig,
     args: &ProcessArgs,
+    keys: &Keys,
     commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), AgentError> {
     let name = &cfg.scenario.agents[cfg.agent].name;
     let node = args.node(&format!("v2x-agent-{name}")).map_err(AgentError::Setup)?;
     let (topic, qos) = topology::agent_topic(&cfg.scenario, cfg.run_id, cfg.agent);
-    let mut publisher = node.publisher(&topic, qos)?;
+    let key = keys
+        .get(Stream::Agent(cfg.agent as u32))
+        .map_err(|e| AgentError::Setup(e.to_string()))?;
+    let mut publisher = node.publisher(&topic, qos, Sealer::new(key))?;
     let sim = (cfg.source == Source::Sim).then(|| Simulator::new(&cfg.scenario));
     // The model stage (late fusion's boxes, the learned archs' features), loaded before readiness.
     let encoder = match &sim {

@@ -1,6 +1,8 @@
-//! The `v2x-channel` process loop: receives every agent's messages, runs
-//! them through the emulator core, and publishes what the ego receives on
-//! `link` and every message's fate on `fate`.
+//! The `v2x-channel` process loop: receives every agent's messages,
+//! authenticates each against its topic's stream key (what fails is counted
+//! by reason and skipped: it has no ledger entry, since its sender and frame
+//! are only claims), runs the rest through the emulator core, and publishes
+//! what the ego receives on `link` and every message's fate on `fate`.
 
 use super::ProcessError;
 use super::shell::{CommandQueue, ProcessArgs};
@@ -12,6 +14,7 @@ use std::io::Write;
 use std::time::Duration;
 use transport::{Publisher, Subscriber};
 use wire::Header;
+use wire::auth::{Keys, RejectionCounts, Sealer, Stream, Verifier};
 use wire::control::{Command, Event, send_line};
 
 /// How long to wait for a message an agent reported as sent.
@@ -22,6 +25,9 @@ struct Channel {
     run_id: u64,
     senders: usize,
     subscriber: Box<dyn Subscriber>,
+    /// One per agent topic, in the subscriber's topic order.
+    verifiers: Vec<Verifier>,
+    rejected: RejectionCounts,
     link: Box<dyn Publisher>,
     fate: Box<dyn Publisher>,
     stash: BTreeMap<(usize, u64), (Header, Vec<u8>)>,
@@ -56,6 +62,7 @@ impl Channel {
                 fates: self.fates,
                 links: self.links,
                 peak_rss_bytes: super::host::peak_rss_bytes(),
+                rejected: self.rejected.clone(),
             },
         )?;
         Ok(())
@@ -78,10 +85,32 @@ impl Channel {
                     "no message from agent {sender} for frame {frame} within {RECEIVE_TIMEOUT:?}"
                 )));
             }
-            if let Some((h, p)) = self.subscriber.receive(left)?
+            if let Some((h, p)) = self.receive(left)?
                 && (frame..=frame + 1).contains(&h.frame)
             {
                 self.stash.insert((h.sender as usize, h.frame), (h, p));
+            }
+        }
+    }
+
+    /// The next authentic agent message within `timeout`: one that fails
+    /// authentication is counted and skipped (the run fails only past
+    /// `auth::MAX_REJECTED`).
+    fn receive(&mut self, timeout: Duration) -> Result<Option<(Header, Vec<u8>)>, ProcessError> {
+        let Some((topic, h, p)) = self.subscriber.receive(timeout)? else {
+            return Ok(None);
+        };
+        let Some(verifier) = self.verifiers.get_mut(topic) else {
+            return Err(ProcessError::Protocol(format!("message from unknown topic index {topic}")));
+        };
+        match verifier.authenticate(&h, &p) {
+            Ok(()) => Ok(Some((h, p))),
+            Err(why) => {
+                self.rejected.record(&verifier.stream().name(), &h, &why);
+                match self.rejected.over_limit() {
+                    Some(e) => Err(ProcessError::Protocol(e)),
+                    None => Ok(None),
+                }
             }
         }
     }
@@ -94,6 +123,7 @@ impl Channel {
 pub fn run<W: Write + ?Sized>(
     scenario: &Scenario,
     args: &ProcessArgs,
+    keys: &Keys,
     realtime: bool,
     commands: &CommandQueue,
     output: &mut W,
@@ -105,13 +135,19 @@ pub fn run<W: Write + ?Sized>(
         .collect();
     let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
     let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
-    let link = node.publisher(&link_topic, link_qos)?;
-    let fate = node.publisher(&fate_topic, fate_qos)?;
+    let key = |s: Stream| keys.get(s).map_err(|e| ProcessError::Protocol(e.to_string()));
+    let link = node.publisher(&link_topic, link_qos, Sealer::new(key(Stream::Link)?))?;
+    let fate = node.publisher(&fate_topic, fate_qos, Sealer::new(key(Stream::Fate)?))?;
+    let verifiers = (0..scenario.agents.len() as u32)
+        .map(|a| Ok(Verifier::new(Stream::Agent(a), key(Stream::Agent(a))?, run_id)))
+        .collect::<Result<Vec<_>, ProcessError>>()?;
     let mut ch = Channel {
         emulator: Emulator::new(&scenario.resolved_channel(), scenario.world.seed, run_id),
         run_id,
         senders: scenario.agents.len(),
         subscriber: node.subscriber(&agents)?,
+        verifiers,
+        rejected: RejectionCounts::default(),
         stash: BTreeMap::new(),
         fates: 0,
         links: 0,
@@ -216,7 +252,7 @@ fn realtime_loop<W: Write + ?Sized>(
         let wait = ch.emulator.model().next_event().map_or(REALTIME_POLL, |t| {
             Duration::from_micros((t - now).max(0.0) as u64).min(REALTIME_POLL)
         });
-        if let Some((h, p)) = ch.subscriber.receive(wait)? {
+        if let Some((h, p)) = ch.receive(wait)? {
             received += 1;
             ch.emulator.offer(now_us(), &h, p, ch.senders);
         }

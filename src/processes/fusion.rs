@@ -17,6 +17,7 @@ use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, mpsc};
 use std::time::Duration;
+use wire::auth::{Keys, Rejection, Stream, Verifier};
 use wire::control::{Command, Event, send_line};
 use wire::{Header, Message};
 
@@ -26,6 +27,18 @@ enum Incoming {
     /// Boxed: a message header is large next to an outcome.
     Link(Box<Message>),
     Fate(Outcome),
+    /// A message on `stream` that failed authentication (counted, not used).
+    Rejected {
+        stream: Stream,
+        header: Box<Header>,
+        why: Rejection,
+    },
+}
+
+fn rejected(server: &mut FusionServer, stream: Stream, header: &Header, why: &Rejection) -> Result<(), ProcessError> {
+    server
+        .on_rejected(&stream.name(), header, why)
+        .map_err(ProcessError::Protocol)
 }
 
 fn take(server: &mut FusionServer, item: Result<Incoming, String>) -> Result<(), ProcessError> {
@@ -35,6 +48,7 @@ fn take(server: &mut FusionServer, item: Result<Incoming, String>) -> Result<(),
             server.on_link(*m);
             Ok(())
         }
+        Incoming::Rejected { stream, header, why } => rejected(server, stream, &header, &why),
     }
 }
 
@@ -83,6 +97,8 @@ impl Pump {
             match item.map_err(ProcessError::Protocol)? {
                 Incoming::Fate(o) => self.fates.push_back(o),
                 Incoming::Link(m) => self.links.push_back(*m),
+                // Counts only: taken at once, they decide nothing a frame is assembled with.
+                Incoming::Rejected { stream, header, why } => rejected(server, stream, &header, &why)?,
             }
         }
     }
@@ -92,6 +108,7 @@ impl Pump {
 pub fn run<W: Write + ?Sized>(
     scenario: &Scenario,
     args: &ProcessArgs,
+    keys: &Keys,
     commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), ProcessError> {
@@ -107,6 +124,12 @@ pub fn run<W: Write + ?Sized>(
     }
     let (link_topic, link_qos) = topology::link_topic(scenario, run_id);
     let (fate_topic, fate_qos) = topology::fate_topic(scenario, run_id);
+    // In the subscriber's topic order.
+    let mut verifiers = topology::fusion_streams()
+        .into_iter()
+        .map(|s| Ok(Verifier::new(s, keys.get(s)?, run_id)))
+        .collect::<Result<Vec<_>, wire::auth::AuthError>>()
+        .map_err(|e| ProcessError::Protocol(e.to_string()))?;
     // The receiving thread owns its iceoryx2 ports (they are single-threaded)
     // and drains them continuously, so the channel never waits on us.
     let (tx, rx) = mpsc::channel::<Result<Incoming, String>>();
@@ -133,24 +156,37 @@ pub fn run<W: Write + ?Sized>(
             }
         };
         while !stop_rx.load(Ordering::Relaxed) {
-            let mut got: Option<(Header, Vec<u8>)> = None;
-            match sub.receive_with(Duration::from_millis(50), &mut |h, p| got = Some((*h, p.to_vec()))) {
-                Ok(_) => {}
-                Err(e) => {
-                    let _ = tx.send(Err(e.to_string()));
-                    return;
-                }
+            // Authenticated in place: nothing is copied out of a message that fails.
+            let mut got: Option<Result<(Stream, Message), Incoming>> = None;
+            let received = sub.receive_with(Duration::from_millis(50), &mut |topic, h, p| {
+                let Some(v) = verifiers.get_mut(topic) else { return };
+                got = Some(match v.check(h, p) {
+                    Ok(()) => Ok((
+                        v.stream(),
+                        Message {
+                            header: *h,
+                            payload: p.to_vec(),
+                        },
+                    )),
+                    Err(why) => Err(Incoming::Rejected {
+                        stream: v.stream(),
+                        header: Box::new(*h),
+                        why,
+                    }),
+                });
+            });
+            if let Err(e) = received {
+                let _ = tx.send(Err(e.to_string()));
+                return;
             }
-            let Some((header, payload)) = got else { continue };
-            let item = match wire::validate(&header, &payload, Some(run_id)) {
-                Err(e) => Err(format!("invalid message from the channel: {e}")),
-                Ok(()) => {
-                    let m = Message { header, payload };
-                    match Outcome::from_message(&m) {
-                        Some(outcome) => outcome.map(Incoming::Fate),
-                        None => Ok(Incoming::Link(Box::new(m))),
-                    }
-                }
+            let item = match got {
+                None => continue,
+                Some(Err(rejected)) => Ok(rejected),
+                Some(Ok((Stream::Fate, m))) => match Outcome::from_message(&m) {
+                    Some(outcome) => outcome.map(Incoming::Fate),
+                    None => Err("a fate-topic message without an outcome".to_string()),
+                },
+                Some(Ok((_, m))) => Ok(Incoming::Link(Box::new(m))),
             };
             if tx.send(item).is_err() {
                 return;

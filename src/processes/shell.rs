@@ -5,6 +5,7 @@
 use clap::Args;
 use std::path::PathBuf;
 use std::sync::mpsc;
+use wire::auth::Keys;
 use wire::control::{Command, Event, read_line, send_line};
 
 /// The orchestrator's commands, read from the process's stdin by a thread
@@ -107,19 +108,30 @@ fn parse_hex(s: &str) -> Result<u64, String> {
     u64::from_str_radix(s, 16).map_err(|e| format!("run id {s:?}: {e}"))
 }
 
-/// Loads the scenario and checks the transport, then runs `body` on the
-/// commands of stdin and stdout. A failure is reported as a `failed` event
-/// and on stderr, with exit status 1.
+/// The run's keys, which the orchestrator sends as the first command (the
+/// secret never travels on the command line or in the environment).
+pub fn receive_keys(commands: &CommandQueue) -> Result<Keys, String> {
+    match commands.recv().map_err(|e| e.to_string())? {
+        Some(Command::Keys { keys }) => Ok(keys),
+        Some(other) => Err(format!("expected the run's keys as the first command, got {other:?}")),
+        None => Err("the control pipe closed before the run's keys came".into()),
+    }
+}
+
+/// Loads the scenario, checks the transport and takes the run's keys, then
+/// runs `body` on the commands of stdin and stdout. A failure is reported
+/// as a `failed` event and on stderr, with exit status 1.
 pub fn main_with(
     args: &ProcessArgs,
-    body: impl FnOnce(&sim::Scenario, &CommandQueue, &mut dyn std::io::Write) -> Result<(), String>,
+    body: impl FnOnce(&sim::Scenario, &Keys, &CommandQueue, &mut dyn std::io::Write) -> Result<(), String>,
 ) -> std::process::ExitCode {
     let commands = CommandQueue::spawn(std::io::BufReader::new(std::io::stdin()));
     let mut output = std::io::stdout();
     let result = (|| -> Result<(), String> {
         transport::TransportKind::parse(&args.transport)?;
         let scenario = sim::scenario::load(&args.scenario, &[]).map_err(|e| e.to_string())?;
-        body(&scenario, &commands, &mut output)
+        let keys = receive_keys(&commands)?;
+        body(&scenario, &keys, &commands, &mut output)
     })();
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -18,7 +18,8 @@ use iceoryx2::port::publisher::Publisher as RawPublisher;
 use iceoryx2::port::subscriber::Subscriber as RawSubscriber;
 use iceoryx2::prelude::*;
 use std::time::Duration;
-use wire::{Header, seal};
+use wire::Header;
+use wire::auth::Sealer;
 
 const BACKEND: &str = "iceoryx2";
 
@@ -154,8 +155,8 @@ impl IoxNode {
         Err(setup_err("open event service", topic, last.unwrap_or_default()))
     }
 
-    /// A publisher on `topic`.
-    pub fn publisher(&self, topic: &str, qos: TopicQos) -> Result<IoxPublisher, TransportError> {
+    /// A publisher on `topic`, sealing with `sealer`.
+    pub fn publisher(&self, topic: &str, qos: TopicQos, sealer: Sealer) -> Result<IoxPublisher, TransportError> {
         let service = self.pubsub(topic, &qos)?;
         let publisher = service
             .publisher_builder()
@@ -175,6 +176,7 @@ impl IoxNode {
             notifier,
             topic: topic.to_string(),
             qos,
+            sealer,
         })
     }
 
@@ -217,6 +219,7 @@ pub struct IoxPublisher {
     notifier: Notifier<ipc::Service>,
     topic: String,
     qos: TopicQos,
+    sealer: Sealer,
 }
 
 impl Publisher for IoxPublisher {
@@ -247,8 +250,7 @@ impl Publisher for IoxPublisher {
         let mut sample = sample.write_from_fn(|_| 0u8);
         let payload = &mut sample.payload_mut()[..payload_len];
         fill(payload);
-        header.payload_len = payload_len as u64;
-        seal(&mut header, payload);
+        self.sealer.seal(&mut header, payload);
         after_seal(payload);
         *sample.user_header_mut() = IoxHeader(header);
         sample.send().map_err(|e| send_err(&e))?;
@@ -270,7 +272,7 @@ pub struct IoxSubscriber {
 
 impl IoxSubscriber {
     /// Takes one waiting sample, visiting topics round robin.
-    fn take_one(&mut self, on_message: &mut dyn FnMut(&Header, &[u8])) -> Result<bool, TransportError> {
+    fn take_one(&mut self, on_message: &mut dyn FnMut(usize, &Header, &[u8])) -> Result<bool, TransportError> {
         let n = self.subs.len();
         for k in 0..n {
             let i = (self.next + k) % n;
@@ -289,7 +291,7 @@ impl IoxSubscriber {
                 } else {
                     &sample.payload()[..len]
                 };
-                on_message(&header, payload);
+                on_message(i, &header, payload);
                 self.next = (i + 1) % n;
                 return Ok(true);
             }
@@ -302,7 +304,7 @@ impl Subscriber for IoxSubscriber {
     fn receive_with(
         &mut self,
         timeout: Duration,
-        on_message: &mut dyn FnMut(&Header, &[u8]),
+        on_message: &mut dyn FnMut(usize, &Header, &[u8]),
     ) -> Result<bool, TransportError> {
         if self.take_one(on_message)? {
             return Ok(true);
@@ -349,7 +351,8 @@ impl Subscriber for IoxSubscriber {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wire::{Header, validate};
+    use wire::Header;
+    use wire::auth::{RunSecret, Stream, Verifier};
 
     #[test]
     fn publish_and_receive_in_one_process() {
@@ -363,7 +366,9 @@ mod tests {
             max_payload: 1 << 16,
         };
         let mut sub = node.subscriber(&[(topic.clone(), qos)]).unwrap();
-        let mut publisher = node.publisher(&topic, qos).unwrap();
+        let key = RunSecret::from_bytes([1; 32]).stream_key(run, Stream::Agent(3));
+        let mut verifier = Verifier::new(Stream::Agent(3), key.clone(), run);
+        let mut publisher = node.publisher(&topic, qos, Sealer::new(key)).unwrap();
         assert!(
             sub.receive(Duration::from_millis(10)).unwrap().is_none(),
             "nothing sent yet"
@@ -375,13 +380,13 @@ mod tests {
             })
             .unwrap();
         publisher.publish(header, &[]).unwrap();
-        let (h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("first message");
-        assert_eq!((h.sender, h.frame, p.len()), (3, 9, 100_000));
+        let (t, h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("first message");
+        assert_eq!((t, h.sender, h.frame, p.len(), h.seq), (0, 3, 9, 100_000, 0));
         assert_eq!(p[257], 1);
-        validate(&h, &p, Some(run)).unwrap();
-        let (h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("second message");
+        verifier.check(&h, &p).unwrap();
+        let (_, h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("second message");
         assert!(p.is_empty());
-        validate(&h, &p, Some(run)).unwrap();
+        verifier.check(&h, &p).unwrap();
         assert_eq!(publisher.reserved_bytes(), (4 + 1 + 1) * (1 << 16));
     }
 }

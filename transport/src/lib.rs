@@ -18,6 +18,7 @@ pub mod zenoh_peer;
 
 use std::time::Duration;
 use wire::Header;
+use wire::auth::Sealer;
 
 /// A transport operation failed.
 #[derive(Debug, thiserror::Error)]
@@ -106,7 +107,8 @@ pub fn topic_name(run_id: u64, topic: &str) -> String {
 pub trait Publisher {
     /// Sends one message: reserves `payload_len` bytes (in shared memory for
     /// iceoryx2), lets `fill` write the payload in place, seals `header`
-    /// (payload length and checksum) and publishes.
+    /// with the publisher's [`Sealer`] (payload length, sequence number,
+    /// MAC) and publishes.
     fn publish_with(
         &mut self,
         header: Header,
@@ -117,8 +119,8 @@ pub trait Publisher {
     }
 
     /// For benchmarks only: like `publish_with`, then `after_seal` may change
-    /// the sealed payload in place right before the send (the checksum no
-    /// longer matches; receivers that validate reject it). This separates the
+    /// the sealed payload in place right before the send (the MAC no
+    /// longer matches; receivers reject it). This separates the
     /// transport's own latency from the O(n) preparation of a message.
     fn publish_stamped(
         &mut self,
@@ -141,19 +143,20 @@ pub trait Publisher {
 
 /// Receives messages from one or more topics.
 pub trait Subscriber {
-    /// Waits up to `timeout` for the next message and hands its header and
-    /// payload (in place, unvalidated) to `on_message`. Returns whether a
-    /// message was handled.
+    /// Waits up to `timeout` for the next message and hands the index of its
+    /// topic (in the list the subscriber was made with), its header and its
+    /// payload (in place, unauthenticated) to `on_message`. Returns whether
+    /// a message was handled.
     fn receive_with(
         &mut self,
         timeout: Duration,
-        on_message: &mut dyn FnMut(&Header, &[u8]),
+        on_message: &mut dyn FnMut(usize, &Header, &[u8]),
     ) -> Result<bool, TransportError>;
 
-    /// Like `receive_with`, copying the message out.
-    fn receive(&mut self, timeout: Duration) -> Result<Option<(Header, Vec<u8>)>, TransportError> {
+    /// Like `receive_with`, copying the message out: (topic index, header, payload).
+    fn receive(&mut self, timeout: Duration) -> Result<Option<(usize, Header, Vec<u8>)>, TransportError> {
         let mut out = None;
-        self.receive_with(timeout, &mut |h, p| out = Some((*h, p.to_vec())))?;
+        self.receive_with(timeout, &mut |t, h, p| out = Some((t, *h, p.to_vec())))?;
         Ok(out)
     }
 }
@@ -174,11 +177,17 @@ impl Node {
         })
     }
 
-    /// A publisher on `topic` (the QoS sizes iceoryx2's shared memory).
-    pub fn publisher(&self, topic: &str, qos: iox::TopicQos) -> Result<Box<dyn Publisher>, TransportError> {
+    /// A publisher on `topic` (the QoS sizes iceoryx2's shared memory)
+    /// sealing every message with `sealer`.
+    pub fn publisher(
+        &self,
+        topic: &str,
+        qos: iox::TopicQos,
+        sealer: Sealer,
+    ) -> Result<Box<dyn Publisher>, TransportError> {
         Ok(match self {
-            Node::Iceoryx2(n) => Box::new(n.publisher(topic, qos)?),
-            Node::Zenoh(s) => Box::new(s.publisher(topic, qos.max_payload, qos.samples())?),
+            Node::Iceoryx2(n) => Box::new(n.publisher(topic, qos, sealer)?),
+            Node::Zenoh(s) => Box::new(s.publisher(topic, qos.max_payload, qos.samples(), sealer)?),
         })
     }
 

@@ -19,7 +19,8 @@
 
 use crate::{Publisher, Subscriber, TransportError};
 use std::time::{Duration, Instant};
-use wire::{HEADER_BYTES, Header, decode_frame, seal};
+use wire::auth::Sealer;
+use wire::{HEADER_BYTES, Header, decode_frame};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::qos::CongestionControl;
@@ -84,12 +85,13 @@ impl ZenohSession {
 
     /// A publisher on `topic`. With shared memory, its pool holds
     /// `pool_slots` messages of `max_payload` bytes (it grows when a larger
-    /// message comes).
+    /// message comes). Every message is sealed with `sealer`.
     pub fn publisher(
         &self,
         topic: &str,
         max_payload: usize,
         pool_slots: usize,
+        sealer: Sealer,
     ) -> Result<ZenohPublisher, TransportError> {
         let publisher = self
             .session
@@ -107,6 +109,7 @@ impl ZenohSession {
             topic: topic.to_string(),
             buf: Vec::new(),
             pool,
+            sealer,
         })
     }
 
@@ -239,6 +242,7 @@ pub struct ZenohPublisher {
     buf: Vec<u8>,
     /// The shared-memory flavour's pool.
     pool: Option<ShmPool>,
+    sealer: Sealer,
 }
 
 /// Writes one framed message into `frame` (zeroed, header + payload bytes):
@@ -246,13 +250,13 @@ pub struct ZenohPublisher {
 fn write_frame(
     frame: &mut [u8],
     mut header: Header,
+    sealer: &mut Sealer,
     fill: &mut dyn FnMut(&mut [u8]),
     after_seal: &mut dyn FnMut(&mut [u8]),
 ) {
     let (head, payload) = frame.split_at_mut(HEADER_BYTES);
     fill(payload);
-    header.payload_len = payload.len() as u64;
-    seal(&mut header, payload);
+    sealer.seal(&mut header, payload);
     head.copy_from_slice(&header.to_bytes());
     after_seal(payload);
 }
@@ -269,13 +273,19 @@ impl Publisher for ZenohPublisher {
             Some(pool) => {
                 // Written in place in shared memory: no copy before the receiver reads it.
                 let mut frame = pool.buffer(&self.topic, HEADER_BYTES + payload_len)?;
-                write_frame(&mut frame[..HEADER_BYTES + payload_len], header, fill, after_seal);
+                write_frame(
+                    &mut frame[..HEADER_BYTES + payload_len],
+                    header,
+                    &mut self.sealer,
+                    fill,
+                    after_seal,
+                );
                 frame.into()
             }
             None => {
                 self.buf.clear();
                 self.buf.resize(HEADER_BYTES + payload_len, 0);
-                write_frame(&mut self.buf, header, fill, after_seal);
+                write_frame(&mut self.buf, header, &mut self.sealer, fill, after_seal);
                 // zenoh takes ownership; the next message gets a fresh buffer.
                 std::mem::take(&mut self.buf).into()
             }
@@ -296,12 +306,12 @@ impl Publisher for ZenohPublisher {
 /// hold a header come as an invalid (default) header, so the receiver
 /// rejects them rather than losing them.
 /// Returns whether the bytes were read in place in shared memory.
-fn deliver(sample: &Sample, on_message: &mut dyn FnMut(&Header, &[u8])) -> bool {
+fn deliver(topic: usize, sample: &Sample, on_message: &mut dyn FnMut(usize, &Header, &[u8])) -> bool {
     let in_shm = sample.payload().as_shm().is_some();
     let bytes = sample.payload().to_bytes();
     match decode_frame(&bytes) {
-        Ok((h, p)) => on_message(&h, p),
-        Err(_) => on_message(&Header::default(), &[]),
+        Ok((h, p)) => on_message(topic, &h, p),
+        Err(_) => on_message(topic, &Header::default(), &[]),
     }
     in_shm
 }
@@ -325,7 +335,7 @@ impl Subscriber for ZenohSubscriber {
     fn receive_with(
         &mut self,
         timeout: Duration,
-        on_message: &mut dyn FnMut(&Header, &[u8]),
+        on_message: &mut dyn FnMut(usize, &Header, &[u8]),
     ) -> Result<bool, TransportError> {
         let deadline = std::time::Instant::now() + timeout;
         loop {
@@ -339,7 +349,7 @@ impl Subscriber for ZenohSubscriber {
                     message: e.to_string(),
                 })?;
                 if let Some(sample) = got {
-                    self.shm_received += deliver(&sample, on_message) as u64;
+                    self.shm_received += deliver(i, &sample, on_message) as u64;
                     self.next = (i + 1) % n;
                     return Ok(true);
                 }
@@ -349,7 +359,8 @@ impl Subscriber for ZenohSubscriber {
                 return Ok(false);
             }
             // Sleep on the first subscriber's channel for a short slice, then look at all again.
-            let (topic, sub) = &self.subs[self.next % n];
+            let first = self.next % n;
+            let (topic, sub) = &self.subs[first];
             let got = sub
                 .recv_timeout(left.min(Duration::from_millis(2)))
                 .map_err(|e| TransportError::Receive {
@@ -358,7 +369,7 @@ impl Subscriber for ZenohSubscriber {
                     message: e.to_string(),
                 })?;
             if let Some(sample) = got {
-                self.shm_received += deliver(&sample, on_message) as u64;
+                self.shm_received += deliver(first, &sample, on_message) as u64;
                 return Ok(true);
             }
         }
@@ -368,7 +379,15 @@ impl Subscriber for ZenohSubscriber {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wire::validate;
+    use wire::auth::{RunSecret, Stream, StreamKey, Verifier};
+
+    fn key() -> StreamKey {
+        RunSecret::from_bytes([2; 32]).stream_key(5, Stream::Agent(1))
+    }
+
+    fn authentic(h: &Header, p: &[u8]) {
+        Verifier::new(Stream::Agent(1), key(), 5).check(h, p).unwrap();
+    }
 
     /// Sends one 70 KB message from one session to another over loopback
     /// and returns it with how many messages came through shared memory.
@@ -398,7 +417,7 @@ mod tests {
         let topic = crate::topic_name(port as u64, "unit/zenoh");
         let mut sub = a.subscriber(std::slice::from_ref(&topic)).unwrap();
         // A pool smaller than the message: the publisher grows it.
-        let mut publisher = b.publisher(&topic, 1 << 10, 2).unwrap();
+        let mut publisher = b.publisher(&topic, 1 << 10, 2, Sealer::new(key())).unwrap();
         std::thread::sleep(Duration::from_millis(300)); // let the subscription propagate
         let header = Header::new(5, 1, 2, 200_000, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         publisher
@@ -414,7 +433,7 @@ mod tests {
         } else {
             assert_eq!(publisher.reserved_bytes(), 0);
         }
-        let (h, p) = sub
+        let (_, h, p) = sub
             .receive(Duration::from_secs(5))
             .unwrap()
             .expect("message over zenoh");
@@ -424,7 +443,7 @@ mod tests {
     #[test]
     fn publish_and_receive_over_loopback_tcp() {
         let (h, p, in_shm) = round_trip(false);
-        validate(&h, &p, Some(5)).unwrap();
+        authentic(&h, &p);
         assert_eq!((h.sender, h.frame, p.len(), p[300]), (1, 2, 70_000, (300 % 251) as u8));
         assert_eq!(in_shm, 0, "the network flavour keeps shared memory off");
     }
@@ -432,7 +451,7 @@ mod tests {
     #[test]
     fn shared_memory_flavour_hands_over_the_buffer_in_place() {
         let (h, p, in_shm) = round_trip(true);
-        validate(&h, &p, Some(5)).unwrap();
+        authentic(&h, &p);
         assert_eq!((h.sender, h.frame, p.len(), p[300]), (1, 2, 70_000, (300 % 251) as u8));
         assert_eq!(in_shm, 1, "same-host peers read the sender's shared memory");
     }

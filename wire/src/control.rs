@@ -3,6 +3,7 @@
 //! stdout. Data never travels here, only orchestration (ticks, readiness,
 //! completion); payloads go through the transports.
 
+use crate::auth::{Keys, RejectionCounts};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
 
@@ -10,6 +11,9 @@ use std::io::{BufRead, Write};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "cmd", rename_all = "snake_case")]
 pub enum Command {
+    /// Every process, first: the keys of the streams it publishes and reads
+    /// (`auth`). Over the control pipe, never argv or the environment.
+    Keys { keys: Keys },
     /// Agents: produce and publish frame `frame`.
     Tick { frame: u64 },
     /// Channel: take frame `frame` from `senders`, record senders in `down` as
@@ -61,11 +65,14 @@ pub enum Event {
     Skipped { frame: u64 },
     /// The channel handled a frame command; totals published so far.
     FrameDone { frame: u64, fates: u64, links: u64 },
-    /// The channel drained; totals published and its peak resident memory.
+    /// The channel drained; totals published, its peak resident memory and
+    /// the messages it rejected.
     Drained {
         fates: u64,
         links: u64,
         peak_rss_bytes: u64,
+        #[serde(default)]
+        rejected: RejectionCounts,
     },
     /// The fusion server's report block.
     Report { report: serde_json::Value },

@@ -26,8 +26,6 @@ pub enum WireError {
     BadCamera { index: usize, reason: &'static str },
     #[error("tensor {index}: {reason}")]
     BadTensor { index: usize, reason: String },
-    #[error("checksum mismatch: header says {expected:#018x}, content hashes to {actual:#018x}")]
-    ChecksumMismatch { expected: u64, actual: u64 },
     #[error("padding bytes are not zero")]
     NonZeroPadding,
 }

@@ -12,10 +12,13 @@ use crate::pose::Pose;
 
 /// First bytes of every message.
 pub const MAGIC: [u8; 4] = *b"V2XW";
-/// Wire format version; bumped on any layout change.
-pub const VERSION: u16 = 1;
-/// Cameras a header can describe.
-pub const MAX_CAMERAS: usize = 8;
+/// Wire format version; bumped on any layout change (2: the keyed MAC and
+/// sequence number replace the unkeyed checksum).
+pub const VERSION: u16 = 2;
+/// Cameras a header can describe (7: the eighth slot's bytes went to the
+/// MAC and sequence number, so the header and every size on the air kept
+/// their length).
+pub const MAX_CAMERAS: usize = 7;
 /// Tensors a message can carry.
 pub const MAX_TENSORS: usize = 8;
 /// Bytes of a tensor name (UTF-8, NUL-padded).
@@ -24,6 +27,10 @@ pub const TENSOR_NAME_LEN: usize = 16;
 pub const MAX_CODECS: usize = 4;
 /// Size of the header's byte form.
 pub const HEADER_BYTES: usize = 1336;
+/// Bytes of the message authentication code.
+pub const MAC_BYTES: usize = 16;
+/// Reserved header bytes (zero), for later fields.
+pub const RESERVED_BYTES: usize = 80;
 
 /// Modality flags: what kinds of payload a message carries.
 pub mod modality {
@@ -73,7 +80,7 @@ pub struct TensorDesc {
 }
 
 /// The message header.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C)]
 pub struct Header {
     pub magic: [u8; 4],
@@ -96,8 +103,14 @@ pub struct Header {
     pub tensors: [TensorDesc; MAX_TENSORS],
     /// Length of the payload byte slice.
     pub payload_len: u64,
-    /// xxh3-64 of the header bytes (with this field zero) followed by the payload.
-    pub checksum: u64,
+    /// The publisher's sequence number on its stream (0, 1, 2, ...): the
+    /// receiver's replay window rejects a number it has seen.
+    pub seq: u64,
+    /// Zero; room for later fields without changing the header's size.
+    pub reserved: [u8; RESERVED_BYTES],
+    /// Keyed BLAKE3 of the header bytes (with this field zero) followed by
+    /// the payload, under the key of the publisher's stream (`auth`).
+    pub mac: [u8; MAC_BYTES],
 }
 
 impl TensorDesc {
@@ -142,6 +155,18 @@ impl CameraCalib {
     };
 }
 
+impl Default for Header {
+    /// All zero: not a valid message (no magic), what a receiver hands on
+    /// for bytes too short to hold a header, so they are rejected.
+    fn default() -> Header {
+        Header {
+            magic: [0; 4],
+            version: 0,
+            ..Header::new(0, 0, 0, 0, Pose::default())
+        }
+    }
+}
+
 impl Header {
     /// A header with no cameras and no tensors.
     pub fn new(run_id: u64, sender: u32, frame: u64, capture_time_us: u64, pose: impl Into<Pose>) -> Header {
@@ -160,7 +185,9 @@ impl Header {
             cameras: [CameraCalib::EMPTY; MAX_CAMERAS],
             tensors: [TensorDesc::EMPTY; MAX_TENSORS],
             payload_len: 0,
-            checksum: 0,
+            seq: 0,
+            reserved: [0; RESERVED_BYTES],
+            mac: [0; MAC_BYTES],
         }
     }
 
@@ -206,7 +233,9 @@ impl Header {
             w.u64(t.len);
         }
         w.u64(self.payload_len);
-        w.u64(self.checksum);
+        w.u64(self.seq);
+        w.bytes(&self.reserved);
+        w.bytes(&self.mac);
         debug_assert_eq!(w.at, HEADER_BYTES);
         w.buf
     }
@@ -242,7 +271,9 @@ impl Header {
             t.len = r.u64();
         }
         h.payload_len = r.u64();
-        h.checksum = r.u64();
+        h.seq = r.u64();
+        h.reserved = r.array();
+        h.mac = r.array();
         h
     }
 }
@@ -311,7 +342,8 @@ mod tests {
         h.tensors[0].name[..3].copy_from_slice(b"bev");
         h.tensors[0].shape = [2, 64, 128, 0];
         h.tensors[0].ndim = 3;
-        h.checksum = 0xDEAD_BEEF;
+        h.seq = 0xDEAD_BEEF;
+        h.mac[3] = 9;
         let back = Header::from_bytes(&h.to_bytes());
         assert_eq!(back, h);
         assert_eq!(back.tensors[0].name_str(), Some("bev"));

@@ -1,11 +1,13 @@
 //! The wire format every process speaks: a validated `#[repr(C)]` header
 //! plus a byte slice. The same bytes travel over iceoryx2 (zero-copy, the
 //! header as user header and the payload written into a loaned sample) and
-//! zenoh (header bytes followed by the payload). Every receiver validates
-//! before it trusts: a malformed message is a typed [`WireError`], never a
+//! zenoh (header bytes followed by the payload). Every message is
+//! authenticated (`auth`: a keyed MAC per stream, a replay window), and
+//! every receiver checks it before it trusts: a malformed message is a typed [`WireError`], never a
 //! panic. This crate is the format only; the `transport` crate moves the
 //! bytes, so the sans-IO crates build without iceoryx2 or zenoh.
 
+pub mod auth;
 pub mod control;
 mod error;
 mod header;

@@ -2,14 +2,14 @@
 //!
 //! A producer plans the payload layout from its tensors' sizes
 //! ([`PayloadLayout`]), writes each tensor straight into its byte range of
-//! the destination (a loaned shared-memory sample or a `Vec`), then seals the
-//! header with the checksum. A receiver calls [`validate`] before touching
-//! anything.
+//! the destination (a loaned shared-memory sample or a `Vec`); the
+//! publisher seals it (`auth::Sealer`: sequence number and MAC). A receiver
+//! checks the MAC and then calls [`validate`] (`auth::Verifier` does both)
+//! before touching anything.
 
 use crate::error::WireError;
 use crate::header::*;
 use crate::tensor::{CodecId, DType};
-use xxhash_rust::xxh3::Xxh3;
 
 /// Largest payload accepted, bytes.
 pub const MAX_PAYLOAD_BYTES: u64 = 512 << 20;
@@ -111,23 +111,9 @@ impl PayloadLayout {
     }
 }
 
-/// Checksum over the header (checksum field zero) and the payload.
-pub fn checksum(header: &Header, payload: &[u8]) -> u64 {
-    let mut h = *header;
-    h.checksum = 0;
-    let mut hasher = Xxh3::new();
-    hasher.update(&h.to_bytes());
-    hasher.update(payload);
-    hasher.digest()
-}
-
-/// Fills in the checksum once the payload is written.
-pub fn seal(header: &mut Header, payload: &[u8]) {
-    header.checksum = checksum(header, payload);
-}
-
-/// Checks every field and length of a message before use. `expected_run`
-/// rejects messages of other runs when given.
+/// Checks every field and length of a message before use (its structure;
+/// its authenticity is `auth::Verifier`'s). `expected_run` rejects messages
+/// of other runs when given.
 pub fn validate(header: &Header, payload: &[u8], expected_run: Option<u64>) -> Result<(), WireError> {
     if header.magic != MAGIC {
         return Err(WireError::BadMagic { found: header.magic });
@@ -204,15 +190,8 @@ pub fn validate(header: &Header, payload: &[u8], expected_run: Option<u64>) -> R
         && header.cameras[header.cameras().len()..]
             .iter()
             .all(|c| *c == CameraCalib::EMPTY);
-    if !unused_clean {
+    if !unused_clean || header.reserved.iter().any(|&b| b != 0) {
         return Err(WireError::NonZeroPadding);
-    }
-    let actual = checksum(header, payload);
-    if actual != header.checksum {
-        return Err(WireError::ChecksumMismatch {
-            expected: header.checksum,
-            actual,
-        });
     }
     Ok(())
 }
@@ -271,7 +250,8 @@ pub struct Message {
 }
 
 impl Message {
-    /// Builds and seals a message from tensors given as bytes.
+    /// Builds a message from tensors given as bytes (unsealed: its
+    /// publisher numbers it and computes its MAC).
     pub fn build(base: Header, modality: u32, tensors: &[(TensorSpec, &[u8])]) -> Result<Message, WireError> {
         let specs: Vec<TensorSpec> = tensors.iter().map(|(s, _)| s.clone()).collect();
         let layout = PayloadLayout::new(base, modality, &specs)?;
@@ -285,9 +265,10 @@ impl Message {
             }
             payload[range.clone()].copy_from_slice(bytes);
         }
-        let mut header = layout.header;
-        seal(&mut header, &payload);
-        Ok(Message { header, payload })
+        Ok(Message {
+            header: layout.header,
+            payload,
+        })
     }
 
     /// Parses and validates the framed form (header bytes, then payload).
@@ -442,21 +423,19 @@ mod tests {
             Err(WireError::Oversized { .. })
         ));
         assert!(matches!(
-            tamper(&|h| h.frame += 1),
-            Err(WireError::ChecksumMismatch { .. })
-        ));
-        let mut payload = m.payload.clone();
-        payload[10] ^= 1;
-        assert!(matches!(
-            validate(&m.header, &payload, None),
-            Err(WireError::ChecksumMismatch { .. })
+            tamper(&|h| h.reserved[7] = 1),
+            Err(WireError::NonZeroPadding)
         ));
     }
 
     #[test]
     fn random_and_mutated_bytes_are_rejected_without_panic() {
+        use crate::auth::{RunSecret, Sealer, Stream, Verifier};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2024);
-        let good = sample().encode();
+        let key = RunSecret::from_bytes([3; 32]).stream_key(42, Stream::Agent(1));
+        let mut good = sample();
+        Sealer::new(key.clone()).seal(&mut good.header, &good.payload);
+        let good = good.encode();
         for case in 0..4000 {
             let bytes: Vec<u8> = match case % 4 {
                 // Pure noise of random length.
@@ -479,7 +458,11 @@ mod tests {
                     b
                 }
             };
-            assert!(Message::decode(&bytes, None).is_err(), "case {case} accepted");
+            // Every case is rejected by the MAC or by the format, never accepted, never a panic.
+            let mut verifier = Verifier::new(Stream::Agent(1), key.clone(), 42);
+            let verdict = decode_frame(&bytes).map(|(h, p)| verifier.check(&h, p));
+            assert!(!matches!(verdict, Ok(Ok(()))), "case {case} accepted");
+            let _ = Message::decode(&bytes, None);
         }
     }
 }

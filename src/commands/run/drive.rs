@@ -36,6 +36,8 @@ pub struct Driven {
     pub interrupted: bool,
     pub shm_bytes: u64,
     pub channel_peak_rss: u64,
+    /// Agent messages the channel rejected (bad MAC, replay, wrong sender).
+    pub channel_rejected: wire::auth::RejectionCounts,
     pub fusion_report: FusionReport,
     /// Per agent: what each frame cost it, and the frames it skipped.
     pub agent_times: Vec<AgentTimes>,
@@ -110,12 +112,13 @@ pub fn drive(
         fates: finish_sent,
         links: 0,
     })?;
-    let (fates, links, channel_peak_rss) = match channel.expect("drained")? {
+    let (fates, links, channel_peak_rss, channel_rejected) = match channel.expect("drained")? {
         Event::Drained {
             fates,
             links,
             peak_rss_bytes,
-        } => (fates, links, peak_rss_bytes),
+            rejected,
+        } => (fates, links, peak_rss_bytes, rejected),
         other => bail!("v2x-channel: expected drained, got {other:?}"),
     };
     fusion.send(&Command::Finish { fates, links })?;
@@ -131,6 +134,7 @@ pub fn drive(
         interrupted: state.interrupted,
         shm_bytes,
         channel_peak_rss,
+        channel_rejected,
         fusion_report,
         agent_times: state.times,
     })

@@ -165,6 +165,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     std::fs::write(&resolved, toml::to_string_pretty(&scenario)?)
         .with_context(|| format!("{}: cannot write", resolved.display()))?;
     let run_id = new_run_id();
+    let secret = wire::auth::RunSecret::generate()?;
     // Shared-memory leftovers of crashed runs go first.
     transport::remove_shm_leftovers("v2x-run")?;
     if transport.uses_shm()
@@ -178,6 +179,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         scenario: &scenario,
         resolved: &resolved,
         run_id,
+        secret: &secret,
         transport,
         time: mode,
         source: &args.source.to_string(),
@@ -218,6 +220,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             interrupted: driven.interrupted,
             scenario: scenario.clone(),
             compute: compute.clone(),
+            channel_rejected: driven.channel_rejected.clone(),
         },
     );
     let written = output::write(

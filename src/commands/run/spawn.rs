@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command as Proc, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+use wire::auth::{Keys, Stream};
 use wire::control::{Command, Event, send_line};
 
 /// How long a child may take to answer one command.
@@ -163,6 +164,9 @@ pub struct SpawnPlan<'a> {
     /// The resolved scenario file every process reads.
     pub resolved: &'a Path,
     pub run_id: u64,
+    /// The run's secret: each child gets the keys of its streams from it,
+    /// over its stdin, as its first command.
+    pub secret: &'a wire::auth::RunSecret,
     pub transport: transport::TransportKind,
     pub time: fusion_server::report::TimeMode,
     /// `sim` or `replay:DIR`, for every agent.
@@ -225,20 +229,25 @@ impl Processes {
             }
         }
         std::fs::create_dir_all(plan.logs).with_context(|| format!("{}: cannot create", plan.logs.display()))?;
-        let fusion = ChildProc::spawn(
+        let keys = |streams: &[Stream]| Command::Keys {
+            keys: Keys::of(plan.secret, plan.run_id, streams),
+        };
+        let mut fusion = ChildProc::spawn(
             &fusion_bin,
             "v2x-fusion",
             &fusion_args,
             &plan.logs.join("fusion.log"),
             &[],
         )?;
-        let channel = ChildProc::spawn(
+        fusion.send(&keys(&crate::topology::fusion_streams()))?;
+        let mut channel = ChildProc::spawn(
             &channel_bin,
             "v2x-channel",
             &channel_args,
             &plan.logs.join("channel.log"),
             &[],
         )?;
+        channel.send(&keys(&crate::topology::channel_streams(plan.scenario)))?;
         let mut agents = Vec::new();
         for (i, a) in plan.scenario.agents.iter().enumerate() {
             let mut argv = common.clone();
@@ -253,13 +262,15 @@ impl Processes {
                 argv.extend(["--record".into(), dir.display().to_string()]);
             }
             let log = plan.logs.join(format!("agent-{}.log", a.name));
-            agents.push(ChildProc::spawn(
+            let mut agent = ChildProc::spawn(
                 &agent_bin,
                 &format!("v2x-agent[{}]", a.name),
                 &argv,
                 &log,
                 plan.launcher,
-            )?);
+            )?;
+            agent.send(&keys(&[Stream::Agent(i as u32)]))?;
+            agents.push(agent);
         }
         Ok(Processes {
             fusion,
