@@ -110,28 +110,106 @@ impl Chain {
     }
 }
 
-/// Decodes bytes that went through `stages` back to raw tensor bytes.
+/// Decodes bytes that went through `stages` back to raw tensor bytes
+/// (at most [`wire::MAX_PAYLOAD_BYTES`] of them; see [`decode_within`]).
 pub fn decode(encoded: &[u8], stages: &[CodecId], dtype: DType, shape: &[u32]) -> Result<Vec<u8>, CodecError> {
-    let elements: u64 = shape.iter().map(|&d| d as u64).product();
+    decode_within(encoded, stages, dtype, shape, wire::MAX_PAYLOAD_BYTES)
+}
+
+/// What a stage's output may be when a tensor is encoded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Size {
+    /// Exactly this many bytes (the raw tensor, a lossy stage's output).
+    Exact(u64),
+    /// At most this many (after a lossless stage: compressed size unknown,
+    /// but never more than lz4's worst case growth of its input).
+    AtMost(u64),
+}
+
+impl std::fmt::Display for Size {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Size::Exact(n) => write!(f, "exactly {n}"),
+            Size::AtMost(n) => write!(f, "at most {n}"),
+        }
+    }
+}
+
+impl Size {
+    fn bytes(self) -> u64 {
+        match self {
+            Size::Exact(n) | Size::AtMost(n) => n,
+        }
+    }
+    fn admits(self, n: u64) -> bool {
+        match self {
+            Size::Exact(m) => n == m,
+            Size::AtMost(m) => n <= m,
+        }
+    }
+}
+
+/// What each stage of `stages` hands to the next when a tensor of
+/// `elements` `dtype` values (`channels` rows, `raw` bytes) is encoded:
+/// entry 0 is the raw tensor, entry k + 1 what stage k produced.
+fn stage_sizes(stages: &[CodecId], dtype: DType, elements: u64, channels: u64, raw: u64) -> Result<Vec<Size>, CodecError> {
+    let mut sizes = vec![Size::Exact(raw)];
+    for (k, stage) in stages.iter().enumerate() {
+        let before = sizes[k].bytes();
+        sizes.push(match stage {
+            // lz4's worst case (n / 255 + 16) bounds zlib's too.
+            CodecId::Lz4 | CodecId::Zlib => Size::AtMost(before + before / 255 + 64),
+            CodecId::F16 | CodecId::Int8 if k > 0 || dtype != DType::F32 => {
+                return Err(CodecError::BadChain(
+                    stages.iter().map(|c| c.name()).collect::<Vec<_>>().join("+"),
+                    "f16 and int8 come first and apply to f32 tensors only",
+                ));
+            }
+            CodecId::F16 => Size::Exact(elements * 2),
+            CodecId::Int8 => Size::Exact(channels * 4 + elements),
+            CodecId::Autoencoder => return Err(CodecError::NoAutoencoder),
+        });
+    }
+    Ok(sizes)
+}
+
+/// [`decode`] for a receiver that knows its senders' tensors are at most
+/// `max_raw` bytes: a shape implying more is refused before anything is
+/// allocated, and every stage may only produce the size the shape implies
+/// for it (exactly, or at most where a compressed stage came before: the
+/// lz4 size prefix must say so, a zlib stream is cut one byte past it), so
+/// no stream, however crafted, inflates beyond that.
+pub fn decode_within(
+    encoded: &[u8],
+    stages: &[CodecId],
+    dtype: DType,
+    shape: &[u32],
+    max_raw: u64,
+) -> Result<Vec<u8>, CodecError> {
+    let elements = shape.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64));
     let raw_len = elements
-        .checked_mul(dtype.size())
-        .filter(|&n| n <= wire::MAX_PAYLOAD_BYTES)
+        .and_then(|e| e.checked_mul(dtype.size()))
+        .filter(|&n| n <= max_raw.min(wire::MAX_PAYLOAD_BYTES))
         .ok_or(CodecError::BadInput {
             codec: "shape",
             len: encoded.len(),
-            elements,
+            elements: elements.unwrap_or(u64::MAX),
             dtype,
-        })? as usize;
+        })?;
+    let elements = elements.unwrap_or(0);
+    let channels = shape.first().copied().unwrap_or(1).max(1) as u64;
+    let sizes = stage_sizes(stages, dtype, elements, channels, raw_len)?;
     let mut data = encoded.to_vec();
-    for stage in stages.iter().rev() {
+    for (k, stage) in stages.iter().enumerate().rev() {
+        let want = sizes[k];
         data = match stage {
             CodecId::Lz4 => {
-                // The prepended size is untrusted: cap it by the largest payload.
-                let claimed = data.get(..4).map(|b| u32::from_le_bytes(b.try_into().unwrap()) as u64);
-                if claimed.is_none_or(|n| n > wire::MAX_PAYLOAD_BYTES) {
+                // The prepended size is untrusted: it must be what the shape implies.
+                let claimed = data.get(..4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64);
+                if !claimed.is_some_and(|n| want.admits(n)) {
                     return Err(CodecError::Corrupt {
                         codec: "lz4",
-                        message: "bad size prefix".into(),
+                        message: format!("size prefix {claimed:?}, the tensor's shape implies {want} bytes"),
                     });
                 }
                 lz4_flex::block::decompress_size_prepended(&data).map_err(|e| CodecError::Corrupt {
@@ -142,7 +220,7 @@ pub fn decode(encoded: &[u8], stages: &[CodecId], dtype: DType, shape: &[u32]) -
             CodecId::Zlib => {
                 let mut out = Vec::new();
                 flate2::read::ZlibDecoder::new(&data[..])
-                    .take(wire::MAX_PAYLOAD_BYTES + 1)
+                    .take(want.bytes() + 1)
                     .read_to_end(&mut out)
                     .map_err(|e| CodecError::Corrupt {
                         codec: "zlib",
@@ -151,11 +229,17 @@ pub fn decode(encoded: &[u8], stages: &[CodecId], dtype: DType, shape: &[u32]) -
                 out
             }
             CodecId::F16 => decode_f16(&data, elements)?,
-            CodecId::Int8 => decode_int8(&data, elements, shape.first().copied().unwrap_or(1).max(1) as usize)?,
+            CodecId::Int8 => decode_int8(&data, elements, channels as usize)?,
             CodecId::Autoencoder => return Err(CodecError::NoAutoencoder),
         };
+        if !want.admits(data.len() as u64) {
+            return Err(CodecError::Corrupt {
+                codec: stage.name(),
+                message: format!("decoded to {} bytes, the tensor's shape implies {want}", data.len()),
+            });
+        }
     }
-    if data.len() != raw_len {
+    if data.len() as u64 != raw_len {
         return Err(CodecError::Corrupt {
             codec: "chain",
             message: format!("decoded to {} bytes, tensor needs {raw_len}", data.len()),
@@ -332,6 +416,28 @@ mod tests {
             }
         }
         assert!(enc.len() < raw.len() / 4);
+    }
+
+    #[test]
+    fn compressed_streams_inflate_to_the_shape_implied_size_and_no_further() {
+        // 64 MiB of zeros compress to a few KB: a bomb for a tensor that claims 64 values.
+        let zeros = vec![0u8; 64 << 20];
+        for stages in [[CodecId::Lz4], [CodecId::Zlib]] {
+            let bomb = chain(&stages).encode(&zeros, DType::U8, &[64 << 20]).unwrap();
+            assert!(bomb.len() < 1 << 20);
+            let e = decode(&bomb, &stages, DType::U8, &[64]).unwrap_err().to_string();
+            assert!(e.contains("implies exactly 64"), "{stages:?}: {e}");
+            // The honest shape decodes; a receiver's limit below it refuses before inflating.
+            assert_eq!(decode(&bomb, &stages, DType::U8, &[64 << 20]).unwrap().len(), 64 << 20);
+            let e = decode_within(&bomb, &stages, DType::U8, &[64 << 20], 1 << 20).unwrap_err();
+            assert!(matches!(e, CodecError::BadInput { codec: "shape", .. }), "{e}");
+        }
+        // A truncated stream, a lying lossy stage, a shape whose size overflows.
+        let (v, shape) = sparse_bev();
+        let z = chain(&[CodecId::Zlib]).encode(&to_bytes(&v), DType::F32, &shape).unwrap();
+        assert!(decode(&z[..z.len() / 2], &[CodecId::Zlib], DType::F32, &shape).is_err());
+        assert!(decode(&[0; 64], &[CodecId::Int8], DType::U8, &[64]).is_err());
+        assert!(decode(&[0; 8], &[CodecId::Lz4], DType::F32, &[u32::MAX, u32::MAX, u32::MAX]).is_err());
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! as a receiver would, and the pose and camera calibration the header
 //! carries (noise included).
 
-use channel_emulator::codec::decode as decode_chain;
+use channel_emulator::codec::decode_within;
 use perception::boxes::{Box3, Detection};
 use wire::{CameraCalib, CodecId, DType, Message};
 
@@ -44,8 +44,10 @@ pub struct DecodeError {
     pub message: String,
 }
 
-/// Decodes every tensor of a validated message the fusion server knows.
-pub fn decode(m: &Message) -> Result<Received, DecodeError> {
+/// Decodes every tensor of a validated message the fusion server knows;
+/// a tensor whose shape implies more than `max_tensor_bytes` is refused
+/// before anything is inflated.
+pub fn decode(m: &Message, max_tensor_bytes: u64) -> Result<Received, DecodeError> {
     let fail = |tensor: &str, message: String| DecodeError {
         sender: m.header.sender,
         frame: m.header.frame,
@@ -65,7 +67,8 @@ pub fn decode(m: &Message) -> Result<Received, DecodeError> {
         if DType::from_u8(desc.dtype) != Some(DType::F32) {
             return Err(fail(name, "expected f32".into()));
         }
-        let raw = decode_chain(bytes, &stages, DType::F32, desc.dims()).map_err(|e| fail(name, e.to_string()))?;
+        let raw = decode_within(bytes, &stages, DType::F32, desc.dims(), max_tensor_bytes)
+            .map_err(|e| fail(name, e.to_string()))?;
         Ok(Some(FeatureMap {
             dims: desc.dims().iter().map(|&d| d as usize).collect(),
             values: raw
@@ -181,7 +184,7 @@ mod tests {
             ],
             1,
         );
-        let r = decode(&m).unwrap();
+        let r = decode(&m, 1 << 20).unwrap();
         let bev = r.bev_features.unwrap();
         assert!(bev.autoencoded);
         assert_eq!((bev.dims, bev.values), (vec![2, 3, 4], latent));
@@ -198,12 +201,12 @@ mod tests {
             )],
             1,
         );
-        let e = decode(&bad).unwrap_err().to_string();
+        let e = decode(&bad, 1 << 20).unwrap_err().to_string();
         assert!(e.contains("camera_features") && e.contains("sender 1 frame 4"), "{e}");
         let bad = message(
             vec![(TensorSpec::raw("points", DType::F32, &[2, 3]), f32_bytes(&[0.0; 6]))],
             0,
         );
-        assert!(decode(&bad).unwrap_err().to_string().contains("points"));
+        assert!(decode(&bad, 1 << 20).unwrap_err().to_string().contains("points"));
     }
 }

@@ -24,6 +24,10 @@ pub struct SenderInFrame {
     pub bev_cells: Option<u64>,
     /// Points received, after decoding.
     pub points: Option<u64>,
+    /// Why a delivered message could not be used (a tensor that does not
+    /// decode through its codecs, a shape the detector does not take).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub undecodable: Option<String>,
 }
 
 /// One assembled frame.

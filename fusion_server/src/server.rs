@@ -19,15 +19,19 @@ type DecodedTensor = Option<(Vec<u32>, Vec<u8>)>;
 /// Counts decoded payload content (BEV occupancy and points) of a message.
 /// `known_points`: the point count when the detector already decoded the
 /// message (its points are not decoded a second time).
-fn measure(m: &Message, known_points: Option<Option<u64>>) -> Result<(Option<u64>, Option<u64>), String> {
+fn measure(
+    m: &Message,
+    known_points: Option<Option<u64>>,
+    max_raw: u64,
+) -> Result<(Option<u64>, Option<u64>), String> {
     let decode = |name: &str| -> Result<DecodedTensor, String> {
         let Some((desc, bytes)) = m.tensor(name) else {
             return Ok(None);
         };
         let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
         let dtype = DType::from_u8(desc.dtype).ok_or("bad dtype")?;
-        let raw =
-            channel_emulator::codec::decode(bytes, &stages, dtype, desc.dims()).map_err(|e| format!("{name}: {e}"))?;
+        let raw = channel_emulator::codec::decode_within(bytes, &stages, dtype, desc.dims(), max_raw)
+            .map_err(|e| format!("{name}: {e}"))?;
         Ok(Some((desc.dims().to_vec(), raw)))
     };
     // The first plane of a [C, H, W] raster; any other shape holds no occupancy to count.
@@ -87,6 +91,9 @@ pub struct FusionServer {
     undecodable: Vec<String>,
     /// Messages on `link` and `fate` that failed authentication.
     rejected: RejectionCounts,
+    /// Largest decoded tensor a sender can have sent, bytes: a shape that
+    /// implies more is refused before anything is inflated.
+    max_tensor_bytes: u64,
 }
 
 impl FusionServer {
@@ -117,6 +124,7 @@ impl FusionServer {
             detector,
             undecodable: Vec::new(),
             rejected: RejectionCounts::default(),
+            max_tensor_bytes: wire::MAX_PAYLOAD_BYTES,
         }
     }
 
@@ -138,6 +146,13 @@ impl FusionServer {
     }
 
     /// A message's fate, from the channel's fate topic.
+    /// Refuses to decode a tensor of more than `bytes` (the largest an
+    /// agent of the run produces; the default is the wire's payload limit).
+    pub fn with_tensor_limit(mut self, bytes: u64) -> FusionServer {
+        self.max_tensor_bytes = bytes;
+        self
+    }
+
     /// A message on `stream` failed authentication: counted, not used. Past
     /// `auth::MAX_REJECTED` the error to stop the run with.
     pub fn on_rejected(&mut self, stream: &str, header: &Header, why: &Rejection) -> Result<(), String> {
@@ -205,6 +220,7 @@ impl FusionServer {
             let mut senders = Vec::new();
             let mut received = Vec::new();
             let mut measured = Vec::new();
+            let mut unusable: Vec<Option<String>> = vec![None; done.fates.len()];
             for (s, fate) in done.fates.iter().enumerate() {
                 let mut known_points = None;
                 let message = self.messages.remove(&(s, done.frame));
@@ -217,12 +233,15 @@ impl FusionServer {
                     && fate == &Some(Fate::Delivered)
                 {
                     // A message whose tensors cannot be decoded is not fused, and the report says why.
-                    match crate::received::decode(m) {
+                    match crate::received::decode(m, self.max_tensor_bytes) {
                         Ok(r) => {
                             known_points = Some(r.points.as_ref().map(|p| p.len() as u64));
                             received.push(r);
                         }
-                        Err(e) => self.undecodable.push(e.to_string()),
+                        Err(e) => {
+                            self.undecodable.push(e.to_string());
+                            unusable[s] = Some(e.to_string());
+                        }
                     }
                 }
                 measured.push((arrived.filter(|_| !skip), known_points));
@@ -231,15 +250,30 @@ impl FusionServer {
                     fate: fate.clone(),
                     bev_cells: None,
                     points: None,
+                    undecodable: unusable[s].take(),
                 });
             }
             let mut compute_us = None;
             let mut finished_us = None;
             if !skip && let Some(d) = self.detector.as_mut() {
-                d.on_frame(done.frame, &received).map_err(|error| FrameError {
-                    frame: done.frame,
-                    error: Box::new(error),
-                })?;
+                if let Err(first) = d.on_frame(done.frame, &received) {
+                    // Inputs the detector refuses are the senders' fault, not a
+                    // reason to stop the run: the frame is fused without the
+                    // partners, then (the ego's own data refused too) without
+                    // anything, and the report says why.
+                    let frame = done.frame;
+                    self.undecodable
+                        .push(format!("frame {frame}: the detector refused the inputs ({first}); fused without the partners"));
+                    let ego_only: Vec<_> = received.iter().filter(|r| r.sender == ego).cloned().collect();
+                    if let Err(again) = d.on_frame(frame, &ego_only) {
+                        self.undecodable
+                            .push(format!("frame {frame}: the detector refused the ego's own data too ({again})"));
+                        d.on_frame(frame, &[]).map_err(|error| FrameError {
+                            frame,
+                            error: Box::new(error),
+                        })?;
+                    }
+                }
                 if self.clock.is_some() {
                     std::thread::sleep(self.extra_compute);
                 }
@@ -254,7 +288,8 @@ impl FusionServer {
             for (sender, (m, known_points)) in senders.iter_mut().zip(measured) {
                 if let Some(m) = m {
                     // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
-                    (sender.bev_cells, sender.points) = measure(&m, known_points).unwrap_or((None, None));
+                    (sender.bev_cells, sender.points) =
+                        measure(&m, known_points, self.max_tensor_bytes).unwrap_or((None, None));
                 }
             }
             self.frames.push(FrameRecord {
@@ -333,10 +368,92 @@ mod tests {
     #[test]
     fn bev_occupancy_counts_the_first_plane_and_other_shapes_count_nothing() {
         let m = message(&[2, 2, 2], &[1.0, 0.0, 2.0, 0.0, 9.0, 9.0, 9.0, 9.0]);
-        assert_eq!(measure(&m, None), Ok((Some(2), None)));
+        assert_eq!(measure(&m, None, 1 << 20), Ok((Some(2), None)));
         // Regression: an f32 [4] "bev" indexed dims[1] and panicked the fusion server.
         let m = message(&[4], &[1.0, 1.0, 1.0, 1.0]);
-        assert_eq!(measure(&m, None), Ok((None, None)));
-        assert_eq!(measure(&m, Some(Some(7))), Ok((None, Some(7))));
+        assert_eq!(measure(&m, None, 1 << 20), Ok((None, None)));
+        assert_eq!(measure(&m, Some(Some(7)), 1 << 20), Ok((None, Some(7))));
+    }
+
+    #[test]
+    fn hostile_payloads_are_recorded_undecodable_or_detected_on_never_fatal() {
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &[
+                "world.frames=4".to_string(),
+                "model.detector=single_lidar".to_string(),
+                "model.fallback=none".to_string(),
+                format!(
+                    "model.weights=\"{}/../models/single_lidar.safetensors\"",
+                    env!("CARGO_MANIFEST_DIR")
+                ),
+            ],
+        )
+        .unwrap();
+        let ego = s.ego_index() as u32;
+        let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap()).with_tensor_limit(1 << 20);
+        let points = |frame: u64, spec: TensorSpec, bytes: &[u8]| {
+            Message::build(Header::new(1, ego, frame, frame * 100_000, Pose::IDENTITY), 0, &[(spec, bytes)]).unwrap()
+        };
+        let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        // 0: not finite and far out of range; 1: a zlib bomb claiming 64 MiB of points;
+        // 2: points of the wrong width; 3: an lz4 stream whose size prefix lies.
+        let wild = f32s(&[f32::NAN, f32::INFINITY, -1e30, 1.0, 1e30, f32::NEG_INFINITY, 0.0, f32::MAX]);
+        let bomb = channel_emulator::codec::Chain {
+            stages: vec![CodecId::Zlib],
+            zlib_level: 9,
+        }
+        .encode(&vec![0u8; 64 << 20], DType::U8, &[64 << 20])
+        .unwrap();
+        let zlib = |shape: &[u32], len: usize| TensorSpec {
+            name: "points".into(),
+            dtype: DType::F32,
+            shape: shape.to_vec(),
+            codecs: vec![CodecId::Zlib],
+            len: len as u64,
+            partial: false,
+        };
+        let mut lying = channel_emulator::codec::Chain {
+            stages: vec![CodecId::Lz4],
+            zlib_level: 0,
+        }
+        .encode(&f32s(&[1.0; 8]), DType::F32, &[2, 4])
+        .unwrap();
+        lying[..4].copy_from_slice(&u32::MAX.to_le_bytes());
+        let messages = [
+            points(0, TensorSpec::raw("points", DType::F32, &[2, 4]), &wild),
+            points(1, zlib(&[1 << 22, 4], bomb.len()), &bomb),
+            points(2, TensorSpec::raw("points", DType::F32, &[2, 3]), &wild[..24]),
+            points(
+                3,
+                TensorSpec {
+                    codecs: vec![CodecId::Lz4],
+                    len: lying.len() as u64,
+                    ..TensorSpec::raw("points", DType::F32, &[2, 4])
+                },
+                &lying,
+            ),
+        ];
+        for (f, m) in messages.into_iter().enumerate() {
+            server.on_link(m);
+            let f = f as u64;
+            let fate = Outcome::unsent(f, ego as usize, f, Fate::Delivered, "local (ego)", f * 100_000, f * 100_000);
+            server.on_fate(fate).unwrap();
+            for partner in 0..2 {
+                if partner != ego as usize {
+                    server
+                        .on_fate(Outcome::unsent(100 + f, partner, f, Fate::Lost, "sender down", 0, 0))
+                        .unwrap();
+                }
+            }
+        }
+        server.assemble(u64::MAX).unwrap();
+        let why = |f: usize| server.frames[f].senders[ego as usize].undecodable.clone();
+        assert_eq!(server.frames.len(), 4);
+        assert_eq!(why(0), None, "wild values decode; the detector takes them without a panic");
+        for f in 1..4 {
+            assert!(why(f).is_some_and(|w| w.contains("points")), "frame {f}: {:?}", why(f));
+        }
+        assert!(why(1).unwrap().contains("shape"), "the bomb is refused by its shape: {:?}", why(1));
     }
 }

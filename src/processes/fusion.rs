@@ -199,7 +199,12 @@ pub fn run<W: Write + ?Sized>(
         .map_err(ProcessError::Protocol)?;
     send_line(output, &Event::Ready { shm_bytes: 0 })?;
 
-    let mut server = FusionServer::new(scenario, detector);
+    // No agent of the run produces a tensor larger than its largest payload.
+    let largest = (0..scenario.agents.len())
+        .map(|a| agent::sizing::max_payload_bytes(scenario, a) as u64)
+        .max()
+        .unwrap_or(0);
+    let mut server = FusionServer::new(scenario, detector).with_tensor_limit(largest);
     let mut pump = Pump::default();
     let result = (|| -> Result<(), ProcessError> {
         // Virtual time: every command in order (what is assembled must not
