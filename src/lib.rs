@@ -3,6 +3,7 @@
 
 pub mod commands;
 pub mod frame_range;
+pub mod fuzz;
 pub mod processes;
 pub mod topology;
 

@@ -70,6 +70,8 @@ enum Command {
     Sim(v2x::commands::sim::SimArgs),
     /// Run a scenario as separate processes: agents -> channel emulator -> fusion server.
     Run(v2x::commands::run::RunArgs),
+    /// Structured hostile messages through authentication, the emulator and the fusion server's decoding.
+    Fuzz(v2x::commands::fuzz::FuzzArgs),
 }
 
 fn main() -> ExitCode {
@@ -119,6 +121,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Eval(args) => {
             let report = v2x::commands::eval::eval(&args)?;
             println!("{}", serde_json::to_string_pretty(&report["ap"])?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Fuzz(args) => {
+            v2x::commands::fuzz::fuzz(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Train(args) => {

@@ -290,6 +290,12 @@ impl FrameDetector {
         Ok(())
     }
 
+    /// Forgets the outputs recorded so far (`v2x fuzz` detects on cases,
+    /// not on a run's frames).
+    pub fn forget_outputs(&mut self) {
+        self.outputs.clear();
+    }
+
     pub fn arch(&self) -> DetectorArch {
         self.arch
     }

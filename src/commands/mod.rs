@@ -6,6 +6,7 @@ pub mod bench_detector;
 pub mod bench_profile;
 pub mod bev_picture;
 pub mod eval;
+pub mod fuzz;
 pub mod plot;
 pub mod run;
 pub mod sim;
