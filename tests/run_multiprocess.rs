@@ -299,6 +299,9 @@ fn ctrl_c_stops_the_run_and_still_writes_the_report() {
         2 * frames,
         "every ticked frame is accounted"
     );
+    // Only the frames that ran are assembled: no empty frames for the rest of the scenario.
+    assert_eq!(r["frames_assembled"].as_u64().unwrap(), frames);
+    assert_eq!(json(&out.join("frames.json")).as_array().unwrap().len() as u64, frames);
 }
 
 #[test]

@@ -127,6 +127,14 @@ impl FrameAssembler {
         self.ego
     }
 
+    /// Assembles no frame from `frames` on (the run was stopped after
+    /// ticking that many): what was never captured is no frame.
+    pub fn stop_at(&mut self, frames: u64) {
+        self.frames = self.frames.min(frames.max(self.next));
+        let end = self.frames;
+        self.slots.retain(|&f, _| f < end);
+    }
+
     /// Frames assembled so far.
     pub fn assembled(&self) -> u64 {
         self.next

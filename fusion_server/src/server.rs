@@ -146,6 +146,15 @@ impl FusionServer {
     }
 
     /// A message's fate, from the channel's fate topic.
+    /// The run ended after `frames` ticked frames: nothing beyond them is
+    /// assembled (a stopped run reports the frames it ran, not empty ones).
+    pub fn stop_at(&mut self, frames: u64) {
+        self.assembler.stop_at(frames);
+        self.total_frames = self.total_frames.min(frames.max(self.assembler.assembled()));
+        let end = self.total_frames;
+        self.messages.retain(|&(_, f), _| f < end);
+    }
+
     /// Refuses to decode a tensor of more than `bytes` (the largest an
     /// agent of the run produces; the default is the wire's payload limit).
     pub fn with_tensor_limit(mut self, bytes: u64) -> FusionServer {

@@ -246,7 +246,7 @@ fn realtime_loop<W: Write + ?Sized>(
     };
     let now_us = || super::host::unix_us().saturating_sub(epoch) as f64;
     let mut received = 0u64;
-    let mut finish_after: Option<u64> = None;
+    let mut finish_after: Option<(u64, u64)> = None;
     loop {
         let now = now_us();
         let wait = ch.emulator.model().next_event().map_or(REALTIME_POLL, |t| {
@@ -269,7 +269,11 @@ fn realtime_loop<W: Write + ?Sized>(
                     ch.emulator
                         .sender_skipped(sender, frame, scenario.frame_time_us(frame), now_us());
                 }
-                Command::Finish { fates: sent, .. } => finish_after = Some(sent),
+                Command::Finish {
+                    fates: sent,
+                    frames: ticked,
+                    ..
+                } => finish_after = Some((sent, ticked)),
                 other => {
                     return Err(ProcessError::Protocol(format!(
                         "the realtime channel does not take {other:?}"
@@ -277,11 +281,15 @@ fn realtime_loop<W: Write + ?Sized>(
                 }
             }
         }
-        if finish_after.is_some_and(|sent| received >= sent) && ch.emulator.pending() == 0 {
-            // Frames not yet due when the run stopped (interrupted) get their fates now.
+        if let Some((sent, ticked)) = finish_after
+            && received >= sent
+            && ch.emulator.pending() == 0
+        {
+            // Ticked frames not yet due when the run stopped (interrupted) get their fates now.
             let now = now_us();
+            let frames = ticked.min(scenario.world.frames);
             ch.emulator
-                .down_fates_until(f64::INFINITY, scenario.world.frames, |f| scenario.frame_time_us(f), now);
+                .down_fates_until(f64::INFINITY, frames, |f| scenario.frame_time_us(f), now);
             return ch.finish(output);
         }
     }

@@ -218,7 +218,10 @@ pub fn run<W: Write + ?Sized>(
                     pump.to(&mut server, &rx, fates, links)?;
                     assemble(&mut server, now_us)?;
                 }
-                Command::Finish { fates, links } => return finish(&mut server, &mut pump, &rx, fates, links, output),
+                Command::Finish { fates, links, frames } => {
+                    server.stop_at(frames);
+                    return finish(&mut server, &mut pump, &rx, fates, links, output);
+                }
                 other => return Err(unexpected(&other)),
             }
         }
@@ -278,7 +281,8 @@ fn realtime_loop<W: Write + ?Sized>(
                 Waiting::Nothing => break,
                 Waiting::Ended => return Ok(()),
                 Waiting::Command(Command::Time { .. }) => {}
-                Waiting::Command(Command::Finish { fates, links }) => {
+                Waiting::Command(Command::Finish { fates, links, frames }) => {
+                    server.stop_at(frames);
                     return finish(server, pump, rx, fates, links, output);
                 }
                 Waiting::Command(other) => return Err(unexpected(&other)),

@@ -39,8 +39,10 @@ pub enum Command {
     /// Channel: drain the link model and publish what is left (realtime: once
     /// `fates` messages, the number the agents sent, have been received, and in
     /// real time). Fusion: wait for `fates` / `links` in total, then report.
-    /// Agents: exit.
-    Finish { fates: u64, links: u64 },
+    /// Agents: exit. `frames`: the frames that were ticked (fewer than the
+    /// scenario's when the run was stopped): nothing beyond them is
+    /// assembled or given a fate.
+    Finish { fates: u64, links: u64, frames: u64 },
 }
 
 /// Process -> orchestrator.

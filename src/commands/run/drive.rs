@@ -105,12 +105,17 @@ pub fn drive(
     };
     for (i, a) in agents.iter_mut().enumerate() {
         if state.alive[i] {
-            let _ = a.send(&Command::Finish { fates: 0, links: 0 });
+            let _ = a.send(&Command::Finish {
+                fates: 0,
+                links: 0,
+                frames: state.frames_ticked,
+            });
         }
     }
     channel.send(&Command::Finish {
         fates: finish_sent,
         links: 0,
+        frames: state.frames_ticked,
     })?;
     let (fates, links, channel_peak_rss, channel_rejected) = match channel.expect("drained")? {
         Event::Drained {
@@ -121,7 +126,11 @@ pub fn drive(
         } => (fates, links, peak_rss_bytes, rejected),
         other => bail!("v2x-channel: expected drained, got {other:?}"),
     };
-    fusion.send(&Command::Finish { fates, links })?;
+    fusion.send(&Command::Finish {
+        fates,
+        links,
+        frames: state.frames_ticked,
+    })?;
     let fusion_report = match fusion.expect("report")? {
         Event::Report { report } => {
             serde_json::from_value(report).map_err(|e| anyhow::anyhow!("v2x-fusion: the report does not parse: {e}"))?
