@@ -23,6 +23,8 @@ struct Cli {
 enum BenchWhat {
     /// Cross-process publish -> receive latency by payload size (iceoryx2, zenoh, memcpy).
     Transport(v2x::commands::bench::TransportBenchArgs),
+    /// The keyed BLAKE3 MAC of a message against the xxh3 checksum it replaced, and memcpy.
+    Mac(v2x::commands::bench::MacBenchArgs),
     /// The channel emulator's own cost per 8 MB message (codec none and lz4).
     Emulator(v2x::commands::bench::EmulatorBenchArgs),
     /// The cpu detector's cost per frame and per training step (and the upsampling choice).
@@ -135,6 +137,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             what: BenchWhat::Transport(args),
         } => {
             write_json(&args.out, &v2x::commands::bench::transport(&args)?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            what: BenchWhat::Mac(args),
+        } => {
+            write_json(&args.out, &v2x::commands::bench::mac(&args))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {

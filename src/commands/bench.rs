@@ -392,6 +392,31 @@ pub fn codec(args: &CodecBenchArgs) -> Result<Value> {
     Ok(json!({ "messages": bevs.len(), "rows": rows }))
 }
 
+/// Arguments of `v2x bench mac`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MacBenchArgs {
+    /// Repetitions per size (the median is reported).
+    #[arg(long, default_value_t = 50)]
+    pub reps: usize,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// `v2x bench mac`: per message of each transport benchmark size, in this
+/// process: memcpy, zeroing, the keyed BLAKE3 MAC every message now
+/// carries and the xxh3 checksum it replaced, with their ratio.
+pub fn mac(args: &MacBenchArgs) -> Value {
+    let rows: Vec<Value> = SIZES
+        .iter()
+        .map(|&size| {
+            let mut row = local_costs(size, args.reps);
+            row["payload_bytes"] = json!(size);
+            row
+        })
+        .collect();
+    json!({ "rows": rows })
+}
+
 /// Arguments of `v2x bench emulator`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EmulatorBenchArgs {
