@@ -206,7 +206,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             console.finish();
             let outcome = outcome?;
             print!("{}", v2x::commands::run::console::summary(&outcome));
-            Ok(if outcome.interrupted {
+            Ok(if let Some(f) = &outcome.fault {
+                eprintln!(
+                    "error: {} stopped the run: {}; the report covers the frames run until then",
+                    f.process, f.message
+                );
+                ExitCode::FAILURE
+            } else if outcome.interrupted {
                 eprintln!("interrupted: the report covers the frames run so far");
                 ExitCode::from(EXIT_INTERRUPTED)
             } else if outcome.agents_down > 0 {

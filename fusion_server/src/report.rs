@@ -87,6 +87,27 @@ pub struct FusionReport {
     pub rejected: RejectionCounts,
 }
 
+impl FusionReport {
+    /// The report of a run whose fusion server died: its ledger rebuilt
+    /// from the fates the channel published, nothing assembled or detected.
+    pub fn of_outcomes(outcomes: Vec<Outcome>, names: &[String]) -> FusionReport {
+        let mut ledger = channel_emulator::ledger::Ledger::new();
+        for o in outcomes {
+            // One fate per (sender, frame) by construction; a duplicate would change nothing.
+            let _ = ledger.record(o);
+        }
+        FusionReport {
+            detection: None,
+            ledger: ledger.summary(names),
+            frames_assembled: 0,
+            frames: Vec::new(),
+            outcomes: ledger.outcomes().cloned().collect(),
+            detect_us: Vec::new(),
+            rejected: RejectionCounts::default(),
+        }
+    }
+}
+
 /// How a run's frames were clocked.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -212,6 +233,9 @@ pub struct RunReport {
     /// How messages were authenticated, and every one that failed.
     #[serde(default)]
     pub security: SecurityBlock,
+    /// Why the run stopped early, if it did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorBlock>,
     /// The resolved scenario the run used.
     pub scenario: sim::Scenario,
     pub versions: Versions,
@@ -230,6 +254,16 @@ pub struct RunFacts {
     pub compute: ComputeBlock,
     /// Agent messages the channel rejected.
     pub channel_rejected: RejectionCounts,
+    /// The process that stopped the run early, if one did.
+    pub error: Option<ErrorBlock>,
+}
+
+/// report.json's `error` block: the run stopped early because a process
+/// died, failed or fell silent; the report covers the frames run until then.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorBlock {
+    pub process: String,
+    pub message: String,
 }
 
 /// report.json's `security` block: every message of the run carries a MAC
@@ -311,6 +345,7 @@ impl RunReport {
                 streaming: d.streaming.clone(),
             }),
             compute: (facts.time_mode == TimeMode::Realtime).then_some(facts.compute),
+            error: facts.error.clone(),
             security: {
                 let mut rejected = facts.channel_rejected.clone();
                 rejected.merge(&fusion.rejected);
@@ -390,6 +425,7 @@ mod tests {
                 interrupted: false,
                 compute: ComputeBlock::default(),
                 channel_rejected: RejectionCounts::default(),
+                error: None,
                 scenario: sim::scenario::load(
                     &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
                     &[],

@@ -77,6 +77,7 @@ pub struct FusionServer {
     /// Added to every detected frame's work (scenario `compute.fusion_delay_ms`).
     extra_compute: std::time::Duration,
     deadline_us: u64,
+    frame_period_us: f64,
     total_frames: u64,
     /// Decoding, fusion and detection per detected frame, microseconds.
     detect_us: Vec<u64>,
@@ -107,6 +108,7 @@ impl FusionServer {
             clock: None,
             extra_compute: std::time::Duration::from_secs_f64(scenario.compute.fusion_delay_ms / 1e3),
             deadline_us,
+            frame_period_us: period_us,
             total_frames: scenario.world.frames,
             detect_us: Vec::new(),
             ledger: Ledger::new(),
@@ -146,6 +148,17 @@ impl FusionServer {
     }
 
     /// A message's fate, from the channel's fate topic.
+    /// The channel died: every (sender, frame) of the run's frames without
+    /// a fate gets "lost" with `reason`, so the ledger still accounts each.
+    pub fn record_missing(&mut self, reason: &str) -> Result<(), DuplicateFate> {
+        let missing = self.ledger.missing(self.names.len(), 0..self.total_frames);
+        for (k, (sender, frame)) in missing.into_iter().enumerate() {
+            let t = (frame as f64 * self.frame_period_us).round() as u64;
+            self.on_fate(Outcome::unsent((1 << 63) + k as u64, sender, frame, Fate::Lost, reason, t, t))?;
+        }
+        Ok(())
+    }
+
     /// The run ended after `frames` ticked frames: nothing beyond them is
     /// assembled (a stopped run reports the frames it ran, not empty ones).
     pub fn stop_at(&mut self, frames: u64) {

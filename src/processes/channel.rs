@@ -33,6 +33,9 @@ struct Channel {
     stash: BTreeMap<(usize, u64), (Header, Vec<u8>)>,
     fates: u64,
     links: u64,
+    /// Every fate published, for the orchestrator should the fusion server
+    /// die with its ledger (one per (sender, frame): bounded by the run).
+    published: Vec<channel_emulator::fate::Outcome>,
 }
 
 impl Channel {
@@ -45,6 +48,7 @@ impl Channel {
             let f = outcome.to_message(self.run_id);
             self.fate.publish(f.header, &f.payload)?;
             self.fates += 1;
+            self.published.push(outcome);
         }
         Ok(())
     }
@@ -54,8 +58,17 @@ impl Channel {
     /// fusion server has reported: a publisher that exits right after its
     /// last send can take undelivered messages with it (zenoh's unflushed
     /// batches, the shared-memory pool a zenoh-shm receiver has yet to map).
-    fn finish<W: Write + ?Sized>(&mut self, output: &mut W) -> Result<(), ProcessError> {
+    fn finish<W: Write + ?Sized>(&mut self, output: &mut W, with_outcomes: bool) -> Result<(), ProcessError> {
         self.publish_outputs()?;
+        let outcomes = match with_outcomes {
+            true => self
+                .published
+                .iter()
+                .map(serde_json::to_value)
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| ProcessError::Protocol(e.to_string()))?,
+            false => Vec::new(),
+        };
         send_line(
             output,
             &Event::Drained {
@@ -63,6 +76,7 @@ impl Channel {
                 links: self.links,
                 peak_rss_bytes: super::host::peak_rss_bytes(),
                 rejected: self.rejected.clone(),
+                outcomes,
             },
         )?;
         Ok(())
@@ -151,6 +165,7 @@ pub fn run<W: Write + ?Sized>(
         stash: BTreeMap::new(),
         fates: 0,
         links: 0,
+        published: Vec::new(),
         link,
         fate,
     };
@@ -210,9 +225,9 @@ fn virtual_loop<W: Write + ?Sized>(
                     },
                 )?;
             }
-            Command::Finish { .. } => {
+            Command::Finish { outcomes, .. } => {
                 ch.emulator.drain();
-                ch.finish(output)?;
+                ch.finish(output, outcomes)?;
                 // Stay up until the orchestrator closes stdin (see `Channel::finish`).
                 while commands.recv()?.is_some() {}
                 return Ok(());
@@ -246,7 +261,7 @@ fn realtime_loop<W: Write + ?Sized>(
     };
     let now_us = || super::host::unix_us().saturating_sub(epoch) as f64;
     let mut received = 0u64;
-    let mut finish_after: Option<(u64, u64)> = None;
+    let mut finish_after: Option<(u64, u64, bool)> = None;
     loop {
         let now = now_us();
         let wait = ch.emulator.model().next_event().map_or(REALTIME_POLL, |t| {
@@ -272,8 +287,9 @@ fn realtime_loop<W: Write + ?Sized>(
                 Command::Finish {
                     fates: sent,
                     frames: ticked,
+                    outcomes,
                     ..
-                } => finish_after = Some((sent, ticked)),
+                } => finish_after = Some((sent, ticked, outcomes)),
                 other => {
                     return Err(ProcessError::Protocol(format!(
                         "the realtime channel does not take {other:?}"
@@ -281,7 +297,7 @@ fn realtime_loop<W: Write + ?Sized>(
                 }
             }
         }
-        if let Some((sent, ticked)) = finish_after
+        if let Some((sent, ticked, outcomes)) = finish_after
             && received >= sent
             && ch.emulator.pending() == 0
         {
@@ -290,7 +306,7 @@ fn realtime_loop<W: Write + ?Sized>(
             let frames = ticked.min(scenario.world.frames);
             ch.emulator
                 .down_fates_until(f64::INFINITY, frames, |f| scenario.frame_time_us(f), now);
-            return ch.finish(output);
+            return ch.finish(output, outcomes);
         }
     }
 }

@@ -218,9 +218,15 @@ pub fn run<W: Write + ?Sized>(
                     pump.to(&mut server, &rx, fates, links)?;
                     assemble(&mut server, now_us)?;
                 }
-                Command::Finish { fates, links, frames } => {
+                Command::Finish {
+                    fates,
+                    links,
+                    frames,
+                    missing,
+                    ..
+                } => {
                     server.stop_at(frames);
-                    return finish(&mut server, &mut pump, &rx, fates, links, output);
+                    return finish(&mut server, &mut pump, &rx, (fates, links), missing, output);
                 }
                 other => return Err(unexpected(&other)),
             }
@@ -243,15 +249,21 @@ fn assemble(server: &mut FusionServer, now_us: u64) -> Result<(), ProcessError> 
 }
 
 /// Waits for the run's last fates and messages, assembles what is left and reports.
+/// `missing`: the channel died; every fate that never came is recorded lost with this reason.
 fn finish<W: Write + ?Sized>(
     server: &mut FusionServer,
     pump: &mut Pump,
     rx: &mpsc::Receiver<Result<Incoming, String>>,
-    fates: u64,
-    links: u64,
+    (fates, links): (u64, u64),
+    missing: Option<String>,
     output: &mut W,
 ) -> Result<(), ProcessError> {
     pump.to(server, rx, fates, links)?;
+    if let Some(reason) = missing {
+        server
+            .record_missing(&reason)
+            .map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    }
     assemble(server, u64::MAX)?;
     let report = serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
     send_line(output, &Event::Report { report })?;
@@ -281,9 +293,15 @@ fn realtime_loop<W: Write + ?Sized>(
                 Waiting::Nothing => break,
                 Waiting::Ended => return Ok(()),
                 Waiting::Command(Command::Time { .. }) => {}
-                Waiting::Command(Command::Finish { fates, links, frames }) => {
+                Waiting::Command(Command::Finish {
+                    fates,
+                    links,
+                    frames,
+                    missing,
+                    ..
+                }) => {
                     server.stop_at(frames);
-                    return finish(server, pump, rx, fates, links, output);
+                    return finish(server, pump, rx, (fates, links), missing, output);
                 }
                 Waiting::Command(other) => return Err(unexpected(&other)),
             }

@@ -127,6 +127,12 @@ pub fn main_with(
 ) -> std::process::ExitCode {
     let commands = CommandQueue::spawn(std::io::BufReader::new(std::io::stdin()));
     let mut output = std::io::stdout();
+    // Alive while the process runs (a line at a time, so it never splits an event).
+    std::thread::spawn(|| {
+        while send_line(&mut std::io::stdout(), &Event::Alive).is_ok() {
+            std::thread::sleep(wire::control::HEARTBEAT);
+        }
+    });
     let result = (|| -> Result<(), String> {
         transport::TransportKind::parse(&args.transport)?;
         let scenario = sim::scenario::load(&args.scenario, &[]).map_err(|e| e.to_string())?;

@@ -41,8 +41,20 @@ pub enum Command {
     /// real time). Fusion: wait for `fates` / `links` in total, then report.
     /// Agents: exit. `frames`: the frames that were ticked (fewer than the
     /// scenario's when the run was stopped): nothing beyond them is
-    /// assembled or given a fate.
-    Finish { fates: u64, links: u64, frames: u64 },
+    /// assembled or given a fate. After a fault: `missing` (fusion) is the
+    /// reason to record as the fate "lost" of every (sender, frame) below
+    /// `frames` whose fate never came (the channel died); `outcomes`
+    /// (channel) asks for every fate published in `drained` (the fusion
+    /// server died, and with it its ledger).
+    Finish {
+        fates: u64,
+        links: u64,
+        frames: u64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        missing: Option<String>,
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        outcomes: bool,
+    },
 }
 
 /// Process -> orchestrator.
@@ -75,12 +87,22 @@ pub enum Event {
         peak_rss_bytes: u64,
         #[serde(default)]
         rejected: RejectionCounts,
+        /// Every fate published (only when `finish` asked for them).
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        outcomes: Vec<serde_json::Value>,
     },
+    /// Every process, every [`HEARTBEAT`] from a thread of its own: it is
+    /// alive (a stopped process sends none; the orchestrator's liveness
+    /// timeout notices).
+    Alive,
     /// The fusion server's report block.
     Report { report: serde_json::Value },
     /// Fatal error in the process (it exits afterwards).
     Failed { message: String },
 }
+
+/// How often every process says it is alive.
+pub const HEARTBEAT: std::time::Duration = std::time::Duration::from_millis(500);
 
 /// Writes one line.
 pub fn send_line<T: Serialize, W: Write + ?Sized>(out: &mut W, msg: &T) -> std::io::Result<()> {

@@ -67,6 +67,12 @@ pub struct RunArgs {
     /// One line per frame instead of a progress bar.
     #[arg(long)]
     pub verbose: bool,
+    /// Seconds a process may stay silent (it sends a heartbeat twice a
+    /// second) before it counts as stopped or hung: an agent is then
+    /// handled as dead, the channel or fusion server ends the run with a
+    /// report that says so.
+    #[arg(long, default_value_t = 5.0, value_name = "SECONDS")]
+    pub liveness_timeout: f64,
     /// Output directory for report.json and friends.
     #[arg(long)]
     pub out: PathBuf,
@@ -87,6 +93,7 @@ impl RunArgs {
             connect: Vec::new(),
             agent_launcher: None,
             verbose: false,
+            liveness_timeout: 5.0,
             out,
         }
     }
@@ -103,6 +110,8 @@ pub struct RunOutcome {
     pub written: Vec<PathBuf>,
     pub agents_down: usize,
     pub interrupted: bool,
+    /// The process that stopped the run early (its report still written).
+    pub fault: Option<drive::Fault>,
 }
 
 /// Parses `--kill-agent NAME:FRAME` against the scenario's agents.
@@ -189,6 +198,16 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         launcher: &launcher,
         logs: &args.out.join("logs"),
     })?;
+    if !(args.liveness_timeout > 0.0 && args.liveness_timeout.is_finite()) {
+        anyhow::bail!("--liveness-timeout {}: must be a positive number of seconds", args.liveness_timeout);
+    }
+    let liveness = Duration::from_secs_f64(args.liveness_timeout);
+    for p in std::iter::once(&mut procs.fusion)
+        .chain(std::iter::once(&mut procs.channel))
+        .chain(procs.agents.iter_mut())
+    {
+        p.liveness = liveness;
+    }
     let settle = if transport.is_zenoh() {
         ZENOH_SETTLE
     } else {
@@ -221,6 +240,10 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             scenario: scenario.clone(),
             compute: compute.clone(),
             channel_rejected: driven.channel_rejected.clone(),
+            error: driven.fault.as_ref().map(|f| fusion_server::report::ErrorBlock {
+                process: f.process.clone(),
+                message: f.message.clone(),
+            }),
         },
     );
     let written = output::write(
@@ -242,5 +265,6 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         written,
         agents_down: driven.down.len(),
         interrupted: driven.interrupted,
+        fault: driven.fault.clone(),
     })
 }

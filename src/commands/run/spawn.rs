@@ -26,12 +26,49 @@ pub fn free_endpoint() -> Result<String> {
     Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
+/// How long a child may stay silent (no event, not even its heartbeat)
+/// before it counts as stopped or hung, unless `--liveness-timeout` says otherwise.
+pub const LIVENESS_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// A child the orchestrator cannot go on with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ChildFault {
+    /// It reported a fatal error.
+    #[error("{process} failed: {message}")]
+    Failed { process: String, message: String },
+    /// No event, not even a heartbeat, for the liveness timeout: stopped
+    /// (SIGSTOP) or hung.
+    #[error("{process}: no sign of life for {silent:?} (stopped or hung)")]
+    Silent { process: String, silent: Duration },
+    /// Alive, but no answer to a command for [`ANSWER_TIMEOUT`].
+    #[error("{process}: no answer within {waited:?}")]
+    NoAnswer { process: String, waited: Duration },
+    /// Its output ended (it exited or was killed).
+    #[error("{process}: exited while we waited for {what}")]
+    Exited { process: String, what: String },
+}
+
+impl ChildFault {
+    /// The process it is about.
+    pub fn process(&self) -> &str {
+        match self {
+            ChildFault::Failed { process, .. }
+            | ChildFault::Silent { process, .. }
+            | ChildFault::NoAnswer { process, .. }
+            | ChildFault::Exited { process, .. } => process,
+        }
+    }
+}
+
 /// One spawned process and its control pipes.
 pub struct ChildProc {
     pub name: String,
     pub child: Child,
     stdin: Option<ChildStdin>,
     events: mpsc::Receiver<Option<Event>>,
+    /// Silence longer than this is a fault.
+    pub liveness: Duration,
+    last_heard: Instant,
 }
 
 impl ChildProc {
@@ -85,6 +122,8 @@ impl ChildProc {
             stdin: child.stdin.take(),
             child,
             events: rx,
+            liveness: LIVENESS_TIMEOUT,
+            last_heard: Instant::now(),
         })
     }
 
@@ -96,28 +135,72 @@ impl ChildProc {
         send_line(stdin, cmd).with_context(|| format!("{}: cannot send {cmd:?} (process gone?)", self.name))
     }
 
-    /// The next event; `Ok(None)` when the process closed its output.
-    pub fn next_event(&mut self) -> Result<Option<Event>> {
-        match self.events.recv_timeout(ANSWER_TIMEOUT) {
-            Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
-            Ok(e) => Ok(e),
-            Err(_) => bail!("{}: no answer within {ANSWER_TIMEOUT:?}", self.name),
+    /// The next event (heartbeats are taken in passing); `Ok(None)` when
+    /// the process closed its output. Silence beyond the liveness timeout
+    /// and a reported failure are [`ChildFault`]s.
+    pub fn next_event(&mut self) -> Result<Option<Event>, ChildFault> {
+        let asked = Instant::now();
+        loop {
+            match self.events.recv_timeout(self.liveness) {
+                Ok(Some(Event::Alive)) => {
+                    self.last_heard = Instant::now();
+                    if asked.elapsed() > ANSWER_TIMEOUT {
+                        return Err(ChildFault::NoAnswer {
+                            process: self.name.clone(),
+                            waited: ANSWER_TIMEOUT,
+                        });
+                    }
+                }
+                Ok(e) => return self.heard(e),
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    return Err(ChildFault::Silent {
+                        process: self.name.clone(),
+                        silent: self.last_heard.elapsed(),
+                    });
+                }
+                Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(None),
+            }
         }
     }
 
-    /// An event if one is waiting; `Ok(Some(None))` when the process closed its output.
-    pub fn try_next(&mut self) -> Result<Option<Option<Event>>> {
-        match self.events.try_recv() {
-            Ok(Some(Event::Failed { message })) => bail!("{} failed: {message}", self.name),
-            Ok(e) => Ok(Some(e)),
-            Err(mpsc::TryRecvError::Empty) => Ok(None),
-            Err(mpsc::TryRecvError::Disconnected) => Ok(Some(None)),
+    fn heard(&mut self, e: Option<Event>) -> Result<Option<Event>, ChildFault> {
+        self.last_heard = Instant::now();
+        match e {
+            Some(Event::Failed { message }) => Err(ChildFault::Failed {
+                process: self.name.clone(),
+                message,
+            }),
+            e => Ok(e),
         }
     }
 
-    pub fn expect(&mut self, what: &str) -> Result<Event> {
-        self.next_event()?
-            .with_context(|| format!("{}: exited while we waited for {what}", self.name))
+    /// An event if one is waiting (heartbeats are taken in passing);
+    /// `Ok(Some(None))` when the process closed its output. A process
+    /// silent beyond the liveness timeout is a [`ChildFault::Silent`].
+    pub fn try_next(&mut self) -> Result<Option<Option<Event>>, ChildFault> {
+        loop {
+            match self.events.try_recv() {
+                Ok(Some(Event::Alive)) => self.last_heard = Instant::now(),
+                Ok(e) => return self.heard(e).map(Some),
+                Err(mpsc::TryRecvError::Empty) => {
+                    if self.last_heard.elapsed() > self.liveness {
+                        return Err(ChildFault::Silent {
+                            process: self.name.clone(),
+                            silent: self.last_heard.elapsed(),
+                        });
+                    }
+                    return Ok(None);
+                }
+                Err(mpsc::TryRecvError::Disconnected) => return Ok(Some(None)),
+            }
+        }
+    }
+
+    pub fn expect(&mut self, what: &str) -> Result<Event, ChildFault> {
+        self.next_event()?.ok_or_else(|| ChildFault::Exited {
+            process: self.name.clone(),
+            what: what.to_string(),
+        })
     }
 
     pub fn close_and_wait(&mut self, grace: Duration) -> String {
