@@ -91,6 +91,7 @@ pub fn peer(args: &PeerArgs) -> Result<()> {
     let eps = Endpoints {
         listen: listen.into_iter().collect(),
         connect: vec![],
+        tls: None,
     };
     let node = Node::open(kind, "v2x-bench-peer", &eps)?;
     let qos = TopicQos {
@@ -171,6 +172,7 @@ fn run_pair(transport: &str, size: usize, count: usize, timed: Timed) -> Result<
     let eps = Endpoints {
         listen: vec![],
         connect: ep.into_iter().collect(),
+        tls: None,
     };
     let node = Node::open(kind, "v2x-bench", &eps)?;
     let qos = TopicQos {

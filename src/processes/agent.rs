@@ -64,7 +64,9 @@ pub fn run<W: Write + ?Sized>(
     output: &mut W,
 ) -> Result<(), AgentError> {
     let name = &cfg.scenario.agents[cfg.agent].name;
-    let node = args.node(&format!("v2x-agent-{name}")).map_err(AgentError::Setup)?;
+    let node = args
+        .node(&format!("v2x-agent-{name}"), keys)
+        .map_err(AgentError::Setup)?;
     let (topic, qos) = topology::agent_topic(&cfg.scenario, cfg.run_id, cfg.agent);
     let key = keys
         .get(Stream::Agent(cfg.agent as u32))

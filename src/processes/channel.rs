@@ -143,7 +143,7 @@ pub fn run<W: Write + ?Sized>(
     output: &mut W,
 ) -> Result<(), ProcessError> {
     let run_id = args.run_id;
-    let node = args.node("v2x-channel").map_err(ProcessError::Protocol)?;
+    let node = args.node("v2x-channel", keys).map_err(ProcessError::Protocol)?;
     let agents: Vec<_> = (0..scenario.agents.len())
         .map(|a| topology::agent_topic(scenario, run_id, a))
         .collect();

@@ -137,9 +137,10 @@ pub fn run<W: Write + ?Sized>(
     let stop = Arc::new(AtomicBool::new(false));
     let stop_rx = stop.clone();
     let thread_args = args.clone();
+    let thread_keys = keys.clone();
     let receiver = std::thread::spawn(move || {
         let setup = || -> Result<_, String> {
-            let node = thread_args.node("v2x-fusion")?;
+            let node = thread_args.node("v2x-fusion", &thread_keys)?;
             let sub = node
                 .subscriber(&[(link_topic.clone(), link_qos), (fate_topic.clone(), fate_qos)])
                 .map_err(|e| e.to_string())?;

@@ -93,12 +93,14 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
-    /// Opens the transport these arguments name.
-    pub fn node(&self, name: &str) -> Result<transport::Node, String> {
+    /// Opens the transport these arguments name; zenoh over TLS with the
+    /// credentials the run sent over stdin, when it sent some.
+    pub fn node(&self, name: &str, keys: &Keys) -> Result<transport::Node, String> {
         let kind = transport::TransportKind::parse(&self.transport)?;
         let endpoints = transport::zenoh_peer::Endpoints {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
+            tls: keys.tls.clone(),
         };
         transport::Node::open(kind, name, &endpoints).map_err(|e| e.to_string())
     }

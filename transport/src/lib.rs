@@ -14,6 +14,7 @@
 //! and tests never see each other's messages.
 
 pub mod iox;
+pub mod tls;
 pub mod zenoh_peer;
 
 use std::time::Duration;

@@ -19,7 +19,7 @@
 
 use crate::{Publisher, Subscriber, TransportError};
 use std::time::{Duration, Instant};
-use wire::auth::Sealer;
+use wire::auth::{Sealer, TlsCredentials};
 use wire::{HEADER_BYTES, Header, decode_frame};
 use zenoh::Wait;
 use zenoh::handlers::FifoChannelHandler;
@@ -41,11 +41,54 @@ fn setup_err(what: &'static str, topic: &str, e: impl std::fmt::Display) -> Tran
     }
 }
 
-/// Endpoints of one process's session, e.g. `tcp/127.0.0.1:7447`.
+/// Endpoints of one process's session, e.g. `tcp/127.0.0.1:7447`, and its
+/// TLS identity: with one, every `tcp/` endpoint is spoken as `tls/`, the
+/// session trusts the run's authority alone and requires certificates of
+/// its peers (mutual TLS).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Endpoints {
     pub listen: Vec<String>,
     pub connect: Vec<String>,
+    pub tls: Option<TlsCredentials>,
+}
+
+/// zenoh's access control of a TLS session: a peer whose certificate names
+/// the observer (`tls::OBSERVER_NAME`) may subscribe but not publish,
+/// query or answer.
+fn observer_acl() -> String {
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "allow",
+        "rules": [{
+            "id": "observer_reads_only",
+            "messages": ["put", "delete", "query", "declare_queryable", "reply", "liveliness_token", "liveliness_query"],
+            "flows": ["ingress"],
+            "permission": "deny",
+            "key_exprs": ["**"],
+        }],
+        "subjects": [{ "id": "observer", "cert_common_names": [crate::tls::OBSERVER_NAME] }],
+        "policies": [{ "rules": ["observer_reads_only"], "subjects": ["observer"] }],
+    })
+    .to_string()
+}
+
+/// The zenoh configuration of a TLS peer with `tls`'s identity (the PEMs
+/// inline, base64: no file holds a key).
+pub fn tls_config(c: &mut zenoh::Config, tls: &TlsCredentials) -> Result<(), String> {
+    use base64::Engine;
+    let b64 = |pem: &str| format!("\"{}\"", base64::engine::general_purpose::STANDARD.encode(pem));
+    let mut set = |k: &str, v: &str| c.insert_json5(k, v).map_err(|e| format!("{k}: {e}"));
+    set("transport/link/tls/root_ca_certificate_base64", &b64(&tls.ca_pem))?;
+    set("transport/link/tls/listen_certificate_base64", &b64(&tls.cert_pem))?;
+    set("transport/link/tls/listen_private_key_base64", &b64(&tls.key_pem))?;
+    set("transport/link/tls/connect_certificate_base64", &b64(&tls.cert_pem))?;
+    set("transport/link/tls/connect_private_key_base64", &b64(&tls.key_pem))?;
+    set("transport/link/tls/enable_mtls", "true")?;
+    // Peers are known by the run's authority, not by host name (agents may
+    // connect to any address of the channel's host).
+    set("transport/link/tls/verify_name_on_connect", "false")?;
+    set("access_control", &observer_acl())?;
+    Ok(())
 }
 
 /// One zenoh session per process.
@@ -60,7 +103,13 @@ impl ZenohSession {
     /// within 5 s is an error.
     pub fn open(endpoints: &Endpoints, shm: bool) -> Result<ZenohSession, TransportError> {
         let mut c = zenoh::Config::default();
-        let json = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+        let secure = |v: &[String]| -> Vec<String> {
+            match endpoints.tls {
+                Some(_) => v.iter().map(|e| e.replacen("tcp/", "tls/", 1)).collect(),
+                None => v.to_vec(),
+            }
+        };
+        let json = |v: &[String]| serde_json::to_string(&secure(v)).expect("strings serialise");
         let describe = format!("listen {:?} connect {:?}", endpoints.listen, endpoints.connect);
         let mut set = |k: &str, v: &str| c.insert_json5(k, v).map_err(|e| setup_err("configure", &describe, e));
         set("mode", r#""peer""#)?;
@@ -76,6 +125,9 @@ impl ZenohSession {
         if shm {
             set("transport/shared_memory/mode", r#""init""#)?;
             set("transport/shared_memory/transport_optimization/enabled", "false")?;
+        }
+        if let Some(tls) = &endpoints.tls {
+            tls_config(&mut c, tls).map_err(|e| setup_err("configure TLS", &describe, e))?;
         }
         let session = zenoh::open(c)
             .wait()
@@ -402,6 +454,7 @@ mod tests {
             &Endpoints {
                 listen: vec![ep.clone()],
                 connect: vec![],
+                tls: None,
             },
             shm,
         )
@@ -410,6 +463,7 @@ mod tests {
             &Endpoints {
                 listen: vec![],
                 connect: vec![ep],
+                tls: None,
             },
             shm,
         )
@@ -467,6 +521,7 @@ mod tests {
             &Endpoints {
                 listen: vec![],
                 connect: vec![format!("tcp/127.0.0.1:{port}")],
+                tls: None,
             },
             false,
         );

@@ -122,11 +122,32 @@ impl<'de> Deserialize<'de> for StreamKey {
     }
 }
 
-/// The keys a process holds, by stream name: what `v2x run` sends each
-/// child as its first command.
+/// The keys a process holds, by stream name, and its TLS credentials for
+/// zenoh: what `v2x run` sends each child as its first command.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Keys {
     pub streams: BTreeMap<String, StreamKey>,
+    /// zenoh over TLS: the run's certificate authority and this process's
+    /// own certificate and key (mutual TLS).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tls: Option<TlsCredentials>,
+}
+
+/// One peer's TLS identity in a run, as PEM text: the run's certificate
+/// authority (the only one it trusts), its certificate (signed by that
+/// authority, its common name naming the process) and its private key.
+/// `Debug` leaves the key out.
+#[derive(Clone, PartialEq, Serialize, Deserialize)]
+pub struct TlsCredentials {
+    pub ca_pem: String,
+    pub cert_pem: String,
+    pub key_pem: String,
+}
+
+impl std::fmt::Debug for TlsCredentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("TlsCredentials(redacted)")
+    }
 }
 
 impl Keys {
@@ -137,6 +158,7 @@ impl Keys {
                 .iter()
                 .map(|&s| (s.name(), secret.stream_key(run_id, s)))
                 .collect(),
+            tls: None,
         }
     }
 

@@ -16,6 +16,7 @@
 
 pub mod console;
 pub mod drive;
+pub mod observer;
 pub mod output;
 pub mod spawn;
 
@@ -64,6 +65,15 @@ pub struct RunArgs {
     /// host (they connect to --listen, which must be reachable from there).
     #[arg(long, value_name = "COMMAND")]
     pub agent_launcher: Option<String>,
+    /// zenoh without TLS: any process that reaches the endpoints can then
+    /// connect and read (messages stay authenticated: forgeries are
+    /// rejected). Default: TLS with a certificate authority of the run's own.
+    #[arg(long)]
+    pub insecure_zenoh: bool,
+    /// zenoh: write credentials to DIR with which an outside tool can watch
+    /// the run read-only (it may subscribe, not publish; see README).
+    #[arg(long, value_name = "DIR")]
+    pub observer: Option<PathBuf>,
     /// One line per frame instead of a progress bar.
     #[arg(long)]
     pub verbose: bool,
@@ -92,6 +102,8 @@ impl RunArgs {
             listen: None,
             connect: Vec::new(),
             agent_launcher: None,
+            insecure_zenoh: false,
+            observer: None,
             verbose: false,
             liveness_timeout: 5.0,
             out,
@@ -175,6 +187,13 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         .with_context(|| format!("{}: cannot write", resolved.display()))?;
     let run_id = new_run_id();
     let secret = wire::auth::RunSecret::generate()?;
+    let tls = match (transport.is_zenoh(), args.insecure_zenoh) {
+        (true, false) => Some(transport::tls::RunCa::generate(run_id)?),
+        _ => None,
+    };
+    if args.observer.is_some() && tls.is_none() {
+        anyhow::bail!("--observer needs --transport zenoh or zenoh-shm without --insecure-zenoh");
+    }
     // Shared-memory leftovers of crashed runs go first.
     transport::remove_shm_leftovers("v2x-run")?;
     if transport.uses_shm()
@@ -189,6 +208,8 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         resolved: &resolved,
         run_id,
         secret: &secret,
+        tls: tls.as_ref(),
+        observer: args.observer.as_deref(),
         transport,
         time: mode,
         source: &args.source.to_string(),

@@ -250,6 +250,11 @@ pub struct SpawnPlan<'a> {
     /// The run's secret: each child gets the keys of its streams from it,
     /// over its stdin, as its first command.
     pub secret: &'a wire::auth::RunSecret,
+    /// zenoh over TLS: the run's certificate authority, which issues each
+    /// child its certificate (sent with its keys).
+    pub tls: Option<&'a transport::tls::RunCa>,
+    /// Where to write credentials for a read-only outside observer (zenoh TLS).
+    pub observer: Option<&'a Path>,
     pub transport: transport::TransportKind,
     pub time: fusion_server::report::TimeMode,
     /// `sim` or `replay:DIR`, for every agent.
@@ -301,6 +306,10 @@ impl Processes {
                 Some(ep) => ep.to_string(),
                 None => free_endpoint()?,
             };
+            if let (Some(dir), Some(ca)) = (plan.observer, plan.tls) {
+                let peers = [channel_ep.replace("0.0.0.0", "127.0.0.1"), fusion_ep.clone()];
+                super::observer::write(dir, ca, plan.run_id, &peers)?;
+            }
             let agent_ep = channel_ep.replace("0.0.0.0", "127.0.0.1");
             fusion_args.extend(["--listen".into(), fusion_ep.clone()]);
             channel_args.extend(["--listen".into(), channel_ep, "--connect".into(), fusion_ep]);
@@ -312,8 +321,12 @@ impl Processes {
             }
         }
         std::fs::create_dir_all(plan.logs).with_context(|| format!("{}: cannot create", plan.logs.display()))?;
-        let keys = |streams: &[Stream]| Command::Keys {
-            keys: Keys::of(plan.secret, plan.run_id, streams),
+        let keys = |streams: &[Stream], peer: &str| -> Result<Command> {
+            let mut keys = Keys::of(plan.secret, plan.run_id, streams);
+            if let Some(ca) = plan.tls {
+                keys.tls = Some(ca.issue(peer)?);
+            }
+            Ok(Command::Keys { keys })
         };
         let mut fusion = ChildProc::spawn(
             &fusion_bin,
@@ -322,7 +335,7 @@ impl Processes {
             &plan.logs.join("fusion.log"),
             &[],
         )?;
-        fusion.send(&keys(&crate::topology::fusion_streams()))?;
+        fusion.send(&keys(&crate::topology::fusion_streams(), "v2x-fusion")?)?;
         let mut channel = ChildProc::spawn(
             &channel_bin,
             "v2x-channel",
@@ -330,7 +343,7 @@ impl Processes {
             &plan.logs.join("channel.log"),
             &[],
         )?;
-        channel.send(&keys(&crate::topology::channel_streams(plan.scenario)))?;
+        channel.send(&keys(&crate::topology::channel_streams(plan.scenario), "v2x-channel")?)?;
         let mut agents = Vec::new();
         for (i, a) in plan.scenario.agents.iter().enumerate() {
             let mut argv = common.clone();
@@ -352,7 +365,7 @@ impl Processes {
                 &log,
                 plan.launcher,
             )?;
-            agent.send(&keys(&[Stream::Agent(i as u32)]))?;
+            agent.send(&keys(&[Stream::Agent(i as u32)], &format!("v2x-agent-{}", a.name))?)?;
             agents.push(agent);
         }
         Ok(Processes {
