@@ -256,6 +256,8 @@ pub struct RunFacts {
     pub channel_rejected: RejectionCounts,
     /// The process that stopped the run early, if one did.
     pub error: Option<ErrorBlock>,
+    /// Who can reach the transport (`SecurityBlock::transport_access`).
+    pub transport_access: String,
 }
 
 /// report.json's `error` block: the run stopped early because a process
@@ -275,6 +277,9 @@ pub struct ErrorBlock {
 pub struct SecurityBlock {
     /// How messages are authenticated.
     pub mac: String,
+    /// Who can reach the transport at all.
+    #[serde(default)]
+    pub transport_access: String,
     /// Every rejected message, channel and fusion server together.
     pub rejected: RejectionCounts,
 }
@@ -283,6 +288,7 @@ impl Default for SecurityBlock {
     fn default() -> SecurityBlock {
         SecurityBlock {
             mac: MAC_SCHEME.to_string(),
+            transport_access: String::new(),
             rejected: RejectionCounts::default(),
         }
     }
@@ -351,6 +357,7 @@ impl RunReport {
                 rejected.merge(&fusion.rejected);
                 SecurityBlock {
                     mac: MAC_SCHEME.to_string(),
+                    transport_access: facts.transport_access.clone(),
                     rejected,
                 }
             },
@@ -426,6 +433,7 @@ mod tests {
                 compute: ComputeBlock::default(),
                 channel_rejected: RejectionCounts::default(),
                 error: None,
+                transport_access: String::new(),
                 scenario: sim::scenario::load(
                     &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
                     &[],

@@ -261,6 +261,11 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             scenario: scenario.clone(),
             compute: compute.clone(),
             channel_rejected: driven.channel_rejected.clone(),
+            transport_access: match (transport.is_zenoh(), tls.is_some()) {
+                (false, _) => "iceoryx2 shared memory of the run's user only (services 0600)".into(),
+                (true, true) => "zenoh over mutual TLS, certificate authority of the run's own".into(),
+                (true, false) => "zenoh without TLS (--insecure-zenoh): any peer can connect and read".into(),
+            },
             error: driven.fault.as_ref().map(|f| fusion_server::report::ErrorBlock {
                 process: f.process.clone(),
                 message: f.message.clone(),
