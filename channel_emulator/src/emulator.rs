@@ -43,6 +43,8 @@ pub struct Emulator {
     /// [`Emulator::sender_down_from`]: in realtime a message racing its
     /// sender's death must not get a second fate.
     claimed: BTreeSet<(usize, u64)>,
+    /// Realtime: frames below this are forgotten by `claimed` ([`Emulator::forget_before`]).
+    forgotten_below: u64,
     /// Realtime: senders that are down, with the next frame whose "sender
     /// down" fate is still to come (fates come as their frames come due,
     /// not all at once: a long run would hold one per remaining frame).
@@ -66,6 +68,7 @@ impl Emulator {
             immediate: std::collections::VecDeque::new(),
             next_rejected_seq: 1 << 62,
             claimed: BTreeSet::new(),
+            forgotten_below: 0,
             down: BTreeMap::new(),
         }
     }
@@ -258,7 +261,7 @@ impl Emulator {
     /// one): the frame gets the fate "skipped", reason "compute busy", unless
     /// it has a fate coming already.
     pub fn sender_skipped(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64) {
-        if !self.claimed.insert((sender, frame)) {
+        if !self.claim(sender, frame) {
             return;
         }
         let seq = self.next_rejected_seq;
@@ -277,11 +280,27 @@ impl Emulator {
         });
     }
 
+    /// Realtime: forgets which (sender, frame) pairs have a fate for frames
+    /// before `frame` (the channel takes no message that old any more), so
+    /// the book holds a window of frames, not the whole run.
+    pub fn forget_before(&mut self, frame: u64) {
+        if frame > self.forgotten_below {
+            self.forgotten_below = frame;
+            self.claimed.retain(|&(_, f)| f >= frame);
+        }
+    }
+
+    /// Takes (sender, frame) for a fate unless it has one, or its frame is
+    /// older than what the book still remembers (then it had its fate).
+    fn claim(&mut self, sender: usize, frame: u64) -> bool {
+        frame >= self.forgotten_below && self.claimed.insert((sender, frame))
+    }
+
     /// Realtime: takes a message unless its (sender, frame) already has a
     /// fate coming (a duplicate, or its sender was declared down first).
     /// Returns whether it was taken.
     pub fn offer(&mut self, now_us: f64, header: &Header, payload: Vec<u8>, senders: usize) -> bool {
-        if !self.claimed.insert((header.sender as usize, header.frame)) {
+        if !self.claim(header.sender as usize, header.frame) {
             return false;
         }
         self.on_message_owned(now_us, header, payload, senders);
@@ -307,6 +326,8 @@ impl Emulator {
             }
         }
         for (sender, f) in due {
+            // Not `claim`: a down sender's frames from its first unreported
+            // one had no message, however old they are by now.
             if self.claimed.insert((sender, f)) {
                 self.sender_down(sender, f, frame_time(f), now_us);
             }
@@ -694,6 +715,27 @@ mod tests {
         assert_eq!(a.fate, Fate::Rejected);
         assert!(a.reason.unwrap().contains("raw F32 elements"), "the tensor's size no longer matches");
         assert!(e.poll().unwrap().outcome.reason.unwrap().contains("run"));
+    }
+
+    #[test]
+    fn the_realtime_book_of_fates_keeps_a_window_and_refuses_what_it_forgot() {
+        let s = scenario(&[]);
+        let mut e = emulator(&s);
+        let m = bev_message(5, 1, 10);
+        assert!(e.offer(1_000_000.0, &m.header, m.payload.clone(), 2));
+        assert!(!e.offer(1_000_000.0, &m.header, m.payload.clone(), 2), "a duplicate");
+        e.forget_before(20);
+        assert!(e.claimed.is_empty(), "frames before 20 are forgotten");
+        // Forgotten means decided: neither a late copy nor a skip report gets a second fate.
+        assert!(!e.offer(2_000_000.0, &m.header, m.payload.clone(), 2));
+        e.sender_skipped(1, 12, 1_200_000, 2_000_000.0);
+        let fates: Vec<_> = std::iter::from_fn(|| {
+            e.drain();
+            e.poll()
+        })
+        .map(|o| o.outcome.frame)
+        .collect();
+        assert_eq!(fates, vec![10], "one fate, for the first copy");
     }
 
     #[test]

@@ -242,6 +242,10 @@ fn virtual_loop<W: Write + ?Sized>(
     Ok(())
 }
 
+/// Realtime: how many frames behind the clock a message may still come
+/// (an agent works on the newest due frame, so a real one is never far).
+const REALTIME_WINDOW_FRAMES: u64 = 64;
+
 /// Longest sleep between checks of the clock and the command queue.
 const REALTIME_POLL: Duration = Duration::from_millis(2);
 
@@ -268,8 +272,24 @@ fn realtime_loop<W: Write + ?Sized>(
             Duration::from_micros((t - now).max(0.0) as u64).min(REALTIME_POLL)
         });
         if let Some((h, p)) = ch.receive(wait)? {
-            received += 1;
-            ch.emulator.offer(now_us(), &h, p, ch.senders);
+            // Only frames of the run, none ahead of the clock, none long gone:
+            // the book of taken (sender, frame) pairs stays a window.
+            let now_frame = (now_us() * scenario.world.frame_rate_hz / 1e6) as u64;
+            let oldest = now_frame.saturating_sub(REALTIME_WINDOW_FRAMES);
+            if h.frame < scenario.world.frames && (oldest..=now_frame + 1).contains(&h.frame) {
+                received += 1;
+                ch.emulator.offer(now_us(), &h, p, ch.senders);
+            } else {
+                let why = wire::auth::Rejection::OutOfWindow {
+                    frame: h.frame,
+                    taken: format!("{oldest}..={}", now_frame + 1),
+                };
+                ch.rejected.record(&format!("agent/{}", h.sender), &h, &why);
+                if let Some(e) = ch.rejected.over_limit() {
+                    return Err(ProcessError::Protocol(e));
+                }
+            }
+            ch.emulator.forget_before(oldest);
         }
         // The emulator really holds each message until its arrival time.
         let now = now_us();

@@ -265,6 +265,10 @@ pub enum Rejection {
     /// Not a message of this format, or authentic but failing validation.
     #[error("malformed: {0}")]
     Malformed(WireError),
+    /// Authentic, but for a frame the receiver takes no message of (of no
+    /// frame of the run, ahead of the clock, or far behind it).
+    #[error("frame {frame} outside the frames taken now ({taken})")]
+    OutOfWindow { frame: u64, taken: String },
 }
 
 impl Rejection {
@@ -275,6 +279,7 @@ impl Rejection {
             Rejection::Replay { .. } => "replay",
             Rejection::WrongSender { .. } => "wrong sender",
             Rejection::Malformed(_) => "malformed",
+            Rejection::OutOfWindow { .. } => "frame out of window",
         }
     }
 }
