@@ -18,6 +18,7 @@ pub mod console;
 pub mod drive;
 pub mod observer;
 pub mod output;
+pub mod resources;
 pub mod spawn;
 
 use agent::recording::Source;
@@ -234,7 +235,14 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     } else {
         Duration::ZERO
     };
+    let processes = std::iter::once(&procs.fusion)
+        .chain(std::iter::once(&procs.channel))
+        .chain(procs.agents.iter())
+        .map(|p| (p.name.clone(), p.child.id()))
+        .collect();
+    let sampler = resources::Sampler::start(processes);
     let result = drive::drive(&scenario, mode, kill, settle, &mut procs, &interrupted, progress);
+    let resources = sampler.finish();
     // Whatever happened, every child is stopped before we return.
     let statuses = procs.close_all();
     // What killed (or exited) children left in shared memory goes too.
@@ -282,6 +290,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             run_id,
             wall_time_s: started.elapsed().as_secs_f64(),
             statuses,
+            resources,
         },
     )?;
     Ok(RunOutcome {

@@ -20,6 +20,8 @@ pub struct RunInfo {
     pub wall_time_s: f64,
     /// (process, exit status).
     pub statuses: Vec<(String, String)>,
+    /// Resident memory and open descriptors of each process, once a second.
+    pub resources: Vec<super::resources::ProcessResources>,
 }
 
 /// True positives at IoU 0.5 of one frame's detections.
@@ -105,6 +107,7 @@ pub fn write(
         "channel_peak_rss_bytes": driven.channel_peak_rss,
         "compute": info.compute,
         "exit_status": info.statuses.iter().map(|(n, s)| json!({"process": n, "status": s})).collect::<Vec<_>>(),
+        "resources": info.resources,
     });
     put(&mut written, "run.json", serde_json::to_vec_pretty(&run_info)?)?;
     Ok(written)
