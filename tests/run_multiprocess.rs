@@ -258,6 +258,10 @@ fn zenoh_carries_the_same_bytes_and_gives_the_same_report() {
         let mut r = json(&out.join("report.json"));
         assert_eq!(r["transport"], transport);
         r["transport"] = Value::Null;
+        // Who can reach the transport differs by transport (zenoh: TLS); nothing else may.
+        let access = r["security"]["transport_access"].as_str().unwrap().to_string();
+        assert_eq!(access.contains("TLS"), transport != "iceoryx2", "{access}");
+        r["security"]["transport_access"] = Value::Null;
         reports.push(r);
     }
     assert_eq!(reports[0]["ledger"]["total"], 32);
