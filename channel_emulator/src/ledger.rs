@@ -102,6 +102,12 @@ impl Ledger {
         Ok(())
     }
 
+    /// Forgets every fate of a frame from `frames` on (the run stopped after
+    /// ticking that many: what was never captured has no fate).
+    pub fn truncate(&mut self, frames: u64) {
+        self.entries.retain(|&(_, f), _| f < frames);
+    }
+
     /// The fate of one message, if recorded.
     pub fn get(&self, sender: usize, frame: u64) -> Option<&Outcome> {
         self.entries.get(&(sender, frame))

@@ -85,6 +85,9 @@ pub struct FusionReport {
     /// Messages on `link` and `fate` that failed authentication.
     #[serde(default)]
     pub rejected: RejectionCounts,
+    /// Second fates the channel sent for a (sender, frame), not recorded.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub duplicate_fates: Vec<String>,
 }
 
 impl FusionReport {
@@ -104,6 +107,7 @@ impl FusionReport {
             outcomes: ledger.outcomes().cloned().collect(),
             detect_us: Vec::new(),
             rejected: RejectionCounts::default(),
+            duplicate_fates: Vec::new(),
         }
     }
 }
@@ -233,6 +237,10 @@ pub struct RunReport {
     /// How messages were authenticated, and every one that failed.
     #[serde(default)]
     pub security: SecurityBlock,
+    /// Second fates for a (sender, frame) the fusion server left out (none
+    /// in a sound run).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub duplicate_fates: Vec<String>,
     /// Why the run stopped early, if it did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<ErrorBlock>,
@@ -352,6 +360,7 @@ impl RunReport {
             }),
             compute: (facts.time_mode == TimeMode::Realtime).then_some(facts.compute),
             error: facts.error.clone(),
+            duplicate_fates: fusion.duplicate_fates.clone(),
             security: {
                 let mut rejected = facts.channel_rejected.clone();
                 rejected.merge(&fusion.rejected);
@@ -421,6 +430,7 @@ mod tests {
             outcomes: vec![a, b],
             detect_us: Vec::new(),
             rejected: RejectionCounts::default(),
+            duplicate_fates: Vec::new(),
         };
         let r = RunReport::new(
             &fusion,

@@ -92,6 +92,10 @@ pub struct FusionServer {
     undecodable: Vec<String>,
     /// Messages on `link` and `fate` that failed authentication.
     rejected: RejectionCounts,
+    /// Second fates for a (sender, frame), not recorded (the first stands):
+    /// the first few, and how many.
+    duplicate_fates: Vec<String>,
+    duplicates_seen: u64,
     /// Largest decoded tensor a sender can have sent, bytes: a shape that
     /// implies more is refused before anything is inflated.
     max_tensor_bytes: u64,
@@ -127,6 +131,8 @@ impl FusionServer {
             undecodable: Vec::new(),
             rejected: RejectionCounts::default(),
             max_tensor_bytes: wire::MAX_PAYLOAD_BYTES,
+            duplicate_fates: Vec::new(),
+            duplicates_seen: 0,
         }
     }
 
@@ -166,6 +172,7 @@ impl FusionServer {
         self.total_frames = self.total_frames.min(frames.max(self.assembler.assembled()));
         let end = self.total_frames;
         self.messages.retain(|&(_, f), _| f < end);
+        self.ledger.truncate(end);
     }
 
     /// Refuses to decode a tensor of more than `bytes` (the largest an
@@ -187,6 +194,29 @@ impl FusionServer {
         self.ledger.record(o)
     }
 
+    /// [`FusionServer::on_fate`] for the process loop: a second fate for a
+    /// (sender, frame) keeps the first and is reported in `duplicate_fates`
+    /// (a channel bug or a race, not a reason to lose the run).
+    pub fn take_fate(&mut self, o: Outcome) {
+        match self.ledger.get(o.sender, o.frame) {
+            Some(first) => {
+                self.duplicates_seen += 1;
+                if self.duplicate_fates.len() < 16 {
+                    self.duplicate_fates.push(format!(
+                        "sender {} frame {}: {} after {}",
+                        o.sender,
+                        o.frame,
+                        o.fate.name(),
+                        first.fate.name()
+                    ));
+                }
+            }
+            None => {
+                let _ = self.on_fate(o);
+            }
+        }
+    }
+
     /// A message as received at the ego, from the channel's link topic.
     /// Only a message that can still be fused is kept: one for a frame not
     /// yet assembled, of the run's frames and senders (a late one is in the
@@ -205,9 +235,9 @@ impl FusionServer {
         self.messages.len()
     }
 
-    /// Fates recorded so far.
+    /// Fates taken so far (recorded, and duplicates left out).
     pub fn fates(&self) -> u64 {
-        self.ledger.len() as u64
+        self.ledger.len() as u64 + self.duplicates_seen
     }
 
     /// Link messages received so far.
@@ -346,6 +376,7 @@ impl FusionServer {
             frames: self.frames.clone(),
             outcomes: self.ledger.outcomes().cloned().collect(),
             rejected: self.rejected.clone(),
+            duplicate_fates: self.duplicate_fates.clone(),
         }
     }
 }
@@ -385,6 +416,25 @@ mod tests {
         assert_eq!(server.frames.len(), 1);
         server.on_link(at(1, 0));
         assert_eq!(server.waiting(), 0);
+    }
+
+    #[test]
+    fn a_second_fate_is_left_out_and_reported_and_a_stop_drops_fates_past_it() {
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &["world.frames=10".to_string()],
+        )
+        .unwrap();
+        let mut server = FusionServer::new(&s, None);
+        server.take_fate(Outcome::unsent(0, 1, 2, Fate::Delivered, "x", 0, 0));
+        server.take_fate(Outcome::unsent(1, 1, 2, Fate::Lost, "sender down", 0, 0));
+        server.take_fate(Outcome::unsent(2, 1, 7, Fate::Lost, "sender down", 0, 0));
+        assert_eq!(server.fates(), 3, "the duplicate counts as taken");
+        let r = server.report();
+        assert_eq!(r.duplicate_fates, vec!["sender 1 frame 2: lost after delivered".to_string()]);
+        assert_eq!(r.ledger.total.ledger.total(), 2, "the first fate stands");
+        server.stop_at(5);
+        assert_eq!(server.report().ledger.total.ledger.total(), 1, "frame 7 was never ticked");
     }
 
     #[test]

@@ -242,9 +242,11 @@ fn virtual_loop<W: Write + ?Sized>(
     Ok(())
 }
 
-/// Realtime: how many frames behind the clock a message may still come
-/// (an agent works on the newest due frame, so a real one is never far).
-const REALTIME_WINDOW_FRAMES: u64 = 64;
+/// Realtime: how long behind the clock a message may still come (an agent
+/// works on the newest due frame, so a real one is never far; a sender
+/// declared down after the liveness timeout must find its frames still
+/// in the book), seconds; at least 64 frames.
+const REALTIME_WINDOW_S: f64 = 30.0;
 
 /// Longest sleep between checks of the clock and the command queue.
 const REALTIME_POLL: Duration = Duration::from_millis(2);
@@ -264,6 +266,7 @@ fn realtime_loop<W: Write + ?Sized>(
         }
     };
     let now_us = || super::host::unix_us().saturating_sub(epoch) as f64;
+    let window_frames = ((REALTIME_WINDOW_S * scenario.world.frame_rate_hz) as u64).max(64);
     let mut received = 0u64;
     let mut finish_after: Option<(u64, u64, bool)> = None;
     loop {
@@ -272,14 +275,17 @@ fn realtime_loop<W: Write + ?Sized>(
             Duration::from_micros((t - now).max(0.0) as u64).min(REALTIME_POLL)
         });
         if let Some((h, p)) = ch.receive(wait)? {
-            // Only frames of the run, none ahead of the clock, none long gone:
-            // the book of taken (sender, frame) pairs stays a window.
+            // Every authentic message counts towards what the agents sent.
+            received += 1;
+            // Only frames of the run and none ahead of the clock; the book of
+            // taken (sender, frame) pairs keeps a window of frames behind it
+            // (a frame it forgot had its fate: `offer` refuses it).
             let now_frame = (now_us() * scenario.world.frame_rate_hz / 1e6) as u64;
-            let oldest = now_frame.saturating_sub(REALTIME_WINDOW_FRAMES);
-            if h.frame < scenario.world.frames && (oldest..=now_frame + 1).contains(&h.frame) {
-                received += 1;
-                ch.emulator.offer(now_us(), &h, p, ch.senders);
-            } else {
+            let oldest = now_frame.saturating_sub(window_frames);
+            let in_run = h.frame < scenario.world.frames && h.frame <= now_frame + 1;
+            let taken = in_run && ch.emulator.offer(now_us(), &h, p, ch.senders);
+            // (A duplicate inside the window gets no second fate and is no rejection.)
+            if !in_run || (!taken && h.frame < oldest) {
                 let why = wire::auth::Rejection::OutOfWindow {
                     frame: h.frame,
                     taken: format!("{oldest}..={}", now_frame + 1),
@@ -294,8 +300,10 @@ fn realtime_loop<W: Write + ?Sized>(
         // The emulator really holds each message until its arrival time.
         let now = now_us();
         ch.emulator.advance_to(now);
+        // Once the run stopped, only its ticked frames get fates.
+        let frames = finish_after.map_or(scenario.world.frames, |(_, ticked, _)| ticked.min(scenario.world.frames));
         ch.emulator
-            .down_fates_until(now, scenario.world.frames, |f| scenario.frame_time_us(f), now);
+            .down_fates_until(now, frames, |f| scenario.frame_time_us(f), now);
         ch.publish_outputs()?;
         while let Some(cmd) = commands.try_recv()? {
             match cmd {

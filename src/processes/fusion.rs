@@ -43,7 +43,10 @@ fn rejected(server: &mut FusionServer, stream: Stream, header: &Header, why: &Re
 
 fn take(server: &mut FusionServer, item: Result<Incoming, String>) -> Result<(), ProcessError> {
     match item.map_err(ProcessError::Protocol)? {
-        Incoming::Fate(o) => server.on_fate(o).map_err(|e| ProcessError::Protocol(e.to_string())),
+        Incoming::Fate(o) => {
+            server.take_fate(o);
+            Ok(())
+        }
         Incoming::Link(m) => {
             server.on_link(*m);
             Ok(())
@@ -77,7 +80,7 @@ impl Pump {
             while server.fates() < fates
                 && let Some(o) = self.fates.pop_front()
             {
-                server.on_fate(o).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+                server.take_fate(o);
             }
             while server.links() < links
                 && let Some(m) = self.links.pop_front()
@@ -227,7 +230,7 @@ pub fn run<W: Write + ?Sized>(
                     ..
                 } => {
                     server.stop_at(frames);
-                    return finish(&mut server, &mut pump, &rx, (fates, links), missing, output);
+                    return finish(&mut server, &mut pump, &rx, (fates, links), missing, false, output);
                 }
                 other => return Err(unexpected(&other)),
             }
@@ -250,17 +253,24 @@ fn assemble(server: &mut FusionServer, now_us: u64) -> Result<(), ProcessError> 
 }
 
 /// Waits for the run's last fates and messages, assembles what is left and reports.
-/// `missing`: the channel died; every fate that never came is recorded lost with this reason.
+/// `missing`: the channel died; every fate that never came is recorded lost
+/// with this reason (realtime: after taking what it did publish, `drain`).
+#[allow(clippy::too_many_arguments)]
 fn finish<W: Write + ?Sized>(
     server: &mut FusionServer,
     pump: &mut Pump,
     rx: &mpsc::Receiver<Result<Incoming, String>>,
     (fates, links): (u64, u64),
     missing: Option<String>,
+    drain: bool,
     output: &mut W,
 ) -> Result<(), ProcessError> {
     pump.to(server, rx, fates, links)?;
     if let Some(reason) = missing {
+        // What the dead channel published before it died is still on its way.
+        while drain && let Ok(item) = rx.recv_timeout(Duration::from_millis(200)) {
+            take(server, item)?;
+        }
         server
             .record_missing(&reason)
             .map_err(|e| ProcessError::Protocol(e.to_string()))?;
@@ -302,7 +312,7 @@ fn realtime_loop<W: Write + ?Sized>(
                     ..
                 }) => {
                     server.stop_at(frames);
-                    return finish(server, pump, rx, (fates, links), missing, output);
+                    return finish(server, pump, rx, (fates, links), missing, true, output);
                 }
                 Waiting::Command(other) => return Err(unexpected(&other)),
             }

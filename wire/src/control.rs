@@ -118,10 +118,11 @@ pub fn read_line<T: for<'de> Deserialize<'de>, R: BufRead + ?Sized>(input: &mut 
     if input.read_line(&mut line)? == 0 {
         return Ok(None);
     }
+    // The line itself is not repeated: it may be the run's keys.
     serde_json::from_str(line.trim()).map(Some).map_err(|e| {
         std::io::Error::new(
             std::io::ErrorKind::InvalidData,
-            format!("bad control line {:?}: {e}", line.trim()),
+            format!("bad control line ({} bytes): {e}", line.trim().len()),
         )
     })
 }

@@ -269,6 +269,19 @@ mod tests {
     }
 
     #[test]
+    fn an_agent_has_at_most_the_cameras_a_header_can_describe() {
+        let cams = |n: usize| {
+            let list: Vec<String> = (0..n)
+                .map(|k| format!(r#"{{ name = "c{k}", mount = {{ z = 1.6, yaw_deg = {} }}, width = 64, height = 48, hfov_deg = 90.0 }}"#, k * 40))
+                .collect();
+            format!("agents[0].cameras=[{}]", list.join(", "))
+        };
+        assert!(parse(MINIMAL, &[&cams(7)]).is_ok(), "{:?}", parse(MINIMAL, &[&cams(7)]).err());
+        let err = parse(MINIMAL, &[&cams(8)]).unwrap_err();
+        assert!(err.contains("agents[0].cameras = 8: must hold at most 7 cameras"), "{err}");
+    }
+
+    #[test]
     fn what_agents_share_follows_the_detector_and_must_cover_it() {
         use super::{DetectorArch, PayloadKind};
         // Left out, the payloads are what the detector needs.

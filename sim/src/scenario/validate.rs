@@ -104,11 +104,11 @@ pub fn validate(s: &Scenario) -> Check {
         if let Some(l) = &a.lidar {
             validate_lidar(&format!("{p}.lidar"), l)?;
         }
-        if a.cameras.len() > 8 {
+        if a.cameras.len() > wire::MAX_CAMERAS {
             return Err(fail(
                 format!("{p}.cameras"),
                 a.cameras.len(),
-                "must hold at most 8 cameras",
+                "must hold at most 7 cameras (what a message header can describe)",
             ));
         }
         for (k, c) in a.cameras.iter().enumerate() {

@@ -151,7 +151,9 @@ pub fn drive(
     let fusion_down = down(&fault, fusion);
     let drained = match down(&fault, channel) {
         true => None,
-        false => match finish_channel(channel, finish_sent, frames, fusion_down) {
+        // The channel's fates always come back: should the fusion server die
+        // during its own finish, they are the ledger.
+        false => match finish_channel(channel, finish_sent, frames, true) {
             Ok(d) => Some(d),
             Err(f) => {
                 fault.get_or_insert(f);
@@ -359,8 +361,10 @@ fn tick_virtual(
                 }
                 // Output ended without a `failed` event: the process crashed or was killed.
                 Ok(None) => st.mark_down(i, f, a, progress),
-                // Stopped or hung: as good as dead, and made so.
-                Err(silent @ ChildFault::Silent { .. }) => st.mark_silent(i, f, a, &silent, progress),
+                // Stopped, or hung past the answer timeout: as good as dead, and made so.
+                Err(silent @ (ChildFault::Silent { .. } | ChildFault::NoAnswer { .. })) => {
+                    st.mark_silent(i, f, a, &silent, progress)
+                }
                 // A reported failure (bad input such as a missing recording) ends the run.
                 Err(e) => return Err(e.into()),
             }
@@ -428,7 +432,7 @@ fn collect_sent(
             let ev = match ev {
                 Ok(ev) => ev,
                 // Stopped or hung: handled as dead (killed, its frames "sender down").
-                Err(silent @ ChildFault::Silent { .. }) => {
+                Err(silent @ (ChildFault::Silent { .. } | ChildFault::NoAnswer { .. })) => {
                     let from = st.reported[i];
                     st.mark_silent(i, from, a, &silent, progress);
                     channel

@@ -187,6 +187,13 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     std::fs::write(&resolved, toml::to_string_pretty(&scenario)?)
         .with_context(|| format!("{}: cannot write", resolved.display()))?;
     let run_id = new_run_id();
+    if !(args.liveness_timeout > 0.0 && args.liveness_timeout <= 3600.0) {
+        anyhow::bail!(
+            "--liveness-timeout {}: must be more than 0 and at most 3600 seconds",
+            args.liveness_timeout
+        );
+    }
+    let liveness = Duration::from_secs_f64(args.liveness_timeout);
     let secret = wire::auth::RunSecret::generate()?;
     let tls = match (transport.is_zenoh(), args.insecure_zenoh) {
         (true, false) => Some(transport::tls::RunCa::generate(run_id)?),
@@ -220,10 +227,6 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         launcher: &launcher,
         logs: &args.out.join("logs"),
     })?;
-    if !(args.liveness_timeout > 0.0 && args.liveness_timeout.is_finite()) {
-        anyhow::bail!("--liveness-timeout {}: must be a positive number of seconds", args.liveness_timeout);
-    }
-    let liveness = Duration::from_secs_f64(args.liveness_timeout);
     for p in std::iter::once(&mut procs.fusion)
         .chain(std::iter::once(&mut procs.channel))
         .chain(procs.agents.iter_mut())

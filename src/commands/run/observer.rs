@@ -6,7 +6,7 @@
 //! readable by its owner only.
 
 use anyhow::{Context, Result};
-use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
+use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt, PermissionsExt};
 use std::path::Path;
 use transport::tls::{OBSERVER_NAME, RunCa};
 
@@ -19,6 +19,9 @@ fn write_private(path: &Path, text: &str) -> Result<()> {
         .mode(0o600)
         .open(path)
         .with_context(|| format!("{}: cannot write", path.display()))?;
+    // `mode` only applies to a new file: an existing one is made private too, before the write.
+    f.set_permissions(std::fs::Permissions::from_mode(0o600))
+        .with_context(|| format!("{}: cannot make private", path.display()))?;
     f.write_all(text.as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))
 }
@@ -31,6 +34,8 @@ pub fn write(dir: &Path, ca: &RunCa, run_id: u64, peers: &[String]) -> Result<()
         .mode(0o700)
         .create(dir)
         .with_context(|| format!("{}: cannot create", dir.display()))?;
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+        .with_context(|| format!("{}: cannot make private", dir.display()))?;
     let creds = ca.issue(OBSERVER_NAME)?;
     let (ca_pem, cert, key) = (dir.join("ca.pem"), dir.join("observer.pem"), dir.join("observer.key"));
     write_private(&ca_pem, &creds.ca_pem)?;
