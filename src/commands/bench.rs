@@ -406,17 +406,54 @@ pub struct MacBenchArgs {
 
 /// `v2x bench mac`: per message of each transport benchmark size, in this
 /// process: memcpy, zeroing, the keyed BLAKE3 MAC every message now
-/// carries and the xxh3 checksum it replaced, with their ratio.
+/// carries and the xxh3 checksum it replaced, with their ratio; and the
+/// two ways a publisher could write a payload and MAC it: copy, then the
+/// MAC (both cores), or the MAC fed each 64 KB piece right after copying
+/// it, while it is in cache (one core: BLAKE3's incremental update).
 pub fn mac(args: &MacBenchArgs) -> Value {
+    let key = bench_key(1);
+    let header = Header::new(1, 0, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
     let rows: Vec<Value> = SIZES
         .iter()
         .map(|&size| {
             let mut row = local_costs(size, args.reps);
+            let src = vec![7u8; size];
+            let mut dst = vec![0u8; size];
+            let copy_then_mac = median_us(args.reps, &mut || {
+                dst.copy_from_slice(&src);
+                std::hint::black_box(wire::auth::mac(&key, &header, &dst));
+            });
+            let mac_while_copying = median_us(args.reps, &mut || {
+                let mut m = wire::auth::MacState::new(&key);
+                for (d, s) in dst.chunks_mut(64 << 10).zip(src.chunks(64 << 10)) {
+                    d.copy_from_slice(s);
+                    m.update(d);
+                }
+                std::hint::black_box(m.finish(&header));
+            });
+            let memcpy = row["memcpy_p50_us"].as_f64().unwrap_or(f64::NAN);
             row["payload_bytes"] = json!(size);
+            row["copy_then_mac_p50_us"] = json!(copy_then_mac);
+            row["copy_then_mac_over_memcpy"] = json!(copy_then_mac / memcpy);
+            row["mac_while_copying_64k_p50_us"] = json!(mac_while_copying);
+            row["mac_while_copying_over_memcpy"] = json!(mac_while_copying / memcpy);
             row
         })
         .collect();
     json!({ "rows": rows })
+}
+
+/// Median wall time of `reps` calls of `f`, microseconds.
+fn median_us(reps: usize, f: &mut dyn FnMut()) -> f64 {
+    let mut v: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    percentile(&v, 0.5)
 }
 
 /// Arguments of `v2x bench emulator`.
