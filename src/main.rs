@@ -142,7 +142,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench {
             what: BenchWhat::Mac(args),
         } => {
-            write_json(&args.out, &v2x::commands::bench::mac(&args))?;
+            write_json(&args.out, &v2x::commands::bench::mac(&args)?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {

@@ -409,13 +409,17 @@ pub struct MacBenchArgs {
 /// carries and the xxh3 checksum it replaced, with their ratio; and the
 /// two ways a publisher could write a payload and MAC it: copy, then the
 /// MAC (both cores), or the MAC fed each 64 KB piece right after copying
-/// it, while it is in cache (one core: BLAKE3's incremental update).
-pub fn mac(args: &MacBenchArgs) -> Value {
+/// it, while it is in cache (one core: BLAKE3's incremental update); and
+/// the whole iceoryx2 publish path of an existing payload (loan, copy
+/// while authenticating on two threads, send: `Publisher::publish`).
+pub fn mac(args: &MacBenchArgs) -> Result<Value> {
     let key = bench_key(1);
     let header = Header::new(1, 0, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
-    let rows: Vec<Value> = SIZES
+    let node = transport::iox::IoxNode::new("v2x-bench-mac")?;
+    let run_id = unix_ns();
+    let rows = SIZES
         .iter()
-        .map(|&size| {
+        .map(|&size| -> Result<Value> {
             let mut row = local_costs(size, args.reps);
             let src = vec![7u8; size];
             let mut dst = vec![0u8; size];
@@ -431,16 +435,36 @@ pub fn mac(args: &MacBenchArgs) -> Value {
                 }
                 std::hint::black_box(m.finish(&header));
             });
+            let qos = TopicQos {
+                publishers: 1,
+                subscribers: 1,
+                buffer: 1,
+                max_payload: size,
+            };
+            let mut publisher = node.publisher(&topic_name(run_id, &format!("bench/mac/{size}")), qos, Sealer::new(key.clone()))?;
+            let mut failed = None;
+            let publish = median_us(args.reps, &mut || {
+                if let Err(e) = transport::Publisher::publish(&mut publisher, header, &src) {
+                    failed = Some(e);
+                }
+            });
+            if let Some(e) = failed {
+                return Err(e.into());
+            }
             let memcpy = row["memcpy_p50_us"].as_f64().unwrap_or(f64::NAN);
+            row["iox_publish_p50_us"] = json!(publish);
+            row["iox_publish_over_memcpy"] = json!(publish / memcpy);
             row["payload_bytes"] = json!(size);
             row["copy_then_mac_p50_us"] = json!(copy_then_mac);
             row["copy_then_mac_over_memcpy"] = json!(copy_then_mac / memcpy);
             row["mac_while_copying_64k_p50_us"] = json!(mac_while_copying);
             row["mac_while_copying_over_memcpy"] = json!(mac_while_copying / memcpy);
-            row
+            Ok(row)
         })
-        .collect();
-    json!({ "rows": rows })
+        .collect::<Result<Vec<Value>>>()?;
+    drop(node);
+    transport::remove_shm_leftovers("v2x-bench")?;
+    Ok(json!({ "rows": rows }))
 }
 
 /// Median wall time of `reps` calls of `f`, microseconds.

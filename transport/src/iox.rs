@@ -257,6 +257,38 @@ impl Publisher for IoxPublisher {
         self.notifier.notify().map_err(|e| send_err(&e))?;
         Ok(())
     }
+
+    /// A payload that exists already is written once, straight into the
+    /// uninitialised loan (no zeroing pass), and authenticated while it is
+    /// copied (`auth::copy_and_mac`: two threads for large payloads).
+    fn publish(&mut self, mut header: Header, payload: &[u8]) -> Result<(), TransportError> {
+        let send_err = |e: &dyn std::fmt::Debug| TransportError::Send {
+            backend: BACKEND,
+            topic: self.topic.clone(),
+            message: format!("{e:?}"),
+        };
+        // A loan is never empty: an empty payload travels in a one-byte slice.
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(payload.len().max(1))
+            .map_err(|e| send_err(&e))?;
+        let slots = sample.payload_mut();
+        if payload.is_empty() {
+            slots[0].write(0);
+        }
+        self.sealer.seal_copying(&mut header, payload, &mut slots[..payload.len()]);
+        // SAFETY: the loan holds `payload.len().max(1)` bytes; `seal_copying`
+        // wrote every one of the first `payload.len()` (`copy_and_mac`
+        // copies the whole payload, asserting the sizes match) and the
+        // one-byte slice of an empty payload was written above, so every
+        // byte of the sample is initialised.
+        #[allow(unsafe_code)]
+        let mut sample = unsafe { sample.assume_init() };
+        *sample.user_header_mut() = IoxHeader(header);
+        sample.send().map_err(|e| send_err(&e))?;
+        self.notifier.notify().map_err(|e| send_err(&e))?;
+        Ok(())
+    }
 }
 
 /// An iceoryx2 subscriber of framed messages: a slice of bytes behind our header.
@@ -380,12 +412,18 @@ mod tests {
             })
             .unwrap();
         publisher.publish(header, &[]).unwrap();
+        // A large payload that exists already: copied into the loan and authenticated on two threads.
+        let big: Vec<u8> = (0..(3 << 20) + 5).map(|i| (i % 253) as u8).collect();
+        publisher.publish(header, &big).unwrap();
         let (t, h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("first message");
         assert_eq!((t, h.sender, h.frame, p.len(), h.seq), (0, 3, 9, 100_000, 0));
         assert_eq!(p[257], 1);
         verifier.check(&h, &p).unwrap();
         let (_, h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("second message");
         assert!(p.is_empty());
+        verifier.check(&h, &p).unwrap();
+        let (_, h, p) = sub.receive(Duration::from_secs(2)).unwrap().expect("third message");
+        assert_eq!(p, big, "every byte of the loan written");
         verifier.check(&h, &p).unwrap();
         assert_eq!(publisher.reserved_bytes(), (4 + 1 + 1) * (1 << 16));
     }

@@ -227,6 +227,102 @@ pub fn mac(key: &StreamKey, header: &Header, payload: &[u8]) -> [u8; MAC_BYTES] 
     m.finish(header)
 }
 
+/// BLAKE3's chunk, the leaf of its tree.
+const CHUNK: usize = 1024;
+
+/// Payloads from this size on are copied and hashed on two threads by
+/// [`copy_and_mac`] (below it, a copy then the MAC hashed on every core is
+/// faster: `v2x bench mac`, 1 MB).
+const PARALLEL_COPY_BYTES: usize = 4 << 20;
+
+/// Feeds bytes `range` of the MAC's input (`payload` then `header`) to
+/// `hasher`, copying the payload's part of it into `dst` (whose first byte
+/// is the payload's byte `range.start`) piece by piece, so each piece is
+/// hashed while it is in cache.
+fn copy_and_feed(
+    hasher: &mut blake3::Hasher,
+    range: std::ops::Range<usize>,
+    payload: &[u8],
+    header: &[u8],
+    dst: &mut [std::mem::MaybeUninit<u8>],
+) {
+    const PIECE: usize = 64 << 10;
+    let p = payload.len();
+    let in_payload = range.start.min(p)..range.end.min(p);
+    let mut at = 0;
+    for src in payload[in_payload.clone()].chunks(PIECE) {
+        let written = dst[at..at + src.len()].write_copy_of_slice(src);
+        hasher.update(written);
+        at += src.len();
+    }
+    if range.end > p {
+        hasher.update(&header[range.start.max(p) - p..range.end - p]);
+    }
+}
+
+/// Copies `payload` into `dst` (memory not initialised yet, e.g. a
+/// shared-memory loan; exactly `payload.len()` bytes, all written) and
+/// returns the MAC of (`payload`, `header`), equal to [`mac`]'s: the two
+/// halves of BLAKE3's tree are each copied and hashed on their own thread,
+/// every piece hashed right after it is copied. A large message is thus
+/// written once and authenticated in about the time of the copy alone on
+/// one core. Small payloads take the plain path.
+pub fn copy_and_mac(
+    key: &StreamKey,
+    header: &Header,
+    payload: &[u8],
+    dst: &mut [std::mem::MaybeUninit<u8>],
+) -> [u8; MAC_BYTES] {
+    use blake3::hazmat::{HasherExt, Mode, merge_subtrees_non_root, merge_subtrees_root};
+    assert_eq!(dst.len(), payload.len(), "copy_and_mac: the destination is the payload's size");
+    let mut h = *header;
+    h.mac = [0; MAC_BYTES];
+    let head = h.to_bytes();
+    if payload.len() < PARALLEL_COPY_BYTES {
+        let written = dst.write_copy_of_slice(payload);
+        return mac(key, header, written);
+    }
+    let n = payload.len() + head.len();
+    let chunks = n.div_ceil(CHUNK);
+    // The root's left child: the largest power-of-two count of chunks below the total.
+    let left = (1usize << (usize::BITS - 1 - (chunks - 1).leading_zeros())) * CHUNK;
+    let mode = Mode::KeyedHash(&key.0);
+    let subtree = |range: std::ops::Range<usize>, dst: &mut [std::mem::MaybeUninit<u8>]| {
+        let mut hasher = blake3::Hasher::new_keyed(&key.0);
+        hasher.set_input_offset(range.start as u64);
+        copy_and_feed(&mut hasher, range, payload, &head, dst);
+        hasher.finalize_non_root()
+    };
+    let p = payload.len();
+    let root = if n - left >= left / 2 {
+        // Balanced enough: one thread per child of the root.
+        let (d_left, d_right) = dst.split_at_mut(left.min(p));
+        let (l, r) = std::thread::scope(|s| {
+            let l = s.spawn(|| subtree(0..left, d_left));
+            let r = subtree(left..n, d_right);
+            (l.join().expect("the copying thread does not panic"), r)
+        });
+        merge_subtrees_root(&l, &r, mode)
+    } else {
+        // The left child holds nearly everything: its two halves on two
+        // threads, the short right child after.
+        let half = left / 2;
+        let (d_a, rest) = dst.split_at_mut(half);
+        let (d_b, d_right) = rest.split_at_mut(left.min(p) - half);
+        let (a, b) = std::thread::scope(|s| {
+            let a = s.spawn(|| subtree(0..half, d_a));
+            let b = subtree(half..left, d_b);
+            (a.join().expect("the copying thread does not panic"), b)
+        });
+        let l = merge_subtrees_non_root(&a, &b, mode);
+        let r = subtree(left..n, d_right);
+        merge_subtrees_root(&l, &r, mode)
+    };
+    let mut out = [0u8; MAC_BYTES];
+    out.copy_from_slice(&root.as_bytes()[..MAC_BYTES]);
+    out
+}
+
 /// Seals one stream's messages: numbers them and computes their MAC.
 pub struct Sealer {
     key: StreamKey,
@@ -245,6 +341,13 @@ impl Sealer {
         self.next_seq += 1;
         header.payload_len = payload_len as u64;
         MacState::new(&self.key)
+    }
+
+    /// Seals a message while copying its `payload` into `dst` (uninitialised,
+    /// the payload's size): [`copy_and_mac`].
+    pub fn seal_copying(&mut self, header: &mut Header, payload: &[u8], dst: &mut [std::mem::MaybeUninit<u8>]) {
+        let _ = self.begin(header, payload.len());
+        header.mac = copy_and_mac(&self.key, header, payload, dst);
     }
 
     /// Seals a message whose payload is written already.
@@ -573,6 +676,31 @@ mod tests {
             secret().stream_key(5, Stream::Link),
             secret().stream_key(5, Stream::Fate)
         );
+    }
+
+    #[test]
+    fn copying_and_hashing_on_two_threads_gives_the_mac_and_the_bytes() {
+        let key = secret().stream_key(1, Stream::Link);
+        let mut h = Header::new(1, 0, 3, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        // Below, at and around powers of two of chunks, odd sizes, both tree shapes.
+        for size in [
+            1000,
+            (4 << 20) - 1337,
+            (4 << 20) - 100,
+            1 << 20,
+            (4 << 20) + 1,
+            3 * (1 << 21) + 7,
+            (2 << 20) - 1,
+            (5 << 20) + 333,
+            8 << 20,
+        ] {
+            let payload: Vec<u8> = (0..size).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();
+            h.payload_len = size as u64;
+            let mut dst = vec![std::mem::MaybeUninit::<u8>::uninit(); size];
+            let tag = copy_and_mac(&key, &h, &payload, &mut dst);
+            assert_eq!(tag, mac(&key, &h, &payload), "size {size}");
+            // (The copied bytes are checked where they can be read: transport's publish test.)
+        }
     }
 
     #[test]
