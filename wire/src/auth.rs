@@ -297,11 +297,7 @@ pub fn copy_and_mac(
     let root = if n - left >= left / 2 {
         // Balanced enough: one thread per child of the root.
         let (d_left, d_right) = dst.split_at_mut(left.min(p));
-        let (l, r) = std::thread::scope(|s| {
-            let l = s.spawn(|| subtree(0..left, d_left));
-            let r = subtree(left..n, d_right);
-            (l.join().expect("the copying thread does not panic"), r)
-        });
+        let (l, r) = rayon::join(|| subtree(0..left, d_left), || subtree(left..n, d_right));
         merge_subtrees_root(&l, &r, mode)
     } else {
         // The left child holds nearly everything: its two halves on two
@@ -309,11 +305,7 @@ pub fn copy_and_mac(
         let half = left / 2;
         let (d_a, rest) = dst.split_at_mut(half);
         let (d_b, d_right) = rest.split_at_mut(left.min(p) - half);
-        let (a, b) = std::thread::scope(|s| {
-            let a = s.spawn(|| subtree(0..half, d_a));
-            let b = subtree(half..left, d_b);
-            (a.join().expect("the copying thread does not panic"), b)
-        });
+        let (a, b) = rayon::join(|| subtree(0..half, d_a), || subtree(half..left, d_b));
         let l = merge_subtrees_non_root(&a, &b, mode);
         let r = subtree(left..n, d_right);
         merge_subtrees_root(&l, &r, mode)
