@@ -451,7 +451,16 @@ pub fn mac(args: &MacBenchArgs) -> Result<Value> {
             if let Some(e) = failed {
                 return Err(e.into());
             }
+            // Pieces under the two-core threshold: the MAC on one core.
+            let one_core = median_us(args.reps, &mut || {
+                let mut m = wire::auth::MacState::new(&key);
+                for piece in src.chunks(128 << 10) {
+                    m.update(piece);
+                }
+                std::hint::black_box(m.finish(&header));
+            });
             let memcpy = row["memcpy_p50_us"].as_f64().unwrap_or(f64::NAN);
+            row["mac_one_core_p50_us"] = json!(one_core);
             row["iox_publish_p50_us"] = json!(publish);
             row["iox_publish_over_memcpy"] = json!(publish / memcpy);
             row["payload_bytes"] = json!(size);
