@@ -347,3 +347,38 @@ fn partial_delivery_delivers_masked_messages_end_to_end() {
         "masked BEVs decode"
     );
 }
+
+#[test]
+fn a_scheduled_link_change_takes_effect_from_its_frame_and_runs_reproduce() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |name: &str| {
+        let out = tmp.path().join(name);
+        let o = run_dair(&[
+            "--set",
+            "world.frames=8",
+            "--set",
+            "channel.links.rsu.schedule=[{ from_frame = 4, rate_mbps = 2.0 }]",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        out
+    };
+    let a = run("a");
+    let outcomes = json(&a.join("outcomes.json"));
+    let rsu: Vec<(u64, String)> = outcomes
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["sender"] == 1)
+        .map(|o| (o["frame"].as_u64().unwrap(), o["fate"].as_str().unwrap().to_string()))
+        .collect();
+    for (frame, fate) in &rsu {
+        // A 67 KB message takes ~0.27 s at 2 Mb/s: late from the step on, on time before it.
+        let expected = if *frame < 4 { "delivered" } else { "late" };
+        assert_eq!(fate, expected, "frame {frame}: {rsu:?}");
+    }
+    assert_eq!(rsu.len(), 8);
+    let b = run("b");
+    assert_eq!(json(&a.join("outcomes.json")), json(&b.join("outcomes.json")), "virtual time reproduces");
+}

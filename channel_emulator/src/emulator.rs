@@ -12,7 +12,7 @@
 
 use crate::codec::{Chain, CodecError};
 use crate::fate::{Fate, Outcome};
-use crate::link::{LinkModel, Submission};
+use crate::link::{Change, LinkModel, Submission};
 use crate::pose_noise;
 use sim::scenario::channel::ResolvedChannel;
 use std::collections::{BTreeMap, BTreeSet};
@@ -57,8 +57,29 @@ impl Emulator {
     /// draw of the link model and the pose noise.
     pub fn new(channel: &ResolvedChannel, seed: u64, run_id: u64) -> Emulator {
         let links = &channel.links;
+        // The scenario's schedules, each step at its frame's capture time.
+        let mut changes: Vec<(f64, Change)> = Vec::new();
+        for (sender, l) in links.iter().enumerate() {
+            for s in &l.schedule {
+                let change = Change::Link {
+                    sender,
+                    rate_mbps: s.rate_mbps,
+                    latency_ms: s.latency_ms,
+                    jitter: s.jitter,
+                    loss: s.loss,
+                };
+                changes.push((channel.frame_time_us(s.from_frame), change));
+            }
+        }
+        for s in &channel.medium_schedule {
+            let change = Change::Medium {
+                bps: s.shared_medium_mbps * 1e6,
+            };
+            changes.push((channel.frame_time_us(s.from_frame), change));
+        }
         Emulator {
-            model: LinkModel::new(links.clone(), channel.shared_medium_mbps.map(|m| m * 1e6), seed),
+            model: LinkModel::new(links.clone(), channel.shared_medium_mbps.map(|m| m * 1e6), seed)
+                .with_schedule(changes),
             chains: links.iter().map(Chain::of_link).collect(),
             noise: links.iter().map(|l| l.pose_noise).collect(),
             seed,

@@ -22,7 +22,7 @@ use crate::loss::LossState;
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use sim::rng::{SimRng, Stream, stream_rng};
-use sim::scenario::channel::{DropPolicy, Jitter, ResolvedLink};
+use sim::scenario::channel::{DropPolicy, Jitter, LossModel, ResolvedLink};
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BinaryHeap, VecDeque};
 
@@ -79,11 +79,31 @@ struct Link {
     frame_bytes: BTreeMap<u64, u64>,
 }
 
+/// A change of a link or of the shared medium during the run (the
+/// scenario's schedules), applied at its time: a transmission in flight
+/// goes on at the new rate from then, a message finishing after it meets
+/// the new latency, jitter and loss.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Change {
+    Link {
+        sender: usize,
+        rate_mbps: f64,
+        latency_ms: f64,
+        jitter: Jitter,
+        loss: LossModel,
+    },
+    Medium {
+        bps: f64,
+    },
+}
+
 /// The link model of one receiver.
 #[derive(Debug)]
 pub struct LinkModel {
     links: Vec<Link>,
     medium_bps: Option<f64>,
+    /// Changes still to come, in time order (microseconds).
+    schedule: VecDeque<(f64, Change)>,
     now_us: f64,
     next_seq: u64,
     pending: BinaryHeap<Reverse<(u64, u64)>>,
@@ -113,10 +133,44 @@ impl LinkModel {
         LinkModel {
             links,
             medium_bps,
+            schedule: VecDeque::new(),
             now_us: 0.0,
             next_seq: 0,
             pending: BinaryHeap::new(),
             outcomes: BTreeMap::new(),
+        }
+    }
+
+    /// The model with `changes` (time in microseconds, change) to apply as
+    /// their times come.
+    pub fn with_schedule(mut self, mut changes: Vec<(f64, Change)>) -> LinkModel {
+        changes.sort_by(|a, b| a.0.total_cmp(&b.0));
+        self.schedule = changes.into();
+        self.apply_due();
+        self
+    }
+
+    /// Applies every change due by the model time.
+    fn apply_due(&mut self) {
+        while self.schedule.front().is_some_and(|(t, _)| *t <= self.now_us) {
+            let (_, change) = self.schedule.pop_front().expect("checked");
+            match change {
+                Change::Link {
+                    sender,
+                    rate_mbps,
+                    latency_ms,
+                    jitter,
+                    loss,
+                } => {
+                    if let Some(l) = self.links.get_mut(sender) {
+                        l.params.rate_mbps = rate_mbps;
+                        l.params.latency_ms = latency_ms;
+                        l.params.jitter = jitter;
+                        l.params.loss = loss;
+                    }
+                }
+                Change::Medium { bps } => self.medium_bps = Some(bps),
+            }
         }
     }
 
@@ -276,10 +330,8 @@ impl LinkModel {
         let next_done = self.next_completion(&self.rates());
         let done = next_done.is_finite().then_some(next_done);
         let due = self.pending.peek().map(|Reverse((t, _))| *t as f64);
-        match (done, due) {
-            (Some(a), Some(b)) => Some(a.min(b)),
-            (a, b) => a.or(b),
-        }
+        let change = self.schedule.front().map(|(t, _)| *t);
+        [done, due, change].into_iter().flatten().reduce(f64::min)
     }
 
     /// Runs the model up to `t_us`.
@@ -288,7 +340,9 @@ impl LinkModel {
             let rates = self.rates();
             let done_at = self.completion_times(&rates);
             let next_done = done_at.iter().copied().fold(f64::INFINITY, f64::min);
-            let step_to = next_done.min(t_us);
+            // A scheduled change is a step of its own: rates are re-planned there.
+            let next_change = self.schedule.front().map_or(f64::INFINITY, |(t, _)| *t);
+            let step_to = next_done.min(t_us).min(next_change);
             let dt = step_to - self.now_us;
             self.now_us = step_to;
             // Links whose transmission ends by `step_to` finish exactly there
@@ -303,8 +357,9 @@ impl LinkModel {
                     c.remaining_bits = (c.remaining_bits - rates[i] * dt).max(EPS_BITS);
                 }
             }
+            self.apply_due();
             self.start_idle_links();
-            if next_done > t_us {
+            if next_done > t_us && next_change > t_us {
                 break;
             }
         }
@@ -448,6 +503,30 @@ mod tests {
         assert_eq!(out[0].fate, Fate::Delivered);
         assert_eq!(out[0].arrival_time_us, Some(105_000));
         assert_eq!(out[0].bytes_on_air, 125_000);
+    }
+
+    #[test]
+    fn a_scheduled_rate_change_replans_the_transmission_in_flight() {
+        // 1 Mbit at 10 Mb/s: half sent by 50 ms, then 20 Mb/s for the rest (25 ms); then 30 ms latency.
+        let mut p = params(10.0);
+        p.deadline_ms = 1000.0;
+        let step = Change::Link {
+            sender: 0,
+            rate_mbps: 20.0,
+            latency_ms: 30.0,
+            jitter: Jitter::None,
+            loss: LossModel::None,
+        };
+        let mut m = LinkModel::new(vec![p.clone()], None, 1).with_schedule(vec![(50_000.0, step)]);
+        assert_eq!(m.next_event(), Some(50_000.0), "the change is an event");
+        m.submit(0.0, sub(0, 0, 125_000));
+        let out = drain(&mut m);
+        assert_eq!(out[0].tx_end_us, Some(75_000));
+        assert_eq!(out[0].arrival_time_us, Some(105_000));
+        // The shared medium steps too: 10 Mb/s link, medium cut to 5 Mb/s from 0 on.
+        let mut m = LinkModel::new(vec![p], Some(100e6), 1).with_schedule(vec![(0.0, Change::Medium { bps: 5e6 })]);
+        m.submit(0.0, sub(0, 0, 125_000));
+        assert_eq!(drain(&mut m)[0].tx_end_us, Some(200_000));
     }
 
     #[test]

@@ -117,6 +117,42 @@ pub struct LinkSpec {
     pub codec: Option<Vec<CodecId>>,
     /// zlib level 0..=9 (default 6).
     pub zlib_level: Option<u32>,
+    /// How the link changes during the run (`[[channel.links.<agent>.schedule]]`,
+    /// or `[[channel.default.schedule]]` for every link), in frame order.
+    pub schedule: Option<Vec<LinkStep>>,
+}
+
+/// From frame `from_frame` on (its capture time), the link's physical
+/// fields given here replace the ones in effect; the fields not given keep
+/// their values. The link's framing, deadline, codec and noise stay as
+/// they are for the whole run (the receiver's frame assembly reads the
+/// deadline).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct LinkStep {
+    pub from_frame: u64,
+    pub rate_mbps: Option<f64>,
+    pub latency_ms: Option<f64>,
+    pub jitter: Option<Jitter>,
+    pub loss: Option<LossModel>,
+}
+
+/// A link step with every field resolved: what is in effect from `from_frame` on.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ResolvedStep {
+    pub from_frame: u64,
+    pub rate_mbps: f64,
+    pub latency_ms: f64,
+    pub jitter: Jitter,
+    pub loss: LossModel,
+}
+
+/// From frame `from_frame` on, the shared medium's capacity (`[[channel.schedule]]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MediumStep {
+    pub from_frame: u64,
+    pub shared_medium_mbps: f64,
 }
 
 /// The whole `[channel]` table.
@@ -132,6 +168,9 @@ pub struct ChannelConfig {
     /// Per-sender overrides, keyed by agent name.
     #[serde(default)]
     pub links: BTreeMap<String, LinkSpec>,
+    /// How the shared medium's capacity changes during the run, in frame order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub schedule: Vec<MediumStep>,
 }
 
 /// A link's settings with every default applied: the one link configuration
@@ -154,9 +193,35 @@ pub struct ResolvedLink {
     pub pose_noise: PoseNoise,
     pub codec: Vec<CodecId>,
     pub zlib_level: u32,
+    /// The link's changes during the run, in frame order.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub schedule: Vec<ResolvedStep>,
 }
 
 impl ResolvedLink {
+    /// `self` with `steps` resolved: each step's fields over the ones in
+    /// effect before it.
+    fn with_schedule(mut self, steps: &[LinkStep]) -> ResolvedLink {
+        let (mut rate, mut latency, mut jitter, mut loss) = (self.rate_mbps, self.latency_ms, self.jitter, self.loss);
+        self.schedule = steps
+            .iter()
+            .map(|s| {
+                rate = s.rate_mbps.unwrap_or(rate);
+                latency = s.latency_ms.unwrap_or(latency);
+                jitter = s.jitter.unwrap_or(jitter);
+                loss = s.loss.unwrap_or(loss);
+                ResolvedStep {
+                    from_frame: s.from_frame,
+                    rate_mbps: rate,
+                    latency_ms: latency,
+                    jitter,
+                    loss,
+                }
+            })
+            .collect();
+        self
+    }
+
     /// Link rate, bits per second.
     pub fn rate_bps(&self) -> f64 {
         self.rate_mbps * 1e6
@@ -193,8 +258,19 @@ pub struct ResolvedChannel {
     pub links: Vec<ResolvedLink>,
     /// Capacity of a medium all links share, megabits per second.
     pub shared_medium_mbps: Option<f64>,
+    /// The medium's changes during the run, in frame order.
+    pub medium_schedule: Vec<MediumStep>,
+    /// Frames per second: a step's frame starts at its capture time.
+    pub frame_rate_hz: f64,
     /// The receiving agent's index.
     pub ego: usize,
+}
+
+impl ResolvedChannel {
+    /// When frame `frame` is captured, microseconds (as `Scenario::frame_time_us`).
+    pub fn frame_time_us(&self, frame: u64) -> f64 {
+        (frame as f64 * 1e6 / self.frame_rate_hz).round()
+    }
 }
 
 impl LinkSpec {
@@ -218,7 +294,8 @@ impl LinkSpec {
             reorder,
             pose_noise,
             codec,
-            zlib_level
+            zlib_level,
+            schedule
         )
     }
 
@@ -240,7 +317,9 @@ impl LinkSpec {
             pose_noise: self.pose_noise.unwrap_or_default(),
             codec: self.codec.clone().unwrap_or_default(),
             zlib_level: self.zlib_level.unwrap_or(6),
+            schedule: Vec::new(),
         }
+        .with_schedule(self.schedule.as_deref().unwrap_or_default())
     }
 }
 
@@ -279,6 +358,34 @@ mod tests {
         let car = cfg.link_for("car");
         assert_eq!((car.rate_mbps, car.loss), (27.0, LossModel::None));
         assert_eq!(ChannelConfig::default().link_for("x").deadline_ms, 100.0);
+    }
+
+    #[test]
+    fn a_schedule_steps_from_the_values_in_effect_and_a_links_own_replaces_the_default() {
+        let cfg: ChannelConfig = toml::from_str(
+            r#"
+            [default]
+            rate_mbps = 100.0
+            latency_ms = 20.0
+            [[default.schedule]]
+            from_frame = 30
+            rate_mbps = 6.0
+            [[default.schedule]]
+            from_frame = 60
+            latency_ms = 50.0
+            [links.rsu]
+            schedule = [{ from_frame = 5, loss = { kind = "bernoulli", p = 0.2 } }]
+            "#,
+        )
+        .unwrap();
+        let car = cfg.link_for("car");
+        assert_eq!(car.schedule.len(), 2);
+        assert_eq!((car.schedule[0].rate_mbps, car.schedule[0].latency_ms), (6.0, 20.0));
+        assert_eq!((car.schedule[1].from_frame, car.schedule[1].rate_mbps, car.schedule[1].latency_ms), (60, 6.0, 50.0));
+        let rsu = cfg.link_for("rsu");
+        assert_eq!(rsu.schedule.len(), 1, "a link's own schedule replaces the default's");
+        assert_eq!((rsu.schedule[0].rate_mbps, rsu.schedule[0].loss), (100.0, LossModel::Bernoulli { p: 0.2 }));
+        assert!(toml::from_str::<ChannelConfig>("[[default.schedule]]\nfrom_frame = 1\ncodec = []").is_err(), "only physical fields step");
     }
 
     #[test]

@@ -269,6 +269,24 @@ mod tests {
     }
 
     #[test]
+    fn schedules_go_in_frame_order_within_the_run_with_fields_in_range() {
+        let ok = parse(
+            MINIMAL,
+            &["channel.links.rsu.schedule=[{ from_frame = 1, rate_mbps = 6.0 }, { from_frame = 3, rate_mbps = 27.0 }]", "channel.schedule=[{ from_frame = 2, shared_medium_mbps = 10.0 }]"],
+        );
+        assert!(ok.is_ok(), "{ok:?}");
+        let err = |sets: &[&str]| parse(MINIMAL, sets).unwrap_err();
+        let e = err(&["channel.links.rsu.schedule=[{ from_frame = 3 }, { from_frame = 2 }]"]);
+        assert!(e.contains("channel.links.rsu.schedule[1].from_frame = 2: must come after"), "{e}");
+        let e = err(&["channel.default.schedule=[{ from_frame = 5 }]"]);
+        assert!(e.contains("channel.default.schedule[0].from_frame = 5: must be a frame of the run"), "{e}");
+        let e = err(&["channel.default.schedule=[{ from_frame = 1, rate_mbps = -1.0 }]"]);
+        assert!(e.contains("channel.default.schedule[0].rate_mbps"), "{e}");
+        let e = err(&["channel.schedule=[{ from_frame = 1, shared_medium_mbps = 0.0 }]"]);
+        assert!(e.contains("channel.schedule[0].shared_medium_mbps"), "{e}");
+    }
+
+    #[test]
     fn an_agent_has_at_most_the_cameras_a_header_can_describe() {
         let cams = |n: usize| {
             let list: Vec<String> = (0..n)

@@ -436,6 +436,8 @@ impl Scenario {
         super::channel::ResolvedChannel {
             links: self.agents.iter().map(|a| self.channel.link_for(&a.name)).collect(),
             shared_medium_mbps: self.channel.shared_medium_mbps,
+            medium_schedule: self.channel.schedule.clone(),
+            frame_rate_hz: self.world.frame_rate_hz,
             ego: self.ego_index(),
         }
     }

@@ -197,6 +197,14 @@ fn validate_channel(s: &Scenario) -> Check {
         float_above("channel.shared_medium_mbps", m, 0.0, 100_000.0)?;
     }
     validate_link("channel.default", &c.default)?;
+    validate_schedule("channel.default", &c.default, s.world.frames)?;
+    let mut previous: Option<u64> = None;
+    for (k, step) in c.schedule.iter().enumerate() {
+        let p = format!("channel.schedule[{k}]");
+        step_frame(&p, step.from_frame, previous, s.world.frames)?;
+        float_above(&format!("{p}.shared_medium_mbps"), step.shared_medium_mbps, 0.0, 100_000.0)?;
+        previous = Some(step.from_frame);
+    }
     for (name, spec) in &c.links {
         let p = format!("channel.links.{name}");
         if s.agent_index(name).is_none() {
@@ -208,6 +216,7 @@ fn validate_channel(s: &Scenario) -> Check {
             ));
         }
         validate_link(&p, spec)?;
+        validate_schedule(&p, spec, s.world.frames)?;
     }
     // A link table overrides the default one field by field: the merged
     // link must hold together too (an overhead from the default, an MTU from
@@ -238,6 +247,48 @@ fn validate_channel(s: &Scenario) -> Check {
             "autoencoder",
             "compresses the learned BEV features (bev_features): set model.detector to pyramid_lidar, ptp, coscoco or prgaf and model.weights to a model trained with --autoencoder",
         ));
+    }
+    Ok(())
+}
+
+/// A step's frame: of the run, after the step before it.
+fn step_frame(p: &str, frame: u64, previous: Option<u64>, frames: u64) -> Check {
+    if frame >= frames {
+        return Err(fail(
+            format!("{p}.from_frame"),
+            frame,
+            format!("must be a frame of the run (below world.frames = {frames})"),
+        ));
+    }
+    if let Some(before) = previous
+        && frame <= before
+    {
+        return Err(fail(
+            format!("{p}.from_frame"),
+            frame,
+            format!("must come after the step before it (from_frame {before}): steps go in frame order"),
+        ));
+    }
+    Ok(())
+}
+
+/// A link's schedule: steps in frame order, of the run, each field in its range.
+fn validate_schedule(p: &str, l: &LinkSpec, frames: u64) -> Check {
+    let mut previous = None;
+    for (k, step) in l.schedule.iter().flatten().enumerate() {
+        let sp = format!("{p}.schedule[{k}]");
+        step_frame(&sp, step.from_frame, previous, frames)?;
+        previous = Some(step.from_frame);
+        validate_link(
+            &sp,
+            &LinkSpec {
+                rate_mbps: step.rate_mbps,
+                latency_ms: step.latency_ms,
+                jitter: step.jitter,
+                loss: step.loss,
+                ..LinkSpec::default()
+            },
+        )?;
     }
     Ok(())
 }
