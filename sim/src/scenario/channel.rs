@@ -119,6 +119,7 @@ pub struct LinkSpec {
     pub zlib_level: Option<u32>,
     /// How the link changes during the run (`[[channel.links.<agent>.schedule]]`,
     /// or `[[channel.default.schedule]]` for every link), in frame order.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub schedule: Option<Vec<LinkStep>>,
 }
 
