@@ -6,6 +6,7 @@
 //! (`src/processes/agent.rs` of the root package) only moves the bytes.
 
 pub mod bev_raster;
+pub mod budget;
 pub mod encoder;
 pub mod pacing;
 pub mod payload;
