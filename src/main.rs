@@ -54,7 +54,7 @@ enum Command {
     },
     /// Train a detector; writes the weights, a checkpoint, a log and a model card.
     Train(v2x::commands::train::TrainArgs),
-    /// Budget experiment: one `v2x run` per (variant, grid value); sweep.json, sweep.md, sweep_ap50.png.
+    /// Budget experiment: one `v2x run` per (variant, grid value); sweep.json, sweep.md, sweep_ap50.png, sweep_ap50_bytes.png.
     Sweep(v2x::commands::sweep::SweepArgs),
     /// The paper's tables and figures on a family's val split: tables.md, results.json, fig5/fig6 PNGs.
     Tables(v2x::commands::tables::TablesArgs),

@@ -1,5 +1,5 @@
 //! `v2x sweep`: one real `v2x run` per (variant, grid value), results
-//! collected into sweep.json / sweep.md / sweep_ap50.png.
+//! collected into sweep.json / sweep.md / sweep_ap50.png / sweep_ap50_bytes.png.
 
 mod common;
 use common::{json, stderr, v2x};
@@ -51,6 +51,7 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
     assert!(md.contains("| late | 2 |") && md.contains("| early | 2000 |"), "{md}");
     assert!(std::fs::metadata(out.join("sweep_ap50.png")).unwrap().len() > 1000);
+    assert!(std::fs::metadata(out.join("sweep_ap50_bytes.png")).unwrap().len() > 1000);
 }
 
 #[test]

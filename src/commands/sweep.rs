@@ -325,6 +325,33 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     }
     let path = args.out.join("sweep.md");
     std::fs::write(&path, md).with_context(|| format!("{}: cannot write", path.display()))?;
+    // AP50 against what each point put on the air, as the field draws it
+    // (x: log2 of bytes per frame, whatever the grid varied).
+    let by_bytes: Vec<Series> = variants
+        .iter()
+        .map(|v| {
+            let mut points: Vec<(f64, f64)> = points
+                .iter()
+                .filter(|p| p.variant == v.name && p.bytes_per_frame > 0.0)
+                .filter_map(|p| p.ap50.map(|a| (p.bytes_per_frame.log2(), a)))
+                .collect();
+            points.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+            Series {
+                name: v.name.clone(),
+                points,
+            }
+        })
+        .filter(|s| !s.points.is_empty())
+        .collect();
+    if !by_bytes.is_empty() {
+        line_chart(
+            &args.out.join("sweep_ap50_bytes.png"),
+            "AP50 against bytes on the air",
+            "log2 bytes per frame on the air",
+            "AP50",
+            &by_bytes,
+        )?;
+    }
     // The chart needs numeric grid values and a detector.
     let numeric: Option<Vec<f64>> = args.grid.values.iter().map(|v| v.parse::<f64>().ok()).collect();
     if let Some(xs) = numeric.filter(|xs| xs.iter().all(|x| *x > 0.0)) {
