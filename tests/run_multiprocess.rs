@@ -382,3 +382,48 @@ fn a_scheduled_link_change_takes_effect_from_its_frame_and_runs_reproduce() {
     let b = run("b");
     assert_eq!(json(&a.join("outcomes.json")), json(&b.join("outcomes.json")), "virtual time reproduces");
 }
+
+#[test]
+fn with_staleness_a_partners_late_boxes_stand_in_for_later_frames_and_without_none_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |staleness: &str| {
+        let out = tmp.path().join(staleness);
+        let o = v2x(&[
+            "run",
+            common::DAIR,
+            "--set",
+            "world.frames=8",
+            "--set",
+            "model.detector=late",
+            "--set",
+            "model.fallback=none",
+            "--set",
+            "channel.default.latency_ms=200",
+            "--set",
+            &format!("model.max_staleness_ms={staleness}"),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        (json(&out.join("report.json")), json(&out.join("frames.json")))
+    };
+    let (plain, plain_frames) = run("0");
+    assert!(plain.get("stale_stand_ins").is_none());
+    assert!(plain_frames.as_array().unwrap().iter().all(|f| f["senders"][1].get("stale_from_frame").is_none()));
+    let (stale, frames) = run("300");
+    // Every partner message arrives ~200 ms after its capture, after its
+    // frame's 100 ms deadline: an earlier frame's, captured at most 300 ms
+    // before and arrived by the deadline, stands in.
+    let used: Vec<(u64, u64)> = frames
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|f| Some((f["frame"].as_u64()?, f["senders"][1]["stale_from_frame"].as_u64()?)))
+        .collect();
+    assert!(!used.is_empty(), "{frames}");
+    for (f, g) in &used {
+        assert!(g < f && (f - g) * 100 <= 300, "frame {f} from {g}");
+    }
+    assert_eq!(stale["stale_stand_ins"]["rsu"].as_u64().unwrap(), used.len() as u64);
+    assert_eq!(stale["ledger"], plain["ledger"], "the ledger does not change");
+}

@@ -28,6 +28,10 @@ pub struct SenderInFrame {
     /// decode through its codecs, a shape the detector does not take).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub undecodable: Option<String>,
+    /// Its message for this frame did not arrive by the deadline; the one of
+    /// this earlier frame stood in (`model.max_staleness_ms`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stale_from_frame: Option<u64>,
 }
 
 /// One assembled frame.
@@ -237,6 +241,10 @@ pub struct RunReport {
     /// How messages were authenticated, and every one that failed.
     #[serde(default)]
     pub security: SecurityBlock,
+    /// Per link, the frames on which its earlier message stood in for a
+    /// missing one (`model.max_staleness_ms`; per frame in frames.json).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub stale_stand_ins: BTreeMap<String, u64>,
     /// Second fates for a (sender, frame) the fusion server left out (none
     /// in a sound run).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -361,6 +369,15 @@ impl RunReport {
             compute: (facts.time_mode == TimeMode::Realtime).then_some(facts.compute),
             error: facts.error.clone(),
             duplicate_fates: fusion.duplicate_fates.clone(),
+            stale_stand_ins: {
+                let mut counts = BTreeMap::new();
+                for s in fusion.frames.iter().flat_map(|f| &f.senders) {
+                    if s.stale_from_frame.is_some() {
+                        *counts.entry(s.agent.clone()).or_insert(0) += 1;
+                    }
+                }
+                counts
+            },
             security: {
                 let mut rejected = facts.channel_rejected.clone();
                 rejected.merge(&fusion.rejected);

@@ -92,6 +92,11 @@ pub struct FusionServer {
     undecodable: Vec<String>,
     /// Messages on `link` and `fate` that failed authentication.
     rejected: RejectionCounts,
+    /// `model.max_staleness_ms` in microseconds (0: no stale data is fused).
+    max_staleness_us: u64,
+    /// Per sender, its most recent message (frame order), kept after its
+    /// frame was assembled to stand in for later frames (staleness on only).
+    latest: Vec<Option<Message>>,
     /// Second fates for a (sender, frame), not recorded (the first stands):
     /// the first few, and how many.
     duplicate_fates: Vec<String>,
@@ -133,6 +138,8 @@ impl FusionServer {
             max_tensor_bytes: wire::MAX_PAYLOAD_BYTES,
             duplicate_fates: Vec::new(),
             duplicates_seen: 0,
+            max_staleness_us: (scenario.model.max_staleness_ms * 1e3).round() as u64,
+            latest: vec![None; scenario.agents.len()],
         }
     }
 
@@ -154,6 +161,30 @@ impl FusionServer {
     }
 
     /// A message's fate, from the channel's fate topic.
+    /// Sender `s`'s most recent message of a frame before `frame`, decoded,
+    /// if it had arrived by `frame`'s deadline and was captured at most
+    /// `model.max_staleness_ms` before it (its own pose moves it into the
+    /// ego's frame, as any message's does).
+    fn stale_stand_in(&self, s: usize, frame: u64) -> Option<(u64, crate::received::Received)> {
+        if self.max_staleness_us == 0 {
+            return None;
+        }
+        let m = self.latest.get(s)?.as_ref()?;
+        let g = m.header.frame;
+        let capture = |f: u64| (f as f64 * self.frame_period_us).round() as u64;
+        let due = capture(frame) + self.deadline_us;
+        let arrived_by_due = self
+            .ledger
+            .get(s, g)
+            .and_then(|o| o.arrival_time_us)
+            .is_some_and(|t| t <= due);
+        let fresh = g < frame && capture(frame) - capture(g) <= self.max_staleness_us;
+        if !(arrived_by_due && fresh) {
+            return None;
+        }
+        crate::received::decode(m, self.max_tensor_bytes).ok().map(|r| (g, r))
+    }
+
     /// The channel died: every (sender, frame) of the run's frames without
     /// a fate gets "lost" with `reason`, so the ledger still accounts each.
     pub fn record_missing(&mut self, reason: &str) -> Result<(), DuplicateFate> {
@@ -225,6 +256,13 @@ impl FusionServer {
     pub fn on_link(&mut self, m: Message) {
         self.links += 1;
         let (sender, frame) = (m.header.sender as usize, m.header.frame);
+        if self.max_staleness_us > 0
+            && frame < self.total_frames
+            && let Some(slot) = self.latest.get_mut(sender)
+            && slot.as_ref().is_none_or(|old| old.header.frame < frame)
+        {
+            *slot = Some(m.clone());
+        }
         if sender < self.names.len() && frame >= self.assembler.assembled() && frame < self.total_frames {
             self.messages.insert((sender, frame), m);
         }
@@ -296,13 +334,23 @@ impl FusionServer {
                         }
                     }
                 }
+                let fused_own = fate == &Some(Fate::Delivered) && arrived.is_some();
                 measured.push((arrived.filter(|_| !skip), known_points));
+                let stale = match (fused_own, skip, self.detector.is_some()) {
+                    (false, false, true) if s != ego => self.stale_stand_in(s, done.frame),
+                    _ => None,
+                };
+                let stale_from_frame = stale.as_ref().map(|(g, _)| *g);
+                if let Some((_, r)) = stale {
+                    received.push(r);
+                }
                 senders.push(SenderInFrame {
                     agent: self.names[s].clone(),
                     fate: fate.clone(),
                     bev_cells: None,
                     points: None,
                     undecodable: unusable[s].take(),
+                    stale_from_frame,
                 });
             }
             let mut compute_us = None;
@@ -416,6 +464,59 @@ mod tests {
         assert_eq!(server.frames.len(), 1);
         server.on_link(at(1, 0));
         assert_eq!(server.waiting(), 0);
+    }
+
+    /// Early fusion over two frames; the partner's frame-1 message is lost.
+    /// Returns which frame stood in for the partner on frame 1.
+    fn stale_case(staleness_ms: f64) -> Option<u64> {
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &[
+                "world.frames=2".to_string(),
+                "model.detector=early".to_string(),
+                "model.fallback=none".to_string(),
+                format!("model.max_staleness_ms={staleness_ms}"),
+                format!(
+                    "model.weights=\"{}/../models/dair_like/early.safetensors\"",
+                    env!("CARGO_MANIFEST_DIR")
+                ),
+            ],
+        )
+        .unwrap();
+        let ego = s.ego_index();
+        let partner = 1 - ego;
+        let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap());
+        let points = |sender: usize, frame: u64| {
+            let pts: Vec<u8> = [5.0f32, 1.0, 0.5, 0.3, 6.0, -1.0, 0.4, 0.2]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            let h = Header::new(1, sender as u32, frame, frame * 100_000, Pose::IDENTITY);
+            Message::build(h, 0, &[(TensorSpec::raw("points", DType::F32, &[2, 4]), &pts)]).unwrap()
+        };
+        let arrived = |seq: u64, sender: usize, frame: u64| Outcome {
+            arrival_time_us: Some(frame * 100_000 + 30_000),
+            ..Outcome::unsent(seq, sender, frame, Fate::Delivered, "", frame * 100_000, frame * 100_000)
+        };
+        server.on_link(points(ego, 0));
+        server.on_link(points(partner, 0));
+        server.on_link(points(ego, 1));
+        server.on_fate(arrived(0, ego, 0)).unwrap();
+        server.on_fate(arrived(1, partner, 0)).unwrap();
+        server.on_fate(arrived(2, ego, 1)).unwrap();
+        server
+            .on_fate(Outcome::unsent(3, partner, 1, Fate::Lost, "fragment 1 of 9 lost", 100_000, 100_000))
+            .unwrap();
+        server.assemble(u64::MAX).unwrap();
+        assert_eq!(server.frames[0].senders[partner].stale_from_frame, None, "its own message arrived");
+        server.frames[1].senders[partner].stale_from_frame
+    }
+
+    #[test]
+    fn a_partners_last_message_stands_in_while_it_is_fresh_enough() {
+        assert_eq!(stale_case(0.0), None, "staleness 0: today's behaviour");
+        assert_eq!(stale_case(50.0), None, "frame 0 is 100 ms older than frame 1");
+        assert_eq!(stale_case(150.0), Some(0));
     }
 
     #[test]

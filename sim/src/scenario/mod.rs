@@ -287,6 +287,14 @@ mod tests {
     }
 
     #[test]
+    fn staleness_is_zero_or_more_milliseconds() {
+        assert_eq!(parse(MINIMAL, &[]).unwrap().model.max_staleness_ms, 0.0);
+        assert_eq!(parse(MINIMAL, &["model.max_staleness_ms=300"]).unwrap().model.max_staleness_ms, 300.0);
+        let e = parse(MINIMAL, &["model.max_staleness_ms=-1"]).unwrap_err();
+        assert!(e.contains("model.max_staleness_ms = -1: must be 0..=10000"), "{e}");
+    }
+
+    #[test]
     fn an_agent_has_at_most_the_cameras_a_header_can_describe() {
         let cams = |n: usize| {
             let list: Vec<String> = (0..n)

@@ -392,6 +392,17 @@ pub struct ModelConfig {
     /// single_lidar weights).
     #[serde(default)]
     pub fallback_weights: Option<String>,
+    /// A partner whose message for a frame did not arrive by its deadline is
+    /// fused from its most recent earlier message that had arrived by then,
+    /// if that one was captured at most this long before the frame,
+    /// milliseconds (default 0: never; the message's own pose moves it into
+    /// the ego's frame).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub max_staleness_ms: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 fn no_fallback_is_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<DetectorArch>, D::Error> {

@@ -188,6 +188,7 @@ pub fn validate(s: &Scenario) -> Check {
             ));
         }
     }
+    float_in("model.max_staleness_ms", s.model.max_staleness_ms, 0.0, 10_000.0)?;
     validate_channel(s)
 }
 
