@@ -240,17 +240,7 @@ fn bench_key(run_id: u64) -> wire::auth::StreamKey {
 fn local_costs(size: usize, reps: usize) -> Value {
     let src = vec![7u8; size];
     let mut dst = vec![0u8; size];
-    let time = |f: &mut dyn FnMut()| {
-        let mut v: Vec<f64> = (0..reps)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64() * 1e6
-            })
-            .collect();
-        v.sort_by(f64::total_cmp);
-        percentile(&v, 0.5)
-    };
+    let time = |f: &mut dyn FnMut()| median_us(reps, f);
     let memcpy = time(&mut || {
         dst.copy_from_slice(&src);
         std::hint::black_box(&dst);
