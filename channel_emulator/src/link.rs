@@ -152,8 +152,10 @@ impl LinkModel {
 
     /// Applies every change due by the model time.
     fn apply_due(&mut self) {
-        while self.schedule.front().is_some_and(|(t, _)| *t <= self.now_us) {
-            let (_, change) = self.schedule.pop_front().expect("checked");
+        while let Some((t, _)) = self.schedule.front()
+            && *t <= self.now_us
+            && let Some((_, change)) = self.schedule.pop_front()
+        {
             match change {
                 Change::Link {
                     sender,

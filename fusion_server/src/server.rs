@@ -216,8 +216,7 @@ impl FusionServer {
     /// A message on `stream` failed authentication: counted, not used. Past
     /// `auth::MAX_REJECTED` the error to stop the run with.
     pub fn on_rejected(&mut self, stream: &str, header: &Header, why: &Rejection) -> Result<(), String> {
-        self.rejected.record(stream, header, why);
-        self.rejected.over_limit().map_or(Ok(()), Err)
+        self.rejected.reject(stream, header, why)
     }
 
     pub fn on_fate(&mut self, o: Outcome) -> Result<(), DuplicateFate> {

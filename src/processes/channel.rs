@@ -120,11 +120,10 @@ impl Channel {
         match verifier.authenticate(&h, &p) {
             Ok(()) => Ok(Some((h, p))),
             Err(why) => {
-                self.rejected.record(&verifier.stream().name(), &h, &why);
-                match self.rejected.over_limit() {
-                    Some(e) => Err(ProcessError::Protocol(e)),
-                    None => Ok(None),
-                }
+                self.rejected
+                    .reject(&verifier.stream().name(), &h, &why)
+                    .map_err(ProcessError::Protocol)?;
+                Ok(None)
             }
         }
     }
@@ -290,10 +289,9 @@ fn realtime_loop<W: Write + ?Sized>(
                     frame: h.frame,
                     taken: format!("{oldest}..={}", now_frame + 1),
                 };
-                ch.rejected.record(&format!("agent/{}", h.sender), &h, &why);
-                if let Some(e) = ch.rejected.over_limit() {
-                    return Err(ProcessError::Protocol(e));
-                }
+                ch.rejected
+                    .reject(&format!("agent/{}", h.sender), &h, &why)
+                    .map_err(ProcessError::Protocol)?;
             }
             ch.emulator.forget_before(oldest);
         }

@@ -237,41 +237,28 @@ impl Publisher for IoxPublisher {
         fill: &mut dyn FnMut(&mut [u8]),
         after_seal: &mut dyn FnMut(&mut [u8]),
     ) -> Result<(), TransportError> {
-        let send_err = |e: &dyn std::fmt::Debug| TransportError::Send {
-            backend: BACKEND,
-            topic: self.topic.clone(),
-            message: format!("{e:?}"),
-        };
         // Zeroing the loan first keeps this safe Rust; the producer then writes in place.
         let sample = self
             .publisher
             .loan_slice_uninit(payload_len.max(1))
-            .map_err(|e| send_err(&e))?;
+            .map_err(|e| self.send_err(&e))?;
         let mut sample = sample.write_from_fn(|_| 0u8);
         let payload = &mut sample.payload_mut()[..payload_len];
         fill(payload);
         self.sealer.seal(&mut header, payload);
         after_seal(payload);
-        *sample.user_header_mut() = IoxHeader(header);
-        sample.send().map_err(|e| send_err(&e))?;
-        self.notifier.notify().map_err(|e| send_err(&e))?;
-        Ok(())
+        self.send(sample, header)
     }
 
     /// A payload that exists already is written once, straight into the
     /// uninitialised loan (no zeroing pass), and authenticated while it is
     /// copied (`auth::copy_and_mac`: two threads for large payloads).
     fn publish(&mut self, mut header: Header, payload: &[u8]) -> Result<(), TransportError> {
-        let send_err = |e: &dyn std::fmt::Debug| TransportError::Send {
-            backend: BACKEND,
-            topic: self.topic.clone(),
-            message: format!("{e:?}"),
-        };
         // A loan is never empty: an empty payload travels in a one-byte slice.
         let mut sample = self
             .publisher
             .loan_slice_uninit(payload.len().max(1))
-            .map_err(|e| send_err(&e))?;
+            .map_err(|e| self.send_err(&e))?;
         let slots = sample.payload_mut();
         if payload.is_empty() {
             slots[0].write(0);
@@ -283,10 +270,29 @@ impl Publisher for IoxPublisher {
         // one-byte slice of an empty payload was written above, so every
         // byte of the sample is initialised.
         #[allow(unsafe_code)]
-        let mut sample = unsafe { sample.assume_init() };
+        let sample = unsafe { sample.assume_init() };
+        self.send(sample, header)
+    }
+}
+
+impl IoxPublisher {
+    fn send_err(&self, e: &dyn std::fmt::Debug) -> TransportError {
+        TransportError::Send {
+            backend: BACKEND,
+            topic: self.topic.clone(),
+            message: format!("{e:?}"),
+        }
+    }
+
+    /// Puts the sealed `header` on a written sample, sends it and wakes the receivers.
+    fn send(
+        &self,
+        mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, [u8], IoxHeader>,
+        header: Header,
+    ) -> Result<(), TransportError> {
         *sample.user_header_mut() = IoxHeader(header);
-        sample.send().map_err(|e| send_err(&e))?;
-        self.notifier.notify().map_err(|e| send_err(&e))?;
+        sample.send().map_err(|e| self.send_err(&e))?;
+        self.notifier.notify().map_err(|e| self.send_err(&e))?;
         Ok(())
     }
 }

@@ -329,16 +329,21 @@ impl Sealer {
     /// Gives `header` the next sequence number and `payload_len`, and
     /// starts its MAC: feed it the payload, then put `finish(header)` in `mac`.
     pub fn begin(&mut self, header: &mut Header, payload_len: usize) -> MacState {
+        self.number(header, payload_len);
+        MacState::new(&self.key)
+    }
+
+    /// Gives `header` the next sequence number and `payload_len`.
+    fn number(&mut self, header: &mut Header, payload_len: usize) {
         header.seq = self.next_seq;
         self.next_seq += 1;
         header.payload_len = payload_len as u64;
-        MacState::new(&self.key)
     }
 
     /// Seals a message while copying its `payload` into `dst` (uninitialised,
     /// the payload's size): [`copy_and_mac`].
     pub fn seal_copying(&mut self, header: &mut Header, payload: &[u8], dst: &mut [std::mem::MaybeUninit<u8>]) {
-        let _ = self.begin(header, payload.len());
+        self.number(header, payload.len());
         header.mac = copy_and_mac(&self.key, header, payload, dst);
     }
 
@@ -540,6 +545,12 @@ impl RejectionCounts {
         }
         let room = EXAMPLES.saturating_sub(self.examples.len());
         self.examples.extend(other.examples.iter().take(room).cloned());
+    }
+
+    /// Counts one rejection; past [`MAX_REJECTED`] the error to stop with.
+    pub fn reject(&mut self, stream: &str, header: &Header, why: &Rejection) -> Result<(), String> {
+        self.record(stream, header, why);
+        self.over_limit().map_or(Ok(()), Err)
     }
 
     /// Past [`MAX_REJECTED`]: the error to stop with.
