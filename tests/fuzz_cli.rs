@@ -9,7 +9,15 @@ use common::{json, stderr, v2x};
 fn ten_thousand_hostile_cases_without_a_panic() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("fuzz.json");
-    let o = v2x(&["fuzz", "--cases", "10000", "--seed", "7", "--out", out.to_str().unwrap()]);
+    let o = v2x(&[
+        "fuzz",
+        "--cases",
+        "10000",
+        "--seed",
+        "7",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let r = json(&out);
     assert_eq!((r["cases"].as_u64(), r["panics"].as_u64()), (Some(10_000), Some(0)));

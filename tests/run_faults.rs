@@ -16,7 +16,12 @@ fn run_and_signal(out: &Path, frames: u64, extra: &[&str], bin: &str, signal: &s
     let mut run = Command::new(env!("CARGO_BIN_EXE_v2x"))
         .args(["run", common::DAIR])
         .args(HARNESS_ONLY)
-        .args(["--set", &format!("world.frames={frames}"), "--out", out.to_str().unwrap()])
+        .args([
+            "--set",
+            &format!("world.frames={frames}"),
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .args(extra)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::null())
@@ -25,7 +30,11 @@ fn run_and_signal(out: &Path, frames: u64, extra: &[&str], bin: &str, signal: &s
         .unwrap();
     std::thread::sleep(after);
     let pattern = format!("{bin} --scenario {}.*", out.join("scenario.toml").display());
-    let pattern = if bin == "v2x-agent" { format!("{pattern}--agent 1") } else { pattern };
+    let pattern = if bin == "v2x-agent" {
+        format!("{pattern}--agent 1")
+    } else {
+        pattern
+    };
     let sent = Command::new("pkill").args([signal, "-f", &pattern]).status().unwrap();
     assert!(sent.success(), "no {bin} child to signal (the run ended too soon?)");
     let status = run.wait().unwrap();
@@ -48,7 +57,10 @@ fn the_channel_killed_mid_run_leaves_a_report_with_every_frame_it_ran() {
     assert_every_ran_frame_accounted(&r);
     // The fusion server was alive: it assembled exactly the frames that ran.
     assert_eq!(r["frames_assembled"], r["frames"]);
-    assert_eq!(json(&out.join("frames.json")).as_array().unwrap().len() as u64, r["frames"].as_u64().unwrap());
+    assert_eq!(
+        json(&out.join("frames.json")).as_array().unwrap().len() as u64,
+        r["frames"].as_u64().unwrap()
+    );
 }
 
 #[test]
@@ -58,7 +70,11 @@ fn the_fusion_server_killed_mid_run_leaves_the_channels_ledger() {
     let (code, r) = run_and_signal(&out, 100_000, &[], "v2x-fusion", "-KILL", Duration::from_millis(2500));
     assert_eq!(code, 1);
     assert_eq!(r["error"]["process"], "v2x-fusion");
-    assert!(r["error"]["message"].as_str().unwrap().contains("SIGKILL"), "{}", r["error"]);
+    assert!(
+        r["error"]["message"].as_str().unwrap().contains("SIGKILL"),
+        "{}",
+        r["error"]
+    );
     // Its ledger died with it: the channel's fates stand in.
     assert_every_ran_frame_accounted(&r);
     assert_eq!(r["frames_assembled"], 0);

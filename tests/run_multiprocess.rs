@@ -380,7 +380,11 @@ fn a_scheduled_link_change_takes_effect_from_its_frame_and_runs_reproduce() {
     }
     assert_eq!(rsu.len(), 8);
     let b = run("b");
-    assert_eq!(json(&a.join("outcomes.json")), json(&b.join("outcomes.json")), "virtual time reproduces");
+    assert_eq!(
+        json(&a.join("outcomes.json")),
+        json(&b.join("outcomes.json")),
+        "virtual time reproduces"
+    );
 }
 
 #[test]
@@ -409,7 +413,13 @@ fn with_staleness_a_partners_late_boxes_stand_in_for_later_frames_and_without_no
     };
     let (plain, plain_frames) = run("0");
     assert!(plain.get("stale_stand_ins").is_none());
-    assert!(plain_frames.as_array().unwrap().iter().all(|f| f["senders"][1].get("stale_from_frame").is_none()));
+    assert!(
+        plain_frames
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|f| f["senders"][1].get("stale_from_frame").is_none())
+    );
     let (stale, frames) = run("300");
     // Every partner message arrives ~200 ms after its capture, after its
     // frame's 100 ms deadline: an earlier frame's, captured at most 300 ms

@@ -29,7 +29,8 @@ fn child_args(out: &Path, bin: &str) -> Option<Vec<String>> {
             .filter(|a| !a.is_empty())
             .map(|a| String::from_utf8_lossy(a).into_owned())
             .collect();
-        if argv.first().is_some_and(|a| a.ends_with(bin)) && argv.windows(2).any(|w| w[0] == "--scenario" && w[1] == scenario)
+        if argv.first().is_some_and(|a| a.ends_with(bin))
+            && argv.windows(2).any(|w| w[0] == "--scenario" && w[1] == scenario)
         {
             return Some(argv);
         }
@@ -65,7 +66,10 @@ fn attack(out: &Path, run: &mut std::process::Child, mut config: zenoh::Config) 
         if let Some(a) = child_args(out, "v2x-channel") {
             break a;
         }
-        assert!(run.try_wait().unwrap().is_none(), "the run ended before the rogue found it");
+        assert!(
+            run.try_wait().unwrap().is_none(),
+            "the run ended before the rogue found it"
+        );
         assert!(Instant::now() < deadline, "no v2x-channel child appeared");
         std::thread::sleep(Duration::from_millis(20));
     };
@@ -74,7 +78,10 @@ fn attack(out: &Path, run: &mut std::process::Child, mut config: zenoh::Config) 
     let mut endpoints = flag(&argv, "--listen");
     endpoints.extend(flag(&argv, "--connect"));
     let tls: Vec<String> = endpoints.iter().map(|e| e.replacen("tcp/", "tls/", 1)).collect();
-    if config.get_json("transport/link/tls/root_ca_certificate").is_ok_and(|v| v != "null") {
+    if config
+        .get_json("transport/link/tls/root_ca_certificate")
+        .is_ok_and(|v| v != "null")
+    {
         endpoints = tls;
     } else {
         // Without credentials: both plain TCP and TLS without a certificate.
@@ -133,7 +140,11 @@ fn without_security(mut report: Value) -> Value {
 fn args(out: &Path, extra: &[&str]) -> Vec<String> {
     let mut a: Vec<String> = ["run", common::DAIR].iter().map(|s| s.to_string()).collect();
     a.extend(HARNESS_ONLY.iter().map(|s| s.to_string()));
-    a.extend(["--transport", "zenoh", "--set", "world.frames=40", "--out"].iter().map(|s| s.to_string()));
+    a.extend(
+        ["--transport", "zenoh", "--set", "world.frames=40", "--out"]
+            .iter()
+            .map(|s| s.to_string()),
+    );
     a.push(out.display().to_string());
     a.extend(extra.iter().map(|s| s.to_string()));
     a
@@ -184,7 +195,11 @@ fn without_the_runs_credentials_a_peer_cannot_connect_to_a_tls_run() {
     let (quiet, attacked, attack) = quiet_and_attacked(tmp.path(), &[], |_| zenoh::Config::default());
     assert!(attack.sent.forged >= 10, "{attack:?}");
     assert_eq!(attack.heard, 0, "nothing to read without the run's certificate");
-    assert_eq!(json(&attacked.join("report.json"))["security"]["rejected"]["total"], 0, "nothing got in");
+    assert_eq!(
+        json(&attacked.join("report.json"))["security"]["rejected"]["total"],
+        0,
+        "nothing got in"
+    );
     assert_unchanged(&quiet, &attacked);
 }
 
@@ -211,22 +226,37 @@ fn an_observer_reads_a_tls_run_but_cannot_publish_into_it() {
     assert_eq!(json(&attacked.join("report.json"))["security"]["rejected"]["total"], 0);
     assert_unchanged(&quiet, &attacked);
     let mode = std::fs::metadata(observer.join("observer.key")).unwrap().permissions();
-    assert_eq!(std::os::unix::fs::PermissionsExt::mode(&mode) & 0o077, 0, "the key is its owner's only");
+    assert_eq!(
+        std::os::unix::fs::PermissionsExt::mode(&mode) & 0o077,
+        0,
+        "the key is its owner's only"
+    );
 }
 
 #[test]
 fn over_insecure_zenoh_forged_replayed_and_misaddressed_messages_are_rejected_and_counted() {
     let tmp = tempfile::tempdir().unwrap();
-    let (quiet, attacked, attack) =
-        quiet_and_attacked(tmp.path(), &["--insecure-zenoh"], |_| zenoh::Config::default());
+    let (quiet, attacked, attack) = quiet_and_attacked(tmp.path(), &["--insecure-zenoh"], |_| zenoh::Config::default());
     let sent = &attack.sent;
-    assert!(sent.forged >= 10 && sent.replayed >= 5, "the rogue got to send: {attack:?}");
+    assert!(
+        sent.forged >= 10 && sent.replayed >= 5,
+        "the rogue got to send: {attack:?}"
+    );
     let report = json(&attacked.join("report.json"));
     let security = &report["security"]["rejected"];
     let by = &security["by_stream"];
-    assert!(by["agent/1"]["bad mac"].as_u64().unwrap() >= 5, "forgeries counted: {security}");
-    assert!(by["link"]["replay"].as_u64().unwrap() >= 3, "replays counted: {security}");
-    assert!(by["agent/0"]["bad mac"].as_u64().unwrap() >= 3, "mis-addressed counted: {security}");
+    assert!(
+        by["agent/1"]["bad mac"].as_u64().unwrap() >= 5,
+        "forgeries counted: {security}"
+    );
+    assert!(
+        by["link"]["replay"].as_u64().unwrap() >= 3,
+        "replays counted: {security}"
+    );
+    assert!(
+        by["agent/0"]["bad mac"].as_u64().unwrap() >= 3,
+        "mis-addressed counted: {security}"
+    );
     // At most what was sent (the last few may land after the receivers stopped reading).
     assert!(security["total"].as_u64().unwrap() <= sent.forged + sent.replayed + sent.misaddressed);
     // Nothing forged was accepted: ledger, frames and outcomes equal the quiet run's.

@@ -114,7 +114,11 @@ impl BudgetController {
             None => self.budget,
         };
         // A message that missed (late, lost, dropped) halves what it was sent with.
-        let capped = if r.on_time { planned } else { planned.min(r.bytes_on_air / 2) };
+        let capped = if r.on_time {
+            planned
+        } else {
+            planned.min(r.bytes_on_air / 2)
+        };
         self.budget = capped.clamp(self.cfg.min_bytes, self.cfg.max_bytes.max(self.cfg.min_bytes));
     }
 }
@@ -198,7 +202,11 @@ mod tests {
         // controller can save; from 3 frames after it, the new rate holds.
         for (from, to) in [(3, 30), (30 + 13 + 3, 60), (63, 90)] {
             let met = on_time[from..to].iter().filter(|&&x| x).count();
-            assert!(met * 10 >= (to - from) * 9, "frames {from}..{to}: {met} of {} on time", to - from);
+            assert!(
+                met * 10 >= (to - from) * 9,
+                "frames {from}..{to}: {met} of {} on time",
+                to - from
+            );
         }
         // On the fast link the full map fits and is sent whole.
         assert_eq!(cfg.max_bytes, 1_090_000);

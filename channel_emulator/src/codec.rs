@@ -152,7 +152,13 @@ impl Size {
 /// What each stage of `stages` hands to the next when a tensor of
 /// `elements` `dtype` values (`channels` rows, `raw` bytes) is encoded:
 /// entry 0 is the raw tensor, entry k + 1 what stage k produced.
-fn stage_sizes(stages: &[CodecId], dtype: DType, elements: u64, channels: u64, raw: u64) -> Result<Vec<Size>, CodecError> {
+fn stage_sizes(
+    stages: &[CodecId],
+    dtype: DType,
+    elements: u64,
+    channels: u64,
+    raw: u64,
+) -> Result<Vec<Size>, CodecError> {
     let mut sizes = vec![Size::Exact(raw)];
     for (k, stage) in stages.iter().enumerate() {
         let before = sizes[k].bytes();
@@ -205,7 +211,9 @@ pub fn decode_within(
         data = match stage {
             CodecId::Lz4 => {
                 // The prepended size is untrusted: it must be what the shape implies.
-                let claimed = data.get(..4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64);
+                let claimed = data
+                    .get(..4)
+                    .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64);
                 if !claimed.is_some_and(|n| want.admits(n)) {
                     return Err(CodecError::Corrupt {
                         codec: "lz4",
@@ -434,7 +442,9 @@ mod tests {
         }
         // A truncated stream, a lying lossy stage, a shape whose size overflows.
         let (v, shape) = sparse_bev();
-        let z = chain(&[CodecId::Zlib]).encode(&to_bytes(&v), DType::F32, &shape).unwrap();
+        let z = chain(&[CodecId::Zlib])
+            .encode(&to_bytes(&v), DType::F32, &shape)
+            .unwrap();
         assert!(decode(&z[..z.len() / 2], &[CodecId::Zlib], DType::F32, &shape).is_err());
         assert!(decode(&[0; 64], &[CodecId::Int8], DType::U8, &[64]).is_err());
         assert!(decode(&[0; 8], &[CodecId::Lz4], DType::F32, &[u32::MAX, u32::MAX, u32::MAX]).is_err());

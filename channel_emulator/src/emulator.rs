@@ -734,7 +734,10 @@ mod tests {
         assert_eq!(e.on_message(0.0, &other_run.header, &other_run.payload, 2), None);
         let a = e.poll().unwrap().outcome;
         assert_eq!(a.fate, Fate::Rejected);
-        assert!(a.reason.unwrap().contains("raw F32 elements"), "the tensor's size no longer matches");
+        assert!(
+            a.reason.unwrap().contains("raw F32 elements"),
+            "the tensor's size no longer matches"
+        );
         assert!(e.poll().unwrap().outcome.reason.unwrap().contains("run"));
     }
 

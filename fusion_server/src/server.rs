@@ -19,11 +19,7 @@ type DecodedTensor = Option<(Vec<u32>, Vec<u8>)>;
 /// Counts decoded payload content (BEV occupancy and points) of a message.
 /// `known_points`: the point count when the detector already decoded the
 /// message (its points are not decoded a second time).
-fn measure(
-    m: &Message,
-    known_points: Option<Option<u64>>,
-    max_raw: u64,
-) -> Result<(Option<u64>, Option<u64>), String> {
+fn measure(m: &Message, known_points: Option<Option<u64>>, max_raw: u64) -> Result<(Option<u64>, Option<u64>), String> {
     let decode = |name: &str| -> Result<DecodedTensor, String> {
         let Some((desc, bytes)) = m.tensor(name) else {
             return Ok(None);
@@ -191,7 +187,15 @@ impl FusionServer {
         let missing = self.ledger.missing(self.names.len(), 0..self.total_frames);
         for (k, (sender, frame)) in missing.into_iter().enumerate() {
             let t = (frame as f64 * self.frame_period_us).round() as u64;
-            self.on_fate(Outcome::unsent((1 << 63) + k as u64, sender, frame, Fate::Lost, reason, t, t))?;
+            self.on_fate(Outcome::unsent(
+                (1 << 63) + k as u64,
+                sender,
+                frame,
+                Fate::Lost,
+                reason,
+                t,
+                t,
+            ))?;
         }
         Ok(())
     }
@@ -361,12 +365,14 @@ impl FusionServer {
                     // partners, then (the ego's own data refused too) without
                     // anything, and the report says why.
                     let frame = done.frame;
-                    self.undecodable
-                        .push(format!("frame {frame}: the detector refused the inputs ({first}); fused without the partners"));
+                    self.undecodable.push(format!(
+                        "frame {frame}: the detector refused the inputs ({first}); fused without the partners"
+                    ));
                     let ego_only: Vec<_> = received.iter().filter(|r| r.sender == ego).cloned().collect();
                     if let Err(again) = d.on_frame(frame, &ego_only) {
-                        self.undecodable
-                            .push(format!("frame {frame}: the detector refused the ego's own data too ({again})"));
+                        self.undecodable.push(format!(
+                            "frame {frame}: the detector refused the ego's own data too ({again})"
+                        ));
                         d.on_frame(frame, &[]).map_err(|error| FrameError {
                             frame,
                             error: Box::new(error),
@@ -495,7 +501,15 @@ mod tests {
         };
         let arrived = |seq: u64, sender: usize, frame: u64| Outcome {
             arrival_time_us: Some(frame * 100_000 + 30_000),
-            ..Outcome::unsent(seq, sender, frame, Fate::Delivered, "", frame * 100_000, frame * 100_000)
+            ..Outcome::unsent(
+                seq,
+                sender,
+                frame,
+                Fate::Delivered,
+                "",
+                frame * 100_000,
+                frame * 100_000,
+            )
         };
         server.on_link(points(ego, 0));
         server.on_link(points(partner, 0));
@@ -504,10 +518,21 @@ mod tests {
         server.on_fate(arrived(1, partner, 0)).unwrap();
         server.on_fate(arrived(2, ego, 1)).unwrap();
         server
-            .on_fate(Outcome::unsent(3, partner, 1, Fate::Lost, "fragment 1 of 9 lost", 100_000, 100_000))
+            .on_fate(Outcome::unsent(
+                3,
+                partner,
+                1,
+                Fate::Lost,
+                "fragment 1 of 9 lost",
+                100_000,
+                100_000,
+            ))
             .unwrap();
         server.assemble(u64::MAX).unwrap();
-        assert_eq!(server.frames[0].senders[partner].stale_from_frame, None, "its own message arrived");
+        assert_eq!(
+            server.frames[0].senders[partner].stale_from_frame, None,
+            "its own message arrived"
+        );
         server.frames[1].senders[partner].stale_from_frame
     }
 
@@ -531,10 +556,17 @@ mod tests {
         server.take_fate(Outcome::unsent(2, 1, 7, Fate::Lost, "sender down", 0, 0));
         assert_eq!(server.fates(), 3, "the duplicate counts as taken");
         let r = server.report();
-        assert_eq!(r.duplicate_fates, vec!["sender 1 frame 2: lost after delivered".to_string()]);
+        assert_eq!(
+            r.duplicate_fates,
+            vec!["sender 1 frame 2: lost after delivered".to_string()]
+        );
         assert_eq!(r.ledger.total.ledger.total(), 2, "the first fate stands");
         server.stop_at(5);
-        assert_eq!(server.report().ledger.total.ledger.total(), 1, "frame 7 was never ticked");
+        assert_eq!(
+            server.report().ledger.total.ledger.total(),
+            1,
+            "frame 7 was never ticked"
+        );
     }
 
     #[test]
@@ -565,12 +597,26 @@ mod tests {
         let ego = s.ego_index() as u32;
         let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap()).with_tensor_limit(1 << 20);
         let points = |frame: u64, spec: TensorSpec, bytes: &[u8]| {
-            Message::build(Header::new(1, ego, frame, frame * 100_000, Pose::IDENTITY), 0, &[(spec, bytes)]).unwrap()
+            Message::build(
+                Header::new(1, ego, frame, frame * 100_000, Pose::IDENTITY),
+                0,
+                &[(spec, bytes)],
+            )
+            .unwrap()
         };
         let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         // 0: not finite and far out of range; 1: a zlib bomb claiming 64 MiB of points;
         // 2: points of the wrong width; 3: an lz4 stream whose size prefix lies.
-        let wild = f32s(&[f32::NAN, f32::INFINITY, -1e30, 1.0, 1e30, f32::NEG_INFINITY, 0.0, f32::MAX]);
+        let wild = f32s(&[
+            f32::NAN,
+            f32::INFINITY,
+            -1e30,
+            1.0,
+            1e30,
+            f32::NEG_INFINITY,
+            0.0,
+            f32::MAX,
+        ]);
         let bomb = channel_emulator::codec::Chain {
             stages: vec![CodecId::Zlib],
             zlib_level: 9,
@@ -609,7 +655,15 @@ mod tests {
         for (f, m) in messages.into_iter().enumerate() {
             server.on_link(m);
             let f = f as u64;
-            let fate = Outcome::unsent(f, ego as usize, f, Fate::Delivered, "local (ego)", f * 100_000, f * 100_000);
+            let fate = Outcome::unsent(
+                f,
+                ego as usize,
+                f,
+                Fate::Delivered,
+                "local (ego)",
+                f * 100_000,
+                f * 100_000,
+            );
             server.on_fate(fate).unwrap();
             for partner in 0..2 {
                 if partner != ego as usize {
@@ -622,10 +676,18 @@ mod tests {
         server.assemble(u64::MAX).unwrap();
         let why = |f: usize| server.frames[f].senders[ego as usize].undecodable.clone();
         assert_eq!(server.frames.len(), 4);
-        assert_eq!(why(0), None, "wild values decode; the detector takes them without a panic");
+        assert_eq!(
+            why(0),
+            None,
+            "wild values decode; the detector takes them without a panic"
+        );
         for f in 1..4 {
             assert!(why(f).is_some_and(|w| w.contains("points")), "frame {f}: {:?}", why(f));
         }
-        assert!(why(1).unwrap().contains("shape"), "the bomb is refused by its shape: {:?}", why(1));
+        assert!(
+            why(1).unwrap().contains("shape"),
+            "the bomb is refused by its shape: {:?}",
+            why(1)
+        );
     }
 }

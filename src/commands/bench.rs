@@ -431,7 +431,11 @@ pub fn mac(args: &MacBenchArgs) -> Result<Value> {
                 buffer: 1,
                 max_payload: size,
             };
-            let mut publisher = node.publisher(&topic_name(run_id, &format!("bench/mac/{size}")), qos, Sealer::new(key.clone()))?;
+            let mut publisher = node.publisher(
+                &topic_name(run_id, &format!("bench/mac/{size}")),
+                qos,
+                Sealer::new(key.clone()),
+            )?;
             let mut failed = None;
             let publish = median_us(args.reps, &mut || {
                 if let Err(e) = transport::Publisher::publish(&mut publisher, header, &src) {

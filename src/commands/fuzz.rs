@@ -33,7 +33,12 @@ pub fn fuzz(args: &FuzzArgs) -> Result<crate::fuzz::FuzzReport> {
         std::fs::write(p, &text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
     }
     if report.panics > 0 {
-        bail!("{} of {} cases panicked: {:?}", report.panics, report.cases, report.panic_examples);
+        bail!(
+            "{} of {} cases panicked: {:?}",
+            report.panics,
+            report.cases,
+            report.panic_examples
+        );
     }
     if report.invalid_emulator_outputs > 0 {
         bail!("the emulator sent {} invalid messages", report.invalid_emulator_outputs);

@@ -16,7 +16,15 @@ use wire::auth::{Sealer, StreamKey};
 use wire::{CameraCalib, CodecId, DType, Header, MAX_TENSORS, PayloadLayout, Pose, TensorSpec};
 
 /// Tensor names a receiver acts on (and one it does not know).
-const NAMES: [&str; 7] = ["bev", "points", "boxes", "bev_features", "camera_features", "mask", "junk"];
+const NAMES: [&str; 7] = [
+    "bev",
+    "points",
+    "boxes",
+    "bev_features",
+    "camera_features",
+    "mask",
+    "junk",
+];
 
 /// What kind of lie a case tells.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -148,15 +156,7 @@ impl Hostile {
     }
 
     fn f32s(&mut self, n: usize, wild: bool) -> Vec<u8> {
-        const WILD: [f32; 7] = [
-            f32::NAN,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::MAX,
-            -1e30,
-            1e-42,
-            0.0,
-        ];
+        const WILD: [f32; 7] = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, -1e30, 1e-42, 0.0];
         (0..n)
             .flat_map(|_| {
                 let v = if wild && self.rng.random_bool(0.5) {
@@ -186,10 +186,18 @@ impl Hostile {
     fn encode(&mut self, raw: &[u8], dtype: DType, shape: &[u32]) -> (Vec<CodecId>, Vec<u8>) {
         let mut stages = Vec::new();
         if dtype == DType::F32 && self.rng.random_bool(0.3) {
-            stages.push(if self.rng.random_bool(0.5) { CodecId::Int8 } else { CodecId::F16 });
+            stages.push(if self.rng.random_bool(0.5) {
+                CodecId::Int8
+            } else {
+                CodecId::F16
+            });
         }
         if self.rng.random_bool(0.6) {
-            stages.push(if self.rng.random_bool(0.5) { CodecId::Lz4 } else { CodecId::Zlib });
+            stages.push(if self.rng.random_bool(0.5) {
+                CodecId::Lz4
+            } else {
+                CodecId::Zlib
+            });
         }
         let chain = channel_emulator::codec::Chain {
             stages: stages.clone(),
@@ -211,7 +219,11 @@ impl Hostile {
             frame,
             frame * 100_000,
             Pose::from_parts(
-                [self.rng.random_range(-50.0..50.0), self.rng.random_range(-50.0..50.0), 0.0],
+                [
+                    self.rng.random_range(-50.0..50.0),
+                    self.rng.random_range(-50.0..50.0),
+                    0.0,
+                ],
                 &nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, self.rng.random_range(-3.0..3.0)),
             ),
         );
@@ -262,7 +274,9 @@ impl Hostile {
                     self.f32s(elements, wild)
                 }
             } else {
-                (0..elements * dtype.size() as usize).map(|_| self.rng.random()).collect()
+                (0..elements * dtype.size() as usize)
+                    .map(|_| self.rng.random())
+                    .collect()
             };
             let (mut codecs, mut bytes) = self.encode(&raw, dtype, &shape);
             match kind {
@@ -276,7 +290,13 @@ impl Hostile {
                     }
                 }
                 Kind::LyingCodecs => {
-                    let all = [CodecId::F16, CodecId::Int8, CodecId::Lz4, CodecId::Zlib, CodecId::Autoencoder];
+                    let all = [
+                        CodecId::F16,
+                        CodecId::Int8,
+                        CodecId::Lz4,
+                        CodecId::Zlib,
+                        CodecId::Autoencoder,
+                    ];
                     codecs = (0..self.rng.random_range(1..=4))
                         .map(|_| all[self.rng.random_range(0..all.len())])
                         .collect();
@@ -317,7 +337,12 @@ impl Hostile {
                     *c = CameraCalib {
                         width: self.rng.random_range(1..20_000),
                         height: self.rng.random_range(1..20_000),
-                        intrinsics: [self.rng.random_range(0.001..1e6), 1.0, f64::from(self.rng.random::<f32>()), 0.0],
+                        intrinsics: [
+                            self.rng.random_range(0.001..1e6),
+                            1.0,
+                            f64::from(self.rng.random::<f32>()),
+                            0.0,
+                        ],
                         optical_to_agent: Pose([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
                     };
                 }

@@ -33,9 +33,26 @@ const EMULATOR_EPOCH: u64 = 500;
 
 /// The scenario variants the cases go through, as `--set` overrides of dair_like.
 const VARIANTS: [(&str, &[&str]); 4] = [
-    ("ptp", &["model.detector=ptp", "model.fallback=none", r#"channel.default.codec=["int8", "lz4"]"#]),
-    ("early", &["model.detector=early", "model.fallback=none", r#"channel.default.codec=["zlib"]"#]),
-    ("late", &["model.detector=late", "model.fallback=none", "channel.default.codec=[]"]),
+    (
+        "ptp",
+        &[
+            "model.detector=ptp",
+            "model.fallback=none",
+            r#"channel.default.codec=["int8", "lz4"]"#,
+        ],
+    ),
+    (
+        "early",
+        &[
+            "model.detector=early",
+            "model.fallback=none",
+            r#"channel.default.codec=["zlib"]"#,
+        ],
+    ),
+    (
+        "late",
+        &["model.detector=late", "model.fallback=none", "channel.default.codec=[]"],
+    ),
     (
         "single_lidar",
         &[
@@ -95,7 +112,8 @@ impl Variant {
 }
 
 fn shapes_of(scenario: &sim::Scenario) -> TrueShapes {
-    let cfg = perception::config::ModelConfig::by_name(scenario.model.profile.name()).expect("every profile has a config");
+    let cfg =
+        perception::config::ModelConfig::by_name(scenario.model.profile.name()).expect("every profile has a config");
     let g = perception::warp::BevGeometry::of(&cfg.grid, perception::config::cumulative_strides(&cfg.levels)[0]);
     TrueShapes {
         bev_features: [cfg.levels[0].channels as u32, g.height as u32, g.width as u32],
@@ -138,7 +156,14 @@ pub fn run(scenario_file: &Path, cases: u64, seed: u64, detect_every: u64) -> Re
         }
         let verifier = &mut verifiers[case.stream_agent as usize];
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            one_case(case, verifier, v, &mut decoded, detect_every, &mut report.invalid_emulator_outputs)
+            one_case(
+                case,
+                verifier,
+                v,
+                &mut decoded,
+                detect_every,
+                &mut report.invalid_emulator_outputs,
+            )
         }));
         let verdicts = report.verdicts.entry(kind.name().to_string()).or_default();
         match outcome {
@@ -180,7 +205,10 @@ fn one_case(
         return format!("rejected: {}", why.reason());
     }
     v.now_us += 1e6 / v.scenario.world.frame_rate_hz;
-    if !v.emulator.offer(v.now_us, &case.header, case.payload, v.scenario.agents.len()) {
+    if !v
+        .emulator
+        .offer(v.now_us, &case.header, case.payload, v.scenario.agents.len())
+    {
         return "duplicate (sender, frame)".into();
     }
     v.emulator.drain();

@@ -115,7 +115,9 @@ impl Channel {
             return Ok(None);
         };
         let Some(verifier) = self.verifiers.get_mut(topic) else {
-            return Err(ProcessError::Protocol(format!("message from unknown topic index {topic}")));
+            return Err(ProcessError::Protocol(format!(
+                "message from unknown topic index {topic}"
+            )));
         };
         match verifier.authenticate(&h, &p) {
             Ok(()) => Ok(Some((h, p))),
@@ -299,7 +301,9 @@ fn realtime_loop<W: Write + ?Sized>(
         let now = now_us();
         ch.emulator.advance_to(now);
         // Once the run stopped, only its ticked frames get fates.
-        let frames = finish_after.map_or(scenario.world.frames, |(_, ticked, _)| ticked.min(scenario.world.frames));
+        let frames = finish_after.map_or(scenario.world.frames, |(_, ticked, _)| {
+            ticked.min(scenario.world.frames)
+        });
         ch.emulator
             .down_fates_until(now, frames, |f| scenario.frame_time_us(f), now);
         ch.publish_outputs()?;

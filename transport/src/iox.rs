@@ -263,7 +263,8 @@ impl Publisher for IoxPublisher {
         if payload.is_empty() {
             slots[0].write(0);
         }
-        self.sealer.seal_copying(&mut header, payload, &mut slots[..payload.len()]);
+        self.sealer
+            .seal_copying(&mut header, payload, &mut slots[..payload.len()]);
         // SAFETY: the loan holds `payload.len().max(1)` bytes; `seal_copying`
         // wrote every one of the first `payload.len()` (`copy_and_mac`
         // copies the whole payload, asserting the sizes match) and the

@@ -274,7 +274,11 @@ pub fn copy_and_mac(
     dst: &mut [std::mem::MaybeUninit<u8>],
 ) -> [u8; MAC_BYTES] {
     use blake3::hazmat::{HasherExt, Mode, merge_subtrees_non_root, merge_subtrees_root};
-    assert_eq!(dst.len(), payload.len(), "copy_and_mac: the destination is the payload's size");
+    assert_eq!(
+        dst.len(),
+        payload.len(),
+        "copy_and_mac: the destination is the payload's size"
+    );
     let mut h = *header;
     h.mac = [0; MAC_BYTES];
     let head = h.to_bytes();
@@ -613,13 +617,19 @@ mod tests {
         // Its own key, another sender's name in the header.
         let mut other = message(2, 5);
         sealer.seal(&mut other.header, &other.payload);
-        assert_eq!(verifier.check(&other.header, &other.payload).unwrap_err().reason(), "wrong sender");
+        assert_eq!(
+            verifier.check(&other.header, &other.payload).unwrap_err().reason(),
+            "wrong sender"
+        );
         // Authentic but malformed: `authenticate` takes it, `check` does not.
         let mut bad = message(1, 6);
         bad.header.tensors[0].dtype = 99;
         sealer.seal(&mut bad.header, &bad.payload);
         assert_eq!(verifier.clone().authenticate(&bad.header, &bad.payload), Ok(()));
-        assert_eq!(verifier.check(&bad.header, &bad.payload).unwrap_err().reason(), "malformed");
+        assert_eq!(
+            verifier.check(&bad.header, &bad.payload).unwrap_err().reason(),
+            "malformed"
+        );
         // Junk.
         assert_eq!(
             verifier.check(&Header::default(), &[]).unwrap_err().reason(),
@@ -636,7 +646,14 @@ mod tests {
         a.record("agent/1", &h, &Rejection::BadMac);
         a.record("agent/1", &h, &Rejection::BadMac);
         let mut b = RejectionCounts::default();
-        b.record("link", &h, &Rejection::Replay { seq: 3, why: "was seen already" });
+        b.record(
+            "link",
+            &h,
+            &Rejection::Replay {
+                seq: 3,
+                why: "was seen already",
+            },
+        );
         a.merge(&b);
         assert_eq!(a.total, 3);
         assert_eq!(a.by_stream["agent/1"]["bad mac"], 2);
@@ -668,10 +685,7 @@ mod tests {
         let back: Keys = serde_json::from_str(&json).unwrap();
         assert_eq!(back, keys);
         assert_eq!(back.get(Stream::Link), Ok(secret().stream_key(5, Stream::Link)));
-        assert_eq!(
-            back.get(Stream::Fate),
-            Err(AuthError::MissingKey("fate".into()))
-        );
+        assert_eq!(back.get(Stream::Fate), Err(AuthError::MissingKey("fate".into())));
         let shown = format!("{keys:?} {:?}", secret());
         assert!(shown.contains("redacted") && !shown.contains("07"), "{shown}");
         assert!(serde_json::from_str::<Keys>(r#"{"streams":{"link":"zz"}}"#).is_err());
@@ -697,7 +711,9 @@ mod tests {
             (5 << 20) + 333,
             8 << 20,
         ] {
-            let payload: Vec<u8> = (0..size).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();
+            let payload: Vec<u8> = (0..size)
+                .map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8)
+                .collect();
             h.payload_len = size as u64;
             let mut dst = vec![std::mem::MaybeUninit::<u8>::uninit(); size];
             let tag = copy_and_mac(&key, &h, &payload, &mut dst);

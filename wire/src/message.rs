@@ -422,10 +422,7 @@ mod tests {
             tamper(&|h| h.payload_len = u64::MAX),
             Err(WireError::Oversized { .. })
         ));
-        assert!(matches!(
-            tamper(&|h| h.reserved[7] = 1),
-            Err(WireError::NonZeroPadding)
-        ));
+        assert!(matches!(tamper(&|h| h.reserved[7] = 1), Err(WireError::NonZeroPadding)));
     }
 
     #[test]

@@ -382,11 +382,24 @@ mod tests {
         let car = cfg.link_for("car");
         assert_eq!(car.schedule.len(), 2);
         assert_eq!((car.schedule[0].rate_mbps, car.schedule[0].latency_ms), (6.0, 20.0));
-        assert_eq!((car.schedule[1].from_frame, car.schedule[1].rate_mbps, car.schedule[1].latency_ms), (60, 6.0, 50.0));
+        assert_eq!(
+            (
+                car.schedule[1].from_frame,
+                car.schedule[1].rate_mbps,
+                car.schedule[1].latency_ms
+            ),
+            (60, 6.0, 50.0)
+        );
         let rsu = cfg.link_for("rsu");
         assert_eq!(rsu.schedule.len(), 1, "a link's own schedule replaces the default's");
-        assert_eq!((rsu.schedule[0].rate_mbps, rsu.schedule[0].loss), (100.0, LossModel::Bernoulli { p: 0.2 }));
-        assert!(toml::from_str::<ChannelConfig>("[[default.schedule]]\nfrom_frame = 1\ncodec = []").is_err(), "only physical fields step");
+        assert_eq!(
+            (rsu.schedule[0].rate_mbps, rsu.schedule[0].loss),
+            (100.0, LossModel::Bernoulli { p: 0.2 })
+        );
+        assert!(
+            toml::from_str::<ChannelConfig>("[[default.schedule]]\nfrom_frame = 1\ncodec = []").is_err(),
+            "only physical fields step"
+        );
     }
 
     #[test]

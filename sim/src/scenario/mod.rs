@@ -272,14 +272,23 @@ mod tests {
     fn schedules_go_in_frame_order_within_the_run_with_fields_in_range() {
         let ok = parse(
             MINIMAL,
-            &["channel.links.rsu.schedule=[{ from_frame = 1, rate_mbps = 6.0 }, { from_frame = 3, rate_mbps = 27.0 }]", "channel.schedule=[{ from_frame = 2, shared_medium_mbps = 10.0 }]"],
+            &[
+                "channel.links.rsu.schedule=[{ from_frame = 1, rate_mbps = 6.0 }, { from_frame = 3, rate_mbps = 27.0 }]",
+                "channel.schedule=[{ from_frame = 2, shared_medium_mbps = 10.0 }]",
+            ],
         );
         assert!(ok.is_ok(), "{ok:?}");
         let err = |sets: &[&str]| parse(MINIMAL, sets).unwrap_err();
         let e = err(&["channel.links.rsu.schedule=[{ from_frame = 3 }, { from_frame = 2 }]"]);
-        assert!(e.contains("channel.links.rsu.schedule[1].from_frame = 2: must come after"), "{e}");
+        assert!(
+            e.contains("channel.links.rsu.schedule[1].from_frame = 2: must come after"),
+            "{e}"
+        );
         let e = err(&["channel.default.schedule=[{ from_frame = 5 }]"]);
-        assert!(e.contains("channel.default.schedule[0].from_frame = 5: must be a frame of the run"), "{e}");
+        assert!(
+            e.contains("channel.default.schedule[0].from_frame = 5: must be a frame of the run"),
+            "{e}"
+        );
         let e = err(&["channel.default.schedule=[{ from_frame = 1, rate_mbps = -1.0 }]"]);
         assert!(e.contains("channel.default.schedule[0].rate_mbps"), "{e}");
         let e = err(&["channel.schedule=[{ from_frame = 1, shared_medium_mbps = 0.0 }]"]);
@@ -289,7 +298,13 @@ mod tests {
     #[test]
     fn staleness_is_zero_or_more_milliseconds() {
         assert_eq!(parse(MINIMAL, &[]).unwrap().model.max_staleness_ms, 0.0);
-        assert_eq!(parse(MINIMAL, &["model.max_staleness_ms=300"]).unwrap().model.max_staleness_ms, 300.0);
+        assert_eq!(
+            parse(MINIMAL, &["model.max_staleness_ms=300"])
+                .unwrap()
+                .model
+                .max_staleness_ms,
+            300.0
+        );
         let e = parse(MINIMAL, &["model.max_staleness_ms=-1"]).unwrap_err();
         assert!(e.contains("model.max_staleness_ms = -1: must be 0..=10000"), "{e}");
     }
@@ -302,9 +317,16 @@ mod tests {
                 .collect();
             format!("agents[0].cameras=[{}]", list.join(", "))
         };
-        assert!(parse(MINIMAL, &[&cams(7)]).is_ok(), "{:?}", parse(MINIMAL, &[&cams(7)]).err());
+        assert!(
+            parse(MINIMAL, &[&cams(7)]).is_ok(),
+            "{:?}",
+            parse(MINIMAL, &[&cams(7)]).err()
+        );
         let err = parse(MINIMAL, &[&cams(8)]).unwrap_err();
-        assert!(err.contains("agents[0].cameras = 8: must hold at most 7 cameras"), "{err}");
+        assert!(
+            err.contains("agents[0].cameras = 8: must hold at most 7 cameras"),
+            "{err}"
+        );
     }
 
     #[test]

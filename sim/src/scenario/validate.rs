@@ -203,7 +203,12 @@ fn validate_channel(s: &Scenario) -> Check {
     for (k, step) in c.schedule.iter().enumerate() {
         let p = format!("channel.schedule[{k}]");
         step_frame(&p, step.from_frame, previous, s.world.frames)?;
-        float_above(&format!("{p}.shared_medium_mbps"), step.shared_medium_mbps, 0.0, 100_000.0)?;
+        float_above(
+            &format!("{p}.shared_medium_mbps"),
+            step.shared_medium_mbps,
+            0.0,
+            100_000.0,
+        )?;
         previous = Some(step.from_frame);
     }
     for (name, spec) in &c.links {

@@ -125,8 +125,26 @@ pub fn drive(
         interrupted: false,
     };
     let ticked = match mode {
-        TimeMode::Virtual => tick_virtual(scenario, kill, channel, fusion, agents, interrupted, progress, &mut state),
-        TimeMode::Realtime => tick_realtime(scenario, kill, channel, fusion, agents, interrupted, progress, &mut state),
+        TimeMode::Virtual => tick_virtual(
+            scenario,
+            kill,
+            channel,
+            fusion,
+            agents,
+            interrupted,
+            progress,
+            &mut state,
+        ),
+        TimeMode::Realtime => tick_realtime(
+            scenario,
+            kill,
+            channel,
+            fusion,
+            agents,
+            interrupted,
+            progress,
+            &mut state,
+        ),
     };
     let (finish_sent, mut fault) = match ticked {
         Ok(n) => (n, None),
@@ -162,9 +180,7 @@ pub fn drive(
         },
     };
     // The channel's totals: as drained, or as of its last completed frame.
-    let (fates, links) = drained
-        .as_ref()
-        .map_or(state.channel_totals, |d| (d.fates, d.links));
+    let (fates, links) = drained.as_ref().map_or(state.channel_totals, |d| (d.fates, d.links));
     let missing = drained.is_none().then(|| {
         format!(
             "no fate: v2x-channel stopped ({})",
@@ -230,7 +246,9 @@ fn finish_channel(channel: &mut ChildProc, sent: u64, frames: u64, with_outcomes
                 .collect::<Result<_, _>>()
                 .map_err(|e| Fault::of(&channel.name)(anyhow::anyhow!("a drained fate does not parse: {e}")))?,
         }),
-        other => Err(Fault::of(&channel.name)(anyhow::anyhow!("expected drained, got {other:?}"))),
+        other => Err(Fault::of(&channel.name)(anyhow::anyhow!(
+            "expected drained, got {other:?}"
+        ))),
     }
 }
 
@@ -253,7 +271,9 @@ fn finish_fusion(
     match fusion.expect("report")? {
         Event::Report { report } => serde_json::from_value(report)
             .map_err(|e| Fault::of(&fusion.name)(anyhow::anyhow!("the report does not parse: {e}"))),
-        other => Err(Fault::of(&fusion.name)(anyhow::anyhow!("expected report, got {other:?}"))),
+        other => Err(Fault::of(&fusion.name)(anyhow::anyhow!(
+            "expected report, got {other:?}"
+        ))),
     }
 }
 
@@ -382,7 +402,9 @@ fn tick_virtual(
         let (fates, links) = match channel.expect("frame_done")? {
             Event::FrameDone { frame, fates, links } if frame == f => (fates, links),
             other => {
-                return Err(Fault::of(&channel.name)(anyhow::anyhow!("expected frame_done {f}, got {other:?}")));
+                return Err(Fault::of(&channel.name)(anyhow::anyhow!(
+                    "expected frame_done {f}, got {other:?}"
+                )));
             }
         };
         st.channel_totals = (fates, links);
@@ -553,7 +575,12 @@ fn check_alive(p: &mut ChildProc) -> Result<(), Fault> {
     match p.try_next()? {
         None => Ok(()),
         Some(None) => {
-            let status = p.child.try_wait().ok().flatten().map_or("no status".into(), |s| s.to_string());
+            let status = p
+                .child
+                .try_wait()
+                .ok()
+                .flatten()
+                .map_or("no status".into(), |s| s.to_string());
             Err(Fault::of(&p.name)(anyhow::anyhow!("exited during the run: {status}")))
         }
         Some(Some(other)) => Err(Fault::of(&p.name)(anyhow::anyhow!("unexpected {other:?}"))),
