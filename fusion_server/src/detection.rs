@@ -261,13 +261,20 @@ impl FrameDetector {
                 perception::coop::early(d, &s)?
             }
             (Some(e), Model::Late(d), None) => {
+                // Stale partner boxes only fill in what the fresh ones lack.
                 let ego_s = self.as_agent(e);
-                let agents: Vec<(AgentSample, Vec<Detection>)> = std::iter::once(e)
+                let agents: Vec<(AgentSample, Vec<Detection>, bool)> = std::iter::once(e)
                     .chain(others())
-                    .filter_map(|r| r.boxes.clone().map(|b| (self.as_agent(r), b)))
+                    .filter_map(|r| r.boxes.clone().map(|b| (self.as_agent(r), b, r.staleness_us > 0)))
                     .collect();
-                let refs: Vec<(&AgentSample, Vec<Detection>)> = agents.iter().map(|(a, b)| (a, b.clone())).collect();
-                perception::coop::merge_boxes(&d.cfg, &ego_s, &refs)
+                let of = |stale: bool| -> Vec<(&AgentSample, Vec<Detection>)> {
+                    agents
+                        .iter()
+                        .filter(|a| a.2 == stale)
+                        .map(|(a, b, _)| (a, b.clone()))
+                        .collect()
+                };
+                perception::coop::merge_boxes_fresh_first(&d.cfg, &ego_s, &of(false), &of(true))
             }
             (Some(e), Model::Coop(m), None) => {
                 let ego_s = self.as_agent(e);

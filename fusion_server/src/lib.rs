@@ -3,12 +3,14 @@
 //! the scenario names run on what arrived by each frame's deadline and
 //! scored against ground truth the server computes itself (`detection`,
 //! `received`), the run's reports as types (`report`), where compute time went
-//! (`compute`) and streaming AP (`streaming`). The `v2x-fusion`
+//! (`compute`), streaming AP (`streaming`) and the motion compensation of
+//! stale boxes (`motion`). The `v2x-fusion`
 //! process is a thin loop around [`server::FusionServer`].
 
 pub mod assembler;
 pub mod compute;
 pub mod detection;
+pub mod motion;
 pub mod received;
 pub mod report;
 pub mod server;

@@ -32,6 +32,9 @@ pub struct Received {
     pub cameras: Vec<CameraCalib>,
     /// The sender's own boxes, its frame (`boxes`).
     pub boxes: Option<Vec<Detection>>,
+    /// How much older than the frame being fused the message is,
+    /// microseconds (0: the frame's own; more: it stands in as stale data).
+    pub staleness_us: u64,
 }
 
 /// A message the receiver cannot use, naming the tensor.
@@ -132,6 +135,7 @@ pub fn decode(m: &Message, max_tensor_bytes: u64) -> Result<Received, DecodeErro
         camera_features,
         cameras: m.header.cameras[..n_cams].to_vec(),
         boxes,
+        staleness_us: 0,
     })
 }
 

@@ -32,6 +32,10 @@ pub struct SenderInFrame {
     /// this earlier frame stood in (`model.max_staleness_ms`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stale_from_frame: Option<u64>,
+    /// How much older than this frame the data that stood in was (its
+    /// capture time before this frame's), milliseconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub staleness_ms: Option<f64>,
 }
 
 /// One assembled frame.

@@ -90,9 +90,13 @@ pub struct FusionServer {
     rejected: RejectionCounts,
     /// `model.max_staleness_ms` in microseconds (0: no stale data is fused).
     max_staleness_us: u64,
-    /// Per sender, its most recent message (frame order), kept after its
-    /// frame was assembled to stand in for later frames (staleness on only).
-    latest: Vec<Option<Message>>,
+    /// Per sender, its most recent messages (frame order, oldest first, at
+    /// most [`KEPT_PER_SENDER`]), kept after their frames were assembled to
+    /// stand in for later frames (staleness on only).
+    latest: Vec<std::collections::VecDeque<Message>>,
+    /// A stale partner's boxes are moved on with their velocity
+    /// (`model.box_extrapolation`; late fusion).
+    extrapolate_boxes: bool,
     /// Second fates for a (sender, frame), not recorded (the first stands):
     /// the first few, and how many.
     duplicate_fates: Vec<String>,
@@ -101,6 +105,11 @@ pub struct FusionServer {
     /// implies more is refused before anything is inflated.
     max_tensor_bytes: u64,
 }
+
+/// Messages kept per sender for stale fusion: the one that stands in, the
+/// one before it (the objects' velocities) and newer ones that arrived too
+/// late to stand in yet.
+const KEPT_PER_SENDER: usize = 4;
 
 impl FusionServer {
     /// The server of `scenario`'s run; frames are due at the ego link's deadline.
@@ -135,7 +144,8 @@ impl FusionServer {
             duplicate_fates: Vec::new(),
             duplicates_seen: 0,
             max_staleness_us: (scenario.model.max_staleness_ms * 1e3).round() as u64,
-            latest: vec![None; scenario.agents.len()],
+            latest: vec![std::collections::VecDeque::new(); scenario.agents.len()],
+            extrapolate_boxes: scenario.model.box_extrapolation.unwrap_or(true),
         }
     }
 
@@ -156,29 +166,56 @@ impl FusionServer {
         }
     }
 
-    /// A message's fate, from the channel's fate topic.
-    /// Sender `s`'s most recent message of a frame before `frame`, decoded,
-    /// if it had arrived by `frame`'s deadline and was captured at most
-    /// `model.max_staleness_ms` before it (its own pose moves it into the
-    /// ego's frame, as any message's does).
+    /// Sender `s`'s most recent message of a frame before `frame` that had
+    /// arrived by `frame`'s deadline and was captured at most
+    /// `model.max_staleness_ms` before it, decoded (its own pose moves it
+    /// into the ego's frame, as any message's does; both sides' motion is
+    /// thereby compensated). Its boxes (late fusion) are moved on to
+    /// `frame`'s capture time with each object's velocity between this
+    /// message and the sender's one before it (`motion::extrapolate`)
+    /// unless `model.box_extrapolation = false`.
     fn stale_stand_in(&self, s: usize, frame: u64) -> Option<(u64, crate::received::Received)> {
         if self.max_staleness_us == 0 {
             return None;
         }
-        let m = self.latest.get(s)?.as_ref()?;
-        let g = m.header.frame;
         let capture = |f: u64| (f as f64 * self.frame_period_us).round() as u64;
         let due = capture(frame) + self.deadline_us;
-        let arrived_by_due = self
-            .ledger
-            .get(s, g)
-            .and_then(|o| o.arrival_time_us)
-            .is_some_and(|t| t <= due);
-        let fresh = g < frame && capture(frame) - capture(g) <= self.max_staleness_us;
-        if !(arrived_by_due && fresh) {
+        let arrived_by_due = |m: &&Message| {
+            self.ledger
+                .get(s, m.header.frame)
+                .and_then(|o| o.arrival_time_us)
+                .is_some_and(|t| t <= due)
+        };
+        let mut usable = self.latest.get(s)?.iter().rev().filter(|m| m.header.frame < frame).filter(arrived_by_due);
+        let m = usable.next()?;
+        let g = m.header.frame;
+        if capture(frame) - capture(g) > self.max_staleness_us {
             return None;
         }
-        crate::received::decode(m, self.max_tensor_bytes).ok().map(|r| (g, r))
+        let mut r = crate::received::decode(m, self.max_tensor_bytes).ok()?;
+        if self.extrapolate_boxes
+            && let Some(boxes) = &r.boxes
+        {
+            // The sender's box set before this one, for the objects' velocities.
+            let before = usable
+                .next()
+                .and_then(|p| Some((p.header.frame, crate::received::decode(p, self.max_tensor_bytes).ok()?)));
+            let prev = before.as_ref().and_then(|(f, p)| {
+                Some(crate::motion::BoxSet {
+                    capture_us: capture(*f),
+                    pose: &p.pose,
+                    boxes: p.boxes.as_deref()?,
+                })
+            });
+            let last = crate::motion::BoxSet {
+                capture_us: capture(g),
+                pose: &r.pose,
+                boxes,
+            };
+            r.boxes = Some(crate::motion::extrapolate(prev.as_ref(), &last, capture(frame)));
+        }
+        r.staleness_us = capture(frame) - capture(g);
+        Some((g, r))
     }
 
     /// The channel died: every (sender, frame) of the run's frames without
@@ -223,6 +260,7 @@ impl FusionServer {
         self.rejected.reject(stream, header, why)
     }
 
+    /// A message's fate, from the channel's fate topic.
     pub fn on_fate(&mut self, o: Outcome) -> Result<(), DuplicateFate> {
         self.assembler.on_outcome(&o);
         self.ledger.record(o)
@@ -261,10 +299,15 @@ impl FusionServer {
         let (sender, frame) = (m.header.sender as usize, m.header.frame);
         if self.max_staleness_us > 0
             && frame < self.total_frames
-            && let Some(slot) = self.latest.get_mut(sender)
-            && slot.as_ref().is_none_or(|old| old.header.frame < frame)
+            && let Some(kept) = self.latest.get_mut(sender)
+            && kept.iter().all(|old| old.header.frame != frame)
         {
-            *slot = Some(m.clone());
+            // Messages may arrive out of frame order: keep the newest frames, in order.
+            let at = kept.partition_point(|old| old.header.frame < frame);
+            kept.insert(at, m.clone());
+            if kept.len() > KEPT_PER_SENDER {
+                kept.pop_front();
+            }
         }
         if sender < self.names.len() && frame >= self.assembler.assembled() && frame < self.total_frames {
             self.messages.insert((sender, frame), m);
@@ -344,6 +387,7 @@ impl FusionServer {
                     _ => None,
                 };
                 let stale_from_frame = stale.as_ref().map(|(g, _)| *g);
+                let staleness_ms = stale_from_frame.map(|g| (done.frame - g) as f64 * self.frame_period_us / 1e3);
                 if let Some((_, r)) = stale {
                     received.push(r);
                 }
@@ -354,6 +398,7 @@ impl FusionServer {
                     points: None,
                     undecodable: unusable[s].take(),
                     stale_from_frame,
+                    staleness_ms,
                 });
             }
             let mut compute_us = None;
@@ -533,7 +578,9 @@ mod tests {
             server.frames[0].senders[partner].stale_from_frame, None,
             "its own message arrived"
         );
-        server.frames[1].senders[partner].stale_from_frame
+        let used = &server.frames[1].senders[partner];
+        assert_eq!(used.staleness_ms, used.stale_from_frame.map(|g| (1 - g) as f64 * 100.0));
+        used.stale_from_frame
     }
 
     #[test]
@@ -541,6 +588,60 @@ mod tests {
         assert_eq!(stale_case(0.0), None, "staleness 0: today's behaviour");
         assert_eq!(stale_case(50.0), None, "frame 0 is 100 ms older than frame 1");
         assert_eq!(stale_case(150.0), Some(0));
+    }
+
+    /// Late fusion: the partner (pose `pose(frame)`) sends one box at
+    /// `box_x(frame)` in its frame for frames 0 and 1; its frame-3 message is
+    /// lost. Returns the box that stands in for frame 3, in the partner's
+    /// frame-1 frame (x; y is 2 throughout).
+    fn stale_box(extrapolate: bool, pose: impl Fn(u64) -> Pose, box_x: impl Fn(u64) -> f32) -> f64 {
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &[
+                "world.frames=4".to_string(),
+                "model.detector=late".to_string(),
+                "model.fallback=none".to_string(),
+                "model.max_staleness_ms=300".to_string(),
+                format!("model.box_extrapolation={extrapolate}"),
+                format!(
+                    "model.weights=\"{}/../models/single_lidar.safetensors\"",
+                    env!("CARGO_MANIFEST_DIR")
+                ),
+            ],
+        )
+        .unwrap();
+        let partner = 1 - s.ego_index();
+        let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap());
+        for frame in [0u64, 1] {
+            let row: Vec<u8> = [box_x(frame), 2.0, 0.8, 4.5, 1.9, 1.6, 0.0, 0.9]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            let h = Header::new(1, partner as u32, frame, frame * 100_000, pose(frame));
+            server.on_link(Message::build(h, 0, &[(TensorSpec::raw("boxes", DType::F32, &[1, 8]), &row)]).unwrap());
+            let mut o = Outcome::unsent(frame, partner, frame, Fate::Delivered, "", frame * 100_000, frame * 100_000);
+            o.arrival_time_us = Some(frame * 100_000 + 30_000);
+            server.on_fate(o).unwrap();
+        }
+        let (_, r) = server.stale_stand_in(partner, 3).expect("frame 1 stands in for frame 3");
+        let b = r.boxes.unwrap()[0].bbox;
+        assert!((b.y - 2.0).abs() < 1e-6, "{b:?}");
+        b.x
+    }
+
+    #[test]
+    fn stale_late_boxes_move_on_with_their_objects_velocity() {
+        let still = |_| Pose::IDENTITY;
+        // 1 m per 100 ms, 200 ms ahead: 2 m further.
+        let x = stale_box(true, still, |f| 10.0 + f as f32);
+        assert!((x - 13.0).abs() < 1e-5, "{x}");
+        let x = stale_box(false, still, |f| 10.0 + f as f32);
+        assert!((x - 11.0).abs() < 1e-5, "without extrapolation the box stays: {x}");
+        // A partner driving 1 m per frame past a parked car: the box moves
+        // in its frame by exactly the pose change, and the car stays put.
+        let driving = |f: u64| Pose([f as f64, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let x = stale_box(true, driving, |f| 10.0 - f as f32);
+        assert!((x - 9.0).abs() < 1e-5, "{x}");
     }
 
     #[test]

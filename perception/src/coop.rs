@@ -91,6 +91,31 @@ pub fn merge_boxes(
     rotated_nms(all, cfg.nms_iou, cfg.max_detections)
 }
 
+/// Late fusion where some boxes are stale (a partner's older frame
+/// standing in for its missing one): `fresh` merged as [`merge_boxes`]
+/// does, then each stale box kept only where no fresh box overlaps it
+/// (bird's-eye IoU at the NMS threshold), so stale data fills in objects
+/// the fresh data lacks and never displaces a fresh box of the same object.
+pub fn merge_boxes_fresh_first(
+    cfg: &crate::config::ModelConfig,
+    ego: &AgentSample,
+    fresh: &[(&AgentSample, Vec<Detection>)],
+    stale: &[(&AgentSample, Vec<Detection>)],
+) -> Vec<Detection> {
+    let mut kept = merge_boxes(cfg, ego, fresh);
+    if stale.is_empty() {
+        return kept;
+    }
+    let filling: Vec<Detection> = merge_boxes(cfg, ego, stale)
+        .into_iter()
+        .filter(|s| kept.iter().all(|f| crate::boxes::bev_iou(&f.bbox, &s.bbox) < cfg.nms_iou))
+        .collect();
+    kept.extend(filling);
+    kept.sort_by(|a, b| b.score.total_cmp(&a.score));
+    kept.truncate(cfg.max_detections);
+    kept
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -310,6 +310,16 @@ mod tests {
     }
 
     #[test]
+    fn box_extrapolation_is_for_stale_late_fusion_only() {
+        let late = ["model.detector=late", "model.max_staleness_ms=300", "model.box_extrapolation=false"];
+        assert_eq!(parse(MINIMAL, &late).unwrap().model.box_extrapolation, Some(false));
+        let e = parse(MINIMAL, &["model.detector=early", "model.box_extrapolation=true"]).unwrap_err();
+        assert!(e.contains("model.box_extrapolation") && e.contains("only late fusion"), "{e}");
+        let e = parse(MINIMAL, &["model.detector=late", "model.box_extrapolation=true"]).unwrap_err();
+        assert!(e.contains("model.max_staleness_ms > 0"), "{e}");
+    }
+
+    #[test]
     fn an_agent_has_at_most_the_cameras_a_header_can_describe() {
         let cams = |n: usize| {
             let list: Vec<String> = (0..n)

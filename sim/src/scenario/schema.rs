@@ -399,6 +399,13 @@ pub struct ModelConfig {
     /// the ego's frame).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub max_staleness_ms: f64,
+    /// Late fusion of stale boxes moves each partner box on to the frame's
+    /// capture time with the velocity its object had between the partner's
+    /// last two box sets (default: on wherever stale boxes are fused,
+    /// `detector = "late"` with `max_staleness_ms` > 0; `false` fuses them
+    /// where they were seen).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub box_extrapolation: Option<bool>,
 }
 
 fn is_zero(v: &f64) -> bool {

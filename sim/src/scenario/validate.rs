@@ -189,6 +189,25 @@ pub fn validate(s: &Scenario) -> Check {
         }
     }
     float_in("model.max_staleness_ms", s.model.max_staleness_ms, 0.0, 10_000.0)?;
+    if let Some(b) = s.model.box_extrapolation {
+        if s.model.detector != DetectorArch::Late {
+            return Err(fail(
+                "model.box_extrapolation",
+                b,
+                format!(
+                    "moves stale partner boxes, which only late fusion shares; model.detector = \"{}\"",
+                    s.model.detector.name()
+                ),
+            ));
+        }
+        if b && s.model.max_staleness_ms == 0.0 {
+            return Err(fail(
+                "model.box_extrapolation",
+                b,
+                "applies to stale boxes: set model.max_staleness_ms > 0",
+            ));
+        }
+    }
     validate_channel(s)
 }
 
