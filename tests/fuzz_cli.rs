@@ -15,6 +15,9 @@ fn ten_thousand_hostile_cases_without_a_panic() {
         "10000",
         "--seed",
         "7",
+        // About 950 of the cases decode: the detector runs on a few of them.
+        "--detect-every",
+        "250",
         "--out",
         out.to_str().unwrap(),
     ]);

@@ -39,6 +39,9 @@ pub struct AgentEncoder {
     is_ego: bool,
     /// The link's codec starts with the learned autoencoder.
     autoencode: bool,
+    /// Which level-0 cells leave (`model.select`; `None`: all, dense).
+    /// Partners only: the ego's own map never goes on the air.
+    selector: Option<crate::select::CellSelector>,
 }
 
 /// Whether `agent`'s link compresses the BEV features with the model's autoencoder.
@@ -86,6 +89,8 @@ impl AgentEncoder {
             name: a.name.clone(),
             is_ego: a.ego,
             autoencode,
+            selector: crate::select::CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name))
+                .filter(|_| !a.ego),
         }))
     }
 
@@ -149,10 +154,11 @@ impl AgentEncoder {
                         ),
                         _ => (level0, vec![]),
                     };
-                    out.push(
-                        tensor_bytes("bev_features", &map.squeeze(0).map_err(|e| self.fail(e))?, codecs)
-                            .map_err(|e| self.fail(e))?,
-                    );
+                    let map = map.squeeze(0).map_err(|e| self.fail(e))?;
+                    match self.sparse(m, &map).map_err(|e| self.fail(e))? {
+                        Some(sparse) => out.extend(sparse),
+                        None => out.push(tensor_bytes("bev_features", &map, codecs).map_err(|e| self.fail(e))?),
+                    }
                 }
                 if !f.cameras.is_empty() && self.share.contains(&PayloadKind::CameraFeatures) {
                     let all = Tensor::cat(&f.cameras, 0).map_err(|e| self.fail(e))?;
@@ -162,6 +168,43 @@ impl AgentEncoder {
             _ => {}
         }
         Ok(out)
+    }
+}
+
+impl AgentEncoder {
+    /// The level-0 map `map` ([C, H, W], not autoencoded) as the selected
+    /// cells (`bev_cells` u32 [k], `bev_features` f32 [C, k]:
+    /// `wire::sparse`), or `None` to send it dense: no selection, or the
+    /// selection would not be smaller than the dense map.
+    fn sparse(
+        &self,
+        m: &perception::architectures::CoopDetector,
+        map: &Tensor,
+    ) -> candle_core::Result<Option<[(TensorSpec, Vec<u8>); 2]>> {
+        let Some(selector) = self.selector.as_ref().filter(|_| !self.autoencode) else {
+            return Ok(None);
+        };
+        let (c, h, w) = map.dims3()?;
+        let confidence = m.level0_confidence(&map.unsqueeze(0)?)?;
+        let cells = selector.cells(&confidence, h, w, c as u64);
+        let k = cells.len();
+        if k * (4 + 4 * c) >= 4 * c * h * w {
+            return Ok(None);
+        }
+        let values = wire::sparse::gather(&map.flatten_all()?.to_vec1::<f32>()?, h * w, &cells);
+        let index_bytes: Vec<u8> = cells.iter().flat_map(|i| i.to_le_bytes()).collect();
+        let cells_spec = TensorSpec {
+            name: "bev_cells".to_string(),
+            dtype: DType::U32,
+            shape: vec![k as u32],
+            codecs: vec![],
+            len: index_bytes.len() as u64,
+            partial: false,
+        };
+        Ok(Some([
+            (cells_spec, index_bytes),
+            f32_tensor("bev_features", &[c as u32, k as u32], &values, vec![]),
+        ]))
     }
 }
 

@@ -11,4 +11,5 @@ pub mod encoder;
 pub mod pacing;
 pub mod payload;
 pub mod recording;
+pub mod select;
 pub mod sizing;

@@ -179,7 +179,27 @@ impl FrameDetector {
         let level0 = match &r.bev_features {
             None => None,
             Some(f) => {
-                let t = tensor(f)?.unsqueeze(0)?;
+                let t = match &f.cells {
+                    None => tensor(f)?,
+                    Some(cells) => {
+                        // Sparse: scattered into the model's level-0 grid, empty elsewhere.
+                        let (c, h, w) = m.level0_shape();
+                        let refuse = |why: String| DetectionError::Payload {
+                            sender: sender(),
+                            message: format!(
+                                "sparse bev_features {:?} for the model's [{c}, {h}, {w}] map: {why}",
+                                f.dims
+                            ),
+                        };
+                        if f.dims[0] != c {
+                            return Err(refuse(format!("{} channels", f.dims[0])));
+                        }
+                        let dense =
+                            wire::sparse::scatter(&f.values, cells, c, h * w).map_err(|e| refuse(e.to_string()))?;
+                        Tensor::from_vec(dense, (c, h, w), &Device::Cpu)?
+                    }
+                };
+                let t = t.unsqueeze(0)?;
                 Some(match (f.autoencoded, &m.codec) {
                     (false, _) => t,
                     (true, Some(codec)) => codec.decode(&t, false)?,
@@ -217,6 +237,8 @@ impl FrameDetector {
             cameras,
             ego_from_agent: perception::coop::ego_from(ego, &me),
             own_gt: Vec::new(),
+            // Received maps were selected by their sender already.
+            keep_fraction: None,
         })
     }
 

@@ -191,7 +191,10 @@ mod tests {
             boxes: &b,
         };
         let out = extrapolate(Some(&prev), &last, 200_000);
-        assert!(close(&out[0], 8.0, 0.0) && close(&out[1], 2.0, 0.0) && close(&out[2], 40.0, 0.0), "{out:?}");
+        assert!(
+            close(&out[0], 8.0, 0.0) && close(&out[1], 2.0, 0.0) && close(&out[2], 40.0, 0.0),
+            "{out:?}"
+        );
     }
 
     #[test]

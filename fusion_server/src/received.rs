@@ -14,6 +14,10 @@ pub struct FeatureMap {
     pub values: Vec<f32>,
     /// The values are the learned autoencoder's latent; the receiver's model decodes them.
     pub autoencoded: bool,
+    /// Sent sparse (`bev_features` only): the flat level-0 cells the values
+    /// ([C, k], `dims`) belong to (`wire::sparse`); the receiver scatters
+    /// them into its model's grid.
+    pub cells: Option<Vec<u32>>,
 }
 
 /// What one sender delivered for a frame.
@@ -79,6 +83,7 @@ pub fn decode(m: &Message, max_tensor_bytes: u64) -> Result<Received, DecodeErro
                 .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
                 .collect(),
             autoencoded,
+            cells: None,
         }))
     };
     let plain = |name: &str, t: Option<FeatureMap>, width: usize| -> Result<Option<FeatureMap>, DecodeError> {
@@ -111,11 +116,42 @@ pub fn decode(m: &Message, max_tensor_bytes: u64) -> Result<Received, DecodeErro
             })
             .collect()
     });
-    let bev_features = f32s("bev_features")?;
-    if let Some(t) = &bev_features
-        && t.dims.len() != 3
-    {
-        return Err(fail("bev_features", format!("shape {:?}, expected [C, H, W]", t.dims)));
+    let mut bev_features = f32s("bev_features")?;
+    let cells = match m.tensor("bev_cells") {
+        None => None,
+        Some((desc, bytes)) => {
+            let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+            if DType::from_u8(desc.dtype) != Some(DType::U32) || desc.dims().len() != 1 {
+                return Err(fail("bev_cells", "expected u32 [k]".into()));
+            }
+            let raw = decode_within(bytes, &stages, DType::U32, desc.dims(), max_tensor_bytes)
+                .map_err(|e| fail("bev_cells", e.to_string()))?;
+            Some(
+                raw.chunks_exact(4)
+                    .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
+                    .collect::<Vec<u32>>(),
+            )
+        }
+    };
+    match (&mut bev_features, cells) {
+        (Some(t), None) if t.dims.len() != 3 => {
+            return Err(fail("bev_features", format!("shape {:?}, expected [C, H, W]", t.dims)));
+        }
+        (Some(t), Some(cells)) => {
+            if t.autoencoded || t.dims.len() != 2 || t.dims[1] != cells.len() {
+                return Err(fail(
+                    "bev_features",
+                    format!(
+                        "shape {:?}, expected [C, {}] for the sparse map's cells",
+                        t.dims,
+                        cells.len()
+                    ),
+                ));
+            }
+            t.cells = Some(cells);
+        }
+        (None, Some(_)) => return Err(fail("bev_cells", "cells without bev_features".into())),
+        _ => {}
     }
     let camera_features = f32s("camera_features")?;
     let n_cams = m.header.camera_count.min(wire::MAX_CAMERAS as u32) as usize;
@@ -212,5 +248,42 @@ mod tests {
             0,
         );
         assert!(decode(&bad, 1 << 20).unwrap_err().to_string().contains("points"));
+    }
+
+    #[test]
+    fn a_sparse_map_carries_its_cells_and_lies_about_them_are_named() {
+        let cells: Vec<u8> = [3u32, 9, 17].iter().flat_map(|c| c.to_le_bytes()).collect();
+        let values = f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        let sparse = |cells_shape: &[u32], values_shape: &[u32]| {
+            message(
+                vec![
+                    (TensorSpec::raw("bev_cells", DType::U32, cells_shape), cells.clone()),
+                    (
+                        TensorSpec::raw("bev_features", DType::F32, values_shape),
+                        values.clone(),
+                    ),
+                ],
+                0,
+            )
+        };
+        let bev = decode(&sparse(&[3], &[2, 3]), 1 << 20).unwrap().bev_features.unwrap();
+        assert_eq!(
+            (bev.dims, bev.cells, bev.values),
+            (vec![2, 3], Some(vec![3, 9, 17]), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+        );
+        // Values for 2 cells but 3 indices, or a dense shape beside indices: refused.
+        let e = decode(&sparse(&[3], &[3, 2]), 1 << 20).unwrap_err().to_string();
+        assert!(e.contains("bev_features") && e.contains("[C, 3]"), "{e}");
+        let e = decode(&sparse(&[3], &[1, 2, 3]), 1 << 20).unwrap_err().to_string();
+        assert!(e.contains("[C, 3]"), "{e}");
+        let e = decode(&sparse(&[1, 3], &[2, 3]), 1 << 20).unwrap_err().to_string();
+        assert!(e.contains("bev_cells") && e.contains("u32 [k]"), "{e}");
+        let alone = message(vec![(TensorSpec::raw("bev_cells", DType::U32, &[3]), cells.clone())], 0);
+        assert!(
+            decode(&alone, 1 << 20)
+                .unwrap_err()
+                .to_string()
+                .contains("cells without bev_features")
+        );
     }
 }

@@ -186,7 +186,13 @@ impl FusionServer {
                 .and_then(|o| o.arrival_time_us)
                 .is_some_and(|t| t <= due)
         };
-        let mut usable = self.latest.get(s)?.iter().rev().filter(|m| m.header.frame < frame).filter(arrived_by_due);
+        let mut usable = self
+            .latest
+            .get(s)?
+            .iter()
+            .rev()
+            .filter(|m| m.header.frame < frame)
+            .filter(arrived_by_due);
         let m = usable.next()?;
         let g = m.header.frame;
         if capture(frame) - capture(g) > self.max_staleness_us {
@@ -619,11 +625,21 @@ mod tests {
                 .collect();
             let h = Header::new(1, partner as u32, frame, frame * 100_000, pose(frame));
             server.on_link(Message::build(h, 0, &[(TensorSpec::raw("boxes", DType::F32, &[1, 8]), &row)]).unwrap());
-            let mut o = Outcome::unsent(frame, partner, frame, Fate::Delivered, "", frame * 100_000, frame * 100_000);
+            let mut o = Outcome::unsent(
+                frame,
+                partner,
+                frame,
+                Fate::Delivered,
+                "",
+                frame * 100_000,
+                frame * 100_000,
+            );
             o.arrival_time_us = Some(frame * 100_000 + 30_000);
             server.on_fate(o).unwrap();
         }
-        let (_, r) = server.stale_stand_in(partner, 3).expect("frame 1 stands in for frame 3");
+        let (_, r) = server
+            .stale_stand_in(partner, 3)
+            .expect("frame 1 stands in for frame 3");
         let b = r.boxes.unwrap()[0].bbox;
         assert!((b.y - 2.0).abs() < 1e-6, "{b:?}");
         b.x

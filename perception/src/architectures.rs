@@ -394,6 +394,27 @@ impl CoopDetector {
         })
     }
 
+    /// The level-0 map's shape (channels, height, width): what a sender's
+    /// `bev_features` must scatter into.
+    pub fn level0_shape(&self) -> (usize, usize, usize) {
+        let g = BevGeometry::of(&self.cfg.grid, cumulative_strides(&self.cfg.levels)[0]);
+        (self.cfg.levels[0].channels, g.height, g.width)
+    }
+
+    /// The sender's own confidence that each level-0 cell is occupied,
+    /// sigmoid of the pyramid's level-0 occupancy head on `level0` ([1, C0,
+    /// H, W], as [`Self::agent_features`] gives it): flat `H x W`, row-major.
+    /// What confidence-selected sparse sharing ranks cells by.
+    pub fn level0_confidence(&self, level0: &Tensor) -> Result<Vec<f32>> {
+        let fusion = self
+            .fusion
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg(format!("{} fuses no maps", self.arch.name())))?;
+        candle_nn::ops::sigmoid(&fusion.occupancy(0, level0)?)?
+            .flatten_all()?
+            .to_vec1::<f32>()
+    }
+
     /// F_cam [1, C2, H2, W2] of one camera: received, or encoded from its image.
     fn camera_features(&self, enc: &CameraEncoder, cam: &CameraInput) -> Result<Tensor> {
         match (&cam.features, &cam.image) {
@@ -518,6 +539,7 @@ impl CoopDetector {
         let x = self.own_rg(0, x, &batch, &cams, drop.as_deref_mut())?;
         let shared = self.partner_maps(&batch, &x)?;
         let (x, codec_mse) = self.channel_codec(&batch, x, codec_train)?;
+        let x = self.channel_selection(&batch, x)?;
         // prgaf: each agent's cameras onto each of its coarser levels too.
         let levels = self.pyramid_levels(x, &batch, &cams, train, drop.as_deref_mut())?;
         let mut maps = Vec::with_capacity(frames.len());
@@ -748,6 +770,39 @@ impl CoopDetector {
             Some((Tensor::stack(&errs, 0)?.sum_all()? / k)?)
         };
         Ok((Tensor::cat(&per, 0)?, codec_mse))
+    }
+
+    /// Confidence selection as the channel applies it: every partner whose
+    /// input asks for it (`AgentInput::keep_fraction`) and whose map was
+    /// computed here keeps only its most confident level-0 cells
+    /// ([`Self::level0_confidence`], the ranking detached: which cells go
+    /// is not differentiated, the values that go are), zero elsewhere, as
+    /// the receiver scatters a sparse map.
+    fn channel_selection(&self, batch: &Batch, x: Tensor) -> Result<Tensor> {
+        let selected: Vec<(usize, f64)> = batch
+            .lidar_agents()
+            .filter(|(_, _, agent, n)| !agent.is_ego && batch.cloud_of[*n].is_some())
+            .filter_map(|(_, _, agent, n)| agent.keep_fraction.map(|f| (n, f)))
+            .collect();
+        if selected.is_empty() {
+            return Ok(x);
+        }
+        let mut per = (0..batch.cloud_of.len())
+            .map(|n| x.narrow(0, n, 1))
+            .collect::<Result<Vec<_>>>()?;
+        for (n, fraction) in selected {
+            let (_, _, h, w) = per[n].dims4()?;
+            let confidence = self.level0_confidence(&per[n].detach())?;
+            let keep =
+                crate::selection::most_confident(&confidence, crate::selection::cells_of_fraction(fraction, h * w));
+            let mut mask = vec![0f32; h * w];
+            for i in keep {
+                mask[i as usize] = 1.0;
+            }
+            let mask = Tensor::from_vec(mask, (1, 1, h, w), x.device())?;
+            per[n] = per[n].broadcast_mul(&mask)?;
+        }
+        Tensor::cat(&per, 0)
     }
 
     /// Every LiDAR agent's pyramid: level 0 as given, then each coarser

@@ -108,7 +108,10 @@ pub fn merge_boxes_fresh_first(
     }
     let filling: Vec<Detection> = merge_boxes(cfg, ego, stale)
         .into_iter()
-        .filter(|s| kept.iter().all(|f| crate::boxes::bev_iou(&f.bbox, &s.bbox) < cfg.nms_iou))
+        .filter(|s| {
+            kept.iter()
+                .all(|f| crate::boxes::bev_iou(&f.bbox, &s.bbox) < cfg.nms_iou)
+        })
         .collect();
     kept.extend(filling);
     kept.sort_by(|a, b| b.score.total_cmp(&a.score));

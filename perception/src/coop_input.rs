@@ -141,6 +141,11 @@ pub struct AgentInput {
     pub ego_from_agent: Isometry3<f64>,
     /// The agent's own GT boxes (agent frame) its LiDAR hit: occupancy targets.
     pub own_gt: Vec<Box3>,
+    /// A partner's level-0 map computed here from raw inputs crosses the
+    /// channel as its most confident cells, this share of them, the rest
+    /// empty (confidence-selected sparse sharing, as `model.select`
+    /// sends it; training with random shares). `None`: every cell.
+    pub keep_fraction: Option<f64>,
 }
 
 /// A camera record's pose as an isometry.
@@ -228,6 +233,7 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
             cameras,
             ego_from_agent: conjugate(&aug, &t),
             own_gt,
+            keep_fraction: None,
         });
     }
     Ok(out)
@@ -311,6 +317,7 @@ pub fn agent_input_from_capture(
         cameras: inputs,
         ego_from_agent: Isometry3::identity(),
         own_gt: Vec::new(),
+        keep_fraction: None,
     })
 }
 

@@ -224,7 +224,7 @@ pub fn train_coop(
                 aug = aug.rotation_only();
             }
             let mix = model.arch.training_mix();
-            frames.push(agent_inputs(
+            let mut inputs = agent_inputs(
                 &s,
                 &InputSpec {
                     mix,
@@ -233,7 +233,17 @@ pub fn train_coop(
                     labels: true,
                 },
                 &dev,
-            )?);
+            )?;
+            if !spec.select_fractions.is_empty() {
+                // Each partner's map crosses at a share drawn per step (a stream of its own).
+                use rand::Rng;
+                let mut rng = augment_rng(spec.seed ^ 0x5E1E_C7ED, step, k);
+                for a in inputs.iter_mut().filter(|a| !a.is_ego) {
+                    let f = spec.select_fractions[rng.random_range(0..spec.select_fractions.len())];
+                    a.keep_fraction = (f < 1.0).then_some(f);
+                }
+            }
+            frames.push(inputs);
             let gt: Vec<_> = coop_train_gt(&s, &mix, model.arch.uses_cameras(), &aug)
                 .into_iter()
                 .filter(|b| grid.contains(b.x, b.y))

@@ -30,6 +30,7 @@ pub mod pyramid;
 pub mod rg_attn;
 pub mod sample;
 pub mod sampler;
+pub mod selection;
 pub mod train;
 pub mod visibility;
 pub mod warp;

@@ -57,7 +57,7 @@ impl PyramidFusion {
     }
 
     /// Occupancy logits [1, 1, H, W] of one level's features [1, C, H, W].
-    fn occupancy(&self, level: usize, f: &Tensor) -> Result<Tensor> {
+    pub fn occupancy(&self, level: usize, f: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = f.dims4()?;
         let cells = f.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
         self.occ[level]

@@ -38,6 +38,10 @@ pub struct TrainSpec {
     /// Cooperative training: at most this many agents per sample (the ego
     /// plus partners drawn per step); `None` keeps every agent.
     pub max_agents: Option<usize>,
+    /// Cooperative archs: each partner's level-0 map crosses as its most
+    /// confident cells at a share drawn per step from these (empty: every
+    /// cell), so one set of weights serves every `model.select_fraction`.
+    pub select_fractions: Vec<f64>,
 }
 
 impl Default for TrainSpec {
@@ -54,6 +58,7 @@ impl Default for TrainSpec {
             checkpoint_every: 250,
             augment: AugmentSpec::default(),
             max_agents: None,
+            select_fractions: Vec::new(),
         }
     }
 }

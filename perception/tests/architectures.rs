@@ -434,3 +434,52 @@ fn detecting_from_what_agents_send_equals_detecting_from_raw_inputs() {
         .cls;
     assert!(max_diff(&direct, &plain) > 1e-4);
 }
+
+#[test]
+fn a_partner_selected_in_training_equals_the_sparse_map_a_receiver_scatters() {
+    let s = sample();
+    for arch in CoopArch::ALL.into_iter().filter(|a| a.cooperative()) {
+        let (_, m) = model(arch);
+        let raw = inputs(s, "LC+LC", false);
+        let fraction = 0.1;
+        let mut selected = raw.clone();
+        for a in selected.iter_mut().filter(|a| !a.is_ego) {
+            a.keep_fraction = Some(fraction);
+        }
+        let direct = m
+            .forward(std::slice::from_ref(&selected), false, None)
+            .unwrap()
+            .head
+            .cls;
+        let dense = m.forward(std::slice::from_ref(&raw), false, None).unwrap().head.cls;
+        // The sender's selection, scattered into an empty map as the receiver does.
+        let sparse = |t: &Tensor| {
+            let (_, c, h, w) = t.dims4().unwrap();
+            let confidence = m.level0_confidence(t).unwrap();
+            let keep = perception::selection::most_confident(
+                &confidence,
+                perception::selection::cells_of_fraction(fraction, h * w),
+            );
+            let values: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            let mut out = vec![0f32; values.len()];
+            for ch in 0..c {
+                for &i in &keep {
+                    out[ch * h * w + i as usize] = values[ch * h * w + i as usize];
+                }
+            }
+            Tensor::from_vec(out, (1, c, h, w), &Device::Cpu).unwrap()
+        };
+        let via = m
+            .forward(&[as_received(&m, &raw, sparse)], false, None)
+            .unwrap()
+            .head
+            .cls;
+        let d = max_diff(&direct, &via);
+        assert!(d < 1e-4, "{}: {d}", arch.name());
+        assert!(
+            max_diff(&direct, &dense) > 1e-4,
+            "{}: selection changed nothing",
+            arch.name()
+        );
+    }
+}

@@ -81,6 +81,12 @@ pub struct TrainArgs {
     /// plus partners drawn per step), for large fleets on small machines.
     #[arg(long)]
     pub max_agents: Option<usize>,
+    /// Cooperative archs that share BEV features: each partner's level-0
+    /// map crosses as its most confident cells, at a share drawn per step
+    /// from these (e.g. 1,0.25,0.0625,0.015625,0.00390625), so one set of
+    /// weights serves every `model.select_fraction`.
+    #[arg(long, value_delimiter = ',')]
+    pub select_fractions: Vec<f64>,
     /// Cooperative archs: softmax temperature of the pyramid fusion's
     /// agent weights (HEAL: 1.0, at most e / (e + n - 1) of a cell's
     /// weight for an agent that alone sees it).
@@ -252,6 +258,14 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             bail!("--fusion-temperature {t}: needs a positive, finite value");
         }
     }
+    if !args.select_fractions.is_empty() {
+        if coop.is_none_or(|a| !a.cooperative()) {
+            bail!("--select-fractions: {} shares no BEV features", args.arch.name());
+        }
+        if let Some(f) = args.select_fractions.iter().find(|f| !(**f > 0.0 && **f <= 1.0)) {
+            bail!("--select-fractions: {f} is not a share in (0, 1]");
+        }
+    }
     let suffix = if images { "_img" } else { "" };
     let data = args
         .data
@@ -287,6 +301,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         val_every: args.val_every,
         val_samples: args.val_samples,
         max_agents: args.max_agents,
+        select_fractions: args.select_fractions.clone(),
         ..TrainSpec::default()
     };
     enum Model {
@@ -515,6 +530,12 @@ fn model_card(
         if let Some(k) = args.max_agents {
             s += &format!("- at most {k} agents per training sample (the ego and partners drawn per step)\n");
         }
+        if !args.select_fractions.is_empty() {
+            s += &format!(
+                "- each partner's level-0 map kept to its most confident cells, a share drawn per step from {:?} (confidence-selected sparse sharing)\n",
+                args.select_fractions
+            );
+        }
         s += &format!("- RG-Attn positional encoding: {}\n", args.pe);
         if let Some(t) = args.fusion_temperature {
             s += &format!("- pyramid fusion weights: softmax over agents of {t} x occupancy score (HEAL: 1)\n");
@@ -541,6 +562,18 @@ fn model_card(
         args.max_agents
             .map(|k| format!(" --max-agents {k}"))
             .unwrap_or_default()
+            + &(if args.select_fractions.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " --select-fractions {}",
+                    args.select_fractions
+                        .iter()
+                        .map(f64::to_string)
+                        .collect::<Vec<_>>()
+                        .join(",")
+                )
+            })
             + &args
                 .fusion_temperature
                 .map(|t| format!(" --fusion-temperature {t}"))

@@ -16,11 +16,12 @@ use wire::auth::{Sealer, StreamKey};
 use wire::{CameraCalib, CodecId, DType, Header, MAX_TENSORS, PayloadLayout, Pose, TensorSpec};
 
 /// Tensor names a receiver acts on (and one it does not know).
-const NAMES: [&str; 7] = [
+const NAMES: [&str; 8] = [
     "bev",
     "points",
     "boxes",
     "bev_features",
+    "bev_cells",
     "camera_features",
     "mask",
     "junk",
@@ -176,6 +177,8 @@ impl Hostile {
             "points" => vec![n, 4],
             "boxes" => vec![n.min(8), 8],
             "bev" => vec![2, 64, 128],
+            // Dense [C, H, W], or the values of a sparse map [C, k].
+            "bev_features" if self.rng.random_bool(0.25) => vec![self.rng.random_range(1..8), n],
             "bev_features" => vec![self.rng.random_range(1..8), n, self.rng.random_range(1..16)],
             "camera_features" => vec![1, self.rng.random_range(1..8), 4, n],
             _ => vec![n],
@@ -252,6 +255,7 @@ impl Hostile {
             if kind == Kind::TrueShapes {
                 let s = &self.shapes;
                 match name {
+                    "bev_features" if shape.len() == 2 => shape[0] = s.bev_features[0],
                     "bev_features" => shape = s.bev_features.to_vec(),
                     "camera_features" => shape = vec![cameras.max(1), s.camera[0], s.camera[1], s.camera[2]],
                     _ => {}
@@ -261,12 +265,24 @@ impl Hostile {
                 let rank = self.rng.random_range(1..=4);
                 shape = (0..rank).map(|_| self.rng.random_range(1..40)).collect();
             }
-            let mut dtype = DType::F32;
+            let mut dtype = if name == "bev_cells" { DType::U32 } else { DType::F32 };
             if kind == Kind::WrongDtype {
                 dtype = [DType::F16, DType::I8, DType::U8, DType::U32][self.rng.random_range(0..4)];
             }
             let elements: usize = shape.iter().map(|&d| d as usize).product();
-            let raw = if dtype == DType::F32 {
+            let raw = if name == "bev_cells" && dtype == DType::U32 && shape.len() == 1 {
+                // Cell indices of the true grid, mostly increasing (a lie now and then).
+                let grid = self.shapes.bev_features[1] * self.shapes.bev_features[2];
+                let mut cells: Vec<u32> = (0..elements)
+                    .map(|_| self.rng.random_range(0..grid.max(1) + 2))
+                    .collect();
+                if self.rng.random_bool(0.8) {
+                    cells.sort_unstable();
+                    cells.dedup();
+                    cells.resize(elements, grid);
+                }
+                cells.iter().flat_map(|c| c.to_le_bytes()).collect()
+            } else if dtype == DType::F32 {
                 let wild = kind == Kind::NonFinite;
                 if kind == Kind::TrueShapes && self.rng.random_bool(0.5) {
                     vec![0u8; elements * 4]

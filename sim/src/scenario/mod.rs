@@ -310,11 +310,98 @@ mod tests {
     }
 
     #[test]
+    fn confidence_selection_takes_one_rule_on_an_arch_that_shares_bev_features() {
+        let ok = parse(
+            MINIMAL,
+            &[
+                "model.detector=ptp",
+                "model.select=confidence",
+                "model.select_fraction=0.25",
+            ],
+        )
+        .unwrap();
+        assert_eq!(
+            (ok.model.select, ok.model.select_fraction),
+            (Select::Confidence, Some(0.25))
+        );
+        let b = parse(
+            MINIMAL,
+            &[
+                "model.detector=prgaf",
+                "model.select=confidence",
+                "model.budget_bytes=20000",
+            ],
+        )
+        .unwrap();
+        assert_eq!(b.model.budget_bytes, Some(BudgetBytes::Bytes(20000)));
+        let cases: [(&[&str], &str); 7] = [
+            (
+                &[
+                    "model.detector=late",
+                    "model.select=confidence",
+                    "model.select_fraction=0.5",
+                ],
+                "model.select = confidence: selects BEV feature cells",
+            ),
+            (
+                &["model.detector=ptp", "model.select_fraction=0.5"],
+                "model.select_fraction = 0.5: needs model.select = \"confidence\"",
+            ),
+            (&["model.detector=ptp", "model.select=confidence"], "exactly one of"),
+            (
+                &[
+                    "model.detector=ptp",
+                    "model.select=confidence",
+                    "model.select_fraction=0.5",
+                    "model.select_threshold=0.3",
+                ],
+                "exactly one of",
+            ),
+            (
+                &[
+                    "model.detector=ptp",
+                    "model.select=confidence",
+                    "model.select_fraction=0",
+                ],
+                "model.select_fraction = 0",
+            ),
+            (
+                &[
+                    "model.detector=ptp",
+                    "model.select=confidence",
+                    "model.select_fraction=0.5",
+                    "model.select_smoothing_cells=2",
+                ],
+                "applies to model.select_threshold",
+            ),
+            (
+                &[
+                    "model.detector=ptp",
+                    "model.select=confidence",
+                    "model.budget_bytes=\"auto\"",
+                ],
+                "receiver reports",
+            ),
+        ];
+        for (sets, want) in cases {
+            let e = parse(MINIMAL, sets).unwrap_err();
+            assert!(e.contains(want), "{sets:?}: {e}");
+        }
+    }
+
+    #[test]
     fn box_extrapolation_is_for_stale_late_fusion_only() {
-        let late = ["model.detector=late", "model.max_staleness_ms=300", "model.box_extrapolation=false"];
+        let late = [
+            "model.detector=late",
+            "model.max_staleness_ms=300",
+            "model.box_extrapolation=false",
+        ];
         assert_eq!(parse(MINIMAL, &late).unwrap().model.box_extrapolation, Some(false));
         let e = parse(MINIMAL, &["model.detector=early", "model.box_extrapolation=true"]).unwrap_err();
-        assert!(e.contains("model.box_extrapolation") && e.contains("only late fusion"), "{e}");
+        assert!(
+            e.contains("model.box_extrapolation") && e.contains("only late fusion"),
+            "{e}"
+        );
         let e = parse(MINIMAL, &["model.detector=late", "model.box_extrapolation=true"]).unwrap_err();
         assert!(e.contains("model.max_staleness_ms > 0"), "{e}");
     }

@@ -406,6 +406,58 @@ pub struct ModelConfig {
     /// where they were seen).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub box_extrapolation: Option<bool>,
+    /// Which of its level-0 cells a sender of BEV features shares: every
+    /// one (`"all"`, the default) or the ones its own occupancy confidence
+    /// ranks highest (`"confidence"`, sent sparse: cell indices + values),
+    /// chosen by exactly one of `select_fraction`, `select_threshold` and
+    /// `budget_bytes`.
+    #[serde(default, skip_serializing_if = "Select::is_all")]
+    pub select: Select,
+    /// The share of level-0 cells sent, (0, 1].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select_fraction: Option<f64>,
+    /// Cells whose confidence is at least this, [0, 1].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select_threshold: Option<f64>,
+    /// With `select_threshold`: the confidence map is first smoothed by a
+    /// Gaussian of this standard deviation, cells (Where2comm's smoothing).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select_smoothing_cells: Option<f64>,
+    /// As many cells as fit this many bytes per frame before the link's
+    /// lossless codecs (indices and values at the link's lossy stage).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub budget_bytes: Option<BudgetBytes>,
+}
+
+/// Which level-0 cells a sender shares (`model.select`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Select {
+    #[default]
+    All,
+    Confidence,
+}
+
+impl Select {
+    pub fn is_all(&self) -> bool {
+        *self == Select::All
+    }
+}
+
+/// A byte budget per frame (`model.budget_bytes`): a number, or `"auto"`,
+/// sized from the channel's receiver reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum BudgetBytes {
+    Bytes(u64),
+    Auto(AutoBudget),
+}
+
+/// The word `auto`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AutoBudget {
+    Auto,
 }
 
 fn is_zero(v: &f64) -> bool {

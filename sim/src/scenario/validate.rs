@@ -189,6 +189,7 @@ pub fn validate(s: &Scenario) -> Check {
         }
     }
     float_in("model.max_staleness_ms", s.model.max_staleness_ms, 0.0, 10_000.0)?;
+    validate_selection(s)?;
     if let Some(b) = s.model.box_extrapolation {
         if s.model.detector != DetectorArch::Late {
             return Err(fail(
@@ -209,6 +210,87 @@ pub fn validate(s: &Scenario) -> Check {
         }
     }
     validate_channel(s)
+}
+
+/// `model.select` and its keys: on an arch that shares BEV features,
+/// exactly one rule when `"confidence"`, none otherwise.
+fn validate_selection(s: &Scenario) -> Check {
+    let m = &s.model;
+    let rules: Vec<(&str, String)> = [
+        ("model.select_fraction", m.select_fraction.map(|v| v.to_string())),
+        ("model.select_threshold", m.select_threshold.map(|v| v.to_string())),
+        ("model.budget_bytes", m.budget_bytes.map(|b| format!("{b:?}"))),
+    ]
+    .into_iter()
+    .filter_map(|(k, v)| v.map(|v| (k, v)))
+    .collect();
+    if m.select == Select::All {
+        let smoothing = m
+            .select_smoothing_cells
+            .map(|v| ("model.select_smoothing_cells", v.to_string()));
+        if let Some((key, value)) = rules.first().cloned().or(smoothing) {
+            return Err(fail(key, value, "needs model.select = \"confidence\""));
+        }
+        return Ok(());
+    }
+    let shares_bev = matches!(
+        m.detector,
+        DetectorArch::PyramidLidar | DetectorArch::Ptp | DetectorArch::Coscoco | DetectorArch::Prgaf
+    );
+    if !shares_bev {
+        return Err(fail(
+            "model.select",
+            "confidence",
+            format!(
+                "selects BEV feature cells, which pyramid_lidar, ptp, coscoco and prgaf share; model.detector = \"{}\" shares none",
+                m.detector.name()
+            ),
+        ));
+    }
+    if rules.len() != 1 {
+        return Err(fail(
+            "model.select",
+            "confidence",
+            "needs exactly one of model.select_fraction, model.select_threshold, model.budget_bytes",
+        ));
+    }
+    if let Some(f) = m.select_fraction {
+        float_above("model.select_fraction", f, 0.0, 1.0)?;
+    }
+    if let Some(t) = m.select_threshold {
+        float_in("model.select_threshold", t, 0.0, 1.0)?;
+    }
+    if let Some(sigma) = m.select_smoothing_cells {
+        if m.select_threshold.is_none() {
+            return Err(fail(
+                "model.select_smoothing_cells",
+                sigma,
+                "applies to model.select_threshold",
+            ));
+        }
+        float_above("model.select_smoothing_cells", sigma, 0.0, 16.0)?;
+    }
+    match m.budget_bytes {
+        Some(BudgetBytes::Bytes(0)) => return Err(fail("model.budget_bytes", 0, "must be at least 1")),
+        Some(BudgetBytes::Auto(_)) => {
+            return Err(fail(
+                "model.budget_bytes",
+                "auto",
+                "needs the channel's receiver reports, which runs do not send yet; give a number of bytes",
+            ));
+        }
+        _ => {}
+    }
+    for a in s.agents.iter().filter(|a| !a.ego) {
+        if s.channel.link_for(&a.name).codec.first() == Some(&CodecId::Autoencoder) {
+            return Err(fail(
+                format!("channel.links.{}.codec", a.name),
+                "autoencoder",
+                "the learned codec encodes the dense map; model.select = \"confidence\" sends cells",
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn validate_channel(s: &Scenario) -> Check {
