@@ -188,7 +188,8 @@ impl AgentEncoder {
         let confidence = m.level0_confidence(&map.unsqueeze(0)?)?;
         let cells = selector.cells(&confidence, h, w, c as u64);
         let k = cells.len();
-        if k * (4 + 4 * c) >= 4 * c * h * w {
+        // Sized at the link's lossy stage, where the two differ by the indices.
+        if selector.bytes(k as u64, c as u64) >= selector.dense_bytes((h * w) as u64, c as u64) {
             return Ok(None);
         }
         let values = wire::sparse::gather(&map.flatten_all()?.to_vec1::<f32>()?, h * w, &cells);

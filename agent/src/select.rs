@@ -65,6 +65,11 @@ impl CellSelector {
         cells * (4 + channels * self.value_bytes) + channels * self.scale_bytes_per_channel
     }
 
+    /// Bytes the dense map (`channels` x `cells`) takes at the same stage.
+    pub fn dense_bytes(&self, cells: u64, channels: u64) -> u64 {
+        cells * channels * self.value_bytes + channels * self.scale_bytes_per_channel
+    }
+
     /// The cells to send of an `h x w` map with `channels` channels whose
     /// per-cell confidence is `confidence` (row-major): strictly
     /// increasing flat indices, at least one (the wire has no empty

@@ -168,6 +168,28 @@ impl FrameDetector {
         }
     }
 
+    /// Whether one sender's decoded message fits this detector, before it is
+    /// fused: a sparse map's cells must fit the model's level-0 grid (a
+    /// partial delivery can zero some of them, a sender can lie), so that
+    /// one bad sender is left out of its frame, not every partner with it.
+    pub fn accepts(&self, r: &Received) -> Result<(), String> {
+        if let (Model::Coop(m), Some(f)) = (&self.model, &r.bev_features)
+            && let Some(cells) = &f.cells
+        {
+            let (c, h, w) = m.level0_shape();
+            let name = self.names.get(r.sender).map_or("an unknown sender", String::as_str);
+            if f.dims[0] != c {
+                return Err(format!(
+                    "{name}: sparse bev_features of {} channels, the model's map has {c}",
+                    f.dims[0]
+                ));
+            }
+            wire::sparse::check(f.values.len(), cells, c, h * w)
+                .map_err(|e| format!("{name}: sparse bev_features for the model's [{c}, {h}, {w}] map: {e}"))?;
+        }
+        Ok(())
+    }
+
     /// A learned arch's input of one sender, in the ego frame given by `ego`.
     fn coop_input(
         &self,
@@ -425,5 +447,59 @@ impl FrameDetector {
     /// Frames on which the fallback detector stood in (no partner arrived).
     pub fn fallback_frames(&self) -> usize {
         self.fallback_frames
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::received::FeatureMap;
+
+    #[test]
+    fn a_sparse_map_whose_cells_do_not_fit_the_model_is_refused_by_sender() {
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &[
+                format!(
+                    "model.weights=\"{}/../models/dair_like/pyramid_lidar.safetensors\"",
+                    env!("CARGO_MANIFEST_DIR")
+                ),
+                "model.detector=pyramid_lidar".to_string(),
+                "model.fallback=none".to_string(),
+            ],
+        )
+        .unwrap();
+        let d = FrameDetector::new(&s).unwrap().unwrap();
+        let Model::Coop(m) = &d.model else {
+            panic!("pyramid_lidar is a cooperative model")
+        };
+        let (c, h, w) = m.level0_shape();
+        let partner = 1 - s.ego_index();
+        let sparse = |channels: usize, cells: Vec<u32>| Received {
+            sender: partner,
+            pose: wire::Pose::IDENTITY,
+            points: None,
+            bev_features: Some(FeatureMap {
+                dims: vec![channels, cells.len()],
+                values: vec![0.5; channels * cells.len()],
+                autoencoded: false,
+                cells: Some(cells),
+            }),
+            camera_features: None,
+            cameras: vec![],
+            boxes: None,
+            staleness_us: 0,
+        };
+        assert_eq!(d.accepts(&sparse(c, vec![0, 7, (h * w - 1) as u32])), Ok(()));
+        // A lost fragment zeroed the tail of the indices: out of order.
+        let e = d.accepts(&sparse(c, vec![5, 9, 0, 0])).unwrap_err();
+        assert!(
+            e.starts_with("rsu: sparse bev_features") && e.contains("cell 0 at position 2"),
+            "{e}"
+        );
+        let e = d.accepts(&sparse(c, vec![(h * w) as u32])).unwrap_err();
+        assert!(e.contains("outside"), "{e}");
+        let e = d.accepts(&sparse(c + 1, vec![1])).unwrap_err();
+        assert!(e.contains(&format!("{} channels", c + 1)), "{e}");
     }
 }

@@ -22,6 +22,11 @@ pub const MAX_SPEED_MPS: f64 = 40.0;
 /// object, metres; added to the matching gate so close sets still match.
 pub const CENTRE_NOISE_M: f64 = 0.5;
 
+/// At most this many boxes of each set are matched (the most confident;
+/// a detector keeps far fewer), so a message claiming many boxes cannot
+/// make matching quadratic in it.
+pub const MAX_MATCHED: usize = 512;
+
 /// The boxes one sender detected in one frame.
 #[derive(Debug, Clone, Copy)]
 pub struct BoxSet<'a> {
@@ -59,14 +64,26 @@ pub fn extrapolate(prev: Option<&BoxSet>, last: &BoxSet, to_us: u64) -> Vec<Dete
     let ahead_s = to_us.saturating_sub(last.capture_us) as f64 * 1e-6;
     let gate = MAX_SPEED_MPS * span_s + CENTRE_NOISE_M;
     let (now, before) = (last.world_centres(), prev.world_centres());
+    let most_confident = |set: &BoxSet| -> Vec<bool> {
+        let mut order: Vec<usize> = (0..set.boxes.len()).collect();
+        order.sort_by(|&a, &b| set.boxes[b].score.total_cmp(&set.boxes[a].score).then(a.cmp(&b)));
+        let mut keep = vec![false; set.boxes.len()];
+        for &i in order.iter().take(MAX_MATCHED) {
+            keep[i] = true;
+        }
+        keep
+    };
+    let (match_now, match_before) = (most_confident(last), most_confident(prev));
     // Every pair within the gate, nearest first; each box matches once.
     let mut pairs: Vec<(f64, usize, usize)> = now
         .iter()
         .enumerate()
+        .filter(|&(i, _)| match_now[i])
         .flat_map(|(i, a)| {
             before
                 .iter()
                 .enumerate()
+                .filter(|&(j, _)| match_before[j])
                 .map(move |(j, b)| ((a.xy() - b.xy()).norm(), i, j))
         })
         .filter(|&(d, _, _)| d <= gate)
@@ -195,6 +212,39 @@ mod tests {
             close(&out[0], 8.0, 0.0) && close(&out[1], 2.0, 0.0) && close(&out[2], 40.0, 0.0),
             "{out:?}"
         );
+    }
+
+    #[test]
+    fn only_the_most_confident_boxes_are_matched() {
+        let p = pose(0.0, 0.0, 0.0);
+        // 600 boxes 10 m apart, each moving +1 m; the 88 least confident stay put.
+        let scored = |dx: f64| -> Vec<Detection> {
+            (0..600)
+                .map(|i| Detection {
+                    score: 1.0 - i as f64 / 1000.0,
+                    ..det(i as f64 * 10.0 + dx, 0.0)
+                })
+                .collect()
+        };
+        let (a, b) = (scored(0.0), scored(1.0));
+        let prev = BoxSet {
+            capture_us: 0,
+            pose: &p,
+            boxes: &a,
+        };
+        let last = BoxSet {
+            capture_us: 100_000,
+            pose: &p,
+            boxes: &b,
+        };
+        let out = extrapolate(Some(&prev), &last, 200_000);
+        assert_eq!(out.len(), 600);
+        let moved = out
+            .iter()
+            .zip(&b)
+            .filter(|(o, b)| (o.bbox.x - b.bbox.x - 1.0).abs() < 1e-9)
+            .count();
+        assert_eq!(moved, MAX_MATCHED);
     }
 
     #[test]

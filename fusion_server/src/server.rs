@@ -106,10 +106,10 @@ pub struct FusionServer {
     max_tensor_bytes: u64,
 }
 
-/// Messages kept per sender for stale fusion: the one that stands in, the
-/// one before it (the objects' velocities) and newer ones that arrived too
-/// late to stand in yet.
-const KEPT_PER_SENDER: usize = 4;
+/// Messages kept per sender for stale fusion at most: the one that stands
+/// in, the one before it (the objects' velocities) and newer ones that
+/// arrived too late to stand in yet (older ones go first, by age).
+const KEPT_PER_SENDER: usize = 16;
 
 impl FusionServer {
     /// The server of `scenario`'s run; frames are due at the ego link's deadline.
@@ -198,7 +198,7 @@ impl FusionServer {
         if capture(frame) - capture(g) > self.max_staleness_us {
             return None;
         }
-        let mut r = crate::received::decode(m, self.max_tensor_bytes).ok()?;
+        let mut r = self.decode_for_detector(m).ok()?;
         if self.extrapolate_boxes
             && let Some(boxes) = &r.boxes
         {
@@ -222,6 +222,16 @@ impl FusionServer {
         }
         r.staleness_us = capture(frame) - capture(g);
         Some((g, r))
+    }
+
+    /// A message decoded and checked against the detector's inputs
+    /// (`FrameDetector::accepts`), or why it cannot be fused.
+    fn decode_for_detector(&self, m: &Message) -> Result<crate::received::Received, String> {
+        let r = crate::received::decode(m, self.max_tensor_bytes).map_err(|e| e.to_string())?;
+        match &self.detector {
+            Some(d) => d.accepts(&r).map(|()| r),
+            None => Ok(r),
+        }
     }
 
     /// The channel died: every (sender, frame) of the run's frames without
@@ -308,10 +318,19 @@ impl FusionServer {
             && let Some(kept) = self.latest.get_mut(sender)
             && kept.iter().all(|old| old.header.frame != frame)
         {
-            // Messages may arrive out of frame order: keep the newest frames, in order.
+            // Messages may arrive out of frame order: kept in frame order;
+            // those too old to stand in for the next frame to assemble (or
+            // to give its stand-in a velocity) go, and never more than a few.
             let at = kept.partition_point(|old| old.header.frame < frame);
             kept.insert(at, m.clone());
-            if kept.len() > KEPT_PER_SENDER {
+            // The oldest frame that can still stand in; the one before it
+            // may still give it a velocity.
+            let reach = (self.max_staleness_us as f64 / self.frame_period_us).ceil() as u64;
+            let oldest_stand_in = self.assembler.assembled().saturating_sub(reach);
+            while kept.len() > 1 && kept[1].header.frame < oldest_stand_in {
+                kept.pop_front();
+            }
+            while kept.len() > KEPT_PER_SENDER {
                 kept.pop_front();
             }
         }
@@ -375,14 +394,14 @@ impl FusionServer {
                     && fate == &Some(Fate::Delivered)
                 {
                     // A message whose tensors cannot be decoded is not fused, and the report says why.
-                    match crate::received::decode(m, self.max_tensor_bytes) {
+                    match self.decode_for_detector(m) {
                         Ok(r) => {
                             known_points = Some(r.points.as_ref().map(|p| p.len() as u64));
                             received.push(r);
                         }
                         Err(e) => {
-                            self.undecodable.push(e.to_string());
-                            unusable[s] = Some(e.to_string());
+                            self.undecodable.push(e.clone());
+                            unusable[s] = Some(e);
                         }
                     }
                 }
@@ -393,7 +412,7 @@ impl FusionServer {
                     _ => None,
                 };
                 let stale_from_frame = stale.as_ref().map(|(g, _)| *g);
-                let staleness_ms = stale_from_frame.map(|g| (done.frame - g) as f64 * self.frame_period_us / 1e3);
+                let staleness_ms = stale.as_ref().map(|(_, r)| r.staleness_us as f64 / 1e3);
                 if let Some((_, r)) = stale {
                     received.push(r);
                 }

@@ -106,16 +106,17 @@ pub fn merge_boxes_fresh_first(
     if stale.is_empty() {
         return kept;
     }
+    let room = cfg.max_detections.saturating_sub(kept.len());
     let filling: Vec<Detection> = merge_boxes(cfg, ego, stale)
         .into_iter()
         .filter(|s| {
             kept.iter()
                 .all(|f| crate::boxes::bev_iou(&f.bbox, &s.bbox) < cfg.nms_iou)
         })
+        .take(room)
         .collect();
     kept.extend(filling);
     kept.sort_by(|a, b| b.score.total_cmp(&a.score));
-    kept.truncate(cfg.max_detections);
     kept
 }
 

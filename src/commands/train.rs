@@ -265,6 +265,11 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         if let Some(f) = args.select_fractions.iter().find(|f| !(**f > 0.0 && **f <= 1.0)) {
             bail!("--select-fractions: {f} is not a share in (0, 1]");
         }
+        if args.autoencoder.is_some() {
+            bail!(
+                "--select-fractions with --autoencoder: the learned codec encodes the dense map, selection sends cells"
+            );
+        }
     }
     let suffix = if images { "_img" } else { "" };
     let data = args

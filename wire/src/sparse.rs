@@ -31,20 +31,18 @@ pub fn gather(dense: &[f32], hw: usize, cells: &[u32]) -> Vec<f32> {
     out
 }
 
-/// The dense `[channels, hw]` map of a sparse one: `values` ([channels, k])
-/// at `cells`, zero elsewhere. Every index is checked against the grid and
-/// the order (strictly increasing, so no cell is written twice) before
-/// anything is allocated.
-pub fn scatter(values: &[f32], cells: &[u32], channels: usize, hw: usize) -> Result<Vec<f32>, SparseError> {
+/// Whether `values` ([channels, k]) at `cells` fit a `channels x hw` map:
+/// as many values as channels x cells, every cell inside the grid and
+/// after the one before (so no cell is written twice). What [`scatter`]
+/// checks, for a receiver that wants to know before it fuses.
+pub fn check(values: usize, cells: &[u32], channels: usize, hw: usize) -> Result<(), SparseError> {
     let k = cells.len();
-    let count_error = || SparseError::Count {
-        values: values.len(),
-        cells: k,
-        channels,
-    };
-    let dense_len = channels.checked_mul(hw).ok_or_else(count_error)?;
-    if Some(values.len()) != channels.checked_mul(k) {
-        return Err(count_error());
+    if channels.checked_mul(hw).is_none() || Some(values) != channels.checked_mul(k) {
+        return Err(SparseError::Count {
+            values,
+            cells: k,
+            channels,
+        });
     }
     let mut previous: Option<u32> = None;
     for (at, &cell) in cells.iter().enumerate() {
@@ -53,7 +51,16 @@ pub fn scatter(values: &[f32], cells: &[u32], channels: usize, hw: usize) -> Res
         }
         previous = Some(cell);
     }
-    let mut dense = vec![0.0f32; dense_len];
+    Ok(())
+}
+
+/// The dense `[channels, hw]` map of a sparse one: `values` ([channels, k])
+/// at `cells`, zero elsewhere, after [`check`] (nothing is allocated
+/// before it passes).
+pub fn scatter(values: &[f32], cells: &[u32], channels: usize, hw: usize) -> Result<Vec<f32>, SparseError> {
+    check(values.len(), cells, channels, hw)?;
+    let k = cells.len();
+    let mut dense = vec![0.0f32; channels * hw];
     for c in 0..channels {
         let plane = &mut dense[c * hw..(c + 1) * hw];
         for (&cell, &v) in cells.iter().zip(&values[c * k..(c + 1) * k]) {

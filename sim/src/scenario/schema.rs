@@ -423,8 +423,10 @@ pub struct ModelConfig {
     /// Gaussian of this standard deviation, cells (Where2comm's smoothing).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub select_smoothing_cells: Option<f64>,
-    /// As many cells as fit this many bytes per frame before the link's
-    /// lossless codecs (indices and values at the link's lossy stage).
+    /// As many cells as fit this many bytes per frame for the BEV map
+    /// (its indices and values at the link's lossy stage, before the
+    /// lossless ones; camera features, which coscoco and prgaf also send,
+    /// are not counted).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub budget_bytes: Option<BudgetBytes>,
 }
