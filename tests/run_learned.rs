@@ -155,3 +155,30 @@ fn an_autoencoder_link_without_a_trained_codec_is_one_clear_error() {
     );
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn a_confidence_selected_sparse_map_crosses_a_link_the_dense_one_misses() {
+    let tmp = tempfile::tempdir().unwrap();
+    // 1/64 of ptp's 4096 level-0 cells: 64 cells of 4 + 64 x 4 bytes, ~16.6 KB a frame.
+    let r = run(
+        &tmp.path().join("sparse"),
+        &[
+            "model.detector=ptp",
+            "model.select=confidence",
+            "model.select_fraction=0.015625",
+        ],
+    );
+    assert_eq!(r["ledger"]["per_link"]["rsu"]["delivered"], 3, "{}", r["ledger"]);
+    assert_eq!(r["detection"]["undecodable"], serde_json::json!([]));
+    let per_frame = r["bytes_on_air"]["per_link"]["rsu"].as_u64().unwrap() / 3;
+    assert!((16_000..20_000).contains(&per_frame), "{per_frame} bytes a frame");
+    let frames = json(&tmp.path().join("sparse").join("frames.json"));
+    assert!(
+        frames
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|f| f["senders"][1]["undecodable"].is_null())
+    );
+    assert!(r["detection"]["ap"]["ap50"].as_f64().unwrap() > 0.0);
+}

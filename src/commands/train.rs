@@ -134,7 +134,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = DEFAULT_VAL_SAMPLES)]
     pub val_samples: usize,
     /// Validate every N steps.
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = DEFAULT_VAL_EVERY)]
     pub val_every: u64,
     /// Output weights (.safetensors); the card goes beside it as .md.
     #[arg(long)]
@@ -214,6 +214,8 @@ fn lidar_input(arch: DetectorArch) -> perception::train::LidarInput {
 
 /// Validation samples `v2x train` builds and scores unless told otherwise.
 pub const DEFAULT_VAL_SAMPLES: usize = 100;
+/// Validation points of a training run by default, steps apart.
+const DEFAULT_VAL_EVERY: u64 = 500;
 
 /// The dataset flags of a card's command line that were given explicitly or
 /// differ from their defaults (the command must reproduce the run).
@@ -227,6 +229,9 @@ fn data_flags(args: &TrainArgs) -> String {
     }
     if args.val_samples != DEFAULT_VAL_SAMPLES {
         s += &format!(" --val-samples {}", args.val_samples);
+    }
+    if args.val_every != DEFAULT_VAL_EVERY {
+        s += &format!(" --val-every {}", args.val_every);
     }
     s
 }
