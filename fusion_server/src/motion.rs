@@ -140,6 +140,14 @@ mod tests {
         ))
     }
 
+    fn set<'a>(capture_us: u64, pose: &'a wire::Pose, boxes: &'a [Detection]) -> BoxSet<'a> {
+        BoxSet {
+            capture_us,
+            pose,
+            boxes,
+        }
+    }
+
     fn close(a: &Detection, x: f64, y: f64) -> bool {
         (a.bbox.x - x).abs() < 1e-9 && (a.bbox.y - y).abs() < 1e-9
     }
@@ -148,16 +156,8 @@ mod tests {
     fn a_moving_object_moves_on_with_its_velocity() {
         let p = pose(10.0, 0.0, 0.0);
         let (a, b) = ([det(5.0, 0.0)], [det(6.0, 0.0)]);
-        let prev = BoxSet {
-            capture_us: 0,
-            pose: &p,
-            boxes: &a,
-        };
-        let last = BoxSet {
-            capture_us: 100_000,
-            pose: &p,
-            boxes: &b,
-        };
+        let prev = set(0, &p, &a);
+        let last = set(100_000, &p, &b);
         // 10 m/s for 200 ms more: 2 m further along x.
         let out = extrapolate(Some(&prev), &last, 300_000);
         assert!(close(&out[0], 8.0, 0.0), "{out:?}");
@@ -174,16 +174,8 @@ mod tests {
             det(c.x, c.y)
         };
         let (a, b) = ([in_frame(&p0)], [in_frame(&p1)]);
-        let prev = BoxSet {
-            capture_us: 0,
-            pose: &p0,
-            boxes: &a,
-        };
-        let last = BoxSet {
-            capture_us: 100_000,
-            pose: &p1,
-            boxes: &b,
-        };
+        let prev = set(0, &p0, &a);
+        let last = set(100_000, &p1, &b);
         let out = extrapolate(Some(&prev), &last, 400_000);
         assert!((out[0].bbox.x - b[0].bbox.x).abs() < 1e-9 && (out[0].bbox.y - b[0].bbox.y).abs() < 1e-9);
     }
@@ -197,16 +189,8 @@ mod tests {
             [det(0.0, 0.0), det(6.0, 0.0)],
             [det(7.0, 0.0), det(1.0, 0.0), det(40.0, 0.0)],
         );
-        let prev = BoxSet {
-            capture_us: 0,
-            pose: &p,
-            boxes: &a,
-        };
-        let last = BoxSet {
-            capture_us: 100_000,
-            pose: &p,
-            boxes: &b,
-        };
+        let prev = set(0, &p, &a);
+        let last = set(100_000, &p, &b);
         let out = extrapolate(Some(&prev), &last, 200_000);
         assert!(
             close(&out[0], 8.0, 0.0) && close(&out[1], 2.0, 0.0) && close(&out[2], 40.0, 0.0),
@@ -227,16 +211,8 @@ mod tests {
                 .collect()
         };
         let (a, b) = (scored(0.0), scored(1.0));
-        let prev = BoxSet {
-            capture_us: 0,
-            pose: &p,
-            boxes: &a,
-        };
-        let last = BoxSet {
-            capture_us: 100_000,
-            pose: &p,
-            boxes: &b,
-        };
+        let prev = set(0, &p, &a);
+        let last = set(100_000, &p, &b);
         let out = extrapolate(Some(&prev), &last, 200_000);
         assert_eq!(out.len(), 600);
         let moved = out
@@ -251,11 +227,7 @@ mod tests {
     fn without_an_older_set_the_boxes_stay() {
         let p = pose(3.0, 4.0, 1.0);
         let b = [det(6.0, 2.0)];
-        let last = BoxSet {
-            capture_us: 100_000,
-            pose: &p,
-            boxes: &b,
-        };
+        let last = set(100_000, &p, &b);
         let out = extrapolate(None, &last, 300_000);
         assert!(close(&out[0], 6.0, 2.0));
         let same_time = BoxSet { ..last };

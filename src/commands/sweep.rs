@@ -354,10 +354,12 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     }
     // The chart needs numeric grid values and a detector.
     let numeric: Option<Vec<f64>> = args.grid.values.iter().map(|v| v.parse::<f64>().ok()).collect();
-    if let Some(xs) = numeric.filter(|xs| xs.iter().all(|x| *x > 0.0)) {
-        let log = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
-            / xs.iter().cloned().fold(f64::INFINITY, f64::min)
-            >= 20.0;
+    // Values from 0 (a latency sweep) draw on a linear axis; positive ones
+    // spanning 20x or more on a log axis (a rate sweep).
+    if let Some(xs) = numeric.filter(|xs| xs.iter().all(|x| x.is_finite() && *x >= 0.0)) {
+        let min = xs.iter().cloned().fold(f64::INFINITY, f64::min);
+        let max = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let log = min > 0.0 && max / min >= 20.0;
         let series: Vec<Series> = variants
             .iter()
             .map(|v| Series {
