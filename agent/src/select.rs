@@ -47,16 +47,22 @@ impl CellSelector {
             // Validation refuses the rest (no rule; "auto").
             _ => return None,
         };
-        let (value_bytes, scale_bytes_per_channel) = match link.codec.first() {
+        Some(CellSelector::at_stage(rule, link.codec.first()))
+    }
+
+    /// A selector sizing cells at the lossy stage `first` (a chain's first
+    /// codec; `None` or a lossless one: f32 values).
+    fn at_stage(rule: Rule, first: Option<&CodecId>) -> CellSelector {
+        let (value_bytes, scale_bytes_per_channel) = match first {
             Some(CodecId::F16) => (2, 0),
             Some(CodecId::Int8) => (1, 4),
             _ => (4, 0),
         };
-        Some(CellSelector {
+        CellSelector {
             rule,
             value_bytes,
             scale_bytes_per_channel,
-        })
+        }
     }
 
     /// Bytes `cells` cells of `channels` channels take at the lossy stage:
@@ -141,15 +147,7 @@ mod tests {
     use super::*;
 
     fn selector(rule: Rule, first_codec: Option<CodecId>) -> CellSelector {
-        let (value_bytes, scale_bytes_per_channel) = match first_codec {
-            Some(CodecId::Int8) => (1, 4),
-            _ => (4, 0),
-        };
-        CellSelector {
-            rule,
-            value_bytes,
-            scale_bytes_per_channel,
-        }
+        CellSelector::at_stage(rule, first_codec.as_ref())
     }
 
     /// A 4 x 5 confidence map: cell i has confidence i / 20, except cell 3

@@ -207,11 +207,7 @@ impl Emulator {
             let raw = &payload[t.offset as usize..(t.offset + t.len) as usize];
             let dtype = DType::from_u8(t.dtype).expect("validated");
             let name = t.name_str().expect("validated").to_string();
-            let sender_codecs: Vec<wire::CodecId> = t
-                .codec_ids()
-                .iter()
-                .filter_map(|&c| wire::CodecId::from_u8(c))
-                .collect();
+            let sender_codecs: Vec<wire::CodecId> = t.codec_stages();
             let (bytes, codecs) = if sender_codecs == [wire::CodecId::Autoencoder] {
                 // The sender's latent: the link's lossless stages still apply.
                 let rest = Chain {
@@ -415,11 +411,7 @@ impl Emulator {
                     name: t.name_str().unwrap_or("?").to_string(),
                     dtype: DType::from_u8(t.dtype).unwrap_or(DType::U8),
                     shape: t.dims().to_vec(),
-                    codecs: t
-                        .codec_ids()
-                        .iter()
-                        .filter_map(|&c| wire::CodecId::from_u8(c))
-                        .collect(),
+                    codecs: t.codec_stages(),
                     len: t.len,
                     partial,
                 };
@@ -696,21 +688,13 @@ mod tests {
         e.drain();
         let got = e.poll().unwrap().message.unwrap();
         let (desc, bytes) = got.tensor("bev_features").unwrap();
-        let ids: Vec<_> = desc
-            .codec_ids()
-            .iter()
-            .filter_map(|&c| wire::CodecId::from_u8(c))
-            .collect();
+        let ids: Vec<_> = desc.codec_stages();
         assert_eq!(ids, vec![wire::CodecId::Autoencoder, wire::CodecId::Lz4]);
         assert!(bytes.len() < latent.len(), "lz4 shrinks the repetitive latent");
         let back = crate::codec::decode(bytes, &ids[1..], DType::F32, desc.dims()).unwrap();
         assert_eq!(back, latent);
         let (desc, bytes) = got.tensor("points").unwrap();
-        let ids: Vec<_> = desc
-            .codec_ids()
-            .iter()
-            .filter_map(|&c| wire::CodecId::from_u8(c))
-            .collect();
+        let ids: Vec<_> = desc.codec_stages();
         assert_eq!(
             ids,
             vec![wire::CodecId::Lz4],

@@ -65,7 +65,7 @@ pub fn decode(m: &Message, max_tensor_bytes: u64) -> Result<Received, DecodeErro
         let Some((desc, bytes)) = m.tensor(name) else {
             return Ok(None);
         };
-        let mut stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+        let mut stages: Vec<CodecId> = desc.codec_stages();
         let autoencoded = stages.first() == Some(&CodecId::Autoencoder);
         if autoencoded {
             // The shape is the latent's; the lossless stages after it decode here.
@@ -120,7 +120,7 @@ pub fn decode(m: &Message, max_tensor_bytes: u64) -> Result<Received, DecodeErro
     let cells = match m.tensor("bev_cells") {
         None => None,
         Some((desc, bytes)) => {
-            let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+            let stages: Vec<CodecId> = desc.codec_stages();
             if DType::from_u8(desc.dtype) != Some(DType::U32) || desc.dims().len() != 1 {
                 return Err(fail("bev_cells", "expected u32 [k]".into()));
             }

@@ -24,7 +24,7 @@ fn measure(m: &Message, known_points: Option<Option<u64>>, max_raw: u64) -> Resu
         let Some((desc, bytes)) = m.tensor(name) else {
             return Ok(None);
         };
-        let stages: Vec<CodecId> = desc.codec_ids().iter().filter_map(|&c| CodecId::from_u8(c)).collect();
+        let stages: Vec<CodecId> = desc.codec_stages();
         let dtype = DType::from_u8(desc.dtype).ok_or("bad dtype")?;
         let raw = channel_emulator::codec::decode_within(bytes, &stages, dtype, desc.dims(), max_raw)
             .map_err(|e| format!("{name}: {e}"))?;
@@ -178,7 +178,7 @@ impl FusionServer {
         if self.max_staleness_us == 0 {
             return None;
         }
-        let capture = |f: u64| (f as f64 * self.frame_period_us).round() as u64;
+        let capture = |f: u64| self.capture_us(f);
         let due = capture(frame) + self.deadline_us;
         let arrived_by_due = |m: &&Message| {
             self.ledger
@@ -224,6 +224,11 @@ impl FusionServer {
         Some((g, r))
     }
 
+    /// When frame `frame` is captured, microseconds of run time.
+    fn capture_us(&self, frame: u64) -> u64 {
+        (frame as f64 * self.frame_period_us).round() as u64
+    }
+
     /// A message decoded and checked against the detector's inputs
     /// (`FrameDetector::accepts`), or why it cannot be fused.
     fn decode_for_detector(&self, m: &Message) -> Result<crate::received::Received, String> {
@@ -239,7 +244,7 @@ impl FusionServer {
     pub fn record_missing(&mut self, reason: &str) -> Result<(), DuplicateFate> {
         let missing = self.ledger.missing(self.names.len(), 0..self.total_frames);
         for (k, (sender, frame)) in missing.into_iter().enumerate() {
-            let t = (frame as f64 * self.frame_period_us).round() as u64;
+            let t = self.capture_us(frame);
             self.on_fate(Outcome::unsent(
                 (1 << 63) + k as u64,
                 sender,

@@ -720,9 +720,7 @@ impl CoopDetector {
         if self.intra_site(l).is_none() {
             return Ok(x);
         }
-        let mut per = (0..batch.cloud_of.len())
-            .map(|n| x.narrow(0, n, 1))
-            .collect::<Result<Vec<_>>>()?;
+        let mut per = batch.slots(&x)?;
         for (s, a, agent, n) in batch.lidar_agents() {
             if l == 0 && batch.cloud_of[n].is_none() {
                 continue;
@@ -750,14 +748,9 @@ impl CoopDetector {
         let Some(codec) = &self.codec else {
             return Ok((x, None));
         };
-        let mut per = (0..batch.cloud_of.len())
-            .map(|n| x.narrow(0, n, 1))
-            .collect::<Result<Vec<_>>>()?;
+        let mut per = batch.slots(&x)?;
         let mut errs = Vec::new();
-        for (_, _, agent, n) in batch.lidar_agents() {
-            if agent.is_ego || batch.cloud_of[n].is_none() {
-                continue;
-            }
+        for (_, n) in batch.computed_partners() {
             let sent = per[n].detach();
             let back = codec.decode(&codec.encode(&sent, train)?, train)?;
             errs.push((&back - &sent)?.sqr()?.mean_all()?);
@@ -780,16 +773,13 @@ impl CoopDetector {
     /// the receiver scatters a sparse map.
     fn channel_selection(&self, batch: &Batch, x: Tensor) -> Result<Tensor> {
         let selected: Vec<(usize, f64)> = batch
-            .lidar_agents()
-            .filter(|(_, _, agent, n)| !agent.is_ego && batch.cloud_of[*n].is_some())
-            .filter_map(|(_, _, agent, n)| agent.keep_fraction.map(|f| (n, f)))
+            .computed_partners()
+            .filter_map(|(agent, n)| agent.keep_fraction.map(|f| (n, f)))
             .collect();
         if selected.is_empty() {
             return Ok(x);
         }
-        let mut per = (0..batch.cloud_of.len())
-            .map(|n| x.narrow(0, n, 1))
-            .collect::<Result<Vec<_>>>()?;
+        let mut per = batch.slots(&x)?;
         for (n, fraction) in selected {
             let (_, _, h, w) = per[n].dims4()?;
             let confidence = self.level0_confidence(&per[n].detach())?;
@@ -993,6 +983,20 @@ impl<'a> Batch<'a> {
                 .enumerate()
                 .filter_map(move |(a, agent)| self.lidar_of[s][a].map(|n| (s, a, agent, n)))
         })
+    }
+
+    /// Every slot's map of the batched maps `x` ([slots, C, H, W]), [1, C, H, W] each.
+    fn slots(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        (0..self.cloud_of.len()).map(|n| x.narrow(0, n, 1)).collect()
+    }
+
+    /// The partners (non-ego LiDAR agents) whose level-0 map was computed
+    /// here from raw points, not received: what the channel still has to
+    /// carry (codec, selection). With each one's slot.
+    fn computed_partners(&self) -> impl Iterator<Item = (&'a AgentInput, usize)> + '_ {
+        self.lidar_agents()
+            .filter(|(_, _, agent, n)| !agent.is_ego && self.cloud_of[*n].is_some())
+            .map(|(_, _, agent, n)| (agent, n))
     }
 }
 

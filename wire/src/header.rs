@@ -143,6 +143,15 @@ impl TensorDesc {
         let n = self.codecs.iter().position(|&c| c == 0).unwrap_or(MAX_CODECS);
         &self.codecs[..n]
     }
+
+    /// The codec stages of the chain, in order (ids this build does not
+    /// know are left out; validation refuses them before anyone decodes).
+    pub fn codec_stages(&self) -> Vec<crate::CodecId> {
+        self.codec_ids()
+            .iter()
+            .filter_map(|&c| crate::CodecId::from_u8(c))
+            .collect()
+    }
 }
 
 impl CameraCalib {
