@@ -8,7 +8,7 @@
 //! the run's results equal an undisturbed run's.
 
 mod common;
-use common::{HARNESS_ONLY, json, stderr};
+use common::{HARNESS_ONLY, json, stderr_and_logs};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
@@ -163,7 +163,7 @@ fn quiet_and_attacked(
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .unwrap();
-    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(o.status.success(), "{}", stderr_and_logs(&o, &quiet));
     let attacked = tmp.join("attacked");
     let mut run = Command::new(env!("CARGO_BIN_EXE_v2x"))
         .args(args(&attacked, extra))
@@ -174,7 +174,11 @@ fn quiet_and_attacked(
         .unwrap();
     let attack = attack(&attacked, &mut run, config(tmp));
     let o = run.wait_with_output().unwrap();
-    assert!(o.status.success(), "the run completes under attack: {}", stderr(&o));
+    assert!(
+        o.status.success(),
+        "the run completes under attack: {}",
+        stderr_and_logs(&o, &attacked)
+    );
     (quiet, attacked, attack)
 }
 

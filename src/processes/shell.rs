@@ -120,6 +120,19 @@ pub fn receive_keys(commands: &CommandQueue) -> Result<Keys, String> {
     }
 }
 
+/// Library log lines (zenoh's refused handshakes, closed transports) go
+/// to stderr, the process's log file: stdout carries the control events
+/// alone. `RUST_LOG` picks the level (warnings by default).
+fn init_log() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .try_init();
+}
+
 /// Loads the scenario, checks the transport and takes the run's keys, then
 /// runs `body` on the commands of stdin and stdout. A failure is reported
 /// as a `failed` event and on stderr, with exit status 1.
@@ -127,6 +140,7 @@ pub fn main_with(
     args: &ProcessArgs,
     body: impl FnOnce(&sim::Scenario, &Keys, &CommandQueue, &mut dyn std::io::Write) -> Result<(), String>,
 ) -> std::process::ExitCode {
+    init_log();
     let commands = CommandQueue::spawn(std::io::BufReader::new(std::io::stdin()));
     let mut output = std::io::stdout();
     // Alive while the process runs (a line at a time, so it never splits an event).

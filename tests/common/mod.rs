@@ -46,6 +46,24 @@ pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// A failed run's stderr, then the last lines of each child's log in
+/// `out/logs` (zenoh's own warnings among them), for the failure message.
+pub fn stderr_and_logs(o: &Output, out: &Path) -> String {
+    let mut text = stderr(o);
+    let Ok(dir) = std::fs::read_dir(out.join("logs")) else {
+        return text;
+    };
+    let mut logs: Vec<_> = dir.flatten().map(|e| e.path()).collect();
+    logs.sort();
+    for log in logs {
+        let body = std::fs::read_to_string(&log).unwrap_or_default();
+        let lines: Vec<&str> = body.lines().collect();
+        text += &format!("\n--- {} (last 40 lines) ---\n", log.display());
+        text += &lines[lines.len().saturating_sub(40)..].join("\n");
+    }
+    text
+}
+
 /// `v2x eval` of `arch` on `frames` (A..B) of dair_like without pictures,
 /// plus `extra` arguments; asserts success and returns its report.json.
 pub fn eval_dair(out: &Path, arch: &str, frames: &str, extra: &[&str]) -> Value {

@@ -575,12 +575,10 @@ fn check_alive(p: &mut ChildProc) -> Result<(), Fault> {
     match p.try_next()? {
         None => Ok(()),
         Some(None) => {
-            let status = p
-                .child
-                .try_wait()
-                .ok()
-                .flatten()
-                .map_or("no status".into(), |s| s.to_string());
+            // Its output ends a moment before the kernel has its exit
+            // status: wait for it (a process that closed its output and
+            // lives on is killed after the grace).
+            let status = p.close_and_wait(Duration::from_secs(5));
             Err(Fault::of(&p.name)(anyhow::anyhow!("exited during the run: {status}")))
         }
         Some(Some(other)) => Err(Fault::of(&p.name)(anyhow::anyhow!("unexpected {other:?}"))),
