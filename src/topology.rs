@@ -5,11 +5,14 @@
 //! - `agent/<i>`: agent i -> channel emulator, one message per frame.
 //! - `link`: channel emulator -> fusion server, messages as received at the ego.
 //! - `fate`: channel emulator -> fusion server, one outcome per (sender, frame).
+//! - `report/<i>`: channel emulator -> agent i, a receiver report per fate
+//!   of its messages (only when senders size their payloads from them,
+//!   `model.budget_bytes = "auto"`).
 //!
 //! Each topic is one stream with its own key (`wire::auth`); a process holds
-//! only the keys of the streams it publishes or reads: agent i its own, the
-//! channel every agent's plus `link` and `fate`, the fusion server `link`
-//! and `fate`.
+//! only the keys of the streams it publishes or reads: agent i its own two,
+//! the channel every agent's plus `link` and `fate`, the fusion server
+//! `link` and `fate`.
 
 use agent::sizing::max_payload_bytes;
 use sim::scenario::Scenario;
@@ -57,13 +60,39 @@ pub fn fate_topic(scenario: &Scenario, run_id: u64) -> (String, TopicQos) {
     )
 }
 
+/// Agent `agent`'s receiver-report topic: small fixed-size reports, a
+/// few frames' worth (`wire::report`).
+pub fn report_topic(run_id: u64, agent: usize) -> (String, TopicQos) {
+    let qos = TopicQos {
+        publishers: 1,
+        subscribers: 1,
+        buffer: 16,
+        max_payload: 1024,
+    };
+    (topic_name(run_id, &format!("report/{agent}")), qos)
+}
+
 /// The streams whose keys the channel holds: every agent's (to check
-/// what it receives), `link` and `fate` (to seal what it sends).
+/// what it receives), `link` and `fate` (to seal what it sends), and every
+/// agent's report stream when the run has them.
 pub fn channel_streams(scenario: &Scenario) -> Vec<Stream> {
-    (0..scenario.agents.len() as u32)
+    let n = scenario.agents.len() as u32;
+    let reports = if scenario.model.budget_is_auto() { n } else { 0 };
+    (0..n)
         .map(Stream::Agent)
         .chain([Stream::Link, Stream::Fate])
+        .chain((0..reports).map(Stream::Report))
         .collect()
+}
+
+/// The streams whose keys agent `agent` holds: its own, and its report
+/// stream when the run has them.
+pub fn agent_streams(scenario: &Scenario, agent: usize) -> Vec<Stream> {
+    let mut streams = vec![Stream::Agent(agent as u32)];
+    if scenario.model.budget_is_auto() {
+        streams.push(Stream::Report(agent as u32));
+    }
+    streams
 }
 
 /// The streams whose keys the fusion server holds: the two it reads.
@@ -78,7 +107,11 @@ pub fn shm_needed_bytes(scenario: &Scenario, run_id: u64) -> u64 {
     let agents: u64 = (0..scenario.agents.len())
         .map(|a| reserve(&agent_topic(scenario, run_id, a).1))
         .sum();
-    agents + reserve(&link_topic(scenario, run_id).1) + reserve(&fate_topic(scenario, run_id).1)
+    let reports = match scenario.model.budget_is_auto() {
+        true => scenario.agents.len() as u64 * reserve(&report_topic(run_id, 0).1),
+        false => 0,
+    };
+    agents + reserve(&link_topic(scenario, run_id).1) + reserve(&fate_topic(scenario, run_id).1) + reports
 }
 
 /// Checks `available` bytes of shared memory cover `needed`, with a message

@@ -2,39 +2,29 @@
 //! from what the receiver reported about the earlier ones (sans-IO:
 //! receiver reports and frame times in, a byte budget out).
 //!
-//! Each report tells, for one message, its fate, how long it waited in the
-//! sender's queue, how long its transmission took and its latency to the
-//! receiver. The controller keeps an estimate of the rate the link gives
-//! this sender (bytes over transmission time of the last message, smoothed
-//! only when it rises, so a drop is believed at once) and of the fixed part
-//! of the latency (latency minus queueing and transmission), and sizes the
-//! next payload so what it sent and has no report of yet (still queued or
-//! travelling, ahead of the next payload) + the payload's transmission +
-//! the fixed latency fit a margin of the deadline. A late or lost message
-//! halves the budget it was sent with, so a wrong estimate cannot keep the
-//! queue full. A message already on a link that suddenly slows blocks it
-//! until it is through (links are first in, first out): the controller
+//! Each report (`wire::report`) tells, for one message, its fate, how long
+//! it waited in the sender's queue, how long its transmission took and its
+//! latency to the receiver. The controller keeps an estimate of the rate
+//! the link gives this sender (bytes over transmission time of the last
+//! message, smoothed only when it rises, so a drop is believed at once) and
+//! of the fixed part of the latency (latency minus queueing and
+//! transmission), and sizes the next payload so what it sent and has no
+//! report of yet (still queued or travelling, ahead of the next payload) +
+//! the payload's transmission + the fixed latency fit a margin of the
+//! deadline. A late or lost message halves the budget it was sent with, so
+//! a wrong estimate cannot keep the queue full. Before the first report it
+//! sends a small first payload: a large one on a slow link could block it
+//! for seconds. A message already on a link that suddenly slows blocks it
+//! until it is through (links are first in, first out) unless the link
+//! discards late messages (`channel.*.discard_after_ms`); the controller
 //! sends the smallest payload meanwhile and sizes to the new rate from the
 //! report of that message on.
 //!
-//! Not wired into runs yet: the channel's receiver reports and the agent's
-//! payload shaping (issue 15, item 2) use it next.
+//! [`CellBudget`] turns the budget on the air into the bytes of BEV cells
+//! a sender of sparse features may select (`model.budget_bytes = "auto"`).
 
-/// What the receiver reports about one message of this sender.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ReceiverReport {
-    pub frame: u64,
-    /// Arrived by the deadline.
-    pub on_time: bool,
-    /// Bytes it put on the air.
-    pub bytes_on_air: u64,
-    /// Waiting in the sender's queue before its transmission began, microseconds.
-    pub queue_delay_us: u64,
-    /// Its transmission, first bit to last, microseconds (0 if it never went out).
-    pub transmit_us: u64,
-    /// Capture to arrival at the receiver, microseconds (None: lost or dropped).
-    pub latency_us: Option<u64>,
-}
+use std::collections::BTreeMap;
+pub use wire::report::ReceiverReport;
 
 /// The controller's settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,6 +37,8 @@ pub struct BudgetConfig {
     pub min_bytes: u64,
     /// Never more than this (the largest payload the sender makes), bytes.
     pub max_bytes: u64,
+    /// The budget before any report, bytes.
+    pub first_bytes: u64,
 }
 
 /// The budget controller of one sender.
@@ -63,14 +55,14 @@ pub struct BudgetController {
 }
 
 impl BudgetController {
-    /// Starts at the largest budget: the first reports say what the link gives.
+    /// Starts at the first budget: the first reports say what the link gives.
     pub fn new(cfg: BudgetConfig) -> BudgetController {
         BudgetController {
             cfg,
             rate: None,
             fixed_latency_us: 0.0,
             unreported: std::collections::VecDeque::new(),
-            budget: cfg.max_bytes,
+            budget: cfg.first_bytes.clamp(cfg.min_bytes, cfg.max_bytes.max(cfg.min_bytes)),
         }
     }
 
@@ -123,9 +115,83 @@ impl BudgetController {
     }
 }
 
+/// Most frames a [`CellBudget`] remembers without a report (a sender whose
+/// reports stopped coming does not grow its memory).
+const UNREPORTED_FRAMES: usize = 256;
+
+/// The bytes of BEV cells a sender may select so its whole message fits
+/// the controller's budget on the air: the budget less the message's other
+/// bytes (header, calibration, camera features, fragment headers), which it
+/// learns from reports of messages that arrived (bytes on the air less the
+/// cells' bytes it selected for that frame). Cell bytes are counted at the
+/// link's lossy stage (`select::CellSelector::bytes`), so a lossless stage
+/// after it only leaves room to spare.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellBudget {
+    controller: BudgetController,
+    /// Cell bytes selected per frame sent and not yet reported.
+    selected: BTreeMap<u64, u64>,
+    /// The message's bytes on the air besides its cells, as last seen.
+    overhead: u64,
+}
+
+impl CellBudget {
+    /// A budget with the controller's settings `cfg` and a first guess of
+    /// the bytes beside the cells (`overhead`, e.g. their size before any
+    /// codec).
+    pub fn new(cfg: BudgetConfig, overhead: u64) -> CellBudget {
+        CellBudget {
+            controller: BudgetController::new(cfg),
+            selected: BTreeMap::new(),
+            overhead,
+        }
+    }
+
+    /// Bytes the next frame's cells may take (at least 1: a sender always
+    /// sends its most confident cell).
+    pub fn cell_bytes(&self) -> u64 {
+        self.controller.budget().saturating_sub(self.overhead).max(1)
+    }
+
+    /// The message of `frame` went out with `cell_bytes` of cells.
+    pub fn on_sent(&mut self, frame: u64, cell_bytes: u64) {
+        self.selected.insert(frame, cell_bytes);
+        while self.selected.len() > UNREPORTED_FRAMES {
+            self.selected.pop_first();
+        }
+        self.controller.on_sent(frame, cell_bytes + self.overhead);
+    }
+
+    /// Takes the receiver's report of one message.
+    pub fn on_report(&mut self, r: &ReceiverReport) {
+        if let Some(cells) = self.selected.get(&r.frame)
+            && r.latency_us.is_some()
+        {
+            self.overhead = r.bytes_on_air.saturating_sub(*cells);
+        }
+        self.selected.retain(|&f, _| f > r.frame);
+        self.controller.on_report(r);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use wire::report::ReportTotals;
+
+    /// A report of one message (its index and totals are not the controller's concern).
+    fn report(frame: u64, on_time: bool, bytes: u64, queue_us: u64, transmit_us: u64, latency_us: Option<u64>) -> ReceiverReport {
+        ReceiverReport {
+            index: frame + 1,
+            frame,
+            on_time,
+            bytes_on_air: bytes,
+            queue_delay_us: queue_us,
+            transmit_us,
+            latency_us,
+            totals: ReportTotals::default(),
+        }
+    }
 
     /// A FIFO link whose rate (bits per second) depends on the frame
     /// captured, with a fixed latency; one message per frame period.
@@ -146,14 +212,14 @@ mod tests {
             let latency = arrival - capture;
             (
                 arrival,
-                ReceiverReport {
-                    frame: f,
-                    on_time: latency <= deadline_us,
-                    bytes_on_air: bytes,
-                    queue_delay_us: (start - capture) as u64,
-                    transmit_us: tx as u64,
-                    latency_us: Some(latency as u64),
-                },
+                report(
+                    f,
+                    latency <= deadline_us,
+                    bytes,
+                    (start - capture) as u64,
+                    tx as u64,
+                    Some(latency as u64),
+                ),
             )
         }
     }
@@ -166,6 +232,7 @@ mod tests {
             margin: 0.8,
             min_bytes: 2_000,
             max_bytes: 1_090_000,
+            first_bytes: 1_090_000,
         };
         let mut c = BudgetController::new(cfg);
         let mut link = SimLink {
@@ -219,38 +286,50 @@ mod tests {
             margin: 0.8,
             min_bytes: 1_000,
             max_bytes: 500_000,
+            first_bytes: 20_000,
         };
         let mut c = BudgetController::new(cfg);
-        assert_eq!(c.budget(), 500_000, "starts at the largest");
+        assert_eq!(c.budget(), 20_000, "starts at the first budget");
         // A fast link: the budget is the largest payload.
-        c.on_report(&ReceiverReport {
-            frame: 0,
-            on_time: true,
-            bytes_on_air: 500_000,
-            queue_delay_us: 0,
-            transmit_us: 4_000,
-            latency_us: Some(14_000),
-        });
+        c.on_report(&report(0, true, 500_000, 0, 4_000, Some(14_000)));
         assert_eq!(c.budget(), 500_000);
         // Late: never more than half of what was sent, whatever the rate says.
-        c.on_report(&ReceiverReport {
-            frame: 1,
-            on_time: false,
-            bytes_on_air: 400_000,
-            queue_delay_us: 0,
-            transmit_us: 4_000,
-            latency_us: Some(140_000),
-        });
+        c.on_report(&report(1, false, 400_000, 0, 4_000, Some(140_000)));
         assert!(c.budget() <= 200_000, "{}", c.budget());
         // Lost on a link that gives nothing: the smallest payload.
-        c.on_report(&ReceiverReport {
-            frame: 2,
-            on_time: false,
-            bytes_on_air: 1_500,
-            queue_delay_us: 200_000,
-            transmit_us: 1_000_000,
-            latency_us: None,
-        });
+        c.on_report(&report(2, false, 1_500, 200_000, 1_000_000, None));
         assert_eq!(c.budget(), 1_000);
+    }
+
+    #[test]
+    fn cells_get_the_budget_less_what_else_the_message_carries() {
+        let cfg = BudgetConfig {
+            deadline_us: 100_000.0,
+            margin: 0.8,
+            min_bytes: 1_000,
+            max_bytes: 2_000_000,
+            first_bytes: 20_000,
+        };
+        // A first guess of 5 000 bytes beside the cells.
+        let mut b = CellBudget::new(cfg, 5_000);
+        assert_eq!(b.cell_bytes(), 15_000);
+        b.on_sent(0, 15_000);
+        // It arrived with 16 000 bytes on the air: 1 000 beside the cells.
+        // 16 000 bytes in 21 333 us is 6 Mb/s, 10 ms of fixed latency: the
+        // next message may take (80 ms - 10 ms) x 0.75 bytes/us = 52 500.
+        b.on_report(&report(0, true, 16_000, 0, 21_333, Some(31_333)));
+        assert_eq!(b.cell_bytes(), 52_500 - 1_000);
+        // Sent and not yet reported counts against the next.
+        b.on_sent(1, 20_000);
+        assert_eq!(b.cell_bytes(), 52_500 - 21_000 - 1_000);
+        // A message that never arrived leaves the overhead as it was.
+        b.on_report(&report(1, false, 3_000, 0, 4_000, None));
+        assert_eq!(b.overhead, 1_000);
+        assert_eq!(b.cell_bytes(), 1_500 - 1_000, "a miss halves what it was sent with");
+        // A sender without reports remembers a bounded number of frames.
+        for f in 2..1_000 {
+            b.on_sent(f, 10);
+        }
+        assert_eq!(b.selected.len(), UNREPORTED_FRAMES);
     }
 }

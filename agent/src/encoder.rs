@@ -7,9 +7,12 @@
 //! model's latent (codec id `autoencoder`, the latent's shape); the
 //! receiver decodes it with the same model.
 
+use crate::budget::{BudgetConfig, CellBudget};
+use crate::select::{CellSelector, Rule};
 use candle_core::{Device, Tensor};
 use perception::zoo::Model;
 use sim::capture::AgentCapture;
+use sim::scenario::channel::ResolvedLink;
 
 use sim::scenario::{PayloadKind, Scenario};
 use std::path::PathBuf;
@@ -41,7 +44,7 @@ pub struct AgentEncoder {
     autoencode: bool,
     /// Which level-0 cells leave (`model.select`; `None`: all, dense).
     /// Partners only: the ego's own map never goes on the air.
-    selector: Option<crate::select::CellSelector>,
+    selector: Option<CellSelector>,
 }
 
 /// Whether `agent`'s link compresses the BEV features with the model's autoencoder.
@@ -89,7 +92,7 @@ impl AgentEncoder {
             name: a.name.clone(),
             is_ego: a.ego,
             autoencode,
-            selector: crate::select::CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name))
+            selector: CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name))
                 .filter(|_| !a.ego),
         }))
     }
@@ -108,7 +111,34 @@ impl AgentEncoder {
 
     /// The model-made tensors of one capture, ready for the payload.
     pub fn encode(&self, capture: &AgentCapture) -> Result<Vec<(TensorSpec, Vec<u8>)>, EncoderError> {
+        Ok(self.encode_within(capture, None)?.tensors)
+    }
+
+    /// The budget of the BEV cells this sender selects from its receiver
+    /// reports, when the scenario asks for one (`model.budget_bytes =
+    /// "auto"`): deadline from `link`, 80% of it planned, a first frame of
+    /// 1/64 of the cells, at most twice the dense map (room for what else
+    /// the message carries).
+    pub fn cell_budget(&self, link: &ResolvedLink) -> Option<CellBudget> {
+        let selector = self.selector.as_ref().filter(|s| s.rule == Rule::Auto)?;
+        let Model::Coop(m) = &self.model else { return None };
+        let (c, h, w) = m.level0_shape();
+        let (c, cells) = (c as u64, (h * w) as u64);
+        let cfg = BudgetConfig {
+            deadline_us: link.deadline_us() as f64,
+            margin: 0.8,
+            min_bytes: selector.bytes(1, c),
+            max_bytes: 2 * selector.dense_bytes(cells, c),
+            first_bytes: selector.bytes(cells.div_ceil(64), c),
+        };
+        Some(CellBudget::new(cfg, 0))
+    }
+
+    /// [`Self::encode`], the BEV cells sized to `cell_bytes` at the link's
+    /// lossy stage when given (the selector's own rule otherwise).
+    pub fn encode_within(&self, capture: &AgentCapture, cell_bytes: Option<u64>) -> Result<Encoded, EncoderError> {
         let mut out = Vec::new();
+        let mut bev_stage_bytes = None;
         match &self.model {
             Model::Late(det) if self.share.contains(&PayloadKind::Boxes) => {
                 let points = capture
@@ -155,9 +185,20 @@ impl AgentEncoder {
                         _ => (level0, vec![]),
                     };
                     let map = map.squeeze(0).map_err(|e| self.fail(e))?;
-                    match self.sparse(m, &map).map_err(|e| self.fail(e))? {
-                        Some(sparse) => out.extend(sparse),
-                        None => out.push(tensor_bytes("bev_features", &map, codecs).map_err(|e| self.fail(e))?),
+                    let (c, h, w) = map.dims3().map_err(|e| self.fail(e))?;
+                    let selector = self.selector.as_ref().map(|s| match cell_bytes {
+                        Some(b) => s.sized(b),
+                        None => s.clone(),
+                    });
+                    match self.sparse(selector.as_ref(), m, &map).map_err(|e| self.fail(e))? {
+                        Some((sparse, stage_bytes)) => {
+                            out.extend(sparse);
+                            bev_stage_bytes = Some(stage_bytes);
+                        }
+                        None => {
+                            bev_stage_bytes = selector.map(|s| s.dense_bytes((h * w) as u64, c as u64));
+                            out.push(tensor_bytes("bev_features", &map, codecs).map_err(|e| self.fail(e))?)
+                        }
                     }
                 }
                 if !f.cameras.is_empty() && self.share.contains(&PayloadKind::CameraFeatures) {
@@ -167,21 +208,35 @@ impl AgentEncoder {
             }
             _ => {}
         }
-        Ok(out)
+        Ok(Encoded {
+            tensors: out,
+            bev_stage_bytes,
+        })
     }
 }
 
+/// What one capture's model stage made.
+pub struct Encoded {
+    pub tensors: Vec<(TensorSpec, Vec<u8>)>,
+    /// Bytes of the BEV map at the link's lossy stage (selected cells, or
+    /// the dense map), for a sender that selects cells; `None` otherwise.
+    pub bev_stage_bytes: Option<u64>,
+}
+
 impl AgentEncoder {
-    /// The level-0 map `map` ([C, H, W], not autoencoded) as the selected
-    /// cells (`bev_cells` u32 [k], `bev_features` f32 [C, k]:
-    /// `wire::sparse`), or `None` to send it dense: no selection, or the
-    /// selection would not be smaller than the dense map.
+    /// The level-0 map `map` ([C, H, W], not autoencoded) as the cells
+    /// `selector` picks (`bev_cells` u32 [k], `bev_features` f32 [C, k]:
+    /// `wire::sparse`) with their bytes at the lossy stage, or `None` to
+    /// send it dense: no selection, or the selection would not be smaller
+    /// than the dense map.
+    #[allow(clippy::type_complexity)]
     fn sparse(
         &self,
+        selector: Option<&CellSelector>,
         m: &perception::architectures::CoopDetector,
         map: &Tensor,
-    ) -> candle_core::Result<Option<[(TensorSpec, Vec<u8>); 2]>> {
-        let Some(selector) = self.selector.as_ref().filter(|_| !self.autoencode) else {
+    ) -> candle_core::Result<Option<([(TensorSpec, Vec<u8>); 2], u64)>> {
+        let Some(selector) = selector.filter(|_| !self.autoencode) else {
             return Ok(None);
         };
         let (c, h, w) = map.dims3()?;
@@ -189,7 +244,8 @@ impl AgentEncoder {
         let cells = selector.cells(&confidence, h, w, c as u64);
         let k = cells.len();
         // Sized at the link's lossy stage, where the two differ by the indices.
-        if selector.bytes(k as u64, c as u64) >= selector.dense_bytes((h * w) as u64, c as u64) {
+        let stage_bytes = selector.bytes(k as u64, c as u64);
+        if stage_bytes >= selector.dense_bytes((h * w) as u64, c as u64) {
             return Ok(None);
         }
         let values = wire::sparse::gather(&map.flatten_all()?.to_vec1::<f32>()?, h * w, &cells);
@@ -202,10 +258,13 @@ impl AgentEncoder {
             len: index_bytes.len() as u64,
             partial: false,
         };
-        Ok(Some([
-            (cells_spec, index_bytes),
-            f32_tensor("bev_features", &[c as u32, k as u32], &values, vec![]),
-        ]))
+        Ok(Some((
+            [
+                (cells_spec, index_bytes),
+                f32_tensor("bev_features", &[c as u32, k as u32], &values, vec![]),
+            ],
+            stage_bytes,
+        )))
     }
 }
 

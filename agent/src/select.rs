@@ -19,6 +19,10 @@ pub enum Rule {
     /// As many cells as fit this many bytes (indices and values at the
     /// link's lossy stage, before its lossless ones).
     Bytes(u64),
+    /// A byte budget per frame from the receiver's reports
+    /// (`agent::budget::CellBudget`): [`CellSelector::sized`] gives each
+    /// frame's selector; unsized, every cell goes.
+    Auto,
 }
 
 /// A sender's cell selection on its link.
@@ -44,7 +48,8 @@ impl CellSelector {
                 sigma_cells: model.select_smoothing_cells,
             },
             (_, _, Some(BudgetBytes::Bytes(b))) => Rule::Bytes(b),
-            // Validation refuses the rest (no rule; "auto").
+            (_, _, Some(BudgetBytes::Auto(_))) => Rule::Auto,
+            // Validation refuses the rest (no rule).
             _ => return None,
         };
         Some(CellSelector::at_stage(rule, link.codec.first()))
@@ -62,6 +67,14 @@ impl CellSelector {
             rule,
             value_bytes,
             scale_bytes_per_channel,
+        }
+    }
+
+    /// This selector with a budget of `bytes` for this frame's cells.
+    pub fn sized(&self, bytes: u64) -> CellSelector {
+        CellSelector {
+            rule: Rule::Bytes(bytes),
+            ..self.clone()
         }
     }
 
@@ -86,6 +99,7 @@ impl CellSelector {
         let rank = perception::selection::most_confident;
         match self.rule {
             Rule::Fraction(f) => rank(confidence, perception::selection::cells_of_fraction(f, n)),
+            Rule::Auto => rank(confidence, n),
             Rule::Bytes(b) => {
                 let fixed = channels * self.scale_bytes_per_channel;
                 let per_cell = 4 + channels * self.value_bytes;

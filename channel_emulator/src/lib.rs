@@ -3,7 +3,7 @@
 //! pose-noise models, the link model (`link`: bandwidth and queueing,
 //! latency, loss, deadlines over `sim`'s resolved link settings), the
 //! emulator core (`emulator`), the fate and its message on the `fate` topic
-//! (`fate`), and the ledger. The `v2x-channel` process
+//! (`fate`), the ledger, and the receiver reports to each sender (`report`). The `v2x-channel` process
 //! (`src/processes/channel.rs` of the root package) only moves messages
 //! between the transport and [`emulator::Emulator`].
 
@@ -14,3 +14,4 @@ pub mod ledger;
 pub mod link;
 pub mod loss;
 pub mod pose_noise;
+pub mod report;

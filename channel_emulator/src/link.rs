@@ -15,7 +15,10 @@
 //! the loss model (the message is lost if any fragment is, unless partial
 //! delivery is on), then propagates for latency + jitter. Arrival order on a
 //! link is kept unless reordering is allowed. A message arriving after
-//! capture time + deadline is late.
+//! capture time + deadline is late. With a discard timer, a message not
+//! sent whole by capture + timer is dropped at the sender, queued or
+//! mid-transmission, so a slowed link does not stay blocked by a message
+//! that can no longer arrive in time.
 
 use crate::fate::{Fate, Outcome};
 use crate::loss::LossState;
@@ -242,6 +245,7 @@ impl LinkModel {
         *link.frame_bytes.entry(q.sub.frame).or_insert(0) += on_air;
         link.queued_bytes += on_air;
         link.queue.push_back(q);
+        self.discard_due();
         self.start_idle_links();
         seq
     }
@@ -333,7 +337,80 @@ impl LinkModel {
         let done = next_done.is_finite().then_some(next_done);
         let due = self.pending.peek().map(|Reverse((t, _))| *t as f64);
         let change = self.schedule.front().map(|(t, _)| *t);
-        [done, due, change].into_iter().flatten().reduce(f64::min)
+        let discard = self.next_discard();
+        [done, due, change, discard].into_iter().flatten().reduce(f64::min)
+    }
+
+    /// When `q` is discarded on `link` if not sent whole by then, microseconds.
+    fn discard_at(link: &Link, q: &Queued) -> Option<f64> {
+        link.params.discard_after_us().map(|d| q.sub.capture_time_us as f64 + d)
+    }
+
+    /// The earliest discard of a queued or in-flight message, no earlier than now.
+    fn next_discard(&self) -> Option<f64> {
+        self.links
+            .iter()
+            .flat_map(|l| {
+                let current = l.current.as_ref().and_then(|c| Self::discard_at(l, &c.q));
+                let queued = l.queue.iter().filter_map(|q| Self::discard_at(l, q));
+                current.into_iter().chain(queued)
+            })
+            .reduce(f64::min)
+            .map(|t| t.max(self.now_us))
+    }
+
+    /// Discards every message due by now: a queued one is dropped unsent, a
+    /// transmission in flight is cut off (its link is free at once), each
+    /// with the bytes it got on the air.
+    fn discard_due(&mut self) {
+        let now = self.now_us;
+        for i in 0..self.links.len() {
+            let link = &mut self.links[i];
+            let Some(after_us) = link.params.discard_after_us() else { continue };
+            let due = |q: &Queued| q.sub.capture_time_us as f64 + after_us <= now;
+            let ms = after_us / 1e3;
+            let mut out = Vec::new();
+            if link.current.as_ref().is_some_and(|c| due(&c.q)) {
+                let c = link.current.take().expect("checked above");
+                let sent = ((c.q.on_air as f64 * 8.0 - c.remaining_bits).max(0.0) / 8.0).round() as u64;
+                let mut o = Outcome::unsent(
+                    c.q.seq,
+                    c.q.sub.sender,
+                    c.q.sub.frame,
+                    Fate::Dropped,
+                    &format!(
+                        "discarded mid-transmission, {ms} ms after capture ({sent} of {} bytes sent)",
+                        c.q.on_air
+                    ),
+                    c.q.sub.capture_time_us,
+                    c.q.submit_us.ceil() as u64,
+                );
+                o.bytes_on_air = sent;
+                o.queue_delay_us = (c.start_us - c.q.submit_us).max(0.0).round() as u64;
+                o.tx_start_us = Some(c.start_us.round() as u64);
+                o.tx_end_us = Some(now.round() as u64);
+                out.push(o);
+            }
+            let (gone, kept): (VecDeque<Queued>, VecDeque<Queued>) = link.queue.drain(..).partition(|q| due(q));
+            link.queue = kept;
+            for q in gone {
+                link.queued_bytes -= q.on_air;
+                let mut o = Outcome::unsent(
+                    q.seq,
+                    q.sub.sender,
+                    q.sub.frame,
+                    Fate::Dropped,
+                    &format!("discarded unsent, {ms} ms after capture"),
+                    q.sub.capture_time_us,
+                    q.submit_us.ceil() as u64,
+                );
+                o.queue_delay_us = (now - q.submit_us).max(0.0).round() as u64;
+                out.push(o);
+            }
+            for o in out {
+                self.push(now.ceil() as u64, o);
+            }
+        }
     }
 
     /// Runs the model up to `t_us`.
@@ -344,7 +421,8 @@ impl LinkModel {
             let next_done = done_at.iter().copied().fold(f64::INFINITY, f64::min);
             // A scheduled change is a step of its own: rates are re-planned there.
             let next_change = self.schedule.front().map_or(f64::INFINITY, |(t, _)| *t);
-            let step_to = next_done.min(t_us).min(next_change);
+            let next_discard = self.next_discard().unwrap_or(f64::INFINITY);
+            let step_to = next_done.min(t_us).min(next_change).min(next_discard);
             let dt = step_to - self.now_us;
             self.now_us = step_to;
             // Links whose transmission ends by `step_to` finish exactly there
@@ -360,8 +438,9 @@ impl LinkModel {
                 }
             }
             self.apply_due();
+            self.discard_due();
             self.start_idle_links();
-            if next_done > t_us && next_change > t_us {
+            if next_done > t_us && next_change > t_us && next_discard > t_us {
                 break;
             }
         }
@@ -490,6 +569,41 @@ mod tests {
         m.drain();
         m.advance_to(m.next_event().unwrap_or(m.now_us()).max(m.now_us()) + 1e9);
         std::iter::from_fn(|| m.poll_output()).collect()
+    }
+
+    #[test]
+    fn the_discard_timer_cuts_off_a_late_transmission_and_drops_what_waits() {
+        // 6 Mb/s, discard 100 ms after capture. Frame 0: 1 MB, 75 000 bytes
+        // sent by 100 ms, then cut off. Frame 0's second message (10 KB,
+        // queued behind it) is also 100 ms old then: dropped unsent. Frame
+        // 1 (10 KB, captured at 100 ms) has the link at once: 13.3 ms.
+        let mut p = params(6.0);
+        p.discard_after_ms = Some(100.0);
+        let mut m = LinkModel::new(vec![p], None, 1);
+        m.submit(0.0, sub(0, 0, 1_000_000));
+        m.submit(0.0, sub(0, 0, 10_000));
+        m.submit(100_000.0, sub(0, 1, 10_000));
+        let out = drain(&mut m);
+        let fates: Vec<_> = out.iter().map(|o| (o.frame, o.fate.clone(), o.bytes_on_air)).collect();
+        assert_eq!(
+            fates,
+            [
+                (0, Fate::Dropped, 75_000),
+                (0, Fate::Dropped, 0),
+                (1, Fate::Delivered, 10_000)
+            ]
+        );
+        assert_eq!((out[0].tx_start_us, out[0].tx_end_us), (Some(0), Some(100_000)));
+        assert!(out[0].reason.as_deref().unwrap().starts_with("discarded mid-transmission"));
+        assert_eq!(out[1].reason.as_deref(), Some("discarded unsent, 100 ms after capture"));
+        assert_eq!(out[1].queue_delay_us, 100_000);
+        assert_eq!(out[2].arrival_time_us, Some(113_334));
+        // Without the timer the first message holds the link for 1.33 s.
+        let mut m = LinkModel::new(vec![params(6.0)], None, 1);
+        m.submit(0.0, sub(0, 0, 1_000_000));
+        m.submit(100_000.0, sub(0, 1, 10_000));
+        let out = drain(&mut m);
+        assert_eq!(out[1].tx_start_us, Some(1_333_333));
     }
 
     #[test]

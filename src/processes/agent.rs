@@ -16,7 +16,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use transport::TransportError;
 use wire::HEADER_BYTES;
-use wire::auth::{Keys, Sealer, Stream};
+use super::reports::ReportReader;
+use wire::auth::{Keys, Sealer, Stream, Verifier};
 use wire::control::{Command, Event, send_line};
 
 /// What an agent process needs.
@@ -43,6 +44,8 @@ pub enum AgentError {
     Payload(#[from] wire::WireError),
     #[error("{0}")]
     Setup(String),
+    #[error(transparent)]
+    Reports(#[from] super::ProcessError),
     #[error(transparent)]
     Encoder(Box<agent::encoder::EncoderError>),
 }
@@ -87,6 +90,23 @@ pub fn run<W: Write + ?Sized>(
         // The first encoding pays for first use (allocation, caches): not on frame 0's clock.
         e.encode(&sim.capture_agent_with(cfg.agent, 0, selection))?;
     }
+    // Runs whose senders budget from the channel's receiver reports.
+    let mut reports = match encoder.as_ref().and_then(|e| e.cell_budget(&cfg.scenario.channel.link_for(name))) {
+        Some(budget) => {
+            let stream = Stream::Report(cfg.agent as u32);
+            let key = keys.get(stream).map_err(|e| AgentError::Setup(e.to_string()))?;
+            let subscriber = node.subscriber(&[topology::report_topic(cfg.run_id, cfg.agent)])?;
+            Some(ReportReader::new(
+                subscriber,
+                Verifier::new(stream, key, cfg.run_id),
+                cfg.run_id,
+                budget,
+            ))
+        }
+        None => None,
+    };
+    // The reports the newest tick asks to have been taken (virtual time).
+    let mut reports_due: Option<u64> = None;
     let share = cfg.scenario.shared_by(cfg.agent);
     let delay = Duration::from_secs_f64(cfg.scenario.compute.agent_delay_ms / 1e3);
     send_line(
@@ -97,10 +117,11 @@ pub fn run<W: Write + ?Sized>(
     )?;
     let mut pacer = FramePacer::new();
     // Ticks go to the pacer; `finish` or the end of input ends the loop.
-    let take = |cmd: Command, pacer: &mut FramePacer| -> Result<bool, AgentError> {
+    let take = |cmd: Command, pacer: &mut FramePacer, due: &mut Option<u64>| -> Result<bool, AgentError> {
         match cmd {
-            Command::Tick { frame } => {
+            Command::Tick { frame, reports } => {
                 pacer.tick(frame);
+                *due = reports;
                 Ok(true)
             }
             Command::Finish { .. } => Ok(false),
@@ -112,14 +133,14 @@ pub fn run<W: Write + ?Sized>(
     loop {
         if pacer.pending() == 0 {
             let Some(cmd) = commands.recv()? else { break };
-            if !take(cmd, &mut pacer)? {
+            if !take(cmd, &mut pacer, &mut reports_due)? {
                 break;
             }
         }
         // Everything that came due while this agent was busy.
         let mut more = true;
         while more && let Some(cmd) = commands.try_recv()? {
-            more = take(cmd, &mut pacer)?;
+            more = take(cmd, &mut pacer, &mut reports_due)?;
         }
         let Some(work) = pacer.take_newest() else {
             if more {
@@ -137,13 +158,23 @@ pub fn run<W: Write + ?Sized>(
                 // Cameras are rendered only for a model that encodes them; calibration always travels.
                 let capture = sim.capture_agent_with(cfg.agent, frame, selection);
                 let captured = started.elapsed();
-                let learned = match &encoder {
-                    Some(e) => e.encode(&capture)?,
-                    None => Vec::new(),
+                if let Some(r) = &mut reports {
+                    r.take(reports_due)?;
+                }
+                let cell_bytes = reports.as_ref().map(|r| r.budget.cell_bytes());
+                let (learned, bev_stage_bytes) = match &encoder {
+                    Some(e) => {
+                        let enc = e.encode_within(&capture, cell_bytes)?;
+                        (enc.tensors, enc.bev_stage_bytes)
+                    }
+                    None => (Vec::new(), None),
                 };
                 let out = Outgoing::new(&capture, cfg.run_id, &share, learned)?;
                 std::thread::sleep(delay);
                 publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
+                if let (Some(r), Some(b)) = (&mut reports, bev_stage_bytes) {
+                    r.budget.on_sent(frame, b);
+                }
                 if let Some(dir) = &cfg.record {
                     record(dir, name, &out.to_message())?;
                 }

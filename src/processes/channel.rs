@@ -2,12 +2,15 @@
 //! authenticates each against its topic's stream key (what fails is counted
 //! by reason and skipped: it has no ledger entry, since its sender and frame
 //! are only claims), runs the rest through the emulator core, and publishes
-//! what the ego receives on `link` and every message's fate on `fate`.
+//! what the ego receives on `link` and every message's fate on `fate`
+//! (and, in runs whose senders budget from them, a receiver report to the
+//! message's sender on `report/<i>`).
 
 use super::ProcessError;
 use super::shell::{CommandQueue, ProcessArgs};
 use crate::topology;
 use channel_emulator::emulator::{Emulator, Output};
+use channel_emulator::report::ReportBook;
 use sim::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -30,6 +33,9 @@ struct Channel {
     rejected: RejectionCounts,
     link: Box<dyn Publisher>,
     fate: Box<dyn Publisher>,
+    /// Agent i's receiver reports on `report/<i>`, in runs that send them.
+    reports: Vec<Box<dyn Publisher>>,
+    book: ReportBook,
     stash: BTreeMap<(usize, u64), (Header, Vec<u8>)>,
     fates: u64,
     links: u64,
@@ -48,6 +54,12 @@ impl Channel {
             let f = outcome.to_message(self.run_id);
             self.fate.publish(f.header, &f.payload)?;
             self.fates += 1;
+            if let Some(publisher) = self.reports.get_mut(outcome.sender)
+                && let Some(r) = self.book.report(&outcome)
+            {
+                let m = r.to_message(self.run_id, outcome.sender as u32, outcome.capture_time_us);
+                publisher.publish(m.header, &m.payload)?;
+            }
             self.published.push(outcome);
         }
         Ok(())
@@ -153,6 +165,15 @@ pub fn run<W: Write + ?Sized>(
     let key = |s: Stream| keys.get(s).map_err(|e| ProcessError::Protocol(e.to_string()));
     let link = node.publisher(&link_topic, link_qos, Sealer::new(key(Stream::Link)?))?;
     let fate = node.publisher(&fate_topic, fate_qos, Sealer::new(key(Stream::Fate)?))?;
+    let reports = match scenario.model.budget_is_auto() {
+        true => (0..scenario.agents.len())
+            .map(|a| {
+                let (topic, qos) = topology::report_topic(run_id, a);
+                Ok(node.publisher(&topic, qos, Sealer::new(key(Stream::Report(a as u32))?))?)
+            })
+            .collect::<Result<Vec<_>, ProcessError>>()?,
+        false => Vec::new(),
+    };
     let verifiers = (0..scenario.agents.len() as u32)
         .map(|a| Ok(Verifier::new(Stream::Agent(a), key(Stream::Agent(a))?, run_id)))
         .collect::<Result<Vec<_>, ProcessError>>()?;
@@ -169,11 +190,15 @@ pub fn run<W: Write + ?Sized>(
         published: Vec::new(),
         link,
         fate,
+        book: ReportBook::new(reports.len()),
+        reports,
     };
     send_line(
         output,
         &Event::Ready {
-            shm_bytes: ch.link.reserved_bytes() + ch.fate.reserved_bytes(),
+            shm_bytes: ch.link.reserved_bytes()
+                + ch.fate.reserved_bytes()
+                + ch.reports.iter().map(|r| r.reserved_bytes()).sum::<u64>(),
         },
     )?;
     if realtime {
@@ -223,6 +248,7 @@ fn virtual_loop<W: Write + ?Sized>(
                         frame,
                         fates: ch.fates,
                         links: ch.links,
+                        reports: ch.book.counts(),
                     },
                 )?;
             }

@@ -7,6 +7,7 @@ pub mod agent;
 pub mod channel;
 pub mod fusion;
 pub mod host;
+pub mod reports;
 pub mod shell;
 
 /// A process loop failed.

@@ -35,6 +35,8 @@ pub enum Stream {
     Link,
     /// The channel's fates on `fate`.
     Fate,
+    /// The channel's receiver reports to agent i on `report/<i>` (`crate::report`).
+    Report(u32),
 }
 
 impl Stream {
@@ -44,6 +46,7 @@ impl Stream {
             Stream::Agent(i) => format!("agent/{i}"),
             Stream::Link => "link".into(),
             Stream::Fate => "fate".into(),
+            Stream::Report(i) => format!("report/{i}"),
         }
     }
 }
@@ -483,7 +486,7 @@ impl Verifier {
         if !constant_time_eq::constant_time_eq_16(&expected, &header.mac) {
             return Err(Rejection::BadMac);
         }
-        if let Stream::Agent(i) = self.stream
+        if let Stream::Agent(i) | Stream::Report(i) = self.stream
             && header.sender != i
         {
             return Err(Rejection::WrongSender {

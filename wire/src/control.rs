@@ -14,8 +14,15 @@ pub enum Command {
     /// Every process, first: the keys of the streams it publishes and reads
     /// (`auth`). Over the control pipe, never argv or the environment.
     Keys { keys: Keys },
-    /// Agents: produce and publish frame `frame`.
-    Tick { frame: u64 },
+    /// Agents: produce and publish frame `frame`. `reports` (virtual time,
+    /// runs with receiver reports): the agent sizes the frame from exactly
+    /// its first `reports` reports, waiting for any not yet received, so
+    /// a run does not depend on when the transport delivers them.
+    Tick {
+        frame: u64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        reports: Option<u64>,
+    },
     /// Channel: take frame `frame` from `senders`, record senders in `down` as
     /// lost ("sender down"), run the link model up to `until_us` and publish
     /// every outcome due by then.
@@ -77,8 +84,15 @@ pub enum Event {
     /// An agent skipped frame `frame`: it was still busy with an earlier one
     /// when the frame was due, and went on with the newest frame instead.
     Skipped { frame: u64 },
-    /// The channel handled a frame command; totals published so far.
-    FrameDone { frame: u64, fates: u64, links: u64 },
+    /// The channel handled a frame command; totals published so far
+    /// (`reports`: per agent, in runs with receiver reports).
+    FrameDone {
+        frame: u64,
+        fates: u64,
+        links: u64,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        reports: Vec<u64>,
+    },
     /// The channel drained; totals published, its peak resident memory and
     /// the messages it rejected.
     Drained {

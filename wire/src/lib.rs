@@ -13,6 +13,7 @@ mod error;
 mod header;
 mod message;
 mod pose;
+pub mod report;
 pub mod sparse;
 mod tensor;
 

@@ -106,6 +106,11 @@ pub struct LinkSpec {
     pub drop_policy: Option<DropPolicy>,
     /// Bytes a sender may put on the air per frame; more is dropped (default: no budget).
     pub frame_budget_bytes: Option<u64>,
+    /// A message not yet sent whole this long after its capture is
+    /// discarded at the sender, whether still queued or mid-transmission
+    /// (the link is free for the next one at once), like the discard timer
+    /// of a cellular radio's PDCP layer; milliseconds (default: never).
+    pub discard_after_ms: Option<f64>,
     /// A message arriving later than capture + deadline is late (default 100 ms).
     pub deadline_ms: Option<f64>,
     /// Deliver tensors with lost fragments, with a mask, instead of losing the message (default false).
@@ -188,6 +193,7 @@ pub struct ResolvedLink {
     pub queue_bytes: u64,
     pub drop_policy: DropPolicy,
     pub frame_budget_bytes: Option<u64>,
+    pub discard_after_ms: Option<f64>,
     pub deadline_ms: f64,
     pub partial_delivery: bool,
     pub reorder: bool,
@@ -240,6 +246,11 @@ impl ResolvedLink {
         (self.deadline_ms * 1e3).round() as u64
     }
 
+    /// How long after capture an unsent message is discarded, microseconds.
+    pub fn discard_after_us(&self) -> Option<f64> {
+        self.discard_after_ms.map(|ms| ms * 1e3)
+    }
+
     /// Fragments a message of `payload` bytes needs.
     pub fn fragments(&self, payload: u64) -> u64 {
         let per = (self.mtu_bytes.saturating_sub(self.fragment_overhead_bytes)).max(1) as u64;
@@ -290,6 +301,7 @@ impl LinkSpec {
             queue_bytes,
             drop_policy,
             frame_budget_bytes,
+            discard_after_ms,
             deadline_ms,
             partial_delivery,
             reorder,
@@ -312,6 +324,7 @@ impl LinkSpec {
             queue_bytes: self.queue_bytes.unwrap_or(16_000_000),
             drop_policy: self.drop_policy.unwrap_or_default(),
             frame_budget_bytes: self.frame_budget_bytes,
+            discard_after_ms: self.discard_after_ms,
             deadline_ms: self.deadline_ms.unwrap_or(100.0),
             partial_delivery: self.partial_delivery.unwrap_or(false),
             reorder: self.reorder.unwrap_or(false),

@@ -334,7 +334,14 @@ mod tests {
         )
         .unwrap();
         assert_eq!(b.model.budget_bytes, Some(BudgetBytes::Bytes(20000)));
-        let cases: [(&[&str], &str); 7] = [
+        assert!(!b.model.budget_is_auto());
+        let auto = parse(
+            MINIMAL,
+            &["model.detector=ptp", "model.select=confidence", "model.budget_bytes=\"auto\""],
+        )
+        .unwrap();
+        assert!(auto.model.budget_is_auto());
+        let cases: [(&[&str], &str); 6] = [
             (
                 &[
                     "model.detector=late",
@@ -373,14 +380,6 @@ mod tests {
                     "model.select_smoothing_cells=2",
                 ],
                 "applies to model.select_threshold",
-            ),
-            (
-                &[
-                    "model.detector=ptp",
-                    "model.select=confidence",
-                    "model.budget_bytes=\"auto\"",
-                ],
-                "receiver reports",
             ),
         ];
         for (sets, want) in cases {

@@ -480,6 +480,12 @@ impl ModelConfig {
             (None, d) => d.needs().to_vec(),
         }
     }
+
+    /// Senders size their payloads from the channel's receiver reports
+    /// (`budget_bytes = "auto"`): the run carries a `report/<i>` stream per agent.
+    pub fn budget_is_auto(&self) -> bool {
+        matches!(self.budget_bytes, Some(BudgetBytes::Auto(_)))
+    }
 }
 
 impl Scenario {

@@ -272,13 +272,6 @@ fn validate_selection(s: &Scenario) -> Check {
     }
     match m.budget_bytes {
         Some(BudgetBytes::Bytes(0)) => return Err(fail("model.budget_bytes", 0, "must be at least 1")),
-        Some(BudgetBytes::Auto(_)) => {
-            return Err(fail(
-                "model.budget_bytes",
-                "auto",
-                "needs the channel's receiver reports, which runs do not send yet; give a number of bytes",
-            ));
-        }
         _ => {}
     }
     for a in s.agents.iter().filter(|a| !a.ego) {
@@ -428,6 +421,9 @@ fn validate_link(p: &str, l: &LinkSpec) -> Check {
     }
     if let Some(v) = l.frame_budget_bytes {
         int_in(&format!("{p}.frame_budget_bytes"), v, 1, 1 << 40)?;
+    }
+    if let Some(v) = l.discard_after_ms {
+        float_in(&format!("{p}.discard_after_ms"), v, 1.0, 60_000.0)?;
     }
     if let Some(v) = l.zlib_level {
         int_in(&format!("{p}.zlib_level"), v as u64, 0, 9)?;

@@ -350,6 +350,9 @@ fn tick_virtual(
     st: &mut Ticking,
 ) -> Result<u64, Fault> {
     let n = agents.len();
+    // Receiver reports published to each agent by the last frame's end.
+    let mut reports = vec![0u64; n];
+    let auto = scenario.model.budget_is_auto();
     for f in 0..scenario.world.frames {
         if interrupted.load(Ordering::Relaxed) {
             st.interrupted = true;
@@ -357,7 +360,11 @@ fn tick_virtual(
         }
         st.inject_kill(kill, f, agents);
         for (i, a) in agents.iter_mut().enumerate() {
-            if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
+            let tick = Command::Tick {
+                frame: f,
+                reports: auto.then(|| reports[i]),
+            };
+            if st.alive[i] && a.send(&tick).is_err() {
                 st.mark_down(i, f, a, progress);
             }
         }
@@ -400,7 +407,15 @@ fn tick_virtual(
             })
             .map_err(Fault::of(&channel.name))?;
         let (fates, links) = match channel.expect("frame_done")? {
-            Event::FrameDone { frame, fates, links } if frame == f => (fates, links),
+            Event::FrameDone {
+                frame,
+                fates,
+                links,
+                reports: published,
+            } if frame == f && (!auto || published.len() == n) => {
+                reports = published;
+                (fates, links)
+            }
             other => {
                 return Err(Fault::of(&channel.name)(anyhow::anyhow!(
                     "expected frame_done {f}, got {other:?}"
@@ -528,7 +543,7 @@ fn tick_realtime(
         }
         st.inject_kill(kill, f, agents);
         for (i, a) in agents.iter_mut().enumerate() {
-            if st.alive[i] && a.send(&Command::Tick { frame: f }).is_err() {
+            if st.alive[i] && a.send(&Command::Tick { frame: f, reports: None }).is_err() {
                 let from = st.reported[i];
                 st.mark_down(i, from, a, progress);
                 channel

@@ -365,7 +365,10 @@ impl Processes {
                 &log,
                 plan.launcher,
             )?;
-            agent.send(&keys(&[Stream::Agent(i as u32)], &format!("v2x-agent-{}", a.name))?)?;
+            agent.send(&keys(
+                &crate::topology::agent_streams(plan.scenario, i),
+                &format!("v2x-agent-{}", a.name),
+            )?)?;
             agents.push(agent);
         }
         Ok(Processes {
