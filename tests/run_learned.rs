@@ -182,3 +182,42 @@ fn a_confidence_selected_sparse_map_crosses_a_link_the_dense_one_misses() {
     );
     assert!(r["detection"]["ap"]["ap50"].as_f64().unwrap() > 0.0);
 }
+
+/// ptp with `model.budget_bytes = "auto"` over a link that drops from 27
+/// to 2 Mb/s at frame 3 and recovers at frame 6, with a 100 ms discard
+/// timer: the frame-3 map, sized for 27 Mb/s, is cut off; from frame 4 the
+/// reports size the maps to the slow link, from frame 7 to the fast one
+/// again. Every message is accounted, and the run is reproducible.
+#[test]
+fn an_auto_budget_follows_a_stepped_link_reproducibly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sets = [
+        "world.frames=8",
+        "model.detector=ptp",
+        "model.select=confidence",
+        "model.budget_bytes=\"auto\"",
+        "channel.default.discard_after_ms=100",
+        "channel.default.schedule=[{from_frame=3, rate_mbps=2}, {from_frame=6, rate_mbps=27}]",
+    ];
+    let runs: Vec<_> = ["a", "b"].iter().map(|d| (run(&tmp.path().join(d), &sets), tmp.path().join(d))).collect();
+    let (r, dir) = &runs[0];
+    let rsu = &r["ledger"]["per_link"]["rsu"];
+    assert_eq!((rsu["delivered"].as_u64(), rsu["dropped"].as_u64()), (Some(7), Some(1)), "{rsu}");
+    let outcomes = json(&dir.join("outcomes.json"));
+    let rsu: Vec<&serde_json::Value> = outcomes.as_array().unwrap().iter().filter(|o| o["sender"] == 1).collect();
+    let bytes = |f: usize| rsu[f]["bytes_on_air"].as_u64().unwrap();
+    assert!(
+        rsu[3]["reason"].as_str().unwrap().starts_with("discarded mid-transmission"),
+        "{}",
+        rsu[3]
+    );
+    // 2 Mb/s carries 25 000 bytes in a 100 ms deadline.
+    for f in [4, 5] {
+        assert!(bytes(f) < 25_000 && rsu[f]["fate"] == "delivered", "{}", rsu[f]);
+    }
+    assert!(bytes(2) > 4 * bytes(5) && bytes(7) > 4 * bytes(5), "{rsu:?}");
+    for file in ["outcomes.json", "frames.json"] {
+        assert_eq!(json(&runs[0].1.join(file)), json(&runs[1].1.join(file)), "{file}");
+    }
+    assert_eq!(runs[0].0["detection"]["ap"], runs[1].0["detection"]["ap"]);
+}

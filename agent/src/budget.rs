@@ -332,4 +332,86 @@ mod tests {
         }
         assert_eq!(b.selected.len(), UNREPORTED_FRAMES);
     }
+
+    /// The whole loop, sans-IO: the channel's link model (with its discard
+    /// timer) and report book, the sender's cell budget, one frame per 100
+    /// ms; reports reach the sender at the next frame boundary, as in a
+    /// virtual-time run. The link steps 100 -> 6 -> 27 Mb/s.
+    #[test]
+    fn on_the_emulators_stepped_link_the_loop_converges_within_three_frames() {
+        use channel_emulator::fate::Fate;
+        use channel_emulator::link::{Change, LinkModel, Submission};
+        use channel_emulator::report::ReportBook;
+        use sim::scenario::channel::{Jitter, LinkSpec, LossModel};
+
+        let link = LinkSpec {
+            rate_mbps: Some(100.0),
+            latency_ms: Some(10.0),
+            discard_after_ms: Some(100.0),
+            ..Default::default()
+        }
+        .resolve();
+        let step = |frame: u64, rate_mbps: f64| {
+            let change = Change::Link {
+                sender: 1,
+                rate_mbps,
+                latency_ms: 10.0,
+                jitter: Jitter::None,
+                loss: LossModel::None,
+            };
+            (frame as f64 * 100_000.0, change)
+        };
+        let mut model = LinkModel::new(vec![link.clone(), link], None, 7).with_schedule(vec![step(30, 6.0), step(60, 27.0)]);
+        let (dense, overhead) = (1_090_000u64, 3_000u64);
+        let cfg = BudgetConfig {
+            deadline_us: 100_000.0,
+            margin: 0.8,
+            min_bytes: 300,
+            max_bytes: 2 * dense,
+            first_bytes: dense / 64,
+        };
+        let mut budget = CellBudget::new(cfg, 0);
+        let mut book = ReportBook::new(2);
+        let mut fates = std::collections::BTreeMap::new();
+        let mut sent = Vec::new();
+        for f in 0..91u64 {
+            let now = f as f64 * 100_000.0;
+            model.advance_to(now);
+            while let Some(o) = model.poll_output() {
+                budget.on_report(&book.report(&o).unwrap());
+                fates.insert(o.frame, o.fate);
+            }
+            if f == 90 {
+                break;
+            }
+            let given = budget.cell_bytes();
+            let cells = given.min(dense);
+            assert!(cells <= given, "frame {f}: {cells} over the budget {given}");
+            let sub = Submission {
+                sender: 1,
+                frame: f,
+                capture_time_us: now as u64,
+                message_bytes: cells + overhead,
+            };
+            model.submit(now, sub);
+            budget.on_sent(f, cells);
+            sent.push(cells);
+        }
+        let on_time = |from: u64, to: u64| (from..to).filter(|f| fates[f] == Fate::Delivered).count() as u64;
+        for (from, to) in [(3, 30), (33, 60), (63, 90)] {
+            assert!(
+                on_time(from, to) * 10 >= (to - from) * 9,
+                "frames {from}..{to}: {} of {} on time",
+                on_time(from, to),
+                to - from
+            );
+        }
+        // Every frame was reported; each segment sends what its rate carries.
+        assert!(budget.selected.is_empty());
+        let mean = |r: std::ops::Range<usize>| sent[r.clone()].iter().sum::<u64>() / r.len() as u64;
+        let (fast, slow, mid) = (mean(3..30), mean(33..60), mean(63..90));
+        assert!(fast > 3 * mid && mid > 3 * slow, "{fast} {slow} {mid}");
+        // 6 Mb/s x (80 - 10) ms = 52 500 bytes on the air.
+        assert!((40_000..52_500).contains(&(slow + overhead)), "{slow}");
+    }
 }

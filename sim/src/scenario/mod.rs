@@ -266,6 +266,19 @@ mod tests {
         );
         let err = parse(MINIMAL, &["channel.default.jiter=3"]).unwrap_err();
         assert!(err.contains("channel.default.jiter: unknown field"), "{err}");
+        assert_eq!(
+            parse(MINIMAL, &["channel.links.rsu.discard_after_ms=100"])
+                .unwrap()
+                .channel
+                .link_for("rsu")
+                .discard_after_us(),
+            Some(100_000.0)
+        );
+        let err = parse(MINIMAL, &["channel.default.discard_after_ms=-5"]).unwrap_err();
+        assert!(
+            err.starts_with("scenarios/x.toml: channel.default.discard_after_ms = -5: must be"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -426,7 +426,9 @@ pub struct ModelConfig {
     /// As many cells as fit this many bytes per frame for the BEV map
     /// (its indices and values at the link's lossy stage, before the
     /// lossless ones; camera features, which coscoco and prgaf also send,
-    /// are not counted).
+    /// are not counted), or `"auto"`: each frame sized from the channel's
+    /// receiver reports so the whole message arrives by the deadline
+    /// (`agent::budget`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub budget_bytes: Option<BudgetBytes>,
 }
