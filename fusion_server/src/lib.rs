@@ -3,8 +3,9 @@
 //! the scenario names run on what arrived by each frame's deadline and
 //! scored against ground truth the server computes itself (`detection`,
 //! `received`), the run's reports as types (`report`), where compute time went
-//! (`compute`), streaming AP (`streaming`) and the motion compensation of
-//! stale boxes (`motion`). The `v2x-fusion`
+//! (`compute`), streaming AP (`streaming`), the motion compensation of
+//! stale boxes (`motion`) and the scores per segment of a changing link
+//! (`segments`). The `v2x-fusion`
 //! process is a thin loop around [`server::FusionServer`].
 
 pub mod assembler;
@@ -13,5 +14,6 @@ pub mod detection;
 pub mod motion;
 pub mod received;
 pub mod report;
+pub mod segments;
 pub mod server;
 pub mod streaming;

@@ -256,6 +256,10 @@ pub struct RunReport {
     /// Why the run stopped early, if it did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<ErrorBlock>,
+    /// With link or medium schedules: per segment between their steps, the
+    /// partner messages on time and the AP (`crate::segments`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<crate::segments::SegmentBlock>,
     /// The resolved scenario the run used.
     pub scenario: sim::Scenario,
     pub versions: Versions,
@@ -393,6 +397,13 @@ impl RunReport {
             },
             agents_down: facts.agents_down,
             interrupted: facts.interrupted,
+            segments: crate::segments::segments(
+                &crate::segments::boundaries(&facts.scenario),
+                facts.frames_ticked,
+                facts.scenario.ego_index(),
+                &fusion.outcomes,
+                fusion.detection.as_ref(),
+            ),
             scenario: facts.scenario,
             versions: Versions {
                 v2x: env!("CARGO_PKG_VERSION").to_string(),

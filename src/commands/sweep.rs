@@ -148,6 +148,9 @@ pub struct Point {
     pub dropped: u64,
     /// The slowest partner link's median latency (capture to arrival).
     pub latency_p50_ms: Option<f64>,
+    /// With link schedules: per segment between steps, messages on time and AP.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<fusion_server::segments::SegmentBlock>,
     /// The point's run directory (report.json and friends).
     pub dir: String,
 }
@@ -184,6 +187,7 @@ fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
         lost: count(|c| c.lost),
         dropped: count(|c| c.dropped),
         latency_p50_ms: latency,
+        segments: r.segments.clone(),
         dir: dir.display().to_string(),
     })
 }
@@ -322,6 +326,29 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             p.dropped,
             p.latency_p50_ms.map_or("-".into(), |l| format!("{l:.1}"))
         );
+    }
+    if points.iter().any(|p| !p.segments.is_empty()) {
+        md += &format!(
+            "\nPer segment of the links' schedules: partner messages delivered by the deadline (all, and from {} frames after the step on), AP50 of the detector and of the ego alone on the segment's frames.\n\n| variant | {} | frames | on time | on time, settled | AP50 | ego alone AP50 |\n|---|---|---|---|---|---|---|\n",
+            fusion_server::segments::SETTLE_FRAMES,
+            args.grid.key
+        );
+        let pct = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x));
+        for p in points {
+            for seg in &p.segments {
+                md += &format!(
+                    "| {} | {} | {}..{} | {} | {} | {} | {} |\n",
+                    p.variant,
+                    p.value,
+                    seg.from_frame,
+                    seg.to_frame,
+                    pct(Some(seg.on_time_share)),
+                    pct(seg.on_time_share_settled),
+                    fmt(seg.ap.map(|a| a.ap50)),
+                    fmt(seg.ego_alone.map(|a| a.ap50))
+                );
+            }
+        }
     }
     let path = args.out.join("sweep.md");
     std::fs::write(&path, md).with_context(|| format!("{}: cannot write", path.display()))?;

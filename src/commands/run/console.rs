@@ -130,6 +130,21 @@ pub fn summary(o: &RunOutcome) -> String {
             link, c.delivered, c.late, c.lost, c.dropped, c.rejected, lat.p50_ms, lat.p95_ms
         );
     }
+    for seg in &r.segments {
+        let ap = |a: &Option<perception::ap::ApBlock>| a.map_or("-".to_string(), |a| format!("{:.3}", a.ap50));
+        let _ = writeln!(
+            s,
+            "frames {:>4}..{:<4} {:.0}% of partner messages on time ({} from frame {}), AP50 {} (ego alone {})",
+            seg.from_frame,
+            seg.to_frame,
+            100.0 * seg.on_time_share,
+            seg.on_time_share_settled
+                .map_or("-".to_string(), |x| format!("{:.0}%", 100.0 * x)),
+            seg.from_frame + fusion_server::segments::SETTLE_FRAMES,
+            ap(&seg.ap),
+            ap(&seg.ego_alone)
+        );
+    }
     let c = &o.compute;
     for (name, a) in &c.agents {
         let skipped = r.ledger.per_link.get(name).map_or(0, |l| l.skipped);
