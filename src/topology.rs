@@ -72,24 +72,33 @@ pub fn report_topic(run_id: u64, agent: usize) -> (String, TopicQos) {
     (topic_name(run_id, &format!("report/{agent}")), qos)
 }
 
+/// The agents the channel sends receiver reports to: every partner (not
+/// the ego, whose message never goes on the air) when senders budget from
+/// them, none otherwise.
+pub fn report_receivers(scenario: &Scenario) -> Vec<usize> {
+    let ego = scenario.ego_index();
+    match scenario.model.budget_is_auto() {
+        true => (0..scenario.agents.len()).filter(|&a| a != ego).collect(),
+        false => Vec::new(),
+    }
+}
+
 /// The streams whose keys the channel holds: every agent's (to check
-/// what it receives), `link` and `fate` (to seal what it sends), and every
-/// agent's report stream when the run has them.
+/// what it receives), `link` and `fate` (to seal what it sends), and the
+/// report stream of each agent it reports to.
 pub fn channel_streams(scenario: &Scenario) -> Vec<Stream> {
-    let n = scenario.agents.len() as u32;
-    let reports = if scenario.model.budget_is_auto() { n } else { 0 };
-    (0..n)
+    (0..scenario.agents.len() as u32)
         .map(Stream::Agent)
         .chain([Stream::Link, Stream::Fate])
-        .chain((0..reports).map(Stream::Report))
+        .chain(report_receivers(scenario).into_iter().map(|a| Stream::Report(a as u32)))
         .collect()
 }
 
 /// The streams whose keys agent `agent` holds: its own, and its report
-/// stream when the run has them.
+/// stream if the channel reports to it.
 pub fn agent_streams(scenario: &Scenario, agent: usize) -> Vec<Stream> {
     let mut streams = vec![Stream::Agent(agent as u32)];
-    if scenario.model.budget_is_auto() {
+    if report_receivers(scenario).contains(&agent) {
         streams.push(Stream::Report(agent as u32));
     }
     streams
@@ -107,10 +116,7 @@ pub fn shm_needed_bytes(scenario: &Scenario, run_id: u64) -> u64 {
     let agents: u64 = (0..scenario.agents.len())
         .map(|a| reserve(&agent_topic(scenario, run_id, a).1))
         .sum();
-    let reports = match scenario.model.budget_is_auto() {
-        true => scenario.agents.len() as u64 * reserve(&report_topic(run_id, 0).1),
-        false => 0,
-    };
+    let reports = report_receivers(scenario).len() as u64 * reserve(&report_topic(run_id, 0).1);
     agents + reserve(&link_topic(scenario, run_id).1) + reserve(&fate_topic(scenario, run_id).1) + reports
 }
 

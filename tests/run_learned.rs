@@ -221,3 +221,29 @@ fn an_auto_budget_follows_a_stepped_link_reproducibly() {
     }
     assert_eq!(runs[0].0["detection"]["ap"], runs[1].0["detection"]["ap"]);
 }
+
+/// A near-outage without a discard timer: the frame-2 map, sized for 27
+/// Mb/s, holds a 0.2 Mb/s link until it recovers at frame 24, and the
+/// small maps queued behind it all get their fates in that frame: more
+/// reports at once than the report topic buffers, which the agent reads
+/// while it waits for its next tick. The run completes with every message
+/// accounted.
+#[test]
+fn a_burst_of_receiver_reports_after_an_outage_does_not_stall_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let r = run(
+        &tmp.path().join("burst"),
+        &[
+            "world.frames=28",
+            "model.detector=ptp",
+            "model.select=confidence",
+            "model.budget_bytes=\"auto\"",
+            "channel.default.schedule=[{from_frame=2, rate_mbps=0.2}, {from_frame=24, rate_mbps=27}]",
+        ],
+    );
+    let rsu = &r["ledger"]["per_link"]["rsu"];
+    assert_eq!(rsu["total"].as_u64().or_else(|| Some(
+        ["delivered", "late", "lost", "dropped", "rejected"].iter().map(|k| rsu[k].as_u64().unwrap()).sum()
+    )), Some(28), "{rsu}");
+    assert!(rsu["late"].as_u64().unwrap() >= 17, "the outage's frames arrive late: {rsu}");
+}

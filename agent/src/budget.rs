@@ -80,6 +80,10 @@ impl BudgetController {
     /// The sender put a payload of `bytes` on the air for `frame`.
     pub fn on_sent(&mut self, frame: u64, bytes: u64) {
         self.unreported.push_back((frame, bytes));
+        // A sender whose reports stopped coming keeps a bounded memory.
+        while self.unreported.len() > UNREPORTED_FRAMES {
+            self.unreported.pop_front();
+        }
     }
 
     /// Takes the receiver's report of one message.
@@ -97,26 +101,25 @@ impl BudgetController {
             let fixed = lat as f64 - r.queue_delay_us as f64 - r.transmit_us as f64;
             self.fixed_latency_us = fixed.max(0.0);
         }
-        // This message and every earlier one are through.
-        while self.unreported.front().is_some_and(|&(f, _)| f <= r.frame) {
-            self.unreported.pop_front();
-        }
+        // This message is through (fates need not come in frame order:
+        // a newer message dropped at submission, reordering, rejections).
+        let sent_with = match self.unreported.iter().position(|&(f, _)| f == r.frame) {
+            Some(at) => self.unreported.remove(at).map_or(r.bytes_on_air, |(_, b)| b),
+            None => r.bytes_on_air,
+        };
         let planned = match self.rate {
             Some(rate) => ((self.cfg.margin * self.cfg.deadline_us - self.fixed_latency_us).max(0.0) * rate) as u64,
             None => self.budget,
         };
         // A message that missed (late, lost, dropped) halves what it was sent with.
-        let capped = if r.on_time {
-            planned
-        } else {
-            planned.min(r.bytes_on_air / 2)
-        };
+        let capped = if r.on_time { planned } else { planned.min(sent_with / 2) };
         self.budget = capped.clamp(self.cfg.min_bytes, self.cfg.max_bytes.max(self.cfg.min_bytes));
     }
 }
 
-/// Most frames a [`CellBudget`] remembers without a report (a sender whose
-/// reports stopped coming does not grow its memory).
+/// Most frames a [`BudgetController`] and a [`CellBudget`] remember
+/// without a report (a sender whose reports stopped coming does not grow
+/// its memory).
 const UNREPORTED_FRAMES: usize = 256;
 
 /// The bytes of BEV cells a sender may select so its whole message fits
@@ -169,7 +172,7 @@ impl CellBudget {
         {
             self.overhead = r.bytes_on_air.saturating_sub(*cells);
         }
-        self.selected.retain(|&f, _| f > r.frame);
+        self.selected.remove(&r.frame);
         self.controller.on_report(r);
     }
 }
@@ -248,6 +251,7 @@ mod tests {
         };
         // Reports reach the sender when the message arrives; each frame uses what has come.
         let mut in_transit: Vec<(f64, ReceiverReport)> = Vec::new();
+        let mut budgets = Vec::new();
         let mut on_time = Vec::new();
         for f in 0..90u64 {
             let now = f as f64 * link.period_us;
@@ -258,7 +262,7 @@ mod tests {
             let budget = c.budget();
             let wanted = 1_090_000u64;
             let bytes = wanted.min(budget);
-            assert!(bytes <= budget, "frame {f}: {bytes} over the budget {budget}");
+            budgets.push(budget);
             let (arrival, report) = link.send(f, bytes, rate(f), deadline_us);
             c.on_sent(f, bytes);
             on_time.push(report.on_time);
@@ -275,8 +279,14 @@ mod tests {
                 to - from
             );
         }
-        // On the fast link the full map fits and is sent whole.
-        assert_eq!(cfg.max_bytes, 1_090_000);
+        // Once settled, each rate's budget is what (80 ms - 10 ms) of it carries.
+        // (A rise is believed half-way per report: the 27 Mb/s budget takes ~10 frames.)
+        for (frames, rate_bytes_per_us) in [(5..30, 12.5), (50..60, 0.75), (70..90, 3.375)] {
+            for f in frames {
+                let want = 70_000.0 * rate_bytes_per_us;
+                assert!((budgets[f] as f64 - want).abs() < 0.01 * want, "frame {f}: {}", budgets[f]);
+            }
+        }
     }
 
     #[test]
@@ -325,7 +335,7 @@ mod tests {
         // A message that never arrived leaves the overhead as it was.
         b.on_report(&report(1, false, 3_000, 0, 4_000, None));
         assert_eq!(b.overhead, 1_000);
-        assert_eq!(b.cell_bytes(), 1_500 - 1_000, "a miss halves what it was sent with");
+        assert_eq!(b.cell_bytes(), 21_000 / 2 - 1_000, "a miss halves what it was sent with");
         // A sender without reports remembers a bounded number of frames.
         for f in 2..1_000 {
             b.on_sent(f, 10);
@@ -384,9 +394,7 @@ mod tests {
             if f == 90 {
                 break;
             }
-            let given = budget.cell_bytes();
-            let cells = given.min(dense);
-            assert!(cells <= given, "frame {f}: {cells} over the budget {given}");
+            let cells = budget.cell_bytes().min(dense);
             let sub = Submission {
                 sender: 1,
                 frame: f,

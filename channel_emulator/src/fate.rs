@@ -20,7 +20,8 @@ pub enum Fate {
     Late,
     /// A fragment was lost (or the sender was down).
     Lost,
-    /// Dropped at the sender: queue overflow or over the per-frame byte budget.
+    /// Dropped at the sender: queue overflow, over the per-frame byte
+    /// budget, or not sent whole by the link's discard timer.
     Dropped,
     /// Corrupt or unauthenticated: failed validation or decoding.
     Rejected,
@@ -124,6 +125,17 @@ impl Outcome {
 }
 
 impl Outcome {
+    /// Whether this is the fate of a message the sender submitted (not of
+    /// one it never sent: it was down, or skipped the frame). Link losses
+    /// went on the air; "sender down" never did.
+    pub fn was_submitted(&self) -> bool {
+        match self.fate {
+            Fate::Skipped => false,
+            Fate::Lost => self.tx_start_us.is_some(),
+            Fate::Delivered | Fate::Late | Fate::Dropped | Fate::Rejected => true,
+        }
+    }
+
     /// This outcome as a message on the fate topic: the header names the
     /// sender and frame, one u8 tensor holds the outcome as JSON.
     pub fn to_message(&self, run_id: u64) -> Message {

@@ -330,8 +330,8 @@ impl LinkModel {
         self.completion_times(rates).into_iter().fold(f64::INFINITY, f64::min)
     }
 
-    /// Time of the next internal event (a transmission ending or an outcome
-    /// becoming due), if any.
+    /// Time of the next internal event (a transmission ending, an outcome
+    /// becoming due, a scheduled change, a discard), if any.
     pub fn next_event(&self) -> Option<f64> {
         let next_done = self.next_completion(&self.rates());
         let done = next_done.is_finite().then_some(next_done);

@@ -34,13 +34,7 @@ impl ReportBook {
     /// The report of `o` to its sender, or `None` when `o` is not the fate
     /// of a message the sender submitted.
     pub fn report(&mut self, o: &Outcome) -> Option<ReceiverReport> {
-        let submitted = match o.fate {
-            Fate::Skipped => false,
-            // A link loss went on the air; "sender down" never did.
-            Fate::Lost => o.tx_start_us.is_some(),
-            Fate::Delivered | Fate::Late | Fate::Dropped | Fate::Rejected => true,
-        };
-        let totals = self.totals.get_mut(o.sender).filter(|_| submitted)?;
+        let totals = self.totals.get_mut(o.sender).filter(|_| o.was_submitted())?;
         match o.fate {
             Fate::Delivered => totals.on_time += 1,
             Fate::Late => totals.late += 1,

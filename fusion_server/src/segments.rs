@@ -18,7 +18,8 @@ pub const SETTLE_FRAMES: u64 = 3;
 pub struct SegmentBlock {
     pub from_frame: u64,
     pub to_frame: u64,
-    /// Messages of the partners (every agent but the ego) of these frames.
+    /// Messages the partners (every agent but the ego) submitted for these
+    /// frames (frames a partner was down for or skipped are not messages).
     pub partner_messages: u64,
     /// Of them, delivered by the deadline.
     pub on_time: u64,
@@ -34,14 +35,18 @@ pub struct SegmentBlock {
     pub ego_alone: Option<ApBlock>,
 }
 
-/// Where the scenario's links or medium change: the sorted distinct step
-/// frames inside the run (empty: no schedule, no segments).
+/// Where the partners' links or the medium change: the sorted distinct
+/// step frames inside the run (empty: no schedule, no segments; the ego's
+/// own link never goes on the air).
 pub fn boundaries(scenario: &sim::Scenario) -> Vec<u64> {
     let channel = scenario.resolved_channel();
+    let ego = scenario.ego_index();
     let mut steps: Vec<u64> = channel
         .links
         .iter()
-        .flat_map(|l| l.schedule.iter().map(|s| s.from_frame))
+        .enumerate()
+        .filter(|&(i, _)| i != ego)
+        .flat_map(|(_, l)| l.schedule.iter().map(|s| s.from_frame))
         .chain(channel.medium_schedule.iter().map(|s| s.from_frame))
         .filter(|&f| f > 0 && f < scenario.world.frames)
         .collect();
@@ -86,7 +91,7 @@ pub fn segments(
             let share = |range: std::ops::Range<u64>| {
                 let partner: Vec<&Outcome> = outcomes
                     .iter()
-                    .filter(|o| o.sender != ego && range.contains(&o.frame))
+                    .filter(|o| o.sender != ego && o.was_submitted() && range.contains(&o.frame))
                     .collect();
                 let on_time = partner.iter().filter(|o| o.fate == Fate::Delivered).count() as u64;
                 (partner.len() as u64, on_time)

@@ -3,7 +3,7 @@
 //! stage, or from a recording, `agent::recording`) and publish it on
 //! `agent/<index>`; frames that came due while busy are reported skipped.
 
-use super::shell::{CommandQueue, ProcessArgs};
+use super::shell::{CommandQueue, ProcessArgs, Waiting};
 use crate::topology;
 use agent::encoder::AgentEncoder;
 use agent::pacing::FramePacer;
@@ -19,6 +19,9 @@ use wire::HEADER_BYTES;
 use super::reports::ReportReader;
 use wire::auth::{Keys, Sealer, Stream, Verifier};
 use wire::control::{Command, Event, send_line};
+
+/// How often an agent waiting for its next tick reads its report stream.
+const REPORT_POLL: Duration = Duration::from_millis(2);
 
 /// What an agent process needs.
 #[derive(Debug, Clone)]
@@ -132,7 +135,19 @@ pub fn run<W: Write + ?Sized>(
     };
     loop {
         if pacer.pending() == 0 {
-            let Some(cmd) = commands.recv()? else { break };
+            // Waiting for the next tick: keep the report stream read, so the
+            // channel never blocks on this agent's full buffer.
+            let cmd = loop {
+                match &mut reports {
+                    None => break commands.recv()?,
+                    Some(r) => match commands.wait(REPORT_POLL)? {
+                        Waiting::Command(c) => break Some(c),
+                        Waiting::Ended => break None,
+                        Waiting::Nothing => r.pump()?,
+                    },
+                }
+            };
+            let Some(cmd) = cmd else { break };
             if !take(cmd, &mut pacer, &mut reports_due)? {
                 break;
             }
@@ -196,6 +211,7 @@ pub fn run<W: Write + ?Sized>(
                 bytes: (HEADER_BYTES + bytes) as u64,
                 capture_us: micros(capture_us),
                 encode_us: micros(started.elapsed().saturating_sub(capture_us)),
+                rejected: reports.as_ref().map(|r| r.rejected.clone()).unwrap_or_default(),
             },
         )?;
         if !more {

@@ -33,9 +33,13 @@ struct Channel {
     rejected: RejectionCounts,
     link: Box<dyn Publisher>,
     fate: Box<dyn Publisher>,
-    /// Agent i's receiver reports on `report/<i>`, in runs that send them.
-    reports: Vec<Box<dyn Publisher>>,
+    /// Agent i's receiver reports on `report/<i>`, for the agents the
+    /// channel reports to (`topology::report_receivers`).
+    reports: BTreeMap<usize, Box<dyn Publisher>>,
     book: ReportBook,
+    /// Agents known to be down: they get no more reports (a killed
+    /// agent's full buffer must not hold up the channel).
+    down: std::collections::BTreeSet<usize>,
     stash: BTreeMap<(usize, u64), (Header, Vec<u8>)>,
     fates: u64,
     links: u64,
@@ -54,7 +58,8 @@ impl Channel {
             let f = outcome.to_message(self.run_id);
             self.fate.publish(f.header, &f.payload)?;
             self.fates += 1;
-            if let Some(publisher) = self.reports.get_mut(outcome.sender)
+            if let Some(publisher) = self.reports.get_mut(&outcome.sender)
+                && !self.down.contains(&outcome.sender)
                 && let Some(r) = self.book.report(&outcome)
             {
                 let m = r.to_message(self.run_id, outcome.sender as u32, outcome.capture_time_us);
@@ -165,15 +170,13 @@ pub fn run<W: Write + ?Sized>(
     let key = |s: Stream| keys.get(s).map_err(|e| ProcessError::Protocol(e.to_string()));
     let link = node.publisher(&link_topic, link_qos, Sealer::new(key(Stream::Link)?))?;
     let fate = node.publisher(&fate_topic, fate_qos, Sealer::new(key(Stream::Fate)?))?;
-    let reports = match scenario.model.budget_is_auto() {
-        true => (0..scenario.agents.len())
-            .map(|a| {
-                let (topic, qos) = topology::report_topic(run_id, a);
-                Ok(node.publisher(&topic, qos, Sealer::new(key(Stream::Report(a as u32))?))?)
-            })
-            .collect::<Result<Vec<_>, ProcessError>>()?,
-        false => Vec::new(),
-    };
+    let reports = topology::report_receivers(scenario)
+        .into_iter()
+        .map(|a| {
+            let (topic, qos) = topology::report_topic(run_id, a);
+            Ok((a, node.publisher(&topic, qos, Sealer::new(key(Stream::Report(a as u32))?))?))
+        })
+        .collect::<Result<BTreeMap<_, _>, ProcessError>>()?;
     let verifiers = (0..scenario.agents.len() as u32)
         .map(|a| Ok(Verifier::new(Stream::Agent(a), key(Stream::Agent(a))?, run_id)))
         .collect::<Result<Vec<_>, ProcessError>>()?;
@@ -190,15 +193,16 @@ pub fn run<W: Write + ?Sized>(
         published: Vec::new(),
         link,
         fate,
-        book: ReportBook::new(reports.len()),
+        book: ReportBook::new(scenario.agents.len()),
         reports,
+        down: Default::default(),
     };
     send_line(
         output,
         &Event::Ready {
             shm_bytes: ch.link.reserved_bytes()
                 + ch.fate.reserved_bytes()
-                + ch.reports.iter().map(|r| r.reserved_bytes()).sum::<u64>(),
+                + ch.reports.values().map(|r| r.reserved_bytes()).sum::<u64>(),
         },
     )?;
     if realtime {
@@ -238,6 +242,7 @@ fn virtual_loop<W: Write + ?Sized>(
                 // Frame f is done: nothing of it or before can be asked for again.
                 ch.stash.retain(|&(_, f), _| f > frame);
                 for &s in &down {
+                    ch.down.insert(s);
                     ch.emulator.sender_down(s, frame, scenario.frame_time_us(frame), now);
                 }
                 ch.emulator.advance_to(until_us as f64);
@@ -335,7 +340,10 @@ fn realtime_loop<W: Write + ?Sized>(
         ch.publish_outputs()?;
         while let Some(cmd) = commands.try_recv()? {
             match cmd {
-                Command::Down { sender, from_frame } => ch.emulator.sender_down_from(sender, from_frame),
+                Command::Down { sender, from_frame } => {
+                    ch.down.insert(sender);
+                    ch.emulator.sender_down_from(sender, from_frame)
+                }
                 Command::Skipped { sender, frame } => {
                     ch.emulator
                         .sender_skipped(sender, frame, scenario.frame_time_us(frame), now_us());

@@ -41,6 +41,15 @@ impl CommandQueue {
         self.rx.recv().ok().transpose()
     }
 
+    /// What is waiting within `timeout`: a command, nothing yet, or the end of input.
+    pub fn wait(&self, timeout: std::time::Duration) -> std::io::Result<Waiting> {
+        match self.rx.recv_timeout(timeout) {
+            Ok(line) => Ok(Waiting::Command(line?)),
+            Err(mpsc::RecvTimeoutError::Timeout) => Ok(Waiting::Nothing),
+            Err(mpsc::RecvTimeoutError::Disconnected) => Ok(Waiting::Ended),
+        }
+    }
+
     /// The next command if one is waiting (`None` when none is, or the input
     /// has ended: the next [`CommandQueue::recv`] tells which).
     pub fn try_recv(&self) -> std::io::Result<Option<Command>> {

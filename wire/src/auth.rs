@@ -541,6 +541,11 @@ impl RejectionCounts {
         }
     }
 
+    /// Nothing was rejected.
+    pub fn is_empty(&self) -> bool {
+        self.total == 0
+    }
+
     /// Adds another process's counts.
     pub fn merge(&mut self, other: &RejectionCounts) {
         self.total += other.total;

@@ -80,6 +80,10 @@ pub enum Event {
         capture_us: u64,
         #[serde(default)]
         encode_us: u64,
+        /// Messages the agent rejected so far (forged receiver reports),
+        /// by stream and reason.
+        #[serde(default, skip_serializing_if = "RejectionCounts::is_empty")]
+        rejected: RejectionCounts,
     },
     /// An agent skipped frame `frame`: it was still busy with an earlier one
     /// when the frame was due, and went on with the newest frame instead.
@@ -163,6 +167,7 @@ mod tests {
             bytes: 99,
             capture_us: 7,
             encode_us: 11,
+            rejected: RejectionCounts::default(),
         };
         send_line(&mut buf, &sent).unwrap();
         let mut r = std::io::BufReader::new(&buf[..]);

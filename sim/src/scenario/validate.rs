@@ -270,9 +270,8 @@ fn validate_selection(s: &Scenario) -> Check {
         }
         float_above("model.select_smoothing_cells", sigma, 0.0, 16.0)?;
     }
-    match m.budget_bytes {
-        Some(BudgetBytes::Bytes(0)) => return Err(fail("model.budget_bytes", 0, "must be at least 1")),
-        _ => {}
+    if let Some(BudgetBytes::Bytes(0)) = m.budget_bytes {
+        return Err(fail("model.budget_bytes", 0, "must be at least 1"));
     }
     for a in s.agents.iter().filter(|a| !a.ego) {
         if s.channel.link_for(&a.name).codec.first() == Some(&CodecId::Autoencoder) {

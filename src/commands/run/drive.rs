@@ -66,6 +66,8 @@ pub struct Driven {
     pub channel_peak_rss: u64,
     /// Agent messages the channel rejected (bad MAC, replay, wrong sender).
     pub channel_rejected: wire::auth::RejectionCounts,
+    /// Receiver reports the agents rejected, all agents together.
+    pub agents_rejected: wire::auth::RejectionCounts,
     pub fusion_report: FusionReport,
     /// Per agent: what each frame cost it, and the frames it skipped.
     pub agent_times: Vec<AgentTimes>,
@@ -119,6 +121,7 @@ pub fn drive(
         sent: vec![0; agents.len()],
         reported: vec![0; agents.len()],
         times: vec![AgentTimes::default(); agents.len()],
+        agents_rejected: vec![Default::default(); agents.len()],
         down: Vec::new(),
         frames_ticked: 0,
         channel_totals: (0, 0),
@@ -211,6 +214,10 @@ pub fn drive(
         shm_bytes,
         channel_peak_rss,
         channel_rejected,
+        agents_rejected: state.agents_rejected.iter().fold(Default::default(), |mut all, r| {
+            all.merge(r);
+            all
+        }),
         fusion_report,
         agent_times: state.times,
         fault,
@@ -285,6 +292,8 @@ struct Ticking {
     /// Frames each agent reported as sent or skipped.
     reported: Vec<u64>,
     times: Vec<AgentTimes>,
+    /// Each agent's rejections as of its last `sent` (counts so far).
+    agents_rejected: Vec<wire::auth::RejectionCounts>,
     down: Vec<(usize, u64, String)>,
     /// Frames ticked (virtual time: and run to the end by the channel).
     frames_ticked: u64,
@@ -295,7 +304,8 @@ struct Ticking {
 
 impl Ticking {
     /// Agent `i` published a frame.
-    fn on_sent(&mut self, i: usize, capture_us: u64, encode_us: u64) {
+    fn on_sent(&mut self, i: usize, capture_us: u64, encode_us: u64, rejected: wire::auth::RejectionCounts) {
+        self.agents_rejected[i] = rejected;
         self.sent[i] += 1;
         self.reported[i] += 1;
         self.times[i].capture_us.push(capture_us);
@@ -378,10 +388,11 @@ fn tick_virtual(
                     frame,
                     capture_us,
                     encode_us,
+                    rejected,
                     ..
                 })) if frame == f => {
                     senders.push(i);
-                    st.on_sent(i, capture_us, encode_us);
+                    st.on_sent(i, capture_us, encode_us, rejected);
                 }
                 Ok(Some(other)) => {
                     return Err(Fault::of(&a.name)(anyhow::anyhow!("expected sent {f}, got {other:?}")));
@@ -485,8 +496,11 @@ fn collect_sent(
             match ev {
                 None => break,
                 Some(Some(Event::Sent {
-                    capture_us, encode_us, ..
-                })) => st.on_sent(i, capture_us, encode_us),
+                    capture_us,
+                    encode_us,
+                    rejected,
+                    ..
+                })) => st.on_sent(i, capture_us, encode_us, rejected),
                 Some(Some(Event::Skipped { frame })) => {
                     st.reported[i] += 1;
                     st.times[i].skipped += 1;

@@ -271,7 +271,11 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             interrupted: driven.interrupted,
             scenario: scenario.clone(),
             compute: compute.clone(),
-            channel_rejected: driven.channel_rejected.clone(),
+            channel_rejected: {
+                let mut all = driven.channel_rejected.clone();
+                all.merge(&driven.agents_rejected);
+                all
+            },
             transport_access: match (transport.is_zenoh(), tls.is_some()) {
                 (false, _) => "iceoryx2 shared memory of the run's user only (services 0600)".into(),
                 (true, true) => "zenoh over mutual TLS, certificate authority of the run's own".into(),
