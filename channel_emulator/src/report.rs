@@ -1,6 +1,6 @@
 //! The channel's receiver reports, sans-IO: each fate of a message a
 //! sender submitted becomes one report to that sender, numbered and with
-//! the sender's running totals (`wire::report`). Fates of messages that
+//! the sender's running totals by fate (`wire::report`). Fates of messages that
 //! were never submitted (the sender was down, or skipped the frame) are not
 //! reported: there was no message to learn from.
 
@@ -23,7 +23,7 @@ impl ReportBook {
 
     /// Reports made to `sender` so far.
     pub fn count(&self, sender: usize) -> u64 {
-        self.totals.get(sender).map_or(0, |t| t.on_time + t.late + t.missed)
+        self.totals.get(sender).and_then(|t| t.sum()).unwrap_or(0)
     }
 
     /// Reports made to each sender so far, in sender order.
@@ -38,14 +38,18 @@ impl ReportBook {
         match o.fate {
             Fate::Delivered => totals.on_time += 1,
             Fate::Late => totals.late += 1,
-            _ => totals.missed += 1,
+            Fate::Lost => totals.lost += 1,
+            Fate::Dropped => totals.dropped += 1,
+            Fate::Rejected => totals.rejected += 1,
+            // Never submitted: `was_submitted` left it out above.
+            Fate::Skipped => return None,
         }
         let transmit_us = match (o.tx_start_us, o.tx_end_us) {
             (Some(a), Some(b)) => b.saturating_sub(a),
             _ => 0,
         };
         Some(ReceiverReport {
-            index: totals.on_time + totals.late + totals.missed,
+            index: totals.sum().unwrap_or(u64::MAX),
             frame: o.frame,
             on_time: o.fate == Fate::Delivered,
             bytes_on_air: o.bytes_on_air,
@@ -83,8 +87,8 @@ mod tests {
             r.totals,
             ReportTotals {
                 on_time: 1,
-                late: 0,
-                missed: 1
+                dropped: 1,
+                ..Default::default()
             }
         );
         // Nothing was submitted: no report, and the count stays.

@@ -150,8 +150,7 @@ mod tests {
             latency_us: Some(31_333),
             totals: ReportTotals {
                 on_time: index,
-                late: 0,
-                missed: 0,
+                ..Default::default()
             },
         }
     }

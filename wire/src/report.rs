@@ -6,8 +6,8 @@
 //!
 //! On the wire: a header (sender = the reported sender, frame = the
 //! reported frame) and one u8 tensor `report` of [`REPORT_BYTES`] bytes,
-//! ten little-endian u64 fields in the order of [`ReceiverReport`]'s
-//! fields (`latency_us` `u64::MAX` when none). A receiver checks the MAC
+//! twelve little-endian u64 fields in the order of [`ReceiverReport`]'s
+//! fields, the totals' in theirs (`latency_us` `u64::MAX` when none). A receiver checks the MAC
 //! first, then [`ReceiverReport::from_message`] checks every field.
 
 use crate::{DType, Header, Message, TensorSpec, WireError};
@@ -15,8 +15,8 @@ use crate::{DType, Header, Message, TensorSpec, WireError};
 /// The report tensor's name.
 pub const REPORT_TENSOR: &str = "report";
 
-/// Bytes of the report tensor: ten u64 fields.
-pub const REPORT_BYTES: usize = 10 * 8;
+/// Bytes of the report tensor: twelve u64 fields.
+pub const REPORT_BYTES: usize = 12 * 8;
 
 /// Messages of one sender whose fate the channel has reported, by outcome.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -25,9 +25,21 @@ pub struct ReportTotals {
     pub on_time: u64,
     /// Arrived after it.
     pub late: u64,
-    /// Never arrived: lost on the link, dropped or discarded at the
-    /// sender's queue, or rejected by the channel.
-    pub missed: u64,
+    /// Lost on the link (a fragment, or the header).
+    pub lost: u64,
+    /// Dropped at the sender: queue overflow, per-frame budget, discard timer.
+    pub dropped: u64,
+    /// Refused by the channel (malformed).
+    pub rejected: u64,
+}
+
+impl ReportTotals {
+    /// Every message counted, `None` on overflow (a lie).
+    pub fn sum(&self) -> Option<u64> {
+        [self.late, self.lost, self.dropped, self.rejected]
+            .iter()
+            .try_fold(self.on_time, |acc, &x| acc.checked_add(x))
+    }
 }
 
 /// What the receiver reports about one message of this sender.
@@ -78,7 +90,9 @@ impl ReceiverReport {
             self.latency_us.unwrap_or(u64::MAX),
             self.totals.on_time,
             self.totals.late,
-            self.totals.missed,
+            self.totals.lost,
+            self.totals.dropped,
+            self.totals.rejected,
         ];
         let bytes: Vec<u8> = fields.iter().flat_map(|v| v.to_le_bytes()).collect();
         let header = Header::new(run_id, sender, self.frame, capture_time_us, crate::Pose::IDENTITY);
@@ -87,7 +101,7 @@ impl ReceiverReport {
             0,
             &[(TensorSpec::raw(REPORT_TENSOR, DType::U8, &[REPORT_BYTES as u32]), &bytes)],
         )
-        .expect("a fixed 80-byte tensor always fits")
+        .expect("a fixed 96-byte tensor always fits")
     }
 
     /// The report an authenticated message carries, every field checked:
@@ -129,7 +143,9 @@ impl ReceiverReport {
             totals: ReportTotals {
                 on_time: f(7),
                 late: f(8),
-                missed: f(9),
+                lost: f(9),
+                dropped: f(10),
+                rejected: f(11),
             },
         };
         if r.frame != header.frame {
@@ -141,9 +157,7 @@ impl ReceiverReport {
         if on_time && latency_us.is_none() {
             return bad("latency_us", "missing for a message on time");
         }
-        let t = r.totals;
-        let counted = t.on_time.checked_add(t.late).and_then(|s| s.checked_add(t.missed));
-        if counted != Some(r.index) {
+        if r.totals.sum() != Some(r.index) {
             return bad("totals", "do not add up to the report's index");
         }
         Ok(r)
@@ -166,7 +180,9 @@ mod tests {
             totals: ReportTotals {
                 on_time: 2,
                 late: 0,
-                missed: 1,
+                lost: 0,
+                dropped: 1,
+                rejected: 0,
             },
         }
     }
@@ -186,7 +202,7 @@ mod tests {
     }
 
     /// The report message with its fields replaced by `fields`.
-    fn with_fields(fields: [u64; 10]) -> Message {
+    fn with_fields(fields: [u64; 12]) -> Message {
         let mut m = report().to_message(0xABC, 1, 0);
         let bytes: Vec<u8> = fields.iter().flat_map(|v| v.to_le_bytes()).collect();
         let at = m.header.tensors()[0].offset as usize;
@@ -196,8 +212,8 @@ mod tests {
 
     #[test]
     fn lies_in_a_report_are_named() {
-        let good = [3, 41, 1, 61_234, 1_200, 18_000, 29_500, 2, 0, 1];
-        let field = |fields: [u64; 10]| {
+        let good = [3, 41, 1, 61_234, 1_200, 18_000, 29_500, 2, 0, 0, 1, 0];
+        let field = |fields: [u64; 12]| {
             let m = with_fields(fields);
             match ReceiverReport::from_message(&m.header, &m.payload, 0xABC) {
                 Err(ReportError::Field { field, .. }) => field,
@@ -214,12 +230,12 @@ mod tests {
         f[6] = u64::MAX;
         assert_eq!(field(f), "latency_us");
         let mut f = good;
-        f[9] = u64::MAX;
+        f[10] = u64::MAX;
         assert_eq!(field(f), "totals", "an overflowing sum is refused, not wrapped");
         let mut f = good;
         f[0] = 0;
         f[7] = 0;
-        f[9] = 0;
+        f[10] = 0;
         assert_eq!(field(f), "index");
         // Another run's report, or another shape, is not a report.
         let m = report().to_message(0xABC, 1, 0);
