@@ -354,6 +354,10 @@ mod tests {
         )
         .unwrap();
         assert!(auto.model.budget_is_auto());
+        assert_eq!(
+            parse(MINIMAL, &["model.budget_bytes=\"auto\""]).unwrap_err(),
+            "scenarios/x.toml: model.budget_bytes = \"auto\": needs model.select = \"confidence\" (set by --set)"
+        );
         let cases: [(&[&str], &str); 6] = [
             (
                 &[

@@ -457,6 +457,15 @@ pub enum BudgetBytes {
     Auto(AutoBudget),
 }
 
+impl std::fmt::Display for BudgetBytes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BudgetBytes::Bytes(b) => write!(f, "{b}"),
+            BudgetBytes::Auto(_) => f.write_str("\"auto\""),
+        }
+    }
+}
+
 /// The word `auto`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

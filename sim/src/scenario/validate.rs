@@ -219,7 +219,7 @@ fn validate_selection(s: &Scenario) -> Check {
     let rules: Vec<(&str, String)> = [
         ("model.select_fraction", m.select_fraction.map(|v| v.to_string())),
         ("model.select_threshold", m.select_threshold.map(|v| v.to_string())),
-        ("model.budget_bytes", m.budget_bytes.map(|b| format!("{b:?}"))),
+        ("model.budget_bytes", m.budget_bytes.map(|b| b.to_string())),
     ]
     .into_iter()
     .filter_map(|(k, v)| v.map(|v| (k, v)))
