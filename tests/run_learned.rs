@@ -199,15 +199,30 @@ fn an_auto_budget_follows_a_stepped_link_reproducibly() {
         "channel.default.discard_after_ms=100",
         "channel.default.schedule=[{from_frame=3, rate_mbps=2}, {from_frame=6, rate_mbps=27}]",
     ];
-    let runs: Vec<_> = ["a", "b"].iter().map(|d| (run(&tmp.path().join(d), &sets), tmp.path().join(d))).collect();
+    let runs: Vec<_> = ["a", "b"]
+        .iter()
+        .map(|d| (run(&tmp.path().join(d), &sets), tmp.path().join(d)))
+        .collect();
     let (r, dir) = &runs[0];
     let rsu = &r["ledger"]["per_link"]["rsu"];
-    assert_eq!((rsu["delivered"].as_u64(), rsu["dropped"].as_u64()), (Some(7), Some(1)), "{rsu}");
+    assert_eq!(
+        (rsu["delivered"].as_u64(), rsu["dropped"].as_u64()),
+        (Some(7), Some(1)),
+        "{rsu}"
+    );
     let outcomes = json(&dir.join("outcomes.json"));
-    let rsu: Vec<&serde_json::Value> = outcomes.as_array().unwrap().iter().filter(|o| o["sender"] == 1).collect();
+    let rsu: Vec<&serde_json::Value> = outcomes
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["sender"] == 1)
+        .collect();
     let bytes = |f: usize| rsu[f]["bytes_on_air"].as_u64().unwrap();
     assert!(
-        rsu[3]["reason"].as_str().unwrap().starts_with("discarded mid-transmission"),
+        rsu[3]["reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("discarded mid-transmission"),
         "{}",
         rsu[3]
     );
@@ -242,8 +257,14 @@ fn a_burst_of_receiver_reports_after_an_outage_does_not_stall_the_run() {
         ],
     );
     let rsu = &r["ledger"]["per_link"]["rsu"];
-    assert_eq!(rsu["total"].as_u64().or_else(|| Some(
-        ["delivered", "late", "lost", "dropped", "rejected"].iter().map(|k| rsu[k].as_u64().unwrap()).sum()
-    )), Some(28), "{rsu}");
-    assert!(rsu["late"].as_u64().unwrap() >= 17, "the outage's frames arrive late: {rsu}");
+    let count = |k: &str| rsu[k].as_u64().unwrap();
+    let fates: u64 = ["delivered", "late", "lost", "dropped", "rejected", "skipped"]
+        .iter()
+        .map(|k| count(k))
+        .sum();
+    assert_eq!(fates, 28, "one fate per frame: {rsu}");
+    assert!(
+        rsu["late"].as_u64().unwrap() >= 17,
+        "the outage's frames arrive late: {rsu}"
+    );
 }

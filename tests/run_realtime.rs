@@ -6,6 +6,16 @@ mod common;
 use common::{DAIR, json, run_dair, stderr, v2x};
 use serde_json::Value;
 use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+
+/// Realtime runs measure the wall clock: run in parallel on two cores they
+/// starve each other (a stress run saw a third of its medium's rate), so
+/// the tests of this file take turns.
+static WALL_CLOCK: Mutex<()> = Mutex::new(());
+
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    WALL_CLOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
 
 /// A 12-frame realtime run of dair_like with the single-agent detector
 /// (fast here) and the given extra compute delays; returns (report, frames).
@@ -77,6 +87,7 @@ fn streaming_sources(st: &Value) -> Vec<Option<u64>> {
 
 #[test]
 fn a_slow_agent_skips_frames_and_every_frame_keeps_one_fate() {
+    let _turn = one_at_a_time();
     let tmp = tempfile::tempdir().unwrap();
     let (r, frames) = slow_run(&tmp.path().join("rt"), 250, 0);
     // Each frame takes an agent over 250 ms: two more frames come due meanwhile,
@@ -145,6 +156,7 @@ fn a_slow_agent_skips_frames_and_every_frame_keeps_one_fate() {
 
 #[test]
 fn a_slow_fusion_server_detects_on_the_newest_complete_frame() {
+    let _turn = one_at_a_time();
     let tmp = tempfile::tempdir().unwrap();
     let (r, frames) = slow_run(&tmp.path().join("rt"), 0, 250);
     assert_eq!(frames.len(), 12);
@@ -188,6 +200,7 @@ fn a_slow_fusion_server_detects_on_the_newest_complete_frame() {
 
 #[test]
 fn realtime_run_delivers_with_link_latency_on_the_clock() {
+    let _turn = one_at_a_time();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("rt");
     let o = run_dair(&[
@@ -228,6 +241,7 @@ fn realtime_run_delivers_with_link_latency_on_the_clock() {
 /// shared 100 Mb/s medium: 16 MB offered per frame, so queues overflow.
 #[test]
 fn stress_eight_replaying_agents_through_a_limited_medium() {
+    let _turn = one_at_a_time();
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("rec");
     let o = v2x(&[
@@ -286,6 +300,7 @@ fn stress_eight_replaying_agents_through_a_limited_medium() {
 
 #[test]
 fn a_killed_agent_in_realtime_gets_its_sender_down_fates_as_its_frames_come_due() {
+    let _turn = one_at_a_time();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("rt");
     let o = run_dair(&[

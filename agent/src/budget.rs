@@ -183,7 +183,14 @@ mod tests {
     use wire::report::ReportTotals;
 
     /// A report of one message (its index and totals are not the controller's concern).
-    fn report(frame: u64, on_time: bool, bytes: u64, queue_us: u64, transmit_us: u64, latency_us: Option<u64>) -> ReceiverReport {
+    fn report(
+        frame: u64,
+        on_time: bool,
+        bytes: u64,
+        queue_us: u64,
+        transmit_us: u64,
+        latency_us: Option<u64>,
+    ) -> ReceiverReport {
         ReceiverReport {
             index: frame + 1,
             frame,
@@ -284,7 +291,11 @@ mod tests {
         for (frames, rate_bytes_per_us) in [(5..30, 12.5), (50..60, 0.75), (70..90, 3.375)] {
             for f in frames {
                 let want = 70_000.0 * rate_bytes_per_us;
-                assert!((budgets[f] as f64 - want).abs() < 0.01 * want, "frame {f}: {}", budgets[f]);
+                assert!(
+                    (budgets[f] as f64 - want).abs() < 0.01 * want,
+                    "frame {f}: {}",
+                    budgets[f]
+                );
             }
         }
     }
@@ -335,7 +346,11 @@ mod tests {
         // A message that never arrived leaves the overhead as it was.
         b.on_report(&report(1, false, 3_000, 0, 4_000, None));
         assert_eq!(b.overhead, 1_000);
-        assert_eq!(b.cell_bytes(), 21_000 / 2 - 1_000, "a miss halves what it was sent with");
+        assert_eq!(
+            b.cell_bytes(),
+            21_000 / 2 - 1_000,
+            "a miss halves what it was sent with"
+        );
         // A sender without reports remembers a bounded number of frames.
         for f in 2..1_000 {
             b.on_sent(f, 10);
@@ -371,7 +386,8 @@ mod tests {
             };
             (frame as f64 * 100_000.0, change)
         };
-        let mut model = LinkModel::new(vec![link.clone(), link], None, 7).with_schedule(vec![step(30, 6.0), step(60, 27.0)]);
+        let mut model =
+            LinkModel::new(vec![link.clone(), link], None, 7).with_schedule(vec![step(30, 6.0), step(60, 27.0)]);
         let (dense, overhead) = (1_090_000u64, 3_000u64);
         let cfg = BudgetConfig {
             deadline_us: 100_000.0,

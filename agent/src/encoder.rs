@@ -92,8 +92,7 @@ impl AgentEncoder {
             name: a.name.clone(),
             is_ego: a.ego,
             autoencode,
-            selector: CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name))
-                .filter(|_| !a.ego),
+            selector: CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name)).filter(|_| !a.ego),
         }))
     }
 

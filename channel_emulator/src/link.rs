@@ -366,7 +366,9 @@ impl LinkModel {
         let now = self.now_us;
         for i in 0..self.links.len() {
             let link = &mut self.links[i];
-            let Some(after_us) = link.params.discard_after_us() else { continue };
+            let Some(after_us) = link.params.discard_after_us() else {
+                continue;
+            };
             let due = |q: &Queued| q.sub.capture_time_us as f64 + after_us <= now;
             let ms = after_us / 1e3;
             let mut out = Vec::new();
@@ -594,7 +596,13 @@ mod tests {
             ]
         );
         assert_eq!((out[0].tx_start_us, out[0].tx_end_us), (Some(0), Some(100_000)));
-        assert!(out[0].reason.as_deref().unwrap().starts_with("discarded mid-transmission"));
+        assert!(
+            out[0]
+                .reason
+                .as_deref()
+                .unwrap()
+                .starts_with("discarded mid-transmission")
+        );
         assert_eq!(out[1].reason.as_deref(), Some("discarded unsent, 100 ms after capture"));
         assert_eq!(out[1].queue_delay_us, 100_000);
         assert_eq!(out[2].arrival_time_us, Some(113_334));

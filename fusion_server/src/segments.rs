@@ -130,19 +130,33 @@ mod tests {
         // frames 4 and 5 (right after the step) and 8.
         let mut outcomes: Vec<Outcome> = (0..10).map(|f| outcome(0, f, Fate::Delivered)).collect();
         for f in 0..10 {
-            let fate = if [4, 5, 8].contains(&f) { Fate::Dropped } else { Fate::Delivered };
+            let fate = if [4, 5, 8].contains(&f) {
+                Fate::Dropped
+            } else {
+                Fate::Delivered
+            };
             outcomes.push(outcome(1, f, fate));
         }
         let s = segments(&[4], 10, 0, &outcomes, None);
         assert_eq!(s.len(), 2);
-        assert_eq!((s[0].from_frame, s[0].to_frame, s[0].partner_messages, s[0].on_time), (0, 4, 4, 4));
+        assert_eq!(
+            (s[0].from_frame, s[0].to_frame, s[0].partner_messages, s[0].on_time),
+            (0, 4, 4, 4)
+        );
         assert_eq!(s[0].on_time_share_settled, Some(1.0));
-        assert_eq!((s[1].from_frame, s[1].to_frame, s[1].partner_messages, s[1].on_time), (4, 10, 6, 3));
+        assert_eq!(
+            (s[1].from_frame, s[1].to_frame, s[1].partner_messages, s[1].on_time),
+            (4, 10, 6, 3)
+        );
         assert_eq!(s[1].on_time_share, 0.5);
         // From frame 7: 7, 8, 9, of which 8 missed.
         assert_eq!(s[1].on_time_share_settled, Some(2.0 / 3.0));
         assert!(s[1].ap.is_none());
         assert!(segments(&[], 10, 0, &outcomes, None).is_empty());
-        assert_eq!(segments(&[4, 30], 10, 0, &outcomes, None).len(), 2, "a step past the run's end");
+        assert_eq!(
+            segments(&[4, 30], 10, 0, &outcomes, None).len(),
+            2,
+            "a step past the run's end"
+        );
     }
 }

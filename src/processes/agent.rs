@@ -3,6 +3,7 @@
 //! stage, or from a recording, `agent::recording`) and publish it on
 //! `agent/<index>`; frames that came due while busy are reported skipped.
 
+use super::reports::ReportReader;
 use super::shell::{CommandQueue, ProcessArgs, Waiting};
 use crate::topology;
 use agent::encoder::AgentEncoder;
@@ -16,7 +17,6 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use transport::TransportError;
 use wire::HEADER_BYTES;
-use super::reports::ReportReader;
 use wire::auth::{Keys, Sealer, Stream, Verifier};
 use wire::control::{Command, Event, send_line};
 
@@ -94,7 +94,10 @@ pub fn run<W: Write + ?Sized>(
         e.encode(&sim.capture_agent_with(cfg.agent, 0, selection))?;
     }
     // Runs whose senders budget from the channel's receiver reports.
-    let mut reports = match encoder.as_ref().and_then(|e| e.cell_budget(&cfg.scenario.channel.link_for(name))) {
+    let mut reports = match encoder
+        .as_ref()
+        .and_then(|e| e.cell_budget(&cfg.scenario.channel.link_for(name)))
+    {
         Some(budget) => {
             let stream = Stream::Report(cfg.agent as u32);
             let key = keys.get(stream).map_err(|e| AgentError::Setup(e.to_string()))?;

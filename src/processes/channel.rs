@@ -174,7 +174,10 @@ pub fn run<W: Write + ?Sized>(
         .into_iter()
         .map(|a| {
             let (topic, qos) = topology::report_topic(run_id, a);
-            Ok((a, node.publisher(&topic, qos, Sealer::new(key(Stream::Report(a as u32))?))?))
+            Ok((
+                a,
+                node.publisher(&topic, qos, Sealer::new(key(Stream::Report(a as u32))?))?,
+            ))
         })
         .collect::<Result<BTreeMap<_, _>, ProcessError>>()?;
     let verifiers = (0..scenario.agents.len() as u32)

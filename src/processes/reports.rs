@@ -64,7 +64,9 @@ impl ReportReader {
         };
         let stream = self.verifier.stream().name();
         if let Err(why) = self.verifier.check(&h, &p) {
-            self.rejected.reject(&stream, &h, &why).map_err(ProcessError::Protocol)?;
+            self.rejected
+                .reject(&stream, &h, &why)
+                .map_err(ProcessError::Protocol)?;
             return Ok(true);
         }
         // Authentic: from the channel, so a bad one is a fault, not an attack.

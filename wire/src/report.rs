@@ -99,7 +99,10 @@ impl ReceiverReport {
         Message::build(
             header,
             0,
-            &[(TensorSpec::raw(REPORT_TENSOR, DType::U8, &[REPORT_BYTES as u32]), &bytes)],
+            &[(
+                TensorSpec::raw(REPORT_TENSOR, DType::U8, &[REPORT_BYTES as u32]),
+                &bytes,
+            )],
         )
         .expect("a fixed 96-byte tensor always fits")
     }

@@ -350,7 +350,11 @@ mod tests {
         assert!(!b.model.budget_is_auto());
         let auto = parse(
             MINIMAL,
-            &["model.detector=ptp", "model.select=confidence", "model.budget_bytes=\"auto\""],
+            &[
+                "model.detector=ptp",
+                "model.select=confidence",
+                "model.budget_bytes=\"auto\"",
+            ],
         )
         .unwrap();
         assert!(auto.model.budget_is_auto());

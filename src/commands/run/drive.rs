@@ -557,7 +557,13 @@ fn tick_realtime(
         }
         st.inject_kill(kill, f, agents);
         for (i, a) in agents.iter_mut().enumerate() {
-            if st.alive[i] && a.send(&Command::Tick { frame: f, reports: None }).is_err() {
+            if st.alive[i]
+                && a.send(&Command::Tick {
+                    frame: f,
+                    reports: None,
+                })
+                .is_err()
+            {
                 let from = st.reported[i];
                 st.mark_down(i, from, a, progress);
                 channel
