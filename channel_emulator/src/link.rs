@@ -393,8 +393,15 @@ impl LinkModel {
                 o.tx_end_us = Some(now.round() as u64);
                 out.push(o);
             }
-            let (gone, kept): (VecDeque<Queued>, VecDeque<Queued>) = link.queue.drain(..).partition(|q| due(q));
-            link.queue = kept;
+            // Called at every step of the model: only rebuild a queue that has something due.
+            let gone: VecDeque<Queued> = match link.queue.iter().any(due) {
+                true => {
+                    let (gone, kept) = link.queue.drain(..).partition(|q| due(q));
+                    link.queue = kept;
+                    gone
+                }
+                false => VecDeque::new(),
+            };
             for q in gone {
                 link.queued_bytes -= q.on_air;
                 let mut o = Outcome::unsent(

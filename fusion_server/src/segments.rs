@@ -6,8 +6,8 @@
 
 use crate::report::DetectionReport;
 use channel_emulator::fate::{Fate, Outcome};
-use perception::ap::ApBlock;
-use perception::eval::{FrameDetections, score};
+use perception::ap::{ApBlock, FrameResult, ap_block};
+use perception::eval::FrameDetections;
 use serde::{Deserialize, Serialize};
 
 /// Frames after a step before a segment's messages count as settled.
@@ -72,17 +72,15 @@ pub fn segments(
     let starts: Vec<u64> = std::iter::once(0).chain(steps.iter().copied()).collect();
     let ends: Vec<u64> = steps.iter().copied().chain(std::iter::once(frames)).collect();
     let block = |of: &[FrameDetections], range: &std::ops::Range<u64>| {
-        let inside: Vec<FrameDetections> = of.iter().filter(|f| range.contains(&f.frame)).cloned().collect();
-        (!inside.is_empty()).then(|| {
-            let e = score(&inside);
-            ApBlock {
-                ap30: e.ap30,
-                ap50: e.ap50,
-                ap70: e.ap70,
-                num_gt: e.num_gt,
-                num_detections: e.num_detections,
-            }
-        })
+        let inside: Vec<FrameResult> = of
+            .iter()
+            .filter(|f| range.contains(&f.frame))
+            .map(|f| FrameResult {
+                detections: f.detections.clone(),
+                gt: f.gt.clone(),
+            })
+            .collect();
+        (!inside.is_empty()).then(|| ap_block(&inside))
     };
     starts
         .into_iter()
