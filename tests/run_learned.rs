@@ -237,6 +237,107 @@ fn an_auto_budget_follows_a_stepped_link_reproducibly() {
     assert_eq!(runs[0].0["detection"]["ap"], runs[1].0["detection"]["ap"]);
 }
 
+/// ptp with the auto budget choosing the lossy stage itself
+/// (`model.auto_codecs = ["f16", "int8"]`) on a link that steps from 1000
+/// to 100 Mb/s at frame 3 and to 6 Mb/s at frame 5 (lz4 on the link): the
+/// first, small budget buys the most cells as int8; 1000 Mb/s carries the
+/// dense f32 map; 100 Mb/s (875 KB in 70 ms) no longer the 1.09 MB f32 map
+/// but its f16 half; 6 Mb/s only selected cells, as int8. The receiver
+/// decodes every form, and report.json counts them.
+#[test]
+fn an_auto_budget_with_auto_codecs_picks_the_lossy_stage_per_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("codecs");
+    let r = run(
+        &dir,
+        &[
+            "world.frames=8",
+            "model.detector=ptp",
+            "model.select=confidence",
+            "model.budget_bytes=\"auto\"",
+            r#"model.auto_codecs=["f16", "int8"]"#,
+            r#"channel.default.codec=["lz4"]"#,
+            "channel.default.rate_mbps=1000",
+            "channel.default.discard_after_ms=100",
+            "channel.default.schedule=[{from_frame=3, rate_mbps=100}, {from_frame=5, rate_mbps=6}]",
+        ],
+    );
+    assert_eq!(r["detection"]["undecodable"], serde_json::json!([]));
+    let frames = json(&dir.join("frames.json"));
+    let form = |f: usize| {
+        let m = &frames[f]["senders"][1]["bev_map"];
+        (
+            m["codecs"][0].as_str().unwrap_or("-").to_string(),
+            m["sparse"].as_bool(),
+        )
+    };
+    let (int8_sparse, f32_dense, f16_dense) = (
+        ("int8".to_string(), Some(true)),
+        ("lz4".to_string(), Some(false)),
+        ("f16".to_string(), Some(false)),
+    );
+    assert_eq!(form(0), int8_sparse);
+    assert_eq!((form(1), form(2)), (f32_dense.clone(), f32_dense));
+    assert_eq!(form(4), f16_dense);
+    assert_eq!((form(6), form(7)), (int8_sparse.clone(), int8_sparse));
+    // More int8 cells than the first budget's 1/64 of the map at f32.
+    let cells0 = frames[0]["senders"][1]["bev_map"]["cells"].as_u64().unwrap();
+    assert!(cells0 > 8192 / 64, "{cells0}");
+    let counts = &r["shared_maps"]["rsu"];
+    let counted: u64 = counts.as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(
+        counted,
+        r["ledger"]["per_link"]["rsu"]["delivered"].as_u64().unwrap(),
+        "{counts}"
+    );
+    assert!(
+        counts["f16 dense"].as_u64() >= Some(1) && counts["int8 sparse"].as_u64() >= Some(3),
+        "{counts}"
+    );
+    assert!(r["detection"]["ap"]["ap50"].as_f64().unwrap() > 0.0);
+}
+
+/// The learned codec as one of the auto budget's forms: refused with
+/// weights that hold none; with ptp_ae32's, a 6 Mb/s link (52 KB in 70 ms)
+/// gets the whole map as its 32 KB latent rather than a share of its cells.
+#[test]
+fn the_auto_budget_sends_the_learned_codecs_latent_where_it_fits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sets = |weights: &'static str| {
+        vec![
+            "world.frames=4",
+            "model.detector=ptp",
+            weights,
+            "model.select=confidence",
+            "model.budget_bytes=\"auto\"",
+            r#"model.auto_codecs=["int8", "autoencoder"]"#,
+            r#"channel.default.codec=["lz4"]"#,
+            "channel.default.rate_mbps=6",
+        ]
+    };
+    let mut args = vec!["--out", tmp.path().to_str().unwrap()];
+    for s in sets(r#"model.weights="models/dair_like/ptp.safetensors""#) {
+        args.extend(["--set", s]);
+    }
+    let o = run_dair(&args);
+    let err = stderr(&o);
+    assert!(
+        !o.status.success() && err.contains("model.auto_codecs") && err.contains("no trained codec"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    let dir = tmp.path().join("latent");
+    let r = run(&dir, &sets(r#"model.weights="models/dair_like/ptp_ae32.safetensors""#));
+    assert_eq!(r["detection"]["undecodable"], serde_json::json!([]));
+    let frames = json(&dir.join("frames.json"));
+    for f in 1..4 {
+        let m = &frames[f]["senders"][1]["bev_map"];
+        assert_eq!(m["codecs"], serde_json::json!(["autoencoder", "lz4"]), "frame {f}: {m}");
+        assert_eq!(frames[f]["senders"][1]["fate"], "delivered");
+    }
+    assert!(r["detection"]["ap"]["ap50"].as_f64().unwrap() > 0.0);
+}
+
 /// A near-outage without a discard timer: the frame-2 map, sized for 27
 /// Mb/s, holds a 0.2 Mb/s link until it recovers at frame 24, and the
 /// small maps queued behind it all get their fates in that frame: more

@@ -5,9 +5,12 @@
 //! needs, exactly what `CoopDetector::agent_features` defines. When the
 //! agent's link codec starts with `autoencoder`, the map leaves as the
 //! model's latent (codec id `autoencoder`, the latent's shape); the
-//! receiver decodes it with the same model.
+//! receiver decodes it with the same model. A sender with
+//! `model.auto_codecs` applies the lossy stage its plan picks per frame
+//! itself (`plan`), tagged on the tensor; the link adds only lossless stages.
 
 use crate::budget::{BudgetConfig, CellBudget};
+use crate::plan::{FormLadder, Plan};
 use crate::select::{CellSelector, Rule};
 use candle_core::{Device, Tensor};
 use perception::zoo::Model;
@@ -45,6 +48,8 @@ pub struct AgentEncoder {
     /// Which level-0 cells leave (`model.select`; `None`: all, dense).
     /// Partners only: the ego's own map never goes on the air.
     selector: Option<CellSelector>,
+    /// The forms the sender picks from per frame (`model.auto_codecs`).
+    ladder: Option<FormLadder>,
 }
 
 /// Whether `agent`'s link compresses the BEV features with the model's autoencoder.
@@ -86,6 +91,24 @@ impl AgentEncoder {
                 ),
             });
         }
+        let auto_codecs = &scenario.model.auto_codecs;
+        let ladder = match &model {
+            Model::Coop(m) if !auto_codecs.is_empty() && !a.ego => {
+                let (_, h, w) = m.level0_shape();
+                let latent_bytes = m.codec.as_ref().map(|codec| codec.payload_bytes(h, w, 4) as u64);
+                if auto_codecs.contains(&CodecId::Autoencoder) && latent_bytes.is_none() {
+                    return Err(EncoderError::Model {
+                        agent: a.name.clone(),
+                        message: format!(
+                            "model.auto_codecs names `autoencoder`: {} holds no trained codec (train one with `v2x train --autoencoder 32`)",
+                            weights.display()
+                        ),
+                    });
+                }
+                Some(FormLadder::new(auto_codecs, latent_bytes))
+            }
+            _ => None,
+        };
         Ok(Some(AgentEncoder {
             model,
             share,
@@ -93,6 +116,7 @@ impl AgentEncoder {
             is_ego: a.ego,
             autoencode,
             selector: CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name)).filter(|_| !a.ego),
+            ladder,
         }))
     }
 
@@ -176,29 +200,9 @@ impl AgentEncoder {
                 .map_err(|e| self.fail(e))?;
                 let f = m.agent_features(&input).map_err(|e| self.fail(e))?;
                 if let Some(level0) = f.level0.filter(|_| self.share.contains(&PayloadKind::BevFeatures)) {
-                    let (map, codecs) = match (&m.codec, self.autoencode) {
-                        (Some(codec), true) => (
-                            codec.encode(&level0, false).map_err(|e| self.fail(e))?,
-                            vec![CodecId::Autoencoder],
-                        ),
-                        _ => (level0, vec![]),
-                    };
-                    let map = map.squeeze(0).map_err(|e| self.fail(e))?;
-                    let (c, h, w) = map.dims3().map_err(|e| self.fail(e))?;
-                    let selector = self.selector.as_ref().map(|s| match cell_bytes {
-                        Some(b) => s.sized(b),
-                        None => s.clone(),
-                    });
-                    match self.sparse(selector.as_ref(), m, &map).map_err(|e| self.fail(e))? {
-                        Some((sparse, stage_bytes)) => {
-                            out.extend(sparse);
-                            bev_stage_bytes = Some(stage_bytes);
-                        }
-                        None => {
-                            bev_stage_bytes = selector.map(|s| s.dense_bytes((h * w) as u64, c as u64));
-                            out.push(tensor_bytes("bev_features", &map, codecs).map_err(|e| self.fail(e))?)
-                        }
-                    }
+                    let (tensors, stage_bytes) = self.bev_tensors(m, &level0, cell_bytes)?;
+                    out.extend(tensors);
+                    bev_stage_bytes = stage_bytes;
                 }
                 if !f.cameras.is_empty() && self.share.contains(&PayloadKind::CameraFeatures) {
                     let all = Tensor::cat(&f.cameras, 0).map_err(|e| self.fail(e))?;
@@ -214,15 +218,86 @@ impl AgentEncoder {
     }
 }
 
+/// A tensor ready for the payload: its descriptor and bytes.
+pub type WireTensor = (TensorSpec, Vec<u8>);
+
 /// What one capture's model stage made.
 pub struct Encoded {
-    pub tensors: Vec<(TensorSpec, Vec<u8>)>,
+    pub tensors: Vec<WireTensor>,
     /// Bytes of the BEV map at the link's lossy stage (selected cells, or
     /// the dense map), for a sender that selects cells; `None` otherwise.
     pub bev_stage_bytes: Option<u64>,
 }
 
 impl AgentEncoder {
+    /// The level-0 map (`level0`, [1, C, H, W]) as it leaves: the plan for
+    /// `cell_bytes` (the ladder's form where the sender picks the lossy
+    /// stage, else the selector sized to it), the learned codec's latent
+    /// where the link or the plan asks for it, else dense or selected
+    /// values, through the plan's lossy stage. With the tensors, their
+    /// bytes at the lossy stage for a sender that selects cells.
+    fn bev_tensors(
+        &self,
+        m: &perception::architectures::CoopDetector,
+        level0: &Tensor,
+        cell_bytes: Option<u64>,
+    ) -> Result<(Vec<WireTensor>, Option<u64>), EncoderError> {
+        let (_, c, h, w) = level0.dims4().map_err(|e| self.fail(e))?;
+        let (cells, channels) = ((h * w) as u64, c as u64);
+        let plan = match (&self.selector, cell_bytes, &self.ladder) {
+            (Some(_), Some(b), Some(ladder)) => Some(ladder.plan(b, cells, channels)),
+            (Some(s), Some(b), None) => Some(Plan::Values {
+                lossy: None,
+                selector: s.sized(b),
+            }),
+            (Some(s), None, _) => Some(Plan::Values {
+                lossy: None,
+                selector: s.clone(),
+            }),
+            (None, ..) => None,
+        };
+        if self.autoencode || plan == Some(Plan::Latent) {
+            let codec = m
+                .codec
+                .as_ref()
+                .ok_or_else(|| self.fail("the weights hold no learned codec"))?;
+            let latent = codec.encode(level0, false).and_then(|z| z.squeeze(0));
+            let t = tensor_bytes(
+                "bev_features",
+                &latent.map_err(|e| self.fail(e))?,
+                vec![CodecId::Autoencoder],
+            )
+            .map_err(|e| self.fail(e))?;
+            let bytes = t.1.len() as u64;
+            return Ok((vec![t], plan.map(|_| bytes)));
+        }
+        let map = level0.squeeze(0).map_err(|e| self.fail(e))?;
+        let (lossy, selector) = match plan {
+            Some(Plan::Values { lossy, selector }) => (lossy, Some(selector)),
+            _ => (None, None),
+        };
+        let (mut tensors, stage_bytes) = match self.sparse(selector.as_ref(), m, &map).map_err(|e| self.fail(e))? {
+            Some((sparse, stage_bytes)) => (sparse.to_vec(), Some(stage_bytes)),
+            None => (
+                vec![tensor_bytes("bev_features", &map, vec![]).map_err(|e| self.fail(e))?],
+                selector.map(|s| s.dense_bytes(cells, channels)),
+            ),
+        };
+        if let (Some(stage), Some((spec, values))) = (lossy, tensors.last_mut()) {
+            // The sender's own lossy stage; the link adds only lossless ones.
+            // Values f16 cannot hold (beyond +/-65504) go at f32 this frame.
+            let chain = wire::codec::Chain {
+                stages: vec![stage],
+                zlib_level: 6,
+            };
+            if let Ok(encoded) = chain.encode(values, DType::F32, &spec.shape) {
+                (spec.codecs, spec.len) = (vec![stage], encoded.len() as u64);
+                *values = encoded;
+            }
+        }
+        Ok((tensors, stage_bytes))
+    }
+
     /// The level-0 map `map` ([C, H, W], not autoencoded) as the cells
     /// `selector` picks (`bev_cells` u32 [k], `bev_features` f32 [C, k]:
     /// `wire::sparse`) with their bytes at the lossy stage, or `None` to

@@ -2,7 +2,10 @@
 //! frame from (scenario, agent, frame) with `sim`, runs the model stage
 //! (`encoder`), builds the payload (`payload`, `bev_raster`), sizes it
 //! (`sizing`) and records or replays it (`recording`); `pacing` picks the
-//! frame to work on (the newest due; older ones are skipped when busy). The process loop
+//! frame to work on (the newest due; older ones are skipped when busy);
+//! `select` which BEV cells go, `budget` how many bytes the next map may
+//! take (from receiver reports) and `plan` which lossy stage the sender
+//! applies itself to spend them (`model.auto_codecs`). The process loop
 //! (`src/processes/agent.rs` of the root package) only moves the bytes.
 
 pub mod bev_raster;
@@ -10,6 +13,7 @@ pub mod budget;
 pub mod encoder;
 pub mod pacing;
 pub mod payload;
+pub mod plan;
 pub mod recording;
 pub mod select;
 pub mod sizing;

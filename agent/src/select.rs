@@ -57,7 +57,7 @@ impl CellSelector {
 
     /// A selector sizing cells at the lossy stage `first` (a chain's first
     /// codec; `None` or a lossless one: f32 values).
-    fn at_stage(rule: Rule, first: Option<&CodecId>) -> CellSelector {
+    pub(crate) fn at_stage(rule: Rule, first: Option<&CodecId>) -> CellSelector {
         let (value_bytes, scale_bytes_per_channel) = match first {
             Some(CodecId::F16) => (2, 0),
             Some(CodecId::Int8) => (1, 4),
@@ -100,6 +100,8 @@ impl CellSelector {
         match self.rule {
             Rule::Fraction(f) => rank(confidence, perception::selection::cells_of_fraction(f, n)),
             Rule::Auto => rank(confidence, n),
+            // A budget the dense map fits sends it whole (dense, no indices).
+            Rule::Bytes(b) if self.dense_bytes(n as u64, channels) <= b => rank(confidence, n),
             Rule::Bytes(b) => {
                 let fixed = channels * self.scale_bytes_per_channel;
                 let per_cell = 4 + channels * self.value_bytes;
@@ -218,6 +220,10 @@ mod tests {
         let int8 = selector(Rule::Bytes(150), Some(CodecId::Int8));
         assert_eq!(int8.cells(&map(), 4, 5, 8).len(), 9);
         assert!(int8.bytes(9, 8) <= 150 && int8.bytes(10, 8) > 150);
+        // A budget the dense map fits (20 x 32 B = 640 B) sends every cell,
+        // though 640 B of sparse cells would be only 17 of them.
+        assert_eq!(selector(Rule::Bytes(640), None).cells(&map(), 4, 5, 8).len(), 20);
+        assert_eq!(selector(Rule::Bytes(639), None).cells(&map(), 4, 5, 8).len(), 17);
     }
 
     #[test]

@@ -10,12 +10,12 @@
 //! link model decides its fate, an arriving message is released together
 //! with its outcome.
 
-use crate::codec::{Chain, CodecError};
 use crate::fate::{Fate, Outcome};
 use crate::link::{Change, LinkModel, Submission};
 use crate::pose_noise;
 use sim::scenario::channel::ResolvedChannel;
 use std::collections::{BTreeMap, BTreeSet};
+use wire::codec::{Chain, CodecError};
 use wire::{DType, HEADER_BYTES, Header, Message, TensorSpec, validate};
 
 /// What the emulator emits.
@@ -80,7 +80,13 @@ impl Emulator {
         Emulator {
             model: LinkModel::new(links.clone(), channel.shared_medium_mbps.map(|m| m * 1e6), seed)
                 .with_schedule(changes),
-            chains: links.iter().map(Chain::of_link).collect(),
+            chains: links
+                .iter()
+                .map(|l| Chain {
+                    stages: l.codec.clone(),
+                    zlib_level: l.zlib_level,
+                })
+                .collect(),
             noise: links.iter().map(|l| l.pose_noise).collect(),
             seed,
             run_id,
@@ -208,15 +214,18 @@ impl Emulator {
             let dtype = DType::from_u8(t.dtype).expect("validated");
             let name = t.name_str().expect("validated").to_string();
             let sender_codecs: Vec<wire::CodecId> = t.codec_stages();
-            let (bytes, codecs) = if sender_codecs == [wire::CodecId::Autoencoder] {
-                // The sender's latent: the link's lossless stages still apply.
+            let (bytes, codecs) = if let [lossy] = sender_codecs[..]
+                && lossy.is_lossy()
+            {
+                // The sender's own lossy stage (the learned codec's latent,
+                // or f16 / int8 its budget chose): the link's lossless stages still apply.
                 let rest = Chain {
                     stages: lossless.clone(),
                     zlib_level: chain.zlib_level,
                 };
                 let mut codecs = sender_codecs;
                 codecs.extend(&lossless);
-                (rest.encode(raw, dtype, t.dims())?, codecs)
+                (rest.compress(raw)?, codecs)
             } else if !sender_codecs.is_empty() {
                 // Already encoded by the sender otherwise: carried as is.
                 (raw.to_vec(), sender_codecs)
@@ -649,7 +658,7 @@ mod tests {
         let got = out.message.unwrap();
         validate(&got.header, &got.payload, Some(5)).unwrap();
         let (desc, bytes) = got.tensor("bev").unwrap();
-        let decoded = crate::codec::decode(
+        let decoded = wire::codec::decode(
             bytes,
             &[wire::CodecId::Int8, wire::CodecId::Zlib],
             DType::F32,
@@ -691,7 +700,7 @@ mod tests {
         let ids: Vec<_> = desc.codec_stages();
         assert_eq!(ids, vec![wire::CodecId::Autoencoder, wire::CodecId::Lz4]);
         assert!(bytes.len() < latent.len(), "lz4 shrinks the repetitive latent");
-        let back = crate::codec::decode(bytes, &ids[1..], DType::F32, desc.dims()).unwrap();
+        let back = wire::codec::decode(bytes, &ids[1..], DType::F32, desc.dims()).unwrap();
         assert_eq!(back, latent);
         let (desc, bytes) = got.tensor("points").unwrap();
         let ids: Vec<_> = desc.codec_stages();
@@ -701,8 +710,47 @@ mod tests {
             "the autoencoder applies to bev_features only"
         );
         assert_eq!(
-            crate::codec::decode(bytes, &ids, DType::F32, desc.dims()).unwrap(),
+            wire::codec::decode(bytes, &ids, DType::F32, desc.dims()).unwrap(),
             points
+        );
+    }
+
+    #[test]
+    fn values_the_sender_quantised_itself_get_only_the_links_lossless_stages() {
+        let s = scenario(&[r#"channel.default.codec=["lz4"]"#, "model.detector=ptp"]);
+        let mut e = emulator(&s);
+        let values: Vec<u8> = (0..4 * 16).flat_map(|i| ((i % 7) as f32 - 3.0).to_le_bytes()).collect();
+        let int8 = Chain {
+            stages: vec![wire::CodecId::Int8],
+            zlib_level: 6,
+        }
+        .encode(&values, DType::F32, &[4, 16])
+        .unwrap();
+        let m = Message::build(
+            Header::new(5, 1, 0, 0, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            wire::modality::LIDAR_BEV,
+            &[(
+                TensorSpec {
+                    name: "bev_features".into(),
+                    dtype: DType::F32,
+                    shape: vec![4, 16],
+                    codecs: vec![wire::CodecId::Int8],
+                    len: int8.len() as u64,
+                    partial: false,
+                },
+                &int8,
+            )],
+        )
+        .unwrap();
+        e.on_message(0.0, &m.header, &m.payload, 2).unwrap();
+        e.drain();
+        let got = e.poll().unwrap().message.unwrap();
+        let (desc, bytes) = got.tensor("bev_features").unwrap();
+        assert_eq!(desc.codec_stages(), vec![wire::CodecId::Int8, wire::CodecId::Lz4]);
+        // Quantised once, at the sender: what arrives is exactly its int8 map.
+        assert_eq!(
+            wire::codec::decode(bytes, &desc.codec_stages(), DType::F32, desc.dims()).unwrap(),
+            wire::codec::decode(&int8, &[wire::CodecId::Int8], DType::F32, &[4, 16]).unwrap()
         );
     }
 

@@ -3,8 +3,8 @@
 //! as a receiver would, and the pose and camera calibration the header
 //! carries (noise included).
 
-use channel_emulator::codec::decode_within;
 use perception::boxes::{Box3, Detection};
+use wire::codec::decode_within;
 use wire::{CameraCalib, CodecId, DType, Message};
 
 /// A decoded f32 tensor.
@@ -194,7 +194,7 @@ mod tests {
     #[test]
     fn every_tensor_decodes_through_its_codecs_and_bad_shapes_are_named() {
         let latent: Vec<f32> = (0..2 * 3 * 4).map(|i| i as f32 * 0.5).collect();
-        let lz4 = channel_emulator::codec::Chain {
+        let lz4 = wire::codec::Chain {
             stages: vec![CodecId::Lz4],
             zlib_level: 6,
         }

@@ -36,6 +36,49 @@ pub struct SenderInFrame {
     /// capture time before this frame's), milliseconds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub staleness_ms: Option<f64>,
+    /// How its BEV features came, when its message carried them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bev_map: Option<SharedMap>,
+}
+
+/// How a sender's BEV feature map travelled (read from the message's
+/// tensor descriptors): which cells and through which codec stages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SharedMap {
+    /// Cells sent: the selected ones (`bev_cells`), else every cell.
+    pub cells: u64,
+    /// Selected cells (`model.select = "confidence"`) rather than the whole map.
+    pub sparse: bool,
+    /// The codec stages of `bev_features`, first applied first (the
+    /// sender's own lossy stage, if it chose one, then the link's).
+    pub codecs: Vec<wire::CodecId>,
+}
+
+impl SharedMap {
+    /// The map's form in `message`, if it carries BEV features.
+    pub fn of(message: &wire::Message) -> Option<SharedMap> {
+        let (features, _) = message.tensor("bev_features")?;
+        let dims = features.dims();
+        let selected = message
+            .tensor("bev_cells")
+            .map(|(cells, _)| cells.dims().first().copied().unwrap_or(0));
+        let cells = match selected {
+            Some(k) => k as u64,
+            None => dims.iter().skip(1).map(|&d| d as u64).product(),
+        };
+        Some(SharedMap {
+            cells,
+            sparse: selected.is_some(),
+            codecs: features.codec_stages(),
+        })
+    }
+
+    /// Its lossy stage (`f32` without one) and whether sparse or dense,
+    /// e.g. "int8 sparse": how report.json's `shared_maps` counts frames.
+    pub fn form(&self) -> String {
+        let lossy = self.codecs.first().filter(|c| c.is_lossy()).map_or("f32", |c| c.name());
+        format!("{lossy} {}", if self.sparse { "sparse" } else { "dense" })
+    }
 }
 
 /// One assembled frame.
@@ -249,6 +292,10 @@ pub struct RunReport {
     /// missing one (`model.max_staleness_ms`; per frame in frames.json).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub stale_stand_ins: BTreeMap<String, u64>,
+    /// Per link, the frames whose BEV map arrived in each form
+    /// ([`SharedMap::form`], e.g. "int8 sparse"; per frame in frames.json).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub shared_maps: BTreeMap<String, BTreeMap<String, u64>>,
     /// Second fates for a (sender, frame) the fusion server left out (none
     /// in a sound run).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -386,6 +433,19 @@ impl RunReport {
                 }
                 counts
             },
+            shared_maps: {
+                let mut counts: BTreeMap<String, BTreeMap<String, u64>> = BTreeMap::new();
+                for s in fusion.frames.iter().flat_map(|f| &f.senders) {
+                    if let Some(map) = &s.bev_map {
+                        *counts
+                            .entry(s.agent.clone())
+                            .or_default()
+                            .entry(map.form())
+                            .or_insert(0) += 1;
+                    }
+                }
+                counts
+            },
             security: {
                 let mut rejected = facts.channel_rejected.clone();
                 rejected.merge(&fusion.rejected);
@@ -433,6 +493,50 @@ pub fn to_sorted_json<T: Serialize>(v: &T) -> serde_json::Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shared_maps_form_comes_from_its_tensor_descriptors() {
+        use wire::{CodecId, DType, Header, Message, Pose, TensorSpec};
+        let spec = |name: &str, dtype, shape: &[u32], codecs: Vec<CodecId>, len| TensorSpec {
+            name: name.into(),
+            dtype,
+            shape: shape.to_vec(),
+            codecs,
+            len,
+            partial: false,
+        };
+        let build = |tensors: &[(TensorSpec, &[u8])]| {
+            Message::build(Header::new(1, 1, 0, 0, Pose::IDENTITY), 0, tensors).unwrap()
+        };
+        // 3 of a map's cells, 2 channels, int8 at the sender then lz4 on the link.
+        let cells = [0u8; 12];
+        let values = wire::codec::Chain {
+            stages: vec![CodecId::Int8, CodecId::Lz4],
+            zlib_level: 6,
+        }
+        .encode(&[0u8; 24], DType::F32, &[2, 3])
+        .unwrap();
+        let sparse = build(&[
+            (spec("bev_cells", DType::U32, &[3], vec![], 12), &cells),
+            (
+                spec(
+                    "bev_features",
+                    DType::F32,
+                    &[2, 3],
+                    vec![CodecId::Int8, CodecId::Lz4],
+                    values.len() as u64,
+                ),
+                &values,
+            ),
+        ]);
+        let map = SharedMap::of(&sparse).unwrap();
+        assert_eq!((map.cells, map.sparse, map.form().as_str()), (3, true, "int8 sparse"));
+        let dense = build(&[(spec("bev_features", DType::F32, &[2, 4, 5], vec![], 160), &[0u8; 160])]);
+        let map = SharedMap::of(&dense).unwrap();
+        assert_eq!((map.cells, map.sparse, map.form().as_str()), (20, false, "f32 dense"));
+        let points = build(&[(spec("points", DType::F32, &[1, 4], vec![], 16), &[0u8; 16])]);
+        assert_eq!(SharedMap::of(&points), None);
+    }
 
     #[test]
     fn time_modes_parse_by_name() {

@@ -5,7 +5,7 @@
 
 use crate::assembler::FrameAssembler;
 use crate::detection::{DetectionError, FrameDetector};
-use crate::report::{FrameRecord, FusionReport, SenderInFrame};
+use crate::report::{FrameRecord, FusionReport, SenderInFrame, SharedMap};
 use channel_emulator::fate::{Fate, Outcome};
 use channel_emulator::ledger::{DuplicateFate, Ledger};
 use sim::scenario::Scenario;
@@ -26,7 +26,7 @@ fn measure(m: &Message, known_points: Option<Option<u64>>, max_raw: u64) -> Resu
         };
         let stages: Vec<CodecId> = desc.codec_stages();
         let dtype = DType::from_u8(desc.dtype).ok_or("bad dtype")?;
-        let raw = channel_emulator::codec::decode_within(bytes, &stages, dtype, desc.dims(), max_raw)
+        let raw = wire::codec::decode_within(bytes, &stages, dtype, desc.dims(), max_raw)
             .map_err(|e| format!("{name}: {e}"))?;
         Ok(Some((desc.dims().to_vec(), raw)))
     };
@@ -429,6 +429,7 @@ impl FusionServer {
                     undecodable: unusable[s].take(),
                     stale_from_frame,
                     staleness_ms,
+                    bev_map: None,
                 });
             }
             let mut compute_us = None;
@@ -470,6 +471,7 @@ impl FusionServer {
                     // A partial tensor whose codec cannot decode the zeroed bytes is unusable, not fatal.
                     (sender.bev_cells, sender.points) =
                         measure(&m, known_points, self.max_tensor_bytes).unwrap_or((None, None));
+                    sender.bev_map = SharedMap::of(&m);
                 }
             }
             self.frames.push(FrameRecord {
@@ -758,7 +760,7 @@ mod tests {
             0.0,
             f32::MAX,
         ]);
-        let bomb = channel_emulator::codec::Chain {
+        let bomb = wire::codec::Chain {
             stages: vec![CodecId::Zlib],
             zlib_level: 9,
         }
@@ -772,7 +774,7 @@ mod tests {
             len: len as u64,
             partial: false,
         };
-        let mut lying = channel_emulator::codec::Chain {
+        let mut lying = wire::codec::Chain {
             stages: vec![CodecId::Lz4],
             zlib_level: 0,
         }

@@ -305,7 +305,7 @@ pub struct CodecBenchArgs {
 /// `v2x bench codec`: every chain on BEV tensors and raw points of dair_like frames.
 pub fn codec(args: &CodecBenchArgs) -> Result<Value> {
     let (scenario, frames) = (args.scenario.as_path(), args.frames);
-    use channel_emulator::codec::{Chain, decode};
+    use wire::codec::{Chain, decode};
     use wire::{CodecId, DType};
     let s = sim::scenario::load(scenario, &[])?;
     let simulator = sim::Simulator::new(&s);

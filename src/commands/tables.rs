@@ -420,7 +420,7 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         let lossy = stages
             .iter()
             .any(|c| matches!(c, wire::CodecId::F16 | wire::CodecId::Int8));
-        let chain = channel_emulator::codec::Chain { stages, zlib_level: 6 };
+        let chain = wire::codec::Chain { stages, zlib_level: 6 };
         let mut total = 0usize;
         for v in &maps {
             let raw: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
@@ -459,7 +459,7 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
 fn ap_through_chain(
     m: &perception::architectures::CoopDetector,
     samples: &[Sample],
-    chain: &channel_emulator::codec::Chain,
+    chain: &wire::codec::Chain,
 ) -> Result<Evaluation> {
     let dev = candle_core::Device::Cpu;
     let mut frames = Vec::with_capacity(samples.len());
@@ -476,7 +476,7 @@ fn ap_through_chain(
                 .iter()
                 .flat_map(|x| x.to_le_bytes())
                 .collect();
-            let back = channel_emulator::codec::decode(
+            let back = wire::codec::decode(
                 &chain.encode(&raw, wire::DType::F32, &dims)?,
                 &chain.stages,
                 wire::DType::F32,

@@ -202,7 +202,7 @@ impl Hostile {
                 CodecId::Zlib
             });
         }
-        let chain = channel_emulator::codec::Chain {
+        let chain = wire::codec::Chain {
             stages: stages.clone(),
             zlib_level: 1,
         };

@@ -115,6 +115,7 @@ pub fn from_toml_str(text: &str, file: &Path, overrides: &[String]) -> Result<Sc
 #[cfg(test)]
 mod tests {
     use super::*;
+    use channel::CodecId;
 
     const MINIMAL: &str = r#"
         [world]
@@ -405,6 +406,51 @@ mod tests {
         ];
         for (sets, want) in cases {
             let e = parse(MINIMAL, sets).unwrap_err();
+            assert!(e.contains(want), "{sets:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn auto_codecs_are_lossy_stages_the_auto_budget_picks_on_links_without_their_own() {
+        let auto = [
+            "model.detector=ptp",
+            "model.select=confidence",
+            "model.budget_bytes=\"auto\"",
+        ];
+        let with = |extra: &[&str]| -> Vec<String> { auto.iter().chain(extra).map(|s| s.to_string()).collect() };
+        let ok = parse(
+            MINIMAL,
+            &with(&[
+                r#"model.auto_codecs=["int8", "f16"]"#,
+                r#"channel.default.codec=["lz4"]"#,
+            ])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        )
+        .unwrap();
+        assert_eq!(ok.model.auto_codecs, vec![CodecId::Int8, CodecId::F16]);
+        let cases: [(Vec<String>, &str); 4] = [
+            (
+                vec![
+                    r#"model.auto_codecs=["int8"]"#.to_string(),
+                    "model.detector=ptp".to_string(),
+                ],
+                "model.auto_codecs = [\"int8\"]: needs model.budget_bytes = \"auto\"",
+            ),
+            (with(&[r#"model.auto_codecs=["lz4"]"#]), "`lz4` is lossless"),
+            (with(&[r#"model.auto_codecs=["int8", "int8"]"#]), "names a stage twice"),
+            (
+                with(&[
+                    r#"model.auto_codecs=["int8"]"#,
+                    r#"channel.default.codec=["f16", "lz4"]"#,
+                ]),
+                "channel.links.rsu.codec = [\"f16\", \"lz4\"]: with model.auto_codecs the sender picks the lossy stage each frame; drop `f16`",
+            ),
+        ];
+        for (sets, want) in cases {
+            let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+            let e = parse(MINIMAL, &sets).unwrap_err();
             assert!(e.contains(want), "{sets:?}: {e}");
         }
     }

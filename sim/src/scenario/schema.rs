@@ -431,6 +431,16 @@ pub struct ModelConfig {
     /// (`agent::budget`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub budget_bytes: Option<BudgetBytes>,
+    /// With `budget_bytes = "auto"`: the lossy stages the sender may apply
+    /// to its map itself, frame by frame (`"f16"`, `"int8"`, and
+    /// `"autoencoder"` where `model.weights` hold the learned codec, which
+    /// sends the whole map as its latent). Each frame goes in the form that
+    /// carries the most cells within the budget, the most precise of equals
+    /// (f32, f16, int8, autoencoder: `agent::plan`). The partners' links
+    /// then name no lossy stage of their own (their lossless stages still
+    /// apply after the sender's). Empty (the default): the link's chain.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub auto_codecs: Vec<super::channel::CodecId>,
 }
 
 /// Which level-0 cells a sender shares (`model.select`).

@@ -224,6 +224,7 @@ fn validate_selection(s: &Scenario) -> Check {
     .into_iter()
     .filter_map(|(k, v)| v.map(|v| (k, v)))
     .collect();
+    validate_auto_codecs(s)?;
     if m.select == Select::All {
         let smoothing = m
             .select_smoothing_cells
@@ -279,6 +280,54 @@ fn validate_selection(s: &Scenario) -> Check {
                 format!("channel.links.{}.codec", a.name),
                 "autoencoder",
                 "the learned codec encodes the dense map; model.select = \"confidence\" sends cells",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// `model.auto_codecs`: lossy stages only, each once, with the auto
+/// budget, on partner links that leave the lossy stage to the sender.
+fn validate_auto_codecs(s: &Scenario) -> Check {
+    let m = &s.model;
+    if m.auto_codecs.is_empty() {
+        return Ok(());
+    }
+    let names = || format!("{:?}", m.auto_codecs.iter().map(|c| c.name()).collect::<Vec<_>>());
+    if !m.budget_is_auto() {
+        return Err(fail(
+            "model.auto_codecs",
+            names(),
+            "needs model.budget_bytes = \"auto\"",
+        ));
+    }
+    if let Some(c) = m.auto_codecs.iter().find(|c| !c.is_lossy()) {
+        return Err(fail(
+            "model.auto_codecs",
+            names(),
+            format!(
+                "`{}` is lossless: list lossy stages (f16, int8, autoencoder); a link's lossless stages apply anyway",
+                c.name()
+            ),
+        ));
+    }
+    if m.auto_codecs
+        .iter()
+        .enumerate()
+        .any(|(i, c)| m.auto_codecs[..i].contains(c))
+    {
+        return Err(fail("model.auto_codecs", names(), "names a stage twice"));
+    }
+    for a in s.agents.iter().filter(|a| !a.ego) {
+        let chain = &s.channel.link_for(&a.name).codec;
+        if let Some(lossy) = chain.iter().find(|c| c.is_lossy()) {
+            return Err(fail(
+                format!("channel.links.{}.codec", a.name),
+                format!("{:?}", chain.iter().map(|c| c.name()).collect::<Vec<_>>()),
+                format!(
+                    "with model.auto_codecs the sender picks the lossy stage each frame; drop `{}` from the link's chain",
+                    lossy.name()
+                ),
             ));
         }
     }

@@ -13,9 +13,9 @@
 //! Decoding reverses the chain and always yields the tensor's f32 (or raw)
 //! bytes, so a receiver works on what the lossy link really delivered.
 
+use crate::{CodecId, DType};
 use half::f16;
 use std::io::{Read, Write};
-use wire::{CodecId, DType};
 
 /// Largest magnitude f16 represents.
 pub const F16_MAX: f32 = 65504.0;
@@ -49,18 +49,10 @@ pub struct Chain {
 }
 
 impl Chain {
-    /// The chain a link's settings name.
-    pub fn of_link(l: &sim::scenario::channel::ResolvedLink) -> Chain {
-        Chain {
-            stages: l.codec.clone(),
-            zlib_level: l.zlib_level,
-        }
-    }
-
     /// Checks the chain is well formed for a tensor of `dtype`.
     pub fn check(&self, dtype: DType) -> Result<(), CodecError> {
         let name = || self.stages.iter().map(|c| c.name()).collect::<Vec<_>>().join("+");
-        if self.stages.len() > wire::MAX_CODECS {
+        if self.stages.len() > crate::MAX_CODECS {
             return Err(CodecError::BadChain(name(), "at most 4 stages"));
         }
         for (i, c) in self.stages.iter().enumerate() {
@@ -97,23 +89,49 @@ impl Chain {
             data = match stage {
                 CodecId::F16 => encode_f16(&data)?,
                 CodecId::Int8 => encode_int8(&data, shape.first().copied().unwrap_or(1).max(1) as usize),
-                CodecId::Lz4 => lz4_flex::block::compress_prepend_size(&data),
-                CodecId::Zlib => {
-                    let mut e = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::new(self.zlib_level));
-                    e.write_all(&data).expect("writing to a Vec");
-                    e.finish().expect("writing to a Vec")
-                }
+                CodecId::Lz4 | CodecId::Zlib => self.lossless(*stage, &data),
                 CodecId::Autoencoder => return Err(CodecError::NoAutoencoder),
             };
         }
         Ok(data)
     }
+
+    /// The chain (lossless stages only) applied to bytes a sender already
+    /// put through its own lossy stage, whose size is that stage's to check.
+    pub fn compress(&self, encoded: &[u8]) -> Result<Vec<u8>, CodecError> {
+        if let Some(lossy) = self.stages.iter().find(|c| c.is_lossy()) {
+            return Err(CodecError::BadChain(
+                lossy.name().to_string(),
+                "a chain after the sender's own lossy stage must be lossless",
+            ));
+        }
+        if self.zlib_level > 9 {
+            return Err(CodecError::BadChain("zlib".into(), "zlib level must be 0..=9"));
+        }
+        Ok(self
+            .stages
+            .iter()
+            .fold(encoded.to_vec(), |data, &stage| self.lossless(stage, &data)))
+    }
+
+    /// One lossless stage (lz4 with its size prefix, zlib at the chain's
+    /// level); called with those two only.
+    fn lossless(&self, stage: CodecId, data: &[u8]) -> Vec<u8> {
+        match stage {
+            CodecId::Zlib => {
+                let mut e = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::new(self.zlib_level));
+                e.write_all(data).expect("writing to a Vec");
+                e.finish().expect("writing to a Vec")
+            }
+            _ => lz4_flex::block::compress_prepend_size(data),
+        }
+    }
 }
 
 /// Decodes bytes that went through `stages` back to raw tensor bytes
-/// (at most [`wire::MAX_PAYLOAD_BYTES`] of them; see [`decode_within`]).
+/// (at most [`crate::MAX_PAYLOAD_BYTES`] of them; see [`decode_within`]).
 pub fn decode(encoded: &[u8], stages: &[CodecId], dtype: DType, shape: &[u32]) -> Result<Vec<u8>, CodecError> {
-    decode_within(encoded, stages, dtype, shape, wire::MAX_PAYLOAD_BYTES)
+    decode_within(encoded, stages, dtype, shape, crate::MAX_PAYLOAD_BYTES)
 }
 
 /// What a stage's output may be when a tensor is encoded.
@@ -195,7 +213,7 @@ pub fn decode_within(
     let elements = shape.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64));
     let raw_len = elements
         .and_then(|e| e.checked_mul(dtype.size()))
-        .filter(|&n| n <= max_raw.min(wire::MAX_PAYLOAD_BYTES))
+        .filter(|&n| n <= max_raw.min(crate::MAX_PAYLOAD_BYTES))
         .ok_or(CodecError::BadInput {
             codec: "shape",
             len: encoded.len(),
@@ -362,6 +380,33 @@ mod tests {
             stages: stages.to_vec(),
             zlib_level: 6,
         }
+    }
+
+    #[test]
+    fn a_senders_own_lossy_stage_then_the_links_lossless_ones_equal_the_whole_chain() {
+        let (v, shape) = sparse_bev();
+        let raw = to_bytes(&v);
+        for lossy in [CodecId::F16, CodecId::Int8] {
+            let at_sender = chain(&[lossy]).encode(&raw, DType::F32, &shape).unwrap();
+            for lossless in [vec![], vec![CodecId::Lz4], vec![CodecId::Zlib, CodecId::Lz4]] {
+                let on_link = chain(&lossless).compress(&at_sender).unwrap();
+                let mut whole = vec![lossy];
+                whole.extend(&lossless);
+                assert_eq!(
+                    on_link,
+                    chain(&whole).encode(&raw, DType::F32, &shape).unwrap(),
+                    "{whole:?}"
+                );
+                assert_eq!(
+                    decode(&on_link, &whole, DType::F32, &shape).unwrap(),
+                    decode(&at_sender, &[lossy], DType::F32, &shape).unwrap()
+                );
+            }
+        }
+        assert!(matches!(
+            chain(&[CodecId::Int8, CodecId::Lz4]).compress(&raw),
+            Err(CodecError::BadChain(..))
+        ));
     }
 
     #[test]
