@@ -106,3 +106,44 @@ fn a_detector_without_points_to_run_on_is_a_clear_error() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("missing.safetensors"), "{}", stderr(&o));
 }
+
+/// `v2x eval --seeds`: each world evaluated as `world.seed`, pooled, with
+/// intervals from resampling the worlds; one world alone gives what a
+/// plain `--set world.seed` evaluation gives.
+#[test]
+fn eval_over_several_worlds_pools_them_with_an_interval() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pooled = eval_dair(
+        &tmp.path().join("pooled"),
+        "single_lidar",
+        "0..2",
+        &["--seeds", "7001,7002"],
+    );
+    assert_eq!(pooled["seeds"], serde_json::json!([7001, 7002]));
+    assert_eq!(pooled["ap"]["frames"], 4);
+    let ci = &pooled["ap_intervals"];
+    assert_eq!((ci["worlds"].as_u64(), ci["resamples"].as_u64()), (Some(2), Some(1000)));
+    assert_eq!(ci["ap50"], pooled["ap"]["ap50"]);
+    let (lo, hi) = (
+        ci["ap50_ci"]["lo"].as_f64().unwrap(),
+        ci["ap50_ci"]["hi"].as_f64().unwrap(),
+    );
+    let ap50 = pooled["ap"]["ap50"].as_f64().unwrap();
+    assert!(lo <= ap50 && ap50 <= hi && lo < hi, "{ci}");
+    let alone = eval_dair(
+        &tmp.path().join("alone"),
+        "single_lidar",
+        "0..2",
+        &["--set", "world.seed=7002"],
+    );
+    assert_eq!(pooled["per_world"][1]["seed"], 7002);
+    assert_eq!(pooled["per_world"][1]["ap"], alone["ap"]);
+    let seeds: Vec<u64> = json(&tmp.path().join("pooled/detections.json"))
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds.len(), 4);
+    assert!(seeds.iter().filter(|&&s| s == seeds[0]).count() == 2 && seeds[0] != seeds[3]);
+}

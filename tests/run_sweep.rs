@@ -74,3 +74,83 @@ fn a_bad_sweep_point_is_refused_before_any_run() {
     );
     assert!(!out.join("base").exists(), "no point ran");
 }
+
+/// `--seeds`: every point on each world, then pooled over the worlds with
+/// intervals and paired with the baseline variant and the ego alone;
+/// `--reuse` keeps the finished runs of a repeated sweep.
+#[test]
+fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sweep");
+    let args = [
+        "sweep",
+        "scenarios/dair_like.toml",
+        "--grid",
+        "channel.default.rate_mbps=2000",
+        "--seeds",
+        "7001,7002",
+        "--set",
+        "world.frames=2",
+        "--set",
+        "channel.default.codec=[]",
+        "--variant",
+        "early:model.detector=early",
+        "--variant",
+        "late:model.detector=late;model.fallback=none",
+        "--baseline",
+        "late",
+        "--reuse",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let o = v2x(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("(reused)"));
+    let s = json(&out.join("sweep.json"));
+    assert_eq!(s["points"].as_array().unwrap().len(), 4, "two variants on two worlds");
+    let seeds: Vec<u64> = s["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            json(&std::path::Path::new(p["dir"].as_str().unwrap()).join("report.json"))["scenario"]["world"]["seed"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(seeds, vec![7001, 7002, 7001, 7002]);
+    let pooled = s["pooled"].as_array().unwrap();
+    assert_eq!(pooled.len(), 2);
+    for p in pooled {
+        let ap = &p["ap"];
+        assert_eq!((ap["worlds"].as_u64(), ap["resamples"].as_u64()), (Some(2), Some(1000)));
+        let (v, lo, hi) = (
+            ap["ap50"].as_f64().unwrap(),
+            ap["ap50_ci"]["lo"].as_f64().unwrap(),
+            ap["ap50_ci"]["hi"].as_f64().unwrap(),
+        );
+        assert!(lo <= v && v <= hi, "{p}");
+    }
+    assert!(
+        pooled[0]["ego_alone"]["ap50"].as_f64().is_some(),
+        "early has the single_lidar fallback"
+    );
+    assert!(pooled[1]["ego_alone"].is_null(), "late has none");
+    let against: Vec<(&str, &str)> = s["differences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| (d["variant"].as_str().unwrap(), d["against"].as_str().unwrap()))
+        .collect();
+    assert_eq!(against, vec![("early", "ego alone"), ("early", "late")]);
+    let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert!(
+        md.contains("Pooled over the worlds") && md.contains("| early | 2000 | late |"),
+        "{md}"
+    );
+    // Again: every run is reused, and the pooled figures are the same.
+    let again = v2x(&args);
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert_eq!(stderr(&again).matches("(reused)").count(), 4, "{}", stderr(&again));
+    assert_eq!(json(&out.join("sweep.json"))["pooled"], s["pooled"]);
+}

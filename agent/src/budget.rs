@@ -127,7 +127,8 @@ const UNREPORTED_FRAMES: usize = 256;
 /// bytes (header, calibration, camera features, fragment headers), which it
 /// learns from reports of messages that arrived (bytes on the air less the
 /// cells' bytes it selected for that frame). Cell bytes are counted at the
-/// link's lossy stage (`select::CellSelector::bytes`), so a lossless stage
+/// lossy stage (the link's, or the one the sender picked itself with
+/// `model.auto_codecs`: `select::CellSelector::bytes`), so a lossless stage
 /// after it only leaves room to spare.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CellBudget {

@@ -157,8 +157,9 @@ impl AgentEncoder {
         Some(CellBudget::new(cfg, 0))
     }
 
-    /// [`Self::encode`], the BEV cells sized to `cell_bytes` at the link's
-    /// lossy stage when given (the selector's own rule otherwise).
+    /// [`Self::encode`], the BEV cells sized to `cell_bytes` at the lossy
+    /// stage when given (the link's, or with `model.auto_codecs` the one the
+    /// plan picks; the selector's own rule otherwise).
     pub fn encode_within(&self, capture: &AgentCapture, cell_bytes: Option<u64>) -> Result<Encoded, EncoderError> {
         let mut out = Vec::new();
         let mut bev_stage_bytes = None;
@@ -224,7 +225,7 @@ pub type WireTensor = (TensorSpec, Vec<u8>);
 /// What one capture's model stage made.
 pub struct Encoded {
     pub tensors: Vec<WireTensor>,
-    /// Bytes of the BEV map at the link's lossy stage (selected cells, or
+    /// Bytes of the BEV map at its lossy stage (selected cells, or
     /// the dense map), for a sender that selects cells; `None` otherwise.
     pub bev_stage_bytes: Option<u64>,
 }
@@ -276,26 +277,53 @@ impl AgentEncoder {
             Some(Plan::Values { lossy, selector }) => (lossy, Some(selector)),
             _ => (None, None),
         };
-        let (mut tensors, stage_bytes) = match self.sparse(selector.as_ref(), m, &map).map_err(|e| self.fail(e))? {
+        match self.values(m, &map, lossy, selector.as_ref())? {
+            Ok(made) => Ok(made),
+            // Values f16 cannot hold (beyond +/-65504): this frame goes at
+            // f32, its cells sized again to the same budget.
+            Err(wire::codec::CodecError::F16Range(_)) => {
+                let at_f32 = selector.map(|s| s.at(None));
+                self.values(m, &map, None, at_f32.as_ref())?.map_err(|e| self.fail(e))
+            }
+            Err(e) => Err(self.fail(e)),
+        }
+    }
+
+    /// The map's values (`map`, [C, H, W]): dense, or the cells `selector`
+    /// picks, through the sender's own lossy stage `lossy` if any (the
+    /// link adds only lossless ones), with their bytes at that stage for a
+    /// selecting sender; the inner error is the lossy stage's.
+    #[allow(clippy::type_complexity)]
+    fn values(
+        &self,
+        m: &perception::architectures::CoopDetector,
+        map: &Tensor,
+        lossy: Option<CodecId>,
+        selector: Option<&CellSelector>,
+    ) -> Result<Result<(Vec<WireTensor>, Option<u64>), wire::codec::CodecError>, EncoderError> {
+        let (c, h, w) = map.dims3().map_err(|e| self.fail(e))?;
+        let (mut tensors, stage_bytes) = match self.sparse(selector, m, map).map_err(|e| self.fail(e))? {
             Some((sparse, stage_bytes)) => (sparse.to_vec(), Some(stage_bytes)),
             None => (
-                vec![tensor_bytes("bev_features", &map, vec![]).map_err(|e| self.fail(e))?],
-                selector.map(|s| s.dense_bytes(cells, channels)),
+                vec![tensor_bytes("bev_features", map, vec![]).map_err(|e| self.fail(e))?],
+                selector.map(|s| s.dense_bytes((h * w) as u64, c as u64)),
             ),
         };
-        if let (Some(stage), Some((spec, values))) = (lossy, tensors.last_mut()) {
-            // The sender's own lossy stage; the link adds only lossless ones.
-            // Values f16 cannot hold (beyond +/-65504) go at f32 this frame.
+        if let Some(stage) = lossy {
             let chain = wire::codec::Chain {
                 stages: vec![stage],
                 zlib_level: 6,
             };
-            if let Ok(encoded) = chain.encode(values, DType::F32, &spec.shape) {
+            for (spec, values) in tensors.iter_mut().filter(|(spec, _)| spec.name == "bev_features") {
+                let encoded = match chain.encode(values, DType::F32, &spec.shape) {
+                    Ok(encoded) => encoded,
+                    Err(e) => return Ok(Err(e)),
+                };
                 (spec.codecs, spec.len) = (vec![stage], encoded.len() as u64);
                 *values = encoded;
             }
         }
-        Ok((tensors, stage_bytes))
+        Ok(Ok((tensors, stage_bytes)))
     }
 
     /// The level-0 map `map` ([C, H, W], not autoencoded) as the cells
@@ -317,7 +345,7 @@ impl AgentEncoder {
         let confidence = m.level0_confidence(&map.unsqueeze(0)?)?;
         let cells = selector.cells(&confidence, h, w, c as u64);
         let k = cells.len();
-        // Sized at the link's lossy stage, where the two differ by the indices.
+        // Sized at the selector's lossy stage, where the two differ by the indices.
         let stage_bytes = selector.bytes(k as u64, c as u64);
         if stage_bytes >= selector.dense_bytes((h * w) as u64, c as u64) {
             return Ok(None);

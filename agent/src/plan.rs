@@ -58,13 +58,15 @@ impl FormLadder {
     /// The form for a budget of `budget` bytes for a map of `cells` cells
     /// of `channels` channels (at least one cell always goes).
     pub fn plan(&self, budget: u64, cells: u64, channels: u64) -> Plan {
+        let at = |lossy: Option<CodecId>| CellSelector::at_stage(Rule::Bytes(budget), lossy.as_ref());
+        // Cells the budget buys in a form (0: not even one).
         let fits = |lossy: Option<CodecId>| -> u64 {
-            let s = CellSelector::at_stage(Rule::Bytes(budget), lossy.as_ref());
+            let s = at(lossy);
             if s.dense_bytes(cells, channels) <= budget {
                 return cells;
             }
             let per_cell = s.bytes(1, channels) - s.bytes(0, channels);
-            (budget.saturating_sub(s.bytes(0, channels)) / per_cell).clamp(1, cells)
+            (budget.saturating_sub(s.bytes(0, channels)) / per_cell).min(cells)
         };
         // Strictly more cells displaces a form: equals keep the more precise one.
         let mut best = (self.values[0], fits(self.values[0]));
@@ -77,9 +79,19 @@ impl FormLadder {
         if best.1 < cells && self.latent_bytes.is_some_and(|b| b <= budget) {
             return Plan::Latent;
         }
+        if best.1 == 0 {
+            // Not one cell fits any form: the sender still sends its most
+            // confident cell, in the form where it costs least.
+            let cheapest = self
+                .values
+                .iter()
+                .copied()
+                .min_by_key(|&lossy| at(lossy).bytes(1, channels));
+            best.0 = cheapest.unwrap_or(None);
+        }
         Plan::Values {
             lossy: best.0,
-            selector: CellSelector::at_stage(Rule::Bytes(budget), best.0.as_ref()),
+            selector: at(best.0),
         }
     }
 }
@@ -125,8 +137,12 @@ mod tests {
         // Below that, int8 cells (12 B each after 32 B of scales) outnumber
         // f16 (20 B) and f32 (36 B) ones: 800 B buy 64, 40, 22.
         assert_eq!(at(800), (Some(CodecId::Int8), 64));
-        // A budget below one cell still sends the most confident one, at f32.
-        assert_eq!(at(10), (None, 1));
+        // A budget below one cell in every form still sends the most
+        // confident one, where it costs least: f16 (20 B; int8 44 B with
+        // its scales, f32 36 B).
+        assert_eq!(at(10), (Some(CodecId::F16), 1));
+        // One f16 cell fits 21 B where neither f32 (36 B) nor int8 (44 B) does.
+        assert_eq!(at(21), (Some(CodecId::F16), 1));
     }
 
     #[test]

@@ -17,7 +17,7 @@ pub enum Rule {
     /// first, if given) is at least `at_least`.
     Threshold { at_least: f64, sigma_cells: Option<f64> },
     /// As many cells as fit this many bytes (indices and values at the
-    /// link's lossy stage, before its lossless ones).
+    /// selector's lossy stage, before the link's lossless ones).
     Bytes(u64),
     /// A byte budget per frame from the receiver's reports
     /// (`agent::budget::CellBudget`): [`CellSelector::sized`] gives each
@@ -29,7 +29,8 @@ pub enum Rule {
 #[derive(Debug, Clone, PartialEq)]
 pub struct CellSelector {
     pub rule: Rule,
-    /// Bytes one value takes after the link's lossy stage (f32 4, f16 2, int8 1).
+    /// Bytes one value takes after the lossy stage (the link's, or the
+    /// sender's own with `model.auto_codecs`; f32 4, f16 2, int8 1).
     value_bytes: u64,
     /// Fixed bytes of that stage per map (int8: one f32 scale per channel).
     scale_bytes_per_channel: u64,
@@ -68,6 +69,11 @@ impl CellSelector {
             value_bytes,
             scale_bytes_per_channel,
         }
+    }
+
+    /// This selector's rule, sizing cells at the lossy stage `first` instead.
+    pub fn at(&self, first: Option<&CodecId>) -> CellSelector {
+        CellSelector::at_stage(self.rule, first)
     }
 
     /// This selector with a budget of `bytes` for this frame's cells.

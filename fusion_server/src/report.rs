@@ -64,7 +64,7 @@ impl SharedMap {
             .map(|(cells, _)| cells.dims().first().copied().unwrap_or(0));
         let cells = match selected {
             Some(k) => k as u64,
-            None => dims.iter().skip(1).map(|&d| d as u64).product(),
+            None => dims.iter().skip(1).fold(1u64, |n, &d| n.saturating_mul(d as u64)),
         };
         Some(SharedMap {
             cells,
@@ -292,8 +292,9 @@ pub struct RunReport {
     /// missing one (`model.max_staleness_ms`; per frame in frames.json).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub stale_stand_ins: BTreeMap<String, u64>,
-    /// Per link, the frames whose BEV map arrived in each form
-    /// ([`SharedMap::form`], e.g. "int8 sparse"; per frame in frames.json).
+    /// Per partner link, the frames whose BEV map was delivered in each
+    /// form ([`SharedMap::form`], e.g. "int8 sparse"; per frame, late
+    /// arrivals too, in frames.json's `bev_map`).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub shared_maps: BTreeMap<String, BTreeMap<String, u64>>,
     /// Second fates for a (sender, frame) the fusion server left out (none
@@ -434,8 +435,14 @@ impl RunReport {
                 counts
             },
             shared_maps: {
+                let ego = &facts.scenario.agents[facts.scenario.ego_index()].name;
                 let mut counts: BTreeMap<String, BTreeMap<String, u64>> = BTreeMap::new();
-                for s in fusion.frames.iter().flat_map(|f| &f.senders) {
+                let partners = fusion
+                    .frames
+                    .iter()
+                    .flat_map(|f| &f.senders)
+                    .filter(|s| s.agent != *ego);
+                for s in partners.filter(|s| s.fate == Some(Fate::Delivered)) {
                     if let Some(map) = &s.bev_map {
                         *counts
                             .entry(s.agent.clone())

@@ -7,6 +7,7 @@ pub mod ap;
 pub mod architectures;
 pub mod augment;
 pub mod autoencoder;
+pub mod bootstrap;
 pub mod boxes;
 pub mod camera;
 pub mod config;

@@ -1,5 +1,6 @@
 //! `v2x eval`: runs a trained detector on the frames of a scenario as given
-//! (so `--set world.seed=N` evaluates on unseen worlds) and writes
+//! (so `--set world.seed=N` evaluates on unseen worlds; `--seeds` on several,
+//! pooled, with 95% intervals from resampling the worlds) and writes
 //! `report.json` (the AP block, recall by LiDAR visibility), `detections.json` (boxes and GT per frame,
 //! ego frame) and `bev_*.png` pictures of predictions against GT.
 
@@ -28,6 +29,11 @@ pub struct EvalArgs {
     /// Frames A..B with B excluded (default: all of world.frames).
     #[arg(long)]
     pub frames: Option<String>,
+    /// Evaluate on each of these worlds (`A..B` or `S1,S2,...`, each as
+    /// `world.seed`) and pool them: report.json then gives the pooled AP
+    /// with 95% intervals from resampling the worlds, and each world's AP.
+    #[arg(long)]
+    pub seeds: Option<crate::frame_range::Seeds>,
     /// BEV pictures to write.
     #[arg(long, default_value_t = 4)]
     pub pictures: usize,
@@ -85,10 +91,30 @@ pub fn pose_offsets(sigma: f64, seed: u64, agents: usize, frame: u64) -> Vec<[f6
         .collect()
 }
 
+/// What one world's evaluation gave.
+#[derive(Default)]
+struct Scored {
+    frames: Vec<FrameDetections>,
+    visibility: Vec<Vec<perception::visibility::GtVisibility>>,
+    forward_s: Vec<f64>,
+}
+
 /// Runs the evaluation; returns the report JSON.
 pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
     let (model, weights) = load_model(args.arch, &args.scenario, args.weights.as_deref())?;
-    let scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
+    let worlds: Vec<Vec<String>> = match &args.seeds {
+        None => vec![args.overrides.clone()],
+        Some(seeds) => seeds
+            .0
+            .iter()
+            .map(|s| {
+                let mut sets = args.overrides.clone();
+                sets.push(format!("world.seed={s}"));
+                sets
+            })
+            .collect(),
+    };
+    let scenario = sim::scenario::load(&args.scenario, &worlds[0])?;
     let mix = match &args.mix {
         Some(m) => SensorMix::parse(m).with_context(|| format!("--mix {m}: expected e.g. LC, LC+L, LC+C, L+L"))?,
         None => model.default_mix(),
@@ -99,55 +125,29 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         None => 0..scenario.world.frames,
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
-    let simulator = sim::Simulator::new(&scenario);
-    let n = (range.end - range.start) as usize;
-    let pictures: Vec<u64> = (0..args.pictures.min(n))
-        .map(|k| range.start + (k * n / args.pictures.max(1)) as u64)
-        .collect();
-    let bar = ProgressBar::new(n as u64).with_style(
-        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} frames {per_sec}").expect("static template"),
-    );
-    let mut frames = Vec::with_capacity(n);
-    let mut visibility = Vec::with_capacity(n);
-    let mut forward_s = Vec::with_capacity(n);
-    for f in range.clone() {
-        let mut s = capture_sample(&simulator, f, model.uses_cameras());
-        let offsets = pose_offsets(args.pose_noise, scenario.world.seed, s.agents.len(), f);
-        apply_pose_noise(&mut s, &offsets);
-        if args.crop_partners {
-            crop_partner_points(&mut s, &cfg.grid);
-        }
-        let ego = &s.agents[s.ego()];
-        let t = Instant::now();
-        let dets = model
-            .detect(&s, &mix)
-            .with_context(|| format!("frame {f} with sensor mix {}", mix.name()))?;
-        forward_s.push(t.elapsed().as_secs_f64());
-        let fd = FrameDetections {
-            seed: s.seed,
-            frame: f,
-            agent: ego.name.clone(),
-            detections: dets,
-            gt: eval_gt(ego, &cfg.grid),
-        };
-        visibility.push(perception::visibility::gt_visibility(&s, &cfg.grid));
-        if pictures.contains(&f) {
-            let path = args.out.join(format!("bev_{f:06}.png"));
-            let pts = if args.arch == DetectorArch::SingleLidar {
-                ego.points.clone()
-            } else {
-                perception::coop::merged_points(&s)
-            };
-            let layer = crate::commands::bev_picture::Layer {
-                detections: &fd.detections,
-                colour: crate::commands::bev_picture::DETECTION_COLOUR,
-            };
-            crate::commands::bev_picture::draw(&cfg.grid, &pts, &fd.gt, &[layer], &path)?;
-        }
-        frames.push(fd);
-        bar.inc(1);
+    let mut all = Scored::default();
+    let mut per_world = Vec::new();
+    for (i, sets) in worlds.iter().enumerate() {
+        let world = sim::scenario::load(&args.scenario, sets)?;
+        // Pictures of the first world only.
+        let scored = eval_world(
+            args,
+            &model,
+            &mix,
+            &world,
+            range.clone(),
+            if i == 0 { args.pictures } else { 0 },
+        )?;
+        per_world.push(serde_json::json!({"seed": world.world.seed, "ap": score(&scored.frames)}));
+        all.frames.extend(scored.frames);
+        all.visibility.extend(scored.visibility);
+        all.forward_s.extend(scored.forward_s);
     }
-    bar.finish_and_clear();
+    let Scored {
+        frames,
+        visibility,
+        mut forward_s,
+    } = all;
     let e = score(&frames);
     let recall =
         perception::visibility::recall_by_visibility(&frames, &visibility, perception::visibility::TARGET_PRECISION);
@@ -161,13 +161,13 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
                     .filter(|x| x.1)
                     .count()
             };
-            serde_json::json!({"frame": f.frame, "gt": f.gt.len(), "detections": f.detections.len(),
+            serde_json::json!({"seed": f.seed, "frame": f.frame, "gt": f.gt.len(), "detections": f.detections.len(),
                 "tp30": tp(0.3), "tp50": tp(0.5), "tp70": tp(0.7)})
         })
         .collect();
     forward_s.sort_by(f64::total_cmp);
     let median_ms = forward_s.get(forward_s.len() / 2).copied().unwrap_or(0.0) * 1e3;
-    let report = serde_json::json!({
+    let mut report = serde_json::json!({
         "arch": args.arch.name(),
         "weights": weights,
         "profile": cfg.profile,
@@ -184,12 +184,86 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         "recall_by_visibility": recall,
         "per_frame": per_frame,
     });
+    if let Some(seeds) = &args.seeds {
+        let intervals = perception::bootstrap::ap_intervals(
+            &frames,
+            perception::bootstrap::RESAMPLES,
+            perception::bootstrap::SEED,
+        )?;
+        // One seed no longer describes the frames: `seeds` does (scenario.toml is the first world's).
+        report["seed"] = serde_json::Value::Null;
+        report["seeds"] = serde_json::json!(seeds.0);
+        report["ap_intervals"] = serde_json::to_value(intervals)?;
+        report["per_world"] = serde_json::json!(per_world);
+    }
     write_json(&args.out.join("report.json"), &report)?;
     write_json(&args.out.join("detections.json"), &serde_json::to_value(&frames)?)?;
     let resolved = toml::to_string_pretty(&scenario).context("serialising the resolved scenario")?;
     std::fs::write(args.out.join("scenario.toml"), resolved)
         .with_context(|| format!("{}: cannot write scenario.toml", args.out.display()))?;
     Ok(report)
+}
+
+/// One world's frames `range`, detected and scored; `pictures` BEV
+/// pictures spread over them.
+fn eval_world(
+    args: &EvalArgs,
+    model: &Model,
+    mix: &SensorMix,
+    scenario: &sim::Scenario,
+    range: std::ops::Range<u64>,
+    pictures: usize,
+) -> Result<Scored> {
+    let cfg = model.cfg();
+    let simulator = sim::Simulator::new(scenario);
+    let n = (range.end - range.start) as usize;
+    let pictures: Vec<u64> = (0..pictures.min(n))
+        .map(|k| range.start + (k * n / pictures.max(1)) as u64)
+        .collect();
+    let bar = ProgressBar::new(n as u64).with_style(
+        ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} frames {per_sec}").expect("static template"),
+    );
+    let mut out = Scored::default();
+    for f in range.clone() {
+        let mut s = capture_sample(&simulator, f, model.uses_cameras());
+        let offsets = pose_offsets(args.pose_noise, scenario.world.seed, s.agents.len(), f);
+        apply_pose_noise(&mut s, &offsets);
+        if args.crop_partners {
+            crop_partner_points(&mut s, &cfg.grid);
+        }
+        let ego = &s.agents[s.ego()];
+        let t = Instant::now();
+        let dets = model
+            .detect(&s, mix)
+            .with_context(|| format!("frame {f} with sensor mix {}", mix.name()))?;
+        out.forward_s.push(t.elapsed().as_secs_f64());
+        let fd = FrameDetections {
+            seed: s.seed,
+            frame: f,
+            agent: ego.name.clone(),
+            detections: dets,
+            gt: eval_gt(ego, &cfg.grid),
+        };
+        out.visibility
+            .push(perception::visibility::gt_visibility(&s, &cfg.grid));
+        if pictures.contains(&f) {
+            let path = args.out.join(format!("bev_{f:06}.png"));
+            let pts = if args.arch == DetectorArch::SingleLidar {
+                ego.points.clone()
+            } else {
+                perception::coop::merged_points(&s)
+            };
+            let layer = crate::commands::bev_picture::Layer {
+                detections: &fd.detections,
+                colour: crate::commands::bev_picture::DETECTION_COLOUR,
+            };
+            crate::commands::bev_picture::draw(&cfg.grid, &pts, &fd.gt, &[layer], &path)?;
+        }
+        out.frames.push(fd);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(out)
 }
 
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {

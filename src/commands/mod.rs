@@ -11,5 +11,6 @@ pub mod plot;
 pub mod run;
 pub mod sim;
 pub mod sweep;
+pub mod sweep_pooled;
 pub mod tables;
 pub mod train;

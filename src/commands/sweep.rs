@@ -1,13 +1,16 @@
 //! `v2x sweep`: the harness's budget experiment. One real multi-process
 //! `v2x run` per (variant, grid value), e.g. every detector against link
 //! rates; collects AP, bytes per frame and message fates into
-//! `sweep.json`, `sweep.md` and an AP50 chart.
+//! `sweep.json`, `sweep.md` and an AP50 chart; with `--seeds`, every
+//! point on several worlds, pooled with intervals (`sweep_pooled`).
 
 use crate::commands::plot::{Series, line_chart};
 use crate::commands::run::{RunArgs, run};
+use crate::commands::sweep_pooled::{Pooled, WorldRuns, pool};
 use anyhow::{Context, Result, bail};
 use fusion_server::report::RunReport;
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -126,6 +129,21 @@ pub struct SweepArgs {
     /// Transport between the processes: iceoryx2, zenoh (network) or zenoh-shm.
     #[arg(long, default_value = "iceoryx2")]
     pub transport: String,
+    /// World seeds to run every point on (`A..B` or `S1,S2,...`): each
+    /// (variant, value) is then also pooled over its worlds, with 95%
+    /// intervals from resampling the worlds, and paired with the baseline
+    /// variant and with its ego alone (`sweep_pooled`).
+    #[arg(long)]
+    pub seeds: Option<crate::frame_range::Seeds>,
+    /// A variant the others are paired with (repeat for several; default:
+    /// the first variant).
+    #[arg(long = "baseline", value_name = "VARIANT")]
+    pub baselines: Vec<String>,
+    /// Keep a point whose directory already holds a finished run of the
+    /// same resolved scenario instead of running it again (an interrupted
+    /// sweep goes on where it stopped).
+    #[arg(long)]
+    pub reuse: bool,
     /// Output directory (one run directory per point inside).
     #[arg(long)]
     pub out: PathBuf,
@@ -136,6 +154,9 @@ pub struct SweepArgs {
 pub struct Point {
     pub variant: String,
     pub value: String,
+    /// The world seed with `--seeds`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
     pub ap30: Option<f64>,
     pub ap50: Option<f64>,
     pub ap70: Option<f64>,
@@ -151,11 +172,25 @@ pub struct Point {
     /// With link schedules: per segment between steps, messages on time and AP.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub segments: Vec<fusion_server::segments::SegmentBlock>,
+    /// Partner messages whose BEV map arrived in each form (e.g. "int8
+    /// sparse"), all partner links together.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub map_forms: BTreeMap<String, u64>,
     /// The point's run directory (report.json and friends).
     pub dir: String,
 }
 
-fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
+impl Point {
+    /// The grid value, with its world under `--seeds` ("27 (world 7001)").
+    fn label(&self) -> String {
+        match self.seed {
+            Some(s) => format!("{} (world {s})", self.value),
+            None => self.value.clone(),
+        }
+    }
+}
+
+fn point_of(variant: &str, value: &str, seed: Option<u64>, dir: &Path) -> Result<Point> {
     let r = RunReport::read(&dir.join("report.json")).map_err(anyhow::Error::msg)?;
     let ap = |k: fn(&perception::ap::Evaluation) -> f64| r.detection.as_ref().map(|d| k(&d.ap));
     // Fates and latency of the partners' links (the ego's own message never goes on the air).
@@ -178,6 +213,7 @@ fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
     Ok(Point {
         variant: variant.to_string(),
         value: value.to_string(),
+        seed,
         ap30: ap(|e| e.ap30),
         ap50: ap(|e| e.ap50),
         ap70: ap(|e| e.ap70),
@@ -188,6 +224,13 @@ fn point_of(variant: &str, value: &str, dir: &Path) -> Result<Point> {
         dropped: count(|c| c.dropped),
         latency_p50_ms: latency,
         segments: r.segments.clone(),
+        map_forms: {
+            let mut forms = BTreeMap::new();
+            for (form, n) in r.shared_maps.iter().filter(|(k, _)| **k != ego).flat_map(|(_, f)| f) {
+                *forms.entry(form.clone()).or_insert(0) += n;
+            }
+            forms
+        },
         dir: dir.display().to_string(),
     })
 }
@@ -222,64 +265,153 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
     {
         bail!("--variant {}: the name is used twice", d.1.name);
     }
+    if let Some(b) = args.baselines.iter().find(|b| !variants.iter().any(|v| v.name == **b)) {
+        bail!("--baseline {b}: no such variant");
+    }
+    if args.seeds.is_none() && !args.baselines.is_empty() {
+        bail!("--baseline: pairs variants over the worlds of --seeds; give --seeds too");
+    }
+    let sets_seed = |sets: &[String]| sets.iter().any(|s| s.trim_start().starts_with("world.seed"));
+    if args.seeds.is_some()
+        && (args.grid.key == "world.seed" || sets_seed(&args.overrides) || variants.iter().any(|v| sets_seed(&v.sets)))
+    {
+        bail!("--seeds sets world.seed for every point; drop world.seed from --grid, --set and the variants");
+    }
+    let seeds: Vec<Option<u64>> = match &args.seeds {
+        Some(s) => s.0.iter().map(|&s| Some(s)).collect(),
+        None => vec![None],
+    };
     // Every point's scenario is validated before the first run starts.
     for v in &variants {
         for value in &args.grid.values {
-            let sets = overrides(args, v, value);
-            sim::scenario::load(&args.scenario, &sets)
-                .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+            for seed in &seeds {
+                let sets = overrides(args, v, value, *seed);
+                sim::scenario::load(&args.scenario, &sets)
+                    .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+            }
         }
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let mut points = Vec::new();
     for v in &variants {
         for value in &args.grid.values {
-            if interrupted.load(Ordering::Relaxed) {
-                bail!("interrupted after {} of the sweep's points", points.len());
+            for &seed in &seeds {
+                if interrupted.load(Ordering::Relaxed) {
+                    bail!("interrupted after {} of the sweep's points", points.len());
+                }
+                let mut dir = args.out.join(&v.name).join(slug(value));
+                if let Some(s) = seed {
+                    dir = dir.join(format!("seed_{s}"));
+                }
+                let sets = overrides(args, v, value, seed);
+                let reused = args.reuse && finished_run_of(&args.scenario, &sets, &args.transport, &dir);
+                if !reused {
+                    let run_args = RunArgs::new(args.scenario.clone(), sets, args.transport.clone(), dir.clone());
+                    run(&run_args, interrupted.clone(), &mut |_| {})
+                        .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+                }
+                let p = point_of(&v.name, value, seed, &dir)?;
+                progress(&point_line(args, &p, reused));
+                points.push(p);
             }
-            let dir = args.out.join(&v.name).join(slug(value));
-            let run_args = RunArgs::new(
-                args.scenario.clone(),
-                overrides(args, v, value),
-                args.transport.clone(),
-                dir.clone(),
-            );
-            run(&run_args, interrupted.clone(), &mut |_| {})
-                .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
-            let p = point_of(&v.name, value, &dir)?;
-            progress(&format!(
-                "{} {}={}: AP50 {} at {:.0} bytes/frame ({} delivered, {} late, {} lost, {} dropped)",
-                v.name,
-                args.grid.key,
-                value,
-                p.ap50.map_or("-".into(), |a| format!("{a:.3}")),
-                p.bytes_per_frame,
-                p.delivered,
-                p.late,
-                p.lost,
-                p.dropped
-            ));
-            points.push(p);
         }
     }
     write_outputs(args, &variants, &points)?;
     Ok(points)
 }
 
-fn overrides(args: &SweepArgs, v: &Variant, value: &str) -> Vec<String> {
+/// Whether `dir` holds a finished run (its report.json, written last) of
+/// exactly the scenario `sets` resolve to, over `transport`, in virtual
+/// time, by this version of v2x and its wire format, with the scored
+/// frames the pooling reads (a run from before `ego_alone.json` existed
+/// is kept; the pooling then has no ego alone for its point).
+fn finished_run_of(scenario: &Path, sets: &[String], transport: &str, dir: &Path) -> bool {
+    let (Ok(wanted), Ok(done)) = (
+        crate::commands::run::resolved_scenario(scenario, sets),
+        RunReport::read(&dir.join("report.json")),
+    ) else {
+        return false;
+    };
+    let scored = done.detection.is_none() || dir.join("detections.json").exists();
+    done.scenario == wanted
+        && done.transport == transport
+        && done.time_mode == fusion_server::report::TimeMode::Virtual
+        && done.versions.v2x == env!("CARGO_PKG_VERSION")
+        && done.versions.wire == wire::VERSION
+        && !done.interrupted
+        && done.error.is_none()
+        && scored
+}
+
+/// The progress line of one point.
+fn point_line(args: &SweepArgs, p: &Point, reused: bool) -> String {
+    format!(
+        "{} {}={}{}: AP50 {} at {:.0} bytes/frame ({} delivered, {} late, {} lost, {} dropped){}",
+        p.variant,
+        args.grid.key,
+        p.value,
+        p.seed.map_or(String::new(), |s| format!(" world {s}")),
+        p.ap50.map_or("-".into(), |a| format!("{a:.3}")),
+        p.bytes_per_frame,
+        p.delivered,
+        p.late,
+        p.lost,
+        p.dropped,
+        if reused { " (reused)" } else { "" }
+    )
+}
+
+fn overrides(args: &SweepArgs, v: &Variant, value: &str, seed: Option<u64>) -> Vec<String> {
     let mut sets = args.overrides.clone();
     sets.extend(v.sets.iter().cloned());
     sets.push(format!("{}={value}", args.grid.key));
+    if let Some(s) = seed {
+        sets.push(format!("world.seed={s}"));
+    }
     sets
 }
 
+/// With `--seeds`: every (variant, value) pooled over its worlds, and the
+/// paired differences (`sweep_pooled`).
+fn pooled_over_worlds(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Result<Pooled> {
+    if args.seeds.is_none() {
+        return Ok(Pooled::default());
+    }
+    let mut groups = Vec::new();
+    for v in variants {
+        for value in &args.grid.values {
+            let runs = points
+                .iter()
+                .filter(|p| p.variant == v.name && p.value == *value)
+                .filter_map(|p| p.seed.map(|s| (s, PathBuf::from(&p.dir), p.bytes_per_frame)))
+                .collect();
+            groups.push(WorldRuns {
+                variant: &v.name,
+                value,
+                runs,
+            });
+        }
+    }
+    let baselines: Vec<&str> = if args.baselines.is_empty() {
+        vec![variants[0].name.as_str()]
+    } else {
+        args.baselines.iter().map(String::as_str).collect()
+    };
+    pool(&groups, &baselines)
+}
+
 fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Result<()> {
+    let pooled = pooled_over_worlds(args, variants, points)?;
     let json = serde_json::json!({
         "scenario": args.scenario.display().to_string(),
         "grid": {"key": args.grid.key, "values": args.grid.values},
         "overrides": args.overrides,
+        "seeds": args.seeds.as_ref().map(|s| &s.0),
         "variants": variants.iter().map(|v| serde_json::json!({"name": v.name, "sets": v.sets})).collect::<Vec<_>>(),
         "points": points,
+        "pooled": pooled.points,
+        "differences": pooled.differences,
+        "unpaired": pooled.unpaired,
     });
     let path = args.out.join("sweep.json");
     std::fs::write(&path, serde_json::to_vec_pretty(&json)?)
@@ -315,7 +447,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
         md += &format!(
             "| {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} | {} |\n",
             p.variant,
-            p.value,
+            p.label(),
             fmt(p.ap30),
             fmt(p.ap50),
             fmt(p.ap70),
@@ -339,7 +471,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
                 md += &format!(
                     "| {} | {} | {}..{} | {} | {} | {} | {} |\n",
                     p.variant,
-                    p.value,
+                    p.label(),
                     seg.from_frame,
                     seg.to_frame,
                     pct(Some(seg.on_time_share)),
@@ -350,17 +482,43 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             }
         }
     }
+    if points.iter().any(|p| !p.map_forms.is_empty()) {
+        md += &format!(
+            "\nHow the partners' BEV maps arrived: frames per lossy stage (f32: none), sparse (selected cells) or dense.\n\n| variant | {} | maps by form |\n|---|---|---|\n",
+            args.grid.key
+        );
+        for p in points.iter().filter(|p| !p.map_forms.is_empty()) {
+            let forms: Vec<String> = p.map_forms.iter().map(|(f, n)| format!("{f} {n}")).collect();
+            md += &format!("| {} | {} | {} |\n", p.variant, p.label(), forms.join(", "));
+        }
+    }
+    if !pooled.points.is_empty() {
+        md += &crate::commands::sweep_pooled::markdown(&args.grid.key, &pooled);
+    }
     let path = args.out.join("sweep.md");
     std::fs::write(&path, md).with_context(|| format!("{}: cannot write", path.display()))?;
+    // What the charts draw: each point, or with --seeds each point pooled over its worlds.
+    let drawn: Vec<(String, String, f64, Option<f64>)> = if pooled.points.is_empty() {
+        points
+            .iter()
+            .map(|p| (p.variant.clone(), p.value.clone(), p.bytes_per_frame, p.ap50))
+            .collect()
+    } else {
+        pooled
+            .points
+            .iter()
+            .map(|p| (p.variant.clone(), p.value.clone(), p.bytes_per_frame, Some(p.ap.ap50)))
+            .collect()
+    };
     // AP50 against what each point put on the air, as the field draws it
     // (x: log2 of bytes per frame, whatever the grid varied).
     let by_bytes: Vec<Series> = variants
         .iter()
         .map(|v| {
-            let mut points: Vec<(f64, f64)> = points
+            let mut points: Vec<(f64, f64)> = drawn
                 .iter()
-                .filter(|p| p.variant == v.name && p.bytes_per_frame > 0.0)
-                .filter_map(|p| p.ap50.map(|a| (p.bytes_per_frame.log2(), a)))
+                .filter(|p| p.0 == v.name && p.2 > 0.0)
+                .filter_map(|p| p.3.map(|a| (p.2.log2(), a)))
                 .collect();
             points.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
             Series {
@@ -391,11 +549,11 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             .iter()
             .map(|v| Series {
                 name: v.name.clone(),
-                points: points
+                points: drawn
                     .iter()
-                    .filter(|p| p.variant == v.name)
+                    .filter(|p| p.0 == v.name)
                     .zip(&xs)
-                    .filter_map(|(p, &x)| p.ap50.map(|a| (if log { x.log10() } else { x }, a)))
+                    .filter_map(|(p, &x)| p.3.map(|a| (if log { x.log10() } else { x }, a)))
                     .collect(),
             })
             .filter(|s| !s.points.is_empty())

@@ -94,8 +94,10 @@ struct Variant {
 
 impl Variant {
     fn load(scenario_file: &Path, sets: &[&str]) -> Result<Variant> {
-        let mut scenario = sim::scenario::load(scenario_file, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>())?;
-        perception::zoo::resolve_scenario_weights(&mut scenario, &perception::zoo::family(scenario_file));
+        let scenario = crate::commands::run::resolved_scenario(
+            scenario_file,
+            &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
+        )?;
         let detector = FrameDetector::new(&scenario).context("loading the variant's detector")?;
         let tensor_limit = (0..scenario.agents.len())
             .map(|a| agent::sizing::max_payload_bytes(&scenario, a) as u64)

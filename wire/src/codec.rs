@@ -99,14 +99,21 @@ impl Chain {
     /// The chain (lossless stages only) applied to bytes a sender already
     /// put through its own lossy stage, whose size is that stage's to check.
     pub fn compress(&self, encoded: &[u8]) -> Result<Vec<u8>, CodecError> {
-        if let Some(lossy) = self.stages.iter().find(|c| c.is_lossy()) {
+        let name = || self.stages.iter().map(|c| c.name()).collect::<Vec<_>>().join("+");
+        if self.stages.iter().any(|c| c.is_lossy()) {
             return Err(CodecError::BadChain(
-                lossy.name().to_string(),
+                name(),
                 "a chain after the sender's own lossy stage must be lossless",
             ));
         }
+        if self.stages.len() >= crate::MAX_CODECS {
+            return Err(CodecError::BadChain(
+                name(),
+                "at most 3 stages after the sender's lossy one",
+            ));
+        }
         if self.zlib_level > 9 {
-            return Err(CodecError::BadChain("zlib".into(), "zlib level must be 0..=9"));
+            return Err(CodecError::BadChain(name(), "zlib level must be 0..=9"));
         }
         Ok(self
             .stages
@@ -123,7 +130,9 @@ impl Chain {
                 e.write_all(data).expect("writing to a Vec");
                 e.finish().expect("writing to a Vec")
             }
-            _ => lz4_flex::block::compress_prepend_size(data),
+            CodecId::Lz4 => lz4_flex::block::compress_prepend_size(data),
+            // Callers pass lossless stages only (`encode` matches them, `compress` checks).
+            CodecId::F16 | CodecId::Int8 | CodecId::Autoencoder => data.to_vec(),
         }
     }
 }

@@ -430,7 +430,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(ok.model.auto_codecs, vec![CodecId::Int8, CodecId::F16]);
-        let cases: [(Vec<String>, &str); 4] = [
+        let cases: [(Vec<String>, &str); 5] = [
             (
                 vec![
                     r#"model.auto_codecs=["int8"]"#.to_string(),
@@ -446,6 +446,13 @@ mod tests {
                     r#"channel.default.codec=["f16", "lz4"]"#,
                 ]),
                 "channel.links.rsu.codec = [\"f16\", \"lz4\"]: with model.auto_codecs the sender picks the lossy stage each frame; drop `f16`",
+            ),
+            (
+                with(&[
+                    r#"model.auto_codecs=["int8"]"#,
+                    r#"channel.default.codec=["lz4", "zlib", "lz4", "zlib"]"#,
+                ]),
+                "with model.auto_codecs at most 3 stages",
             ),
         ];
         for (sets, want) in cases {

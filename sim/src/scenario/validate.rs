@@ -320,6 +320,16 @@ fn validate_auto_codecs(s: &Scenario) -> Check {
     }
     for a in s.agents.iter().filter(|a| !a.ego) {
         let chain = &s.channel.link_for(&a.name).codec;
+        if chain.len() >= wire::MAX_CODECS {
+            return Err(fail(
+                format!("channel.links.{}.codec", a.name),
+                format!("{:?}", chain.iter().map(|c| c.name()).collect::<Vec<_>>()),
+                format!(
+                    "with model.auto_codecs at most {} stages: the sender's lossy stage comes first on the wire",
+                    wire::MAX_CODECS - 1
+                ),
+            ));
+        }
         if let Some(lossy) = chain.iter().find(|c| c.is_lossy()) {
             return Err(fail(
                 format!("channel.links.{}.codec", a.name),

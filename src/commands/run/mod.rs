@@ -150,13 +150,20 @@ fn new_run_id() -> u64 {
     t ^ ((std::process::id() as u64) << 32)
 }
 
+/// The scenario a run of `path` with `sets` uses, as its report.json
+/// records it: loaded, validated, and the detector's and the fallback's
+/// weights resolved (the processes read them from it).
+pub fn resolved_scenario(path: &std::path::Path, sets: &[String]) -> Result<sim::Scenario> {
+    let mut scenario = sim::scenario::load(path, sets)?;
+    perception::zoo::resolve_scenario_weights(&mut scenario, &perception::zoo::family(path));
+    Ok(scenario)
+}
+
 /// Runs the scenario; `progress` hears of every frame.
 pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress) -> Result<RunOutcome> {
     let transport = transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
     let mode = args.time;
-    let mut scenario = sim::scenario::load(&args.scenario, &args.overrides)?;
-    // The detector's and the fallback's weights, resolved into the scenario the processes read.
-    perception::zoo::resolve_scenario_weights(&mut scenario, &perception::zoo::family(&args.scenario));
+    let scenario = resolved_scenario(&args.scenario, &args.overrides)?;
     let kill = args
         .kill_agent
         .as_deref()
@@ -165,9 +172,13 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     // The fusion server loads the detector; check its weights here so a bad
     // file is one clear error before any process starts.
     fusion_server::detection::FrameDetector::new(&scenario)?;
-    // The agents load the same file; what can fail only for them is an
-    // autoencoder link on a model without a codec, checked here once.
-    if let Some(a) = (0..scenario.agents.len()).find(|&a| agent::encoder::link_autoencodes(&scenario, a)) {
+    // The agents load the same file; what can fail only for them is the
+    // learned codec on a model without one (an autoencoder link, or
+    // `model.auto_codecs` naming it), checked here once.
+    let auto_latent = scenario.model.auto_codecs.contains(&wire::CodecId::Autoencoder);
+    if let Some(a) = (0..scenario.agents.len())
+        .find(|&a| agent::encoder::link_autoencodes(&scenario, a) || (auto_latent && !scenario.agents[a].ego))
+    {
         agent::encoder::AgentEncoder::load(&scenario, a)?;
     }
     let launcher: Vec<String> = args

@@ -1,7 +1,8 @@
 //! What a finished run writes into its directory: `report.json` (the typed
 //! [`RunReport`]), `frames.json` (every assembled frame), `outcomes.json`
 //! (every message's fate), `detections.json` (per-frame detections and
-//! ground truth, with a detector), `bev_frame_NNNNNN.png` (the picture of
+//! ground truth, with a detector; `ego_alone.json` the same for the
+//! single-agent fallback on the ego's own points), `bev_frame_NNNNNN.png` (the picture of
 //! the frame where cooperation gained most: ground truth, the fused
 //! detections and the ego alone) and `run.json` (run id, wall time, shared
 //! memory, exit statuses, where compute time went).
@@ -74,6 +75,11 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Writes every output file into `out`; returns their paths, report first.
+/// report.json is written last, whole or not at all (a temporary file
+/// renamed), so a directory holding it holds a finished run's files
+/// (`v2x sweep --reuse` relies on it); files an earlier run there wrote
+/// and this one does not (detections without a detector, the ego alone
+/// without a fallback) are removed.
 pub fn write(
     out: &Path,
     scenario: &sim::Scenario,
@@ -89,11 +95,31 @@ pub fn write(
         written.push(path);
         Ok(())
     };
-    put(&mut written, "report.json", to_sorted_json(report)?)?;
+    let stale = |name: &str| -> Result<()> {
+        match std::fs::remove_file(out.join(name)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                Err(e).with_context(|| format!("{}: cannot remove", out.join(name).display()))
+            }
+            _ => Ok(()),
+        }
+    };
+    // A run that stops here leaves no report.json: not a finished run.
+    stale("report.json")?;
     put(&mut written, "frames.json", to_sorted_json(&fusion.frames)?)?;
     put(&mut written, "outcomes.json", to_sorted_json(&fusion.outcomes)?)?;
+    if fusion.detection.is_none() {
+        stale("detections.json")?;
+        stale("ego_alone.json")?;
+    }
     if let Some(d) = &fusion.detection {
         put(&mut written, "detections.json", to_sorted_json(&d.frames)?)?;
+        if d.ego_alone_frames.is_empty() {
+            stale("ego_alone.json")?;
+        } else {
+            // The fallback on the ego's own points, every frame: what the
+            // detector is compared against (`v2x sweep --seeds` pairs them).
+            put(&mut written, "ego_alone.json", to_sorted_json(&d.ego_alone_frames)?)?;
+        }
         if let Some(f) = picture_frame(d) {
             let path = out.join(format!("bev_frame_{:06}.png", d.frames[f].frame));
             draw_frame(scenario, d, f, &path)?;
@@ -110,5 +136,10 @@ pub fn write(
         "resources": info.resources,
     });
     put(&mut written, "run.json", serde_json::to_vec_pretty(&run_info)?)?;
+    let report_path = out.join("report.json");
+    let partial = out.join("report.json.partial");
+    write_file(&partial, &to_sorted_json(report)?)?;
+    std::fs::rename(&partial, &report_path).with_context(|| format!("{}: cannot write", report_path.display()))?;
+    written.insert(0, report_path);
     Ok(written)
 }
