@@ -60,6 +60,24 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     assert_eq!(fig6[0]["points"].as_array().unwrap().len(), 2);
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("int8 + zlib") && !md.contains("not scored"), "{md}");
+    // Table 1 with intervals over the val worlds, and the pair the two models make.
+    let intervals = r["table1_intervals"].as_array().unwrap();
+    assert_eq!(intervals.len(), 2);
+    let ptp_ci = &intervals.iter().find(|m| m["model"] == "ptp").unwrap()["ap"];
+    assert_eq!(ptp_ci["ap50"], ptp["ap50"], "the interval is around Table 1's AP");
+    assert!(ptp_ci["ap50_ci"]["lo"].as_f64().unwrap() <= ptp["ap50"].as_f64().unwrap());
+    let d = &r["table1_differences"].as_array().unwrap()[0];
+    assert_eq!(
+        (d["model"].as_str(), d["against"].as_str()),
+        (Some("ptp_ae32"), Some("ptp"))
+    );
+    let ae = &t1.iter().find(|row| row["model"] == "ptp_ae32").unwrap()["ap"];
+    let want = ae["ap50"].as_f64().unwrap() - ptp["ap50"].as_f64().unwrap();
+    assert!((d["difference"]["ap50"].as_f64().unwrap() - want).abs() < 1e-12, "{d}");
+    assert!(
+        md.contains("## Table 1 with 95% intervals") && md.contains("| ptp_ae32 | ptp |"),
+        "{md}"
+    );
     for png in ["fig5_agents.png", "fig6_pose_noise.png"] {
         assert!(std::fs::metadata(out.join(png)).unwrap().len() > 1000, "{png}");
     }

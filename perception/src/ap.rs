@@ -73,15 +73,28 @@ pub fn match_frame(detections: &[Detection], gt: &[Box3], threshold: f64) -> Fra
 /// recall steps. No GT at all gives AP 0 (nothing to recall).
 pub fn average_precision(frames: &[FrameMatches]) -> f64 {
     let num_gt: usize = frames.iter().map(|f| f.num_gt).sum();
+    let mut all: Vec<(f64, bool)> = frames.iter().flat_map(|f| f.scored.iter().copied()).collect();
+    rank(&mut all);
+    ranked_average_precision(&all, num_gt)
+}
+
+/// Sorts (score, is_tp) pairs the way [`average_precision`] pools them:
+/// by descending score, ties in input order (a stable sort, which also
+/// merges runs that are already sorted in linear time).
+pub fn rank(scored: &mut [(f64, bool)]) {
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+}
+
+/// VOC all-points AP of detections already [`rank`]ed, against `num_gt`
+/// ground-truth boxes.
+pub fn ranked_average_precision(all: &[(f64, bool)], num_gt: usize) -> f64 {
     if num_gt == 0 {
         return 0.0;
     }
-    let mut all: Vec<(f64, bool)> = frames.iter().flat_map(|f| f.scored.iter().copied()).collect();
-    all.sort_by(|a, b| b.0.total_cmp(&a.0));
     let (mut tp, mut fp) = (0usize, 0usize);
     let mut rec = vec![0.0];
     let mut prec = vec![0.0];
-    for (_, is_tp) in &all {
+    for (_, is_tp) in all {
         if *is_tp {
             tp += 1;
         } else {

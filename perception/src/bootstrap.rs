@@ -10,7 +10,7 @@
 //! APs. A paired difference draws the same worlds for both detectors.
 //! Seeded: the same frames give the same interval.
 
-use crate::ap::{FrameMatches, THRESHOLDS, average_precision, match_frame};
+use crate::ap::{THRESHOLDS, match_frame, rank, ranked_average_precision};
 use crate::eval::FrameDetections;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -36,6 +36,11 @@ impl Interval {
     }
 }
 
+/// A value with its interval as tables print it: "0.883 [0.861, 0.902]".
+pub fn with_interval(value: f64, ci: Interval) -> String {
+    format!("{value:.3} [{:.3}, {:.3}]", ci.lo, ci.hi)
+}
+
 /// AP at 0.3 / 0.5 / 0.7 with their intervals (or the difference in AP
 /// between two detectors, `a - b`, with its interval).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -51,6 +56,20 @@ pub struct ApWithIntervals {
     pub resamples: usize,
 }
 
+impl ApWithIntervals {
+    /// For a difference: "above" / "below" where the AP50 interval lies
+    /// above / below 0, else "inconclusive" (the only claims the data makes).
+    pub fn ap50_verdict(&self) -> &'static str {
+        if self.ap50_ci.lo > 0.0 {
+            "above"
+        } else if self.ap50_ci.hi < 0.0 {
+            "below"
+        } else {
+            "inconclusive"
+        }
+    }
+}
+
 /// Why two sets of frames cannot be compared pairwise.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PairingError {
@@ -62,9 +81,16 @@ pub enum PairingError {
     Unpaired { seed: u64, a: usize, b: usize },
 }
 
-/// Each world's frame numbers and its frames matched at the three
-/// thresholds, in frame order.
-type WorldMatches = BTreeMap<u64, (Vec<u64>, [Vec<FrameMatches>; 3])>;
+/// One world's detections matched at one threshold: (score, is_tp) of
+/// its frames in frame order, [`rank`]ed, and its ground-truth count.
+#[derive(Debug, Clone, Default)]
+struct Ranked {
+    scored: Vec<(f64, bool)>,
+    num_gt: usize,
+}
+
+/// Each world's frame numbers (in order) and its detections at the three thresholds.
+type WorldMatches = BTreeMap<u64, (Vec<u64>, [Ranked; 3])>;
 
 fn by_world(frames: &[FrameDetections]) -> WorldMatches {
     let mut sorted: Vec<&FrameDetections> = frames.iter().collect();
@@ -74,16 +100,31 @@ fn by_world(frames: &[FrameDetections]) -> WorldMatches {
         let (numbers, matches) = worlds.entry(f.seed).or_default();
         numbers.push(f.frame);
         for (k, t) in THRESHOLDS.iter().enumerate() {
-            matches[k].push(match_frame(&f.detections, &f.gt, *t));
+            let m = match_frame(&f.detections, &f.gt, *t);
+            matches[k].scored.extend(m.scored);
+            matches[k].num_gt += m.num_gt;
+        }
+    }
+    for (_, matches) in worlds.values_mut() {
+        for m in matches.iter_mut() {
+            rank(&mut m.scored);
         }
     }
     worlds
 }
 
-/// AP at threshold `k` over `picked` worlds (indices into `worlds`).
-fn pooled_ap(worlds: &[&[Vec<FrameMatches>; 3]], picked: &[usize], k: usize) -> f64 {
-    let pooled: Vec<FrameMatches> = picked.iter().flat_map(|&i| worlds[i][k].iter().cloned()).collect();
-    average_precision(&pooled)
+/// AP at threshold `k` over `picked` worlds (indices into `worlds`), as
+/// `ap::average_precision` gives it on their frames in that order: each
+/// world is ranked already, so the stable sort only merges the runs.
+fn pooled_ap(worlds: &[&[Ranked; 3]], picked: &[usize], k: usize) -> f64 {
+    let mut all: Vec<(f64, bool)> = Vec::with_capacity(picked.iter().map(|&i| worlds[i][k].scored.len()).sum());
+    let mut num_gt = 0;
+    for &i in picked {
+        all.extend_from_slice(&worlds[i][k].scored);
+        num_gt += worlds[i][k].num_gt;
+    }
+    rank(&mut all);
+    ranked_average_precision(&all, num_gt)
 }
 
 /// The 2.5th and 97.5th percentiles of `values` (linear between ranks).
@@ -134,7 +175,7 @@ pub fn ap_intervals(frames: &[FrameDetections], resamples: usize, seed: u64) -> 
         return Err(PairingError::Empty);
     }
     let worlds = by_world(frames);
-    let w: Vec<&[Vec<FrameMatches>; 3]> = worlds.values().map(|(_, m)| m).collect();
+    let w: Vec<&[Ranked; 3]> = worlds.values().map(|(_, m)| m).collect();
     Ok(bootstrap(w.len(), resamples, seed, |picked, k| {
         pooled_ap(&w, picked, k)
     }))
@@ -175,19 +216,8 @@ pub fn paired_difference(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::boxes::{Box3, Detection};
-
-    fn bx(x: f64) -> Box3 {
-        Box3 {
-            x,
-            y: 0.0,
-            z: 0.0,
-            l: 4.0,
-            w: 2.0,
-            h: 1.5,
-            yaw: 0.0,
-        }
-    }
+    use crate::boxes::Detection;
+    use crate::test_support::car_at as bx;
 
     /// A frame of world `seed` with two cars, of which the detector finds
     /// `found` (at score 0.9), plus one false positive at score 0.5.
@@ -247,10 +277,24 @@ mod tests {
             .collect();
         let d = paired_difference(&a, &b, 1000, SEED).unwrap();
         assert!(d.ap50 > 0.0 && d.ap50_ci.excludes_zero() && d.ap50_ci.lo > 0.0, "{d:?}");
+        assert_eq!(d.ap50_verdict(), "above");
+        assert_eq!(paired_difference(&b, &a, 1000, SEED).unwrap().ap50_verdict(), "below");
         // A detector against itself: exactly zero, every resample.
         let same = paired_difference(&a, &a, 1000, SEED).unwrap();
         assert_eq!((same.ap50, same.ap50_ci.lo, same.ap50_ci.hi), (0.0, 0.0, 0.0));
         assert!(!same.ap50_ci.excludes_zero());
+        assert_eq!(same.ap50_verdict(), "inconclusive");
+    }
+
+    #[test]
+    fn the_pooled_ap_is_the_fields_ap_of_every_frame_ties_included() {
+        // Every detection scores 0.9 or 0.5: ties across frames and worlds.
+        let frames: Vec<FrameDetections> = (1..=4)
+            .flat_map(|w| (0..3).map(move |f| frame(w, f, ((w + f) % 3) as usize)))
+            .collect();
+        let r = ap_intervals(&frames, 10, SEED).unwrap();
+        let e = crate::eval::score(&frames);
+        assert_eq!((r.ap30, r.ap50, r.ap70), (e.ap30, e.ap50, e.ap70));
     }
 
     #[test]

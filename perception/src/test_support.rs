@@ -1,6 +1,20 @@
 //! Helpers the unit tests of several modules share.
 
+use crate::boxes::Box3;
 use candle_core::Tensor;
+
+/// A 4 x 2 x 1.5 m car on the x axis at `x`, facing along it.
+pub fn car_at(x: f64) -> Box3 {
+    Box3 {
+        x,
+        y: 0.0,
+        z: 0.0,
+        l: 4.0,
+        w: 2.0,
+        h: 1.5,
+        yaw: 0.0,
+    }
+}
 
 /// The largest absolute difference between two tensors of one shape.
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {

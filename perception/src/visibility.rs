@@ -199,18 +199,7 @@ fn recalled(m: &FrameMatches, threshold: f64) -> Vec<bool> {
 mod tests {
     use super::*;
     use crate::boxes::{Box3, Detection};
-
-    fn car(x: f64) -> Box3 {
-        Box3 {
-            x,
-            y: 0.0,
-            z: 0.0,
-            l: 4.0,
-            w: 2.0,
-            h: 1.5,
-            yaw: 0.0,
-        }
-    }
+    use crate::test_support::car_at as car;
 
     fn det(x: f64, score: f64) -> Detection {
         Detection { bbox: car(x), score }

@@ -13,4 +13,5 @@ pub mod sim;
 pub mod sweep;
 pub mod sweep_pooled;
 pub mod tables;
+pub mod tables_intervals;
 pub mod train;

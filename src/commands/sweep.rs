@@ -552,8 +552,11 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
                 points: drawn
                     .iter()
                     .filter(|p| p.0 == v.name)
-                    .zip(&xs)
-                    .filter_map(|(p, &x)| p.3.map(|a| (if log { x.log10() } else { x }, a)))
+                    .filter_map(|p| {
+                        // The point's own grid value (a point may be missing).
+                        let x = xs[args.grid.values.iter().position(|g| *g == p.1)?];
+                        p.3.map(|a| (if log { x.log10() } else { x }, a))
+                    })
                     .collect(),
             })
             .filter(|s| !s.points.is_empty())

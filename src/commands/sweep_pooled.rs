@@ -6,7 +6,7 @@
 //! on the same frames) where the variant has one.
 
 use anyhow::{Context, Result};
-use perception::bootstrap::{ApWithIntervals, RESAMPLES, SEED, ap_intervals, paired_difference};
+use perception::bootstrap::{ApWithIntervals, RESAMPLES, SEED, ap_intervals, paired_difference, with_interval};
 use perception::eval::FrameDetections;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -35,21 +35,6 @@ pub struct PairedDifference {
     /// The baseline variant's name, or "ego alone".
     pub against: String,
     pub difference: ApWithIntervals,
-}
-
-impl PairedDifference {
-    /// "above" / "below" where the AP50 interval lies above / below 0,
-    /// else "inconclusive".
-    pub fn verdict(&self) -> &'static str {
-        let ci = self.difference.ap50_ci;
-        if ci.lo > 0.0 {
-            "above"
-        } else if ci.hi < 0.0 {
-            "below"
-        } else {
-            "inconclusive"
-        }
-    }
 }
 
 /// A sweep pooled over its worlds.
@@ -107,12 +92,15 @@ pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
             ));
             continue;
         };
-        let ap = ap_intervals(&frames, RESAMPLES, SEED).with_context(|| named(p, "AP"))?;
-        let alone = pooled_frames(p, "ego_alone.json")?;
-        let ego_alone = match &alone {
-            Some(a) => Some(ap_intervals(a, RESAMPLES, SEED).with_context(|| named(p, "ego alone"))?),
-            None => None,
+        let ap = match ap_intervals(&frames, RESAMPLES, SEED) {
+            Ok(ap) => ap,
+            Err(e) => {
+                unpaired.push(named(p, &format!("not pooled: {e}")));
+                continue;
+            }
         };
+        let alone = pooled_frames(p, "ego_alone.json")?.filter(|a| !a.is_empty());
+        let ego_alone = alone.as_ref().and_then(|a| ap_intervals(a, RESAMPLES, SEED).ok());
         let mut references: Vec<(String, Vec<FrameDetections>)> = Vec::new();
         if let Some(a) = &alone {
             references.push(("ego alone".into(), a.clone()));
@@ -155,11 +143,6 @@ pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
     })
 }
 
-/// "0.883 [0.861, 0.902]".
-pub fn with_interval(value: f64, ci: perception::bootstrap::Interval) -> String {
-    format!("{value:.3} [{:.3}, {:.3}]", ci.lo, ci.hi)
-}
-
 /// The markdown of the pooled points and the differences.
 pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
     let differences = &pooled.differences;
@@ -196,7 +179,7 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
                 with_interval(x.ap30, x.ap30_ci),
                 with_interval(x.ap50, x.ap50_ci),
                 with_interval(x.ap70, x.ap70_ci),
-                d.verdict()
+                x.ap50_verdict()
             );
         }
     }

@@ -160,6 +160,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     // The same evaluation asked twice (Table 2's LC+LC, Fig. 6 at sigma 0,
     // Fig. 5 with every agent are all Table 1 for some archs) runs once.
     let memo: std::cell::RefCell<std::collections::HashMap<String, Option<Evaluation>>> = Default::default();
+    // The scored frames behind each evaluation, for intervals and paired differences.
+    let scored: std::cell::RefCell<std::collections::HashMap<String, Vec<FrameDetections>>> = Default::default();
     // Evaluations of earlier invocations on the same frames with the same weights.
     let cache_path = out.join("evaluations.json");
     let disk: std::cell::RefCell<std::collections::BTreeMap<String, Cached>> = std::cell::RefCell::new(
@@ -223,7 +225,10 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         let c = cached.unwrap_or_else(|| evaluate_once(e, mix, sigma, agents));
         bar.inc(1);
         let result = match &c {
-            Cached::Frames(frames) => Some(score(frames)),
+            Cached::Frames(frames) => {
+                scored.borrow_mut().insert(key.clone(), frames.clone());
+                Some(score(frames))
+            }
             Cached::Skipped(why) => {
                 skipped.borrow_mut().push(why.clone());
                 None
@@ -247,10 +252,15 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let ap = ap_json;
     // Table 1.
     let mut t1 = Vec::new();
+    let mut t1_frames: Vec<(String, Vec<FrameDetections>)> = Vec::new();
     for e in &entries {
         let mix = e.model.default_mix();
         t1.push((e.label.clone(), mix.name(), run(e, &mix, 0.0, None)));
+        if let Some(frames) = scored.borrow().get(&format!("{}|{}|0|None", e.label, mix.name())) {
+            t1_frames.push((e.label.clone(), frames.clone()));
+        }
     }
+    let trust = crate::commands::tables_intervals::table1(&t1_frames)?;
     // Table 2.
     let mut t2 = Vec::new();
     for &arch in TABLE2_ARCHS {
@@ -333,6 +343,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let payloads = payload_sizes(&entries, &samples);
     let compression = compression(&entries, &samples, &t1)?;
     let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
+    md += &trust.markdown();
     md += &compression_markdown(&compression);
     std::fs::write(out.join("tables.md"), &md).with_context(|| format!("{}: cannot write tables.md", out.display()))?;
     let result = json!({
@@ -350,6 +361,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "fig5_agents": fig5.iter().map(|(a, pts)| json!({"arch": a, "points": pts.iter().map(|(x, e)| json!({"agents": x, "ap": ap(e)})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "payload_bytes": payloads,
         "compression": compression,
+        "table1_intervals": trust.intervals,
+        "table1_differences": trust.differences,
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&result)?)
         .with_context(|| format!("{}: cannot write results.json", out.display()))?;
