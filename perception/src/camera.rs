@@ -9,7 +9,7 @@ use crate::config::CameraSpec;
 use crate::layers::ConvBnRelu;
 use crate::sample::CameraRecord;
 use crate::sampler::{BilinearSampler, Border};
-use candle_core::{D, DType, Device, Module, ModuleT, Result, Tensor};
+use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{BatchNorm, Linear, VarBuilder};
 
 /// Column classes of the auxiliary head.
@@ -43,7 +43,7 @@ impl ResBlock {
             let (conv, shift) = crate::layers::fold_conv_bn(&self.conv, &self.bn)?;
             crate::fast_conv::forward_inference(&conv, &a)?.broadcast_add(&shift)?
         } else {
-            self.bn.forward_t(&crate::fast_conv::forward(&self.conv, &a)?, train)?
+            crate::layers::batch_norm_t(&self.bn, &crate::fast_conv::forward(&self.conv, &a)?, train, false)?
         };
         (y + x)?.relu()
     }

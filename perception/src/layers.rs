@@ -54,6 +54,18 @@ fn folds(train: bool) -> bool {
     !train && kernels() == Kernels::Fast
 }
 
+/// `bn` on `x`, then ReLU when `relu`: in training on the fast kernels the
+/// fused op (`fast_bn`), otherwise candle's batch norm (running statistics
+/// at inference; the models fold those into the kernel before it where
+/// they can).
+pub fn batch_norm_t(bn: &BatchNorm, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+    if train && kernels() == Kernels::Fast {
+        return crate::fast_bn::batch_norm_train(x, bn, relu);
+    }
+    let y = bn.forward_t(x, train)?;
+    if relu { y.relu() } else { Ok(y) }
+}
+
 /// Convolution (k x k, stride s, same padding, no bias) + batch norm + ReLU
 /// on NCHW maps (the convolution on `fast_conv`'s selected path).
 #[derive(Debug, Clone)]
@@ -82,9 +94,7 @@ impl ConvBnRelu {
                 .broadcast_add(&shift)?
                 .relu();
         }
-        self.bn
-            .forward_t(&crate::fast_conv::forward(&self.conv, x)?, train)?
-            .relu()
+        batch_norm_t(&self.bn, &crate::fast_conv::forward(&self.conv, x)?, train, true)
     }
 }
 
@@ -145,7 +155,7 @@ impl UpBnRelu {
             let y = self.upsample_with(x, &self.weight.broadcast_mul(&rows)?)?;
             return y.broadcast_add(&shift.reshape((1, self.cout, 1, 1))?)?.relu();
         }
-        self.bn.forward_t(&self.upsample(x)?, train)?.relu()
+        batch_norm_t(&self.bn, &self.upsample(x)?, train, true)
     }
 }
 

@@ -18,6 +18,7 @@ pub mod dataset;
 pub mod detector;
 pub mod error;
 pub mod eval;
+pub mod fast_bn;
 pub mod fast_conv;
 pub mod head;
 pub mod init;

@@ -6,7 +6,7 @@
 use crate::config::ModelConfig;
 use crate::layers::{ConvBnRelu, LevelUp};
 use crate::pillars::{POINT_FEATURES, PillarBatch};
-use candle_core::{DType, Device, Module, ModuleT, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{BatchNorm, Linear, VarBuilder};
 
 /// A pillar batch as tensors.
@@ -76,7 +76,7 @@ impl PillarFeatureNet {
                     .broadcast_add(&shift.reshape((1, ()))?)?
                     .relu()?
             } else {
-                self.bn.forward_t(&self.linear.forward(&p.features)?, train)?.relu()?
+                crate::layers::batch_norm_t(&self.bn, &self.linear.forward(&p.features)?, train, true)?
             };
             // Empty slots select a zero row; after ReLU every value is >= 0, so it never wins the max.
             let f = Tensor::cat(&[&f, &Tensor::zeros((1, self.channels), DType::F32, dev)?], 0)?;
