@@ -41,7 +41,7 @@ impl ResBlock {
         let y = if !train && crate::fast_conv::kernels() == crate::fast_conv::Kernels::Fast {
             // Inference: the batch norm folded into the convolution.
             let (conv, shift) = crate::layers::fold_conv_bn(&self.conv, &self.bn)?;
-            crate::fast_conv::forward_inference(&conv, &a)?.broadcast_add(&shift)?
+            crate::fast_conv::forward_bias_act(&conv, &shift, &a, false)?
         } else {
             crate::layers::batch_norm_t(&self.bn, &crate::fast_conv::forward(&self.conv, &a)?, train, false)?
         };

@@ -16,11 +16,12 @@
 //! input and output: tens of MB per step otherwise come fresh (and zeroed)
 //! from the kernel.
 //!
-//! At inference ([`conv2d_inference`]) the output columns are split into
-//! chunks whose unfolding (512 KB) stays in cache between the copy and the
-//! gemm, the chunks run in parallel and each is filled in order without
-//! zeroing it first; the models also fold batch norm into the kernel there
-//! (`layers::fold_conv_bn`).
+//! At inference ([`conv2d_bias_act`]) the models fold batch norm into the
+//! kernel (`layers::fold_conv_bn`) and run each convolution as one op:
+//! every sample's output columns are split into chunks whose unfolding
+//! (512 KB) stays in cache between the copy and the gemm, the chunks run in
+//! parallel, each in its thread's reused buffers, and the bias and ReLU
+//! are applied as the product is written out.
 //!
 //! [`Kernels`] picks this path or candle's for every convolution of the
 //! models (`set_kernels`), and with it the other fast paths (batch norm
@@ -73,7 +74,7 @@ pub fn kernels() -> Kernels {
 }
 
 /// Geometry of one convolution's unfolding: output columns `col0 ..
-/// col0 + cols` (all of them, or one chunk, [`conv2d_inference`]).
+/// col0 + cols` (all of them, or one chunk of a chunked op).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Unfold {
     c: usize,
@@ -191,9 +192,18 @@ pub(crate) fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&
 /// written in order: only the padding is written as zeros, nothing is
 /// zeroed first.
 fn unfold_in_order(u: &Unfold, x: &[f32], b: usize) -> Vec<f32> {
+    let mut out = Vec::new();
+    unfold_into(u, x, b, &mut out);
+    out
+}
+
+/// [`unfold_in_order`] into `out` (cleared first; a reused buffer keeps
+/// its capacity, so nothing is allocated or zeroed by the kernel).
+fn unfold_into(u: &Unfold, x: &[f32], b: usize, out: &mut Vec<f32>) {
     let (rows, cols) = (u.c * u.k * u.k, u.cols);
     let per_in = u.c * u.h * u.w;
-    let mut out = Vec::with_capacity(b * rows * cols);
+    out.clear();
+    out.reserve(b * rows * cols);
     for n in 0..b {
         let xi = &x[n * per_in..(n + 1) * per_in];
         for c in 0..u.c {
@@ -208,7 +218,6 @@ fn unfold_in_order(u: &Unfold, x: &[f32], b: usize) -> Vec<f32> {
         }
     }
     out.resize(b * rows * cols, 0.0);
-    out
 }
 
 /// Adds the column gradient `g` [b, C k k, cols] of `u`'s columns into the
@@ -415,51 +424,240 @@ impl candle_core::CustomOp2 for ChunkedConv {
 /// Floats of unfolded input per chunk of [`conv2d`] in training: 4 MB.
 const TRAIN_CHUNK_FLOATS: usize = 1 << 20;
 
-/// Floats of unfolded input per chunk of [`conv2d_inference`]: 512 KB,
+/// Floats of unfolded input per chunk of [`conv2d_bias_act`]: 512 KB,
 /// which stays in a core's L2 cache between the unfolding and the gemm.
 const CHUNK_FLOATS: usize = 1 << 17;
 
-/// [`conv2d`] for inference: the output columns in chunks, each unfolded
-/// and multiplied on its own (the chunks in parallel), so the unfolded
-/// input never grows past the cache (the whole unfolding of a 3 x 3
-/// convolution is nine times its input: 28 MB for the fusion's 96-channel
-/// neck). Gradients are right but not fast (each chunk folds back into a
-/// whole input gradient): training takes [`conv2d`].
-pub fn conv2d_inference(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
-    let Some(whole) = fast_unfolding(x, weight, stride, padding)? else {
-        return x.conv2d(weight, padding, stride, 1, 1);
-    };
-    let (c_out, b) = (weight.dims()[0], x.dims()[0]);
-    let (ho, wo) = whole.out();
-    let chunk = whole.chunk_cols(b, CHUNK_FLOATS);
-    if chunk >= whole.cols {
-        return conv2d(x, weight, stride, padding);
+thread_local! {
+    /// Each worker's unfolding and product buffers for [`ConvBiasAct`],
+    /// reused across chunks and calls (nothing is allocated, and no fresh
+    /// page zeroed, per chunk).
+    static UNFOLDING: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static PRODUCT: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A row-major f32 matrix view: `rows` x `cols`, row `i` starting at
+/// `data[i stride]`.
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    stride: usize,
+}
+
+/// `dst = lhs rhs` on the calling thread, `dst` contiguous (lhs.rows x
+/// rhs.cols). The gemm crate's kernels (AVX2/AVX-512 chosen at run time),
+/// whose API takes raw pointers; the bounds are checked here, so this
+/// function is safe to call.
+fn sgemm(lhs: Mat<'_>, rhs: Mat<'_>, dst: &mut [f32]) {
+    let (m, n, k) = (lhs.rows, rhs.cols, lhs.cols);
+    assert_eq!(rhs.rows, k, "sgemm: inner dimensions differ");
+    if m == 0 || n == 0 {
+        return;
     }
-    let x = x.contiguous()?;
-    let kernel = weight.reshape((c_out, whole.rows()))?;
-    let parts = whole
-        .chunks(chunk)
-        .par_iter()
-        .map(|u| kernel.broadcast_matmul(&x.apply_op1(Im2Col(*u))?))
-        .collect::<Result<Vec<_>>>()?;
-    Tensor::cat(&parts, 2)?.reshape((b, c_out, ho, wo))
+    if k == 0 {
+        dst[..m * n].fill(0.0);
+        return;
+    }
+    let fits = |a: &Mat<'_>| a.stride >= a.cols && a.data.len() >= (a.rows - 1) * a.stride + a.cols;
+    assert!(fits(&lhs) && fits(&rhs), "sgemm: an operand is shorter than its shape");
+    assert!(dst.len() >= m * n, "sgemm: dst too short");
+    let (lhs_rs, rhs_rs) = (lhs.stride, rhs.stride);
+    let (lhs, rhs) = (lhs.data, rhs.data);
+    // SAFETY: the asserts above keep every element gemm reads (lhs[i lhs_rs
+    // + l], rhs[l rhs_rs + j]) and writes (dst[i n + j]) for i < m, j < n,
+    // l < k inside the slices; dst is borrowed mutably, so nothing aliases it.
+    #[allow(unsafe_code)]
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            1,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Inference convolution with the bias (and ReLU) applied in the same pass:
+/// each task unfolds one sample's chunk of output columns into its
+/// thread's reused buffer, multiplies the kernel by it (a single-threaded
+/// gemm per task; the tasks run in parallel) and writes the product, bias
+/// added, into its columns of the output while it is in cache. A 1 x 1
+/// stride-1 convolution multiplies the input itself. No backward: the
+/// training path is [`conv2d`].
+struct ConvBiasAct {
+    whole: Unfold,
+    c_out: usize,
+    bias: Vec<f32>,
+    relu: bool,
+}
+
+impl ConvBiasAct {
+    fn pointwise(&self) -> bool {
+        self.whole.k == 1 && self.whole.stride == 1 && self.whole.pad == 0
+    }
+
+    /// Columns per task: a cache-sized unfolding, and at least two tasks
+    /// per sample when there is enough to split.
+    fn chunk(&self) -> usize {
+        let n = self.whole.cols;
+        self.whole
+            .chunk_cols(1, CHUNK_FLOATS)
+            .min(n.div_ceil(2).next_multiple_of(16))
+            .max(16)
+    }
+}
+
+impl candle_core::CustomOp2 for ConvBiasAct {
+    fn name(&self) -> &'static str {
+        "conv2d-bias-act"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice("conv2d-bias-act", s1, l1)?;
+        let w = f32_slice("conv2d-bias-act", s2, l2)?;
+        let u = self.whole;
+        let b = l1.shape().dims()[0];
+        let (rows, n, c_out) = (u.rows(), u.cols, self.c_out);
+        if w.len() != c_out * rows || self.bias.len() != c_out || x.len() != b * u.c * u.h * u.w {
+            candle_core::bail!(
+                "conv2d-bias-act: input {:?}, kernel {:?} and {} biases do not fit the convolution",
+                l1.shape(),
+                l2.shape(),
+                self.bias.len()
+            );
+        }
+        let per_in = u.c * u.h * u.w;
+        let chunks = u.chunks(self.chunk());
+        let mut out = vec![0f32; b * c_out * n];
+        // Each task's part of the output: its columns of every kernel row,
+        // one disjoint slice per row (split off row by row, chunk by chunk).
+        let mut tasks: Vec<(usize, Unfold, Vec<&mut [f32]>)> = Vec::with_capacity(b * chunks.len());
+        for (s, sample) in out.chunks_mut(c_out * n).enumerate() {
+            let first = tasks.len();
+            tasks.extend(chunks.iter().map(|&part| (s, part, Vec::with_capacity(c_out))));
+            for mut row in sample.chunks_mut(n) {
+                for task in &mut tasks[first..] {
+                    let (segment, rest) = row.split_at_mut(task.1.cols);
+                    task.2.push(segment);
+                    row = rest;
+                }
+            }
+        }
+        let pointwise = self.pointwise();
+        tasks.into_par_iter().for_each(|(s, part, rows_out)| {
+            let xs = &x[s * per_in..(s + 1) * per_in];
+            UNFOLDING.with_borrow_mut(|cols| {
+                PRODUCT.with_borrow_mut(|product| {
+                    product.resize(c_out * part.cols, 0.0);
+                    let kernel = Mat {
+                        data: w,
+                        rows: c_out,
+                        cols: rows,
+                        stride: rows,
+                    };
+                    let input = if pointwise {
+                        // The input's own rows, from this chunk's first column.
+                        Mat {
+                            data: &xs[part.col0..],
+                            rows,
+                            cols: part.cols,
+                            stride: n,
+                        }
+                    } else {
+                        unfold_into(&part, xs, 1, cols);
+                        Mat {
+                            data: cols,
+                            rows,
+                            cols: part.cols,
+                            stride: part.cols,
+                        }
+                    };
+                    sgemm(kernel, input, product);
+                    for ((dst, src), &bias) in rows_out
+                        .into_iter()
+                        .zip(product.chunks_exact(part.cols))
+                        .zip(&self.bias)
+                    {
+                        if self.relu {
+                            dst.iter_mut().zip(src).for_each(|(d, &v)| *d = (v + bias).max(0.0));
+                        } else {
+                            dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + bias);
+                        }
+                    }
+                })
+            });
+        });
+        let (ho, wo) = u.out();
+        Ok((CpuStorage::F32(out), Shape::from((b, c_out, ho, wo))))
+    }
+}
+
+/// Inference: the convolution of `x` by `weight` [C_out, C, k, k] plus
+/// `bias` [C_out], then ReLU when `relu`, in one pass per output chunk
+/// (`ConvBiasAct`; no gradient). Shapes the fast path does not take, and
+/// the candle kernels, run candle's `conv2d` and the bias and ReLU as
+/// separate ops.
+pub fn conv2d_bias_act(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    let c_out = weight.dims4()?.0;
+    let fast = match fast_unfolding(x, weight, stride, padding)? {
+        Some(u) if kernels() == Kernels::Fast && bias.elem_count() == c_out => Some(u),
+        _ => None,
+    };
+    let Some(whole) = fast else {
+        let y = x
+            .conv2d(weight, padding, stride, 1, 1)?
+            .broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
+        return if relu { y.relu() } else { Ok(y) };
+    };
+    let op = ConvBiasAct {
+        whole,
+        c_out,
+        bias: bias.flatten_all()?.to_vec1()?,
+        relu,
+    };
+    x.contiguous()?
+        .apply_op2_no_bwd(&weight.reshape((c_out, whole.rows()))?.contiguous()?, &op)
+}
+
+/// A candle `Conv2d` module (square stride, no dilation or groups; its
+/// own bias ignored) at inference with `bias` and the optional ReLU fused
+/// ([`conv2d_bias_act`]).
+pub fn forward_bias_act(conv: &candle_nn::Conv2d, bias: &Tensor, x: &Tensor, relu: bool) -> Result<Tensor> {
+    let cfg = conv.config();
+    if cfg.dilation != 1 || cfg.groups != 1 {
+        use candle_core::Module;
+        let y = conv.forward(x)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
+        return if relu { y.relu() } else { Ok(y) };
+    }
+    conv2d_bias_act(x, conv.weight(), bias, cfg.stride, cfg.padding, relu)
 }
 
 /// A candle `Conv2d` module's forward on the selected path (bias added when it has one).
 pub fn forward(conv: &candle_nn::Conv2d, x: &Tensor) -> Result<Tensor> {
-    forward_with(conv, x, conv2d)
-}
-
-/// [`forward`] at inference: the fast path chunked ([`conv2d_inference`]).
-pub fn forward_inference(conv: &candle_nn::Conv2d, x: &Tensor) -> Result<Tensor> {
-    forward_with(conv, x, conv2d_inference)
-}
-
-fn forward_with(
-    conv: &candle_nn::Conv2d,
-    x: &Tensor,
-    fast: fn(&Tensor, &Tensor, usize, usize) -> Result<Tensor>,
-) -> Result<Tensor> {
     use candle_core::Module;
     let cfg = conv.config();
     let (_, _, kh, kw) = conv.weight().dims4()?;
@@ -468,7 +666,7 @@ fn forward_with(
     if kernels() == Kernels::Candle || pointwise || cfg.dilation != 1 || cfg.groups != 1 {
         return conv.forward(x);
     }
-    let y = fast(x, conv.weight(), cfg.stride, cfg.padding)?;
+    let y = conv2d(x, conv.weight(), cfg.stride, cfg.padding)?;
     match conv.bias() {
         None => Ok(y),
         Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?),
@@ -478,7 +676,7 @@ fn forward_with(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
 
     use crate::test_support::max_abs_diff as max_diff;
 
@@ -532,28 +730,6 @@ mod tests {
     }
 
     #[test]
-    fn the_chunked_inference_path_equals_candles_conv2d_forward_and_gradients() {
-        // Shapes whose unfolding exceeds a chunk: several chunks, the last
-        // one partial, chunk edges inside output rows, strides 1 and 2.
-        for (b, ci, co, h, w, k, s, p) in [
-            (1, 64, 5, 37, 29, 3, 1, 1),
-            (2, 40, 3, 61, 47, 3, 2, 1),
-            (1, 20, 4, 70, 66, 5, 1, 2),
-        ] {
-            let rows = ci * k * k;
-            let (ho, wo) = Unfold::all(ci, h, w, k, s, p).out();
-            assert!(
-                ho * wo > (CHUNK_FLOATS / (rows * b)).max(256),
-                "case {:?} is chunked",
-                (b, ci, h, w)
-            );
-            check_against_candle(conv2d_inference, (b, ci, co, h, w, k, s, p), 1e-3, |a, r| {
-                max_diff(a, r) < 1e-2
-            });
-        }
-    }
-
-    #[test]
     fn the_chunked_training_op_equals_candles_conv2d_forward_and_gradients() {
         // Unfoldings over a training chunk (4 MB): several chunks, strides 1 and 2.
         for (b, ci, co, h, w, k, s, p) in [(2, 64, 8, 70, 66, 3, 1, 1), (3, 48, 5, 91, 85, 3, 2, 1)] {
@@ -569,6 +745,47 @@ mod tests {
                 max_diff(a, r) / scale < 1e-4
             });
         }
+    }
+
+    #[test]
+    fn the_fused_inference_op_equals_candles_conv2d_plus_bias_and_relu() {
+        let dev = Device::Cpu;
+        // Odd sizes, strides 1-3, 1x1 to 5x5, several chunks per sample, pointwise.
+        // The last three: several chunks, the last one partial, chunk edges
+        // inside output rows.
+        let cases: [Case; 10] = [
+            (2, 3, 5, 9, 13, 3, 1, 1),
+            (1, 4, 6, 10, 11, 3, 2, 1),
+            (3, 2, 3, 7, 5, 5, 3, 2),
+            (2, 32, 16, 40, 72, 3, 1, 1),
+            (1, 6, 4, 33, 65, 1, 1, 0),
+            (2, 5, 7, 9, 31, 1, 2, 0),
+            (1, 8, 3, 6, 6, 3, 1, 0),
+            (1, 64, 5, 37, 29, 3, 1, 1),
+            (2, 40, 3, 61, 47, 3, 2, 1),
+            (1, 20, 4, 70, 66, 5, 1, 2),
+        ];
+        for (b, ci, co, h, w, k, s, p) in cases {
+            let x = Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap();
+            let weight = Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 0.5, co, &dev).unwrap();
+            for relu in [false, true] {
+                let ours = conv2d_bias_act(&x, &weight, &bias, s, p, relu).unwrap();
+                let want = x
+                    .conv2d(&weight, p, s, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&bias.reshape((1, co, 1, 1)).unwrap())
+                    .unwrap();
+                let want = if relu { want.relu().unwrap() } else { want };
+                assert_eq!(ours.dims(), want.dims());
+                let d = max_diff(&ours, &want);
+                assert!(d < 1e-4, "{:?} relu {relu}: {d}", (b, ci, co, h, w, k, s, p));
+            }
+        }
+        // A bias of the wrong length: candle's ops decide (and refuse).
+        let x = Tensor::randn(0f32, 1.0, (1, 2, 5, 5), &dev).unwrap();
+        let weight = Tensor::randn(0f32, 1.0, (3, 2, 3, 3), &dev).unwrap();
+        assert!(conv2d_bias_act(&x, &weight, &Tensor::zeros(4, DType::F32, &dev).unwrap(), 1, 1, true).is_err());
     }
 
     #[test]

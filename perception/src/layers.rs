@@ -90,9 +90,7 @@ impl ConvBnRelu {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if folds(train) {
             let (conv, shift) = fold_conv_bn(&self.conv, &self.bn)?;
-            return crate::fast_conv::forward_inference(&conv, x)?
-                .broadcast_add(&shift)?
-                .relu();
+            return crate::fast_conv::forward_bias_act(&conv, &shift, x, true);
         }
         batch_norm_t(&self.bn, &crate::fast_conv::forward(&self.conv, x)?, train, true)
     }
