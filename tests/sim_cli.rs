@@ -152,6 +152,9 @@ fn bad_set_arguments_are_errors() {
         "{}",
         stderr(&o)
     );
+    // The reason once, not once per level of the error chain.
+    let text = stderr(&o);
+    assert_eq!(text.matches("No such file or directory").count(), 1, "{text}");
 }
 
 #[test]

@@ -18,7 +18,7 @@
 //! all three gradients and the running statistics with candle's path.
 
 use crate::fast_conv::f32_slice;
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
 use candle_nn::BatchNorm;
 use rayon::prelude::*;
 
@@ -169,8 +169,8 @@ impl CustomOp3 for BnTrain {
         &self,
         x: &Tensor,
         gamma: &Tensor,
-        _beta: &Tensor,
-        res: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let n = x.elem_count();
@@ -179,11 +179,10 @@ impl CustomOp3 for BnTrain {
             mean: self.mean.clone(),
             invstd: self.invstd.clone(),
             gamma: gamma.to_vec1::<f32>()?,
+            beta: beta.to_vec1::<f32>()?,
             relu: self.relu,
         };
-        let all = x
-            .contiguous()?
-            .apply_op3_no_bwd(&res.contiguous()?, &grad.contiguous()?, &back)?;
+        let all = x.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &back)?;
         let dx = all.narrow(0, 0, n)?.reshape(x.shape())?;
         let dgamma = all.narrow(0, n, c)?;
         let dbeta = all.narrow(0, n + c, c)?;
@@ -191,39 +190,39 @@ impl CustomOp3 for BnTrain {
     }
 }
 
-/// The backward on (x, y, dy): one flat tensor holding dx, then dgamma
+/// The backward on (x, dy): one flat tensor holding dx, then dgamma
 /// and dbeta ([N + 2C]).
 struct BnTrainGrad {
     mean: Vec<f32>,
     invstd: Vec<f32>,
     gamma: Vec<f32>,
+    beta: Vec<f32>,
     relu: bool,
 }
 
-impl CustomOp3 for BnTrainGrad {
+impl CustomOp2 for BnTrainGrad {
     fn name(&self) -> &'static str {
         "batch-norm-train-backward"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let name = "batch-norm-train-backward";
-        let (x, y, dy) = (
-            f32_slice(name, s1, l1)?,
-            f32_slice(name, s2, l2)?,
-            f32_slice(name, s3, l3)?,
-        );
+        let (x, dy) = (f32_slice(name, s1, l1)?, f32_slice(name, s2, l2)?);
         let p = Planes::of(l1.shape())?;
         let relu = self.relu;
-        // The upstream gradient through the ReLU: zero where the output is.
-        let pass = |v: f32, g: f32| if relu && v <= 0.0 { 0.0 } else { g };
+        // The upstream gradient through the ReLU. candle's passes it where
+        // the pre-activation is >= 0, and an output of 0 can be either
+        // side, so the pre-activation is recomputed exactly as the forward
+        // computed it (a channel constant over the batch with a zero shift
+        // sits at exactly 0).
+        let scale: Vec<f32> = self.gamma.iter().zip(&self.invstd).map(|(g, i)| g * i).collect();
+        let pass = |e: usize, ch: usize, g: f32| {
+            if relu && normalise(x[e], self.mean[ch], scale[ch], self.beta[ch], false) < 0.0 {
+                0.0
+            } else {
+                g
+            }
+        };
         let plane = p.plane.max(1);
         let per_task = p.planes_per_task() * plane;
         // Per channel: the sum of dy' and of dy' * xhat.
@@ -238,7 +237,7 @@ impl CustomOp3 for BnTrainGrad {
                         let (m, is) = (self.mean[ch], self.invstd[ch]);
                         let (mut sd, mut sdx) = (0f64, 0f64);
                         for j in start..start + plane {
-                            let g = pass(y[j], dy[j]) as f64;
+                            let g = pass(j, ch, dy[j]) as f64;
                             sd += g;
                             sdx += g * ((x[j] - m) * is) as f64;
                         }
@@ -272,7 +271,7 @@ impl CustomOp3 for BnTrainGrad {
                 for (j, d) in op.iter_mut().enumerate() {
                     let e = start + j;
                     let xhat = (x[e] - m) * is;
-                    *d = k * (pass(y[e], dy[e]) - mean_dy - xhat * mean_dyx);
+                    *d = k * (pass(e, ch, dy[e]) - mean_dy - xhat * mean_dyx);
                 }
             }
         });
@@ -285,7 +284,10 @@ impl CustomOp3 for BnTrainGrad {
 }
 
 /// Whether [`batch_norm_train`] runs `bn` on `x` as one op: f32, an affine
-/// batch norm, at least two values per channel (a variance).
+/// batch norm, at least two values per channel (a variance). The op
+/// subtracts the batch mean, as every batch norm here does
+/// (`candle_nn::batch_norm`'s default `remove_mean`; candle 0.11 has no
+/// getter to check it).
 fn fused_takes(x: &Tensor, bn: &BatchNorm) -> bool {
     x.dtype() == DType::F32
         && x.rank() >= 2
@@ -355,12 +357,14 @@ mod tests {
     #[test]
     fn fused_batch_norm_equals_candles_forward_gradients_and_running_statistics() {
         let dev = Device::Cpu;
-        // Odd sizes, a rank-2 (points x channels) map, planes larger than a task.
+        // Odd sizes, a rank-2 (points x channels) map, several tasks of
+        // several planes each, planes larger than a task.
         for dims in [
             vec![2, 5, 7, 9],
             vec![3, 4, 1, 1],
             vec![37, 6],
-            vec![2, 3, 130, 260],
+            vec![8, 8, 40, 40],
+            vec![1, 2, 300, 260],
             vec![1, 2, 3],
         ] {
             for relu in [false, true] {
@@ -392,6 +396,44 @@ mod tests {
                 assert!(max_diff(ours.running_var(), reference.running_var()) < 1e-4, "{dims:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_constant_channel_with_zero_shift_passes_the_gradient_as_candle_does() {
+        // Variance 0 and beta 0: the pre-activation is exactly 0, where
+        // candle's ReLU passes the gradient.
+        let dev = Device::Cpu;
+        let c = 3;
+        let gamma = Var::from_tensor(&Tensor::ones(c, DType::F32, &dev).unwrap()).unwrap();
+        let beta = Var::from_tensor(&Tensor::zeros(c, DType::F32, &dev).unwrap()).unwrap();
+        let make = || {
+            BatchNorm::new(
+                c,
+                Tensor::zeros(c, DType::F32, &dev).unwrap(),
+                Tensor::ones(c, DType::F32, &dev).unwrap(),
+                gamma.as_tensor().clone(),
+                beta.as_tensor().clone(),
+                1e-3,
+            )
+            .unwrap()
+        };
+        let (ours, reference) = (make(), make());
+        let x = Var::from_tensor(&Tensor::full(0.25f32, (2, c, 4, 5), &dev).unwrap()).unwrap();
+        let up = Tensor::randn(0f32, 1.0, (2, c, 4, 5), &dev).unwrap();
+        let y = batch_norm_train(x.as_tensor(), &ours, true).unwrap();
+        let want = reference.forward_t(x.as_tensor(), true).unwrap().relu().unwrap();
+        assert!(max_diff(&y, &want) < 1e-6);
+        let g_ours = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_ref = (&want * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        let (a, b) = (
+            g_ours.get(beta.as_tensor()).unwrap(),
+            g_ref.get(beta.as_tensor()).unwrap(),
+        );
+        assert!(
+            b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.1,
+            "candle passes it"
+        );
+        assert!(max_diff(a, b) < 1e-4, "beta's gradient");
     }
 
     #[test]

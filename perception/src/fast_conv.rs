@@ -499,12 +499,15 @@ fn sgemm(lhs: Mat<'_>, rhs: Mat<'_>, dst: &mut [f32]) {
 /// thread's reused buffer, multiplies the kernel by it (a single-threaded
 /// gemm per task; the tasks run in parallel) and writes the product, bias
 /// added, into its columns of the output while it is in cache. A 1 x 1
-/// stride-1 convolution multiplies the input itself. No backward: the
-/// training path is [`conv2d`].
+/// stride-1 convolution multiplies the input itself. Arguments x [B, C,
+/// H, W], the kernel [C_out, C k k] and the bias [C_out]. Its backward (the
+/// models' inference path also serves a frozen base whose codec trains
+/// through it) is [`ChunkedConv`]'s, behind the ReLU's mask and the bias
+/// sum; training of the base itself takes [`conv2d`].
+#[derive(Debug, Clone, Copy)]
 struct ConvBiasAct {
     whole: Unfold,
     c_out: usize,
-    bias: Vec<f32>,
     relu: bool,
 }
 
@@ -524,23 +527,32 @@ impl ConvBiasAct {
     }
 }
 
-impl candle_core::CustomOp2 for ConvBiasAct {
+impl candle_core::CustomOp3 for ConvBiasAct {
     fn name(&self) -> &'static str {
         "conv2d-bias-act"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice("conv2d-bias-act", s1, l1)?;
         let w = f32_slice("conv2d-bias-act", s2, l2)?;
+        let biases = f32_slice("conv2d-bias-act", s3, l3)?;
         let u = self.whole;
         let b = l1.shape().dims()[0];
         let (rows, n, c_out) = (u.rows(), u.cols, self.c_out);
-        if w.len() != c_out * rows || self.bias.len() != c_out || x.len() != b * u.c * u.h * u.w {
+        if w.len() != c_out * rows || biases.len() != c_out || x.len() != b * u.c * u.h * u.w {
             candle_core::bail!(
                 "conv2d-bias-act: input {:?}, kernel {:?} and {} biases do not fit the convolution",
                 l1.shape(),
                 l2.shape(),
-                self.bias.len()
+                biases.len()
             );
         }
         let per_in = u.c * u.h * u.w;
@@ -590,11 +602,7 @@ impl candle_core::CustomOp2 for ConvBiasAct {
                         }
                     };
                     sgemm(kernel, input, product);
-                    for ((dst, src), &bias) in rows_out
-                        .into_iter()
-                        .zip(product.chunks_exact(part.cols))
-                        .zip(&self.bias)
-                    {
+                    for ((dst, src), &bias) in rows_out.into_iter().zip(product.chunks_exact(part.cols)).zip(biases) {
                         if self.relu {
                             dst.iter_mut().zip(src).for_each(|(d, &v)| *d = (v + bias).max(0.0));
                         } else {
@@ -607,11 +615,39 @@ impl candle_core::CustomOp2 for ConvBiasAct {
         let (ho, wo) = u.out();
         Ok((CpuStorage::F32(out), Shape::from((b, c_out, ho, wo))))
     }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        kernel: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = if self.relu {
+            // candle's ReLU passes the gradient where the pre-activation is
+            // >= 0 (an output of 0 can be either side): recompute it.
+            let linear = ConvBiasAct { relu: false, ..*self };
+            let pre = x.apply_op3_no_bwd(kernel, bias, &linear)?;
+            (grad * pre.ge(0f64)?.to_dtype(grad.dtype())?)?
+        } else {
+            grad.clone()
+        };
+        let dbias = g.sum((0, 2, 3))?;
+        let conv = ChunkedConv {
+            whole: self.whole,
+            chunk: self.whole.chunk_cols(x.dims()[0], TRAIN_CHUNK_FLOATS),
+            c_out: self.c_out,
+        };
+        let (dx, dkernel) = candle_core::CustomOp2::bwd(&conv, x, kernel, res, &g)?;
+        Ok((dx, dkernel, Some(dbias)))
+    }
 }
 
 /// Inference: the convolution of `x` by `weight` [C_out, C, k, k] plus
 /// `bias` [C_out], then ReLU when `relu`, in one pass per output chunk
-/// (`ConvBiasAct`; no gradient). Shapes the fast path does not take, and
+/// (`ConvBiasAct`; gradients reach x, the weight and the bias, though
+/// training the convolution itself is faster on [`conv2d`]). Shapes the fast path does not take, and
 /// the candle kernels, run candle's `conv2d` and the bias and ReLU as
 /// separate ops.
 pub fn conv2d_bias_act(
@@ -633,14 +669,12 @@ pub fn conv2d_bias_act(
             .broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
         return if relu { y.relu() } else { Ok(y) };
     };
-    let op = ConvBiasAct {
-        whole,
-        c_out,
-        bias: bias.flatten_all()?.to_vec1()?,
-        relu,
-    };
-    x.contiguous()?
-        .apply_op2_no_bwd(&weight.reshape((c_out, whole.rows()))?.contiguous()?, &op)
+    let op = ConvBiasAct { whole, c_out, relu };
+    x.contiguous()?.apply_op3(
+        &weight.reshape((c_out, whole.rows()))?.contiguous()?,
+        &bias.flatten_all()?.contiguous()?,
+        op,
+    )
 }
 
 /// A candle `Conv2d` module (square stride, no dilation or groups; its
@@ -758,7 +792,7 @@ mod tests {
             (1, 4, 6, 10, 11, 3, 2, 1),
             (3, 2, 3, 7, 5, 5, 3, 2),
             (2, 32, 16, 40, 72, 3, 1, 1),
-            (1, 6, 4, 33, 65, 1, 1, 0),
+            (2, 6, 4, 33, 65, 1, 1, 0),
             (2, 5, 7, 9, 31, 1, 2, 0),
             (1, 8, 3, 6, 6, 3, 1, 0),
             (1, 64, 5, 37, 29, 3, 1, 1),
@@ -780,6 +814,51 @@ mod tests {
                 assert_eq!(ours.dims(), want.dims());
                 let d = max_diff(&ours, &want);
                 assert!(d < 1e-4, "{:?} relu {relu}: {d}", (b, ci, co, h, w, k, s, p));
+            }
+        }
+        // Gradients of x, the weight and the bias (a frozen base's codec
+        // trains through this path), pointwise at batch 2 among them, and an
+        // all-zero input with zero bias: every pre-activation exactly 0,
+        // where candle's ReLU passes the gradient.
+        for (b, ci, co, h, w, k, s, p) in [
+            (2, 3, 5, 9, 13, 3, 1, 1),
+            (2, 6, 4, 33, 65, 1, 1, 0),
+            (2, 40, 3, 61, 47, 3, 2, 1),
+        ] {
+            for zero in [false, true] {
+                let scale = if zero { 0.0 } else { 1.0 };
+                let x = Var::from_tensor(&(Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev).unwrap() * scale).unwrap())
+                    .unwrap();
+                let weight = Var::from_tensor(&Tensor::randn(0f32, 0.3, (co, ci, k, k), &dev).unwrap()).unwrap();
+                let bias = Var::from_tensor(&(Tensor::randn(0f32, 0.5, co, &dev).unwrap() * scale).unwrap()).unwrap();
+                let up = Tensor::randn(
+                    0f32,
+                    1.0,
+                    (b, co, (h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1),
+                    &dev,
+                )
+                .unwrap();
+                let ours = conv2d_bias_act(x.as_tensor(), weight.as_tensor(), bias.as_tensor(), s, p, true).unwrap();
+                let want = x
+                    .as_tensor()
+                    .conv2d(weight.as_tensor(), p, s, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&bias.as_tensor().reshape((1, co, 1, 1)).unwrap())
+                    .unwrap()
+                    .relu()
+                    .unwrap();
+                let g_ours = (&ours * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                let g_want = (&want * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                for (name, v) in [("x", &x), ("weight", &weight), ("bias", &bias)] {
+                    let (a, r) = (g_ours.get(v.as_tensor()).unwrap(), g_want.get(v.as_tensor()).unwrap());
+                    let scale = r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
+                    let d = max_diff(a, r) / scale;
+                    assert!(
+                        d < 1e-4,
+                        "{:?} zero {zero}: gradient of {name} differs by {d}",
+                        (b, ci, co, h, w, k, s, p)
+                    );
+                }
             }
         }
         // A bias of the wrong length: candle's ops decide (and refuse).

@@ -271,6 +271,36 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+#[test]
+fn the_detection_loss_reaches_the_codec_through_a_frozen_base() {
+    // The frozen base runs its inference path (batch norm folded, the fused
+    // convolution): the head's output must still carry gradient back to
+    // every codec variable, not only the reconstruction error.
+    let s = sample();
+    let (vars, m) = model(CoopArch::Ptp);
+    let mut m = m
+        .with_codec(8, VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))
+        .unwrap();
+    perception::init::seeded_init(&vars, 4).unwrap();
+    m.frozen_base = true;
+    let out = m.forward(&[inputs(s, "LC+LC", false)], true, None).unwrap();
+    let grads = out.head.cls.sum_all().unwrap().backward().unwrap();
+    let data = vars.data().lock().unwrap();
+    let codec: Vec<&String> = data
+        .keys()
+        .filter(|n| n.starts_with("codec.") && !n.ends_with("running_mean") && !n.ends_with("running_var"))
+        .collect();
+    assert!(!codec.is_empty());
+    for n in codec {
+        let g = grads.get(data[n].as_tensor());
+        let size = g.map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+        assert!(
+            size.is_some_and(|v| v > 0.0),
+            "{n}: the detection output does not reach it ({size:?})"
+        );
+    }
+}
+
 fn tiny_dataset(
     dir: &std::path::Path,
     split: perception::dataset::Split,
