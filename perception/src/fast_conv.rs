@@ -212,7 +212,8 @@ fn unfold_into(u: &Unfold, x: &[f32], b: usize, out: &mut Vec<f32>) {
                 if u.stride == 1 {
                     out.extend_from_slice(&xi[src..src + len]);
                 } else {
-                    out.extend((0..len).map(|i| xi[src + i * u.stride]));
+                    // A strided run: one slice iterator, no index checks per value.
+                    out.extend(xi[src..].iter().step_by(u.stride).take(len));
                 }
             });
         }
@@ -233,9 +234,9 @@ fn fold_into(u: &Unfold, g: &[f32], b: usize, dx: &mut [f32]) {
         let gi = &g[n * per_col..(n + 1) * per_col];
         let base = c * plane;
         u.runs(c, |col, dst, len| {
-            for i in 0..len {
-                o[dst - base + i * u.stride] += gi[col + i];
-            }
+            // Slice iterators (contiguous at stride 1: vectorised), no index checks per value.
+            let run = o[dst - base..].iter_mut().step_by(u.stride);
+            run.zip(&gi[col..col + len]).for_each(|(d, &v)| *d += v);
         });
     });
 }
@@ -272,7 +273,7 @@ impl CustomOp1 for Im2Col {
                 if u.stride == 1 {
                     o.copy_from_slice(&xi[src..src + len]);
                 } else {
-                    o.iter_mut().enumerate().for_each(|(i, v)| *v = xi[src + i * u.stride]);
+                    o.iter_mut().zip(xi[src..].iter().step_by(u.stride)).for_each(|(v, &a)| *v = a);
                 }
             });
         });
