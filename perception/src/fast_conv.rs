@@ -273,7 +273,9 @@ impl CustomOp1 for Im2Col {
                 if u.stride == 1 {
                     o.copy_from_slice(&xi[src..src + len]);
                 } else {
-                    o.iter_mut().zip(xi[src..].iter().step_by(u.stride)).for_each(|(v, &a)| *v = a);
+                    o.iter_mut()
+                        .zip(xi[src..].iter().step_by(u.stride))
+                        .for_each(|(v, &a)| *v = a);
                 }
             });
         });
