@@ -38,7 +38,7 @@ impl ResBlock {
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let a = self.a.forward_t(x, train)?;
-        let y = if !train && crate::fast_conv::kernels() == crate::fast_conv::Kernels::Fast {
+        let y = if crate::layers::folds(train) {
             // Inference: the batch norm folded into the convolution.
             let (conv, shift) = crate::layers::fold_conv_bn(&self.conv, &self.bn)?;
             crate::fast_conv::forward_bias_act(&conv, &shift, &a, false)?

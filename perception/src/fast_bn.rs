@@ -53,21 +53,27 @@ impl Planes {
         self.planes / self.channels.max(1) * self.plane
     }
 
-    /// Planes per parallel task.
-    fn planes_per_task(&self) -> usize {
-        (TASK_FLOATS / self.plane.max(1)).max(1)
+    /// A plane's length as a chunk size (at least 1).
+    fn chunk(&self) -> usize {
+        self.plane.max(1)
     }
 
-    /// Per-channel sums of `f(plane index, plane values)` over every plane,
-    /// in parallel over tasks, reduced in task order (deterministic).
+    /// Planes per parallel task.
+    fn planes_per_task(&self) -> usize {
+        (TASK_FLOATS / self.chunk()).max(1)
+    }
+
+    /// Per-channel sums of `f(plane index, plane values)` over every plane
+    /// (plane `p` starts at `p * chunk()`), in parallel over tasks, reduced
+    /// in task order (deterministic).
     fn channel_sums<const K: usize>(&self, x: &[f32], f: impl Fn(usize, &[f32]) -> [f64; K] + Sync) -> Vec<[f64; K]> {
         let per_task = self.planes_per_task();
         let partial: Vec<Vec<[f64; K]>> = x
-            .par_chunks(per_task * self.plane.max(1))
+            .par_chunks(per_task * self.chunk())
             .enumerate()
             .map(|(t, block)| {
                 let mut acc = vec![[0f64; K]; self.channels];
-                for (i, plane) in block.chunks(self.plane.max(1)).enumerate() {
+                for (i, plane) in block.chunks(self.chunk()).enumerate() {
                     let p = t * per_task + i;
                     let s = f(p, plane);
                     let a = &mut acc[p % self.channels];
@@ -87,6 +93,20 @@ impl Planes {
             }
         }
         total
+    }
+
+    /// Calls `f(plane index, offset of its first value, its values in
+    /// out)` for every plane of `out`, in parallel over tasks.
+    fn for_each_plane_mut(&self, out: &mut [f32], f: impl Fn(usize, usize, &mut [f32]) + Sync) {
+        let per_task = self.planes_per_task();
+        out.par_chunks_mut(per_task * self.chunk())
+            .enumerate()
+            .for_each(|(t, block)| {
+                for (i, plane) in block.chunks_mut(self.chunk()).enumerate() {
+                    let p = t * per_task + i;
+                    f(p, p * self.chunk(), plane);
+                }
+            });
     }
 }
 
@@ -149,19 +169,13 @@ impl CustomOp3 for BnTrain {
         let p = Planes::of(l1.shape())?;
         let scale: Vec<f32> = gamma.iter().zip(&self.invstd).map(|(g, i)| g * i).collect();
         let mut out = vec![0f32; x.len()];
-        let per_task = p.planes_per_task() * p.plane.max(1);
-        out.par_chunks_mut(per_task)
-            .zip(x.par_chunks(per_task))
-            .enumerate()
-            .for_each(|(t, (o, xi))| {
-                for (i, (op, xp)) in o.chunks_mut(p.plane.max(1)).zip(xi.chunks(p.plane.max(1))).enumerate() {
-                    let c = (t * p.planes_per_task() + i) % p.channels;
-                    let (m, sc, sh) = (self.mean[c], scale[c], beta[c]);
-                    for (y, &v) in op.iter_mut().zip(xp) {
-                        *y = normalise(v, m, sc, sh, self.relu);
-                    }
-                }
-            });
+        p.for_each_plane_mut(&mut out, |j, start, o| {
+            let c = j % p.channels;
+            let (m, sc, sh) = (self.mean[c], scale[c], beta[c]);
+            for (y, &v) in o.iter_mut().zip(&x[start..]) {
+                *y = normalise(v, m, sc, sh, self.relu);
+            }
+        });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -223,56 +237,30 @@ impl CustomOp2 for BnTrainGrad {
                 g
             }
         };
-        let plane = p.plane.max(1);
-        let per_task = p.planes_per_task() * plane;
         // Per channel: the sum of dy' and of dy' * xhat.
-        let sums: Vec<[f64; 2]> = {
-            let parts: Vec<Vec<[f64; 2]>> = (0..x.len().div_ceil(per_task))
-                .into_par_iter()
-                .map(|t| {
-                    let r = t * per_task..((t + 1) * per_task).min(x.len());
-                    let mut acc = vec![[0f64; 2]; p.channels];
-                    for (i, start) in r.clone().step_by(plane).enumerate() {
-                        let ch = (t * p.planes_per_task() + i) % p.channels;
-                        let (m, is) = (self.mean[ch], self.invstd[ch]);
-                        let (mut sd, mut sdx) = (0f64, 0f64);
-                        for j in start..start + plane {
-                            let g = pass(j, ch, dy[j]) as f64;
-                            sd += g;
-                            sdx += g * ((x[j] - m) * is) as f64;
-                        }
-                        acc[ch][0] += sd;
-                        acc[ch][1] += sdx;
-                    }
-                    acc
-                })
-                .collect();
-            let mut total = vec![[0f64; 2]; p.channels];
-            for acc in parts {
-                for (t, a) in total.iter_mut().zip(acc) {
-                    t[0] += a[0];
-                    t[1] += a[1];
-                }
+        let sums = p.channel_sums(x, |j, xs| {
+            let (ch, start) = (j % p.channels, j * p.chunk());
+            let (m, is) = (self.mean[ch], self.invstd[ch]);
+            let (mut sd, mut sdx) = (0f64, 0f64);
+            for (e, &v) in (start..).zip(xs) {
+                let g = pass(e, ch, dy[e]) as f64;
+                sd += g;
+                sdx += g * ((v - m) * is) as f64;
             }
-            total
-        };
+            [sd, sdx]
+        });
         let n = p.per_channel() as f64;
         let mut out = vec![0f32; x.len() + 2 * p.channels];
         let (dx, dgb) = out.split_at_mut(x.len());
-        dx.par_chunks_mut(per_task).enumerate().for_each(|(t, o)| {
-            let base = t * per_task;
-            for (i, op) in o.chunks_mut(plane).enumerate() {
-                let ch = (t * p.planes_per_task() + i) % p.channels;
-                let (m, is) = (self.mean[ch], self.invstd[ch]);
-                let k = self.gamma[ch] * is;
-                let mean_dy = (sums[ch][0] / n) as f32;
-                let mean_dyx = (sums[ch][1] / n) as f32;
-                let start = base + i * plane;
-                for (j, d) in op.iter_mut().enumerate() {
-                    let e = start + j;
-                    let xhat = (x[e] - m) * is;
-                    *d = k * (pass(e, ch, dy[e]) - mean_dy - xhat * mean_dyx);
-                }
+        p.for_each_plane_mut(dx, |j, start, o| {
+            let ch = j % p.channels;
+            let (m, is) = (self.mean[ch], self.invstd[ch]);
+            let k = self.gamma[ch] * is;
+            let mean_dy = (sums[ch][0] / n) as f32;
+            let mean_dyx = (sums[ch][1] / n) as f32;
+            for (e, d) in (start..).zip(o.iter_mut()) {
+                let xhat = (x[e] - m) * is;
+                *d = k * (pass(e, ch, dy[e]) - mean_dy - xhat * mean_dyx);
             }
         });
         for ch in 0..p.channels {
@@ -331,7 +319,7 @@ pub fn batch_norm_train(x: &Tensor, bn: &BatchNorm, relu: bool) -> Result<Tensor
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::max_abs_diff as max_diff;
+    use crate::test_support::{max_abs_diff as max_diff, relative_diff};
     use candle_core::{Device, ModuleT};
 
     /// Two batch norms with the same random affine part and running statistics.
@@ -385,8 +373,7 @@ mod tests {
                     ("beta", beta.as_tensor()),
                 ] {
                     let (a, b) = (g_ours.get(v).unwrap(), g_ref.get(v).unwrap());
-                    let scale = b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
-                    let d = max_diff(a, b) / scale;
+                    let d = relative_diff(a, b);
                     assert!(d < 1e-4, "{dims:?} relu {relu}: gradient of {name} differs by {d}");
                 }
                 assert!(

@@ -667,10 +667,7 @@ pub fn conv2d_bias_act(
         _ => None,
     };
     let Some(whole) = fast else {
-        let y = x
-            .conv2d(weight, padding, stride, 1, 1)?
-            .broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
-        return if relu { y.relu() } else { Ok(y) };
+        return add_bias_act(&x.conv2d(weight, padding, stride, 1, 1)?, bias, relu);
     };
     let op = ConvBiasAct { whole, c_out, relu };
     x.contiguous()?.apply_op3(
@@ -680,6 +677,13 @@ pub fn conv2d_bias_act(
     )
 }
 
+/// `y` [B, C, H, W] plus `bias` [C], then ReLU when `relu`, as separate
+/// candle ops (the unfused path of [`conv2d_bias_act`]).
+fn add_bias_act(y: &Tensor, bias: &Tensor, relu: bool) -> Result<Tensor> {
+    let y = y.broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
+    if relu { y.relu() } else { Ok(y) }
+}
+
 /// A candle `Conv2d` module (square stride, no dilation or groups; its
 /// own bias ignored) at inference with `bias` and the optional ReLU fused
 /// ([`conv2d_bias_act`]).
@@ -687,8 +691,7 @@ pub fn forward_bias_act(conv: &candle_nn::Conv2d, bias: &Tensor, x: &Tensor, rel
     let cfg = conv.config();
     if cfg.dilation != 1 || cfg.groups != 1 {
         use candle_core::Module;
-        let y = conv.forward(x)?.broadcast_add(&bias.reshape((1, (), 1, 1))?)?;
-        return if relu { y.relu() } else { Ok(y) };
+        return add_bias_act(&conv.forward(x)?, bias, relu);
     }
     conv2d_bias_act(x, conv.weight(), bias, cfg.stride, cfg.padding, relu)
 }
@@ -715,7 +718,7 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device, Var};
 
-    use crate::test_support::max_abs_diff as max_diff;
+    use crate::test_support::{max_abs_diff as max_diff, relative_diff};
 
     /// (batch, c_in, c_out, h, w, k, stride, padding).
     type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
@@ -778,8 +781,7 @@ mod tests {
             );
             check_against_candle(conv2d, (b, ci, co, h, w, k, s, p), 1e-3, |a, r| {
                 // Kernel gradients sum ~10^5 products: relative tolerance.
-                let scale = r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
-                max_diff(a, r) / scale < 1e-4
+                relative_diff(a, r) < 1e-4
             });
         }
     }
@@ -854,8 +856,7 @@ mod tests {
                 let g_want = (&want * &up).unwrap().sum_all().unwrap().backward().unwrap();
                 for (name, v) in [("x", &x), ("weight", &weight), ("bias", &bias)] {
                     let (a, r) = (g_ours.get(v.as_tensor()).unwrap(), g_want.get(v.as_tensor()).unwrap());
-                    let scale = r.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1.0);
-                    let d = max_diff(a, r) / scale;
+                    let d = relative_diff(a, r);
                     assert!(
                         d < 1e-4,
                         "{:?} zero {zero}: gradient of {name} differs by {d}",

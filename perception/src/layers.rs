@@ -50,7 +50,7 @@ pub fn fold_conv_bn(conv: &candle_nn::Conv2d, bn: &BatchNorm) -> Result<(candle_
 
 /// Whether a pass folds batch norm into the convolutions: at inference on
 /// the fast kernels (the candle path stays the unfused reference).
-fn folds(train: bool) -> bool {
+pub(crate) fn folds(train: bool) -> bool {
     !train && kernels() == Kernels::Fast
 }
 

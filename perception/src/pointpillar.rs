@@ -67,7 +67,7 @@ impl PillarFeatureNet {
         let canvas = if p.num_points < 2 || p.num_pillars == 0 {
             canvas
         } else {
-            let f = if !train && crate::fast_conv::kernels() == crate::fast_conv::Kernels::Fast {
+            let f = if crate::layers::folds(train) {
                 // Inference: the batch norm folded into the linear layer.
                 let (scale, shift) = crate::layers::bn_affine(&self.bn)?;
                 let w = self.linear.weight().broadcast_mul(&scale.reshape(((), 1))?)?;

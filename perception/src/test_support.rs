@@ -27,3 +27,17 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .to_scalar::<f32>()
         .unwrap()
 }
+
+/// The largest absolute difference relative to the reference's largest
+/// magnitude (at least 1): a tolerance for sums of many products.
+pub fn relative_diff(a: &Tensor, reference: &Tensor) -> f32 {
+    let scale = reference
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .max(1.0);
+    max_abs_diff(a, reference) / scale
+}
