@@ -20,7 +20,6 @@
 use crate::fast_conv::f32_slice;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
 use candle_nn::BatchNorm;
-use rayon::prelude::*;
 
 /// Elements per parallel task (whole planes of one (sample, channel)).
 const TASK_FLOATS: usize = 1 << 16;
@@ -68,10 +67,8 @@ impl Planes {
     /// in task order (deterministic).
     fn channel_sums<const K: usize>(&self, x: &[f32], f: impl Fn(usize, &[f32]) -> [f64; K] + Sync) -> Vec<[f64; K]> {
         let per_task = self.planes_per_task();
-        let partial: Vec<Vec<[f64; K]>> = x
-            .par_chunks(per_task * self.chunk())
-            .enumerate()
-            .map(|(t, block)| {
+        let partial: Vec<Vec<[f64; K]>> =
+            crate::parallel::map(x.chunks(per_task * self.chunk()).enumerate(), |(t, block)| {
                 let mut acc = vec![[0f64; K]; self.channels];
                 for (i, plane) in block.chunks(self.chunk()).enumerate() {
                     let p = t * per_task + i;
@@ -82,8 +79,7 @@ impl Planes {
                     }
                 }
                 acc
-            })
-            .collect();
+            });
         let mut total = vec![[0f64; K]; self.channels];
         for acc in partial {
             for (t, a) in total.iter_mut().zip(acc) {
@@ -99,14 +95,12 @@ impl Planes {
     /// out)` for every plane of `out`, in parallel over tasks.
     fn for_each_plane_mut(&self, out: &mut [f32], f: impl Fn(usize, usize, &mut [f32]) + Sync) {
         let per_task = self.planes_per_task();
-        out.par_chunks_mut(per_task * self.chunk())
-            .enumerate()
-            .for_each(|(t, block)| {
-                for (i, plane) in block.chunks_mut(self.chunk()).enumerate() {
-                    let p = t * per_task + i;
-                    f(p, p * self.chunk(), plane);
-                }
-            });
+        crate::parallel::for_each(out.chunks_mut(per_task * self.chunk()).enumerate(), |(t, block)| {
+            for (i, plane) in block.chunks_mut(self.chunk()).enumerate() {
+                let p = t * per_task + i;
+                f(p, p * self.chunk(), plane);
+            }
+        });
     }
 }
 

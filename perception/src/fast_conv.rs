@@ -30,7 +30,6 @@
 //! sizes and strides).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Which implementation the models' convolutions use.
@@ -189,16 +188,9 @@ pub(crate) fn f32_slice<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> Result<&
 }
 
 /// The unfolding of `b` samples of `x` for `u`'s columns, [b, C k k, cols],
-/// written in order: only the padding is written as zeros, nothing is
-/// zeroed first.
-fn unfold_in_order(u: &Unfold, x: &[f32], b: usize) -> Vec<f32> {
-    let mut out = Vec::new();
-    unfold_into(u, x, b, &mut out);
-    out
-}
-
-/// [`unfold_in_order`] into `out` (cleared first; a reused buffer keeps
-/// its capacity, so nothing is allocated or zeroed by the kernel).
+/// into `out`, written in order: only the padding is written as zeros,
+/// nothing is zeroed first (`out` is cleared; a reused buffer keeps its
+/// capacity, so nothing is allocated or zeroed by the kernel).
 fn unfold_into(u: &Unfold, x: &[f32], b: usize, out: &mut Vec<f32>) {
     let (rows, cols) = (u.c * u.k * u.k, u.cols);
     let per_in = u.c * u.h * u.w;
@@ -226,7 +218,7 @@ fn unfold_into(u: &Unfold, x: &[f32], b: usize, out: &mut Vec<f32>) {
 fn fold_into(u: &Unfold, g: &[f32], b: usize, dx: &mut [f32]) {
     let per_col = u.c * u.k * u.k * u.cols;
     let plane = u.h * u.w;
-    dx.par_chunks_mut(plane).enumerate().for_each(|(j, o)| {
+    crate::parallel::for_each(dx.chunks_mut(plane).enumerate(), |(j, o)| {
         let (n, c) = (j / u.c, j % u.c);
         if n >= b {
             return;
@@ -255,16 +247,10 @@ impl CustomOp1 for Im2Col {
         let b = l.shape().dims()[0];
         let (rows, cols) = (u.c * u.k * u.k, u.cols);
         let per_in = u.c * u.h * u.w;
-        let (ho, wo) = u.out();
-        if u.cols < ho * wo {
-            // A chunk (the chunked paths run chunks in parallel): filled in
-            // order, only the padding written as zeros, no memset first.
-            return Ok((CpuStorage::F32(unfold_in_order(&u, x, b)), Shape::from((b, rows, cols))));
-        }
         let mut out = vec![0f32; b * rows * cols];
         let per_c = u.k * u.k * cols;
         // Every (sample, channel) fills its own rows: in parallel.
-        out.par_chunks_mut(per_c).enumerate().for_each(|(j, o)| {
+        crate::parallel::for_each(out.chunks_mut(per_c).enumerate(), |(j, o)| {
             let (n, c) = (j / u.c, j % u.c);
             let xi = &x[n * per_in..(n + 1) * per_in];
             let base = c * per_c;
@@ -330,8 +316,7 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Res
     let rows = u.rows();
     if b * rows * u.cols > TRAIN_CHUNK_FLOATS {
         // Larger than a chunk: one op over chunks, forward and backward.
-        let chunk = u.chunk_cols(b, TRAIN_CHUNK_FLOATS);
-        let op = ChunkedConv { whole: u, chunk, c_out };
+        let op = ChunkedConv { whole: u, c_out };
         return x
             .contiguous()?
             .apply_op2(&weight.reshape((c_out, rows))?.contiguous()?, op);
@@ -342,21 +327,21 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Res
 }
 
 /// A whole convolution as one op over chunks of output columns, for
-/// training: forward and backward unfold one chunk at a time, so no
-/// allocation is larger than a chunk or the convolution's input and output
-/// (the whole unfolding of a training batch runs to tens of MB, which the
-/// allocator takes from and returns to the kernel, zeroed page by page, on
-/// every step). Arguments x [B, C, H, W] and the kernel [C_out, C k k].
+/// training: forward and backward unfold one sample's cache-sized chunk at
+/// a time into the worker's reused buffer, so no allocation is larger than
+/// the convolution's input and output (the whole unfolding of a training
+/// batch runs to tens of MB, which the allocator takes from and returns to
+/// the kernel, zeroed page by page, on every step). Arguments x [B, C, H,
+/// W] and the kernel [C_out, C k k].
 struct ChunkedConv {
     whole: Unfold,
-    chunk: usize,
     c_out: usize,
 }
 
 impl ChunkedConv {
-    /// The chunks' unfoldings.
-    fn chunks(&self) -> Vec<Unfold> {
-        self.whole.chunks(self.chunk)
+    /// Columns per chunk: one sample's unfolding of about `CHUNK_FLOATS`.
+    fn chunk(&self) -> usize {
+        self.whole.chunk_cols(1, CHUNK_FLOATS)
     }
 }
 
@@ -369,108 +354,195 @@ impl candle_core::CustomOp2 for ChunkedConv {
         let x = f32_slice("chunked-conv2d", s1, l1)?;
         let w = f32_slice("chunked-conv2d", s2, l2)?;
         let b = l1.shape().dims()[0];
-        let rows = self.whole.c * self.whole.k * self.whole.k;
-        let n = self.whole.cols;
-        let kernel = Tensor::from_slice(w, (self.c_out, rows), &candle_core::Device::Cpu)?;
-        let parts = self
-            .chunks()
-            .par_iter()
-            .map(|u| {
-                let cols = Tensor::from_vec(unfold_in_order(u, x, b), (b, rows, u.cols), &candle_core::Device::Cpu)?;
-                kernel.broadcast_matmul(&cols)?.flatten_all()?.to_vec1::<f32>()
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let mut out = vec![0f32; b * self.c_out * n];
-        for (u, part) in self.chunks().iter().zip(&parts) {
-            for (r, src) in part.chunks_exact(u.cols).enumerate() {
-                out[r * n + u.col0..r * n + u.col0 + u.cols].copy_from_slice(src);
-            }
+        let u = self.whole;
+        if w.len() != self.c_out * u.rows() || x.len() != b * u.c * u.h * u.w {
+            candle_core::bail!(
+                "chunked-conv2d: input {:?} and kernel {:?} do not fit the convolution",
+                l1.shape(),
+                l2.shape()
+            );
         }
-        let (ho, wo) = self.whole.out();
+        let out = conv_forward(u, self.chunk(), self.c_out, x, w, b, |_, src, dst| {
+            dst.copy_from_slice(src)
+        });
+        let (ho, wo) = u.out();
         Ok((CpuStorage::F32(out), Shape::from((b, self.c_out, ho, wo))))
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, _, _, _) = x.dims4()?;
-        let rows = self.whole.c * self.whole.k * self.whole.k;
-        let n = self.whole.cols;
         let x = x.contiguous()?;
-        let grad = grad.contiguous()?.reshape((b, self.c_out, n))?;
-        let kernel_t = w.reshape((self.c_out, rows))?.t()?.contiguous()?;
-        // Per chunk: the kernel's gradient and the columns' gradient.
-        let parts = self
-            .chunks()
-            .par_iter()
-            .map(|u| {
-                let cols = x.apply_op1_no_bwd(&Im2Col(*u))?;
-                let g = grad.narrow(2, u.col0, u.cols)?.contiguous()?;
-                let dw = g.matmul(&cols.transpose(1, 2)?)?.sum(0)?;
-                let dcols = kernel_t.broadcast_matmul(&g)?.flatten_all()?.to_vec1::<f32>()?;
-                Ok((dw, dcols))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let mut dx = vec![0f32; x.elem_count()];
-        let mut dw: Option<Tensor> = None;
-        for (u, (dw_k, dcols)) in self.chunks().iter().zip(parts) {
-            fold_into(u, &dcols, b, &mut dx);
-            dw = Some(match dw {
-                None => dw_k,
-                Some(d) => (d + dw_k)?,
-            });
-        }
-        let dx = Tensor::from_vec(dx, x.dims(), x.device())?;
-        let dw = dw.expect("at least one chunk").reshape(w.dims())?;
+        let grads = x.apply_op3_no_bwd(
+            &w.contiguous()?,
+            &grad.contiguous()?,
+            &ChunkedConvGrad {
+                whole: self.whole,
+                chunk: self.chunk(),
+                c_out: self.c_out,
+            },
+        )?;
+        let n = x.elem_count();
+        let dx = grads.narrow(0, 0, n)?.reshape(x.dims())?;
+        let dw = grads.narrow(0, n, w.elem_count())?.reshape(w.dims())?;
         Ok((Some(dx), Some(dw)))
     }
 }
 
-/// Floats of unfolded input per chunk of [`conv2d`] in training: 4 MB.
+/// [`ChunkedConv`]'s backward: from x [B, C, H, W], the kernel [C_out, C
+/// k k] and the output's gradient [B, C_out, H_out, W_out], the input's
+/// gradient and then the kernel's, flat in one vector. One task per
+/// sample (each owns its part of the input gradient and its own kernel
+/// gradient, summed in sample order afterwards: deterministic); within a
+/// task, chunk by chunk: unfold, the kernel's gradient += gradient x
+/// unfoldingᵀ, the unfolding's gradient = kernelᵀ x gradient, folded into
+/// the sample's input gradient.
+struct ChunkedConvGrad {
+    whole: Unfold,
+    chunk: usize,
+    c_out: usize,
+}
+
+impl candle_core::CustomOp3 for ChunkedConvGrad {
+    fn name(&self) -> &'static str {
+        "chunked-conv2d-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice("chunked-conv2d-grad", s1, l1)?;
+        let w = f32_slice("chunked-conv2d-grad", s2, l2)?;
+        let g = f32_slice("chunked-conv2d-grad", s3, l3)?;
+        let u = self.whole;
+        let b = l1.shape().dims()[0];
+        let (rows, n, c_out) = (u.rows(), u.cols, self.c_out);
+        let (per_in, per_out) = (u.c * u.h * u.w, c_out * n);
+        if w.len() != c_out * rows || x.len() != b * per_in || g.len() != b * per_out {
+            candle_core::bail!(
+                "chunked-conv2d-grad: input {:?}, kernel {:?} and gradient {:?} do not fit the convolution",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let mut out = vec![0f32; b * per_in + c_out * rows];
+        let (dx, dw) = out.split_at_mut(b * per_in);
+        let mut dws = vec![vec![0f32; c_out * rows]; b];
+        let kernel_t = Mat::row_major(w, c_out, rows, rows).t();
+        let chunks = u.chunks(self.chunk);
+        crate::parallel::for_each(dx.chunks_mut(per_in).zip(&mut dws).enumerate(), |(s, (dx_s, dw_s))| {
+            let xs = &x[s * per_in..(s + 1) * per_in];
+            UNFOLDING.with_borrow_mut(|cols| {
+                PRODUCT.with_borrow_mut(|dcols| {
+                    for (i, part) in chunks.iter().enumerate() {
+                        unfold_into(part, xs, 1, cols);
+                        let unfolding = Mat::row_major(cols, rows, part.cols, part.cols);
+                        let gs = Mat::row_major(&g[s * per_out + part.col0..], c_out, part.cols, n);
+                        sgemm(gs, unfolding.t(), dw_s, i > 0);
+                        dcols.resize(rows * part.cols, 0.0);
+                        sgemm(kernel_t, gs, dcols, false);
+                        fold_into(part, dcols, 1, dx_s);
+                    }
+                })
+            });
+        });
+        for d in &dws {
+            dw.iter_mut().zip(d).for_each(|(t, &v)| *t += v);
+        }
+        let len = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(len)))
+    }
+}
+
+/// Floats of unfolded input (all samples) above which [`conv2d`] in
+/// training runs as [`ChunkedConv`]: 4 MB.
 const TRAIN_CHUNK_FLOATS: usize = 1 << 20;
 
-/// Floats of unfolded input per chunk of [`conv2d_bias_act`]: 512 KB,
-/// which stays in a core's L2 cache between the unfolding and the gemm.
+/// Floats of one sample's unfolded input per chunk of [`conv2d_bias_act`]
+/// and [`ChunkedConv`]: 512 KB, which stays in a core's L2 cache between
+/// the unfolding and the gemm.
 const CHUNK_FLOATS: usize = 1 << 17;
 
 thread_local! {
-    /// Each worker's unfolding and product buffers for [`ConvBiasAct`],
+    /// Each worker's unfolding and product buffers for [`ConvBiasAct`] and
+    /// [`ChunkedConv`],
     /// reused across chunks and calls (nothing is allocated, and no fresh
     /// page zeroed, per chunk).
     static UNFOLDING: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     static PRODUCT: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// A row-major f32 matrix view: `rows` x `cols`, row `i` starting at
-/// `data[i stride]`.
+/// An f32 matrix view: `rows` x `cols`, element (i, j) at `data[i
+/// row_stride + j col_stride]` (a transposed view swaps the strides).
 #[derive(Clone, Copy)]
 struct Mat<'a> {
     data: &'a [f32],
     rows: usize,
     cols: usize,
-    stride: usize,
+    row_stride: usize,
+    col_stride: usize,
 }
 
-/// `dst = lhs rhs` on the calling thread, `dst` contiguous (lhs.rows x
-/// rhs.cols). The gemm crate's kernels (AVX2/AVX-512 chosen at run time),
-/// whose API takes raw pointers; the bounds are checked here, so this
-/// function is safe to call.
-fn sgemm(lhs: Mat<'_>, rhs: Mat<'_>, dst: &mut [f32]) {
+impl<'a> Mat<'a> {
+    /// Row `i` starting at `data[i stride]`, its values consecutive.
+    fn row_major(data: &'a [f32], rows: usize, cols: usize, stride: usize) -> Mat<'a> {
+        Mat {
+            data,
+            rows,
+            cols,
+            row_stride: stride,
+            col_stride: 1,
+        }
+    }
+
+    /// The transposed view (no copy).
+    fn t(self) -> Mat<'a> {
+        Mat {
+            rows: self.cols,
+            cols: self.rows,
+            row_stride: self.col_stride,
+            col_stride: self.row_stride,
+            ..self
+        }
+    }
+
+    /// Whether every element lies inside `data` (rows and columns nonzero).
+    fn fits(&self) -> bool {
+        (self.rows - 1)
+            .checked_mul(self.row_stride)
+            .zip((self.cols - 1).checked_mul(self.col_stride))
+            .and_then(|(a, b)| a.checked_add(b))
+            .is_some_and(|last| last < self.data.len())
+    }
+}
+
+/// `dst = lhs rhs`, or `dst += lhs rhs` when `accumulate`, on the calling
+/// thread; `dst` row-major and contiguous (lhs.rows x rhs.cols). The gemm
+/// crate's kernels (AVX2/AVX-512 chosen at run time), whose API takes raw
+/// pointers; the bounds are checked here, so this function is safe to call.
+fn sgemm(lhs: Mat<'_>, rhs: Mat<'_>, dst: &mut [f32], accumulate: bool) {
     let (m, n, k) = (lhs.rows, rhs.cols, lhs.cols);
     assert_eq!(rhs.rows, k, "sgemm: inner dimensions differ");
     if m == 0 || n == 0 {
         return;
     }
+    assert!(dst.len() >= m * n, "sgemm: dst too short");
     if k == 0 {
-        dst[..m * n].fill(0.0);
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
         return;
     }
-    let fits = |a: &Mat<'_>| a.stride >= a.cols && a.data.len() >= (a.rows - 1) * a.stride + a.cols;
-    assert!(fits(&lhs) && fits(&rhs), "sgemm: an operand is shorter than its shape");
-    assert!(dst.len() >= m * n, "sgemm: dst too short");
-    let (lhs_rs, rhs_rs) = (lhs.stride, rhs.stride);
-    let (lhs, rhs) = (lhs.data, rhs.data);
-    // SAFETY: the asserts above keep every element gemm reads (lhs[i lhs_rs
-    // + l], rhs[l rhs_rs + j]) and writes (dst[i n + j]) for i < m, j < n,
-    // l < k inside the slices; dst is borrowed mutably, so nothing aliases it.
+    assert!(lhs.fits() && rhs.fits(), "sgemm: an operand is shorter than its shape");
+    // SAFETY: the asserts above keep every element gemm reads (lhs[i
+    // row_stride + l col_stride], rhs[l row_stride + j col_stride]) and
+    // writes (dst[i n + j]) for i < m, j < n, l < k inside the slices; dst
+    // is borrowed mutably, so nothing aliases it.
     #[allow(unsafe_code)]
     unsafe {
         gemm::gemm(
@@ -480,14 +552,14 @@ fn sgemm(lhs: Mat<'_>, rhs: Mat<'_>, dst: &mut [f32]) {
             dst.as_mut_ptr(),
             1,
             n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            1,
-            rhs_rs as isize,
-            0.0,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.col_stride as isize,
+            lhs.row_stride as isize,
+            rhs.data.as_ptr(),
+            rhs.col_stride as isize,
+            rhs.row_stride as isize,
+            1.0,
             1.0,
             false,
             false,
@@ -495,6 +567,63 @@ fn sgemm(lhs: Mat<'_>, rhs: Mat<'_>, dst: &mut [f32]) {
             gemm::Parallelism::None,
         );
     }
+}
+
+/// The convolution of the `b` samples of `x` by the kernel `w` [C_out, C k
+/// k] over `u`'s columns, [b, C_out, cols]: one task per sample and chunk
+/// of `chunk` output columns, in parallel; each unfolds its chunk into its
+/// thread's reused buffer (a 1 x 1 stride-1 convolution multiplies the
+/// input itself), multiplies the kernel by it and hands every product row
+/// to `write(kernel row, product row, output row)` while it is in cache.
+fn conv_forward(
+    u: Unfold,
+    chunk: usize,
+    c_out: usize,
+    x: &[f32],
+    w: &[f32],
+    b: usize,
+    write: impl Fn(usize, &[f32], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let (rows, n) = (u.rows(), u.cols);
+    let per_in = u.c * u.h * u.w;
+    let chunks = u.chunks(chunk);
+    let pointwise = u.k == 1 && u.stride == 1 && u.pad == 0;
+    let mut out = vec![0f32; b * c_out * n];
+    // Each task's part of the output: its columns of every kernel row,
+    // one disjoint slice per row (split off row by row, chunk by chunk).
+    let mut tasks: Vec<(usize, Unfold, Vec<&mut [f32]>)> = Vec::with_capacity(b * chunks.len());
+    for (s, sample) in out.chunks_mut(c_out * n).enumerate() {
+        let first = tasks.len();
+        tasks.extend(chunks.iter().map(|&part| (s, part, Vec::with_capacity(c_out))));
+        for mut row in sample.chunks_mut(n) {
+            for task in &mut tasks[first..] {
+                let (segment, rest) = row.split_at_mut(task.1.cols);
+                task.2.push(segment);
+                row = rest;
+            }
+        }
+    }
+    let kernel = Mat::row_major(w, c_out, rows, rows);
+    crate::parallel::for_each(tasks, |(s, part, rows_out)| {
+        let xs = &x[s * per_in..(s + 1) * per_in];
+        UNFOLDING.with_borrow_mut(|cols| {
+            PRODUCT.with_borrow_mut(|product| {
+                product.resize(c_out * part.cols, 0.0);
+                let input = if pointwise {
+                    // The input's own rows, from this chunk's first column.
+                    Mat::row_major(&xs[part.col0..], rows, part.cols, n)
+                } else {
+                    unfold_into(&part, xs, 1, cols);
+                    Mat::row_major(cols, rows, part.cols, part.cols)
+                };
+                sgemm(kernel, input, product, false);
+                for (r, (dst, src)) in rows_out.into_iter().zip(product.chunks_exact(part.cols)).enumerate() {
+                    write(r, src, dst);
+                }
+            })
+        });
+    });
+    out
 }
 
 /// Inference convolution with the bias (and ReLU) applied in the same pass:
@@ -515,10 +644,6 @@ struct ConvBiasAct {
 }
 
 impl ConvBiasAct {
-    fn pointwise(&self) -> bool {
-        self.whole.k == 1 && self.whole.stride == 1 && self.whole.pad == 0
-    }
-
     /// Columns per task: a cache-sized unfolding, and at least two tasks
     /// per sample when there is enough to split.
     fn chunk(&self) -> usize {
@@ -549,7 +674,7 @@ impl candle_core::CustomOp3 for ConvBiasAct {
         let biases = f32_slice("conv2d-bias-act", s3, l3)?;
         let u = self.whole;
         let b = l1.shape().dims()[0];
-        let (rows, n, c_out) = (u.rows(), u.cols, self.c_out);
+        let (rows, c_out) = (u.rows(), self.c_out);
         if w.len() != c_out * rows || biases.len() != c_out || x.len() != b * u.c * u.h * u.w {
             candle_core::bail!(
                 "conv2d-bias-act: input {:?}, kernel {:?} and {} biases do not fit the convolution",
@@ -558,62 +683,14 @@ impl candle_core::CustomOp3 for ConvBiasAct {
                 biases.len()
             );
         }
-        let per_in = u.c * u.h * u.w;
-        let chunks = u.chunks(self.chunk());
-        let mut out = vec![0f32; b * c_out * n];
-        // Each task's part of the output: its columns of every kernel row,
-        // one disjoint slice per row (split off row by row, chunk by chunk).
-        let mut tasks: Vec<(usize, Unfold, Vec<&mut [f32]>)> = Vec::with_capacity(b * chunks.len());
-        for (s, sample) in out.chunks_mut(c_out * n).enumerate() {
-            let first = tasks.len();
-            tasks.extend(chunks.iter().map(|&part| (s, part, Vec::with_capacity(c_out))));
-            for mut row in sample.chunks_mut(n) {
-                for task in &mut tasks[first..] {
-                    let (segment, rest) = row.split_at_mut(task.1.cols);
-                    task.2.push(segment);
-                    row = rest;
-                }
+        let relu = self.relu;
+        let out = conv_forward(u, self.chunk(), c_out, x, w, b, |r, src, dst| {
+            let bias = biases[r];
+            if relu {
+                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = (v + bias).max(0.0));
+            } else {
+                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + bias);
             }
-        }
-        let pointwise = self.pointwise();
-        tasks.into_par_iter().for_each(|(s, part, rows_out)| {
-            let xs = &x[s * per_in..(s + 1) * per_in];
-            UNFOLDING.with_borrow_mut(|cols| {
-                PRODUCT.with_borrow_mut(|product| {
-                    product.resize(c_out * part.cols, 0.0);
-                    let kernel = Mat {
-                        data: w,
-                        rows: c_out,
-                        cols: rows,
-                        stride: rows,
-                    };
-                    let input = if pointwise {
-                        // The input's own rows, from this chunk's first column.
-                        Mat {
-                            data: &xs[part.col0..],
-                            rows,
-                            cols: part.cols,
-                            stride: n,
-                        }
-                    } else {
-                        unfold_into(&part, xs, 1, cols);
-                        Mat {
-                            data: cols,
-                            rows,
-                            cols: part.cols,
-                            stride: part.cols,
-                        }
-                    };
-                    sgemm(kernel, input, product);
-                    for ((dst, src), &bias) in rows_out.into_iter().zip(product.chunks_exact(part.cols)).zip(biases) {
-                        if self.relu {
-                            dst.iter_mut().zip(src).for_each(|(d, &v)| *d = (v + bias).max(0.0));
-                        } else {
-                            dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + bias);
-                        }
-                    }
-                })
-            });
         });
         let (ho, wo) = u.out();
         Ok((CpuStorage::F32(out), Shape::from((b, c_out, ho, wo))))
@@ -639,7 +716,6 @@ impl candle_core::CustomOp3 for ConvBiasAct {
         let dbias = g.sum((0, 2, 3))?;
         let conv = ChunkedConv {
             whole: self.whole,
-            chunk: self.whole.chunk_cols(x.dims()[0], TRAIN_CHUNK_FLOATS),
             c_out: self.c_out,
         };
         let (dx, dkernel) = candle_core::CustomOp2::bwd(&conv, x, kernel, res, &g)?;
@@ -771,7 +847,7 @@ mod tests {
 
     #[test]
     fn the_chunked_training_op_equals_candles_conv2d_forward_and_gradients() {
-        // Unfoldings over a training chunk (4 MB): several chunks, strides 1 and 2.
+        // Unfoldings over 4 MB (the chunked op): several chunks per sample, strides 1 and 2.
         for (b, ci, co, h, w, k, s, p) in [(2, 64, 8, 70, 66, 3, 1, 1), (3, 48, 5, 91, 85, 3, 2, 1)] {
             let (ho, wo) = Unfold::all(ci, h, w, k, s, p).out();
             assert!(

@@ -26,6 +26,7 @@ pub mod layers;
 pub mod losses;
 pub mod nms;
 pub mod optim;
+pub mod parallel;
 pub mod pillars;
 pub mod pointpillar;
 pub mod pyramid;

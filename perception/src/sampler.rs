@@ -12,7 +12,6 @@
 
 use crate::fast_conv::{Kernels, f32_slice, kernels};
 use candle_core::{CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 use std::sync::Arc;
 
 /// What happens to samples that fall outside the source map.
@@ -74,7 +73,7 @@ impl CustomOp1 for Gather {
         if self.planes {
             let planes = x.len() / k.cells;
             let mut out = vec![0f32; planes * n];
-            out.par_chunks_mut(n).zip(x.par_chunks(k.cells)).for_each(|(o, p)| {
+            crate::parallel::for_each(out.chunks_mut(n).zip(x.chunks(k.cells)), |(o, p)| {
                 for ((v, i), w) in o.iter_mut().zip(&k.idx).zip(&k.w) {
                     *v = w[0] * p[i[0] as usize]
                         + w[1] * p[i[1] as usize]
@@ -88,11 +87,17 @@ impl CustomOp1 for Gather {
         } else {
             let c = dims[1];
             let mut out = vec![0f32; n * c];
-            out.par_chunks_mut(c).enumerate().for_each(|(j, o)| {
-                for q in 0..4 {
-                    let (i, w) = (k.idx[j][q] as usize, k.w[j][q]);
-                    if w != 0.0 {
-                        o.iter_mut().zip(&x[i * c..(i + 1) * c]).for_each(|(v, a)| *v += w * a);
+            // Blocks of about 16k values per task (one task per row would
+            // hand out tens of thousands of tiny items).
+            let per_task = (1usize << 14).div_ceil(c.max(1));
+            crate::parallel::for_each(out.chunks_mut((per_task * c).max(1)).enumerate(), |(t, block)| {
+                for (r, o) in block.chunks_mut(c).enumerate() {
+                    let j = t * per_task + r;
+                    for q in 0..4 {
+                        let (i, w) = (k.idx[j][q] as usize, k.w[j][q]);
+                        if w != 0.0 {
+                            o.iter_mut().zip(&x[i * c..(i + 1) * c]).for_each(|(v, a)| *v += w * a);
+                        }
                     }
                 }
             });
@@ -122,7 +127,7 @@ impl CustomOp1 for Scatter {
         if self.planes {
             let planes = g.len() / n;
             let mut out = vec![0f32; planes * k.cells];
-            out.par_chunks_mut(k.cells).zip(g.par_chunks(n)).for_each(|(o, gp)| {
+            crate::parallel::for_each(out.chunks_mut(k.cells).zip(g.chunks(n)), |(o, gp)| {
                 for ((v, i), w) in gp.iter().zip(&k.idx).zip(&k.w) {
                     for q in 0..4 {
                         o[i[q] as usize] += w[q] * v;
@@ -309,6 +314,15 @@ mod tests {
             let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
             assert!(max_diff(gf.get(&flat).unwrap(), gr.get(&flat).unwrap()) < 1e-5);
         }
+        // Enough positions that the flat path splits them over several tasks.
+        let many: Vec<[f64; 2]> = (0..7001)
+            .map(|i| [(i as f64 * 0.037) % 13.0 - 1.0, (i as f64 * 0.061) % 9.0 - 1.0])
+            .collect();
+        let s = BilinearSampler::new(h, w, &many, Border::Zeros, &dev).unwrap();
+        let flat = Tensor::randn(0f32, 1.0, (h * w, 5), &dev).unwrap();
+        let fused = s.sample_flat(&flat).unwrap();
+        assert_eq!(fused.dims(), &[7001, 5]);
+        assert!(max_diff(&fused, &s.sample_flat_reference(&flat).unwrap()) < 1e-5);
         // A map of the wrong size is an error naming the sampler, not a wrong read.
         let s = BilinearSampler::new(h, w, &pos, Border::Zeros, &dev).unwrap();
         let wrong = Tensor::zeros((1, 1, h, w + 1), candle_core::DType::F32, &dev).unwrap();
