@@ -27,11 +27,12 @@ pub struct Scenario {
     pub compute: ComputeConfig,
 }
 
-/// A fixed compute delay added to every frame's work, so a run can emulate
-/// a computer slower than this one (and a test can make an agent or the
-/// fusion server deliberately busy). It matters in realtime runs, where a
-/// stage still busy when the next frame is due skips frames; in virtual
-/// time it only slows the run down.
+/// How the run's processes compute: a fixed delay added to every frame's
+/// work, so a run can emulate a computer slower than this one (and a test
+/// can make an agent or the fusion server deliberately busy; it matters in
+/// realtime runs, where a stage still busy when the next frame is due skips
+/// frames; in virtual time it only slows the run down), and the CPU
+/// threads of each process.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct ComputeConfig {
@@ -41,6 +42,13 @@ pub struct ComputeConfig {
     /// Added to the fusion server's work on each frame it detects on, milliseconds.
     #[serde(default)]
     pub fusion_delay_ms: f64,
+    /// CPU threads each process of the run computes with (candle's and
+    /// rayon's pools). Left out: the machine's cores shared out among the
+    /// agents and the fusion server, at least one each; one run's
+    /// processes compute at the same time, so threads beyond that only
+    /// contend (docs/benchmarks.md, "Threads per process (issue: speed)").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threads_per_process: Option<u64>,
 }
 
 impl ComputeConfig {

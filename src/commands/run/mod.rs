@@ -221,6 +221,11 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
             .map_err(anyhow::Error::msg)?;
     }
+    let threads = spawn::threads_per_process(
+        scenario.compute.threads_per_process,
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        scenario.agents.len(),
+    );
     let started = Instant::now();
     let mut procs = Processes::spawn(&SpawnPlan {
         scenario: &scenario,
@@ -237,6 +242,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         connect: &args.connect,
         launcher: &launcher,
         logs: &args.out.join("logs"),
+        threads,
     })?;
     for p in std::iter::once(&mut procs.fusion)
         .chain(std::iter::once(&mut procs.channel))
@@ -307,6 +313,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             compute: compute.clone(),
             run_id,
             wall_time_s: started.elapsed().as_secs_f64(),
+            threads_per_process: threads,
             statuses,
             resources,
         },

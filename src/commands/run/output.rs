@@ -19,6 +19,8 @@ pub struct RunInfo {
     pub compute: fusion_server::compute::ComputeBlock,
     pub run_id: u64,
     pub wall_time_s: f64,
+    /// CPU threads each process computed with (`spawn::threads_per_process`).
+    pub threads_per_process: usize,
     /// (process, exit status).
     pub statuses: Vec<(String, String)>,
     /// Resident memory and open descriptors of each process, once a second.
@@ -129,6 +131,7 @@ pub fn write(
     let run_info = json!({
         "run_id": format!("{:016x}", info.run_id),
         "wall_time_s": info.wall_time_s,
+        "threads_per_process": info.threads_per_process,
         "shm_reserved_bytes": driven.shm_bytes,
         "channel_peak_rss_bytes": driven.channel_peak_rss,
         "compute": info.compute,

@@ -73,9 +73,17 @@ pub struct ChildProc {
 
 impl ChildProc {
     /// Starts `bin`, through `launcher` (a command and its arguments) when
-    /// given; its stderr goes to `log` (failures also arrive as `failed`
-    /// events, which the orchestrator reports in one line).
-    pub fn spawn(bin: &Path, name: &str, args: &[String], log: &Path, launcher: &[String]) -> Result<ChildProc> {
+    /// given, computing with `threads` CPU threads (see [`thread_env`]);
+    /// its stderr goes to `log` (failures also arrive as `failed` events,
+    /// which the orchestrator reports in one line).
+    pub fn spawn(
+        bin: &Path,
+        name: &str,
+        args: &[String],
+        log: &Path,
+        launcher: &[String],
+        threads: usize,
+    ) -> Result<ChildProc> {
         let log_file = std::fs::File::create(log).with_context(|| format!("{}: cannot create log", log.display()))?;
         let mut command = match launcher.split_first() {
             None => Proc::new(bin),
@@ -85,6 +93,9 @@ impl ChildProc {
                 c
             }
         };
+        for (var, value) in thread_env(threads, |v| std::env::var_os(v).is_some()) {
+            command.env(var, value);
+        }
         let mut child = command
             .args(args)
             .stdin(Stdio::piped())
@@ -241,6 +252,33 @@ pub fn find_bin(dir: &Path, name: &str) -> Result<PathBuf> {
     }
 }
 
+/// The CPU threads each process of a run computes with: `configured`
+/// (the scenario's `compute.threads_per_process`) or the machine's `cores`
+/// shared out among the `agents` and the fusion server, at least one each.
+/// A run's processes compute at the same time (in realtime every frame, in
+/// virtual time the agents together and then the fusion server beside the
+/// agents' next frame), so more threads than their share of the cores
+/// only contend: candle's element-wise workers spin after every op, on
+/// cores another process needs.
+pub fn threads_per_process(configured: Option<u64>, cores: usize, agents: usize) -> usize {
+    match configured {
+        Some(t) => usize::try_from(t).unwrap_or(usize::MAX).max(1),
+        None => (cores / (agents + 1)).max(1),
+    }
+}
+
+/// The environment that gives a child `threads` compute threads: candle's
+/// CPU pool (`CANDLE_NUM_THREADS`) and rayon's (`RAYON_NUM_THREADS`, which
+/// candle's matmul uses). A variable already set in the caller's
+/// environment (`is_set`) is the user's choice and passes through as it is.
+pub fn thread_env(threads: usize, is_set: impl Fn(&str) -> bool) -> Vec<(&'static str, String)> {
+    ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"]
+        .into_iter()
+        .filter(|v| !is_set(v))
+        .map(|v| (v, threads.to_string()))
+        .collect()
+}
+
 /// How to start a run's processes.
 pub struct SpawnPlan<'a> {
     pub scenario: &'a sim::Scenario,
@@ -269,6 +307,8 @@ pub struct SpawnPlan<'a> {
     pub launcher: &'a [String],
     /// `DIR/logs`, one stderr log per process.
     pub logs: &'a Path,
+    /// CPU threads per process ([`threads_per_process`]).
+    pub threads: usize,
 }
 
 /// Every process of a run.
@@ -334,6 +374,7 @@ impl Processes {
             &fusion_args,
             &plan.logs.join("fusion.log"),
             &[],
+            plan.threads,
         )?;
         fusion.send(&keys(&crate::topology::fusion_streams(), "v2x-fusion")?)?;
         let mut channel = ChildProc::spawn(
@@ -342,6 +383,7 @@ impl Processes {
             &channel_args,
             &plan.logs.join("channel.log"),
             &[],
+            plan.threads,
         )?;
         channel.send(&keys(&crate::topology::channel_streams(plan.scenario), "v2x-channel")?)?;
         let mut agents = Vec::new();
@@ -364,6 +406,7 @@ impl Processes {
                 &argv,
                 &log,
                 plan.launcher,
+                plan.threads,
             )?;
             agent.send(&keys(
                 &crate::topology::agent_streams(plan.scenario, i),
@@ -388,5 +431,38 @@ impl Processes {
             statuses.push((a.name.clone(), a.close_and_wait(grace)));
         }
         statuses
+    }
+}
+
+#[cfg(test)]
+mod thread_tests {
+    use super::*;
+
+    #[test]
+    fn the_cores_are_shared_among_the_agents_and_the_fusion_server() {
+        // Two agents and the server on two cores: one thread each.
+        assert_eq!(threads_per_process(None, 2, 2), 1);
+        // Sixteen cores, three agents: four each; one agent: eight.
+        assert_eq!(threads_per_process(None, 16, 3), 4);
+        assert_eq!(threads_per_process(None, 16, 1), 8);
+        // More processes than cores still compute.
+        assert_eq!(threads_per_process(None, 2, 16), 1);
+        // The scenario's setting wins, and is never 0.
+        assert_eq!(threads_per_process(Some(3), 2, 2), 3);
+        assert_eq!(threads_per_process(Some(0), 2, 2), 1);
+    }
+
+    #[test]
+    fn a_thread_count_the_user_set_passes_through() {
+        let all = thread_env(2, |_| false);
+        assert_eq!(
+            all,
+            vec![
+                ("CANDLE_NUM_THREADS", "2".to_string()),
+                ("RAYON_NUM_THREADS", "2".to_string())
+            ]
+        );
+        let rayon_only = thread_env(1, |v| v == "CANDLE_NUM_THREADS");
+        assert_eq!(rayon_only, vec![("RAYON_NUM_THREADS", "1".to_string())]);
     }
 }
