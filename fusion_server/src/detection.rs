@@ -430,7 +430,11 @@ impl FrameDetector {
                     }
                 })
                 .collect();
-            StreamingReport::new(crate::streaming::stream(&due, &outputs, self.seed, agent))
+            let stream = |motion| crate::streaming::stream(&due, &outputs, motion, self.seed, agent);
+            StreamingReport::new(
+                stream(crate::streaming::Motion::Still),
+                Some(&stream(crate::streaming::Motion::Forecast)),
+            )
         });
         DetectionReport {
             arch: self.arch,

@@ -87,6 +87,13 @@ pub fn summary(o: &RunOutcome) -> String {
                     "{:<14} AP30 {:.3}  AP50 {:.3}  AP70 {:.3}  (every frame vs the newest output ready when it was due; {} frames with none, outputs {:.0} ms old on average)",
                     "streaming", st.ap.ap30, st.ap.ap50, st.ap.ap70, st.frames_without_output, st.mean_age_ms
                 );
+                if let Some(f) = &st.forecast_ap {
+                    let _ = writeln!(
+                        s,
+                        "{:<14} AP30 {:.3}  AP50 {:.3}  AP70 {:.3}  (the same outputs, each object moved on to the frame's time with its velocity between the last two outputs)",
+                        "forecast", f.ap30, f.ap50, f.ap70
+                    );
+                }
             }
             if let Some(alone) = &d.ego_alone {
                 let _ = writeln!(
