@@ -328,8 +328,9 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Res
 
 /// A whole convolution as one op over chunks of output columns, for
 /// training: forward and backward unfold one sample's cache-sized chunk at
-/// a time into the worker's reused buffer, so no allocation is larger than
-/// the convolution's input and output (the whole unfolding of a training
+/// a time into the worker's reused buffer, so nothing larger than the
+/// convolution's input, output and one kernel gradient per sample is
+/// allocated (the whole unfolding of a training
 /// batch runs to tens of MB, which the allocator takes from and returns to
 /// the kernel, zeroed page by page, on every step). Arguments x [B, C, H,
 /// W] and the kernel [C_out, C k k].

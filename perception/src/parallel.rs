@@ -16,7 +16,9 @@
 //! plain slice work (our kernels, the gemm crate on one thread), never
 //! candle tensor ops. A `for_each` inside another runs inline.
 
+use std::any::Any;
 use std::cell::Cell;
+use std::panic::AssertUnwindSafe;
 use std::sync::Mutex;
 
 thread_local! {
@@ -27,25 +29,38 @@ thread_local! {
 /// Calls `f` once on every item, the items spread over candle's worker
 /// pool (the calling thread included); returns when all are done. Items
 /// are handed out in small runs from a shared cursor, so a slow item does
-/// not hold up the rest. A panic in `f` is re-raised here.
+/// not hold up the rest. A panic in `f` is caught inside the pool (the
+/// items after it still run) and re-raised here once the pool is done:
+/// unwinding through candle's pool would poison its lock and fail every
+/// later candle op of the process.
 pub fn for_each<T: Send>(items: impl IntoIterator<Item = T>, f: impl Fn(T) + Sync) {
     if INSIDE.get() {
         items.into_iter().for_each(f);
         return;
     }
     let slots: Vec<Mutex<Option<T>>> = items.into_iter().map(|t| Mutex::new(Some(t))).collect();
-    let _inside = Inside::enter();
-    candle_core::utils::barrier_pool().execute_chunked(slots.len(), |range| {
+    let first_panic: Mutex<Option<Box<dyn Any + Send>>> = Mutex::new(None);
+    {
         let _inside = Inside::enter();
-        for slot in &slots[range] {
-            // Every index is handed out once, so each lock is uncontended;
-            // a poisoned lock only means another item panicked.
-            let item = slot.lock().unwrap_or_else(|e| e.into_inner()).take();
-            if let Some(item) = item {
-                f(item);
+        candle_core::utils::barrier_pool().execute_chunked(slots.len(), |range| {
+            let _inside = Inside::enter();
+            for slot in &slots[range] {
+                // Every index is handed out once, so each lock is uncontended.
+                let item = slot.lock().unwrap_or_else(|e| e.into_inner()).take();
+                if let Some(item) = item
+                    && let Err(payload) = std::panic::catch_unwind(AssertUnwindSafe(|| f(item)))
+                {
+                    first_panic
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .get_or_insert(payload);
+                }
             }
-        }
-    });
+        });
+    }
+    if let Some(payload) = first_panic.into_inner().unwrap_or_else(|e| e.into_inner()) {
+        std::panic::resume_unwind(payload);
+    }
 }
 
 /// Marks the thread as inside [`for_each`] until dropped (restoring the
@@ -109,6 +124,27 @@ mod tests {
             });
         });
         assert_eq!(total.load(Ordering::Relaxed), (0..8).sum::<usize>());
+    }
+
+    #[test]
+    fn a_panic_in_a_task_reaches_the_caller_and_leaves_candles_pool_working() {
+        let done = AtomicUsize::new(0);
+        let caught = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            for_each(0..64usize, |i| {
+                if i == 5 {
+                    panic!("task 5 fails");
+                }
+                done.fetch_add(1, Ordering::Relaxed);
+            })
+        }));
+        let message = caught.expect_err("the panic is re-raised");
+        assert_eq!(message.downcast_ref::<&str>(), Some(&"task 5 fails"));
+        assert_eq!(done.load(Ordering::Relaxed), 63, "the other tasks still ran");
+        // candle's own pooled ops (a large element-wise op) and ours still run.
+        let x = candle_core::Tensor::ones(1 << 18, candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
+        let total = (&x + &x).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(total, 2.0 * (1 << 18) as f32);
+        assert_eq!(map(0..10u32, |i| i + 1).iter().sum::<u32>(), 55);
     }
 
     #[test]

@@ -313,7 +313,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             compute: compute.clone(),
             run_id,
             wall_time_s: started.elapsed().as_secs_f64(),
-            threads_per_process: threads,
+            threads_per_process: (!spawn::THREAD_VARS.iter().any(|v| std::env::var_os(v).is_some())).then_some(threads),
             statuses,
             resources,
         },

@@ -19,8 +19,9 @@ pub struct RunInfo {
     pub compute: fusion_server::compute::ComputeBlock,
     pub run_id: u64,
     pub wall_time_s: f64,
-    /// CPU threads each process computed with (`spawn::threads_per_process`).
-    pub threads_per_process: usize,
+    /// CPU threads each process computed with (`spawn::threads_per_process`);
+    /// `None` where the caller's environment set them (`spawn::THREAD_VARS`).
+    pub threads_per_process: Option<usize>,
     /// (process, exit status).
     pub statuses: Vec<(String, String)>,
     /// Resident memory and open descriptors of each process, once a second.

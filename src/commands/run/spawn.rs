@@ -85,17 +85,23 @@ impl ChildProc {
         threads: usize,
     ) -> Result<ChildProc> {
         let log_file = std::fs::File::create(log).with_context(|| format!("{}: cannot create log", log.display()))?;
+        let threads_env = thread_env(threads, |v| std::env::var_os(v).is_some());
         let mut command = match launcher.split_first() {
-            None => Proc::new(bin),
+            None => {
+                let mut c = Proc::new(bin);
+                c.envs(threads_env);
+                c
+            }
             Some((program, rest)) => {
+                // Through `env` after the launcher: ssh, sudo and the like
+                // do not pass the launcher's environment on.
                 let mut c = Proc::new(program);
-                c.args(rest).arg(bin);
+                c.args(rest).arg("env");
+                c.args(threads_env.iter().map(|(v, n)| format!("{v}={n}")));
+                c.arg(bin);
                 c
             }
         };
-        for (var, value) in thread_env(threads, |v| std::env::var_os(v).is_some()) {
-            command.env(var, value);
-        }
         let mut child = command
             .args(args)
             .stdin(Stdio::piped())
@@ -267,16 +273,19 @@ pub fn threads_per_process(configured: Option<u64>, cores: usize, agents: usize)
     }
 }
 
-/// The environment that gives a child `threads` compute threads: candle's
-/// CPU pool (`CANDLE_NUM_THREADS`) and rayon's (`RAYON_NUM_THREADS`, which
-/// candle's matmul uses). A variable already set in the caller's
-/// environment (`is_set`) is the user's choice and passes through as it is.
+/// The variables that size candle's CPU pool (`CANDLE_NUM_THREADS`, which
+/// falls back to `RAYON_NUM_THREADS`) and rayon's (used by candle's matmul).
+pub const THREAD_VARS: [&str; 2] = ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"];
+
+/// The environment that gives a child `threads` compute threads; nothing
+/// when the caller's environment already sets either variable (`is_set`):
+/// that is the user's choice, and it passes through as it is (setting the
+/// other one would override candle's fallback to it).
 pub fn thread_env(threads: usize, is_set: impl Fn(&str) -> bool) -> Vec<(&'static str, String)> {
-    ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"]
-        .into_iter()
-        .filter(|v| !is_set(v))
-        .map(|v| (v, threads.to_string()))
-        .collect()
+    if THREAD_VARS.iter().any(|v| is_set(v)) {
+        return Vec::new();
+    }
+    THREAD_VARS.into_iter().map(|v| (v, threads.to_string())).collect()
 }
 
 /// How to start a run's processes.
@@ -462,7 +471,9 @@ mod thread_tests {
                 ("RAYON_NUM_THREADS", "2".to_string())
             ]
         );
-        let rayon_only = thread_env(1, |v| v == "CANDLE_NUM_THREADS");
-        assert_eq!(rayon_only, vec![("RAYON_NUM_THREADS", "1".to_string())]);
+        // Either variable set: both left to the user (candle falls back to
+        // RAYON_NUM_THREADS when CANDLE_NUM_THREADS is unset).
+        assert!(thread_env(1, |v| v == "CANDLE_NUM_THREADS").is_empty());
+        assert!(thread_env(1, |v| v == "RAYON_NUM_THREADS").is_empty());
     }
 }
