@@ -218,19 +218,25 @@ mod tests {
         Isometry3::from_parts(Translation3::new(x, 0.0, 0.0), UnitQuaternion::identity())
     }
 
-    #[test]
-    fn each_frame_takes_the_newest_output_ready_by_its_due_time() {
-        // Ego drives +x at 10 m/s, 10 Hz, frames due 100 ms after capture; one
-        // parked car at world x = 20 (ego-frame x = 20 - ego x).
-        let due: Vec<DueFrame> = (0..6)
+    /// Frames 0..n at 10 Hz, each due 100 ms after capture, with one car at
+    /// ego-frame x = `car_x(f)` and the ego at world x = `ego_x(f)`.
+    fn due_frames(n: u64, car_x: impl Fn(u64) -> f64, ego_x: impl Fn(u64) -> f64) -> Vec<DueFrame> {
+        (0..n)
             .map(|f| DueFrame {
                 frame: f,
                 capture_us: f * 100_000,
                 due_us: f * 100_000 + 100_000,
-                gt: vec![car(20.0 - f as f64)],
-                ego_to_world: at(f as f64),
+                gt: vec![car(car_x(f))],
+                ego_to_world: at(ego_x(f)),
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn each_frame_takes_the_newest_output_ready_by_its_due_time() {
+        // Ego drives +x at 10 m/s, 10 Hz, frames due 100 ms after capture; one
+        // parked car at world x = 20 (ego-frame x = 20 - ego x).
+        let due = due_frames(6, |f| 20.0 - f as f64, |f| f as f64);
         let dets: Vec<Vec<Detection>> = (0..6)
             .map(|f| {
                 vec![Detection {
@@ -283,15 +289,7 @@ mod tests {
         // every output ready 150 ms after its capture (too late for its own
         // frame: each frame scores the previous one's output). One car drives
         // +x at 20 m/s: world x = 10 + 2 f.
-        let due: Vec<DueFrame> = (0..5)
-            .map(|f| DueFrame {
-                frame: f,
-                capture_us: f * 100_000,
-                due_us: f * 100_000 + 100_000,
-                gt: vec![car(10.0 + 2.0 * f as f64)],
-                ego_to_world: at(0.0),
-            })
-            .collect();
+        let due = due_frames(5, |f| 10.0 + 2.0 * f as f64, |_| 0.0);
         let dets: Vec<Vec<Detection>> = (0..5)
             .map(|f| {
                 vec![Detection {
