@@ -330,10 +330,11 @@ pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Res
 /// training: forward and backward unfold one sample's cache-sized chunk at
 /// a time into the worker's reused buffer, so nothing larger than the
 /// convolution's input, output and one kernel gradient per sample is
-/// allocated (the whole unfolding of a training
-/// batch runs to tens of MB, which the allocator takes from and returns to
-/// the kernel, zeroed page by page, on every step). Arguments x [B, C, H,
-/// W] and the kernel [C_out, C k k].
+/// allocated (the whole unfolding of a training batch runs to tens of MB,
+/// which the allocator takes from and returns to the kernel, zeroed page
+/// by page, on every step). Arguments x [B, C, H, W] and the kernel
+/// [C_out, C k k].
+#[derive(Debug, Clone, Copy)]
 struct ChunkedConv {
     whole: Unfold,
     c_out: usize,
@@ -372,15 +373,7 @@ impl candle_core::CustomOp2 for ChunkedConv {
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let x = x.contiguous()?;
-        let grads = x.apply_op3_no_bwd(
-            &w.contiguous()?,
-            &grad.contiguous()?,
-            &ChunkedConvGrad {
-                whole: self.whole,
-                chunk: self.chunk(),
-                c_out: self.c_out,
-            },
-        )?;
+        let grads = x.apply_op3_no_bwd(&w.contiguous()?, &grad.contiguous()?, &ChunkedConvGrad(*self))?;
         let n = x.elem_count();
         let dx = grads.narrow(0, 0, n)?.reshape(x.dims())?;
         let dw = grads.narrow(0, n, w.elem_count())?.reshape(w.dims())?;
@@ -396,11 +389,7 @@ impl candle_core::CustomOp2 for ChunkedConv {
 /// task, chunk by chunk: unfold, the kernel's gradient += gradient x
 /// unfoldingᵀ, the unfolding's gradient = kernelᵀ x gradient, folded into
 /// the sample's input gradient.
-struct ChunkedConvGrad {
-    whole: Unfold,
-    chunk: usize,
-    c_out: usize,
-}
+struct ChunkedConvGrad(ChunkedConv);
 
 impl candle_core::CustomOp3 for ChunkedConvGrad {
     fn name(&self) -> &'static str {
@@ -419,9 +408,9 @@ impl candle_core::CustomOp3 for ChunkedConvGrad {
         let x = f32_slice("chunked-conv2d-grad", s1, l1)?;
         let w = f32_slice("chunked-conv2d-grad", s2, l2)?;
         let g = f32_slice("chunked-conv2d-grad", s3, l3)?;
-        let u = self.whole;
+        let u = self.0.whole;
         let b = l1.shape().dims()[0];
-        let (rows, n, c_out) = (u.rows(), u.cols, self.c_out);
+        let (rows, n, c_out) = (u.rows(), u.cols, self.0.c_out);
         let (per_in, per_out) = (u.c * u.h * u.w, c_out * n);
         if w.len() != c_out * rows || x.len() != b * per_in || g.len() != b * per_out {
             candle_core::bail!(
@@ -435,7 +424,7 @@ impl candle_core::CustomOp3 for ChunkedConvGrad {
         let (dx, dw) = out.split_at_mut(b * per_in);
         let mut dws = vec![vec![0f32; c_out * rows]; b];
         let kernel_t = Mat::row_major(w, c_out, rows, rows).t();
-        let chunks = u.chunks(self.chunk);
+        let chunks = u.chunks(self.0.chunk());
         crate::parallel::for_each(dx.chunks_mut(per_in).zip(&mut dws).enumerate(), |(s, (dx_s, dw_s))| {
             let xs = &x[s * per_in..(s + 1) * per_in];
             UNFOLDING.with_borrow_mut(|cols| {
@@ -727,7 +716,8 @@ impl candle_core::CustomOp3 for ConvBiasAct {
 /// Inference: the convolution of `x` by `weight` [C_out, C, k, k] plus
 /// `bias` [C_out], then ReLU when `relu`, in one pass per output chunk
 /// (`ConvBiasAct`; gradients reach x, the weight and the bias, though
-/// training the convolution itself is faster on [`conv2d`]). Shapes the fast path does not take, and
+/// training the convolution itself is faster on [`conv2d`]). Shapes the
+/// fast path does not take, and
 /// the candle kernels, run candle's `conv2d` and the bias and ReLU as
 /// separate ops.
 pub fn conv2d_bias_act(

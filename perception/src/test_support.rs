@@ -16,28 +16,18 @@ pub fn car_at(x: f64) -> Box3 {
     }
 }
 
+/// The largest magnitude in a tensor.
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+}
+
 /// The largest absolute difference between two tensors of one shape.
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    max_abs(&(a - b).unwrap())
 }
 
 /// The largest absolute difference relative to the reference's largest
 /// magnitude (at least 1): a tolerance for sums of many products.
 pub fn relative_diff(a: &Tensor, reference: &Tensor) -> f32 {
-    let scale = reference
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        .max(1.0);
-    max_abs_diff(a, reference) / scale
+    max_abs_diff(a, reference) / max_abs(reference).max(1.0)
 }

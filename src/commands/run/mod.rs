@@ -226,6 +226,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         scenario.agents.len(),
     );
+    let threads_env = spawn::thread_env(threads, |v| std::env::var_os(v).is_some());
     let started = Instant::now();
     let mut procs = Processes::spawn(&SpawnPlan {
         scenario: &scenario,
@@ -242,7 +243,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         connect: &args.connect,
         launcher: &launcher,
         logs: &args.out.join("logs"),
-        threads,
+        threads_env: &threads_env,
     })?;
     for p in std::iter::once(&mut procs.fusion)
         .chain(std::iter::once(&mut procs.channel))
@@ -313,7 +314,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             compute: compute.clone(),
             run_id,
             wall_time_s: started.elapsed().as_secs_f64(),
-            threads_per_process: (!spawn::THREAD_VARS.iter().any(|v| std::env::var_os(v).is_some())).then_some(threads),
+            threads_per_process: (!threads_env.is_empty()).then_some(threads),
             statuses,
             resources,
         },

@@ -20,7 +20,7 @@ pub struct RunInfo {
     pub run_id: u64,
     pub wall_time_s: f64,
     /// CPU threads each process computed with (`spawn::threads_per_process`);
-    /// `None` where the caller's environment set them (`spawn::THREAD_VARS`).
+    /// `None` where the caller's environment set them (`spawn::thread_env`).
     pub threads_per_process: Option<usize>,
     /// (process, exit status).
     pub statuses: Vec<(String, String)>,

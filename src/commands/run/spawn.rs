@@ -73,23 +73,22 @@ pub struct ChildProc {
 
 impl ChildProc {
     /// Starts `bin`, through `launcher` (a command and its arguments) when
-    /// given, computing with `threads` CPU threads (see [`thread_env`]);
-    /// its stderr goes to `log` (failures also arrive as `failed` events,
-    /// which the orchestrator reports in one line).
+    /// given, with `threads_env` set in its environment (see
+    /// [`thread_env`]); its stderr goes to `log` (failures also arrive as
+    /// `failed` events, which the orchestrator reports in one line).
     pub fn spawn(
         bin: &Path,
         name: &str,
         args: &[String],
         log: &Path,
         launcher: &[String],
-        threads: usize,
+        threads_env: &[(&str, String)],
     ) -> Result<ChildProc> {
         let log_file = std::fs::File::create(log).with_context(|| format!("{}: cannot create log", log.display()))?;
-        let threads_env = thread_env(threads, |v| std::env::var_os(v).is_some());
         let mut command = match launcher.split_first() {
             None => {
                 let mut c = Proc::new(bin);
-                c.envs(threads_env);
+                c.envs(threads_env.iter().cloned());
                 c
             }
             Some((program, rest)) => {
@@ -275,7 +274,7 @@ pub fn threads_per_process(configured: Option<u64>, cores: usize, agents: usize)
 
 /// The variables that size candle's CPU pool (`CANDLE_NUM_THREADS`, which
 /// falls back to `RAYON_NUM_THREADS`) and rayon's (used by candle's matmul).
-pub const THREAD_VARS: [&str; 2] = ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"];
+const THREAD_VARS: [&str; 2] = ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"];
 
 /// The environment that gives a child `threads` compute threads; nothing
 /// when the caller's environment already sets either variable (`is_set`):
@@ -316,8 +315,8 @@ pub struct SpawnPlan<'a> {
     pub launcher: &'a [String],
     /// `DIR/logs`, one stderr log per process.
     pub logs: &'a Path,
-    /// CPU threads per process ([`threads_per_process`]).
-    pub threads: usize,
+    /// The thread variables every child gets ([`thread_env`]).
+    pub threads_env: &'a [(&'static str, String)],
 }
 
 /// Every process of a run.
@@ -383,7 +382,7 @@ impl Processes {
             &fusion_args,
             &plan.logs.join("fusion.log"),
             &[],
-            plan.threads,
+            plan.threads_env,
         )?;
         fusion.send(&keys(&crate::topology::fusion_streams(), "v2x-fusion")?)?;
         let mut channel = ChildProc::spawn(
@@ -392,7 +391,7 @@ impl Processes {
             &channel_args,
             &plan.logs.join("channel.log"),
             &[],
-            plan.threads,
+            plan.threads_env,
         )?;
         channel.send(&keys(&crate::topology::channel_streams(plan.scenario), "v2x-channel")?)?;
         let mut agents = Vec::new();
@@ -415,7 +414,7 @@ impl Processes {
                 &argv,
                 &log,
                 plan.launcher,
-                plan.threads,
+                plan.threads_env,
             )?;
             agent.send(&keys(
                 &crate::topology::agent_streams(plan.scenario, i),
