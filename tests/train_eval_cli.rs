@@ -268,3 +268,140 @@ fn build_train_eval_round_trip_and_bad_weights() {
         stderr(&o)
     );
 }
+
+/// A recipe trains its models with the values it holds: the card points at
+/// it, judges the plateau and counts epochs; a resumed run keeps the curve
+/// of the invocation before it. The shipped recipes read.
+#[test]
+fn a_recipe_trains_its_models_and_a_resumed_run_keeps_its_curve() {
+    for family in ["dair_like", "opv2v_like"] {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/{family}/recipe.toml"));
+        let r = perception::recipe::Recipe::load(&path).unwrap();
+        for m in [
+            "single_lidar",
+            "early",
+            "pyramid_lidar",
+            "single_lc",
+            "ptp",
+            "coscoco",
+            "prgaf",
+            "ptp_ae32",
+        ] {
+            assert!(r.models.contains_key(m), "{family}: {m}");
+        }
+        assert!(
+            r.data.val_samples >= 200 && r.data.val_samples / r.data.per_world >= 20,
+            "{family}: 200 frames of 20 worlds"
+        );
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |s: &str| tmp.path().join(s).to_string_lossy().into_owned();
+    for (split, n) in [("train", "2"), ("val", "2")] {
+        let o = v2x(&[
+            "dataset",
+            "build",
+            "scenarios/dair_like.toml",
+            "--split",
+            split,
+            "--frames",
+            n,
+            "--per-world",
+            "1",
+            "--images",
+            "--out",
+            &p(split),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let recipe = format!(
+        r#"scenario = "scenarios/dair_like.toml"
+profile = "tiny"
+select_fractions = [1.0, 0.25]
+
+[data]
+train = "{train}"
+val = "{val}"
+train_samples = 2
+val_samples = 2
+per_world = 1
+
+[optimiser]
+batch = 1
+lr = 0.001
+weight_decay = 0.01
+max_grad_norm = 10.0
+seed = 3
+
+[schedule]
+warmup_steps = 1
+milestones = [0.7, 0.9]
+gamma = 0.1
+validations = 5
+checkpoint_every = 2
+
+[augment]
+rotation_deg = 45.0
+flip = true
+scale = [0.95, 1.05]
+
+[models.ptp]
+arch = "ptp"
+steps = 5
+init = "none"
+"#,
+        train = p("train"),
+        val = p("val")
+    );
+    std::fs::create_dir_all(tmp.path().join("m")).unwrap();
+    let recipe_path = p("m/recipe.toml");
+    std::fs::write(&recipe_path, recipe).unwrap();
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let card = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
+    assert!(
+        card.contains(&format!("v2x train --recipe {recipe_path} --model ptp`")),
+        "{card}"
+    );
+    assert!(
+        card.contains("5 steps = 2.5 epochs of the 2 training samples"),
+        "{card}"
+    );
+    assert!(
+        card.contains("flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]"),
+        "{card}"
+    );
+    assert!(card.contains("a share drawn per step from [1.0, 0.25]"), "{card}");
+    assert!(card.contains("linear warm-up over 1 steps"), "{card}");
+    assert!(card.contains("- plateau "), "{card}");
+    // Validation at steps 1, 2, 3, 4 and the end.
+    let rows = |c: &str| {
+        c.lines()
+            .filter(|l| l.starts_with("| ") && l.split('|').count() == 6 && !l.contains("step") && !l.contains(" m |"))
+            .count()
+    };
+    assert_eq!(rows(&card), 5, "{card}");
+    // Resuming the finished run from its last checkpoint: no step left, the
+    // curve and the first invocation's time kept.
+    let o = v2x(&[
+        "train",
+        "--recipe",
+        &recipe_path,
+        "--model",
+        "ptp",
+        "--resume",
+        &p("m/ptp.ckpt.safetensors"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let resumed = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
+    assert!(resumed.contains("over 2 invocation(s)"), "{resumed}");
+    assert_eq!(rows(&resumed), 5, "{resumed}");
+    // A flag the recipe decides is refused beside it; an unknown model is named.
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp", "--steps", "9"]);
+    assert!(!o.status.success());
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "prgaf"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("no model `prgaf`"),
+        "{}",
+        stderr(&o)
+    );
+}

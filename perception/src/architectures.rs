@@ -27,9 +27,10 @@ use crate::config::{ModelConfig, cumulative_strides};
 use crate::coop_input::{AgentInput, CameraInput};
 use crate::head::{AnchorHead, HeadOutput, LossParts, detection_loss, postprocess};
 use crate::losses::focal_loss_sum;
+use crate::occupancy::occupancy_targets;
 use crate::pillars::pillarise;
 use crate::pointpillar::{BevBackbone, PillarFeatureNet, PillarTensors};
-use crate::pyramid::{OCCUPANCY_WEIGHTS, OccupancyLogits, PyramidFusion, occupancy_targets};
+use crate::pyramid::{OCCUPANCY_WEIGHTS, OccupancyLogits, PyramidFusion};
 use crate::rg_attn::{DropoutMask, PositionalEncoding, RgAttn, SectorCamera, SectorGeometry};
 use crate::warp::{BevGeometry, warp_sampler};
 use candle_core::{Device, Result, Tensor};
@@ -187,6 +188,9 @@ pub struct CoopDetector {
     pub codec: Option<crate::autoencoder::ChannelAutoencoder>,
     /// Everything but the codec runs in inference mode (codec training).
     pub frozen_base: bool,
+    /// Where RG-Attn places F_cam's columns in the image (new models: the
+    /// encoder's receptive fields; files without the key: the image span).
+    pub camera_columns: crate::camera::ColumnRule,
     /// RG-Attn's sector samplers by geometry.
     samplers: crate::rg_attn::SamplerCache,
 }
@@ -269,6 +273,7 @@ impl CoopDetector {
             device: vb.device().clone(),
             codec: None,
             frozen_base: false,
+            camera_columns: crate::camera::ColumnRule::default(),
             samplers: Default::default(),
         })
     }
@@ -287,14 +292,21 @@ impl CoopDetector {
         self.fusion.as_ref().map(|f| f.temperature)
     }
 
-    /// Adds the learned channel codec (variables under `codec.`) at `ratio`.
-    pub fn with_codec(mut self, ratio: usize, vb: VarBuilder) -> Result<CoopDetector> {
+    /// Adds the learned channel codec (variables under `codec.`) at `ratio`,
+    /// its decoder ending in `output`.
+    pub fn with_codec(
+        mut self,
+        ratio: usize,
+        output: crate::autoencoder::DecoderOutput,
+        vb: VarBuilder,
+    ) -> Result<CoopDetector> {
         if !self.arch.cooperative() {
             candle_core::bail!("{}: shares nothing, so it has no channel codec", self.arch.name());
         }
         self.codec = Some(crate::autoencoder::ChannelAutoencoder::new(
             self.cfg.levels[0].channels,
             ratio,
+            output,
             vb.pp("codec"),
         )?);
         Ok(self)
@@ -449,6 +461,9 @@ impl CoopDetector {
                 width: cam.width,
                 fx: cam.fx,
                 cx: cam.cx,
+                columns: self
+                    .camera_columns
+                    .placement(&self.cfg.camera, cam.width, w2, site.pool),
             },
             w2 / site.pool,
             site.bev.height,
@@ -901,21 +916,19 @@ impl CoopDetector {
             det,
             ..Default::default()
         };
-        let strides = cumulative_strides(&self.cfg.levels);
         let roles: Vec<Vec<(bool, bool)>> = frames.iter().map(|f| self.roles(f)).collect();
         let mut occ_total = 0.0;
         for (s, f) in frames.iter().enumerate() {
             let lidar_agents: Vec<&AgentInput> = f.iter().zip(&roles[s]).filter(|(_, r)| r.0).map(|(a, _)| a).collect();
             for (a, logits) in lidar_agents.iter().zip(&out.occupancy[s]) {
-                for (l, z) in logits.iter().enumerate() {
-                    let geom = BevGeometry::of(&self.cfg.grid, strides[l]);
-                    let t = occupancy_targets(&geom, &a.own_gt);
-                    let npos = t.iter().filter(|&&v| v > 0.0).count().max(1) as f64;
-                    let n = t.len();
+                let targets = occupancy_targets(&self.cfg, &self.anchors, &a.own_gt);
+                for ((l, z), t) in logits.iter().enumerate().zip(targets) {
+                    let npos = t.positives.max(1) as f64;
+                    let n = t.labels.len();
                     let term = focal_loss_sum(
                         &z.flatten_all()?,
-                        &Tensor::from_vec(t, n, &self.device)?,
-                        &Tensor::ones(n, candle_core::DType::F32, &self.device)?,
+                        &Tensor::from_vec(t.labels, n, &self.device)?,
+                        &Tensor::from_vec(t.weights, n, &self.device)?,
                         crate::head::FOCAL_ALPHA,
                         crate::head::FOCAL_GAMMA,
                     )?;

@@ -252,26 +252,18 @@ fn camera_input(
     labels: bool,
     missing: &str,
 ) -> Result<CameraInput> {
+    // The camera as the augmented scene sees it (a flip mirrors its picture).
+    let c = &aug.camera(c);
     let Some(image) = image_tensor(c, camera, dev)? else {
         return Err(PerceptionError::Config(format!(
             "agent `{agent}` camera `{}`: {missing}",
             c.name
         )));
     };
-    let pose = if *aug == Augment::IDENTITY {
-        optical_pose(c)
-    } else {
-        optical_pose(&CameraRecord {
-            optical_to_agent: aug.extrinsic(&c.optical_to_agent),
-            rgb: None,
-            column_labels: None,
-            ..c.clone()
-        })
-    };
     Ok(CameraInput {
         image: Some(image),
         features: None,
-        optical_to_agent: pose,
+        optical_to_agent: optical_pose(c),
         width: c.width as f64,
         fx: c.fx,
         cx: c.cx,

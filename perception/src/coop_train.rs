@@ -5,6 +5,8 @@
 
 use crate::architectures::{CoopArch, CoopDetector};
 use crate::augment::Augment;
+use crate::autoencoder::DecoderOutput;
+use crate::camera::ColumnRule;
 use crate::coop_input::{InputSpec, SensorMix, agent_inputs, coop_train_gt, inference_inputs};
 use crate::dataset::Dataset;
 use crate::error::{PerceptionError, Result};
@@ -26,6 +28,10 @@ pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String
     m.insert("positional_encoding".into(), model.pe.name().into());
     if let Some(c) = &model.codec {
         m.insert("autoencoder_ratio".into(), c.ratio.to_string());
+        m.insert(DecoderOutput::METADATA_KEY.into(), c.output.name().into());
+    }
+    if model.arch.uses_cameras() {
+        m.insert(ColumnRule::METADATA_KEY.into(), model.camera_columns.name().into());
     }
     // Written only when it differs from HEAL's, so older files read the same.
     if let Some(t) = model
@@ -62,12 +68,27 @@ fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> 
         })?;
         model = model.with_fusion_temperature(t);
     }
+    // Files written before each fix lack its key and keep their behaviour.
+    model.camera_columns = match meta(ColumnRule::METADATA_KEY) {
+        None => ColumnRule::ImageSpan,
+        Some(v) => ColumnRule::parse(&v).ok_or_else(|| PerceptionError::WeightsFormat {
+            path: path.to_path_buf(),
+            reason: format!("unknown {} `{v}` in the metadata", ColumnRule::METADATA_KEY),
+        })?,
+    };
     if let Some(r) = meta("autoencoder_ratio") {
         let ratio: usize = r.parse().map_err(|_| PerceptionError::WeightsFormat {
             path: path.to_path_buf(),
             reason: format!("autoencoder_ratio `{r}` is not a number"),
         })?;
-        model = model.with_codec(ratio, vb)?;
+        let output = match meta(DecoderOutput::METADATA_KEY) {
+            None => DecoderOutput::Relu,
+            Some(v) => DecoderOutput::parse(&v).ok_or_else(|| PerceptionError::WeightsFormat {
+                path: path.to_path_buf(),
+                reason: format!("unknown {} `{v}` in the metadata", DecoderOutput::METADATA_KEY),
+            })?,
+        };
+        model = model.with_codec(ratio, output, vb)?;
     }
     Ok((model, vars))
 }
@@ -93,7 +114,7 @@ pub fn with_new_codec(base: &Path, arch: CoopArch, ratio: usize, seed: u64) -> R
     }
     let (model, vars) = build_for(&file, base, arch)?;
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
-    let mut model = model.with_codec(ratio, vb)?;
+    let mut model = model.with_codec(ratio, DecoderOutput::Linear, vb)?;
     crate::init::seeded_init(&vars, seed)?;
     set_all_but_codec(&vars, &file, base)?;
     model.frozen_base = true;
@@ -218,11 +239,7 @@ pub fn train_coop(
                 // A stream of its own, so capping agents leaves the augmentation draws unchanged.
                 crate::coop_input::keep_agents(&mut s, max, &mut augment_rng(spec.seed ^ 0x5EED_A6E7, step, k));
             }
-            let mut aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
-            if model.arch.uses_cameras() {
-                // Flip and scale have no rigid camera equivalent.
-                aug = aug.rotation_only();
-            }
+            let aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
             let mix = model.arch.training_mix();
             let mut inputs = agent_inputs(
                 &s,

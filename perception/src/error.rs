@@ -34,6 +34,8 @@ pub enum PerceptionError {
     Dataset { path: PathBuf, reason: String },
     #[error("{0}")]
     Config(String),
+    #[error("{path}: {reason}")]
+    Recipe { path: PathBuf, reason: String },
 }
 
 pub type Result<T> = std::result::Result<T, PerceptionError>;

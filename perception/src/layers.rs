@@ -88,11 +88,17 @@ impl ConvBnRelu {
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_act(x, train, true)
+    }
+
+    /// The layer with the ReLU only when `relu` (a linear output layer
+    /// otherwise, same parameters).
+    pub fn forward_act(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
         if folds(train) {
             let (conv, shift) = fold_conv_bn(&self.conv, &self.bn)?;
-            return crate::fast_conv::forward_bias_act(&conv, &shift, x, true);
+            return crate::fast_conv::forward_bias_act(&conv, &shift, x, relu);
         }
-        batch_norm_t(&self.bn, &crate::fast_conv::forward(&self.conv, x)?, train, true)
+        batch_norm_t(&self.bn, &crate::fast_conv::forward(&self.conv, x)?, train, relu)
     }
 }
 

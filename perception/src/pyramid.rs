@@ -5,11 +5,10 @@
 //! have score zero and are excluded). The fused levels are upsampled to the
 //! first level's resolution, concatenated and shrunk by a 3x3 conv.
 
-use crate::boxes::Box3;
 use crate::config::LevelSpec;
 use crate::layers::{ConvBnRelu, LevelUp};
 use crate::sampler::BilinearSampler;
-use crate::warp::{BevGeometry, warp};
+use crate::warp::warp;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
@@ -121,41 +120,10 @@ pub fn agent_weights(scores: &Tensor, temperature: f64) -> Result<Tensor> {
     e.broadcast_div(&denom)
 }
 
-/// Occupancy targets of a level: 1 where the cell centre lies inside a GT
-/// box footprint, [H * W] in row-major order.
-pub fn occupancy_targets(geom: &BevGeometry, boxes: &[Box3]) -> Vec<f32> {
-    let mut t = vec![0f32; geom.width * geom.height];
-    for b in boxes {
-        let (s, c) = b.yaw.sin_cos();
-        let reach = b.radius();
-        let [u0, v0] = geom.pixel(b.x - reach, b.y - reach);
-        let [u1, v1] = geom.pixel(b.x + reach, b.y + reach);
-        let (c0, c1) = (
-            u0.floor().max(0.0) as usize,
-            (u1.ceil().max(0.0) as usize).min(geom.width.saturating_sub(1)),
-        );
-        let (r0, r1) = (
-            v0.floor().max(0.0) as usize,
-            (v1.ceil().max(0.0) as usize).min(geom.height.saturating_sub(1)),
-        );
-        for r in r0..=r1 {
-            for col in c0..=c1 {
-                let [x, y] = geom.centre(r, col);
-                let (dx, dy) = (x - b.x, y - b.y);
-                let (along, across) = (c * dx + s * dy, -s * dx + c * dy);
-                if along.abs() <= b.l / 2.0 && across.abs() <= b.w / 2.0 {
-                    t[r * geom.width + col] = 1.0;
-                }
-            }
-        }
-    }
-    t
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::warp::warp_sampler;
+    use crate::warp::{BevGeometry, warp_sampler};
     use candle_core::{DType, Device, Var};
     use candle_nn::VarMap;
     use sim::frames::ground_pose;
@@ -287,40 +255,5 @@ mod tests {
         for v in [heal, sharp] {
             assert!((v[0] + v[2] - 1.0).abs() < 1e-6 && (v[1] + v[3] - 1.0).abs() < 1e-6);
         }
-    }
-
-    #[test]
-    fn occupancy_targets_mark_the_cells_under_a_box() {
-        let g = BevGeometry {
-            x_min: -6.4,
-            y_min: -3.2,
-            cell_m: 0.8,
-            width: 16,
-            height: 8,
-        };
-        // A 3.9 x 1.6 m box centred on the corner between four cells, heading
-        // along x: cell centres at x = +-0.4, +-1.2 and y = +-0.4 are inside.
-        let b = Box3 {
-            x: 0.0,
-            y: 0.0,
-            z: 0.8,
-            l: 3.9,
-            w: 1.6,
-            h: 1.5,
-            yaw: 0.0,
-        };
-        let t = occupancy_targets(&g, &[b]);
-        assert_eq!(t.iter().filter(|&&v| v > 0.0).count(), 4 * 2, "{t:?}");
-        assert_eq!(t[4 * 16 + 9], 1.0, "cell (row 4, column 9) has centre (1.2, 0.4)");
-        // Turned 90 degrees it covers 2 columns x 4 rows.
-        let t = occupancy_targets(
-            &g,
-            &[Box3 {
-                yaw: std::f64::consts::FRAC_PI_2,
-                ..b
-            }],
-        );
-        assert_eq!(t.iter().filter(|&&v| v > 0.0).count(), 2 * 4);
-        assert_eq!(t[5 * 16 + 7], 1.0, "cell (row 5, column 7) has centre (-0.4, 1.2)");
     }
 }

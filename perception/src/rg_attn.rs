@@ -11,13 +11,15 @@
 //! inside the sector (zero outside) and the result is added to F_bev.
 //!
 //! Column angles follow the pinhole model exactly: F_cam column c sits at
-//! image column u_c = c (W - 1) / (W2 - 1) (the encoder's align-corners
-//! resize), i.e. at bearing yaw + atan((cx - u_c) / fx), column 0 on the
-//! left (counter-clockwise) edge. Spans are handled relative to the camera
+//! the image coordinate u_c its [`ColumnPlacement`] gives (the centre of
+//! the encoder's receptive field; older files: c (W - 1) / (W2 - 1)), i.e.
+//! at bearing yaw + atan((cx - u_c) / fx), column 0 on the left
+//! (counter-clockwise) edge. Spans are handled relative to the camera
 //! heading, so sectors crossing +/-pi need no special case. The sector apex
 //! is the camera position, as the paper says (the authors' code uses the
 //! LiDAR origin).
 
+use crate::camera::ColumnPlacement;
 use crate::sampler::{BilinearSampler, Border};
 use crate::warp::BevGeometry;
 use candle_core::{D, Device, Module, Result, Tensor};
@@ -34,6 +36,8 @@ pub struct SectorCamera {
     pub width: f64,
     pub fx: f64,
     pub cx: f64,
+    /// Where the W2 columns of F_cam sit in the image.
+    pub columns: ColumnPlacement,
 }
 
 /// Set_{ik->j}: apex, heading, the W2 column bearings and h radii.
@@ -58,7 +62,7 @@ impl SectorGeometry {
         let yaw = axis.y.atan2(axis.x);
         let rel_bearings = (0..w2)
             .map(|c| {
-                let u = c as f64 * (cam.width - 1.0) / (w2.max(2) - 1) as f64;
+                let u = cam.columns.u(c as f64);
                 ((cam.cx - u) / cam.fx).atan()
             })
             .collect();
@@ -107,7 +111,7 @@ impl SectorGeometry {
             return None;
         }
         let u = self.cam.cx - self.cam.fx * rel.tan();
-        let col = u * (self.w2.max(2) - 1) as f64 / (self.cam.width - 1.0);
+        let col = self.cam.columns.column(u);
         let bin = r * self.radii.len() as f64 / self.max_radius - 0.5;
         Some([col, bin.max(0.0)])
     }
@@ -472,6 +476,7 @@ mod tests {
             width: 320.0,
             fx: 160.0,
             cx: 159.5,
+            columns: ColumnPlacement::receptive_field(&ModelConfig::cpu().camera, 320.0, 64),
         }
     }
 
@@ -566,7 +571,8 @@ mod tests {
                 );
                 // Hand check of the expected column: bearing rel -> u = cx - fx tan(rel).
                 let u = 159.5 - 160.0 * ((py - cy).atan2(px - cx) - yaw).tan();
-                assert!((col - u * 63.0 / 319.0).abs() < 1e-6);
+                // and u -> column: F_cam column c sits at u = 0.5 + c * 8 * 39 / 63.
+                assert!((col - (u - 0.5) / (8.0 * 39.0 / 63.0)).abs() < 1e-6);
             }
         }
     }

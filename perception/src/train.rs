@@ -42,6 +42,11 @@ pub struct TrainSpec {
     /// confident cells at a share drawn per step from these (empty: every
     /// cell), so one set of weights serves every `model.select_fraction`.
     pub select_fractions: Vec<f64>,
+    /// Linear warm-up steps (`None`: a twentieth of the steps, 1 to 200).
+    pub warmup: Option<u64>,
+    /// Shares of the steps at which the learning rate is multiplied by `gamma`.
+    pub milestones: Vec<f64>,
+    pub gamma: f64,
 }
 
 impl Default for TrainSpec {
@@ -59,6 +64,9 @@ impl Default for TrainSpec {
             augment: AugmentSpec::default(),
             max_agents: None,
             select_fractions: Vec::new(),
+            warmup: None,
+            milestones: vec![0.7, 0.9],
+            gamma: 0.1,
         }
     }
 }
@@ -332,9 +340,9 @@ pub fn train_loop(
     }
     let schedule = StepSchedule {
         base: spec.lr,
-        warmup: (spec.steps / 20).clamp(1, 200),
-        milestones: vec![0.7, 0.9],
-        gamma: 0.1,
+        warmup: spec.warmup.unwrap_or((spec.steps / 20).clamp(1, 200)).max(1),
+        milestones: spec.milestones.clone(),
+        gamma: spec.gamma,
         total: spec.steps,
     };
     let ckpt = checkpoint_path(out);

@@ -248,6 +248,41 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     perception::weights::save(&vars, &Default::default(), &meta, &sharp).unwrap();
     let (back10, _) = perception::coop_train::load(&sharp, CoopArch::Ptp).unwrap();
     assert_eq!(back10.fusion_temperature(), Some(10.0));
+    // The fidelity fixes are recorded: new files place camera columns on the
+    // encoder's receptive fields and decode linearly; a file written before
+    // (no keys) keeps the old behaviour it was trained with.
+    use perception::autoencoder::DecoderOutput;
+    use perception::camera::ColumnRule;
+    assert_eq!(back.camera_columns, ColumnRule::ReceptiveField);
+    let coded = m
+        .clone()
+        .with_codec(
+            4,
+            DecoderOutput::Linear,
+            VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+    let mut meta = perception::coop_train::coop_metadata(&coded, 0);
+    assert_eq!(meta.get("camera_columns").map(String::as_str), Some("receptive_field"));
+    assert_eq!(meta.get("codec_decoder").map(String::as_str), Some("linear"));
+    let new_file = dir.join("coded.safetensors");
+    perception::weights::save(&vars, &Default::default(), &meta, &new_file).unwrap();
+    let (new_back, _) = perception::coop_train::load(&new_file, CoopArch::Ptp).unwrap();
+    assert_eq!(new_back.codec.as_ref().map(|c| c.output), Some(DecoderOutput::Linear));
+    meta.remove("camera_columns");
+    meta.remove("codec_decoder");
+    let old_file = dir.join("old.safetensors");
+    perception::weights::save(&vars, &Default::default(), &meta, &old_file).unwrap();
+    let (old_back, _) = perception::coop_train::load(&old_file, CoopArch::Ptp).unwrap();
+    assert_eq!(old_back.camera_columns, ColumnRule::ImageSpan);
+    assert_eq!(old_back.codec.as_ref().map(|c| c.output), Some(DecoderOutput::Relu));
+    meta.insert("camera_columns".into(), "sideways".into());
+    perception::weights::save(&vars, &Default::default(), &meta, &old_file).unwrap();
+    let Err(err) = perception::coop_train::load(&old_file, CoopArch::Ptp) else {
+        panic!("an unknown camera_columns value loads");
+    };
+    let err = err.to_string();
+    assert!(err.contains("old.safetensors") && err.contains("sideways"), "{err}");
     // init_from: a single_lidar file sets the encoder only, a same-arch file every tensor.
     use perception::coop_train::{InitSource, init_from};
     let (fresh_vars, fresh) = model(CoopArch::Ptp);
@@ -279,7 +314,11 @@ fn the_detection_loss_reaches_the_codec_through_a_frozen_base() {
     let s = sample();
     let (vars, m) = model(CoopArch::Ptp);
     let mut m = m
-        .with_codec(8, VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))
+        .with_codec(
+            8,
+            perception::autoencoder::DecoderOutput::Linear,
+            VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+        )
         .unwrap();
     perception::init::seeded_init(&vars, 4).unwrap();
     m.frozen_base = true;
@@ -445,7 +484,7 @@ fn detecting_from_what_agents_send_equals_detecting_from_raw_inputs() {
         vb.clone(),
     )
     .unwrap()
-    .with_codec(4, vb)
+    .with_codec(4, perception::autoencoder::DecoderOutput::Linear, vb)
     .unwrap();
     perception::init::seeded_init(&vars, 3).unwrap();
     let codec = m.codec.clone().unwrap();

@@ -75,6 +75,7 @@ pub fn archs(args: &ArchsBenchArgs) -> Result<Value> {
                 width: 320.0,
                 fx: 160.0,
                 cx: 160.0,
+                columns: perception::camera::ColumnPlacement::receptive_field(&cfg.camera, 320.0, cam.w2),
             },
             cam.w2,
             bev.height,

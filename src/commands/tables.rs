@@ -102,7 +102,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         .val
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val_img")));
-    let val = open_or_build(&args.scenario, &val_dir, Split::Val, args.frames.max(1), true)?;
+    let val = open_or_build(&args.scenario, &val_dir, Split::Val, args.frames.max(1), 10, true)?;
     let n = args.frames.min(val.len());
     let samples: Vec<Sample> = (0..n).map(|i| val.get(i)).collect::<Result<_, _>>()?;
     // Every model with weights for this family; ablation variants of ptp beside them.

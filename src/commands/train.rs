@@ -32,7 +32,14 @@ pub fn build_dataset(scenario: &Path, overrides: &[String], spec: &BuildSpec, ou
 }
 
 /// Opens `dir`, or builds it first when it does not exist yet.
-pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, images: bool) -> Result<Dataset> {
+pub fn open_or_build(
+    scenario: &Path,
+    dir: &Path,
+    split: Split,
+    samples: usize,
+    per_world: usize,
+    images: bool,
+) -> Result<Dataset> {
     if dir.join("meta.json").exists() {
         let ds = Dataset::open(dir)?;
         if ds.meta.scenario != family(scenario) || ds.meta.split != split {
@@ -56,89 +63,249 @@ pub fn open_or_build(scenario: &Path, dir: &Path, split: Split, samples: usize, 
     let spec = BuildSpec {
         split,
         samples,
-        per_world: 10,
+        per_world,
         images,
     };
     build_dataset(scenario, &[], &spec, dir)
 }
 
-/// Arguments of `v2x train`.
+/// Arguments of `v2x train`: a recipe and one of its models, or every value as a flag.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
+    /// A family's training recipe (e.g. models/dair_like/recipe.toml):
+    /// data, augmentation, optimiser, schedule and each model's arch and
+    /// steps come from it; pick the model with --model.
+    #[arg(long, requires = "model")]
+    pub recipe: Option<PathBuf>,
+    /// The recipe's model to train (its weights go beside the recipe as <model>.safetensors unless --out).
+    #[arg(long, requires = "recipe")]
+    pub model: Option<String>,
     /// Architecture: single_lidar, early (the single-agent detector on
     /// every agent's merged cloud), single_lc, pyramid_lidar, ptp,
     /// coscoco, prgaf.
-    #[arg(long)]
-    pub arch: DetectorArch,
+    #[arg(long, required_unless_present = "recipe", conflicts_with = "recipe")]
+    pub arch: Option<DetectorArch>,
     /// Start weights: a single_lidar file (a cooperative arch takes its
     /// encoder and head; single_lidar and early fine-tune it) or a trained model of
     /// the same arch (fine-tuning, e.g. on another family); `none`: from
     /// scratch. Default for cooperative archs: the family's single_lidar,
     /// else models/single_lidar.safetensors.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub init: Option<String>,
     /// Cooperative archs and early: at most K agents per training sample (the ego
     /// plus partners drawn per step), for large fleets on small machines.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub max_agents: Option<usize>,
     /// Cooperative archs that share BEV features: each partner's level-0
     /// map crosses as its most confident cells, at a share drawn per step
     /// from these (e.g. 1,0.25,0.0625,0.015625,0.00390625), so one set of
     /// weights serves every `model.select_fraction`.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', conflicts_with = "recipe")]
     pub select_fractions: Vec<f64>,
     /// Cooperative archs: softmax temperature of the pyramid fusion's
     /// agent weights (HEAL: 1.0, at most e / (e + n - 1) of a cell's
     /// weight for an agent that alone sees it).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub fusion_temperature: Option<f64>,
     /// RG-Attn positional encoding: none, learnable, depth_height.
-    #[arg(long, default_value = "learnable")]
+    #[arg(long, default_value = "learnable", conflicts_with = "recipe")]
     pub pe: String,
     /// Train the learned channel codec at this ratio (2, 4, 8, 16, 32) on
     /// a trained model (--base), the model frozen.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub autoencoder: Option<usize>,
     /// The trained model the codec is added to (default models/<family>/<arch>.safetensors).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub base: Option<PathBuf>,
     /// Scenario whose family the data comes from.
-    #[arg(long)]
-    pub scenario: PathBuf,
+    #[arg(long, required_unless_present = "recipe", conflicts_with = "recipe")]
+    pub scenario: Option<PathBuf>,
     /// Model profile: cpu or paper.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", conflicts_with = "recipe")]
     pub profile: String,
     /// Optimizer steps (the shipped single_lidar used the default 2000).
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, conflicts_with = "recipe")]
     pub steps: u64,
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, conflicts_with = "recipe")]
     pub batch: usize,
-    #[arg(long, default_value_t = 2e-3)]
+    #[arg(long, default_value_t = 2e-3, conflicts_with = "recipe")]
     pub lr: f64,
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, default_value_t = 7, conflicts_with = "recipe")]
     pub seed: u64,
     /// Resume from a checkpoint written by an earlier run (OUT with extension .ckpt.safetensors).
     #[arg(long)]
     pub resume: Option<PathBuf>,
     /// Training dataset directory (default data/<family>/train, or train_img
     /// for camera archs; built when missing).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub data: Option<PathBuf>,
     /// Validation dataset directory (default data/<family>/val, built when missing).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "recipe")]
     pub val: Option<PathBuf>,
     /// Samples to build when the training set is missing.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, conflicts_with = "recipe")]
     pub train_samples: usize,
     /// Validation samples (built when missing, and scored).
-    #[arg(long, default_value_t = DEFAULT_VAL_SAMPLES)]
+    #[arg(long, default_value_t = DEFAULT_VAL_SAMPLES, conflicts_with = "recipe")]
     pub val_samples: usize,
     /// Validate every N steps.
-    #[arg(long, default_value_t = DEFAULT_VAL_EVERY)]
+    #[arg(long, default_value_t = DEFAULT_VAL_EVERY, conflicts_with = "recipe")]
     pub val_every: u64,
     /// Output weights (.safetensors); the card goes beside it as .md.
-    #[arg(long)]
+    #[arg(long, required_unless_present = "recipe")]
+    pub out: Option<PathBuf>,
+}
+
+/// A training run with every value decided: from the flags, or from a
+/// recipe's model (then `recipe` says which, and the card points at it).
+#[derive(Debug, Clone)]
+pub struct TrainRun {
+    pub arch: DetectorArch,
+    pub init: Option<String>,
+    pub max_agents: Option<usize>,
+    pub select_fractions: Vec<f64>,
+    pub fusion_temperature: Option<f64>,
+    pub pe: String,
+    pub autoencoder: Option<usize>,
+    pub base: Option<PathBuf>,
+    pub scenario: PathBuf,
+    pub profile: String,
+    pub steps: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    pub resume: Option<PathBuf>,
+    pub data: Option<PathBuf>,
+    pub val: Option<PathBuf>,
+    pub train_samples: usize,
+    pub val_samples: usize,
+    pub per_world: usize,
+    pub val_every: u64,
     pub out: PathBuf,
+    pub recipe: Option<RecipeUse>,
+}
+
+/// The recipe a run follows.
+#[derive(Debug, Clone)]
+pub struct RecipeUse {
+    pub path: PathBuf,
+    pub model: String,
+    pub recipe: perception::recipe::Recipe,
+}
+
+impl TrainRun {
+    /// The run `args` describe.
+    pub fn from_args(args: &TrainArgs) -> Result<TrainRun> {
+        if let (Some(path), Some(model)) = (&args.recipe, &args.model) {
+            return TrainRun::from_recipe(path, model, args.out.clone(), args.resume.clone());
+        }
+        let missing = |flag: &str| anyhow::anyhow!("{flag} is required without --recipe");
+        Ok(TrainRun {
+            arch: args.arch.ok_or_else(|| missing("--arch"))?,
+            init: args.init.clone(),
+            max_agents: args.max_agents,
+            select_fractions: args.select_fractions.clone(),
+            fusion_temperature: args.fusion_temperature,
+            pe: args.pe.clone(),
+            autoencoder: args.autoencoder,
+            base: args.base.clone(),
+            scenario: args.scenario.clone().ok_or_else(|| missing("--scenario"))?,
+            profile: args.profile.clone(),
+            steps: args.steps,
+            batch: args.batch,
+            lr: args.lr,
+            seed: args.seed,
+            resume: args.resume.clone(),
+            data: args.data.clone(),
+            val: args.val.clone(),
+            train_samples: args.train_samples,
+            val_samples: args.val_samples,
+            per_world: 10,
+            val_every: args.val_every,
+            out: args.out.clone().ok_or_else(|| missing("--out"))?,
+            recipe: None,
+        })
+    }
+
+    /// Model `model` of the recipe at `path`.
+    pub fn from_recipe(path: &Path, model: &str, out: Option<PathBuf>, resume: Option<PathBuf>) -> Result<TrainRun> {
+        let recipe = perception::recipe::Recipe::load(path)?;
+        let m = recipe.model(model, path)?.clone();
+        Ok(TrainRun {
+            arch: m.arch,
+            init: m.init.clone(),
+            max_agents: recipe.max_agents,
+            select_fractions: if m.selects() {
+                recipe.select_fractions.clone()
+            } else {
+                Vec::new()
+            },
+            fusion_temperature: None,
+            pe: m.pe.clone().unwrap_or_else(|| "learnable".into()),
+            autoencoder: m.autoencoder,
+            base: m.base.clone(),
+            scenario: recipe.scenario.clone(),
+            profile: recipe.profile.clone(),
+            steps: m.steps,
+            batch: recipe.optimiser.batch,
+            lr: recipe.optimiser.lr,
+            seed: recipe.optimiser.seed,
+            resume,
+            data: Some(recipe.data.train.clone()),
+            val: Some(recipe.data.val.clone()),
+            train_samples: recipe.data.train_samples,
+            val_samples: recipe.data.val_samples,
+            per_world: recipe.data.per_world,
+            val_every: recipe.val_every(m.steps),
+            out: out.unwrap_or_else(|| perception::recipe::Recipe::weights_path(path, model)),
+            recipe: Some(RecipeUse {
+                path: path.to_path_buf(),
+                model: model.to_string(),
+                recipe,
+            }),
+        })
+    }
+
+    /// The training loop's settings: the recipe's, or the defaults (camera
+    /// archs without a recipe: rotation only, as the models trained before
+    /// recipes were).
+    fn spec(&self) -> TrainSpec {
+        let base = TrainSpec {
+            steps: self.steps,
+            batch: self.batch,
+            lr: self.lr,
+            seed: self.seed,
+            val_every: self.val_every,
+            val_samples: self.val_samples,
+            max_agents: self.max_agents,
+            select_fractions: self.select_fractions.clone(),
+            ..TrainSpec::default()
+        };
+        match &self.recipe {
+            Some(r) => {
+                let (o, s) = (&r.recipe.optimiser, &r.recipe.schedule);
+                TrainSpec {
+                    weight_decay: o.weight_decay,
+                    max_grad_norm: o.max_grad_norm,
+                    checkpoint_every: s.checkpoint_every,
+                    augment: r.recipe.augment_spec(),
+                    warmup: Some(s.warmup_steps),
+                    milestones: s.milestones.clone(),
+                    gamma: s.gamma,
+                    ..base
+                }
+            }
+            None if perception::architectures::CoopArch::of(self.arch).is_some_and(|a| a.uses_cameras()) => TrainSpec {
+                augment: perception::augment::AugmentSpec {
+                    flip: false,
+                    scale: (1.0, 1.0),
+                    ..Default::default()
+                },
+                ..base
+            },
+            None => base,
+        }
+    }
 }
 
 /// Arguments of `v2x dataset build`.
@@ -180,7 +347,7 @@ pub fn build(args: &BuildArgs) -> Result<Dataset> {
     build_dataset(&args.scenario, &args.overrides, &spec, &args.out)
 }
 
-impl TrainArgs {
+impl TrainRun {
     /// The start weights `--init` names (see [`resolve_init`]).
     pub fn init_weights(&self) -> Option<PathBuf> {
         resolve_init(self.arch, self.init.as_deref(), &self.scenario)
@@ -219,7 +386,7 @@ const DEFAULT_VAL_EVERY: u64 = 500;
 
 /// The dataset flags of a card's command line that were given explicitly or
 /// differ from their defaults (the command must reproduce the run).
-fn data_flags(args: &TrainArgs) -> String {
+fn data_flags(args: &TrainRun) -> String {
     let mut s = String::new();
     if let Some(d) = &args.data {
         s += &format!(" --data {}", d.display());
@@ -238,6 +405,11 @@ fn data_flags(args: &TrainArgs) -> String {
 
 /// Runs `v2x train` and writes the weights and the model card.
 pub fn train(args: &TrainArgs) -> Result<()> {
+    run(&TrainRun::from_args(args)?)
+}
+
+/// Runs a resolved training run.
+pub fn run(args: &TrainRun) -> Result<()> {
     if matches!(args.arch, DetectorArch::Late | DetectorArch::None) {
         bail!(
             "--arch {}: nothing to train (late fusion runs the single_lidar detector on every agent); trainable: {}",
@@ -299,21 +471,36 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             init.display()
         );
     }
-    let train_ds = open_or_build(&args.scenario, &data, Split::Train, args.train_samples, images)?;
-    let val_ds = open_or_build(&args.scenario, &val_dir, Split::Val, args.val_samples, images)?;
+    // A recipe's datasets hold images for every arch (same data, same training targets).
+    let images = images || args.recipe.is_some();
+    let train_ds = open_or_build(
+        &args.scenario,
+        &data,
+        Split::Train,
+        args.train_samples,
+        args.per_world,
+        images,
+    )?;
+    let val_ds = open_or_build(
+        &args.scenario,
+        &val_dir,
+        Split::Val,
+        args.val_samples,
+        args.per_world,
+        images,
+    )?;
+    if args.recipe.is_some() && val_ds.len() < args.val_samples {
+        bail!(
+            "{}: holds {} validation samples, the recipe scores {}; remove it (it is rebuilt) or build it with `v2x dataset build --split val --frames {} --images`",
+            val_dir.display(),
+            val_ds.len(),
+            args.val_samples,
+            args.val_samples
+        );
+    }
     let vars = VarMap::new();
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
-    let spec = TrainSpec {
-        steps: args.steps,
-        batch: args.batch,
-        lr: args.lr,
-        seed: args.seed,
-        val_every: args.val_every,
-        val_samples: args.val_samples,
-        max_agents: args.max_agents,
-        select_fractions: args.select_fractions.clone(),
-        ..TrainSpec::default()
-    };
+    let spec = args.spec();
     enum Model {
         Lidar(Box<LidarDetector>),
         Coop(Box<perception::architectures::CoopDetector>),
@@ -385,13 +572,25 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     if let Some(dir) = log_path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     }
+    // A resumed run continues its log (its curve and wall time so far come
+    // from it); a fresh run starts a new one.
+    let earlier = match &args.resume {
+        Some(ck) => {
+            let step = checkpoint_step(ck)?;
+            let text = std::fs::read_to_string(&log_path).unwrap_or_default();
+            perception::train_log::history(&text, step)
+        }
+        None => Default::default(),
+    };
     let mut log = std::fs::OpenOptions::new()
         .create(true)
-        .append(true)
+        .write(true)
+        .append(args.resume.is_some())
+        .truncate(args.resume.is_none())
         .open(&log_path)
         .with_context(|| format!("{}: cannot open the training log", log_path.display()))?;
     let mut smooth: Option<f64> = None;
-    let mut validations = Vec::new();
+    let mut validations = earlier.validations.clone();
     let first_step = std::cell::Cell::new(None::<u64>);
     let on_event = |ev: &TrainEvent| {
         use std::io::Write;
@@ -430,6 +629,8 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             }
             TrainEvent::Validation { step, ap30, ap50, ap70 } => {
                 bar.println(format!("step {step}: val AP30 {ap30:.3} AP50 {ap50:.3} AP70 {ap70:.3}"));
+                // A resumed run redoes the point it stopped at: keep one per step.
+                validations.retain(|v| v.0 != *step);
                 validations.push((*step, *ap30, *ap50, *ap70));
                 serde_json::json!({"step": step, "val_ap30": ap30, "val_ap50": ap50, "val_ap70": ap70})
             }
@@ -461,9 +662,13 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         )?,
     };
     bar.finish();
-    let wall = t0.elapsed().as_secs_f64();
+    let wall = Wall {
+        this_s: t0.elapsed().as_secs_f64(),
+        total_s: earlier.wall_s + t0.elapsed().as_secs_f64(),
+        invocations: earlier.invocations + 1,
+    };
     let e = perception::eval::score(&frames);
-    let card = model_card(args, &cfg, &train_ds, &val_ds, wall, &e, &validations, &init_note);
+    let card = model_card(args, &cfg, &train_ds, &val_ds, &wall, &e, &validations, &init_note);
     let card_path = args.out.with_extension("md");
     std::fs::write(&card_path, card)
         .with_context(|| format!("{}: cannot write the model card", card_path.display()))?;
@@ -473,11 +678,11 @@ pub fn train(args: &TrainArgs) -> Result<()> {
 
 #[allow(clippy::too_many_arguments)]
 fn model_card(
-    args: &TrainArgs,
+    args: &TrainRun,
     cfg: &ModelConfig,
     train: &Dataset,
     val: &Dataset,
-    wall_s: f64,
+    wall: &Wall,
     e: &perception::ap::Evaluation,
     validations: &[(u64, f64, f64, f64)],
     init_note: &str,
@@ -503,23 +708,21 @@ fn model_card(
     );
     let coop = perception::architectures::CoopArch::of(args.arch);
     let cams = coop.is_some_and(|a| a.uses_cameras());
-    s += if cams {
-        "- augmentation: rotation in [-45, 45] deg only (applied to every agent in its own frame, relative poses conjugated, camera extrinsics rotated); images unchanged\n"
-    } else if coop.is_some() {
-        "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05], applied to every agent in its own frame with the relative poses conjugated\n"
-    } else {
-        "- augmentation: flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]\n"
-    };
+    let spec = args.spec();
+    s += &format!(
+        "- augmentation: {}\n",
+        augmentation_text(&spec.augment, coop.is_some(), cams)
+    );
     s += match (coop, cams) {
         (None, _) if args.arch == DetectorArch::Early => {
             "- input: every agent's cloud moved into the ego frame (its true pose) and merged; training targets: vehicles with >= 1 point of any agent's LiDAR"
         }
         (None, _) => "- training targets: vehicles with >= 1 point of the ego LiDAR",
         (Some(_), false) => {
-            "- training targets: vehicles with >= 1 point of any agent's LiDAR; occupancy targets per agent: boxes its own LiDAR hit"
+            "- training targets: vehicles with >= 1 point of any agent's LiDAR; occupancy targets per agent (HEAL's): the anchor assignment of the boxes its own LiDAR hit (positive, negative, the band between ignored) max-pooled to every level"
         }
         (Some(_), true) => {
-            "- training targets: vehicles hit by any agent's LiDAR or kept by the evaluation rule (cameras count); occupancy targets per agent: boxes its own LiDAR hit; camera column labels for the auxiliary head"
+            "- training targets: vehicles hit by any agent's LiDAR or kept by the evaluation rule (cameras count); occupancy targets per agent (HEAL's): the anchor assignment of the boxes its own LiDAR hit (positive, negative, the band between ignored) max-pooled to every level; camera column labels for the auxiliary head"
         }
     };
     s += "; evaluation GT: the scenario's evaluation rule (any sensor of any agent), centre inside the grid\n";
@@ -556,7 +759,85 @@ fn model_card(
     }
     s += "\n";
     s += "## Training\n";
+    if let Some(r) = &args.recipe {
+        let default_out = perception::recipe::Recipe::weights_path(&r.path, &r.model);
+        s += &format!(
+            "- command: `v2x train --recipe {} --model {}{}` (the recipe holds every value of this run; model `{}`: arch {}, {} steps{})\n",
+            r.path.display(),
+            r.model,
+            if args.out == default_out {
+                String::new()
+            } else {
+                format!(" --out {}", args.out.display())
+            },
+            r.model,
+            args.arch.name(),
+            args.steps,
+            r.recipe.models[&r.model]
+                .purpose
+                .as_ref()
+                .map(|p| format!("; {p}"))
+                .unwrap_or_default()
+        );
+    } else {
+        s += &legacy_command(args, coop);
+    }
     s += &format!(
+        "- AdamW (weight decay {}), batch {}, learning rate {}, linear warm-up over {} steps, then x{} at {} of the steps, global-norm clip {}\n",
+        spec.weight_decay,
+        spec.batch,
+        spec.lr,
+        spec.warmup.unwrap_or((spec.steps / 20).clamp(1, 200)).max(1),
+        spec.gamma,
+        spec.milestones
+            .iter()
+            .map(|m| format!("{:.0}%", m * 100.0))
+            .collect::<Vec<_>>()
+            .join(" and "),
+        spec.max_grad_norm
+    );
+    s += &format!(
+        "- {} steps = {:.1} epochs of the {} training samples; wall time {:.1} min over {} invocation(s) (this one {:.1} min) on {} threads\n",
+        args.steps,
+        (args.steps * args.batch as u64) as f64 / train.len().max(1) as f64,
+        train.len(),
+        wall.total_s / 60.0,
+        wall.invocations,
+        wall.this_s / 60.0,
+        rayon_threads()
+    );
+    let rule = args.recipe.as_ref().map(|r| r.recipe.plateau).unwrap_or_default();
+    let curve: Vec<(u64, f64)> = validations.iter().map(|v| (v.0, v.2)).collect();
+    s += &match rule.judge(&curve, args.steps) {
+        Some(p) => format!("- plateau {}\n", p.sentence(&rule)),
+        None => "- plateau: not judged (no validation point before the last fifth of the steps)\n".to_string(),
+    };
+    s += "- validation during training:\n\n| step | AP30 | AP50 | AP70 |\n|---|---|---|---|\n";
+    for (st, a, b, c) in validations {
+        s += &format!("| {st} | {a:.3} | {b:.3} | {c:.3} |\n");
+    }
+    s += "\n## Validation AP at the end\n";
+    s += &format!(
+        "AP30 {:.3}, AP50 {:.3}, AP70 {:.3} over {} frames, {} GT boxes (global sort, VOC all-points).\n\n",
+        e.ap30, e.ap50, e.ap70, e.frames, e.num_gt
+    );
+    s += "| range | AP30 | AP50 | AP70 | GT |\n|---|---|---|---|---|\n";
+    for (k, b) in &e.by_range {
+        s += &format!(
+            "| {k} m | {:.3} | {:.3} | {:.3} | {} |\n",
+            b.ap30, b.ap50, b.ap70, b.num_gt
+        );
+    }
+    s += &format!(
+        "\n## Profile\n```json\n{}\n```\n",
+        serde_json::to_string_pretty(cfg).unwrap_or_default()
+    );
+    s
+}
+
+/// The `v2x train` flags of a run without a recipe.
+fn legacy_command(args: &TrainRun, coop: Option<perception::architectures::CoopArch>) -> String {
+    format!(
         "- command: `v2x train --arch {}{}{}{} --scenario {} --profile {} --steps {} --batch {} --lr {} --seed {}{} --out {}`\n",
         args.arch.name(),
         match (&args.autoencoder, coop) {
@@ -596,34 +877,54 @@ fn model_card(
         args.seed,
         data_flags(args),
         args.out.display()
-    );
-    s += "- AdamW (weight decay 0.01), warm-up then x0.1 at 70% and 90% of the steps, global-norm clip 10\n";
-    s += &format!(
-        "- wall time of this invocation: {:.1} min on {} threads\n",
-        wall_s / 60.0,
-        rayon_threads()
-    );
-    s += "- validation during training:\n\n| step | AP30 | AP50 | AP70 |\n|---|---|---|---|\n";
-    for (st, a, b, c) in validations {
-        s += &format!("| {st} | {a:.3} | {b:.3} | {c:.3} |\n");
+    )
+}
+
+/// The card's words for the augmentation `a` of a LiDAR-only (`coop`
+/// false), cooperative or camera (`cams`) arch.
+fn augmentation_text(a: &perception::augment::AugmentSpec, coop: bool, cams: bool) -> String {
+    let mut parts = Vec::new();
+    if a.flip {
+        parts.push("flip across x".to_string());
     }
-    s += "\n## Validation AP at the end\n";
-    s += &format!(
-        "AP30 {:.3}, AP50 {:.3}, AP70 {:.3} over {} frames, {} GT boxes (global sort, VOC all-points).\n\n",
-        e.ap30, e.ap50, e.ap70, e.frames, e.num_gt
-    );
-    s += "| range | AP30 | AP50 | AP70 | GT |\n|---|---|---|---|---|\n";
-    for (k, b) in &e.by_range {
-        s += &format!(
-            "| {k} m | {:.3} | {:.3} | {:.3} | {} |\n",
-            b.ap30, b.ap50, b.ap70, b.num_gt
-        );
+    if a.max_rotation > 0.0 {
+        let d = a.max_rotation.to_degrees();
+        parts.push(format!("rotation in [-{d:.0}, {d:.0}] deg"));
     }
-    s += &format!(
-        "\n## Profile\n```json\n{}\n```\n",
-        serde_json::to_string_pretty(cfg).unwrap_or_default()
-    );
+    if a.scale.1 > a.scale.0 {
+        parts.push(format!("scale [{}, {}]", a.scale.0, a.scale.1));
+    }
+    if parts.is_empty() {
+        return "none".into();
+    }
+    let mut s = parts.join(", ");
+    if coop {
+        s += ", applied to every agent in its own frame with the relative poses conjugated";
+    }
+    if cams {
+        s += if a.flip || a.scale.1 > a.scale.0 {
+            "; cameras move with the scene (extrinsics rotated and scaled, a flip mirrors the image and the extrinsic)"
+        } else {
+            " only (camera extrinsics rotated; images unchanged)"
+        };
+    }
     s
+}
+
+/// The step a checkpoint was written at (its metadata).
+fn checkpoint_step(ck: &Path) -> Result<u64> {
+    let file = perception::weights::read(ck)?;
+    file.metadata
+        .get("step")
+        .and_then(|s| s.parse().ok())
+        .with_context(|| format!("{}: no `step` in the checkpoint metadata", ck.display()))
+}
+
+/// Wall time of a run: this invocation's and all of them together.
+struct Wall {
+    this_s: f64,
+    total_s: f64,
+    invocations: usize,
 }
 
 /// Threads candle's CPU kernels use (rayon's pool: RAYON_NUM_THREADS or the cores).
