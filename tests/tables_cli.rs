@@ -1,6 +1,7 @@
-//! `v2x tables` on a few frames with the shipped dair_like weights of ptp
-//! and its ratio-32 codec: Table 1 rows, the sweeps, and the compression
-//! table, whose lossy chains are scored on what a receiver decodes.
+//! `v2x tables` on a few frames with the shipped dair_like weights of ptp,
+//! its ratio-32 codec and pyramid_lidar: Table 1 rows, the sweeps, the
+//! compression table, whose lossy chains are scored on what a receiver
+//! decodes, the Fig. 7 heatmaps, and every section docs/results.md shows.
 
 mod common;
 use common::{json, stderr, v2x};
@@ -22,7 +23,7 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
             "--noise",
             "0,0.6",
             "--only",
-            "ptp,ptp_ae32",
+            "ptp,ptp_ae32,pyramid_lidar",
             "--out",
             out.to_str().unwrap(),
         ]);
@@ -31,7 +32,7 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     tables();
     let r = json(&out.join("results.json"));
     let t1 = r["table1"].as_array().unwrap();
-    assert_eq!(t1.len(), 2, "{t1:?}");
+    assert_eq!(t1.len(), 3, "{t1:?}");
     let ptp = &t1.iter().find(|row| row["model"] == "ptp").unwrap()["ap"];
     assert!(ptp["ap50"].as_f64().unwrap() > 0.3, "{ptp}");
     let c = &r["compression"];
@@ -62,11 +63,16 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     assert!(md.contains("int8 + zlib") && !md.contains("not scored"), "{md}");
     // Table 1 with intervals over the val worlds, and the pair the two models make.
     let intervals = r["table1_intervals"].as_array().unwrap();
-    assert_eq!(intervals.len(), 2);
+    assert_eq!(intervals.len(), 3);
     let ptp_ci = &intervals.iter().find(|m| m["model"] == "ptp").unwrap()["ap"];
     assert_eq!(ptp_ci["ap50"], ptp["ap50"], "the interval is around Table 1's AP");
     assert!(ptp_ci["ap50_ci"]["lo"].as_f64().unwrap() <= ptp["ap50"].as_f64().unwrap());
-    let d = &r["table1_differences"].as_array().unwrap()[0];
+    let d = r["table1_differences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["model"] == "ptp_ae32")
+        .unwrap();
     assert_eq!(
         (d["model"].as_str(), d["against"].as_str()),
         (Some("ptp_ae32"), Some("ptp"))
@@ -81,6 +87,40 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     for png in ["fig5_agents.png", "fig6_pose_noise.png"] {
         assert!(std::fs::metadata(out.join(png)).unwrap().len() > 1000, "{png}");
     }
+    // Every section docs/results.md shows for a family (but "Not evaluated",
+    // which lists missing weights and has none here).
+    for section in [
+        "## Table 1: AP of every architecture",
+        "## Table 2: sensor mixes",
+        "## Table 3: RG-Attn positional encoding in PTP",
+        "## Fig. 6",
+        "## Fig. 5",
+        "## Payload bytes per agent and frame",
+        "## Compression of the shared map",
+        "## Table 1 with 95% intervals",
+        "## Paired differences on Table 1's frames",
+        "## Fig. 7 analog: what RG-Attn changes",
+    ] {
+        assert!(md.contains(section), "tables.md lacks `{section}`:\n{md}");
+    }
+    // Fig. 7: the two frames, both models' heatmaps per anchor yaw.
+    let f7 = &r["fig7"];
+    for key in ["gain", "loss"] {
+        let files = f7[key]["files"].as_array().unwrap();
+        assert_eq!(files.len(), 4, "{f7}");
+        for f in files {
+            assert!(
+                std::fs::metadata(out.join(f.as_str().unwrap())).unwrap().len() > 1000,
+                "{f}"
+            );
+        }
+        let (c, l) = (
+            f7[key]["ptp"].as_i64().unwrap(),
+            f7[key]["pyramid_lidar"].as_i64().unwrap(),
+        );
+        assert_eq!(f7[key]["net_hits_gain"].as_i64().unwrap(), c - l);
+    }
+    assert!(f7["gain"]["net_hits_gain"].as_i64() >= f7["loss"]["net_hits_gain"].as_i64());
     // A second run reuses the cached evaluations (same frames, same weights):
     // emptied detections in the cache show up as AP 0 instead of being recomputed.
     let cache_path = out.join("evaluations.json");

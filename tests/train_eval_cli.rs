@@ -119,10 +119,17 @@ fn build_train_eval_round_trip_and_bad_weights() {
         "0..3",
         "--pictures",
         "1",
+        "--heatmaps",
         "--out",
         &out,
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // The head's heatmaps beside the picture, one per anchor yaw (no
+    // counterpart: single_lidar has no cameras).
+    for yaw in [0, 90] {
+        let png = tmp.path().join(format!("eval/heat_000000_single_lidar_yaw{yaw}.png"));
+        assert!(std::fs::metadata(&png).map(|m| m.len()).unwrap_or(0) > 1000, "{}", png.display());
+    }
     let r = json(&tmp.path().join("eval/report.json"));
     assert_eq!(r["seed"], 99);
     for k in ["ap30", "ap50", "ap70"] {

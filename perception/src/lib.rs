@@ -21,6 +21,7 @@ pub mod eval;
 pub mod fast_bn;
 pub mod fast_conv;
 pub mod head;
+pub mod heatmap;
 pub mod init;
 pub mod layers;
 pub mod losses;

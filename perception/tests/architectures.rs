@@ -552,3 +552,37 @@ fn a_partner_selected_in_training_equals_the_sparse_map_a_receiver_scatters() {
         );
     }
 }
+
+#[test]
+fn the_heatmaps_are_the_heads_scores_per_anchor_channel() {
+    use perception::heatmap::{class_heatmaps, lidar_counterpart};
+    use perception::zoo::Model;
+    let s = sample();
+    let (_vars, m) = model(CoopArch::Ptp);
+    let cfg = m.cfg.clone();
+    let mix = SensorMix::parse("LC+LC").unwrap();
+    let cls: Vec<f32> = m
+        .forward(&[inputs(s, "LC+LC", false)], false, None)
+        .unwrap()
+        .head
+        .cls
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let model = Model::Coop(Box::new(m));
+    let h = class_heatmaps(&model, s, &mix).unwrap();
+    let (rows, cols) = cfg.head_shape();
+    assert_eq!((h.height, h.width, h.channels.len()), (rows, cols, 2));
+    // Cell (r, c), anchor k is head output (r * W + c) * 2 + k, through a sigmoid.
+    for (r, c, k) in [(0, 0, 0), (3, 5, 1), (rows - 1, cols - 1, 1)] {
+        let want = 1.0 / (1.0 + (-cls[(r * cols + c) * 2 + k]).exp());
+        assert!((h.channels[k][r * cols + c] - want).abs() < 1e-6, "({r}, {c}, {k})");
+    }
+    assert!(h.channels.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
+    assert_eq!(
+        lidar_counterpart(sim::scenario::DetectorArch::Prgaf),
+        Some(sim::scenario::DetectorArch::PyramidLidar)
+    );
+    assert_eq!(lidar_counterpart(sim::scenario::DetectorArch::PyramidLidar), None);
+}

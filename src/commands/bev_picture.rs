@@ -22,14 +22,59 @@ pub struct Layer<'a> {
     pub colour: [u8; 3],
 }
 
+/// A map drawn under the picture: one value in [0, 1] per cell of a grid
+/// covering the BEV range (row = y, column = x), e.g. a head's scores.
+pub struct Heat<'a> {
+    pub values: &'a [f32],
+    pub height: usize,
+    pub width: usize,
+}
+
+/// The fixed colour scale of [`Heat`] maps: 0 black, through red and
+/// yellow, to 1 white, so maps drawn apart compare by colour.
+pub fn heat_colour(v: f32) -> [u8; 3] {
+    let v = v.clamp(0.0, 1.0) as f64;
+    let ramp = |a: f64, b: f64| (((v - a) / (b - a)).clamp(0.0, 1.0) * 255.0) as u8;
+    [ramp(0.0, 0.4), ramp(0.3, 0.8), ramp(0.7, 1.0)]
+}
+
 /// Writes the picture of one frame to `path`: points (grey), `gt` and every
 /// layer, in that order (later layers on top).
 pub fn draw(grid: &GridSpec, points: &[[f32; 4]], gt: &[Box3], layers: &[Layer], path: &Path) -> Result<()> {
+    draw_over(grid, None, points, gt, layers, path)
+}
+
+/// [`draw`] over a `heat` map in [`heat_colour`]s.
+pub fn draw_over(
+    grid: &GridSpec,
+    heat: Option<&Heat>,
+    points: &[[f32; 4]],
+    gt: &[Box3],
+    layers: &[Layer],
+    path: &Path,
+) -> Result<()> {
     let ppm = 6.0;
     let g = grid;
     let (w, h) = (((g.y_max - g.y_min) * ppm) as u32, ((g.x_max - g.x_min) * ppm) as u32);
     let to_px = |x: f64, y: f64| [(g.y_max - y) * ppm, (g.x_max - x) * ppm];
     let mut c = Canvas::new(w, h, [12, 12, 16]);
+    if let Some(m) = heat {
+        let (cell_x, cell_y) = (
+            (g.x_max - g.x_min) / m.width as f64,
+            (g.y_max - g.y_min) / m.height as f64,
+        );
+        for v in 0..h {
+            for u in 0..w {
+                // The pixel's centre in metres, then its cell.
+                let (x, y) = (g.x_max - (v as f64 + 0.5) / ppm, g.y_max - (u as f64 + 0.5) / ppm);
+                let col = (((x - g.x_min) / cell_x) as usize).min(m.width - 1);
+                let row = (((y - g.y_min) / cell_y) as usize).min(m.height - 1);
+                if let Some(&value) = m.values.get(row * m.width + col) {
+                    c.put(u as i64, v as i64, heat_colour(value));
+                }
+            }
+        }
+    }
     for p in points {
         let [u, v] = to_px(p[0] as f64, p[1] as f64);
         c.put(u as i64, v as i64, [110, 110, 110]);

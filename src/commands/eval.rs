@@ -37,6 +37,12 @@ pub struct EvalArgs {
     /// BEV pictures to write.
     #[arg(long, default_value_t = 4)]
     pub pictures: usize,
+    /// At each picture frame also write the classification-head heatmaps
+    /// (one PNG per anchor yaw, one fixed colour scale) of the model and,
+    /// for an arch with cameras, of its LiDAR-only counterpart's shipped
+    /// weights (pyramid_lidar; single_lidar for single_lc): the paper's Fig. 7.
+    #[arg(long)]
+    pub heatmaps: bool,
     /// Sensor mix: the ego's modality, then every other agent's (LC, LC+L,
     /// LC+C, LC+LC, L+L, ...). Default: every agent with every sensor the arch uses.
     #[arg(long)]
@@ -125,6 +131,16 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         None => 0..scenario.world.frames,
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let counterpart = match perception::heatmap::lidar_counterpart(args.arch) {
+        Some(arch) if args.heatmaps => {
+            let (m, path) = load_model(arch, &args.scenario, None)
+                .with_context(|| format!("--heatmaps: the LiDAR-only counterpart {}", arch.name()))?;
+            println!("heatmaps beside {} ({})", arch.name(), path.display());
+            let mix = m.default_mix();
+            Some((arch, m, mix))
+        }
+        _ => None,
+    };
     let mut all = Scored::default();
     let mut per_world = Vec::new();
     for (i, sets) in worlds.iter().enumerate() {
@@ -137,6 +153,7 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
             &world,
             range.clone(),
             if i == 0 { args.pictures } else { 0 },
+            counterpart.as_ref(),
         )?;
         per_world.push(serde_json::json!({"seed": world.world.seed, "ap": score(&scored.frames)}));
         all.frames.extend(scored.frames);
@@ -213,6 +230,7 @@ fn eval_world(
     scenario: &sim::Scenario,
     range: std::ops::Range<u64>,
     pictures: usize,
+    counterpart: Option<&(DetectorArch, Model, SensorMix)>,
 ) -> Result<Scored> {
     let cfg = model.cfg();
     let simulator = sim::Simulator::new(scenario);
@@ -258,6 +276,22 @@ fn eval_world(
                 colour: crate::commands::bev_picture::DETECTION_COLOUR,
             };
             crate::commands::bev_picture::draw(&cfg.grid, &pts, &fd.gt, &[layer], &path)?;
+            if args.heatmaps {
+                use crate::commands::heatmaps::{Drawn, write};
+                let mut drawn = vec![Drawn {
+                    label: args.arch.name(),
+                    model,
+                    mix,
+                }];
+                if let Some((arch, m, mix)) = counterpart {
+                    drawn.push(Drawn {
+                        label: arch.name(),
+                        model: m,
+                        mix,
+                    });
+                }
+                write(&args.out, &format!("heat_{f:06}"), &s, &drawn)?;
+            }
         }
         out.frames.push(fd);
         bar.inc(1);

@@ -2,8 +2,9 @@
 //! family's validation split, with the single-process evaluation path:
 //! Table 1 (AP of every arch), Table 2 (sensor mixes), Table 3 (RG-Attn
 //! positional encodings in PTP), Fig. 5 (AP vs number of agents), Fig. 6
-//! (AP vs pose noise) and the payload sizes. Writes `tables.md`,
-//! `results.json` and the figure PNGs; archs without shipped weights are
+//! (AP vs pose noise), Fig. 7 (head heatmaps of ptp and pyramid_lidar on
+//! the frames where the camera gains and loses most) and the payload sizes.
+//! Writes `tables.md`, `results.json` and the figure PNGs; archs without shipped weights are
 //! listed as missing rather than guessed.
 
 use crate::commands::eval::pose_offsets;
@@ -31,8 +32,9 @@ pub struct TablesArgs {
     /// Validation set with images (default data/<family>/val_img, built when missing).
     #[arg(long)]
     pub val: Option<PathBuf>,
-    /// Validation frames used.
-    #[arg(long, default_value_t = 100)]
+    /// Validation frames used (the default: 200 frames of 20 worlds, so the
+    /// intervals resample enough worlds).
+    #[arg(long, default_value_t = 200)]
     pub frames: usize,
     /// Pose-noise levels of Fig. 6, sigma_p (m) = sigma_r (deg).
     #[arg(long, value_delimiter = ',', default_value = "0,0.2,0.4,0.6")]
@@ -340,11 +342,14 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "AP50",
         &series(&fig5, |e| e.ap50),
     )?;
+    let models: Vec<(&str, &Model)> = entries.iter().map(|e| (e.label.as_str(), &e.model)).collect();
+    let (fig7_md, fig7) = crate::commands::tables_fig7::fig7(&models, &samples, &t1_frames, out)?;
     let payloads = payload_sizes(&entries, &samples);
     let compression = compression(&entries, &samples, &t1)?;
     let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
     md += &trust.markdown();
     md += &compression_markdown(&compression);
+    md += &fig7_md;
     std::fs::write(out.join("tables.md"), &md).with_context(|| format!("{}: cannot write tables.md", out.display()))?;
     let result = json!({
         "family": fam,
@@ -363,6 +368,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "compression": compression,
         "table1_intervals": trust.intervals,
         "table1_differences": trust.differences,
+        "fig7": fig7,
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&result)?)
         .with_context(|| format!("{}: cannot write results.json", out.display()))?;
