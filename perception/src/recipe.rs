@@ -44,7 +44,11 @@ pub struct Recipe {
     pub max_agents: Option<usize>,
     #[serde(default)]
     pub plateau: PlateauRule,
-    /// The shipped models, by file name (`<name>.safetensors` beside the recipe).
+    /// Where the models' weights go (`<weights_dir>/<name>.safetensors`;
+    /// default: the recipe's directory). The cooperative archs start from
+    /// `<weights_dir>/single_lidar.safetensors` unless a model says `init`.
+    pub weights_dir: Option<PathBuf>,
+    /// The shipped models, by file name.
     pub models: BTreeMap<String, ModelRecipe>,
 }
 
@@ -235,11 +239,33 @@ impl Recipe {
         (steps / self.schedule.validations).max(1)
     }
 
-    /// Where model `name`'s weights go: beside the recipe.
-    pub fn weights_path(path: &Path, name: &str) -> PathBuf {
-        path.parent()
-            .unwrap_or_else(|| Path::new("."))
-            .join(format!("{name}.safetensors"))
+    /// Where model `name`'s weights go, for the recipe read from `path`.
+    pub fn weights_path(&self, path: &Path, name: &str) -> PathBuf {
+        let dir = match &self.weights_dir {
+            Some(d) => d.clone(),
+            None => path.parent().unwrap_or_else(|| Path::new(".")).to_path_buf(),
+        };
+        dir.join(format!("{name}.safetensors"))
+    }
+
+    /// The trained model a codec model `name` is added to: its `base`, else
+    /// the recipe's model of its arch.
+    pub fn base_of(&self, path: &Path, name: &str) -> Option<PathBuf> {
+        let m = self.models.get(name)?;
+        m.autoencoder?;
+        Some(m.base.clone().unwrap_or_else(|| self.weights_path(path, m.arch.name())))
+    }
+
+    /// The start weights of model `name`: its `init` (`none`: from
+    /// scratch), else the recipe's single_lidar for an arch other than
+    /// single_lidar itself.
+    pub fn init_of(&self, path: &Path, name: &str) -> Option<String> {
+        let m = self.models.get(name)?;
+        match &m.init {
+            Some(i) => Some(i.clone()),
+            None if m.arch == DetectorArch::SingleLidar => Some("none".into()),
+            None => Some(self.weights_path(path, "single_lidar").to_string_lossy().into_owned()),
+        }
     }
 }
 
@@ -298,7 +324,6 @@ steps = 4000
 arch = "ptp"
 steps = 600
 autoencoder = 32
-base = "models/dair_like/ptp.safetensors"
 purpose = "the ratio-32 codec"
 "#;
 
@@ -325,9 +350,33 @@ purpose = "the ratio-32 codec"
         assert_eq!(r.val_every(4000), 400);
         let a = r.augment_spec();
         assert!((a.max_rotation - std::f64::consts::FRAC_PI_4).abs() < 1e-12 && a.flip);
+        let at = Path::new("models/dair_like/recipe.toml");
         assert_eq!(
-            Recipe::weights_path(Path::new("models/dair_like/recipe.toml"), "ptp"),
+            r.weights_path(at, "ptp"),
             PathBuf::from("models/dair_like/ptp.safetensors")
+        );
+        // The coop archs start from the recipe's own single_lidar.
+        assert_eq!(
+            r.init_of(at, "ptp").as_deref(),
+            Some("models/dair_like/single_lidar.safetensors")
+        );
+        assert_eq!(r.init_of(at, "single_lidar").as_deref(), Some("none"));
+        assert_eq!(
+            r.base_of(at, "ptp_ae32"),
+            Some(PathBuf::from("models/dair_like/ptp.safetensors"))
+        );
+        assert_eq!(r.base_of(at, "ptp"), None);
+        let staged = Recipe {
+            weights_dir: Some("models/dair_like/next".into()),
+            ..r.clone()
+        };
+        assert_eq!(
+            staged.weights_path(at, "ptp"),
+            PathBuf::from("models/dair_like/next/ptp.safetensors")
+        );
+        assert_eq!(
+            staged.init_of(at, "ptp").as_deref(),
+            Some("models/dair_like/next/single_lidar.safetensors")
         );
         let err = r.model("prgaf", &p).unwrap_err().to_string();
         assert!(err.contains("no model `prgaf`") && err.contains("ptp_ae32"), "{err}");

@@ -233,7 +233,7 @@ impl TrainRun {
         let m = recipe.model(model, path)?.clone();
         Ok(TrainRun {
             arch: m.arch,
-            init: m.init.clone(),
+            init: recipe.init_of(path, model),
             max_agents: recipe.max_agents,
             select_fractions: if m.selects() {
                 recipe.select_fractions.clone()
@@ -243,7 +243,7 @@ impl TrainRun {
             fusion_temperature: None,
             pe: m.pe.clone().unwrap_or_else(|| "learnable".into()),
             autoencoder: m.autoencoder,
-            base: m.base.clone(),
+            base: recipe.base_of(path, model),
             scenario: recipe.scenario.clone(),
             profile: recipe.profile.clone(),
             steps: m.steps,
@@ -257,7 +257,7 @@ impl TrainRun {
             val_samples: recipe.data.val_samples,
             per_world: recipe.data.per_world,
             val_every: recipe.val_every(m.steps),
-            out: out.unwrap_or_else(|| perception::recipe::Recipe::weights_path(path, model)),
+            out: out.unwrap_or_else(|| recipe.weights_path(path, model)),
             recipe: Some(RecipeUse {
                 path: path.to_path_buf(),
                 model: model.to_string(),
@@ -760,7 +760,7 @@ fn model_card(
     s += "\n";
     s += "## Training\n";
     if let Some(r) = &args.recipe {
-        let default_out = perception::recipe::Recipe::weights_path(&r.path, &r.model);
+        let default_out = r.recipe.weights_path(&r.path, &r.model);
         s += &format!(
             "- command: `v2x train --recipe {} --model {}{}` (the recipe holds every value of this run; model `{}`: arch {}, {} steps{})\n",
             r.path.display(),

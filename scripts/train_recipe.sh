@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Trains models of a family's recipe one after the other, each resumed from
+# its checkpoint when an earlier invocation was stopped (`--resume` is
+# exact) and skipped once its final weights exist. Safe to rerun after a
+# kill: it picks up where the last checkpoint left off.
+#
+# Usage: scripts/train_recipe.sh models/<family>/recipe.toml MODEL [MODEL...]
+#   V2X=path/to/v2x to use a given binary (default: target/release/v2x).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RECIPE=$1
+shift
+V2X=${V2X:-target/release/v2x}
+[ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
+# The recipe's weights_dir (default: the recipe's directory).
+DIR=$(sed -n 's/^weights_dir *= *"\(.*\)"/\1/p' "$RECIPE")
+DIR=${DIR:-$(dirname "$RECIPE")}
+for m in "$@"; do
+  if [ -f "$DIR/$m.safetensors" ]; then
+    echo "$m: $DIR/$m.safetensors exists, skipped"
+    continue
+  fi
+  ck="$DIR/$m.ckpt.safetensors"
+  if [ -f "$ck" ]; then
+    echo "$m: resuming from $ck"
+    "$V2X" train --recipe "$RECIPE" --model "$m" --resume "$ck"
+  else
+    echo "$m: from the start"
+    "$V2X" train --recipe "$RECIPE" --model "$m"
+  fi
+done
