@@ -128,7 +128,11 @@ fn build_train_eval_round_trip_and_bad_weights() {
     // counterpart: single_lidar has no cameras).
     for yaw in [0, 90] {
         let png = tmp.path().join(format!("eval/heat_000000_single_lidar_yaw{yaw}.png"));
-        assert!(std::fs::metadata(&png).map(|m| m.len()).unwrap_or(0) > 1000, "{}", png.display());
+        assert!(
+            std::fs::metadata(&png).map(|m| m.len()).unwrap_or(0) > 1000,
+            "{}",
+            png.display()
+        );
     }
     let r = json(&tmp.path().join("eval/report.json"));
     assert_eq!(r["seed"], 99);
