@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Trains models of a family's recipe one after the other, each resumed from
 # its checkpoint when an earlier invocation was stopped (`--resume` is
-# exact) and skipped once its final weights exist. Safe to rerun after a
+# exact) and skipped once its weights and card exist. Safe to rerun after a
 # kill: it picks up where the last checkpoint left off.
 #
 # Usage: scripts/train_recipe.sh models/<family>/recipe.toml MODEL [MODEL...]
@@ -16,8 +16,10 @@ V2X=${V2X:-target/release/v2x}
 DIR=$(sed -n 's/^weights_dir *= *"\(.*\)"/\1/p' "$RECIPE")
 DIR=${DIR:-$(dirname "$RECIPE")}
 for m in "$@"; do
-  if [ -f "$DIR/$m.safetensors" ]; then
-    echo "$m: $DIR/$m.safetensors exists, skipped"
+  # Done once the card is written (the weights are saved just before the
+  # final validation and the card; a kill between them resumes).
+  if [ -f "$DIR/$m.safetensors" ] && [ -f "$DIR/$m.md" ]; then
+    echo "$m: $DIR/$m.md exists, skipped"
     continue
   fi
   ck="$DIR/$m.ckpt.safetensors"

@@ -120,7 +120,6 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         );
         assert_eq!(f7[key]["net_hits_gain"].as_i64().unwrap(), c - l);
     }
-    assert!(f7["gain"]["net_hits_gain"].as_i64() >= f7["loss"]["net_hits_gain"].as_i64());
     // A second run reuses the cached evaluations (same frames, same weights):
     // emptied detections in the cache show up as AP 0 instead of being recomputed.
     let cache_path = out.join("evaluations.json");

@@ -365,34 +365,15 @@ init = "none"
     );
     std::fs::create_dir_all(tmp.path().join("m")).unwrap();
     let recipe_path = p("m/recipe.toml");
-    std::fs::write(&recipe_path, recipe).unwrap();
+    // A first invocation trains 3 steps; the recipe then grows to 5 and the
+    // run resumes from the step-3 checkpoint: the card holds both
+    // invocations' curve and time.
+    std::fs::write(&recipe_path, recipe.replace("steps = 5", "steps = 3")).unwrap();
     let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let card = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
-    assert!(
-        card.contains(&format!("v2x train --recipe {recipe_path} --model ptp`")),
-        "{card}"
-    );
-    assert!(
-        card.contains("5 steps = 2.5 epochs of the 2 training samples"),
-        "{card}"
-    );
-    assert!(
-        card.contains("flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]"),
-        "{card}"
-    );
-    assert!(card.contains("a share drawn per step from [1.0, 0.25]"), "{card}");
-    assert!(card.contains("linear warm-up over 1 steps"), "{card}");
-    assert!(card.contains("- plateau "), "{card}");
-    // Validation at steps 1, 2, 3, 4 and the end.
-    let rows = |c: &str| {
-        c.lines()
-            .filter(|l| l.starts_with("| ") && l.split('|').count() == 6 && !l.contains("step") && !l.contains(" m |"))
-            .count()
-    };
-    assert_eq!(rows(&card), 5, "{card}");
-    // Resuming the finished run from its last checkpoint: no step left, the
-    // curve and the first invocation's time kept.
+    let first = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
+    assert!(first.contains("over 1 invocation(s)"), "{first}");
+    std::fs::write(&recipe_path, &recipe).unwrap();
     let o = v2x(&[
         "train",
         "--recipe",
@@ -403,12 +384,38 @@ init = "none"
         &p("m/ptp.ckpt.safetensors"),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let resumed = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
-    assert!(resumed.contains("over 2 invocation(s)"), "{resumed}");
-    assert_eq!(rows(&resumed), 5, "{resumed}");
+    let card = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
+    assert!(
+        card.contains(&format!("v2x train --recipe {recipe_path} --model ptp`")),
+        "{card}"
+    );
+    assert!(
+        card.contains("5 steps = 2.5 epochs of the 2 training samples"),
+        "{card}"
+    );
+    assert!(card.contains("over 2 invocation(s)"), "{card}");
+    assert!(
+        card.contains("flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]"),
+        "{card}"
+    );
+    assert!(card.contains("a share drawn per step from [1.0, 0.25]"), "{card}");
+    assert!(card.contains("linear warm-up over 1 steps"), "{card}");
+    assert!(card.contains("- plateau "), "{card}");
+    // Validation at steps 1, 2, 3 (the first invocation's end), 4 and 5.
+    let rows = |c: &str| {
+        c.lines()
+            .filter(|l| l.starts_with("| ") && l.split('|').count() == 6 && !l.contains("step") && !l.contains(" m |"))
+            .map(|l| l.split('|').nth(1).unwrap().trim().to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(rows(&card), ["1", "2", "3", "4", "5"], "{card}");
     // A flag the recipe decides is refused beside it; an unknown model is named.
     let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp", "--steps", "9"]);
-    assert!(!o.status.success());
+    assert!(
+        !o.status.success() && stderr(&o).contains("cannot be used with"),
+        "{}",
+        stderr(&o)
+    );
     let o = v2x(&["train", "--recipe", &recipe_path, "--model", "prgaf"]);
     assert!(
         !o.status.success() && stderr(&o).contains("no model `prgaf`"),

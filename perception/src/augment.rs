@@ -115,7 +115,7 @@ impl Augment {
             optical_to_agent: wire::Pose::from_isometry(&moved),
             ..c.clone()
         };
-        if self.flip {
+        if self.flip && c.width > 0 {
             out.cx = c.width as f64 - c.cx;
             if let Some(rgb) = out.rgb.as_mut() {
                 for row in rgb.chunks_exact_mut(c.width as usize * 3) {

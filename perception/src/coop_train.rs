@@ -68,29 +68,71 @@ fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> 
         })?;
         model = model.with_fusion_temperature(t);
     }
-    // Files written before each fix lack its key and keep their behaviour.
-    model.camera_columns = match meta(ColumnRule::METADATA_KEY) {
-        None => ColumnRule::ImageSpan,
-        Some(v) => ColumnRule::parse(&v).ok_or_else(|| PerceptionError::WeightsFormat {
-            path: path.to_path_buf(),
-            reason: format!("unknown {} `{v}` in the metadata", ColumnRule::METADATA_KEY),
-        })?,
-    };
+    let fidelity = Fidelity::of(file, path)?;
+    model.camera_columns = fidelity.camera_columns;
     if let Some(r) = meta("autoencoder_ratio") {
         let ratio: usize = r.parse().map_err(|_| PerceptionError::WeightsFormat {
             path: path.to_path_buf(),
             reason: format!("autoencoder_ratio `{r}` is not a number"),
         })?;
-        let output = match meta(DecoderOutput::METADATA_KEY) {
-            None => DecoderOutput::Relu,
-            Some(v) => DecoderOutput::parse(&v).ok_or_else(|| PerceptionError::WeightsFormat {
-                path: path.to_path_buf(),
-                reason: format!("unknown {} `{v}` in the metadata", DecoderOutput::METADATA_KEY),
-            })?,
-        };
-        model = model.with_codec(ratio, output, vb)?;
+        model = model.with_codec(ratio, fidelity.codec_decoder, vb)?;
     }
     Ok((model, vars))
+}
+
+/// The behaviours a weight file fixes that changed after files were
+/// written: read from its metadata, a missing key meaning the behaviour
+/// before the fix (what the file was trained with).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Fidelity {
+    pub camera_columns: ColumnRule,
+    pub codec_decoder: DecoderOutput,
+}
+
+impl Fidelity {
+    /// The file's behaviours (a value that is not known is an error naming the file).
+    pub fn of(file: &crate::weights::WeightFile, path: &Path) -> Result<Fidelity> {
+        fn key<T>(
+            file: &crate::weights::WeightFile,
+            path: &Path,
+            key: &str,
+            legacy: T,
+            parse: fn(&str) -> Option<T>,
+        ) -> Result<T> {
+            match file.metadata.get(key) {
+                None => Ok(legacy),
+                Some(v) => parse(v).ok_or_else(|| PerceptionError::WeightsFormat {
+                    path: path.to_path_buf(),
+                    reason: format!("unknown {key} `{v}` in the metadata"),
+                }),
+            }
+        }
+        Ok(Fidelity {
+            camera_columns: key(
+                file,
+                path,
+                ColumnRule::METADATA_KEY,
+                ColumnRule::ImageSpan,
+                ColumnRule::parse,
+            )?,
+            codec_decoder: key(
+                file,
+                path,
+                DecoderOutput::METADATA_KEY,
+                DecoderOutput::Relu,
+                DecoderOutput::parse,
+            )?,
+        })
+    }
+
+    /// Gives `model` these behaviours (a resumed run continues with what
+    /// its checkpoint was trained with).
+    pub fn apply(self, model: &mut CoopDetector) {
+        model.camera_columns = self.camera_columns;
+        if let Some(c) = model.codec.as_mut() {
+            c.output = self.codec_decoder;
+        }
+    }
 }
 
 /// Builds the model a weight file describes and fills it, checking it is for `arch`.
@@ -151,8 +193,9 @@ pub enum InitSource {
 /// Initialises from `path`: a `single_lidar` file (see
 /// [`init_from_single_lidar`]) or a trained model of the same arch, whose
 /// profile and positional encoding must match. Returns the tensors set and
-/// which kind of file it was.
-pub fn init_from(model: &CoopDetector, vars: &VarMap, path: &Path) -> Result<(usize, InitSource)> {
+/// which kind of file it was. A same-arch file also gives the model its
+/// camera placement ([`Fidelity`]).
+pub fn init_from(model: &mut CoopDetector, vars: &VarMap, path: &Path) -> Result<(usize, InitSource)> {
     let file = crate::weights::read(path)?;
     if file.metadata.get("arch").map(String::as_str) == Some("single_lidar") {
         return Ok((init_from_single_lidar(model, vars, path)?, InitSource::SingleLidar));
@@ -166,6 +209,8 @@ pub fn init_from(model: &CoopDetector, vars: &VarMap, path: &Path) -> Result<(us
             ("positional_encoding", model.pe.name()),
         ],
     )?;
+    // Fine-tuning keeps the camera placement the file was trained with.
+    model.camera_columns = Fidelity::of(&file, path)?.camera_columns;
     Ok((set_all_but_codec(vars, &file, path)?, InitSource::SameArch))
 }
 

@@ -8,9 +8,9 @@
 //! are, ignored otherwise; a level-l cell (k x k head cells, k its stride
 //! relative to the head) is positive when any cell under it is, negative
 //! when every cell under it is, ignored otherwise. Ignored cells get weight
-//! 0. So every box the agent's LiDAR hit has a positive cell at every level
-//! (its forced best anchor), which "cell centre inside the box" does not
-//! give small cars at level 2's 3.2 m cells.
+//! 0. So every box the agent's LiDAR hit inside the grid has a positive
+//! cell at every level (its forced best anchor), which "cell centre inside
+//! the box" does not give small cars at level 2's 3.2 m cells.
 
 use crate::anchors::assign;
 use crate::boxes::Box3;

@@ -88,7 +88,8 @@ pub struct ScheduleRecipe {
     /// The learning rate is multiplied by `gamma` at each of these shares of the steps.
     pub milestones: Vec<f64>,
     pub gamma: f64,
-    /// Validation points over the run, evenly spaced (the last at the end).
+    /// Validation points over the run: every `steps / validations` steps
+    /// (rounded down) and at the end.
     pub validations: u64,
     pub checkpoint_every: u64,
 }
@@ -258,12 +259,12 @@ impl Recipe {
 
     /// The start weights of model `name`: its `init` (`none`: from
     /// scratch), else the recipe's single_lidar for an arch other than
-    /// single_lidar itself.
+    /// single_lidar itself; `none` for codec training (it starts from `base`).
     pub fn init_of(&self, path: &Path, name: &str) -> Option<String> {
         let m = self.models.get(name)?;
         match &m.init {
             Some(i) => Some(i.clone()),
-            None if m.arch == DetectorArch::SingleLidar => Some("none".into()),
+            None if m.arch == DetectorArch::SingleLidar || m.autoencoder.is_some() => Some("none".into()),
             None => Some(self.weights_path(path, "single_lidar").to_string_lossy().into_owned()),
         }
     }
@@ -366,6 +367,7 @@ purpose = "the ratio-32 codec"
             Some(PathBuf::from("models/dair_like/ptp.safetensors"))
         );
         assert_eq!(r.base_of(at, "ptp"), None);
+        assert_eq!(r.init_of(at, "ptp_ae32").as_deref(), Some("none"));
         let staged = Recipe {
             weights_dir: Some("models/dair_like/next".into()),
             ..r.clone()

@@ -49,6 +49,13 @@ pub struct TrainSpec {
     pub gamma: f64,
 }
 
+impl TrainSpec {
+    /// Steps of the linear warm-up: `warmup`, else a twentieth of the steps (1 to 200).
+    pub fn warmup_steps(&self) -> u64 {
+        self.warmup.unwrap_or((self.steps / 20).clamp(1, 200)).max(1)
+    }
+}
+
 impl Default for TrainSpec {
     fn default() -> Self {
         TrainSpec {
@@ -340,7 +347,7 @@ pub fn train_loop(
     }
     let schedule = StepSchedule {
         base: spec.lr,
-        warmup: spec.warmup.unwrap_or((spec.steps / 20).clamp(1, 200)).max(1),
+        warmup: spec.warmup_steps(),
         milestones: spec.milestones.clone(),
         gamma: spec.gamma,
         total: spec.steps,

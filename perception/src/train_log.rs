@@ -13,7 +13,9 @@ pub struct LogHistory {
     /// Seconds of every invocation together (each invocation's last
     /// `elapsed_s`; work redone after a resume counts twice, as it cost).
     pub wall_s: f64,
-    /// Invocations seen (a step line whose step is not after the previous one starts one).
+    /// Invocations seen: each starts with an `invocation_start` line (logs
+    /// written before those lines: a step that repeats or an `elapsed_s`
+    /// that goes down starts one).
     pub invocations: usize,
 }
 
@@ -24,7 +26,9 @@ pub struct LogHistory {
 pub fn history(text: &str, up_to: u64) -> LogHistory {
     let mut h = LogHistory::default();
     let mut last_step: Option<u64> = None;
+    let mut last_elapsed = 0f64;
     let mut segment_elapsed = 0f64;
+    let mut marked = false;
     let mut vals = std::collections::BTreeMap::new();
     for line in text.lines() {
         let Ok(Value::Object(o)) = serde_json::from_str::<Value>(line) else {
@@ -33,6 +37,14 @@ pub fn history(text: &str, up_to: u64) -> LogHistory {
         let Some(step) = o.get("step").and_then(Value::as_u64) else {
             continue;
         };
+        if o.get("invocation_start").and_then(Value::as_bool) == Some(true) {
+            h.wall_s += segment_elapsed;
+            segment_elapsed = 0.0;
+            h.invocations += 1;
+            marked = true;
+            last_step = None;
+            continue;
+        }
         if let Some(ap50) = o.get("val_ap50").and_then(Value::as_f64) {
             if step <= up_to {
                 let ap = |k: &str| o.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN);
@@ -41,13 +53,20 @@ pub fn history(text: &str, up_to: u64) -> LogHistory {
             continue;
         }
         if let Some(e) = o.get("elapsed_s").and_then(Value::as_f64) {
-            if last_step.is_none_or(|l| step <= l) {
+            let new = match last_step {
+                // The first step line after a marker belongs to its invocation.
+                None => !marked,
+                Some(l) => step <= l || e < last_elapsed,
+            };
+            if new {
                 h.wall_s += segment_elapsed;
                 segment_elapsed = 0.0;
                 h.invocations += 1;
             }
+            marked = false;
             segment_elapsed = segment_elapsed.max(e);
             last_step = Some(step);
+            last_elapsed = e;
         }
     }
     h.wall_s += segment_elapsed;
@@ -98,5 +117,24 @@ mod tests {
         assert!((all.validations[3].2 - 0.8).abs() < 1e-12);
         assert_eq!((all.wall_s, all.invocations), (50.0 + 48.0, 2));
         assert_eq!(history("", 10), LogHistory::default());
+        // Killed right after the checkpoint at step 4 and resumed at 5: no
+        // step repeats, but the clock restarts; with the start marker that
+        // v2x train writes, an invocation without a step line counts too.
+        let mut log = String::new();
+        for s in 1..=4 {
+            log += &format!("{{\"step\": {s}, \"loss\": 1.0, \"elapsed_s\": {}}}\n", s as f64 * 10.0);
+        }
+        for s in 5..=6 {
+            log += &format!(
+                "{{\"step\": {s}, \"loss\": 1.0, \"elapsed_s\": {}}}\n",
+                (s - 4) as f64 * 5.0
+            );
+        }
+        let h = history(&log, 6);
+        assert_eq!((h.wall_s, h.invocations), (40.0 + 10.0, 2));
+        let marked =
+            format!("{{\"step\": 0, \"invocation_start\": true}}\n{log}{{\"step\": 6, \"invocation_start\": true}}\n");
+        let h = history(&marked, 6);
+        assert_eq!((h.wall_s, h.invocations), (50.0, 3));
     }
 }

@@ -276,6 +276,12 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     let (old_back, _) = perception::coop_train::load(&old_file, CoopArch::Ptp).unwrap();
     assert_eq!(old_back.camera_columns, ColumnRule::ImageSpan);
     assert_eq!(old_back.codec.as_ref().map(|c| c.output), Some(DecoderOutput::Relu));
+    // A run resumed from such a checkpoint continues with its behaviours.
+    let fid = perception::coop_train::Fidelity::of(&perception::weights::read(&old_file).unwrap(), &old_file).unwrap();
+    let mut resumed = coded.clone();
+    fid.apply(&mut resumed);
+    assert_eq!(resumed.camera_columns, ColumnRule::ImageSpan);
+    assert_eq!(resumed.codec.as_ref().map(|c| c.output), Some(DecoderOutput::Relu));
     meta.insert("camera_columns".into(), "sideways".into());
     perception::weights::save(&vars, &Default::default(), &meta, &old_file).unwrap();
     let Err(err) = perception::coop_train::load(&old_file, CoopArch::Ptp) else {
@@ -285,13 +291,13 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
     assert!(err.contains("old.safetensors") && err.contains("sideways"), "{err}");
     // init_from: a single_lidar file sets the encoder only, a same-arch file every tensor.
     use perception::coop_train::{InitSource, init_from};
-    let (fresh_vars, fresh) = model(CoopArch::Ptp);
+    let (fresh_vars, mut fresh) = model(CoopArch::Ptp);
     perception::init::seeded_init(&fresh_vars, 5).unwrap();
     assert_eq!(
-        init_from(&fresh, &fresh_vars, &path).unwrap(),
+        init_from(&mut fresh, &fresh_vars, &path).unwrap(),
         (expected, InitSource::SingleLidar)
     );
-    let (n_all, src) = init_from(&fresh, &fresh_vars, &other).unwrap();
+    let (n_all, src) = init_from(&mut fresh, &fresh_vars, &other).unwrap();
     assert_eq!(src, InitSource::SameArch);
     let (a, b) = (fresh_vars.data().lock().unwrap(), vars.data().lock().unwrap());
     assert_eq!(n_all, a.len());
@@ -299,8 +305,8 @@ fn single_lidar_weights_initialise_the_encoder_neck_and_head() {
         assert_eq!(max_diff(v.as_tensor(), b[name].as_tensor()), 0.0, "{name}");
     }
     drop((a, b));
-    let (cvars, coscoco) = model(CoopArch::CosCoco);
-    let err = init_from(&coscoco, &cvars, &other).unwrap_err().to_string();
+    let (cvars, mut coscoco) = model(CoopArch::CosCoco);
+    let err = init_from(&mut coscoco, &cvars, &other).unwrap_err().to_string();
     assert!(err.contains("other.safetensors") && err.contains("coscoco"), "{err}");
     let _ = Modality::LC;
     std::fs::remove_dir_all(&dir).ok();

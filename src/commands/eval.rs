@@ -130,6 +130,9 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         Some(text) => crate::frame_range::parse_frames(text, scenario.world.frames).map_err(anyhow::Error::msg)?,
         None => 0..scenario.world.frames,
     };
+    if args.heatmaps && args.arch == DetectorArch::Late {
+        bail!("--heatmaps: late fusion merges boxes and has no head map to draw");
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let counterpart = match perception::heatmap::lidar_counterpart(args.arch) {
         Some(arch) if args.heatmaps => {

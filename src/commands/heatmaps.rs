@@ -36,7 +36,12 @@ pub fn write(dir: &Path, stem: &str, s: &Sample, models: &[Drawn]) -> Result<Vec
         let ego = &s.agents[s.ego()];
         let gt = eval_gt(ego, &grid);
         // What the model sees: the ego's cloud, or every agent's merged.
-        let points = if matches!(d.model, Model::SingleLidar(_)) {
+        let ego_only = match d.model {
+            Model::SingleLidar(_) => true,
+            Model::Coop(m) => !m.arch.cooperative(),
+            _ => false,
+        };
+        let points = if ego_only {
             ego.points.clone()
         } else {
             perception::coop::merged_points(s)

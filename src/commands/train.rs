@@ -77,7 +77,8 @@ pub struct TrainArgs {
     /// steps come from it; pick the model with --model.
     #[arg(long, requires = "model")]
     pub recipe: Option<PathBuf>,
-    /// The recipe's model to train (its weights go beside the recipe as <model>.safetensors unless --out).
+    /// The recipe's model to train (its weights go to the recipe's
+    /// weights_dir, default beside the recipe, as <model>.safetensors unless --out).
     #[arg(long, requires = "recipe")]
     pub model: Option<String>,
     /// Architecture: single_lidar, early (the single-agent detector on
@@ -548,7 +549,7 @@ pub fn run(args: &TrainRun) -> Result<()> {
             }
             perception::init::seeded_init(&vars, args.seed)?;
             if let Some(init) = &args.init_weights() {
-                let (n, src) = perception::coop_train::init_from(&m, &vars, init)?;
+                let (n, src) = perception::coop_train::init_from(&mut m, &vars, init)?;
                 println!("initialised {n} tensors from {}", init.display());
                 init_note = match src {
                     perception::coop_train::InitSource::SingleLidar => {
@@ -562,6 +563,13 @@ pub fn run(args: &TrainRun) -> Result<()> {
             Model::Coop(Box::new(m))
         }
     };
+    // A resumed run continues with the behaviours its checkpoint was trained
+    // with (files written before a fidelity fix lack its key).
+    let mut model = model;
+    if let (Some(ck), Model::Coop(m)) = (&args.resume, &mut model) {
+        let file = perception::weights::read(ck)?;
+        perception::coop_train::Fidelity::of(&file, ck)?.apply(m);
+    }
     let bar = ProgressBar::new(args.steps).with_style(
         ProgressStyle::with_template("[{elapsed_precise}] [{bar:30}] {pos}/{len} {msg}")
             .expect("static template")
@@ -589,6 +597,18 @@ pub fn run(args: &TrainRun) -> Result<()> {
         .truncate(args.resume.is_none())
         .open(&log_path)
         .with_context(|| format!("{}: cannot open the training log", log_path.display()))?;
+    {
+        use std::io::Write;
+        // Marks where this invocation starts, for the next reader of the log.
+        let from = args
+            .resume
+            .as_ref()
+            .map(|ck| checkpoint_step(ck))
+            .transpose()?
+            .unwrap_or(0);
+        writeln!(log, "{}", serde_json::json!({"step": from, "invocation_start": true}))
+            .with_context(|| format!("{}: cannot write the training log", log_path.display()))?;
+    }
     let mut smooth: Option<f64> = None;
     let mut validations = earlier.validations.clone();
     let first_step = std::cell::Cell::new(None::<u64>);
@@ -782,18 +802,25 @@ fn model_card(
     } else {
         s += &legacy_command(args, coop);
     }
+    let decay = if spec.milestones.is_empty() {
+        "no decay".to_string()
+    } else {
+        format!(
+            "x{} at {} of the steps",
+            spec.gamma,
+            spec.milestones
+                .iter()
+                .map(|m| format!("{:.0}%", m * 100.0))
+                .collect::<Vec<_>>()
+                .join(" and ")
+        )
+    };
     s += &format!(
-        "- AdamW (weight decay {}), batch {}, learning rate {}, linear warm-up over {} steps, then x{} at {} of the steps, global-norm clip {}\n",
+        "- AdamW (weight decay {}), batch {}, learning rate {}, linear warm-up over {} steps, then {decay}, global-norm clip {}\n",
         spec.weight_decay,
         spec.batch,
         spec.lr,
-        spec.warmup.unwrap_or((spec.steps / 20).clamp(1, 200)).max(1),
-        spec.gamma,
-        spec.milestones
-            .iter()
-            .map(|m| format!("{:.0}%", m * 100.0))
-            .collect::<Vec<_>>()
-            .join(" and "),
+        spec.warmup_steps(),
         spec.max_grad_norm
     );
     s += &format!(
@@ -810,7 +837,10 @@ fn model_card(
     let curve: Vec<(u64, f64)> = validations.iter().map(|v| (v.0, v.2)).collect();
     s += &match rule.judge(&curve, args.steps) {
         Some(p) => format!("- plateau {}\n", p.sentence(&rule)),
-        None => "- plateau: not judged (no validation point before the last fifth of the steps)\n".to_string(),
+        None => format!(
+            "- plateau: not judged (no validation point before the last {:.0}% of the steps)\n",
+            rule.window * 100.0
+        ),
     };
     s += "- validation during training:\n\n| step | AP30 | AP50 | AP70 |\n|---|---|---|---|\n";
     for (st, a, b, c) in validations {
@@ -905,7 +935,7 @@ fn augmentation_text(a: &perception::augment::AugmentSpec, coop: bool, cams: boo
         s += if a.flip || a.scale.1 > a.scale.0 {
             "; cameras move with the scene (extrinsics rotated and scaled, a flip mirrors the image and the extrinsic)"
         } else {
-            " only (camera extrinsics rotated; images unchanged)"
+            "; cameras: extrinsics rotated, images unchanged"
         };
     }
     s
