@@ -23,7 +23,7 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
             "--noise",
             "0,0.6",
             "--only",
-            "ptp,ptp_ae32,pyramid_lidar",
+            "ptp,ptp_ae32,pyramid_lidar,early_on_single_lidar_weights",
             "--out",
             out.to_str().unwrap(),
         ]);
@@ -32,7 +32,11 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     tables();
     let r = json(&out.join("results.json"));
     let t1 = r["table1"].as_array().unwrap();
-    assert_eq!(t1.len(), 3, "{t1:?}");
+    assert_eq!(t1.len(), 4, "{t1:?}");
+    // The named variant is a row the command evaluates (early fusion on the
+    // single-agent weights, beside the family's merged-cloud early model).
+    let variant = t1.iter().find(|row| row["model"] == "early_on_single_lidar_weights").unwrap();
+    assert!(variant["ap"]["ap50"].is_number(), "{variant}");
     let ptp = &t1.iter().find(|row| row["model"] == "ptp").unwrap()["ap"];
     assert!(ptp["ap50"].as_f64().unwrap() > 0.3, "{ptp}");
     let c = &r["compression"];
@@ -59,11 +63,12 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     assert!(c["autoencoder"]["ap"]["ap50"].is_number());
     let fig6 = r["fig6_pose_noise"].as_array().unwrap();
     assert_eq!(fig6[0]["points"].as_array().unwrap().len(), 2);
+    assert!(fig6.iter().any(|l| l["arch"] == "early_on_single_lidar_weights"), "{fig6:?}");
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("int8 + zlib") && !md.contains("not scored"), "{md}");
     // Table 1 with intervals over the val worlds, and the pair the two models make.
     let intervals = r["table1_intervals"].as_array().unwrap();
-    assert_eq!(intervals.len(), 3);
+    assert_eq!(intervals.len(), 4);
     let ptp_ci = &intervals.iter().find(|m| m["model"] == "ptp").unwrap()["ap"];
     assert_eq!(ptp_ci["ap50"], ptp["ap50"], "the interval is around Table 1's AP");
     assert!(ptp_ci["ap50_ci"]["lo"].as_f64().unwrap() <= ptp["ap50"].as_f64().unwrap());

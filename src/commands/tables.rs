@@ -95,6 +95,9 @@ pub const SWEEP_ARCHS: &[DetectorArch] = &[
     DetectorArch::Prgaf,
 ];
 
+/// The named variant: early fusion run on the family's single-agent weights.
+pub const EARLY_ON_SINGLE: &str = "early_on_single_lidar_weights";
+
 /// Runs every table; returns results.json's value.
 pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let out = &args.out.clone().unwrap_or_else(|| default_out(&args.scenario));
@@ -131,6 +134,15 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     };
     for arch in DetectorArch::EVALUABLE {
         add(arch.name(), arch, default_weights(arch, &weights_fam))?;
+    }
+    // Early fusion on the single-agent weights, where the family has its own
+    // merged-cloud weights (the row that shows what training on merged clouds adds).
+    if default_weights(DetectorArch::Early, &weights_fam) != default_weights(DetectorArch::SingleLidar, &weights_fam) {
+        add(
+            EARLY_ON_SINGLE,
+            DetectorArch::Early,
+            default_weights(DetectorArch::SingleLidar, &weights_fam),
+        )?;
     }
     // Table 3's ablations; `ptp_pe_learnable` is the learnable row trained
     // like them where the shipped ptp had another recipe (opv2v_like).
@@ -248,8 +260,9 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         result
     };
     bar.set_length(
-        (entries.len() + TABLE2_ARCHS.len() * TABLE2_MIXES.len() + SWEEP_ARCHS.len() * (args.noise.len() + max_agents))
-            as u64,
+        (entries.len()
+            + TABLE2_ARCHS.len() * TABLE2_MIXES.len()
+            + (SWEEP_ARCHS.len() + 1) * (args.noise.len() + max_agents)) as u64,
     );
     let ap = ap_json;
     // Table 1.
@@ -305,15 +318,16 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     // Fig. 6: pose noise; Fig. 5: number of agents.
     let mut fig6 = Vec::new();
     let mut fig5 = Vec::new();
-    for &arch in SWEEP_ARCHS {
-        let Some(e) = find(arch.name()) else { continue };
+    let sweep_labels = SWEEP_ARCHS.iter().map(|a| a.name()).chain([EARLY_ON_SINGLE]);
+    for label in sweep_labels {
+        let Some(e) = find(label) else { continue };
         let mix = e.model.default_mix();
         let pts: Vec<(f64, Option<Evaluation>)> = args.noise.iter().map(|&s| (s, run(e, &mix, s, None))).collect();
-        fig6.push((arch.name().to_string(), pts));
+        fig6.push((label.to_string(), pts));
         let pts: Vec<(f64, Option<Evaluation>)> = (1..=max_agents)
             .map(|k| (k as f64, run(e, &mix, 0.0, Some(k))))
             .collect();
-        fig5.push((arch.name().to_string(), pts));
+        fig5.push((label.to_string(), pts));
     }
     bar.finish_and_clear();
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
