@@ -130,13 +130,29 @@ const UNREPORTED_FRAMES: usize = 256;
 /// lossy stage (the link's, or the one the sender picked itself with
 /// `model.auto_codecs`: `select::CellSelector::bytes`), so a lossless stage
 /// after it only leaves room to spare.
+///
+/// A sender whose messages also carry camera features (coscoco, prgaf)
+/// may leave them out of a frame whose budget they would mostly take
+/// ([`CellBudget::plan`]): the bytes beside the cells are learned apart for
+/// messages with and without them, so the decision does not flip with the
+/// last message's form.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CellBudget {
     controller: BudgetController,
-    /// Cell bytes selected per frame sent and not yet reported.
-    selected: BTreeMap<u64, u64>,
-    /// The message's bytes on the air besides its cells, as last seen.
-    overhead: u64,
+    /// Cell bytes selected per frame sent and not yet reported, and
+    /// whether the message carried the camera features.
+    selected: BTreeMap<u64, (u64, bool)>,
+    /// The message's bytes on the air besides its cells, as last seen,
+    /// without and with the camera features.
+    overhead: [u64; 2],
+}
+
+/// What the next frame's message carries: the bytes its cells may take and
+/// whether the camera features go with them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FramePlan {
+    pub cell_bytes: u64,
+    pub cameras: bool,
 }
 
 impl CellBudget {
@@ -147,31 +163,65 @@ impl CellBudget {
         CellBudget {
             controller: BudgetController::new(cfg),
             selected: BTreeMap::new(),
-            overhead,
+            overhead: [0, overhead],
         }
     }
 
-    /// Bytes the next frame's cells may take (at least 1: a sender always
-    /// sends its most confident cell).
+    /// Bytes the next frame's cells may take with everything else the
+    /// message carries (at least 1: a sender always sends its most
+    /// confident cell).
     pub fn cell_bytes(&self) -> u64 {
-        self.controller.budget().saturating_sub(self.overhead).max(1)
+        self.cell_bytes_for(true)
     }
 
-    /// The message of `frame` went out with `cell_bytes` of cells.
+    fn cell_bytes_for(&self, cameras: bool) -> u64 {
+        self.controller
+            .budget()
+            .saturating_sub(self.overhead[cameras as usize])
+            .max(1)
+    }
+
+    /// The next frame's plan: the camera features go along unless
+    /// `camera_share_max` is set and they (the learned difference between
+    /// the bytes beside the cells with and without them) would take more
+    /// than that share of the frame's budget.
+    pub fn plan(&self, camera_share_max: Option<f64>) -> FramePlan {
+        let cameras = match camera_share_max {
+            None => true,
+            Some(share) => {
+                let camera_bytes = self.overhead[1].saturating_sub(self.overhead[0]);
+                camera_bytes as f64 <= share * self.controller.budget() as f64
+            }
+        };
+        FramePlan {
+            cell_bytes: self.cell_bytes_for(cameras),
+            cameras,
+        }
+    }
+
+    /// The message of `frame` went out with `cell_bytes` of cells and
+    /// everything else the message carries.
     pub fn on_sent(&mut self, frame: u64, cell_bytes: u64) {
-        self.selected.insert(frame, cell_bytes);
+        self.on_sent_plan(frame, cell_bytes, true);
+    }
+
+    /// The message of `frame` went out with `cell_bytes` of cells, with or
+    /// without the camera features.
+    pub fn on_sent_plan(&mut self, frame: u64, cell_bytes: u64, cameras: bool) {
+        self.selected.insert(frame, (cell_bytes, cameras));
         while self.selected.len() > UNREPORTED_FRAMES {
             self.selected.pop_first();
         }
-        self.controller.on_sent(frame, cell_bytes + self.overhead);
+        self.controller
+            .on_sent(frame, cell_bytes + self.overhead[cameras as usize]);
     }
 
     /// Takes the receiver's report of one message.
     pub fn on_report(&mut self, r: &ReceiverReport) {
-        if let Some(cells) = self.selected.get(&r.frame)
+        if let Some(&(cells, cameras)) = self.selected.get(&r.frame)
             && r.latency_us.is_some()
         {
-            self.overhead = r.bytes_on_air.saturating_sub(*cells);
+            self.overhead[cameras as usize] = r.bytes_on_air.saturating_sub(cells);
         }
         self.selected.remove(&r.frame);
         self.controller.on_report(r);
@@ -346,7 +396,7 @@ mod tests {
         assert_eq!(b.cell_bytes(), 52_500 - 21_000 - 1_000);
         // A message that never arrived leaves the overhead as it was.
         b.on_report(&report(1, false, 3_000, 0, 4_000, None));
-        assert_eq!(b.overhead, 1_000);
+        assert_eq!(b.overhead[1], 1_000);
         assert_eq!(
             b.cell_bytes(),
             21_000 / 2 - 1_000,
@@ -438,5 +488,72 @@ mod tests {
         assert!(fast > 3 * mid && mid > 3 * slow, "{fast} {slow} {mid}");
         // 6 Mb/s x (80 - 10) ms = 52 500 bytes on the air.
         assert!((40_000..52_500).contains(&(slow + overhead)), "{slow}");
+    }
+
+    #[test]
+    fn camera_features_are_left_out_when_they_would_take_most_of_the_budget() {
+        let cfg = BudgetConfig {
+            deadline_us: 100_000.0,
+            margin: 0.8,
+            min_bytes: 1_000,
+            max_bytes: 1_000_000,
+            first_bytes: 20_000,
+        };
+        let mut b = CellBudget::new(cfg, 0);
+        // Without a share the camera features always go.
+        assert!(b.plan(None).cameras);
+        // Frame 0 goes with cameras: 12 000 bytes beside its 5 000 of cells.
+        let p = b.plan(Some(0.5));
+        assert!(p.cameras, "nothing learned yet: the features go");
+        b.on_sent_plan(0, 5_000, true);
+        // A 2.27 Mb/s link: 17 000 bytes take 60 ms.
+        let rep = |frame, bytes: u64| {
+            let us = bytes * 60_000 / 17_000;
+            ReceiverReport {
+                index: frame + 1,
+                frame,
+                on_time: true,
+                bytes_on_air: bytes,
+                queue_delay_us: 0,
+                transmit_us: us,
+                latency_us: Some(us),
+                totals: wire::report::ReportTotals::default(),
+            }
+        };
+        // A budget of 0.8 x 100 ms at 2.27 Mb/s = 22 667 bytes.
+        b.on_report(&rep(0, 17_000));
+        let budget = b.controller.budget();
+        assert!((22_000..23_500).contains(&budget), "{budget}");
+        // 12 000 of camera bytes are more than half of it: left out, all of
+        // the budget for cells (nothing learned yet without them).
+        let p = b.plan(Some(0.5));
+        assert_eq!(
+            p,
+            FramePlan {
+                cell_bytes: budget,
+                cameras: false
+            }
+        );
+        // With them the cells would get budget - 12 000.
+        assert_eq!(b.plan(None).cell_bytes, budget - 12_000);
+        // A message without them teaches its own overhead (300 bytes); the
+        // decision stays (the camera bytes are 11 700 now), no flip-flop.
+        b.on_sent_plan(1, p.cell_bytes, false);
+        b.on_report(&rep(1, p.cell_bytes + 300));
+        let p = b.plan(Some(0.5));
+        assert!(!p.cameras);
+        assert_eq!(p.cell_bytes, b.controller.budget() - 300);
+        // A larger share keeps them.
+        assert!(b.plan(Some(0.6)).cameras);
+        // On a fast link (a budget many times the camera bytes) they go again.
+        for f in 2..6 {
+            b.on_sent_plan(f, 5_000, false);
+            let mut r = rep(f, 5_300);
+            r.transmit_us = 2_000;
+            r.latency_us = Some(2_000);
+            b.on_report(&r);
+        }
+        assert!(b.controller.budget() > 100_000, "{}", b.controller.budget());
+        assert!(b.plan(Some(0.5)).cameras);
     }
 }

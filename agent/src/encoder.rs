@@ -134,7 +134,7 @@ impl AgentEncoder {
 
     /// The model-made tensors of one capture, ready for the payload.
     pub fn encode(&self, capture: &AgentCapture) -> Result<Vec<(TensorSpec, Vec<u8>)>, EncoderError> {
-        Ok(self.encode_within(capture, None)?.tensors)
+        Ok(self.encode_within(capture, None, true)?.tensors)
     }
 
     /// The budget of the BEV cells this sender selects from its receiver
@@ -159,8 +159,14 @@ impl AgentEncoder {
 
     /// [`Self::encode`], the BEV cells sized to `cell_bytes` at the lossy
     /// stage when given (the link's, or with `model.auto_codecs` the one the
-    /// plan picks; the selector's own rule otherwise).
-    pub fn encode_within(&self, capture: &AgentCapture, cell_bytes: Option<u64>) -> Result<Encoded, EncoderError> {
+    /// plan picks; the selector's own rule otherwise); the camera features
+    /// left out unless `cameras` (`agent::budget::CellBudget::plan`).
+    pub fn encode_within(
+        &self,
+        capture: &AgentCapture,
+        cell_bytes: Option<u64>,
+        cameras: bool,
+    ) -> Result<Encoded, EncoderError> {
         let mut out = Vec::new();
         let mut bev_stage_bytes = None;
         match &self.model {
@@ -205,7 +211,7 @@ impl AgentEncoder {
                     out.extend(tensors);
                     bev_stage_bytes = stage_bytes;
                 }
-                if !f.cameras.is_empty() && self.share.contains(&PayloadKind::CameraFeatures) {
+                if cameras && !f.cameras.is_empty() && self.share.contains(&PayloadKind::CameraFeatures) {
                     let all = Tensor::cat(&f.cameras, 0).map_err(|e| self.fail(e))?;
                     out.push(tensor_bytes("camera_features", &all, vec![]).map_err(|e| self.fail(e))?);
                 }

@@ -39,6 +39,10 @@ pub struct SenderInFrame {
     /// How its BEV features came, when its message carried them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bev_map: Option<SharedMap>,
+    /// Its message carried camera features (coscoco, prgaf; a sender may
+    /// leave them out under `model.camera_share_max`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub camera_features: bool,
 }
 
 /// How a sender's BEV feature map travelled (read from the message's

@@ -430,6 +430,7 @@ impl FusionServer {
                     stale_from_frame,
                     staleness_ms,
                     bev_map: None,
+                    camera_features: false,
                 });
             }
             let mut compute_us = None;
@@ -472,6 +473,7 @@ impl FusionServer {
                     (sender.bev_cells, sender.points) =
                         measure(&m, known_points, self.max_tensor_bytes).unwrap_or((None, None));
                     sender.bev_map = SharedMap::of(&m);
+                    sender.camera_features = m.tensor("camera_features").is_some();
                 }
             }
             self.frames.push(FrameRecord {

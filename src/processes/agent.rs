@@ -179,10 +179,13 @@ pub fn run<W: Write + ?Sized>(
                 if let Some(r) = &mut reports {
                     r.take(reports_due)?;
                 }
-                let cell_bytes = reports.as_ref().map(|r| r.budget.cell_bytes());
+                let plan = reports
+                    .as_ref()
+                    .map(|r| r.budget.plan(cfg.scenario.model.camera_share_max));
+                let cameras = plan.is_none_or(|p| p.cameras);
                 let (learned, bev_stage_bytes) = match &encoder {
                     Some(e) => {
-                        let enc = e.encode_within(&capture, cell_bytes)?;
+                        let enc = e.encode_within(&capture, plan.map(|p| p.cell_bytes), cameras)?;
                         (enc.tensors, enc.bev_stage_bytes)
                     }
                     None => (Vec::new(), None),
@@ -191,7 +194,7 @@ pub fn run<W: Write + ?Sized>(
                 std::thread::sleep(delay);
                 publisher.publish_with(out.layout.header, out.layout.payload_len(), &mut |p| out.write(p))?;
                 if let (Some(r), Some(b)) = (&mut reports, bev_stage_bytes) {
-                    r.budget.on_sent(frame, b);
+                    r.budget.on_sent_plan(frame, b, cameras);
                 }
                 if let Some(dir) = &cfg.record {
                     record(dir, name, &out.to_message())?;

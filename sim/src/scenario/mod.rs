@@ -430,6 +430,26 @@ mod tests {
         )
         .unwrap();
         assert_eq!(ok.model.auto_codecs, vec![CodecId::Int8, CodecId::F16]);
+        // The camera share: with the auto budget only, in (0, 1].
+        fn strs(v: &[String]) -> Vec<&str> {
+            v.iter().map(String::as_str).collect()
+        }
+        let share = parse(MINIMAL, &strs(&with(&["model.camera_share_max=0.5"]))).unwrap();
+        assert_eq!(share.model.camera_share_max, Some(0.5));
+        let share_cases: [(Vec<String>, &str); 2] = [
+            (
+                vec!["model.camera_share_max=0.5".to_string()],
+                "needs model.budget_bytes = \"auto\"",
+            ),
+            (with(&["model.camera_share_max=1.5"]), "in (0, 1]"),
+        ];
+        for (sets, want) in share_cases {
+            let e = parse(MINIMAL, &strs(&sets)).unwrap_err();
+            assert!(
+                e.contains("model.camera_share_max") && e.contains(want),
+                "{sets:?}: {e}"
+            );
+        }
         let cases: [(Vec<String>, &str); 5] = [
             (
                 vec![

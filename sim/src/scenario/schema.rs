@@ -449,6 +449,13 @@ pub struct ModelConfig {
     /// apply after the sender's). Empty (the default): the link's chain.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub auto_codecs: Vec<super::channel::CodecId>,
+    /// With `budget_bytes = "auto"`, for archs whose senders also send
+    /// camera features (coscoco, prgaf): a frame goes without them when
+    /// they would take more than this share of its budget, its cells taking
+    /// those bytes (the receiver then fuses that sender as LiDAR-only where
+    /// the features were needed). Unset (the default): always sent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_share_max: Option<f64>,
 }
 
 /// Which level-0 cells a sender shares (`model.select`).

@@ -228,6 +228,7 @@ fn validate_selection(s: &Scenario) -> Check {
     .filter_map(|(k, v)| v.map(|v| (k, v)))
     .collect();
     validate_auto_codecs(s)?;
+    validate_camera_share(s)?;
     if m.select == Select::All {
         let smoothing = m
             .select_smoothing_cells
@@ -285,6 +286,28 @@ fn validate_selection(s: &Scenario) -> Check {
                 "the learned codec encodes the dense map; model.select = \"confidence\" sends cells",
             ));
         }
+    }
+    Ok(())
+}
+
+/// `model.camera_share_max`: a share in (0, 1], with the auto budget.
+fn validate_camera_share(s: &Scenario) -> Check {
+    let Some(v) = s.model.camera_share_max else {
+        return Ok(());
+    };
+    if !(v > 0.0 && v <= 1.0) {
+        return Err(fail(
+            "model.camera_share_max",
+            v,
+            "a share of the frame's budget in (0, 1]",
+        ));
+    }
+    if !s.model.budget_is_auto() {
+        return Err(fail(
+            "model.camera_share_max",
+            v,
+            "needs model.budget_bytes = \"auto\" (the share is of the budget the receiver reports size)",
+        ));
     }
     Ok(())
 }
