@@ -35,7 +35,10 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     assert_eq!(t1.len(), 4, "{t1:?}");
     // The named variant is a row the command evaluates (early fusion on the
     // single-agent weights, beside the family's merged-cloud early model).
-    let variant = t1.iter().find(|row| row["model"] == "early_on_single_lidar_weights").unwrap();
+    let variant = t1
+        .iter()
+        .find(|row| row["model"] == "early_on_single_lidar_weights")
+        .unwrap();
     assert!(variant["ap"]["ap50"].is_number(), "{variant}");
     let ptp = &t1.iter().find(|row| row["model"] == "ptp").unwrap()["ap"];
     assert!(ptp["ap50"].as_f64().unwrap() > 0.3, "{ptp}");
@@ -63,7 +66,10 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     assert!(c["autoencoder"]["ap"]["ap50"].is_number());
     let fig6 = r["fig6_pose_noise"].as_array().unwrap();
     assert_eq!(fig6[0]["points"].as_array().unwrap().len(), 2);
-    assert!(fig6.iter().any(|l| l["arch"] == "early_on_single_lidar_weights"), "{fig6:?}");
+    assert!(
+        fig6.iter().any(|l| l["arch"] == "early_on_single_lidar_weights"),
+        "{fig6:?}"
+    );
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("int8 + zlib") && !md.contains("not scored"), "{md}");
     // Table 1 with intervals over the val worlds, and the pair the two models make.
