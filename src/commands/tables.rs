@@ -109,6 +109,14 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val_img")));
     let val = open_or_build(&args.scenario, &val_dir, Split::Val, args.frames.max(1), 10, true)?;
     let n = args.frames.min(val.len());
+    if n < args.frames {
+        eprintln!(
+            "warning: {} holds {} val samples, so the tables score {n} frames, not the {} asked for (remove the directory to rebuild it larger)",
+            val_dir.display(),
+            val.len(),
+            args.frames
+        );
+    }
     let samples: Vec<Sample> = (0..n).map(|i| val.get(i)).collect::<Result<_, _>>()?;
     // Every model with weights for this family; ablation variants of ptp beside them.
     let mut entries = Vec::new();
