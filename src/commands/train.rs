@@ -565,11 +565,18 @@ pub fn run(args: &TrainRun) -> Result<()> {
     };
     // A resumed run continues with the behaviours its checkpoint was trained
     // with (files written before a fidelity fix lack its key).
+    // Read once: its step (the log's history and start marker) and its behaviours.
+    let checkpoint = args
+        .resume
+        .as_ref()
+        .map(|ck| perception::weights::read(ck).map(|f| (ck, f)))
+        .transpose()?;
+    let resume_step = checkpoint.as_ref().map(|(ck, f)| checkpoint_step(f, ck)).transpose()?;
     let mut model = model;
-    if let (Some(ck), Model::Coop(m)) = (&args.resume, &mut model) {
-        let file = perception::weights::read(ck)?;
-        perception::coop_train::Fidelity::of(&file, ck)?.apply(m);
+    if let (Some((ck, file)), Model::Coop(m)) = (&checkpoint, &mut model) {
+        perception::coop_train::Fidelity::of(file, ck)?.apply(m);
     }
+    drop(checkpoint); // the training loop reads the weights and moments itself
     let bar = ProgressBar::new(args.steps).with_style(
         ProgressStyle::with_template("[{elapsed_precise}] [{bar:30}] {pos}/{len} {msg}")
             .expect("static template")
@@ -582,9 +589,8 @@ pub fn run(args: &TrainRun) -> Result<()> {
     }
     // A resumed run continues its log (its curve and wall time so far come
     // from it); a fresh run starts a new one.
-    let earlier = match &args.resume {
-        Some(ck) => {
-            let step = checkpoint_step(ck)?;
+    let earlier = match resume_step {
+        Some(step) => {
             let text = std::fs::read_to_string(&log_path).unwrap_or_default();
             perception::train_log::history(&text, step)
         }
@@ -600,12 +606,7 @@ pub fn run(args: &TrainRun) -> Result<()> {
     {
         use std::io::Write;
         // Marks where this invocation starts, for the next reader of the log.
-        let from = args
-            .resume
-            .as_ref()
-            .map(|ck| checkpoint_step(ck))
-            .transpose()?
-            .unwrap_or(0);
+        let from = resume_step.unwrap_or(0);
         writeln!(log, "{}", serde_json::json!({"step": from, "invocation_start": true}))
             .with_context(|| format!("{}: cannot write the training log", log_path.display()))?;
     }
@@ -941,9 +942,8 @@ fn augmentation_text(a: &perception::augment::AugmentSpec, coop: bool, cams: boo
     s
 }
 
-/// The step a checkpoint was written at (its metadata).
-fn checkpoint_step(ck: &Path) -> Result<u64> {
-    let file = perception::weights::read(ck)?;
+/// The step checkpoint `file` (read from `ck`) was written at (its metadata).
+fn checkpoint_step(file: &perception::weights::WeightFile, ck: &Path) -> Result<u64> {
     file.metadata
         .get("step")
         .and_then(|s| s.parse().ok())
