@@ -13,3 +13,10 @@ pub mod topology;
 /// (docs/benchmarks.md).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Makes the allocator keep the memory a process frees
+/// ([`perception::allocator::keep_freed_memory`]); every binary of the
+/// package calls it first.
+pub fn keep_freed_memory() {
+    perception::allocator::keep_freed_memory();
+}

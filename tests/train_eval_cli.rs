@@ -307,7 +307,10 @@ fn a_recipe_trains_its_models_and_a_resumed_run_keeps_its_curve() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let p = |s: &str| tmp.path().join(s).to_string_lossy().into_owned();
-    for (split, n) in [("train", "2"), ("val", "2")] {
+    // The train split at frames 0 and 50 of one world, the second with a
+    // capture 1-3 frames earlier (the recipe's delayed partners); at first
+    // built without them.
+    let build = |split: &str, delayed: &str| {
         let o = v2x(&[
             "dataset",
             "build",
@@ -315,19 +318,27 @@ fn a_recipe_trains_its_models_and_a_resumed_run_keeps_its_curve() {
             "--split",
             split,
             "--frames",
-            n,
+            "2",
             "--per-world",
-            "1",
+            if split == "train" { "2" } else { "1" },
             "--images",
+            "--delayed-partners",
+            delayed,
             "--out",
             &p(split),
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
-    }
+    };
+    build("train", "0");
+    build("val", "0");
     let recipe = format!(
         r#"scenario = "scenarios/dair_like.toml"
 profile = "tiny"
 select_fractions = [1.0, 0.25]
+
+[staleness]
+fraction = 0.5
+max_frames = 3
 
 [data]
 train = "{train}"
@@ -370,6 +381,14 @@ init = "none"
     // invocations' curve and time.
     std::fs::write(&recipe_path, recipe.replace("steps = 5", "steps = 3")).unwrap();
     let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("holds delayed partners of up to 0 frames"),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::remove_dir_all(p("train")).unwrap();
+    build("train", "3");
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let first = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
     assert!(first.contains("over 1 invocation(s)"), "{first}");
@@ -399,6 +418,18 @@ init = "none"
         "{card}"
     );
     assert!(card.contains("a share drawn per step from [1.0, 0.25]"), "{card}");
+    assert!(
+        card.contains(
+            "delayed partners: in 50% of the training samples every partner is its capture 1-3 frames earlier"
+        ),
+        "{card}"
+    );
+    let weights = perception::weights::read(&tmp.path().join("m/ptp.safetensors")).unwrap();
+    assert_eq!(
+        weights.metadata.get("fusion_staleness").map(String::as_str),
+        Some("rate_per_level"),
+        "a delay-aware fusion"
+    );
     assert!(card.contains("linear warm-up over 1 steps"), "{card}");
     assert!(card.contains("- plateau "), "{card}");
     // Validation at steps 1, 2, 3 (the first invocation's end), 4 and 5.

@@ -261,6 +261,8 @@ impl FrameDetector {
             own_gt: Vec::new(),
             // Received maps were selected by their sender already.
             keep_fraction: None,
+            // A stale stand-in's age (`model.max_staleness_ms`); 0 when fresh.
+            staleness_s: r.staleness_us as f64 * 1e-6,
         })
     }
 
@@ -459,8 +461,8 @@ mod tests {
     use super::*;
     use crate::received::FeatureMap;
 
-    #[test]
-    fn a_sparse_map_whose_cells_do_not_fit_the_model_is_refused_by_sender() {
+    /// The shipped dair_like pyramid_lidar as the fusion server runs it.
+    fn pyramid_lidar_detector() -> (sim::Scenario, FrameDetector) {
         let s = sim::scenario::load(
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
             &[
@@ -474,6 +476,40 @@ mod tests {
         )
         .unwrap();
         let d = FrameDetector::new(&s).unwrap().unwrap();
+        (s, d)
+    }
+
+    #[test]
+    fn a_stale_stand_in_reaches_the_model_with_its_age() {
+        let (s, d) = pyramid_lidar_detector();
+        let Model::Coop(m) = &d.model else {
+            panic!("pyramid_lidar is a cooperative model")
+        };
+        let (c, h, w) = m.level0_shape();
+        let received = |staleness_us: u64| Received {
+            sender: 1 - s.ego_index(),
+            pose: wire::Pose::IDENTITY,
+            points: None,
+            bev_features: Some(FeatureMap {
+                dims: vec![c, h, w],
+                values: vec![0.1; c * h * w],
+                autoencoded: false,
+                cells: None,
+            }),
+            camera_features: None,
+            cameras: vec![],
+            boxes: None,
+            staleness_us,
+        };
+        let ego = d.as_agent(&received(0));
+        assert_eq!(d.coop_input(m, &received(0), &ego).unwrap().staleness_s, 0.0);
+        let stale = d.coop_input(m, &received(200_000), &ego).unwrap();
+        assert!((stale.staleness_s - 0.2).abs() < 1e-12, "{}", stale.staleness_s);
+    }
+
+    #[test]
+    fn a_sparse_map_whose_cells_do_not_fit_the_model_is_refused_by_sender() {
+        let (s, d) = pyramid_lidar_detector();
         let Model::Coop(m) = &d.model else {
             panic!("pyramid_lidar is a cooperative model")
         };

@@ -292,6 +292,40 @@ impl CoopDetector {
         self.fusion.as_ref().map(|f| f.temperature)
     }
 
+    /// Metadata key of a delay-aware fusion (its value [`DELAY_AWARE`]);
+    /// files without it were trained before delay awareness.
+    pub const DELAY_METADATA_KEY: &'static str = "fusion_staleness";
+
+    /// Makes the pyramid fusion delay-aware (variables `fusion.stale_rate{l}`,
+    /// [`PyramidFusion::with_delay_awareness`]); archs without fusion are
+    /// refused.
+    pub fn with_delay_awareness(mut self, vb: VarBuilder) -> Result<CoopDetector> {
+        let Some(f) = self.fusion.take() else {
+            return Err(candle_core::Error::Msg(format!(
+                "{}: no pyramid fusion to make delay-aware",
+                self.arch.name()
+            )));
+        };
+        self.fusion = Some(f.with_delay_awareness(vb.pp("fusion"))?);
+        Ok(self)
+    }
+
+    /// Whether the fusion lowers a stale partner's weight ([`AgentInput::staleness_s`]).
+    pub fn delay_aware(&self) -> bool {
+        self.fusion.as_ref().is_some_and(PyramidFusion::delay_aware)
+    }
+
+    /// The fusion's learned logit penalty per second of staleness, per
+    /// level (empty: not delay-aware).
+    pub fn stale_rates(&self) -> Result<Vec<f64>> {
+        let Some(f) = self.fusion.as_ref().filter(|f| f.delay_aware()) else {
+            return Ok(Vec::new());
+        };
+        (0..self.cfg.levels.len())
+            .map(|l| f.stale_rate(l).map(|r| r.unwrap_or(0.0)))
+            .collect()
+    }
+
     /// Adds the learned channel codec (variables under `codec.`) at `ratio`,
     /// its decoder ending in `output`.
     pub fn with_codec(
@@ -844,9 +878,11 @@ impl CoopDetector {
         let fusion = self.fusion.as_ref().expect("cooperative archs have a fusion");
         let mut per_agent = Vec::new();
         let mut warps = Vec::new();
+        let mut staleness = Vec::new();
         for (a, agent) in batch.frames[s].iter().enumerate() {
             let Some(n) = batch.lidar_of[s][a] else { continue };
             per_agent.push(levels.iter().map(|t| t.narrow(0, n, 1)).collect::<Result<Vec<_>>>()?);
+            staleness.push(agent.staleness_s);
             warps.push(if agent.is_ego {
                 vec![None; strides.len()]
             } else {
@@ -857,7 +893,7 @@ impl CoopDetector {
                     .collect::<Result<Vec<_>>>()?
             });
         }
-        fusion.forward(&per_agent, &warps, train)
+        fusion.forward(&per_agent, &warps, &staleness, train)
     }
 
     /// coscoco's Co-Coloring (other archs: `map` as it is): RG-Attn of every

@@ -146,6 +146,11 @@ pub struct AgentInput {
     /// empty (confidence-selected sparse sharing, as `model.select`
     /// sends it; training with random shares). `None`: every cell.
     pub keep_fraction: Option<f64>,
+    /// How old the agent's data is when fused, seconds: 0 for data of the
+    /// ego's frame, more for a stale message standing in
+    /// (`model.max_staleness_ms`) or a delayed partner in training. A
+    /// delay-aware fusion weighs the agent less by it.
+    pub staleness_s: f64,
 }
 
 /// A camera record's pose as an isometry.
@@ -234,6 +239,7 @@ pub fn agent_inputs(s: &Sample, spec: &InputSpec, dev: &Device) -> Result<Vec<Ag
             ego_from_agent: conjugate(&aug, &t),
             own_gt,
             keep_fraction: None,
+            staleness_s: 0.0,
         });
     }
     Ok(out)
@@ -310,6 +316,7 @@ pub fn agent_input_from_capture(
         ego_from_agent: Isometry3::identity(),
         own_gt: Vec::new(),
         keep_fraction: None,
+        staleness_s: 0.0,
     })
 }
 

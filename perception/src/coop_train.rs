@@ -22,6 +22,10 @@ use std::path::Path;
 /// Dropout rate of RG-Attn during training (the paper's 0.1).
 pub const RG_DROPOUT: f64 = 0.1;
 
+/// The value of [`CoopDetector::DELAY_METADATA_KEY`] in a delay-aware
+/// model's files: one learned staleness rate per pyramid level.
+pub const DELAY_AWARE: &str = "rate_per_level";
+
 /// Metadata of a cooperative model's files.
 pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String> {
     let mut m = metadata_for(model.arch.name(), &model.cfg, step);
@@ -32,6 +36,9 @@ pub fn coop_metadata(model: &CoopDetector, step: u64) -> BTreeMap<String, String
     }
     if model.arch.uses_cameras() {
         m.insert(ColumnRule::METADATA_KEY.into(), model.camera_columns.name().into());
+    }
+    if model.delay_aware() {
+        m.insert(CoopDetector::DELAY_METADATA_KEY.into(), DELAY_AWARE.into());
     }
     // Written only when it differs from HEAL's, so older files read the same.
     if let Some(t) = model
@@ -67,6 +74,16 @@ fn build_for(file: &crate::weights::WeightFile, path: &Path, arch: CoopArch) -> 
             reason: format!("fusion_temperature `{t}` is not a number"),
         })?;
         model = model.with_fusion_temperature(t);
+    }
+    match meta(CoopDetector::DELAY_METADATA_KEY).as_deref() {
+        None => {}
+        Some(DELAY_AWARE) => model = model.with_delay_awareness(vb.clone())?,
+        Some(other) => {
+            return Err(PerceptionError::WeightsFormat {
+                path: path.to_path_buf(),
+                reason: format!("unknown {} `{other}` in the metadata", CoopDetector::DELAY_METADATA_KEY),
+            });
+        }
     }
     let fidelity = Fidelity::of(file, path)?;
     model.camera_columns = fidelity.camera_columns;
@@ -215,11 +232,15 @@ pub fn init_from(model: &mut CoopDetector, vars: &VarMap, path: &Path) -> Result
 }
 
 /// Sets every variable but the codec's from the file (which must hold
-/// each one, shaped alike); returns how many were set.
+/// each one, shaped alike, except the delay rates of a model made
+/// delay-aware after the file: they keep their start); returns how many
+/// were set.
 fn set_all_but_codec(vars: &VarMap, file: &crate::weights::WeightFile, path: &Path) -> Result<usize> {
     let data = vars.data().lock().expect("var map lock");
     let mut n = 0;
-    for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.")) {
+    let stale_rate = format!("fusion.{}", crate::pyramid::STALE_RATE_PREFIX);
+    let absent_rate = |name: &str| name.starts_with(&stale_rate) && !file.tensors.contains_key(name);
+    for (name, var) in data.iter().filter(|(n, _)| !n.starts_with("codec.") && !absent_rate(n)) {
         crate::weights::set_var(var, file, path, name)?;
         n += 1;
     }
@@ -264,6 +285,18 @@ pub fn train_coop(
     on_event: impl FnMut(&TrainEvent),
 ) -> Result<Vec<FrameDetections>> {
     crate::train::require_samples(train)?;
+    if spec.stale_fraction > 0.0 && !train.has_delayed_partners() {
+        return Err(PerceptionError::Dataset {
+            path: train.dir.clone(),
+            reason: "training with delayed partners needs a dataset built with them (delayed_partners > 0)".into(),
+        });
+    }
+    if spec.stale_fraction > 0.0 && !model.delay_aware() {
+        return Err(PerceptionError::Config(format!(
+            "{}: training with delayed partners needs a delay-aware fusion",
+            model.arch.name()
+        )));
+    }
     if model.arch.uses_cameras() && !train.meta.images {
         return Err(PerceptionError::Dataset {
             path: train.dir.clone(),
@@ -286,6 +319,17 @@ pub fn train_coop(
             }
             let aug = Augment::draw(&spec.augment, &mut augment_rng(spec.seed, step, k));
             let mix = model.arch.training_mix();
+            // The targets are the objects of the sample's own frame, whatever the partners send.
+            let gt: Vec<_> = coop_train_gt(&s, &mix, model.arch.uses_cameras(), &aug)
+                .into_iter()
+                .filter(|b| grid.contains(b.x, b.y))
+                .collect();
+            let mut staleness_s = 0.0;
+            if crate::delayed::draw_use(spec.stale_fraction, spec.seed, step, k)
+                && let Some(d) = train.delayed(i)?
+            {
+                staleness_s = crate::delayed::use_delayed_partners(&mut s, &d);
+            }
             let mut inputs = agent_inputs(
                 &s,
                 &InputSpec {
@@ -305,11 +349,10 @@ pub fn train_coop(
                     a.keep_fraction = (f < 1.0).then_some(f);
                 }
             }
+            for a in inputs.iter_mut().filter(|a| !a.is_ego) {
+                a.staleness_s = staleness_s;
+            }
             frames.push(inputs);
-            let gt: Vec<_> = coop_train_gt(&s, &mix, model.arch.uses_cameras(), &aug)
-                .into_iter()
-                .filter(|b| grid.contains(b.x, b.y))
-                .collect();
             gts.push(gt);
         }
         let mut drop = seeded_dropout(RG_DROPOUT, spec.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D), &dev);

@@ -1,11 +1,14 @@
 //! The on-disk dataset cache `v2x dataset build` writes and training reads:
 //! `meta.json` (what was built, from which scenario and seeds, byte offsets)
-//! and `samples.bin` (one lz4-compressed bincode [`Sample`] per entry).
+//! and `samples.bin` (one lz4-compressed bincode [`Sample`] per entry);
+//! built with delayed partners, also `delayed.bin` (each sample's agents a
+//! few frames earlier, [`DelayedPartners`], in the same form).
 //!
 //! Splits use disjoint world seeds derived from the scenario's seed and the
 //! split name by a hash, so neither split's worlds coincide with the other's
 //! nor with the small hand-picked seeds people pass to `--set world.seed=N`.
 
+use crate::delayed::{DelayedPartners, draw_delay};
 use crate::error::{PerceptionError, Result, io_at};
 use crate::sample::{Sample, capture_sample};
 use serde::{Deserialize, Serialize};
@@ -60,6 +63,19 @@ pub struct DatasetMeta {
     pub index: Vec<(u64, u64)>,
     /// The resolved scenario as JSON (seed of the split's base).
     pub scenario_json: String,
+    /// Where `delayed.bin` holds each sample's delayed partners (absent:
+    /// built without them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delayed: Option<DelayedIndex>,
+}
+
+/// The delayed captures of a dataset: at most `max_frames` before each
+/// sample's frame, `index[i]` (offset, length) that of sample i (length 0:
+/// none, e.g. frame 0).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DelayedIndex {
+    pub max_frames: u64,
+    pub index: Vec<(u64, u64)>,
 }
 
 /// Build parameters.
@@ -71,6 +87,9 @@ pub struct BuildSpec {
     /// Samples per world (spread evenly over the scenario's frames).
     pub per_world: usize,
     pub images: bool,
+    /// Store every sample's agents up to this many frames earlier too (the
+    /// delay drawn per sample, [`draw_delay`]); 0: none.
+    pub delayed_partners: u64,
 }
 
 /// Frames taken from one world: `per_world` evenly spaced frame numbers.
@@ -99,6 +118,15 @@ pub fn build(
     let bin_path = dir.join("samples.bin");
     let mut out = std::io::BufWriter::new(std::fs::File::create(&bin_path).map_err(io_at(&bin_path))?);
     let mut index = Vec::with_capacity(spec.samples);
+    let delayed_path = dir.join(DELAYED_FILE);
+    let mut delayed_out = match spec.delayed_partners {
+        0 => None,
+        _ => Some(std::io::BufWriter::new(
+            std::fs::File::create(&delayed_path).map_err(io_at(&delayed_path))?,
+        )),
+    };
+    let mut delayed_index = Vec::new();
+    let mut delayed_offset = 0u64;
     let mut seeds = Vec::with_capacity(worlds);
     let mut offset = 0u64;
     'worlds: for w in 0..worlds as u64 {
@@ -115,10 +143,27 @@ pub fn build(
             out.write_all(&bytes).map_err(io_at(&bin_path))?;
             index.push((offset, bytes.len() as u64));
             offset += bytes.len() as u64;
+            if let Some(w) = delayed_out.as_mut() {
+                let d = draw_delay(seed, f, spec.delayed_partners);
+                let bytes = match d {
+                    0 => Vec::new(),
+                    _ => encode(&DelayedPartners {
+                        frames_before: d,
+                        staleness_s: d as f64 / sc.world.frame_rate_hz,
+                        agents: capture_sample(&sim, f - d, spec.images).agents,
+                    }),
+                };
+                w.write_all(&bytes).map_err(io_at(&delayed_path))?;
+                delayed_index.push((delayed_offset, bytes.len() as u64));
+                delayed_offset += bytes.len() as u64;
+            }
             progress(index.len(), spec.samples);
         }
     }
     out.flush().map_err(io_at(&bin_path))?;
+    if let Some(w) = delayed_out.as_mut() {
+        w.flush().map_err(io_at(&delayed_path))?;
+    }
     let meta = DatasetMeta {
         format: FORMAT_VERSION,
         scenario: scenario_name.to_string(),
@@ -129,6 +174,10 @@ pub fn build(
         images: spec.images,
         index,
         scenario_json: serde_json::to_string(scenario).unwrap_or_default(),
+        delayed: (spec.delayed_partners > 0).then(|| DelayedIndex {
+            max_frames: spec.delayed_partners,
+            index: delayed_index,
+        }),
     };
     let meta_path = dir.join("meta.json");
     let json = serde_json::to_vec_pretty(&meta).expect("meta serialises");
@@ -136,14 +185,26 @@ pub fn build(
     Ok(meta)
 }
 
+/// The file of a dataset's delayed partners.
+pub const DELAYED_FILE: &str = "delayed.bin";
+
 /// A sample's stored bytes: lz4 (size-prefixed) of its bincode form.
 pub fn encode_sample(s: &Sample) -> Vec<u8> {
-    let raw = bincode::serde::encode_to_vec(s, bincode::config::standard()).expect("samples serialise");
-    lz4_flex::compress_prepend_size(&raw)
+    encode(s)
 }
 
 /// Decodes bytes written by [`encode_sample`].
 pub fn decode_sample(bytes: &[u8]) -> std::result::Result<Sample, String> {
+    decode(bytes)
+}
+
+/// lz4 (size-prefixed) of a value's bincode form: how both files store entries.
+fn encode<T: Serialize>(v: &T) -> Vec<u8> {
+    let raw = bincode::serde::encode_to_vec(v, bincode::config::standard()).expect("samples serialise");
+    lz4_flex::compress_prepend_size(&raw)
+}
+
+fn decode<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> std::result::Result<T, String> {
     let raw = lz4_flex::decompress_size_prepended(bytes).map_err(|e| format!("lz4: {e}"))?;
     let (s, _) =
         bincode::serde::decode_from_slice(&raw, bincode::config::standard()).map_err(|e| format!("decode: {e}"))?;
@@ -155,6 +216,8 @@ pub struct Dataset {
     pub dir: PathBuf,
     pub meta: DatasetMeta,
     file: std::sync::Mutex<std::fs::File>,
+    /// `delayed.bin`, when the dataset holds delayed partners.
+    delayed_file: Option<std::sync::Mutex<std::fs::File>>,
 }
 
 impl Dataset {
@@ -174,10 +237,28 @@ impl Dataset {
         }
         let bin = dir.join("samples.bin");
         let file = std::fs::File::open(&bin).map_err(io_at(&bin))?;
+        let delayed_file = match &meta.delayed {
+            None => None,
+            Some(d) => {
+                if d.index.len() != meta.index.len() {
+                    return Err(PerceptionError::Dataset {
+                        path: meta_path,
+                        reason: format!(
+                            "delayed.index holds {} entries for {} samples; rebuild it",
+                            d.index.len(),
+                            meta.index.len()
+                        ),
+                    });
+                }
+                let path = dir.join(DELAYED_FILE);
+                Some(std::sync::Mutex::new(std::fs::File::open(&path).map_err(io_at(&path))?))
+            }
+        };
         Ok(Dataset {
             dir: dir.to_path_buf(),
             meta,
             file: std::sync::Mutex::new(file),
+            delayed_file,
         })
     }
 
@@ -192,19 +273,58 @@ impl Dataset {
     /// Reads sample `i`.
     pub fn get(&self, i: usize) -> Result<Sample> {
         let bin = self.dir.join("samples.bin");
-        let (off, len) = *self.meta.index.get(i).ok_or_else(|| PerceptionError::Dataset {
+        let entry = *self.meta.index.get(i).ok_or_else(|| PerceptionError::Dataset {
             path: bin.clone(),
             reason: format!("sample {i} out of {}", self.len()),
         })?;
-        let mut buf = vec![0u8; len as usize];
-        {
-            let mut f = self.file.lock().expect("dataset file lock");
-            f.seek(SeekFrom::Start(off)).map_err(io_at(&bin))?;
-            f.read_exact(&mut buf).map_err(io_at(&bin))?;
-        }
-        decode_sample(&buf).map_err(|reason| PerceptionError::Dataset {
-            path: bin,
-            reason: format!("sample {i}: {reason}"),
-        })
+        read_entry(&self.file, &bin, i, entry)
     }
+
+    /// Whether every sample's delayed partners are stored (built with
+    /// [`BuildSpec::delayed_partners`] > 0).
+    pub fn has_delayed_partners(&self) -> bool {
+        self.delayed_file.is_some()
+    }
+
+    /// Sample `i`'s agents some frames earlier (None: the dataset holds
+    /// none, or this sample has none, e.g. frame 0).
+    pub fn delayed(&self, i: usize) -> Result<Option<DelayedPartners>> {
+        let (Some(file), Some(d)) = (&self.delayed_file, &self.meta.delayed) else {
+            return Ok(None);
+        };
+        let path = self.dir.join(DELAYED_FILE);
+        let entry = *d.index.get(i).ok_or_else(|| PerceptionError::Dataset {
+            path: path.clone(),
+            reason: format!("sample {i} out of {}", d.index.len()),
+        })?;
+        if entry.1 == 0 {
+            return Ok(None);
+        }
+        read_entry(file, &path, i, entry).map(Some)
+    }
+}
+
+/// Entry `i` at (offset, length) of an open file of a dataset, decoded.
+fn read_entry<T: serde::de::DeserializeOwned>(
+    file: &std::sync::Mutex<std::fs::File>,
+    path: &Path,
+    i: usize,
+    (off, len): (u64, u64),
+) -> Result<T> {
+    let mut f = file.lock().expect("dataset file lock");
+    let size = f.metadata().map_err(io_at(path))?.len();
+    if off.checked_add(len).is_none_or(|end| end > size) {
+        return Err(PerceptionError::Dataset {
+            path: path.to_path_buf(),
+            reason: format!("entry {i} ({len} bytes at {off}) lies past the file's {size} bytes; rebuild it"),
+        });
+    }
+    let mut buf = vec![0u8; len as usize];
+    f.seek(SeekFrom::Start(off)).map_err(io_at(path))?;
+    f.read_exact(&mut buf).map_err(io_at(path))?;
+    drop(f);
+    decode(&buf).map_err(|reason| PerceptionError::Dataset {
+        path: path.to_path_buf(),
+        reason: format!("entry {i}: {reason}"),
+    })
 }

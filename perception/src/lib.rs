@@ -2,6 +2,7 @@
 //! head, losses, rotated NMS, AP evaluation, datasets and training.
 //! RG-Attn and the cooperative architectures build on these (fusion issue).
 
+pub mod allocator;
 pub mod anchors;
 pub mod ap;
 pub mod architectures;
@@ -15,6 +16,7 @@ pub mod coop;
 pub mod coop_input;
 pub mod coop_train;
 pub mod dataset;
+pub mod delayed;
 pub mod detector;
 pub mod error;
 pub mod eval;

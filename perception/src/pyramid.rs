@@ -4,6 +4,13 @@
 //! combined with a softmax over their scores (cells an agent does not cover
 //! have score zero and are excluded). The fused levels are upsampled to the
 //! first level's resolution, concatenated and shrunk by a 3x3 conv.
+//!
+//! Delay-aware fusion (models trained with delayed partners): an agent's
+//! softmax logit also loses a learned rate per level times the staleness of
+//! its data, so a stale partner weighs less where the ego sees the cell too
+//! (a moving object it saw earlier is elsewhere now) and keeps the cells
+//! only it covers (V2X-ViT's delay awareness, in the form of one rate per
+//! level).
 
 use crate::config::LevelSpec;
 use crate::layers::{ConvBnRelu, LevelUp};
@@ -28,7 +35,14 @@ pub struct PyramidFusion {
     occ: Vec<Linear>,
     ups: Vec<LevelUp>,
     shrink: ConvBnRelu,
+    /// Per level, the variable whose softplus is the logit an agent loses
+    /// per second of staleness; None: staleness is ignored (models trained
+    /// before delay awareness).
+    stale_rates: Option<Vec<Tensor>>,
 }
+
+/// The variable names of the delay rates, under the fusion's prefix.
+pub const STALE_RATE_PREFIX: &str = "stale_rate";
 
 /// Per-agent occupancy logits per level, in each agent's own frame, for supervision.
 pub type OccupancyLogits = Vec<Vec<Tensor>>;
@@ -52,7 +66,31 @@ impl PyramidFusion {
             occ,
             ups: LevelUp::for_levels(levels, up_channels, &vb)?,
             shrink: ConvBnRelu::new(up_channels * levels.len(), out_channels, 3, 1, vb.pp("shrink"))?,
+            stale_rates: None,
         })
+    }
+
+    /// Makes the fusion delay-aware: one rate variable per level
+    /// (`stale_rate{l}`, starting at 0, i.e. a rate of ln 2 per second).
+    pub fn with_delay_awareness(mut self, vb: VarBuilder) -> Result<PyramidFusion> {
+        let rates = (0..self.occ.len())
+            .map(|l| vb.get_with_hints(1, &format!("{STALE_RATE_PREFIX}{l}"), candle_nn::Init::Const(0.0)))
+            .collect::<Result<Vec<_>>>()?;
+        self.stale_rates = Some(rates);
+        Ok(self)
+    }
+
+    /// Whether staleness lowers an agent's weight.
+    pub fn delay_aware(&self) -> bool {
+        self.stale_rates.is_some()
+    }
+
+    /// The logit per second of staleness level `l` takes off (None: not delay-aware).
+    pub fn stale_rate(&self, l: usize) -> Result<Option<f64>> {
+        match &self.stale_rates {
+            None => Ok(None),
+            Some(r) => Ok(Some(softplus(&r[l])?.to_vec1::<f32>()?[0] as f64)),
+        }
     }
 
     /// Occupancy logits [1, 1, H, W] of one level's features [1, C, H, W].
@@ -68,14 +106,28 @@ impl PyramidFusion {
 
     /// Fuses agents. `per_agent[a][l]` is agent a's level-l map [1, C_l, H_l, W_l]
     /// in its own frame; `warps[a][l]` brings it into the ego frame (None:
-    /// already there, e.g. the ego). Returns the fused map [1, out, H_0, W_0]
-    /// and every agent's occupancy logits.
+    /// already there, e.g. the ego); `staleness_s[a]` is how old agent a's
+    /// data is (seconds; used when delay-aware). Returns the fused map
+    /// [1, out, H_0, W_0] and every agent's occupancy logits.
     pub fn forward(
         &self,
         per_agent: &[Vec<Tensor>],
         warps: &[Vec<Option<BilinearSampler>>],
+        staleness_s: &[f64],
         train: bool,
     ) -> Result<(Tensor, OccupancyLogits)> {
+        // [A, 1, 1, 1] seconds, when any agent's data is stale and the fusion heeds it.
+        let staleness = match &self.stale_rates {
+            Some(_) if staleness_s.iter().any(|&s| s > 0.0) => {
+                let v: Vec<f32> = staleness_s.iter().map(|&s| s as f32).collect();
+                Some(Tensor::from_vec(
+                    v,
+                    (staleness_s.len(), 1, 1, 1),
+                    per_agent[0][0].device(),
+                )?)
+            }
+            _ => None,
+        };
         let mut logits: OccupancyLogits = vec![Vec::new(); per_agent.len()];
         let mut fused_levels = Vec::with_capacity(self.occ.len());
         for l in 0..self.occ.len() {
@@ -97,7 +149,11 @@ impl PyramidFusion {
                     }
                 }
             }
-            let wts = agent_weights(&Tensor::cat(&scores, 0)?, self.temperature)?;
+            let penalty = match (&staleness, &self.stale_rates) {
+                (Some(st), Some(rates)) => Some(st.broadcast_mul(&softplus(&rates[l])?)?),
+                _ => None,
+            };
+            let wts = agent_weights(&Tensor::cat(&scores, 0)?, self.temperature, penalty.as_ref())?;
             let f = Tensor::cat(&feats, 0)?; // [A, C, H, W]
             fused_levels.push(f.broadcast_mul(&wts)?.sum_keepdim(0)?);
         }
@@ -111,13 +167,24 @@ impl PyramidFusion {
 }
 
 /// Every agent's weight per cell, [A, 1, H, W] from scores [A, 1, H, W]:
-/// softmax over agents of `temperature` x score, cells where an agent's
+/// softmax over agents of `temperature` x score minus the agent's
+/// `penalty` ([A, 1, 1, 1], delay-aware fusion), cells where an agent's
 /// score is 0 (outside its warped map) excluded from its softmax.
-pub fn agent_weights(scores: &Tensor, temperature: f64) -> Result<Tensor> {
+pub fn agent_weights(scores: &Tensor, temperature: f64, penalty: Option<&Tensor>) -> Result<Tensor> {
     let covered = scores.gt(0.0)?.to_dtype(scores.dtype())?;
-    let e = ((scores * temperature)?.exp()? * covered)?;
+    let logits = (scores * temperature)?;
+    let logits = match penalty {
+        Some(p) => logits.broadcast_sub(p)?,
+        None => logits,
+    };
+    let e = (logits.exp()? * covered)?;
     let denom = (e.sum_keepdim(0)? + 1e-12)?;
     e.broadcast_div(&denom)
+}
+
+/// ln(1 + e^x), elementwise: a rate that stays positive.
+fn softplus(x: &Tensor) -> Result<Tensor> {
+    (x.exp()? + 1.0)?.log()
 }
 
 #[cfg(test)]
@@ -174,13 +241,14 @@ mod tests {
         let fusion = PyramidFusion::new(&levels(), 4, 6, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
         let ego = maps(&dev, 0.0);
         let (alone, _) = fusion
-            .forward(std::slice::from_ref(&ego), &[vec![None, None]], false)
+            .forward(std::slice::from_ref(&ego), &[vec![None, None]], &[0.0], false)
             .unwrap();
         // The same agent twice at the same pose: softmax gives 1/2 each -> same result.
         let (twice, _) = fusion
             .forward(
                 &[ego.clone(), ego.clone()],
                 &[vec![None, None], vec![None, None]],
+                &[0.0, 0.0],
                 false,
             )
             .unwrap();
@@ -193,7 +261,12 @@ mod tests {
             .map(|g| Some(warp_sampler(g, &far.inverse(), &dev).unwrap()))
             .collect();
         let (with_far, logits) = fusion
-            .forward(&[ego.clone(), maps(&dev, 1.0)], &[vec![None, None], w], false)
+            .forward(
+                &[ego.clone(), maps(&dev, 1.0)],
+                &[vec![None, None], w],
+                &[0.0, 0.0],
+                false,
+            )
             .unwrap();
         let d = crate::test_support::max_abs_diff(&alone, &with_far);
         assert!(d < 1e-5, "{d}");
@@ -218,7 +291,9 @@ mod tests {
             ego.iter().map(|v| v.as_tensor().clone()).collect::<Vec<_>>(),
             other.iter().map(|v| v.as_tensor().clone()).collect(),
         ];
-        let (out, logits) = fusion.forward(&agents, &[vec![None, None], w], true).unwrap();
+        let (out, logits) = fusion
+            .forward(&agents, &[vec![None, None], w], &[0.0, 0.0], true)
+            .unwrap();
         let loss = (out.sqr().unwrap().sum_all().unwrap() + logits[1][0].sum_all().unwrap()).unwrap();
         let g = loss.backward().unwrap();
         for v in ego.iter().chain(&other) {
@@ -244,7 +319,14 @@ mod tests {
         // Two agents, two cells: cell 0 seen by agent 0 only (score 1 vs
         // the floor 1e-4), cell 1 outside agent 1's map (score 0).
         let s = Tensor::from_vec(vec![1.0001f32, 1.0001, 1e-4, 0.0], (2, 1, 1, 2), &dev).unwrap();
-        let w = |t: f64| -> Vec<f32> { agent_weights(&s, t).unwrap().flatten_all().unwrap().to_vec1().unwrap() };
+        let w = |t: f64| -> Vec<f32> {
+            agent_weights(&s, t, None)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
         let heal = w(DEFAULT_TEMPERATURE);
         let e = std::f32::consts::E;
         assert!((heal[0] - e / (e + 1.0)).abs() < 1e-4, "{heal:?}");
@@ -255,5 +337,72 @@ mod tests {
         for v in [heal, sharp] {
             assert!((v[0] + v[2] - 1.0).abs() < 1e-6 && (v[1] + v[3] - 1.0).abs() < 1e-6);
         }
+    }
+
+    #[test]
+    fn a_stale_agent_weighs_less_where_others_see_and_keeps_what_only_it_sees() {
+        let dev = Device::Cpu;
+        // Cell 0 seen by both agents alike, cell 1 by agent 1 only.
+        let s = Tensor::from_vec(vec![0.5f32, 0.0, 0.5, 0.5], (2, 1, 1, 2), &dev).unwrap();
+        let penalty = Tensor::from_vec(vec![0.0f32, 0.7], (2, 1, 1, 1), &dev).unwrap();
+        let w: Vec<f32> = agent_weights(&s, 1.0, Some(&penalty))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let stale = (-0.7f32).exp();
+        assert!((w[2] - stale / (1.0 + stale)).abs() < 1e-6, "{w:?}");
+        assert!((w[0] + w[2] - 1.0).abs() < 1e-6);
+        assert!((w[3] - 1.0).abs() < 1e-6 && w[1] == 0.0, "{w:?}");
+    }
+
+    #[test]
+    fn delay_awareness_changes_nothing_when_every_agent_is_fresh_and_learns_from_stale_ones() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &dev);
+        let plain = PyramidFusion::new(&levels(), 4, 6, vb.clone()).unwrap();
+        let aware = plain.clone().with_delay_awareness(vb).unwrap();
+        assert!(aware.delay_aware() && !plain.delay_aware());
+        assert!((aware.stale_rate(0).unwrap().unwrap() - std::f64::consts::LN_2).abs() < 1e-6);
+        let shift = ground_pose(1.6, 0.0, 0.0);
+        let w = || -> Vec<Option<BilinearSampler>> {
+            geoms()
+                .iter()
+                .map(|g| Some(warp_sampler(g, &shift.inverse(), &dev).unwrap()))
+                .collect()
+        };
+        let agents = vec![maps(&dev, 0.0), maps(&dev, 2.0)];
+        let run = |f: &PyramidFusion, st: &[f64]| f.forward(&agents, &[vec![None, None], w()], st, false).unwrap().0;
+        let fresh = run(&plain, &[0.0, 0.0]);
+        assert_eq!(
+            crate::test_support::max_abs_diff(&fresh, &run(&aware, &[0.0, 0.0])),
+            0.0,
+            "fresh data: the same map"
+        );
+        assert_eq!(
+            crate::test_support::max_abs_diff(&fresh, &run(&plain, &[0.0, 0.3])),
+            0.0,
+            "a model that is not delay-aware ignores staleness"
+        );
+        assert!(crate::test_support::max_abs_diff(&fresh, &run(&aware, &[0.0, 0.3])) > 1e-4);
+        // The rates learn from stale samples.
+        let (out, _) = aware
+            .forward(&agents, &[vec![None, None], w()], &[0.0, 0.3], true)
+            .unwrap();
+        let g = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let data = vars.data().lock().unwrap();
+        let rate = data.get("stale_rate0").unwrap();
+        let grad = g
+            .get(rate.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(grad > 0.0, "rate gradient {grad}");
     }
 }

@@ -44,6 +44,11 @@ pub struct Recipe {
     pub max_agents: Option<usize>,
     #[serde(default)]
     pub plateau: PlateauRule,
+    /// Delayed partners (archs that fuse BEV maps): the datasets store every
+    /// sample's agents some frames earlier and a share of the training
+    /// samples fuses the partners' older captures, the fusion delay-aware
+    /// (absent: fresh partners only).
+    pub staleness: Option<StalenessRecipe>,
     /// Where the models' weights go (`<weights_dir>/<name>.safetensors`;
     /// default: the recipe's directory). The cooperative archs start from
     /// `<weights_dir>/single_lidar.safetensors` unless a model says `init`.
@@ -107,6 +112,17 @@ pub struct AugmentRecipe {
     pub scale: [f64; 2],
 }
 
+/// Training with delayed partners ([`crate::delayed`]).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StalenessRecipe {
+    /// Share of the training samples whose partners are their older captures.
+    pub fraction: f64,
+    /// The older capture is 1 to this many frames before the sample's frame
+    /// (drawn per sample when the dataset is built).
+    pub max_frames: u64,
+}
+
 /// One shipped model: what makes it this model.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -124,6 +140,9 @@ pub struct ModelRecipe {
     /// Whether the recipe's `select_fractions` apply (default: yes for the
     /// archs that share BEV maps, except codec training).
     pub select: Option<bool>,
+    /// Whether the recipe's `staleness` applies (default: yes for the archs
+    /// that fuse BEV maps, except codec training).
+    pub stale: Option<bool>,
     /// Why this model exists, for its card (variants).
     pub purpose: Option<String>,
 }
@@ -185,6 +204,14 @@ impl Recipe {
         }
         if let Some(f) = self.select_fractions.iter().find(|f| !(**f > 0.0 && **f <= 1.0)) {
             return Err(format!("select_fractions: {f} is not a share in (0, 1]"));
+        }
+        if let Some(st) = &self.staleness {
+            if !(st.fraction >= 0.0 && st.fraction <= 1.0) {
+                return Err(format!("staleness.fraction = {}: a share in [0, 1]", st.fraction));
+            }
+            if st.max_frames == 0 {
+                return Err("staleness.max_frames: at least 1 frame".into());
+            }
         }
         let p = &self.plateau;
         if !(p.window > 0.0 && p.window < 1.0 && p.min_gain >= 0.0 && p.min_gain.is_finite()) {
@@ -271,10 +298,19 @@ impl Recipe {
 }
 
 impl ModelRecipe {
+    /// Whether the arch fuses partners' BEV maps.
+    fn shares_bev(&self) -> bool {
+        crate::architectures::CoopArch::of(self.arch).is_some_and(|a| a.cooperative())
+    }
+
     /// Whether the recipe's selection fractions apply to this model.
     pub fn selects(&self) -> bool {
-        let shares_bev = crate::architectures::CoopArch::of(self.arch).is_some_and(|a| a.cooperative());
-        self.select.unwrap_or(shares_bev && self.autoencoder.is_none())
+        self.select.unwrap_or(self.shares_bev() && self.autoencoder.is_none())
+    }
+
+    /// Whether the recipe's delayed partners apply to this model.
+    pub fn trains_stale(&self) -> bool {
+        self.stale.unwrap_or(self.shares_bev() && self.autoencoder.is_none())
     }
 }
 
@@ -286,6 +322,10 @@ mod tests {
 scenario = "scenarios/dair_like.toml"
 profile = "cpu"
 select_fractions = [1.0, 0.25]
+
+[staleness]
+fraction = 0.25
+max_frames = 3
 
 [data]
 train = "data/dair_like/train_img"
@@ -348,6 +388,16 @@ purpose = "the ratio-32 codec"
             !r.model("ptp_ae32", &p).unwrap().selects(),
             "codec training sends the dense map"
         );
+        assert_eq!(
+            r.staleness,
+            Some(StalenessRecipe {
+                fraction: 0.25,
+                max_frames: 3
+            })
+        );
+        assert!(ptp.trains_stale(), "ptp fuses BEV maps");
+        assert!(!r.model("single_lidar", &p).unwrap().trains_stale());
+        assert!(!r.model("ptp_ae32", &p).unwrap().trains_stale(), "codec training");
         assert_eq!(r.val_every(4000), 400);
         let a = r.augment_spec();
         assert!((a.max_rotation - std::f64::consts::FRAC_PI_4).abs() < 1e-12 && a.flip);
@@ -406,6 +456,8 @@ purpose = "the ratio-32 codec"
             ),
             ("gamma = 0.1", "gamma = 0.1\ncolour = 3", "unknown field `colour`"),
             ("scale = [0.95, 1.05]", "scale = [1.05, 0.95]", "augment.scale"),
+            ("fraction = 0.25", "fraction = 1.5", "staleness.fraction"),
+            ("max_frames = 3", "max_frames = 0", "staleness.max_frames"),
         ] {
             assert!(RECIPE.contains(from), "{from}");
             let (_d, p) = write(&RECIPE.replacen(from, to, 1));

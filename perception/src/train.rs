@@ -42,6 +42,10 @@ pub struct TrainSpec {
     /// confident cells at a share drawn per step from these (empty: every
     /// cell), so one set of weights serves every `model.select_fraction`.
     pub select_fractions: Vec<f64>,
+    /// Cooperative archs: the share of training samples whose partners are
+    /// their delayed captures ([`crate::delayed`]; the dataset must hold
+    /// them); 0: fresh partners only.
+    pub stale_fraction: f64,
     /// Linear warm-up steps (`None`: a twentieth of the steps, 1 to 200).
     pub warmup: Option<u64>,
     /// Shares of the steps at which the learning rate is multiplied by `gamma`.
@@ -71,6 +75,7 @@ impl Default for TrainSpec {
             augment: AugmentSpec::default(),
             max_agents: None,
             select_fractions: Vec::new(),
+            stale_fraction: 0.0,
             warmup: None,
             milestones: vec![0.7, 0.9],
             gamma: 0.1,

@@ -351,6 +351,15 @@ fn tiny_dataset(
     split: perception::dataset::Split,
     samples: usize,
 ) -> perception::dataset::Dataset {
+    tiny_dataset_delayed(dir, split, samples, 0)
+}
+
+fn tiny_dataset_delayed(
+    dir: &std::path::Path,
+    split: perception::dataset::Split,
+    samples: usize,
+    delayed_partners: u64,
+) -> perception::dataset::Dataset {
     let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
     let sc = sim::scenario::load(&file, &[]).unwrap();
     let spec = perception::dataset::BuildSpec {
@@ -358,6 +367,7 @@ fn tiny_dataset(
         samples,
         per_world: 2,
         images: true,
+        delayed_partners,
     };
     perception::dataset::build(&sc, "dair_like", &spec, dir, |_, _| {}).unwrap();
     perception::dataset::Dataset::open(dir).unwrap()
@@ -419,6 +429,85 @@ fn coop_training_runs_and_codec_training_changes_only_the_codec() {
     assert!(codec_changed, "the codec did not learn");
     let (loaded, _) = perception::coop_train::load(&out, CoopArch::Ptp).unwrap();
     assert_eq!(loaded.codec.as_ref().map(|c| c.ratio), Some(8));
+}
+
+#[test]
+fn training_with_delayed_partners_teaches_the_delay_rates_and_the_files_keep_them() {
+    use perception::dataset::Split;
+    let tmp = tempfile::tempdir().unwrap();
+    // per_world 2: frames 0 and 50 of each world; frame 50 has a delayed capture.
+    let train = tiny_dataset_delayed(&tmp.path().join("train"), Split::Train, 2, 3);
+    let val = tiny_dataset(&tmp.path().join("val"), Split::Val, 1);
+    let spec = perception::train::TrainSpec {
+        steps: 3,
+        batch: 2,
+        val_every: 0,
+        val_samples: 1,
+        checkpoint_every: 0,
+        stale_fraction: 1.0,
+        ..Default::default()
+    };
+    let (vars, m) = model(CoopArch::PyramidLidar);
+    // Without a delay-aware fusion, or without delayed captures: refused.
+    let out = tmp.path().join("pl.safetensors");
+    let err = perception::coop_train::train_coop(&m, &vars, &train, &val, &spec, &out, None, |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("delay-aware"), "{err}");
+    let m = m
+        .with_delay_awareness(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))
+        .unwrap();
+    let err = perception::coop_train::train_coop(&m, &vars, &val, &val, &spec, &out, None, |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("delayed partners"), "{err}");
+    let levels = m.cfg.levels.len();
+    let start = m.stale_rates().unwrap();
+    assert_eq!(start.len(), levels);
+    assert!(
+        start.iter().all(|r| (r - std::f64::consts::LN_2).abs() < 1e-6),
+        "{start:?}"
+    );
+    perception::coop_train::train_coop(&m, &vars, &train, &val, &spec, &out, None, |_| {}).unwrap();
+    let file = perception::weights::read(&out).unwrap();
+    assert_eq!(
+        file.metadata.get(CoopDetector::DELAY_METADATA_KEY).map(String::as_str),
+        Some(perception::coop_train::DELAY_AWARE)
+    );
+    let (loaded, _) = perception::coop_train::load(&out, CoopArch::PyramidLidar).unwrap();
+    assert!(loaded.delay_aware());
+    let rates = loaded.stale_rates().unwrap();
+    assert_eq!(rates.len(), levels);
+    assert!(
+        rates.iter().any(|r| (r - std::f64::consts::LN_2).abs() > 1e-6),
+        "the rates learned from the stale samples: {rates:?}"
+    );
+    // A model trained before delay awareness loads without it.
+    let old = tmp.path().join("old.safetensors");
+    let (vars, m) = model(CoopArch::PyramidLidar);
+    perception::coop_train::train_coop(
+        &m,
+        &vars,
+        &train,
+        &val,
+        &perception::train::TrainSpec {
+            steps: 1,
+            stale_fraction: 0.0,
+            ..spec.clone()
+        },
+        &old,
+        None,
+        |_| {},
+    )
+    .unwrap();
+    assert!(
+        !perception::coop_train::load(&old, CoopArch::PyramidLidar)
+            .unwrap()
+            .0
+            .delay_aware()
+    );
 }
 
 /// The inputs as a receiver has them after the channel: every agent's

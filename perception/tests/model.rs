@@ -111,6 +111,10 @@ fn training_smoke_loss_decreases() {
 }
 
 fn tiny_dataset(dir: &Path, split: Split, samples: usize, images: bool) -> Dataset {
+    tiny_dataset_delayed(dir, split, samples, images, 0)
+}
+
+fn tiny_dataset_delayed(dir: &Path, split: Split, samples: usize, images: bool, delayed_partners: u64) -> Dataset {
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
     let sc = sim::scenario::load(&file, &[]).unwrap();
     let spec = BuildSpec {
@@ -118,6 +122,7 @@ fn tiny_dataset(dir: &Path, split: Split, samples: usize, images: bool) -> Datas
         samples,
         per_world: 2,
         images,
+        delayed_partners,
     };
     perception::dataset::build(&sc, "dair_like", &spec, dir, |_, _| {}).unwrap();
     Dataset::open(dir).unwrap()
@@ -148,6 +153,40 @@ fn dataset_round_trips_and_splits_are_disjoint() {
     assert!(s.agents[s.ego()].points.len() > 1000);
     assert!(s.agents[s.ego()].gt.iter().any(|g| g.own_points > 0));
     assert!(tr.get(3).is_err());
+}
+
+#[test]
+fn a_dataset_with_delayed_partners_stores_each_samples_agents_some_frames_earlier() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tiny_dataset_delayed(&tmp.path().join("d"), Split::Train, 4, false, 3);
+    let plain = tiny_dataset(&tmp.path().join("p"), Split::Train, 4, false);
+    assert!(ds.has_delayed_partners() && !plain.has_delayed_partners());
+    assert_eq!(plain.delayed(1).unwrap(), None);
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
+    let mut sc = sim::scenario::load(&file, &[]).unwrap();
+    let mut with = 0;
+    for i in 0..ds.len() {
+        let s = ds.get(i).unwrap();
+        assert_eq!(s, plain.get(i).unwrap(), "the samples themselves are unchanged");
+        match ds.delayed(i).unwrap() {
+            None => assert_eq!(s.frame, 0, "only frame 0 has no earlier capture"),
+            Some(d) => {
+                with += 1;
+                let expect = perception::delayed::draw_delay(s.seed, s.frame, 3);
+                assert_eq!(d.frames_before, expect);
+                assert!((1..=3).contains(&d.frames_before));
+                assert!((d.staleness_s - d.frames_before as f64 / sc.world.frame_rate_hz).abs() < 1e-12);
+                // Exactly that earlier frame of the same world.
+                sc.world.seed = s.seed;
+                let sim = sim::capture::Simulator::new(&sc);
+                let earlier = perception::sample::capture_sample(&sim, s.frame - d.frames_before, false);
+                assert_eq!(d.agents, earlier.agents);
+                assert_ne!(d.agents, s.agents, "the world moved meanwhile");
+            }
+        }
+    }
+    assert!(with >= 2, "{with} samples with delayed partners");
+    assert!(ds.delayed(4).is_err());
 }
 
 #[test]

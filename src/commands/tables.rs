@@ -107,7 +107,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         .val
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("data/{fam}/val_img")));
-    let val = open_or_build(&args.scenario, &val_dir, Split::Val, args.frames.max(1), 10, true)?;
+    let val = open_or_build(&args.scenario, &val_dir, Split::Val, args.frames.max(1), 10, true, 0)?;
     let n = args.frames.min(val.len());
     if n < args.frames {
         eprintln!(

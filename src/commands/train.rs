@@ -39,6 +39,7 @@ pub fn open_or_build(
     samples: usize,
     per_world: usize,
     images: bool,
+    delayed_partners: u64,
 ) -> Result<Dataset> {
     if dir.join("meta.json").exists() {
         let ds = Dataset::open(dir)?;
@@ -58,6 +59,13 @@ pub fn open_or_build(
                 dir.display()
             );
         }
+        let held = ds.meta.delayed.as_ref().map_or(0, |d| d.max_frames);
+        if delayed_partners > 0 && held != delayed_partners {
+            bail!(
+                "{}: holds delayed partners of up to {held} frames, the recipe's staleness.max_frames is {delayed_partners}; remove it (it is rebuilt) or build it with `v2x dataset build --delayed-partners {delayed_partners}`",
+                dir.display()
+            );
+        }
         return Ok(ds);
     }
     let spec = BuildSpec {
@@ -65,6 +73,7 @@ pub fn open_or_build(
         samples,
         per_world,
         images,
+        delayed_partners,
     };
     build_dataset(scenario, &[], &spec, dir)
 }
@@ -165,6 +174,13 @@ pub struct TrainRun {
     pub init: Option<String>,
     pub max_agents: Option<usize>,
     pub select_fractions: Vec<f64>,
+    /// Training with delayed partners (the recipe's `staleness`, for archs
+    /// that fuse BEV maps); the fusion is then delay-aware.
+    pub stale: Option<perception::recipe::StalenessRecipe>,
+    /// Delayed captures the training dataset is built with (frames; 0: none):
+    /// a recipe's `staleness.max_frames` for every model, so all of them
+    /// share one dataset.
+    pub delayed_partners: u64,
     pub fusion_temperature: Option<f64>,
     pub pe: String,
     pub autoencoder: Option<usize>,
@@ -206,6 +222,8 @@ impl TrainRun {
             init: args.init.clone(),
             max_agents: args.max_agents,
             select_fractions: args.select_fractions.clone(),
+            stale: None,
+            delayed_partners: 0,
             fusion_temperature: args.fusion_temperature,
             pe: args.pe.clone(),
             autoencoder: args.autoencoder,
@@ -241,6 +259,8 @@ impl TrainRun {
             } else {
                 Vec::new()
             },
+            stale: recipe.staleness.filter(|_| m.trains_stale()),
+            delayed_partners: recipe.staleness.map_or(0, |st| st.max_frames),
             fusion_temperature: None,
             pe: m.pe.clone().unwrap_or_else(|| "learnable".into()),
             autoencoder: m.autoencoder,
@@ -280,6 +300,7 @@ impl TrainRun {
             val_samples: self.val_samples,
             max_agents: self.max_agents,
             select_fractions: self.select_fractions.clone(),
+            stale_fraction: self.stale.map_or(0.0, |st| st.fraction),
             ..TrainSpec::default()
         };
         match &self.recipe {
@@ -328,6 +349,10 @@ pub struct BuildArgs {
     /// Keep camera images and per-column labels (large).
     #[arg(long)]
     pub images: bool,
+    /// Also store every sample's agents 1 to N frames earlier (training
+    /// with delayed partners; 0: none).
+    #[arg(long, default_value_t = 0)]
+    pub delayed_partners: u64,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -344,6 +369,7 @@ pub fn build(args: &BuildArgs) -> Result<Dataset> {
         samples: args.frames,
         per_world: args.per_world,
         images: args.images,
+        delayed_partners: args.delayed_partners,
     };
     build_dataset(&args.scenario, &args.overrides, &spec, &args.out)
 }
@@ -481,7 +507,9 @@ pub fn run(args: &TrainRun) -> Result<()> {
         args.train_samples,
         args.per_world,
         images,
+        args.delayed_partners,
     )?;
+    // Validation scores fresh partners.
     let val_ds = open_or_build(
         &args.scenario,
         &val_dir,
@@ -489,6 +517,7 @@ pub fn run(args: &TrainRun) -> Result<()> {
         args.val_samples,
         args.per_world,
         images,
+        0,
     )?;
     if args.recipe.is_some() && val_ds.len() < args.val_samples {
         bail!(
@@ -543,7 +572,10 @@ pub fn run(args: &TrainRun) -> Result<()> {
             Model::Lidar(Box::new(det))
         }
         (Some(arch), None) => {
-            let mut m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb)?;
+            let mut m = perception::architectures::CoopDetector::new(&cfg, arch, pe, vb.clone())?;
+            if args.stale.is_some() {
+                m = m.with_delay_awareness(vb)?;
+            }
             if let Some(t) = args.fusion_temperature {
                 m = m.with_fusion_temperature(t);
             }
@@ -768,6 +800,13 @@ fn model_card(
             s += &format!(
                 "- each partner's level-0 map kept to its most confident cells, a share drawn per step from {:?} (confidence-selected sparse sharing)\n",
                 args.select_fractions
+            );
+        }
+        if let Some(st) = &args.stale {
+            s += &format!(
+                "- delayed partners: in {:.0}% of the training samples every partner is its capture 1-{} frames earlier (drawn per sample), at its pose of then, the targets those of the sample's frame; the fusion is delay-aware (a learned logit penalty per level and second of staleness)\n",
+                st.fraction * 100.0,
+                st.max_frames
             );
         }
         s += &format!("- RG-Attn positional encoding: {}\n", args.pe);
