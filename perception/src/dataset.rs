@@ -174,7 +174,7 @@ pub fn build(
         images: spec.images,
         index,
         scenario_json: serde_json::to_string(scenario).unwrap_or_default(),
-        delayed: (spec.delayed_partners > 0).then(|| DelayedIndex {
+        delayed: (spec.delayed_partners > 0).then_some(DelayedIndex {
             max_frames: spec.delayed_partners,
             index: delayed_index,
         }),
