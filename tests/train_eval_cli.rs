@@ -420,7 +420,7 @@ init = "none"
     assert!(card.contains("a share drawn per step from [1.0, 0.25]"), "{card}");
     assert!(
         card.contains(
-            "delayed partners: in 50% of the training samples every partner is its capture 1-3 frames earlier"
+            "delayed partners: 1 of the 2 training samples hold every agent's capture 1-3 frames earlier (the delay drawn per sample when the dataset was built; a world's first frame has none); each step puts those in place of the fresh partners with probability 50% (so in 25.0% of the samples)"
         ),
         "{card}"
     );

@@ -291,6 +291,12 @@ pub fn train_coop(
             reason: "training with delayed partners needs a dataset built with them (delayed_partners > 0)".into(),
         });
     }
+    if spec.stale_fraction > 0.0 && train.delayed_count() == 0 {
+        return Err(PerceptionError::Dataset {
+            path: train.dir.clone(),
+            reason: "training with delayed partners: no sample holds an older capture (every sample is a world's first frame); take more frames per world".into(),
+        });
+    }
     if spec.stale_fraction > 0.0 && !model.delay_aware() {
         return Err(PerceptionError::Config(format!(
             "{}: training with delayed partners needs a delay-aware fusion",
@@ -324,11 +330,12 @@ pub fn train_coop(
                 .into_iter()
                 .filter(|b| grid.contains(b.x, b.y))
                 .collect();
-            let mut staleness_s = 0.0;
+            // The partners replaced by their older captures, and how old those are.
+            let mut stale: (Vec<String>, f64) = (Vec::new(), 0.0);
             if crate::delayed::draw_use(spec.stale_fraction, spec.seed, step, k)
                 && let Some(d) = train.delayed(i)?
             {
-                staleness_s = crate::delayed::use_delayed_partners(&mut s, &d);
+                stale = (crate::delayed::use_delayed_partners(&mut s, &d), d.staleness_s);
             }
             let mut inputs = agent_inputs(
                 &s,
@@ -349,8 +356,8 @@ pub fn train_coop(
                     a.keep_fraction = (f < 1.0).then_some(f);
                 }
             }
-            for a in inputs.iter_mut().filter(|a| !a.is_ego) {
-                a.staleness_s = staleness_s;
+            for a in inputs.iter_mut().filter(|a| !a.is_ego && stale.0.contains(&a.name)) {
+                a.staleness_s = stale.1;
             }
             frames.push(inputs);
             gts.push(gt);
@@ -379,7 +386,20 @@ pub fn train_coop(
         loss: &loss,
         validate: &validate,
         metadata: &meta,
-        expect: &[("arch", model.arch.name()), ("profile", &model.cfg.profile)],
+        // A checkpoint resumes only into a model with the same staleness
+        // rates, so a resumed run can neither drop nor invent them.
+        expect: &[
+            ("arch", model.arch.name()),
+            ("profile", &model.cfg.profile),
+            (
+                CoopDetector::DELAY_METADATA_KEY,
+                if model.delay_aware() {
+                    DELAY_AWARE
+                } else {
+                    crate::weights::ABSENT_METADATA
+                },
+            ),
+        ],
         // Codec training: the model is frozen, only the autoencoder learns.
         only: model.frozen_base.then_some("codec."),
     };

@@ -204,7 +204,22 @@ fn encode<T: Serialize>(v: &T) -> Vec<u8> {
     lz4_flex::compress_prepend_size(&raw)
 }
 
+/// The most an lz4 block expands (one literal-free sequence of 255-byte
+/// length runs per input byte), so a size prefix above this is a lie.
+const LZ4_MAX_EXPANSION: usize = 255;
+
 fn decode<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> std::result::Result<T, String> {
+    // The size prefix sizes the output buffer: checked before it is allocated.
+    let Some(prefix) = bytes.first_chunk::<4>() else {
+        return Err(format!("{} bytes: shorter than the size prefix", bytes.len()));
+    };
+    let declared = u32::from_le_bytes(*prefix) as usize;
+    if declared > (bytes.len() - 4).saturating_mul(LZ4_MAX_EXPANSION).saturating_add(64) {
+        return Err(format!(
+            "lz4 size prefix {declared} bytes cannot come from {} compressed bytes",
+            bytes.len() - 4
+        ));
+    }
     let raw = lz4_flex::decompress_size_prepended(bytes).map_err(|e| format!("lz4: {e}"))?;
     let (s, _) =
         bincode::serde::decode_from_slice(&raw, bincode::config::standard()).map_err(|e| format!("decode: {e}"))?;
@@ -286,6 +301,15 @@ impl Dataset {
         self.delayed_file.is_some()
     }
 
+    /// How many samples hold an older capture of their agents (0 without
+    /// delayed partners; a world's first frame never has one).
+    pub fn delayed_count(&self) -> usize {
+        self.meta
+            .delayed
+            .as_ref()
+            .map_or(0, |d| d.index.iter().filter(|e| e.1 > 0).count())
+    }
+
     /// Sample `i`'s agents some frames earlier (None: the dataset holds
     /// none, or this sample has none, e.g. frame 0).
     pub fn delayed(&self, i: usize) -> Result<Option<DelayedPartners>> {
@@ -300,7 +324,21 @@ impl Dataset {
         if entry.1 == 0 {
             return Ok(None);
         }
-        read_entry(file, &path, i, entry).map(Some)
+        let delayed: DelayedPartners = read_entry(file, &path, i, entry)?;
+        // The delay and its seconds steer the fusion's learned rates: checked, not trusted.
+        let plausible = (1..=d.max_frames).contains(&delayed.frames_before)
+            && delayed.staleness_s.is_finite()
+            && delayed.staleness_s > 0.0;
+        if !plausible {
+            return Err(PerceptionError::Dataset {
+                path,
+                reason: format!(
+                    "entry {i}: {} frames ({} s) before its sample, outside 1..={} frames; rebuild it",
+                    delayed.frames_before, delayed.staleness_s, d.max_frames
+                ),
+            });
+        }
+        Ok(Some(delayed))
     }
 }
 

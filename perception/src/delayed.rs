@@ -38,16 +38,23 @@ pub fn draw_delay(seed: u64, frame: u64, max_frames: u64) -> u64 {
 }
 
 /// Puts every partner's delayed capture in place of its fresh one (matched
-/// by name; a partner the delayed capture lacks keeps its fresh data).
-/// Returns the staleness now on the partners, seconds.
-pub fn use_delayed_partners(s: &mut Sample, delayed: &DelayedPartners) -> f64 {
-    for a in s.agents.iter_mut().filter(|a| !a.ego) {
+/// by name; a partner the delayed capture lacks keeps its fresh data). The
+/// ego is the sample's ([`Sample::ego`]) and is never replaced. Returns the
+/// names of the partners that are now `delayed.staleness_s` old.
+pub fn use_delayed_partners(s: &mut Sample, delayed: &DelayedPartners) -> Vec<String> {
+    let ego = s.ego();
+    let mut stale = Vec::new();
+    for (i, a) in s.agents.iter_mut().enumerate() {
+        if i == ego {
+            continue;
+        }
         if let Some(old) = delayed.agents.iter().find(|d| d.name == a.name) {
             *a = old.clone();
             a.ego = false;
+            stale.push(a.name.clone());
         }
     }
-    delayed.staleness_s
+    stale
 }
 
 /// Whether a training step's sample `k` fuses delayed partners: true with
@@ -105,10 +112,37 @@ mod tests {
             ],
         };
         let fresh_ego = s.agents[0].clone();
-        assert_eq!(use_delayed_partners(&mut s, &delayed), 0.2);
+        assert_eq!(use_delayed_partners(&mut s, &delayed), vec!["rsu".to_string()]);
         assert_eq!(s.agents[0], fresh_ego, "the ego is the present");
         assert_eq!(s.agents[1], delayed.agents[1], "the partner as it was, pose included");
         assert_eq!(s.ego(), 0);
+    }
+
+    #[test]
+    fn only_partners_the_older_capture_holds_are_stale_and_an_unflagged_ego_stays() {
+        // No agent flagged: agent 0 is the ego (Sample::ego) and keeps its data.
+        let mut s = Sample {
+            seed: 1,
+            frame: 5,
+            agents: vec![
+                agent("car", false, [0.0; 4], vec![]),
+                agent("rsu", false, [30.0, 0.0, 0.0, 0.0], vec![]),
+                agent("bus", false, [0.0, 20.0, 0.0, 0.0], vec![]),
+            ],
+        };
+        let delayed = DelayedPartners {
+            frames_before: 1,
+            staleness_s: 0.1,
+            agents: vec![
+                agent("car", false, [-1.0, 0.0, 0.0, 0.0], vec![]),
+                agent("rsu", false, [30.0, 2.0, 0.0, 0.0], vec![]),
+            ],
+        };
+        let (car, bus) = (s.agents[0].clone(), s.agents[2].clone());
+        assert_eq!(use_delayed_partners(&mut s, &delayed), vec!["rsu".to_string()]);
+        assert_eq!(s.agents[0], car, "the implicit ego is the present");
+        assert_eq!(s.agents[1], delayed.agents[1]);
+        assert_eq!(s.agents[2], bus, "a partner without an older capture stays fresh");
     }
 
     #[test]

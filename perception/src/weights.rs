@@ -97,10 +97,14 @@ pub fn load_into(vars: &VarMap, file: &WeightFile, path: &Path, expect: &[(&'sta
     Ok(())
 }
 
+/// What [`check_metadata`] reads for a field the file lacks; expecting it
+/// asks for the field to be absent.
+pub const ABSENT_METADATA: &str = "(none)";
+
 /// Checks that the file's metadata carries each `(field, value)` of `expect`.
 pub fn check_metadata(file: &WeightFile, path: &Path, expect: &[(&'static str, &str)]) -> Result<()> {
     for &(field, want) in expect {
-        let found = file.metadata.get(field).map(String::as_str).unwrap_or("(none)");
+        let found = file.metadata.get(field).map(String::as_str).unwrap_or(ABSENT_METADATA);
         if found != want {
             return Err(PerceptionError::WeightsMismatch {
                 path: path.to_path_buf(),

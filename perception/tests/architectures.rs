@@ -351,13 +351,14 @@ fn tiny_dataset(
     split: perception::dataset::Split,
     samples: usize,
 ) -> perception::dataset::Dataset {
-    tiny_dataset_delayed(dir, split, samples, 0)
+    tiny_dataset_delayed(dir, split, samples, 2, 0)
 }
 
 fn tiny_dataset_delayed(
     dir: &std::path::Path,
     split: perception::dataset::Split,
     samples: usize,
+    per_world: usize,
     delayed_partners: u64,
 ) -> perception::dataset::Dataset {
     let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
@@ -365,7 +366,7 @@ fn tiny_dataset_delayed(
     let spec = perception::dataset::BuildSpec {
         split,
         samples,
-        per_world: 2,
+        per_world,
         images: true,
         delayed_partners,
     };
@@ -436,7 +437,12 @@ fn training_with_delayed_partners_teaches_the_delay_rates_and_the_files_keep_the
     use perception::dataset::Split;
     let tmp = tempfile::tempdir().unwrap();
     // per_world 2: frames 0 and 50 of each world; frame 50 has a delayed capture.
-    let train = tiny_dataset_delayed(&tmp.path().join("train"), Split::Train, 2, 3);
+    let train = tiny_dataset_delayed(&tmp.path().join("train"), Split::Train, 2, 2, 3);
+    // per_world 1: frame 0 only, so no sample holds an older capture.
+    let first_frames = tiny_dataset_delayed(&tmp.path().join("first"), Split::Train, 1, 1, 3);
+    assert!(first_frames.has_delayed_partners());
+    assert_eq!(first_frames.delayed_count(), 0);
+    assert_eq!(train.delayed_count(), 1);
     let val = tiny_dataset(&tmp.path().join("val"), Split::Val, 1);
     let spec = perception::train::TrainSpec {
         steps: 3,
@@ -463,6 +469,11 @@ fn training_with_delayed_partners_teaches_the_delay_rates_and_the_files_keep_the
         .unwrap()
         .to_string();
     assert!(err.contains("delayed partners"), "{err}");
+    let err = perception::coop_train::train_coop(&m, &vars, &first_frames, &val, &spec, &out, None, |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("no sample holds an older capture"), "{err}");
     let levels = m.cfg.levels.len();
     let start = m.stale_rates().unwrap();
     assert_eq!(start.len(), levels);
@@ -508,6 +519,29 @@ fn training_with_delayed_partners_teaches_the_delay_rates_and_the_files_keep_the
             .0
             .delay_aware()
     );
+    // A run resumes only into a model with the same staleness rates: the
+    // delay-aware file into the plain model, and the plain file into a
+    // delay-aware one, are refused by name.
+    let no_stale = perception::train::TrainSpec {
+        steps: 2,
+        stale_fraction: 0.0,
+        ..spec.clone()
+    };
+    let resumed = tmp.path().join("resumed.safetensors");
+    let err = perception::coop_train::train_coop(&m, &vars, &train, &val, &no_stale, &resumed, Some(&out), |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("fusion_staleness"), "{err}");
+    let (vars, m) = model(CoopArch::PyramidLidar);
+    let m = m
+        .with_delay_awareness(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu))
+        .unwrap();
+    let err = perception::coop_train::train_coop(&m, &vars, &train, &val, &spec, &resumed, Some(&old), |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("fusion_staleness"), "{err}");
 }
 
 /// The inputs as a receiver has them after the channel: every agent's

@@ -186,7 +186,34 @@ fn a_dataset_with_delayed_partners_stores_each_samples_agents_some_frames_earlie
         }
     }
     assert!(with >= 2, "{with} samples with delayed partners");
+    assert_eq!(ds.delayed_count(), with);
     assert!(ds.delayed(4).is_err());
+    let held = (0..ds.len()).find(|&i| ds.delayed(i).unwrap().is_some()).unwrap();
+    // A meta.json whose max_frames the entries exceed: the entry is refused, named.
+    let dir = tmp.path().join("d");
+    let meta_path = dir.join("meta.json");
+    let good_meta = std::fs::read(&meta_path).unwrap();
+    let mut meta: serde_json::Value = serde_json::from_slice(&good_meta).unwrap();
+    meta["delayed"]["max_frames"] = serde_json::json!(0);
+    std::fs::write(&meta_path, serde_json::to_vec(&meta).unwrap()).unwrap();
+    let err = Dataset::open(&dir).unwrap().delayed(held).unwrap_err().to_string();
+    assert!(
+        err.contains("delayed.bin") && err.contains("outside 1..=0 frames"),
+        "{err}"
+    );
+    std::fs::write(&meta_path, &good_meta).unwrap();
+    // An entry whose lz4 size prefix claims more than its bytes can hold:
+    // refused before any buffer of that size exists.
+    let (off, _) = meta["delayed"]["index"][held]
+        .as_array()
+        .map(|e| (e[0].as_u64().unwrap(), e[1].as_u64().unwrap()))
+        .unwrap();
+    let bin = dir.join("delayed.bin");
+    let mut bytes = std::fs::read(&bin).unwrap();
+    bytes[off as usize..off as usize + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    std::fs::write(&bin, &bytes).unwrap();
+    let err = Dataset::open(&dir).unwrap().delayed(held).unwrap_err().to_string();
+    assert!(err.contains("size prefix"), "{err}");
 }
 
 #[test]

@@ -803,10 +803,13 @@ fn model_card(
             );
         }
         if let Some(st) = &args.stale {
+            let held = train.delayed_count();
             s += &format!(
-                "- delayed partners: in {:.0}% of the training samples every partner is its capture 1-{} frames earlier (drawn per sample), at its pose of then, the targets those of the sample's frame; the fusion is delay-aware (a learned logit penalty per level and second of staleness)\n",
+                "- delayed partners: {held} of the {} training samples hold every agent's capture 1-{} frames earlier (the delay drawn per sample when the dataset was built; a world's first frame has none); each step puts those in place of the fresh partners with probability {:.0}% (so in {:.1}% of the samples), at the partner's pose of then, the targets those of the sample's frame; the fusion is delay-aware (a learned logit penalty per level and second of staleness)\n",
+                train.len(),
+                st.max_frames,
                 st.fraction * 100.0,
-                st.max_frames
+                st.fraction * 100.0 * held as f64 / train.len().max(1) as f64,
             );
         }
         s += &format!("- RG-Attn positional encoding: {}\n", args.pe);
