@@ -6,6 +6,9 @@
 #
 # Usage: scripts/train_recipe.sh models/<family>/recipe.toml MODEL [MODEL...]
 #   V2X=path/to/v2x to use a given binary (default: target/release/v2x).
+# On a 2-core machine, two queues with RAYON_NUM_THREADS=1, each on its own
+# models, train 1.47x the models per hour of one queue on two threads, with
+# the same numbers (docs/benchmarks.md, "Step 8").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RECIPE=$1
