@@ -204,8 +204,9 @@ fn encode<T: Serialize>(v: &T) -> Vec<u8> {
     lz4_flex::compress_prepend_size(&raw)
 }
 
-/// The most an lz4 block expands (one literal-free sequence of 255-byte
-/// length runs per input byte), so a size prefix above this is a lie.
+/// The most an lz4 block expands: a match length goes on in bytes of 255,
+/// so each input byte yields at most about 255 output bytes; a size prefix
+/// above that (plus a little slack) is a lie.
 const LZ4_MAX_EXPANSION: usize = 255;
 
 fn decode<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> std::result::Result<T, String> {
