@@ -77,7 +77,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    v2x::keep_freed_memory();
+    perception::allocator::keep_freed_memory();
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {

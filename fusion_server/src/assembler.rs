@@ -147,21 +147,8 @@ mod tests {
 
     fn o(sender: usize, frame: u64, fate: Fate) -> Outcome {
         Outcome {
-            seq: 0,
-            sender,
-            frame,
-            fate,
             reason: None,
-            capture_time_us: frame * 100_000,
-            submit_time_us: 0,
-            bytes_on_air: 0,
-            queue_delay_us: 0,
-            arrival_time_us: None,
-            total_latency_us: None,
-            partial: false,
-            tx_start_us: None,
-            tx_end_us: None,
-            lost_fragments: Vec::new(),
+            ..Outcome::unsent(0, sender, frame, fate, "", frame * 100_000, 0)
         }
     }
 

@@ -115,20 +115,12 @@ pub fn build(
         return Err(PerceptionError::Config("the scenario has no frames to sample".into()));
     }
     let worlds = spec.samples.div_ceil(frames.len());
-    let bin_path = dir.join("samples.bin");
-    let mut out = std::io::BufWriter::new(std::fs::File::create(&bin_path).map_err(io_at(&bin_path))?);
-    let mut index = Vec::with_capacity(spec.samples);
-    let delayed_path = dir.join(DELAYED_FILE);
-    let mut delayed_out = match spec.delayed_partners {
+    let mut samples = EntryWriter::create(dir.join("samples.bin"))?;
+    let mut delayed = match spec.delayed_partners {
         0 => None,
-        _ => Some(std::io::BufWriter::new(
-            std::fs::File::create(&delayed_path).map_err(io_at(&delayed_path))?,
-        )),
+        _ => Some(EntryWriter::create(dir.join(DELAYED_FILE))?),
     };
-    let mut delayed_index = Vec::new();
-    let mut delayed_offset = 0u64;
     let mut seeds = Vec::with_capacity(worlds);
-    let mut offset = 0u64;
     'worlds: for w in 0..worlds as u64 {
         let seed = split_seed(scenario.world.seed, spec.split, w);
         seeds.push(seed);
@@ -136,14 +128,11 @@ pub fn build(
         sc.world.seed = seed;
         let sim = Simulator::new(&sc);
         for &f in &frames {
-            if index.len() >= spec.samples {
+            if samples.index.len() >= spec.samples {
                 break 'worlds;
             }
-            let bytes = encode_sample(&capture_sample(&sim, f, spec.images));
-            out.write_all(&bytes).map_err(io_at(&bin_path))?;
-            index.push((offset, bytes.len() as u64));
-            offset += bytes.len() as u64;
-            if let Some(w) = delayed_out.as_mut() {
+            samples.push(&encode_sample(&capture_sample(&sim, f, spec.images)))?;
+            if let Some(delayed) = delayed.as_mut() {
                 let d = draw_delay(seed, f, spec.delayed_partners);
                 let bytes = match d {
                     0 => Vec::new(),
@@ -153,17 +142,13 @@ pub fn build(
                         agents: capture_sample(&sim, f - d, spec.images).agents,
                     }),
                 };
-                w.write_all(&bytes).map_err(io_at(&delayed_path))?;
-                delayed_index.push((delayed_offset, bytes.len() as u64));
-                delayed_offset += bytes.len() as u64;
+                delayed.push(&bytes)?;
             }
-            progress(index.len(), spec.samples);
+            progress(samples.index.len(), spec.samples);
         }
     }
-    out.flush().map_err(io_at(&bin_path))?;
-    if let Some(w) = delayed_out.as_mut() {
-        w.flush().map_err(io_at(&delayed_path))?;
-    }
+    let index = samples.finish()?;
+    let delayed_index = delayed.map(EntryWriter::finish).transpose()?;
     let meta = DatasetMeta {
         format: FORMAT_VERSION,
         scenario: scenario_name.to_string(),
@@ -174,15 +159,50 @@ pub fn build(
         images: spec.images,
         index,
         scenario_json: serde_json::to_string(scenario).unwrap_or_default(),
-        delayed: (spec.delayed_partners > 0).then_some(DelayedIndex {
+        delayed: delayed_index.map(|index| DelayedIndex {
             max_frames: spec.delayed_partners,
-            index: delayed_index,
+            index,
         }),
     };
     let meta_path = dir.join("meta.json");
     let json = serde_json::to_vec_pretty(&meta).expect("meta serialises");
     std::fs::write(&meta_path, json).map_err(io_at(&meta_path))?;
     Ok(meta)
+}
+
+/// Appends entries to one of a dataset's files (samples.bin, delayed.bin),
+/// recording each entry's (offset, length) for the meta's index.
+struct EntryWriter {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    offset: u64,
+    index: Vec<(u64, u64)>,
+}
+
+impl EntryWriter {
+    fn create(path: PathBuf) -> Result<EntryWriter> {
+        let file = std::fs::File::create(&path).map_err(io_at(&path))?;
+        Ok(EntryWriter {
+            path,
+            out: std::io::BufWriter::new(file),
+            offset: 0,
+            index: Vec::new(),
+        })
+    }
+
+    /// Writes one entry (empty: an entry of length 0, e.g. no delayed capture).
+    fn push(&mut self, bytes: &[u8]) -> Result<()> {
+        self.out.write_all(bytes).map_err(io_at(&self.path))?;
+        self.index.push((self.offset, bytes.len() as u64));
+        self.offset += bytes.len() as u64;
+        Ok(())
+    }
+
+    /// Flushes the file and hands back the entries' index.
+    fn finish(mut self) -> Result<Vec<(u64, u64)>> {
+        self.out.flush().map_err(io_at(&self.path))?;
+        Ok(self.index)
+    }
 }
 
 /// The file of a dataset's delayed partners.

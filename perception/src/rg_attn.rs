@@ -708,25 +708,9 @@ mod tests {
             let res = m.fuse(fbev.as_tensor(), fcam.as_tensor(), &sector, None).unwrap();
             assert_eq!(res.dims(), &[2, 16, 16, 32]);
             // Behind the camera (x < 0) nothing is added.
-            let behind = res
-                .narrow(3, 0, 14)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let behind = crate::test_support::max_abs(&res.narrow(3, 0, 14).unwrap());
             assert_eq!(behind, 0.0);
-            let ahead = res
-                .narrow(3, 20, 12)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let ahead = crate::test_support::max_abs(&res.narrow(3, 20, 12).unwrap());
             assert!(ahead > 0.0);
             let grads = (fbev.as_tensor() + &res)
                 .unwrap()

@@ -17,7 +17,7 @@ pub fn car_at(x: f64) -> Box3 {
 }
 
 /// The largest magnitude in a tensor.
-fn max_abs(t: &Tensor) -> f32 {
+pub fn max_abs(t: &Tensor) -> f32 {
     t.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
 }
 

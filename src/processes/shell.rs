@@ -149,7 +149,7 @@ pub fn main_with(
     args: &ProcessArgs,
     body: impl FnOnce(&sim::Scenario, &Keys, &CommandQueue, &mut dyn std::io::Write) -> Result<(), String>,
 ) -> std::process::ExitCode {
-    crate::keep_freed_memory();
+    perception::allocator::keep_freed_memory();
     init_log();
     let commands = CommandQueue::spawn(std::io::BufReader::new(std::io::stdin()));
     let mut output = std::io::stdout();
