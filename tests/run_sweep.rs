@@ -154,3 +154,74 @@ fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
     assert_eq!(stderr(&again).matches("(reused)").count(), 4, "{}", stderr(&again));
     assert_eq!(json(&out.join("sweep.json"))["pooled"], s["pooled"]);
 }
+
+/// `--once`: late fusion, which refuses `model.select_fraction`, runs once
+/// without the grid key in a selection sweep; its one result stands at
+/// every value, so it pairs with the swept variant at each of them.
+#[test]
+fn a_once_variant_runs_one_point_without_the_grid_key_and_stands_at_every_value() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sweep");
+    let base = [
+        "sweep",
+        "scenarios/dair_like.toml",
+        "--grid",
+        "model.select_fraction=1,0.0625",
+        "--seeds",
+        "7001,7002",
+        "--set",
+        "world.frames=2",
+        "--variant",
+        "pyramid:model.detector=pyramid_lidar;model.select=confidence",
+        "--variant",
+        "late:model.detector=late;model.fallback=none;channel.default.codec=[]",
+        "--baseline",
+        "late",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    // Without --once, late cannot take the grid key: refused before any run.
+    let refused = v2x(&base);
+    assert!(!refused.status.success());
+    assert!(stderr(&refused).contains("model.select"), "{}", stderr(&refused));
+    let mut args = base.to_vec();
+    args.extend(["--once", "late"]);
+    let o = v2x(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Two worlds: late ran twice in all, pyramid_lidar four times.
+    let runs = |v: &str| stderr(&o).lines().filter(|l| l.starts_with(&format!("{v} "))).count();
+    assert_eq!((runs("late"), runs("pyramid")), (2, 4), "{}", stderr(&o));
+    let s = json(&out.join("sweep.json"));
+    let points = s["points"].as_array().unwrap();
+    let late: Vec<_> = points.iter().filter(|p| p["variant"] == "late").collect();
+    assert_eq!(late.len(), 4, "late's two runs stand at both values");
+    for p in &late {
+        assert_eq!(p["once"], true);
+        let r = json(&std::path::Path::new(p["dir"].as_str().unwrap()).join("report.json"));
+        assert!(
+            r["scenario"]["model"]["select_fraction"].is_null(),
+            "the key was not applied"
+        );
+        assert_eq!(p["ap50"], r["detection"]["ap"]["ap50"]);
+    }
+    let at = |value: &str, seed: u64| {
+        late.iter()
+            .find(|p| p["value"] == value && p["seed"] == seed)
+            .map(|p| p["dir"].as_str().unwrap().to_string())
+            .unwrap()
+    };
+    assert_eq!(at("1", 7001), at("0.0625", 7001), "one run per world");
+    assert!(at("1", 7001).ends_with("late/once/seed_7001"));
+    // pyramid is paired with late at each value.
+    let against: Vec<(&str, &str)> = s["differences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["against"] == "late")
+        .map(|d| (d["variant"].as_str().unwrap(), d["value"].as_str().unwrap()))
+        .collect();
+    assert_eq!(against, vec![("pyramid", "1"), ("pyramid", "0.0625")]);
+    let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert_eq!(md.matches("| late | any (run once) (world 7001) |").count(), 1, "{md}");
+    assert!(md.contains("run once without `model.select_fraction`"), "{md}");
+}

@@ -55,8 +55,10 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
     let (x0, x1) = xs
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    // A little room either side, so points at the ends are drawn whole.
     let (x0, x1) = if x0.is_finite() && x1 > x0 {
-        (x0, x1)
+        let pad = 0.03 * (x1 - x0);
+        (x0 - pad, x1 + pad)
     } else {
         (0.0, 1.0)
     };

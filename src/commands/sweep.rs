@@ -139,6 +139,13 @@ pub struct SweepArgs {
     /// the first variant).
     #[arg(long = "baseline", value_name = "VARIANT")]
     pub baselines: Vec<String>,
+    /// A variant the grid key does not apply to (e.g. late fusion in a
+    /// `model.select_fraction` sweep, which it would refuse): it runs once
+    /// (per world) without the key, and that result stands at every grid
+    /// value, so the variant pairs with the others and draws beside them
+    /// (repeat for several).
+    #[arg(long = "once", value_name = "VARIANT")]
+    pub once: Vec<String>,
     /// Keep a point whose directory already holds a finished run of the
     /// same resolved scenario instead of running it again (an interrupted
     /// sweep goes on where it stopped).
@@ -157,6 +164,10 @@ pub struct Point {
     /// The world seed with `--seeds`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// A `--once` variant: the grid key was not applied, and this run
+    /// stands at every value.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub once: bool,
     pub ap30: Option<f64>,
     pub ap50: Option<f64>,
     pub ap70: Option<f64>,
@@ -183,9 +194,13 @@ pub struct Point {
 impl Point {
     /// The grid value, with its world under `--seeds` ("27 (world 7001)").
     fn label(&self) -> String {
+        let value = match self.once {
+            true => "any (run once)",
+            false => &self.value,
+        };
         match self.seed {
-            Some(s) => format!("{} (world {s})", self.value),
-            None => self.value.clone(),
+            Some(s) => format!("{value} (world {s})"),
+            None => value.to_string(),
         }
     }
 }
@@ -214,6 +229,7 @@ fn point_of(variant: &str, value: &str, seed: Option<u64>, dir: &Path) -> Result
         variant: variant.to_string(),
         value: value.to_string(),
         seed,
+        once: false,
         ap30: ap(|e| e.ap30),
         ap50: ap(|e| e.ap50),
         ap70: ap(|e| e.ap70),
@@ -268,6 +284,9 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
     if let Some(b) = args.baselines.iter().find(|b| !variants.iter().any(|v| v.name == **b)) {
         bail!("--baseline {b}: no such variant");
     }
+    if let Some(o) = args.once.iter().find(|o| !variants.iter().any(|v| v.name == **o)) {
+        bail!("--once {o}: no such variant");
+    }
     if args.seeds.is_none() && !args.baselines.is_empty() {
         bail!("--baseline: pairs variants over the worlds of --seeds; give --seeds too");
     }
@@ -283,23 +302,22 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
     };
     // Every point's scenario is validated before the first run starts.
     for v in &variants {
-        for value in &args.grid.values {
+        for value in grid_values(args, v) {
             for seed in &seeds {
                 let sets = overrides(args, v, value, *seed);
-                sim::scenario::load(&args.scenario, &sets)
-                    .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+                sim::scenario::load(&args.scenario, &sets).with_context(|| point_name(args, v, value))?;
             }
         }
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let mut points = Vec::new();
     for v in &variants {
-        for value in &args.grid.values {
+        for value in grid_values(args, v) {
             for &seed in &seeds {
                 if interrupted.load(Ordering::Relaxed) {
                     bail!("interrupted after {} of the sweep's points", points.len());
                 }
-                let mut dir = args.out.join(&v.name).join(slug(value));
+                let mut dir = args.out.join(&v.name).join(value.map_or("once".into(), slug));
                 if let Some(s) = seed {
                     dir = dir.join(format!("seed_{s}"));
                 }
@@ -307,12 +325,32 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                 let reused = args.reuse && finished_run_of(&args.scenario, &sets, &args.transport, &dir);
                 if !reused {
                     let run_args = RunArgs::new(args.scenario.clone(), sets, args.transport.clone(), dir.clone());
-                    run(&run_args, interrupted.clone(), &mut |_| {})
-                        .with_context(|| format!("variant {} at {}={value}", v.name, args.grid.key))?;
+                    run(&run_args, interrupted.clone(), &mut |_| {}).with_context(|| point_name(args, v, value))?;
                 }
-                let p = point_of(&v.name, value, seed, &dir)?;
-                progress(&point_line(args, &p, reused));
-                points.push(p);
+                match value {
+                    Some(value) => {
+                        let p = point_of(&v.name, value, seed, &dir)?;
+                        progress(&point_line(args, &p, reused));
+                        points.push(p);
+                    }
+                    // The one run stands at every grid value.
+                    None => {
+                        let first = point_of(&v.name, &args.grid.values[0], seed, &dir)?;
+                        progress(&point_line(
+                            args,
+                            &Point {
+                                once: true,
+                                ..first.clone()
+                            },
+                            reused,
+                        ));
+                        points.extend(args.grid.values.iter().map(|value| Point {
+                            value: value.clone(),
+                            once: true,
+                            ..first.clone()
+                        }));
+                    }
+                }
             }
         }
     }
@@ -346,10 +384,12 @@ fn finished_run_of(scenario: &Path, sets: &[String], transport: &str, dir: &Path
 /// The progress line of one point.
 fn point_line(args: &SweepArgs, p: &Point, reused: bool) -> String {
     format!(
-        "{} {}={}{}: AP50 {} at {:.0} bytes/frame ({} delivered, {} late, {} lost, {} dropped){}",
+        "{} {}{}: AP50 {} at {:.0} bytes/frame ({} delivered, {} late, {} lost, {} dropped){}",
         p.variant,
-        args.grid.key,
-        p.value,
+        match p.once {
+            true => format!("run once without {}", args.grid.key),
+            false => format!("{}={}", args.grid.key, p.value),
+        },
         p.seed.map_or(String::new(), |s| format!(" world {s}")),
         p.ap50.map_or("-".into(), |a| format!("{a:.3}")),
         p.bytes_per_frame,
@@ -361,10 +401,32 @@ fn point_line(args: &SweepArgs, p: &Point, reused: bool) -> String {
     )
 }
 
-fn overrides(args: &SweepArgs, v: &Variant, value: &str, seed: Option<u64>) -> Vec<String> {
+/// The grid values a variant runs at: each of them, or for a `--once`
+/// variant a single run without the grid key (`None`).
+fn grid_values<'a>(args: &'a SweepArgs, v: &Variant) -> Vec<Option<&'a str>> {
+    match args.once.contains(&v.name) {
+        true => vec![None],
+        false => args.grid.values.iter().map(|g| Some(g.as_str())).collect(),
+    }
+}
+
+/// How errors name a point: "variant late at channel.default.rate_mbps=6"
+/// (a `--once` variant: "variant late, run once").
+fn point_name(args: &SweepArgs, v: &Variant, value: Option<&str>) -> String {
+    match value {
+        Some(value) => format!("variant {} at {}={value}", v.name, args.grid.key),
+        None => format!("variant {}, run once without {}", v.name, args.grid.key),
+    }
+}
+
+/// Every override of a point: the sweep's, the variant's, the grid value
+/// (none for a `--once` variant) and the world.
+fn overrides(args: &SweepArgs, v: &Variant, value: Option<&str>, seed: Option<u64>) -> Vec<String> {
     let mut sets = args.overrides.clone();
     sets.extend(v.sets.iter().cloned());
-    sets.push(format!("{}={value}", args.grid.key));
+    if let Some(value) = value {
+        sets.push(format!("{}={value}", args.grid.key));
+    }
     if let Some(s) = seed {
         sets.push(format!("world.seed={s}"));
     }
@@ -430,20 +492,29 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     );
     for v in variants {
         md += &format!(
-            "- `{}`: {}\n",
+            "- `{}`: {}{}\n",
             v.name,
             if v.sets.is_empty() {
                 "the scenario as given".to_string()
             } else {
                 format!("`{}`", v.sets.join("`, `"))
+            },
+            match args.once.contains(&v.name) {
+                true => format!(
+                    "; run once without `{}`, its result standing at every value",
+                    args.grid.key
+                ),
+                false => String::new(),
             }
         );
     }
+    // A `--once` variant's run is listed once, not at every value.
+    let rows = || points.iter().filter(|p| !p.once || p.value == args.grid.values[0]);
     md += &format!(
         "\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         args.grid.key
     );
-    for p in points {
+    for p in rows() {
         md += &format!(
             "| {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} | {} |\n",
             p.variant,
@@ -466,7 +537,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             args.grid.key
         );
         let pct = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x));
-        for p in points {
+        for p in rows() {
             for seg in &p.segments {
                 md += &format!(
                     "| {} | {} | {}..{} | {} | {} | {} | {} |\n",
@@ -487,7 +558,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             "\nHow the partners' BEV maps arrived: frames per lossy stage (f32: none), sparse (selected cells) or dense.\n\n| variant | {} | maps by form |\n|---|---|---|\n",
             args.grid.key
         );
-        for p in points.iter().filter(|p| !p.map_forms.is_empty()) {
+        for p in rows().filter(|p| !p.map_forms.is_empty()) {
             let forms: Vec<String> = p.map_forms.iter().map(|(f, n)| format!("{f} {n}")).collect();
             md += &format!("| {} | {} | {} |\n", p.variant, p.label(), forms.join(", "));
         }
@@ -521,6 +592,8 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
                 .filter_map(|p| p.3.map(|a| (p.2.log2(), a)))
                 .collect();
             points.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+            // A `--once` variant's one run stands at every value: one point.
+            points.dedup();
             Series {
                 name: v.name.clone(),
                 points,

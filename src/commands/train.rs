@@ -867,7 +867,7 @@ fn model_card(
         spec.max_grad_norm
     );
     s += &format!(
-        "- {} steps = {:.1} epochs of the {} training samples; wall time {:.1} min over {} invocation(s) (this one {:.1} min) on {} threads\n",
+        "- {} steps = {:.1} epochs of the {} training samples; wall time {:.1} min over {} invocation(s) (this one {:.1} min, on {} thread(s))\n",
         args.steps,
         (args.steps * args.batch as u64) as f64 / train.len().max(1) as f64,
         train.len(),
