@@ -1,0 +1,109 @@
+#!/usr/bin/env bash
+# The communication-budget curves of a scenario family (issue 15, "Curves
+# that the field draws"), each a `v2x sweep` over unseen worlds with
+# intervals, on the family's shipped weights:
+#   select   AP50 against bytes: every shared-feature arch at select
+#            fractions 1 .. 1/256, beside late and early fusion (run once)
+#   codecs   the dense maps through each codec chain (f32, f16, int8; lz4
+#            after), beside ptp's learned ratio-32 codec and late fusion
+#   rates    the auto budget (ptp, prgaf) on fixed links 1-1000 Mb/s against
+#            the same models' full sharing, late fusion and the ego alone
+#   stepped  100 Mb/s that drops to 6 at frame 30 and recovers to 27 at
+#            frame 60, every shared-feature arch on the auto budget
+#   latency  AP against latency 0-500 ms: late, early and ptp with and
+#            without stale data (late: with and without box compensation)
+# The select and codecs curves run on a 1000 Mb/s link, so what a point
+# sends, not whether it arrives in time, sets its AP.
+#
+# Usage: scripts/budget_curves.sh FAMILY [SECTION...]   (default: all five)
+#   SEEDS=7001..7021 (20 unseen worlds)  FRAMES=100  OUT=out/curves/<family>
+#   STALENESS=300 (model.max_staleness_ms of the stale variants)
+#   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
+# Every run is kept (`--reuse`): rerun the same command after a stop and it
+# goes on where it stopped. Each sweep writes sweep.md / sweep.json and the
+# charts into $OUT/<section>/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FAM=${1:?usage: scripts/budget_curves.sh FAMILY [SECTION...]}
+shift
+SCENARIO=scenarios/$FAM.toml
+[ -f "$SCENARIO" ] || { echo "$SCENARIO: no such scenario" >&2; exit 1; }
+SECTIONS=${*:-select codecs rates stepped latency}
+SEEDS=${SEEDS:-7001..7021}
+FRAMES=${FRAMES:-100}
+OUT=${OUT:-out/curves/$FAM}
+STALENESS=${STALENESS:-300}
+V2X=${V2X:-target/release/v2x}
+[ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
+[ -x "$V2X" ] || { echo "no v2x binary at $V2X: cargo build --release first" >&2; exit 1; }
+
+sweep() {
+  local section=$1
+  shift
+  echo "== $section: $V2X sweep $SCENARIO $*" >&2
+  "$V2X" sweep "$SCENARIO" --seeds "$SEEDS" --set "world.frames=$FRAMES" --reuse --out "$OUT/$section" "$@"
+}
+
+# Late fusion sends its boxes raw (int8 would quantise the box coordinates).
+LATE_SETS='model.detector=late;model.fallback=none;channel.default.codec=[]'
+LATE="late:$LATE_SETS"
+SINGLE='single:model.detector=single_lidar;model.fallback=none'
+AUTO='model.select=confidence;model.budget_bytes="auto";channel.default.discard_after_ms=100'
+
+for section in $SECTIONS; do
+  case $section in
+    select)
+      sweep select --grid model.select_fraction=1,0.25,0.0625,0.015625,0.00390625 \
+        --set channel.default.rate_mbps=1000 \
+        --variant 'pyramid_lidar:model.detector=pyramid_lidar;model.select=confidence' \
+        --variant 'ptp:model.detector=ptp;model.select=confidence' \
+        --variant 'coscoco:model.detector=coscoco;model.select=confidence' \
+        --variant 'prgaf:model.detector=prgaf;model.select=confidence' \
+        --variant "$LATE" --variant 'early:model.detector=early' \
+        --once late --once early --baseline late
+      ;;
+    codecs)
+      sweep codecs --grid 'channel.default.codec=[],["f16", "lz4"],["int8", "lz4"]' \
+        --set channel.default.rate_mbps=1000 \
+        --variant 'pyramid_lidar:model.detector=pyramid_lidar' \
+        --variant 'ptp:model.detector=ptp' \
+        --variant 'coscoco:model.detector=coscoco' \
+        --variant 'prgaf:model.detector=prgaf' \
+        --variant "ptp_ae32:model.detector=ptp;model.weights=\"models/$FAM/ptp_ae32.safetensors\";channel.default.codec=[\"autoencoder\", \"lz4\"]" \
+        --variant "$LATE" --once ptp_ae32 --once late --baseline late
+      ;;
+    rates)
+      sweep rates --grid channel.default.rate_mbps=1,2,6,27,100,1000 \
+        --variant "ptp_auto:model.detector=ptp;$AUTO" \
+        --variant "prgaf_auto:model.detector=prgaf;$AUTO" \
+        --variant 'ptp_dense:model.detector=ptp' \
+        --variant 'prgaf_dense:model.detector=prgaf' \
+        --variant "$LATE" --variant "$SINGLE" --once single --baseline late --baseline single
+      ;;
+    stepped)
+      sweep stepped --grid channel.default.rate_mbps=100 \
+        --set 'channel.default.schedule=[{from_frame=30, rate_mbps=6}, {from_frame=60, rate_mbps=27}]' \
+        --variant "pyramid_lidar_auto:model.detector=pyramid_lidar;$AUTO" \
+        --variant "ptp_auto:model.detector=ptp;$AUTO" \
+        --variant "coscoco_auto:model.detector=coscoco;$AUTO" \
+        --variant "prgaf_auto:model.detector=prgaf;$AUTO" \
+        --variant "$LATE" --variant "$SINGLE" --baseline late --baseline single
+      ;;
+    latency)
+      sweep latency --grid channel.default.latency_ms=0,100,200,300,400,500 \
+        --variant "$SINGLE" \
+        --variant "$LATE" \
+        --variant "late_stale:$LATE_SETS;model.max_staleness_ms=$STALENESS;model.box_extrapolation=false" \
+        --variant "late_stale_cv:$LATE_SETS;model.max_staleness_ms=$STALENESS" \
+        --variant 'early:model.detector=early' \
+        --variant "early_stale:model.detector=early;model.max_staleness_ms=$STALENESS" \
+        --variant 'ptp:model.detector=ptp' \
+        --variant "ptp_stale:model.detector=ptp;model.max_staleness_ms=$STALENESS" \
+        --once single --baseline single
+      ;;
+    *)
+      echo "$section: no such section (select, codecs, rates, stepped, latency)" >&2
+      exit 1
+      ;;
+  esac
+done
