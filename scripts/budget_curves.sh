@@ -19,6 +19,7 @@
 #   SEEDS=7001..7021 (20 unseen worlds)  FRAMES=100  OUT=out/curves/<family>
 #   STALENESS=300 (model.max_staleness_ms of the stale variants)
 #   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
+#   Relative paths (OUT, V2X) are taken from the repository root.
 # Every run is kept (`--reuse`): rerun the same command after a stop and it
 # goes on where it stopped. Each sweep writes sweep.md / sweep.json and the
 # charts into $OUT/<section>/.
@@ -33,8 +34,10 @@ SEEDS=${SEEDS:-7001..7021}
 FRAMES=${FRAMES:-100}
 OUT=${OUT:-out/curves/$FAM}
 STALENESS=${STALENESS:-300}
-V2X=${V2X:-target/release/v2x}
-[ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
+if [ -z "${V2X:-}" ]; then
+  V2X=target/release/v2x
+  [ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
+fi
 [ -x "$V2X" ] || { echo "no v2x binary at $V2X: cargo build --release first" >&2; exit 1; }
 
 sweep() {
@@ -63,13 +66,15 @@ for section in $SECTIONS; do
         --once late --once early --baseline late
       ;;
     codecs)
+      AE32=models/$FAM/ptp_ae32.safetensors
+      [ -f "$AE32" ] || { echo "$AE32: missing (the family's ratio-32 codec; train it first)" >&2; exit 1; }
       sweep codecs --grid 'channel.default.codec=[],["f16", "lz4"],["int8", "lz4"]' \
         --set channel.default.rate_mbps=1000 \
         --variant 'pyramid_lidar:model.detector=pyramid_lidar' \
         --variant 'ptp:model.detector=ptp' \
         --variant 'coscoco:model.detector=coscoco' \
         --variant 'prgaf:model.detector=prgaf' \
-        --variant "ptp_ae32:model.detector=ptp;model.weights=\"models/$FAM/ptp_ae32.safetensors\";channel.default.codec=[\"autoencoder\", \"lz4\"]" \
+        --variant "ptp_ae32:model.detector=ptp;model.weights=\"$AE32\";channel.default.codec=[\"autoencoder\", \"lz4\"]" \
         --variant "$LATE" --once ptp_ae32 --once late --baseline late
       ;;
     rates)

@@ -155,9 +155,10 @@ fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
     assert_eq!(json(&out.join("sweep.json"))["pooled"], s["pooled"]);
 }
 
-/// `--once`: late fusion, which refuses `model.select_fraction`, runs once
-/// without the grid key in a selection sweep; its one result stands at
-/// every value, so it pairs with the swept variant at each of them.
+/// `--once`: late and early fusion, which refuse `model.select_fraction`,
+/// run once without the grid key in a selection sweep; each one result
+/// stands at every value, so it pairs with the swept variant at each of
+/// them, and the tables list it once.
 #[test]
 fn a_once_variant_runs_one_point_without_the_grid_key_and_stands_at_every_value() {
     let tmp = tempfile::tempdir().unwrap();
@@ -175,6 +176,8 @@ fn a_once_variant_runs_one_point_without_the_grid_key_and_stands_at_every_value(
         "pyramid:model.detector=pyramid_lidar;model.select=confidence",
         "--variant",
         "late:model.detector=late;model.fallback=none;channel.default.codec=[]",
+        "--variant",
+        "early:model.detector=early",
         "--baseline",
         "late",
         "--out",
@@ -185,12 +188,17 @@ fn a_once_variant_runs_one_point_without_the_grid_key_and_stands_at_every_value(
     assert!(!refused.status.success());
     assert!(stderr(&refused).contains("model.select"), "{}", stderr(&refused));
     let mut args = base.to_vec();
-    args.extend(["--once", "late"]);
+    args.extend(["--once", "late", "--once", "early"]);
     let o = v2x(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     // Two worlds: late ran twice in all, pyramid_lidar four times.
     let runs = |v: &str| stderr(&o).lines().filter(|l| l.starts_with(&format!("{v} "))).count();
-    assert_eq!((runs("late"), runs("pyramid")), (2, 4), "{}", stderr(&o));
+    assert_eq!(
+        (runs("late"), runs("early"), runs("pyramid")),
+        (2, 2, 4),
+        "{}",
+        stderr(&o)
+    );
     let s = json(&out.join("sweep.json"));
     let points = s["points"].as_array().unwrap();
     let late: Vec<_> = points.iter().filter(|p| p["variant"] == "late").collect();
@@ -212,16 +220,56 @@ fn a_once_variant_runs_one_point_without_the_grid_key_and_stands_at_every_value(
     };
     assert_eq!(at("1", 7001), at("0.0625", 7001), "one run per world");
     assert!(at("1", 7001).ends_with("late/once/seed_7001"));
-    // pyramid is paired with late at each value.
-    let against: Vec<(&str, &str)> = s["differences"]
+    // Pooled, each once variant is listed once; pyramid is paired with late
+    // at each value, early (once against once) and early's ego alone once.
+    let pooled: Vec<(&str, &str)> = s["pooled"]
         .as_array()
         .unwrap()
         .iter()
-        .filter(|d| d["against"] == "late")
-        .map(|d| (d["variant"].as_str().unwrap(), d["value"].as_str().unwrap()))
+        .map(|p| (p["variant"].as_str().unwrap(), p["value"].as_str().unwrap()))
         .collect();
-    assert_eq!(against, vec![("pyramid", "1"), ("pyramid", "0.0625")]);
+    assert_eq!(
+        pooled,
+        vec![
+            ("pyramid", "1"),
+            ("pyramid", "0.0625"),
+            ("late", "any (run once)"),
+            ("early", "any (run once)")
+        ]
+    );
+    let pairs = |against: &str| -> Vec<(String, String)> {
+        s["differences"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|d| d["against"] == against)
+            .map(|d| {
+                (
+                    d["variant"].as_str().unwrap().into(),
+                    d["value"].as_str().unwrap().into(),
+                )
+            })
+            .collect()
+    };
+    let own = |v: &str, value: &str| (v.to_string(), value.to_string());
+    assert_eq!(
+        pairs("late"),
+        vec![
+            own("pyramid", "1"),
+            own("pyramid", "0.0625"),
+            own("early", "any (run once)")
+        ]
+    );
+    assert_eq!(
+        pairs("ego alone"),
+        vec![
+            own("pyramid", "1"),
+            own("pyramid", "0.0625"),
+            own("early", "any (run once)")
+        ]
+    );
     let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
     assert_eq!(md.matches("| late | any (run once) (world 7001) |").count(), 1, "{md}");
+    assert_eq!(md.matches("| early | any (run once) | late |").count(), 1, "{md}");
     assert!(md.contains("run once without `model.select_fraction`"), "{md}");
 }

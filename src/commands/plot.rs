@@ -49,19 +49,28 @@ const COLOURS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
-/// Writes a line chart of `series` to `path` (y in [0, 1]).
-pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<()> {
-    let xs: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).collect();
+/// The x axis of a chart: the points' span with 3% room either side, so
+/// points at the ends are drawn whole; one x for every point (a one-value
+/// grid) sits in the middle; no points: [0, 1].
+fn x_range(xs: &[f64]) -> (f64, f64) {
     let (x0, x1) = xs
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
-    // A little room either side, so points at the ends are drawn whole.
-    let (x0, x1) = if x0.is_finite() && x1 > x0 {
+    if x0.is_finite() && x1 > x0 {
         let pad = 0.03 * (x1 - x0);
         (x0 - pad, x1 + pad)
+    } else if x0.is_finite() {
+        let half = 0.5 * x0.abs().max(1.0);
+        (x0 - half, x0 + half)
     } else {
         (0.0, 1.0)
-    };
+    }
+}
+
+/// Writes a line chart of `series` to `path` (y in [0, 1]).
+pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<()> {
+    let xs: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).collect();
+    let (x0, x1) = x_range(&xs);
     let ys: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).collect();
     let y_min = ys.iter().copied().fold(1.0, f64::min);
     let y0 = ((y_min - 0.05) * 10.0).floor().max(0.0) / 10.0;
@@ -108,4 +117,18 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
     draw()
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("{}: cannot draw the chart", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::x_range;
+
+    #[test]
+    fn the_x_axis_holds_every_point_with_room_at_the_ends() {
+        assert_eq!(x_range(&[0.0, 100.0, 50.0]), (-3.0, 103.0));
+        // One value (a one-value grid, log10 of 100 Mb/s): centred, not off the axis.
+        assert_eq!(x_range(&[2.0, 2.0]), (1.0, 3.0));
+        assert_eq!(x_range(&[0.0]), (-0.5, 0.5));
+        assert_eq!(x_range(&[]), (0.0, 1.0));
+    }
 }

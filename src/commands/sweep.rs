@@ -6,7 +6,7 @@
 
 use crate::commands::plot::{Series, line_chart};
 use crate::commands::run::{RunArgs, run};
-use crate::commands::sweep_pooled::{Pooled, WorldRuns, pool};
+use crate::commands::sweep_pooled::{EGO_ALONE, PairedDifference, Pooled, PooledPoint, WorldRuns, pool};
 use anyhow::{Context, Result, bail};
 use fusion_server::report::RunReport;
 use serde::Serialize;
@@ -311,12 +311,14 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let mut points = Vec::new();
+    let mut runs_done = 0;
     for v in &variants {
         for value in grid_values(args, v) {
             for &seed in &seeds {
                 if interrupted.load(Ordering::Relaxed) {
-                    bail!("interrupted after {} of the sweep's points", points.len());
+                    bail!("interrupted after {runs_done} of the sweep's runs");
                 }
+                runs_done += 1;
                 let mut dir = args.out.join(&v.name).join(value.map_or("once".into(), slug));
                 if let Some(s) = seed {
                     dir = dir.join(format!("seed_{s}"));
@@ -411,7 +413,7 @@ fn grid_values<'a>(args: &'a SweepArgs, v: &Variant) -> Vec<Option<&'a str>> {
 }
 
 /// How errors name a point: "variant late at channel.default.rate_mbps=6"
-/// (a `--once` variant: "variant late, run once").
+/// (a `--once` variant: "variant late, run once without model.select_fraction").
 fn point_name(args: &SweepArgs, v: &Variant, value: Option<&str>) -> String {
     match value {
         Some(value) => format!("variant {} at {}={value}", v.name, args.grid.key),
@@ -462,8 +464,49 @@ fn pooled_over_worlds(args: &SweepArgs, variants: &[Variant], points: &[Point]) 
     pool(&groups, &baselines)
 }
 
+/// How sweep.md and sweep.json name the value of a `--once` variant's run.
+const ONCE_VALUE: &str = "any (run once)";
+
+/// The pooled points and differences as the tables list them: a `--once`
+/// variant's (which stand at every value) once, valued [`ONCE_VALUE`], and
+/// so its differences against its ego alone or another `--once` variant;
+/// its differences against a swept variant stay per value.
+fn listed_once(args: &SweepArgs, pooled: &Pooled) -> Pooled {
+    let once = |v: &str| args.once.iter().any(|o| o == v);
+    let first = &args.grid.values[0];
+    let mut listed = Pooled::default();
+    for p in pooled.points.iter().filter(|p| !once(&p.variant) || p.value == *first) {
+        listed.points.push(match once(&p.variant) {
+            true => PooledPoint {
+                value: ONCE_VALUE.into(),
+                ..p.clone()
+            },
+            false => p.clone(),
+        });
+    }
+    for d in &pooled.differences {
+        let collapses = once(&d.variant) && (d.against == EGO_ALONE || once(&d.against));
+        match (collapses, d.value == *first) {
+            (false, _) => listed.differences.push(d.clone()),
+            (true, true) => listed.differences.push(PairedDifference {
+                value: ONCE_VALUE.into(),
+                ..d.clone()
+            }),
+            (true, false) => {}
+        }
+    }
+    for u in &pooled.unpaired {
+        if !listed.unpaired.contains(u) {
+            listed.unpaired.push(u.clone());
+        }
+    }
+    listed
+}
+
 fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Result<()> {
+    // The charts draw a `--once` variant at every value; the tables list it once.
     let pooled = pooled_over_worlds(args, variants, points)?;
+    let listed = listed_once(args, &pooled);
     let json = serde_json::json!({
         "scenario": args.scenario.display().to_string(),
         "grid": {"key": args.grid.key, "values": args.grid.values},
@@ -471,9 +514,9 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
         "seeds": args.seeds.as_ref().map(|s| &s.0),
         "variants": variants.iter().map(|v| serde_json::json!({"name": v.name, "sets": v.sets})).collect::<Vec<_>>(),
         "points": points,
-        "pooled": pooled.points,
-        "differences": pooled.differences,
-        "unpaired": pooled.unpaired,
+        "pooled": listed.points,
+        "differences": listed.differences,
+        "unpaired": listed.unpaired,
     });
     let path = args.out.join("sweep.json");
     std::fs::write(&path, serde_json::to_vec_pretty(&json)?)
@@ -563,8 +606,8 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             md += &format!("| {} | {} | {} |\n", p.variant, p.label(), forms.join(", "));
         }
     }
-    if !pooled.points.is_empty() {
-        md += &crate::commands::sweep_pooled::markdown(&args.grid.key, &pooled);
+    if !listed.points.is_empty() {
+        md += &crate::commands::sweep_pooled::markdown(&args.grid.key, &listed);
     }
     let path = args.out.join("sweep.md");
     std::fs::write(&path, md).with_context(|| format!("{}: cannot write", path.display()))?;

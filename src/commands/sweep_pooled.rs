@@ -27,12 +27,15 @@ pub struct PooledPoint {
     pub bytes_per_frame: f64,
 }
 
+/// The reference of a variant's difference against its own ego alone.
+pub const EGO_ALONE: &str = "ego alone";
+
 /// A variant's AP minus a reference's, worlds resampled in pairs.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PairedDifference {
     pub variant: String,
     pub value: String,
-    /// The baseline variant's name, or "ego alone".
+    /// The baseline variant's name, or [`EGO_ALONE`].
     pub against: String,
     pub difference: ApWithIntervals,
 }
@@ -103,7 +106,7 @@ pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
         let ego_alone = alone.as_ref().and_then(|a| ap_intervals(a, RESAMPLES, SEED).ok());
         let mut references: Vec<(String, Vec<FrameDetections>)> = Vec::new();
         if let Some(a) = &alone {
-            references.push(("ego alone".into(), a.clone()));
+            references.push((EGO_ALONE.into(), a.clone()));
         }
         for baseline in baselines {
             let reference = points
