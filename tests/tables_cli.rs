@@ -163,4 +163,44 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         "the cached (emptied) evaluation was used"
     );
     assert_eq!(row(&again, "ptp_ae32"), row(&r, "ptp_ae32"));
+    // Another output directory takes them with --cache-from (invocations
+    // with disjoint --only run side by side, then one over all).
+    let other = tmp.path().join("merged");
+    let o = v2x(&[
+        "tables",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--val",
+        val.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--noise",
+        "0,0.6",
+        "--only",
+        "ptp",
+        "--cache-from",
+        out.to_str().unwrap(),
+        "--out",
+        other.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(row(&json(&other.join("results.json")), "ptp")["ap50"], 0.0);
+    assert!(json(&other.join("evaluations.json")).get(&ptp_key).is_some());
+    let missing = v2x(&[
+        "tables",
+        "--scenario",
+        "scenarios/dair_like.toml",
+        "--val",
+        val.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--only",
+        "ptp",
+        "--cache-from",
+        tmp.path().join("nowhere").to_str().unwrap(),
+        "--out",
+        other.to_str().unwrap(),
+    ]);
+    assert!(!missing.status.success());
+    assert!(stderr(&missing).contains("--cache-from") && stderr(&missing).contains("nowhere"));
 }

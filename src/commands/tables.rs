@@ -48,6 +48,12 @@ pub struct TablesArgs {
     /// Output directory (default out/tables/<family>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Another `v2x tables` output directory whose evaluations (its
+    /// evaluations.json: the same weights, val set and frames) are taken
+    /// instead of recomputed, e.g. from invocations with disjoint `--only`
+    /// run side by side (repeat for several).
+    #[arg(long = "cache-from", value_name = "DIR")]
+    pub cache_from: Vec<PathBuf>,
 }
 
 /// A model in the tables: its label, arch and weight file.
@@ -186,12 +192,26 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let scored: std::cell::RefCell<std::collections::HashMap<String, Vec<FrameDetections>>> = Default::default();
     // Evaluations of earlier invocations on the same frames with the same weights.
     let cache_path = out.join("evaluations.json");
-    let disk: std::cell::RefCell<std::collections::BTreeMap<String, Cached>> = std::cell::RefCell::new(
-        std::fs::read(&cache_path)
-            .ok()
-            .and_then(|b| serde_json::from_slice(&b).ok())
-            .unwrap_or_default(),
-    );
+    let mut cache: std::collections::BTreeMap<String, Cached> = std::fs::read(&cache_path)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    for dir in &args.cache_from {
+        let path = dir.join("evaluations.json");
+        let bytes = std::fs::read(&path).with_context(|| format!("--cache-from {}: cannot read", path.display()))?;
+        let other: std::collections::BTreeMap<String, Cached> = serde_json::from_slice(&bytes)
+            .with_context(|| format!("--cache-from {}: not a v2x tables evaluation cache", path.display()))?;
+        for (key, evaluation) in other {
+            cache.entry(key).or_insert(evaluation);
+        }
+    }
+    if !args.cache_from.is_empty() {
+        // The merged cache is this directory's from now on.
+        std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+        std::fs::write(&cache_path, serde_json::to_vec(&cache)?)
+            .with_context(|| format!("{}: cannot write", cache_path.display()))?;
+    }
+    let disk = std::cell::RefCell::new(cache);
     let evaluate_once = |e: &Entry, mix: &SensorMix, sigma: f64, agents: Option<usize>| -> Cached {
         bar.set_message(format!("{} {} sigma {sigma}", e.label, mix.name()));
         let mut frames = Vec::with_capacity(samples.len());
