@@ -11,8 +11,9 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("tables");
     let val = tmp.path().join("val_img");
-    let tables = || {
-        let o = v2x(&[
+    // `v2x tables` on the first 2 val frames, two noise levels, into `out`.
+    let tables_of = |only: &str, out: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
             "tables",
             "--scenario",
             "scenarios/dair_like.toml",
@@ -23,10 +24,15 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
             "--noise",
             "0,0.6",
             "--only",
-            "ptp,ptp_ae32,pyramid_lidar,early_on_single_lidar_weights",
+            only,
             "--out",
             out.to_str().unwrap(),
-        ]);
+        ];
+        args.extend(extra);
+        v2x(&args)
+    };
+    let tables = || {
+        let o = tables_of("ptp,ptp_ae32,pyramid_lidar,early_on_single_lidar_weights", &out, &[]);
         assert!(o.status.success(), "{}", stderr(&o));
     };
     tables();
@@ -166,41 +172,12 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     // Another output directory takes them with --cache-from (invocations
     // with disjoint --only run side by side, then one over all).
     let other = tmp.path().join("merged");
-    let o = v2x(&[
-        "tables",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--val",
-        val.to_str().unwrap(),
-        "--frames",
-        "2",
-        "--noise",
-        "0,0.6",
-        "--only",
-        "ptp",
-        "--cache-from",
-        out.to_str().unwrap(),
-        "--out",
-        other.to_str().unwrap(),
-    ]);
+    let o = tables_of("ptp", &other, &["--cache-from", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(row(&json(&other.join("results.json")), "ptp")["ap50"], 0.0);
     assert!(json(&other.join("evaluations.json")).get(&ptp_key).is_some());
-    let missing = v2x(&[
-        "tables",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--val",
-        val.to_str().unwrap(),
-        "--frames",
-        "2",
-        "--only",
-        "ptp",
-        "--cache-from",
-        tmp.path().join("nowhere").to_str().unwrap(),
-        "--out",
-        other.to_str().unwrap(),
-    ]);
+    let nowhere = tmp.path().join("nowhere");
+    let missing = tables_of("ptp", &other, &["--cache-from", nowhere.to_str().unwrap()]);
     assert!(!missing.status.success());
     assert!(stderr(&missing).contains("--cache-from") && stderr(&missing).contains("nowhere"));
 }
