@@ -105,21 +105,26 @@ impl Emulator {
         &self.model
     }
 
-    fn rejected(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64, reason: String) {
+    /// An outcome decided at `now_us` without the air (rejected, sender
+    /// down, skipped, or the ego's own data), numbered from the sequence
+    /// kept apart from the link's.
+    fn unsent_now(
+        &mut self,
+        sender: usize,
+        frame: u64,
+        fate: Fate,
+        reason: &str,
+        capture_time_us: u64,
+        now_us: f64,
+    ) -> Outcome {
         let seq = self.next_rejected_seq;
         self.next_rejected_seq += 1;
-        self.immediate.push_back(Output {
-            outcome: Outcome::unsent(
-                seq,
-                sender,
-                frame,
-                Fate::Rejected,
-                &reason,
-                capture_time_us,
-                now_us.ceil() as u64,
-            ),
-            message: None,
-        });
+        Outcome::unsent(seq, sender, frame, fate, reason, capture_time_us, now_us.ceil() as u64)
+    }
+
+    fn rejected(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64, reason: String) {
+        let outcome = self.unsent_now(sender, frame, Fate::Rejected, &reason, capture_time_us, now_us);
+        self.immediate.push_back(Output { outcome, message: None });
     }
 
     /// A message from a sender at `now_us`. Returns the bytes it will put on
@@ -147,21 +152,12 @@ impl Emulator {
         }
         if sender == self.ego {
             // The ego's own data never goes on the air: delivered locally, as is.
-            let seq = self.next_rejected_seq;
-            self.next_rejected_seq += 1;
+            let local = self.unsent_now(sender, frame, Fate::Delivered, "local (ego)", t, now_us);
             self.immediate.push_back(Output {
                 outcome: Outcome {
                     arrival_time_us: Some(t.max(now_us.ceil() as u64)),
                     total_latency_us: Some((now_us.ceil() as u64).saturating_sub(t)),
-                    ..Outcome::unsent(
-                        seq,
-                        sender,
-                        frame,
-                        Fate::Delivered,
-                        "local (ego)",
-                        t,
-                        now_us.ceil() as u64,
-                    )
+                    ..local
                 },
                 message: Some(Message {
                     header: *header,
@@ -267,20 +263,8 @@ impl Emulator {
 
     /// Records every frame-`frame` message of a sender that is down as lost.
     pub fn sender_down(&mut self, sender: usize, frame: u64, capture_time_us: u64, now_us: f64) {
-        let seq = self.next_rejected_seq;
-        self.next_rejected_seq += 1;
-        self.immediate.push_back(Output {
-            outcome: Outcome::unsent(
-                seq,
-                sender,
-                frame,
-                Fate::Lost,
-                "sender down",
-                capture_time_us,
-                now_us.ceil() as u64,
-            ),
-            message: None,
-        });
+        let outcome = self.unsent_now(sender, frame, Fate::Lost, "sender down", capture_time_us, now_us);
+        self.immediate.push_back(Output { outcome, message: None });
     }
 
     /// Realtime: `sender` skipped frame `frame` (it was busy with an earlier
@@ -290,20 +274,15 @@ impl Emulator {
         if !self.claim(sender, frame) {
             return;
         }
-        let seq = self.next_rejected_seq;
-        self.next_rejected_seq += 1;
-        self.immediate.push_back(Output {
-            outcome: Outcome::unsent(
-                seq,
-                sender,
-                frame,
-                Fate::Skipped,
-                crate::fate::COMPUTE_BUSY,
-                capture_time_us,
-                now_us.ceil() as u64,
-            ),
-            message: None,
-        });
+        let outcome = self.unsent_now(
+            sender,
+            frame,
+            Fate::Skipped,
+            crate::fate::COMPUTE_BUSY,
+            capture_time_us,
+            now_us,
+        );
+        self.immediate.push_back(Output { outcome, message: None });
     }
 
     /// Realtime: forgets which (sender, frame) pairs have a fate for frames
