@@ -156,6 +156,20 @@ pub struct SweepArgs {
     pub out: PathBuf,
 }
 
+impl SweepArgs {
+    /// Whether `variant` is a `--once` variant.
+    fn runs_once(&self, variant: &str) -> bool {
+        self.once.iter().any(|o| o == variant)
+    }
+
+    /// Whether sweep.md and sweep.json list a result of `variant` at
+    /// `value`: at every value, a `--once` variant's (which stands at every
+    /// value) only at the first.
+    fn listed_at(&self, variant: &str, value: &str) -> bool {
+        !self.runs_once(variant) || value == self.grid.values[0]
+    }
+}
+
 /// One point's result.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Point {
@@ -406,7 +420,7 @@ fn point_line(args: &SweepArgs, p: &Point, reused: bool) -> String {
 /// The grid values a variant runs at: each of them, or for a `--once`
 /// variant a single run without the grid key (`None`).
 fn grid_values<'a>(args: &'a SweepArgs, v: &Variant) -> Vec<Option<&'a str>> {
-    match args.once.contains(&v.name) {
+    match args.runs_once(&v.name) {
         true => vec![None],
         false => args.grid.values.iter().map(|g| Some(g.as_str())).collect(),
     }
@@ -472,10 +486,9 @@ const ONCE_VALUE: &str = "any (run once)";
 /// so its differences against its ego alone or another `--once` variant;
 /// its differences against a swept variant stay per value.
 fn listed_once(args: &SweepArgs, pooled: &Pooled) -> Pooled {
-    let once = |v: &str| args.once.iter().any(|o| o == v);
-    let first = &args.grid.values[0];
+    let once = |v: &str| args.runs_once(v);
     let mut listed = Pooled::default();
-    for p in pooled.points.iter().filter(|p| !once(&p.variant) || p.value == *first) {
+    for p in pooled.points.iter().filter(|p| args.listed_at(&p.variant, &p.value)) {
         listed.points.push(match once(&p.variant) {
             true => PooledPoint {
                 value: ONCE_VALUE.into(),
@@ -486,7 +499,7 @@ fn listed_once(args: &SweepArgs, pooled: &Pooled) -> Pooled {
     }
     for d in &pooled.differences {
         let collapses = once(&d.variant) && (d.against == EGO_ALONE || once(&d.against));
-        match (collapses, d.value == *first) {
+        match (collapses, args.listed_at(&d.variant, &d.value)) {
             (false, _) => listed.differences.push(d.clone()),
             (true, true) => listed.differences.push(PairedDifference {
                 value: ONCE_VALUE.into(),
@@ -542,7 +555,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
             } else {
                 format!("`{}`", v.sets.join("`, `"))
             },
-            match args.once.contains(&v.name) {
+            match args.runs_once(&v.name) {
                 true => format!(
                     "; run once without `{}`, its result standing at every value",
                     args.grid.key
@@ -552,7 +565,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
         );
     }
     // A `--once` variant's run is listed once, not at every value.
-    let rows = || points.iter().filter(|p| !p.once || p.value == args.grid.values[0]);
+    let rows = || points.iter().filter(|p| args.listed_at(&p.variant, &p.value));
     md += &format!(
         "\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         args.grid.key
