@@ -4,6 +4,7 @@
 pub mod commands;
 pub mod frame_range;
 pub mod fuzz;
+pub mod generated_blocks;
 pub mod processes;
 pub mod topology;
 

@@ -58,6 +58,8 @@ enum Command {
     Sweep(v2x::commands::sweep::SweepArgs),
     /// The paper's tables and figures on a family's val split: tables.md, results.json, fig5/fig6 PNGs.
     Tables(v2x::commands::tables::TablesArgs),
+    /// Refresh a document's generated blocks (docs/results.md) from the command outputs they name; `--check` only compares.
+    Docs(v2x::commands::docs::DocsArgs),
     /// Evaluate a trained detector on a scenario's frames: report.json, detections.json, bev_*.png.
     Eval(v2x::commands::eval::EvalArgs),
     /// Benchmarks of the harness itself (figures in docs/benchmarks.md).
@@ -138,6 +140,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let out = (args.out.clone()).unwrap_or_else(|| v2x::commands::tables::default_out(&args.scenario));
             v2x::commands::tables::tables(&args)?;
             println!("{}", std::fs::read_to_string(out.join("tables.md"))?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Docs(args) => {
+            let outcome = v2x::commands::docs::docs(&args)?;
+            for difference in &outcome.differences {
+                println!("{difference}");
+            }
+            let n = outcome.differences.len();
+            if args.check {
+                println!("{n} differ from their sources, {} match", outcome.unchanged);
+                return Ok(if n == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+            }
+            println!("{n} refreshed, {} already matched", outcome.unchanged);
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => {

@@ -137,6 +137,45 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         );
         assert_eq!(f7[key]["net_hits_gain"].as_i64().unwrap(), c - l);
     }
+    // `v2x docs` fills a document's generated blocks from this output as
+    // written (how docs/results.md shows it) and then finds nothing stale.
+    let doc = tmp.path().join("results.md");
+    std::fs::write(
+        &doc,
+        "# Results\n\n### Table 1\n<!-- generated from tables/tables.md § Table 1: AP of every architecture -->\n| hand | edited |\n<!-- end generated -->\n\n<!-- copied from tables/fig5_agents.png to fig5.png -->\n",
+    )
+    .unwrap();
+    let docs = |check: bool| {
+        let mut args = vec!["docs", doc.to_str().unwrap(), "--root", tmp.path().to_str().unwrap()];
+        if check {
+            args.push("--check");
+        }
+        v2x(&args)
+    };
+    let o = docs(true);
+    let said = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        !o.status.success() && said.contains("results.md:4: block from tables/tables.md"),
+        "{said}"
+    );
+    assert!(
+        said.contains("fig5.png is missing") && said.contains("2 differ from their sources"),
+        "{said}"
+    );
+    let o = docs(false);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let filled = std::fs::read_to_string(&doc).unwrap();
+    let ptp_row = md.lines().find(|l| l.starts_with("| ptp | LC+LC |")).unwrap();
+    assert!(
+        filled.contains(ptp_row) && !filled.contains("| hand | edited |"),
+        "{filled}"
+    );
+    assert_eq!(
+        std::fs::read(tmp.path().join("fig5.png")).unwrap(),
+        std::fs::read(out.join("fig5_agents.png")).unwrap()
+    );
+    let o = docs(true);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
     // A second run reuses the cached evaluations (same frames, same weights):
     // emptied detections in the cache show up as AP 0 instead of being recomputed.
     let cache_path = out.join("evaluations.json");

@@ -5,6 +5,7 @@ pub mod bench_archs;
 pub mod bench_detector;
 pub mod bench_profile;
 pub mod bev_picture;
+pub mod docs;
 pub mod eval;
 pub mod fuzz;
 pub mod heatmaps;

@@ -1,0 +1,106 @@
+//! `v2x docs`: refreshes the generated blocks of a markdown document (the
+//! tables and figures of docs/results.md) from the files `v2x tables` and
+//! `v2x sweep` wrote, or with `--check` only says which of them differ.
+//! The markers are described in [`crate::generated_blocks`].
+
+use crate::generated_blocks::{self, FigureCopy};
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args, Debug)]
+pub struct DocsArgs {
+    /// Markdown documents with generated blocks (e.g. docs/results.md).
+    #[arg(required = true)]
+    pub docs: Vec<PathBuf>,
+    /// Write nothing: list every block and figure that differs from its
+    /// source (the command then exits with status 1).
+    #[arg(long)]
+    pub check: bool,
+    /// Directory the markers' paths are relative to (the repository's root).
+    #[arg(long, default_value = ".")]
+    pub root: PathBuf,
+}
+
+/// What `v2x docs` found or did, one line each.
+#[derive(Debug, Default)]
+pub struct DocsOutcome {
+    /// Blocks and figures that differed from their source (refreshed unless
+    /// `--check`), as "doc:line: what".
+    pub differences: Vec<String>,
+    /// Blocks and figures that already matched.
+    pub unchanged: usize,
+}
+
+/// Refreshes (or checks) every document. Nothing is written for a document
+/// whose markers or sources cannot all be read.
+pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
+    let mut outcome = DocsOutcome::default();
+    for doc in &args.docs {
+        let text = std::fs::read_to_string(doc).with_context(|| format!("{}: cannot read", doc.display()))?;
+        let refreshed = generated_blocks::refresh(&text, |path| std::fs::read_to_string(args.root.join(path)))
+            .with_context(|| format!("{}", doc.display()))?;
+        outcome.unchanged += refreshed.blocks - refreshed.stale.len();
+        for block in &refreshed.stale {
+            outcome.differences.push(format!(
+                "{}:{}: block from {} differs from its source at its line {}",
+                doc.display(),
+                block.line,
+                block.source,
+                block.first_difference
+            ));
+        }
+        let mut copies = Vec::new();
+        for figure in &refreshed.figures {
+            match figure_difference(&args.root, figure).with_context(|| format!("{}:{}", doc.display(), figure.line))? {
+                Some((what, bytes)) => {
+                    outcome
+                        .differences
+                        .push(format!("{}:{}: {what}", doc.display(), figure.line));
+                    copies.push((figure, bytes));
+                }
+                None => outcome.unchanged += 1,
+            }
+        }
+        if args.check {
+            continue;
+        }
+        for (figure, bytes) in copies {
+            write_replacing(&args.root.join(&figure.target), &bytes)?;
+        }
+        if refreshed.text != text {
+            write_replacing(doc, refreshed.text.as_bytes())?;
+        }
+    }
+    Ok(outcome)
+}
+
+/// Why a figure's copy differs from its source (and the source's bytes), or
+/// `None` when it is an exact copy.
+fn figure_difference(root: &Path, figure: &FigureCopy) -> Result<Option<(String, Vec<u8>)>> {
+    let source = root.join(&figure.source);
+    let bytes = std::fs::read(&source).with_context(|| format!("{}: cannot read", figure.source.display()))?;
+    let what = match std::fs::read(root.join(&figure.target)) {
+        Ok(copy) if copy == bytes => return Ok(None),
+        Ok(_) => format!(
+            "{} is not a copy of {}",
+            figure.target.display(),
+            figure.source.display()
+        ),
+        Err(_) => format!(
+            "{} is missing (a copy of {})",
+            figure.target.display(),
+            figure.source.display()
+        ),
+    };
+    Ok(Some((what, bytes)))
+}
+
+/// Writes `bytes` to `path` through a temporary file beside it, so that a
+/// reader never sees half a document.
+fn write_replacing(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot replace", path.display()))
+}

@@ -1,0 +1,53 @@
+//! `v2x docs` on a small document: a bad marker or a missing source is one
+//! error line naming the document and its line, a non-zero exit, and the
+//! document left as it was; `--check` writes nothing.
+
+mod common;
+use common::{stderr, v2x};
+
+#[test]
+fn docs_refuses_bad_markers_and_check_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().to_str().unwrap();
+    let doc = tmp.path().join("doc.md");
+    let run = |text: &str, check: bool| {
+        std::fs::write(&doc, text).unwrap();
+        let mut args = vec!["docs", doc.to_str().unwrap(), "--root", root];
+        if check {
+            args.push("--check");
+        }
+        v2x(&args)
+    };
+    std::fs::write(
+        tmp.path().join("sweep.md"),
+        "# Sweep\n\n## Pairs\n\n| a |\n|---|\n| 1 |\n",
+    )
+    .unwrap();
+
+    let unclosed = "intro\n<!-- generated from sweep.md § Pairs -->\nold\n";
+    let o = run(unclosed, false);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert_eq!(e.lines().count(), 1, "{e}");
+    assert!(
+        e.contains("doc.md") && e.contains("line 2: the generated block is never ended"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_to_string(&doc).unwrap(), unclosed, "left as it was");
+
+    let missing = "<!-- generated from gone.md -->\n<!-- end generated -->\n";
+    let o = run(missing, false);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("line 1: gone.md: cannot read"), "{e}");
+
+    let stale = "<!-- generated from sweep.md § Pairs -->\n| 2 |\n<!-- end generated -->\n";
+    let o = run(stale, true);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&doc).unwrap(), stale, "--check writes nothing");
+    let o = run(stale, false);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_to_string(&doc).unwrap(),
+        "<!-- generated from sweep.md § Pairs -->\n\n| a |\n|---|\n| 1 |\n\n<!-- end generated -->\n"
+    );
+}
