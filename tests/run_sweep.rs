@@ -148,6 +148,15 @@ fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
         md.contains("Pooled over the worlds") && md.contains("| early | 2000 | late |"),
         "{md}"
     );
+    // Each table is a section of its own, so `v2x docs` can quote it.
+    let pairs = ::v2x::generated_blocks::section(&md, "Paired differences").unwrap();
+    assert!(
+        pairs.contains("| early | 2000 | late |") && !pairs.contains("| worlds |"),
+        "{pairs}"
+    );
+    for heading in ["## Runs", "## Pooled over the worlds"] {
+        assert!(md.contains(&format!("\n{heading}\n")), "{heading}: {md}");
+    }
     // Again: every run is reused, and the pooled figures are the same.
     let again = v2x(&args);
     assert!(again.status.success(), "{}", stderr(&again));

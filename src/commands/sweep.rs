@@ -567,7 +567,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     // A `--once` variant's run is listed once, not at every value.
     let rows = || points.iter().filter(|p| args.listed_at(&p.variant, &p.value));
     md += &format!(
-        "\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "## Runs\n\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         args.grid.key
     );
     for p in rows() {
@@ -588,7 +588,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     }
     if points.iter().any(|p| !p.segments.is_empty()) {
         md += &format!(
-            "\nPer segment of the links' schedules: partner messages delivered by the deadline (all, and from {} frames after the step on), AP50 of the detector and of the ego alone on the segment's frames.\n\n| variant | {} | frames | on time | on time, settled | AP50 | ego alone AP50 |\n|---|---|---|---|---|---|---|\n",
+            "\n## Segments of the links' schedules\n\nPer segment of the links' schedules: partner messages delivered by the deadline (all, and from {} frames after the step on), AP50 of the detector and of the ego alone on the segment's frames.\n\n| variant | {} | frames | on time | on time, settled | AP50 | ego alone AP50 |\n|---|---|---|---|---|---|---|\n",
             fusion_server::segments::SETTLE_FRAMES,
             args.grid.key
         );
@@ -611,7 +611,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     }
     if points.iter().any(|p| !p.map_forms.is_empty()) {
         md += &format!(
-            "\nHow the partners' BEV maps arrived: frames per lossy stage (f32: none), sparse (selected cells) or dense.\n\n| variant | {} | maps by form |\n|---|---|---|\n",
+            "\n## Maps by form\n\nHow the partners' BEV maps arrived: frames per lossy stage (f32: none), sparse (selected cells) or dense.\n\n| variant | {} | maps by form |\n|---|---|---|\n",
             args.grid.key
         );
         for p in rows().filter(|p| !p.map_forms.is_empty()) {

@@ -152,7 +152,7 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
     let unpaired = &pooled.unpaired;
     let pooled = &pooled.points;
     let mut md = format!(
-        "\nPooled over the worlds (every world's frames together; 95% intervals from {RESAMPLES} resamples of the worlds, seed {SEED}):\n\n| variant | {grid_key} | worlds | AP30 | AP50 | AP70 | ego alone AP50 | bytes/frame |\n|---|---|---|---|---|---|---|---|\n"
+        "\n## Pooled over the worlds\n\nPooled over the worlds (every world's frames together; 95% intervals from {RESAMPLES} resamples of the worlds, seed {SEED}):\n\n| variant | {grid_key} | worlds | AP30 | AP50 | AP70 | ego alone AP50 | bytes/frame |\n|---|---|---|---|---|---|---|---|\n"
     );
     for p in pooled {
         md += &format!(
@@ -170,7 +170,7 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
     }
     if !differences.is_empty() {
         md += &format!(
-            "\nPaired differences (the variant's AP minus the reference's on the same frames, worlds resampled together; AP50 \"above\" / \"below\" only where its interval excludes 0):\n\n| variant | {grid_key} | against | AP30 difference | AP50 difference | AP70 difference | AP50 |\n|---|---|---|---|---|---|---|\n"
+            "\n## Paired differences\n\nPaired differences (the variant's AP minus the reference's on the same frames, worlds resampled together; AP50 \"above\" / \"below\" only where its interval excludes 0):\n\n| variant | {grid_key} | against | AP30 difference | AP50 difference | AP70 difference | AP50 |\n|---|---|---|---|---|---|---|\n"
         );
         for d in differences {
             let x = &d.difference;
@@ -186,8 +186,11 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
             );
         }
     }
-    for u in unpaired {
-        md += &format!("\n- {u}\n");
+    if !unpaired.is_empty() {
+        md += "\n## Not paired\n\n";
+        for u in unpaired {
+            md += &format!("- {u}\n");
+        }
     }
     md
 }
