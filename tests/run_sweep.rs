@@ -52,6 +52,32 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     assert!(md.contains("| late | 2 |") && md.contains("| early | 2000 |"), "{md}");
     assert!(std::fs::metadata(out.join("sweep_ap50.png")).unwrap().len() > 1000);
     assert!(std::fs::metadata(out.join("sweep_ap50_bytes.png")).unwrap().len() > 1000);
+    // The four runs share one world: its two frames' ground truth was
+    // computed once, and a run without the cache scores exactly the same.
+    assert_eq!(std::fs::read_dir(out.join("truth_cache")).unwrap().count(), 2);
+    let alone = tmp.path().join("alone");
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=2",
+        "--set",
+        "model.fallback=none",
+        "--set",
+        "channel.default.codec=[]",
+        "--set",
+        "model.detector=early",
+        "--set",
+        "channel.default.rate_mbps=2000",
+        "--out",
+        alone.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let swept = std::path::Path::new(at("early", "2000")["dir"].as_str().unwrap()).join("detections.json");
+    assert_eq!(
+        std::fs::read(alone.join("detections.json")).unwrap(),
+        std::fs::read(swept).unwrap()
+    );
 }
 
 #[test]

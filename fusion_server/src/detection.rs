@@ -18,10 +18,11 @@
 use crate::received::{FeatureMap, Received};
 use crate::report::{DetectionReport, FrameRecord};
 use crate::streaming::{DueFrame, ReadyOutput, StreamingReport};
+use crate::truth_cache::{EgoTruth, TruthCache};
 use candle_core::{Device, Tensor};
 use perception::boxes::Detection;
 use perception::coop_input::{AgentInput, CameraInput};
-use perception::eval::{FrameDetections, eval_gt, score};
+use perception::eval::{FrameDetections, eval_gt_of, score};
 use perception::sample::{AgentSample, Sample, capture_sample};
 use perception::zoo::Model;
 use sim::capture::Simulator;
@@ -86,6 +87,9 @@ pub struct FrameDetector {
     ego: usize,
     names: Vec<String>,
     outputs: Vec<Detected>,
+    /// Where the ground truth of earlier runs of this world is kept.
+    truth_cache: Option<TruthCache>,
+    truth_cache_failures: std::cell::RefCell<Vec<String>>,
 }
 
 fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
@@ -140,7 +144,16 @@ impl FrameDetector {
             ego: scenario.ego_index(),
             names: scenario.agents.iter().map(|a| a.name.clone()).collect(),
             outputs: Vec::new(),
+            truth_cache: None,
+            truth_cache_failures: Default::default(),
         }))
+    }
+
+    /// Reads each frame's ground truth from `cache` where an earlier run of
+    /// the same world stored it, and stores what it computes there.
+    pub fn with_truth_cache(mut self, cache: TruthCache) -> FrameDetector {
+        self.truth_cache = Some(cache);
+        self
     }
 
     /// Stops measuring the ego alone on every frame (a realtime server
@@ -366,14 +379,34 @@ impl FrameDetector {
         Ok(())
     }
 
-    /// The ground truth of frame `frame` and the ego's pose.
+    /// The ground truth of frame `frame` and the ego's pose: from the truth
+    /// cache where it holds the frame, else simulated (and then stored; a
+    /// failed store is kept for [`FrameDetector::truth_cache_failures`]).
     pub fn truth(&self, frame: u64) -> FrameTruth {
-        let truth = capture_sample(&self.sim, frame, false);
-        let ego = &truth.agents[self.ego];
+        let cached = self.truth_cache.as_ref().and_then(|c| c.load(frame));
+        let ego = cached.unwrap_or_else(|| {
+            let mut sample = capture_sample(&self.sim, frame, false);
+            let ego = sample.agents.swap_remove(self.ego);
+            let truth = EgoTruth {
+                frame,
+                pose: ego.pose,
+                gt: ego.gt,
+            };
+            if let Some(Err(e)) = self.truth_cache.as_ref().map(|c| c.store(&truth)) {
+                self.truth_cache_failures.borrow_mut().push(e.to_string());
+            }
+            truth
+        });
         FrameTruth {
-            gt: eval_gt(ego, &self.model.cfg().grid),
-            ego_to_world: perception::coop::agent_to_world(ego),
+            gt: eval_gt_of(&ego.gt, &self.model.cfg().grid),
+            ego_to_world: perception::coop::pose_to_world(ego.pose),
         }
+    }
+
+    /// Ground-truth entries that could not be stored (the run's results do
+    /// not depend on them; a later run computes those frames again).
+    pub fn truth_cache_failures(&self) -> Vec<String> {
+        self.truth_cache_failures.borrow().clone()
     }
 
     /// The detection report of a run whose assembled frames are `assembled`:
@@ -477,6 +510,33 @@ mod tests {
         .unwrap();
         let d = FrameDetector::new(&s).unwrap().unwrap();
         (s, d)
+    }
+
+    #[test]
+    fn the_truth_cache_gives_the_simulated_truth_and_the_next_run_reads_it() {
+        let (s, d) = pyramid_lidar_detector();
+        let fresh = d.truth(2);
+        assert!(!fresh.gt.is_empty());
+        let tmp = tempfile::tempdir().unwrap();
+        let cache = || TruthCache::open(tmp.path(), &s, 1).unwrap();
+        let first = pyramid_lidar_detector().1.with_truth_cache(cache());
+        let stored = first.truth(2);
+        assert_eq!((&stored.gt, stored.ego_to_world), (&fresh.gt, fresh.ego_to_world));
+        assert!(first.truth_cache_failures().is_empty());
+        let entries: Vec<_> = std::fs::read_dir(tmp.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        assert_eq!(entries.len(), 1, "{entries:?}");
+        // The next detector of this world reads the entry instead of simulating:
+        // an entry moved by 1 m shows in its truth.
+        let mut entry: serde_json::Value = serde_json::from_slice(&std::fs::read(&entries[0]).unwrap()).unwrap();
+        entry["pose"][0] = serde_json::json!(entry["pose"][0].as_f64().unwrap() + 1.0);
+        std::fs::write(&entries[0], serde_json::to_vec(&entry).unwrap()).unwrap();
+        let read = pyramid_lidar_detector().1.with_truth_cache(cache()).truth(2);
+        assert_eq!(read.gt, fresh.gt);
+        let moved = read.ego_to_world.translation.x - fresh.ego_to_world.translation.x;
+        assert!((moved - 1.0).abs() < 1e-12, "{moved}");
     }
 
     #[test]

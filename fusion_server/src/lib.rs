@@ -17,3 +17,4 @@ pub mod report;
 pub mod segments;
 pub mod server;
 pub mod streaming;
+pub mod truth_cache;

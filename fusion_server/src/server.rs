@@ -491,6 +491,14 @@ impl FusionServer {
         Ok(())
     }
 
+    /// Ground-truth cache entries the report could not store (see
+    /// [`FrameDetector::truth_cache_failures`]).
+    pub fn truth_cache_failures(&self) -> Vec<String> {
+        self.detector
+            .as_ref()
+            .map_or_else(Vec::new, |d| d.truth_cache_failures())
+    }
+
     /// Everything the server knows, for the run report.
     pub fn report(&self) -> FusionReport {
         FusionReport {

@@ -13,7 +13,12 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 /// Agent frame -> world of an agent sample.
 pub fn agent_to_world(a: &AgentSample) -> Isometry3<f64> {
-    let [x, y, z, yaw] = a.pose;
+    pose_to_world(a.pose)
+}
+
+/// Agent frame -> world of a sample's pose `[x, y, z, yaw]`.
+pub fn pose_to_world(pose: [f64; 4]) -> Isometry3<f64> {
+    let [x, y, z, yaw] = pose;
     Isometry3::from_parts(
         Translation3::new(x, y, z),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),

@@ -4,15 +4,19 @@
 use crate::ap::{Evaluation, FrameResult, evaluate};
 use crate::boxes::{Box3, Detection};
 use crate::config::GridSpec;
-use crate::sample::AgentSample;
+use crate::sample::{AgentSample, GtRecord};
 use serde::Serialize;
 
 /// The boxes an agent is scored against: vehicles the scenario's evaluation
 /// rule keeps (seen by any sensor of any agent) whose centre lies in the grid.
 pub fn eval_gt(agent: &AgentSample, grid: &GridSpec) -> Vec<Box3> {
-    agent
-        .gt
-        .iter()
+    eval_gt_of(&agent.gt, grid)
+}
+
+/// [`eval_gt`] of an agent's box records alone (as the fusion server's
+/// ground-truth cache keeps them).
+pub fn eval_gt_of(gt: &[GtRecord], grid: &GridSpec) -> Vec<Box3> {
+    gt.iter()
         .filter(|g| g.evaluable && grid.contains(g.bbox.x, g.bbox.y))
         .map(|g| g.bbox)
         .collect()

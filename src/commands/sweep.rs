@@ -340,7 +340,9 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                 let sets = overrides(args, v, value, seed);
                 let reused = args.reuse && finished_run_of(&args.scenario, &sets, &args.transport, &dir);
                 if !reused {
-                    let run_args = RunArgs::new(args.scenario.clone(), sets, args.transport.clone(), dir.clone());
+                    let mut run_args = RunArgs::new(args.scenario.clone(), sets, args.transport.clone(), dir.clone());
+                    // Every point of one world is scored on the same ground truth: computed once.
+                    run_args.truth_cache = Some(args.out.join("truth_cache"));
                     run(&run_args, interrupted.clone(), &mut |_| {}).with_context(|| point_name(args, v, value))?;
                 }
                 match value {

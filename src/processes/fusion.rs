@@ -12,6 +12,7 @@ use crate::topology;
 use channel_emulator::fate::Outcome;
 use fusion_server::detection::FrameDetector;
 use fusion_server::server::FusionServer;
+use fusion_server::truth_cache::TruthCache;
 use sim::scenario::Scenario;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -107,17 +108,35 @@ impl Pump {
     }
 }
 
-/// Runs the fusion server until `finish`.
+/// Identifies the running program for the ground-truth cache: a hash of
+/// its executable, so a rebuilt binary (whose simulation may differ) never
+/// reads an older one's entries.
+fn program_identity() -> Result<u128, ProcessError> {
+    let exe = std::env::current_exe()
+        .and_then(std::fs::read)
+        .map_err(|e| ProcessError::Protocol(format!("--truth-cache: cannot read this program to identify it: {e}")))?;
+    Ok(xxhash_rust::xxh3::xxh3_128(&exe))
+}
+
+/// Runs the fusion server until `finish`; with `truth_cache`, every
+/// frame's ground truth comes from that directory where an earlier run of
+/// the same world stored it ([`TruthCache`]).
 pub fn run<W: Write + ?Sized>(
     scenario: &Scenario,
     args: &ProcessArgs,
+    truth_cache: Option<&std::path::Path>,
     keys: &Keys,
     commands: &CommandQueue,
     output: &mut W,
 ) -> Result<(), ProcessError> {
     let run_id = args.run_id;
     // Before readiness: a bad weight file fails the handshake, not frame 0.
-    let detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    let mut detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    if let Some(dir) = truth_cache {
+        let cache = TruthCache::open(dir, scenario, program_identity()?)
+            .map_err(|e| ProcessError::Protocol(format!("--truth-cache {e}")))?;
+        detector = detector.map(|d| d.with_truth_cache(cache));
+    }
     if args.time == fusion_server::report::TimeMode::Realtime
         && let Some(d) = &detector
     {
@@ -277,6 +296,9 @@ fn finish<W: Write + ?Sized>(
     }
     assemble(server, u64::MAX)?;
     let report = serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
+    for failure in server.truth_cache_failures() {
+        eprintln!("warning: {failure} (the frame's truth is computed again by the next run)");
+    }
     send_line(output, &Event::Report { report })?;
     Ok(())
 }

@@ -84,6 +84,13 @@ pub struct RunArgs {
     /// report that says so.
     #[arg(long, default_value_t = 5.0, value_name = "SECONDS")]
     pub liveness_timeout: f64,
+    /// Keep each frame's ground truth in DIR and read it from there on the
+    /// next run of the same world (same program, world and agents): the
+    /// fusion server then skips simulating every sensor again to score a
+    /// frame. The report is the same with or without; `v2x sweep` passes
+    /// DIR/truth_cache of its output for every run.
+    #[arg(long, value_name = "DIR")]
+    pub truth_cache: Option<PathBuf>,
     /// Output directory for report.json and friends.
     #[arg(long)]
     pub out: PathBuf,
@@ -107,6 +114,7 @@ impl RunArgs {
             observer: None,
             verbose: false,
             liveness_timeout: 5.0,
+            truth_cache: None,
             out,
         }
     }
@@ -244,6 +252,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         launcher: &launcher,
         logs: &args.out.join("logs"),
         threads_env: &threads_env,
+        truth_cache: args.truth_cache.as_deref(),
     })?;
     for p in std::iter::once(&mut procs.fusion)
         .chain(std::iter::once(&mut procs.channel))

@@ -317,6 +317,8 @@ pub struct SpawnPlan<'a> {
     pub logs: &'a Path,
     /// The thread variables every child gets ([`thread_env`]).
     pub threads_env: &'a [(&'static str, String)],
+    /// The fusion server's ground-truth cache (`v2x run --truth-cache`).
+    pub truth_cache: Option<&'a Path>,
 }
 
 /// Every process of a run.
@@ -367,6 +369,9 @@ impl Processes {
                     list.extend(["--connect".into(), ep.clone()]);
                 }
             }
+        }
+        if let Some(dir) = plan.truth_cache {
+            fusion_args.extend(["--truth-cache".into(), dir.display().to_string()]);
         }
         std::fs::create_dir_all(plan.logs).with_context(|| format!("{}: cannot create", plan.logs.display()))?;
         let keys = |streams: &[Stream], peer: &str| -> Result<Command> {
