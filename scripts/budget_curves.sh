@@ -22,7 +22,9 @@
 #   Relative paths (OUT, V2X) are taken from the repository root.
 # Every run is kept (`--reuse`): rerun the same command after a stop and it
 # goes on where it stopped. Each sweep writes sweep.md / sweep.json and the
-# charts into $OUT/<section>/.
+# charts into $OUT/<section>/. All five share $OUT/sim_cache (each world's
+# ground truth and sensor captures, simulated once: ~0.6 MB per agent and
+# frame with one camera, so ~2.3 GB for dair_like's 20 worlds).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FAM=${1:?usage: scripts/budget_curves.sh FAMILY [SECTION...]}
@@ -44,7 +46,8 @@ sweep() {
   local section=$1
   shift
   echo "== $section: $V2X sweep $SCENARIO $*" >&2
-  "$V2X" sweep "$SCENARIO" --seeds "$SEEDS" --set "world.frames=$FRAMES" --reuse --out "$OUT/$section" "$@"
+  "$V2X" sweep "$SCENARIO" --seeds "$SEEDS" --set "world.frames=$FRAMES" --reuse \
+    --sim-cache "$OUT/sim_cache" --out "$OUT/$section" "$@"
 }
 
 # Late fusion sends its boxes raw (int8 would quantise the box coordinates).

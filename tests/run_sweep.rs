@@ -52,9 +52,11 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     assert!(md.contains("| late | 2 |") && md.contains("| early | 2000 |"), "{md}");
     assert!(std::fs::metadata(out.join("sweep_ap50.png")).unwrap().len() > 1000);
     assert!(std::fs::metadata(out.join("sweep_ap50_bytes.png")).unwrap().len() > 1000);
-    // The four runs share one world: its two frames' ground truth was
-    // computed once, and a run without the cache scores exactly the same.
+    // The four runs share one world: its two frames' ground truth and each
+    // agent's two LiDAR captures were simulated once, and a run without the
+    // caches sends and scores exactly the same.
     assert_eq!(std::fs::read_dir(out.join("truth_cache")).unwrap().count(), 2);
+    assert_eq!(std::fs::read_dir(out.join("capture_cache")).unwrap().count(), 4);
     let alone = tmp.path().join("alone");
     let o = v2x(&[
         "run",
@@ -76,8 +78,10 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     let swept = std::path::Path::new(at("early", "2000")["dir"].as_str().unwrap()).join("detections.json");
     assert_eq!(
         std::fs::read(alone.join("detections.json")).unwrap(),
-        std::fs::read(swept).unwrap()
+        std::fs::read(&swept).unwrap()
     );
+    let sent = |dir: &std::path::Path| json(&dir.join("report.json"))["bytes_on_air"].clone();
+    assert_eq!(sent(&alone), sent(swept.parent().unwrap()));
 }
 
 #[test]
@@ -108,9 +112,12 @@ fn a_bad_sweep_point_is_refused_before_any_run() {
 fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("sweep");
+    let shared = tmp.path().join("sim_cache");
     let args = [
         "sweep",
         "scenarios/dair_like.toml",
+        "--sim-cache",
+        shared.to_str().unwrap(),
         "--grid",
         "channel.default.rate_mbps=2000",
         "--seeds",
@@ -134,6 +141,11 @@ fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
     assert!(!stderr(&o).contains("(reused)"));
     let s = json(&out.join("sweep.json"));
     assert_eq!(s["points"].as_array().unwrap().len(), 4, "two variants on two worlds");
+    // What the simulator produced for the two worlds went to --sim-cache:
+    // two frames' truth and two agents' captures of each world.
+    let entries = |d: &str| std::fs::read_dir(shared.join(d)).unwrap().count();
+    assert_eq!((entries("truth_cache"), entries("capture_cache")), (4, 8));
+    assert!(!out.join("truth_cache").exists() && !out.join("capture_cache").exists());
     let seeds: Vec<u64> = s["points"]
         .as_array()
         .unwrap()

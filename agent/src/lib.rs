@@ -1,5 +1,6 @@
 //! The `v2x-agent` process's logic: regenerates its own sensor data for each
-//! frame from (scenario, agent, frame) with `sim`, runs the model stage
+//! frame from (scenario, agent, frame) with `sim` (or reads it from a
+//! sweep's `capture_cache`), runs the model stage
 //! (`encoder`), builds the payload (`payload`, `bev_raster`), sizes it
 //! (`sizing`) and records or replays it (`recording`); `pacing` picks the
 //! frame to work on (the newest due; older ones are skipped when busy);
@@ -10,6 +11,7 @@
 
 pub mod bev_raster;
 pub mod budget;
+pub mod capture_cache;
 pub mod encoder;
 pub mod pacing;
 pub mod payload;

@@ -72,11 +72,9 @@ impl TruthCache {
                 source,
             })?;
         let mut bytes = program.to_le_bytes().to_vec();
-        // The simulator reads only these two sections (not channel, model or
-        // compute), so runs that differ elsewhere share their entries.
-        bytes.extend(serde_json::to_vec(&scenario.world).expect("a scenario serialises"));
-        bytes.push(0);
-        bytes.extend(serde_json::to_vec(&scenario.agents).expect("a scenario serialises"));
+        // Runs that differ only in what the simulator never reads (the
+        // link, the model) share their entries.
+        bytes.extend(scenario.simulation_inputs());
         Ok(TruthCache {
             dir: dir.to_path_buf(),
             world_key: xxhash_rust::xxh3::xxh3_128(&bytes),

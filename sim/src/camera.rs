@@ -59,7 +59,7 @@ impl Intrinsics {
 }
 
 /// A rendered image with its depth and instance ids, row-major.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraImage {
     pub width: u32,
     pub height: u32,

@@ -11,9 +11,10 @@ use crate::rng::{Stream, stream_rng};
 use crate::scenario::Scenario;
 use crate::world::{World, WorldFrame};
 use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
 
 /// A LiDAR scan with its extrinsics.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LidarCapture {
     /// LiDAR frame -> agent frame.
     pub sensor_to_agent: Isometry3<f64>,
@@ -21,7 +22,7 @@ pub struct LidarCapture {
 }
 
 /// A camera image with its calibration.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraCapture {
     pub name: String,
     /// Optical frame (OpenCV) -> agent frame.
@@ -52,8 +53,9 @@ impl SensorSelection {
     };
 }
 
-/// Everything one agent senses in one frame.
-#[derive(Debug, Clone)]
+/// Everything one agent senses in one frame (serialisable, so a sweep's
+/// runs can keep what the simulator produced: `agent::capture_cache`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentCapture {
     pub agent: usize,
     pub frame: u64,

@@ -16,7 +16,7 @@ use rand_distr::{Distribution, Normal};
 
 /// A scan: points (x, y, z, intensity) in the sensor frame and, per point, the
 /// id of the object it hit (0 for the ground).
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PointCloud {
     pub points: Vec<[f32; 4]>,
     pub labels: Vec<ObjectId>,

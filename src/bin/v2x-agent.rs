@@ -19,6 +19,10 @@ struct Cli {
     /// Record every published message under this directory.
     #[arg(long)]
     record: Option<std::path::PathBuf>,
+    /// Directory of sensor captures per world, agent and frame, shared by
+    /// the runs of a sweep (simulated once instead of once per run).
+    #[arg(long, value_name = "DIR")]
+    capture_cache: Option<std::path::PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -37,6 +41,7 @@ fn main() -> std::process::ExitCode {
             run_id: cli.common.run_id,
             source: cli.source.clone(),
             record: cli.record.clone(),
+            capture_cache: cli.capture_cache.clone(),
         };
         run(&cfg, &cli.common, keys, commands, output).map_err(|e| e.to_string())
     })

@@ -151,6 +151,11 @@ pub struct SweepArgs {
     /// sweep goes on where it stopped).
     #[arg(long)]
     pub reuse: bool,
+    /// Where the runs keep what the simulator produced, so that each world
+    /// is simulated once (`truth_cache/`, `capture_cache/`; default: the
+    /// output directory). Sweeps of the same worlds may share one.
+    #[arg(long, value_name = "DIR")]
+    pub sim_cache: Option<PathBuf>,
     /// Output directory (one run directory per point inside).
     #[arg(long)]
     pub out: PathBuf,
@@ -341,8 +346,11 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                 let reused = args.reuse && finished_run_of(&args.scenario, &sets, &args.transport, &dir);
                 if !reused {
                     let mut run_args = RunArgs::new(args.scenario.clone(), sets, args.transport.clone(), dir.clone());
-                    // Every point of one world is scored on the same ground truth: computed once.
-                    run_args.truth_cache = Some(args.out.join("truth_cache"));
+                    // Every point of one world senses the same frames and is scored on the
+                    // same ground truth: both simulated once.
+                    let cache = args.sim_cache.as_ref().unwrap_or(&args.out);
+                    run_args.truth_cache = Some(cache.join("truth_cache"));
+                    run_args.capture_cache = Some(cache.join("capture_cache"));
                     run(&run_args, interrupted.clone(), &mut |_| {}).with_context(|| point_name(args, v, value))?;
                 }
                 match value {

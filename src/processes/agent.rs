@@ -6,6 +6,7 @@
 use super::reports::ReportReader;
 use super::shell::{CommandQueue, ProcessArgs, Waiting};
 use crate::topology;
+use agent::capture_cache::CaptureCache;
 use agent::encoder::AgentEncoder;
 use agent::pacing::FramePacer;
 use agent::payload::Outgoing;
@@ -32,6 +33,9 @@ pub struct AgentConfig {
     pub source: Source,
     /// Record every published message under this directory.
     pub record: Option<PathBuf>,
+    /// Read the sensors' captures from (and store them in) this directory
+    /// instead of simulating each again (`v2x run --capture-cache`).
+    pub capture_cache: Option<PathBuf>,
 }
 
 /// Why an agent process stopped.
@@ -88,6 +92,13 @@ pub fn run<W: Write + ?Sized>(
         sim::capture::SensorSelection::ALL
     } else {
         sim::capture::SensorSelection::LIDAR_ONLY
+    };
+    let cache = match (&sim, &cfg.capture_cache) {
+        (Some(_), Some(dir)) => Some(
+            CaptureCache::open(dir, &cfg.scenario, super::program_identity("--capture-cache")?)
+                .map_err(|e| AgentError::Setup(format!("--capture-cache {e}")))?,
+        ),
+        _ => None,
     };
     if let (Some(sim), Some(e), fusion_server::report::TimeMode::Realtime) = (&sim, &encoder, args.time) {
         // The first encoding pays for first use (allocation, caches): not on frame 0's clock.
@@ -174,7 +185,12 @@ pub fn run<W: Write + ?Sized>(
         let (bytes, capture_us) = match (&sim, &cfg.source) {
             (Some(sim), _) => {
                 // Cameras are rendered only for a model that encodes them; calibration always travels.
-                let capture = sim.capture_agent_with(cfg.agent, frame, selection);
+                let capture = match &cache {
+                    Some(c) => c
+                        .capture(sim, cfg.agent, frame, selection)
+                        .map_err(|e| AgentError::Setup(e.to_string()))?,
+                    None => sim.capture_agent_with(cfg.agent, frame, selection),
+                };
                 let captured = started.elapsed();
                 if let Some(r) = &mut reports {
                     r.take(reports_due)?;

@@ -108,16 +108,6 @@ impl Pump {
     }
 }
 
-/// Identifies the running program for the ground-truth cache: a hash of
-/// its executable, so a rebuilt binary (whose simulation may differ) never
-/// reads an older one's entries.
-fn program_identity() -> Result<u128, ProcessError> {
-    let exe = std::env::current_exe()
-        .and_then(std::fs::read)
-        .map_err(|e| ProcessError::Protocol(format!("--truth-cache: cannot read this program to identify it: {e}")))?;
-    Ok(xxhash_rust::xxh3::xxh3_128(&exe))
-}
-
 /// Runs the fusion server until `finish`; with `truth_cache`, every
 /// frame's ground truth comes from that directory where an earlier run of
 /// the same world stored it ([`TruthCache`]).
@@ -133,7 +123,7 @@ pub fn run<W: Write + ?Sized>(
     // Before readiness: a bad weight file fails the handshake, not frame 0.
     let mut detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
     if let Some(dir) = truth_cache {
-        let cache = TruthCache::open(dir, scenario, program_identity()?)
+        let cache = TruthCache::open(dir, scenario, super::program_identity("--truth-cache")?)
             .map_err(|e| ProcessError::Protocol(format!("--truth-cache {e}")))?;
         detector = detector.map(|d| d.with_truth_cache(cache));
     }

@@ -20,3 +20,14 @@ pub enum ProcessError {
     #[error("{0}")]
     Protocol(String),
 }
+
+/// Identifies the running program for the caches of what the simulator
+/// produced (`--truth-cache`, `--capture-cache`, named by `flag` in an
+/// error): a hash of its executable, so a rebuilt binary (whose simulation
+/// may differ) never reads an older one's entries.
+pub fn program_identity(flag: &str) -> Result<u128, ProcessError> {
+    let exe = std::env::current_exe()
+        .and_then(std::fs::read)
+        .map_err(|e| ProcessError::Protocol(format!("{flag}: cannot read this program to identify it: {e}")))?;
+    Ok(xxhash_rust::xxh3::xxh3_128(&exe))
+}

@@ -525,6 +525,18 @@ impl ModelConfig {
 }
 
 impl Scenario {
+    /// The scenario's sections the simulator reads (`[world]` and
+    /// `[[agents]]`; never the channel, model or compute settings),
+    /// serialised: two scenarios with equal bytes here sense the same frames,
+    /// which is what the caches of what the simulator produced key on
+    /// (`fusion_server::truth_cache`, `agent::capture_cache`).
+    pub fn simulation_inputs(&self) -> Vec<u8> {
+        let mut bytes = serde_json::to_vec(&self.world).expect("a scenario serialises");
+        bytes.push(0);
+        bytes.extend(serde_json::to_vec(&self.agents).expect("a scenario serialises"));
+        bytes
+    }
+
     /// The payloads agent `agent` sends: [`ModelConfig::shared`], plus the
     /// raw points of the ego when a fallback detector runs on them.
     pub fn shared_by(&self, agent: usize) -> Vec<PayloadKind> {

@@ -91,6 +91,13 @@ pub struct RunArgs {
     /// DIR/truth_cache of its output for every run.
     #[arg(long, value_name = "DIR")]
     pub truth_cache: Option<PathBuf>,
+    /// Keep every agent's sensor captures (points, images, calibration) in
+    /// DIR and read them from there on the next run of the same world: the
+    /// agents then skip simulating their sensors again. What they publish
+    /// is the same with or without; `v2x sweep` passes DIR/capture_cache of
+    /// its output for every run (about 1-5 MB per agent and frame, lz4).
+    #[arg(long, value_name = "DIR")]
+    pub capture_cache: Option<PathBuf>,
     /// Output directory for report.json and friends.
     #[arg(long)]
     pub out: PathBuf,
@@ -115,6 +122,7 @@ impl RunArgs {
             verbose: false,
             liveness_timeout: 5.0,
             truth_cache: None,
+            capture_cache: None,
             out,
         }
     }
@@ -253,6 +261,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         logs: &args.out.join("logs"),
         threads_env: &threads_env,
         truth_cache: args.truth_cache.as_deref(),
+        capture_cache: args.capture_cache.as_deref(),
     })?;
     for p in std::iter::once(&mut procs.fusion)
         .chain(std::iter::once(&mut procs.channel))

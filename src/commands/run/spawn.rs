@@ -319,6 +319,8 @@ pub struct SpawnPlan<'a> {
     pub threads_env: &'a [(&'static str, String)],
     /// The fusion server's ground-truth cache (`v2x run --truth-cache`).
     pub truth_cache: Option<&'a Path>,
+    /// The agents' capture cache (`v2x run --capture-cache`).
+    pub capture_cache: Option<&'a Path>,
 }
 
 /// Every process of a run.
@@ -411,6 +413,9 @@ impl Processes {
             argv.extend(agent_extra.iter().cloned());
             if let Some(dir) = &plan.record {
                 argv.extend(["--record".into(), dir.display().to_string()]);
+            }
+            if let Some(dir) = plan.capture_cache {
+                argv.extend(["--capture-cache".into(), dir.display().to_string()]);
             }
             let log = plan.logs.join(format!("agent-{}.log", a.name));
             let mut agent = ChildProc::spawn(
