@@ -4,8 +4,8 @@
 # single_lidar weights. Prints the table docs/results.md quotes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The table also goes to out/scripts/eval_baselines.md, which docs/results.md quotes
-# as a generated block (`v2x docs docs/results.md`).
+# The table also goes to out/scripts/eval_baselines.md, the source a regenerated
+# docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/eval_baselines.md)
 V2X="${V2X:-cargo run --release --}"

@@ -5,8 +5,8 @@
 # docs/results.md quotes these reports.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The table also goes to out/scripts/eval_single_lidar.md, which docs/results.md quotes
-# as a generated block (`v2x docs docs/results.md`).
+# The table also goes to out/scripts/eval_single_lidar.md, the source a regenerated
+# docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/eval_single_lidar.md)
 V2X="${V2X:-cargo run --release --}"

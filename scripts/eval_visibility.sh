@@ -6,8 +6,8 @@
 # detections have). Prints the two tables docs/results.md quotes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The table also goes to out/scripts/eval_visibility.md, which docs/results.md quotes
-# as a generated block (`v2x docs docs/results.md`).
+# The table also goes to out/scripts/eval_visibility.md, the source a regenerated
+# docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/eval_visibility.md)
 V2X="${V2X:-cargo run --release --}"

@@ -4,8 +4,8 @@
 # The fusion server detects on what arrived by the 100 ms deadline.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The table also goes to out/scripts/sweep_early_channel.md, which docs/results.md quotes
-# as a generated block (`v2x docs docs/results.md`).
+# The table also goes to out/scripts/sweep_early_channel.md, the source a regenerated
+# docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/sweep_early_channel.md)
 V2X="${V2X:-cargo run --release --}"

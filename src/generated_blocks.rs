@@ -108,10 +108,17 @@ pub fn refresh(doc: &str, mut read: impl FnMut(&Path) -> std::io::Result<String>
     let mut blocks = 0;
     // The open block: its marker's line, source and the old content so far.
     let mut open: Option<(usize, String, TextSource, String)> = None;
+    // Markers inside a code fence are examples, not blocks.
+    let mut in_fence = false;
     for (index, raw) in doc.split_inclusive('\n').enumerate() {
         let line = index + 1;
         let trimmed = raw.trim_end_matches(['\n', '\r']).trim();
-        if let Some(rest) = trimmed.strip_prefix(GENERATED_FROM) {
+        if open.is_none() && trimmed.starts_with("```") {
+            in_fence = !in_fence;
+        }
+        if in_fence && open.is_none() {
+            text.push_str(raw);
+        } else if let Some(rest) = trimmed.strip_prefix(GENERATED_FROM) {
             if let Some((open_line, ..)) = open {
                 return Err(BlockError::Nested { line, open: open_line });
             }
@@ -362,6 +369,17 @@ mod tests {
             "a comment in a code fence is no heading"
         );
         assert_eq!(section(md, "C"), None);
+    }
+
+    #[test]
+    fn markers_in_a_code_fence_are_examples() {
+        let doc = "```\n<!-- generated from gone.md -->\n<!-- end generated -->\n```\n<!-- generated from a.md -->\nold\n<!-- end generated -->\n";
+        let r = refresh(doc, files(&[("a.md", "new\n")])).unwrap();
+        assert_eq!(r.blocks, 1);
+        assert_eq!(
+            r.text,
+            "```\n<!-- generated from gone.md -->\n<!-- end generated -->\n```\n<!-- generated from a.md -->\n\nnew\n\n<!-- end generated -->\n"
+        );
     }
 
     #[test]

@@ -35,6 +35,11 @@ fn docs_refuses_bad_markers_and_check_writes_nothing() {
     );
     assert_eq!(std::fs::read_to_string(&doc).unwrap(), unclosed, "left as it was");
 
+    let plain = "# nothing generated here\n";
+    let o = run(plain, true);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("doc.md: no generated blocks"), "{e}");
+
     let missing = "<!-- generated from gone.md -->\n<!-- end generated -->\n";
     let o = run(missing, false);
     let e = stderr(&o);

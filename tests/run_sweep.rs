@@ -55,8 +55,8 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     // The four runs share one world: its two frames' ground truth and each
     // agent's two LiDAR captures were simulated once, and a run without the
     // caches sends and scores exactly the same.
-    assert_eq!(std::fs::read_dir(out.join("truth_cache")).unwrap().count(), 2);
-    assert_eq!(std::fs::read_dir(out.join("capture_cache")).unwrap().count(), 4);
+    assert_eq!(cache_entries(&out.join("truth_cache")), 2);
+    assert_eq!(cache_entries(&out.join("capture_cache")), 4);
     let alone = tmp.path().join("alone");
     let o = v2x(&[
         "run",
@@ -75,13 +75,62 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
         alone.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let swept = std::path::Path::new(at("early", "2000")["dir"].as_str().unwrap()).join("detections.json");
-    assert_eq!(
-        std::fs::read(alone.join("detections.json")).unwrap(),
-        std::fs::read(&swept).unwrap()
-    );
+    let swept = std::path::Path::new(at("early", "2000")["dir"].as_str().unwrap());
+    for file in ["detections.json", "frames.json"] {
+        assert_eq!(
+            std::fs::read(alone.join(file)).unwrap(),
+            std::fs::read(swept.join(file)).unwrap(),
+            "{file}"
+        );
+    }
     let sent = |dir: &std::path::Path| json(&dir.join("report.json"))["bytes_on_air"].clone();
-    assert_eq!(sent(&alone), sent(swept.parent().unwrap()));
+    assert_eq!(sent(&alone), sent(swept));
+    // That last run read everything back instead of simulating it.
+    let log = |name: &str| std::fs::read_to_string(swept.join("logs").join(name)).unwrap();
+    assert!(
+        log("fusion.log").contains("truth cache: 2 of 2 frames read back"),
+        "{}",
+        log("fusion.log")
+    );
+    for agent in ["agent-rsu.log", "agent-vehicle.log"] {
+        assert!(
+            log(agent).contains("capture cache: 2 of 2 captures read back"),
+            "{}",
+            log(agent)
+        );
+    }
+}
+
+/// Entries of a cache directory: one subdirectory per program, whose files
+/// are the entries.
+fn cache_entries(dir: &std::path::Path) -> usize {
+    let programs: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(programs.len(), 1, "one program wrote {dir:?}: {programs:?}");
+    std::fs::read_dir(&programs[0]).unwrap().count()
+}
+
+#[test]
+fn a_capture_cache_is_refused_in_realtime() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--time",
+        "realtime",
+        "--capture-cache",
+        tmp.path().join("c").to_str().unwrap(),
+        "--out",
+        tmp.path().join("run").to_str().unwrap(),
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("--capture-cache: virtual time only"),
+        "{e}"
+    );
+    assert!(
+        !tmp.path().join("run").exists() && !tmp.path().join("c").exists(),
+        "nothing started"
+    );
 }
 
 #[test]
@@ -143,7 +192,7 @@ fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
     assert_eq!(s["points"].as_array().unwrap().len(), 4, "two variants on two worlds");
     // What the simulator produced for the two worlds went to --sim-cache:
     // two frames' truth and two agents' captures of each world.
-    let entries = |d: &str| std::fs::read_dir(shared.join(d)).unwrap().count();
+    let entries = |d: &str| cache_entries(&shared.join(d));
     assert_eq!((entries("truth_cache"), entries("capture_cache")), (4, 8));
     assert!(!out.join("truth_cache").exists() && !out.join("capture_cache").exists());
     let seeds: Vec<u64> = s["points"]

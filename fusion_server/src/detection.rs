@@ -90,6 +90,8 @@ pub struct FrameDetector {
     /// Where the ground truth of earlier runs of this world is kept.
     truth_cache: Option<TruthCache>,
     truth_cache_failures: std::cell::RefCell<Vec<String>>,
+    /// Frames whose truth was read back from the cache, of all asked for.
+    truth_cache_hits: std::cell::Cell<(usize, usize)>,
 }
 
 fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
@@ -146,6 +148,7 @@ impl FrameDetector {
             outputs: Vec::new(),
             truth_cache: None,
             truth_cache_failures: Default::default(),
+            truth_cache_hits: Default::default(),
         }))
     }
 
@@ -384,6 +387,11 @@ impl FrameDetector {
     /// failed store is kept for [`FrameDetector::truth_cache_failures`]).
     pub fn truth(&self, frame: u64) -> FrameTruth {
         let cached = self.truth_cache.as_ref().and_then(|c| c.load(frame));
+        if self.truth_cache.is_some() {
+            let (hits, asked) = self.truth_cache_hits.get();
+            self.truth_cache_hits
+                .set((hits + usize::from(cached.is_some()), asked + 1));
+        }
         let ego = cached.unwrap_or_else(|| {
             let mut sample = capture_sample(&self.sim, frame, false);
             let ego = sample.agents.swap_remove(self.ego);
@@ -407,6 +415,11 @@ impl FrameDetector {
     /// not depend on them; a later run computes those frames again).
     pub fn truth_cache_failures(&self) -> Vec<String> {
         self.truth_cache_failures.borrow().clone()
+    }
+
+    /// With a truth cache: frames whose truth was read back, of all scored.
+    pub fn truth_cache_hits(&self) -> Option<(usize, usize)> {
+        self.truth_cache.is_some().then(|| self.truth_cache_hits.get())
     }
 
     /// The detection report of a run whose assembled frames are `assembled`:
@@ -523,20 +536,19 @@ mod tests {
         let stored = first.truth(2);
         assert_eq!((&stored.gt, stored.ego_to_world), (&fresh.gt, fresh.ego_to_world));
         assert!(first.truth_cache_failures().is_empty());
-        let entries: Vec<_> = std::fs::read_dir(tmp.path())
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        assert_eq!(entries.len(), 1, "{entries:?}");
+        assert_eq!(first.truth_cache_hits(), Some((0, 1)));
         // The next detector of this world reads the entry instead of simulating:
         // an entry moved by 1 m shows in its truth.
-        let mut entry: serde_json::Value = serde_json::from_slice(&std::fs::read(&entries[0]).unwrap()).unwrap();
-        entry["pose"][0] = serde_json::json!(entry["pose"][0].as_f64().unwrap() + 1.0);
-        std::fs::write(&entries[0], serde_json::to_vec(&entry).unwrap()).unwrap();
-        let read = pyramid_lidar_detector().1.with_truth_cache(cache()).truth(2);
+        let mut entry = cache().load(2).unwrap();
+        entry.pose[0] += 1.0;
+        cache().store(&entry).unwrap();
+        let next = pyramid_lidar_detector().1.with_truth_cache(cache());
+        let read = next.truth(2);
+        assert_eq!(next.truth_cache_hits(), Some((1, 1)));
         assert_eq!(read.gt, fresh.gt);
         let moved = read.ego_to_world.translation.x - fresh.ego_to_world.translation.x;
         assert!((moved - 1.0).abs() < 1e-12, "{moved}");
+        assert_eq!(d.truth_cache_hits(), None, "no cache");
     }
 
     #[test]

@@ -499,6 +499,11 @@ impl FusionServer {
             .map_or_else(Vec::new, |d| d.truth_cache_failures())
     }
 
+    /// With a truth cache: frames whose truth was read back, of all scored.
+    pub fn truth_cache_hits(&self) -> Option<(usize, usize)> {
+        self.detector.as_ref().and_then(|d| d.truth_cache_hits())
+    }
+
     /// Everything the server knows, for the run report.
     pub fn report(&self) -> FusionReport {
         FusionReport {

@@ -9,8 +9,11 @@
 //!   evaluation rule.
 //! - [`capture`]: what one agent senses at frame f, from (scenario, agent, f)
 //!   alone, as an agent process needs it.
+//! - [`cache_dir`]: entries derived from one world's simulation, kept
+//!   between the runs of a sweep.
 //! - [`viz`]: PNG output and the bird's-eye view.
 
+pub mod cache_dir;
 pub mod camera;
 pub mod capture;
 pub mod export;

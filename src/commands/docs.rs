@@ -4,7 +4,7 @@
 //! The markers are described in [`crate::generated_blocks`].
 
 use crate::generated_blocks::{self, FigureCopy};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
@@ -39,6 +39,12 @@ pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
         let text = std::fs::read_to_string(doc).with_context(|| format!("{}: cannot read", doc.display()))?;
         let refreshed = generated_blocks::refresh(&text, |path| std::fs::read_to_string(args.root.join(path)))
             .with_context(|| format!("{}", doc.display()))?;
+        if refreshed.blocks == 0 && refreshed.figures.is_empty() {
+            bail!(
+                "{}: no generated blocks or copied figures (markers: `<!-- generated from PATH § HEADING -->` ... `<!-- end generated -->`, `<!-- copied from SRC to DST -->`)",
+                doc.display()
+            );
+        }
         outcome.unchanged += refreshed.blocks - refreshed.stale.len();
         for block in &refreshed.stale {
             outcome.differences.push(format!(
@@ -98,9 +104,15 @@ fn figure_difference(root: &Path, figure: &FigureCopy) -> Result<Option<(String,
 /// Writes `bytes` to `path` through a temporary file beside it, so that a
 /// reader never sees half a document.
 fn write_replacing(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot replace", path.display()))
+    use std::io::Write;
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).with_context(|| format!("{}: cannot write", path.display()))?;
+    tmp.write_all(bytes)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    tmp.persist(path)
+        .with_context(|| format!("{}: cannot replace", path.display()))?;
+    Ok(())
 }

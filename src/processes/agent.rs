@@ -96,10 +96,12 @@ pub fn run<W: Write + ?Sized>(
     let cache = match (&sim, &cfg.capture_cache) {
         (Some(_), Some(dir)) => Some(
             CaptureCache::open(dir, &cfg.scenario, super::program_identity("--capture-cache")?)
-                .map_err(|e| AgentError::Setup(format!("--capture-cache {e}")))?,
+                .map_err(|e| AgentError::Setup(format!("--capture-cache: {e}")))?,
         ),
         _ => None,
     };
+    // Captures read back from the cache, of all taken through it.
+    let mut cache_counts = (0usize, 0usize);
     if let (Some(sim), Some(e), fusion_server::report::TimeMode::Realtime) = (&sim, &encoder, args.time) {
         // The first encoding pays for first use (allocation, caches): not on frame 0's clock.
         e.encode(&sim.capture_agent_with(cfg.agent, 0, selection))?;
@@ -186,9 +188,15 @@ pub fn run<W: Write + ?Sized>(
             (Some(sim), _) => {
                 // Cameras are rendered only for a model that encodes them; calibration always travels.
                 let capture = match &cache {
-                    Some(c) => c
-                        .capture(sim, cfg.agent, frame, selection)
-                        .map_err(|e| AgentError::Setup(e.to_string()))?,
+                    Some(c) => {
+                        let got = c.capture(sim, cfg.agent, frame, selection);
+                        cache_counts.0 += usize::from(got.read_back);
+                        cache_counts.1 += 1;
+                        if let Some(e) = got.store_failed {
+                            eprintln!("warning: {e} (the capture is simulated again by the next run)");
+                        }
+                        got.capture
+                    }
                     None => sim.capture_agent_with(cfg.agent, frame, selection),
                 };
                 let captured = started.elapsed();
@@ -239,6 +247,12 @@ pub fn run<W: Write + ?Sized>(
         if !more {
             break;
         }
+    }
+    if cache.is_some() {
+        eprintln!(
+            "capture cache: {} of {} captures read back",
+            cache_counts.0, cache_counts.1
+        );
     }
     Ok(())
 }

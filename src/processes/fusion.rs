@@ -124,7 +124,7 @@ pub fn run<W: Write + ?Sized>(
     let mut detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
     if let Some(dir) = truth_cache {
         let cache = TruthCache::open(dir, scenario, super::program_identity("--truth-cache")?)
-            .map_err(|e| ProcessError::Protocol(format!("--truth-cache {e}")))?;
+            .map_err(|e| ProcessError::Protocol(format!("--truth-cache: {e}")))?;
         detector = detector.map(|d| d.with_truth_cache(cache));
     }
     if args.time == fusion_server::report::TimeMode::Realtime
@@ -288,6 +288,9 @@ fn finish<W: Write + ?Sized>(
     let report = serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
     for failure in server.truth_cache_failures() {
         eprintln!("warning: {failure} (the frame's truth is computed again by the next run)");
+    }
+    if let Some((hits, asked)) = server.truth_cache_hits() {
+        eprintln!("truth cache: {hits} of {asked} frames read back");
     }
     send_line(output, &Event::Report { report })?;
     Ok(())

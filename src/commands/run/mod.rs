@@ -88,14 +88,15 @@ pub struct RunArgs {
     /// next run of the same world (same program, world and agents): the
     /// fusion server then skips simulating every sensor again to score a
     /// frame. The report is the same with or without; `v2x sweep` passes
-    /// DIR/truth_cache of its output for every run.
+    /// one to every run (`--sim-cache`, default its output directory).
     #[arg(long, value_name = "DIR")]
     pub truth_cache: Option<PathBuf>,
     /// Keep every agent's sensor captures (points, images, calibration) in
     /// DIR and read them from there on the next run of the same world: the
     /// agents then skip simulating their sensors again. What they publish
-    /// is the same with or without; `v2x sweep` passes DIR/capture_cache of
-    /// its output for every run (about 1-5 MB per agent and frame, lz4).
+    /// is the same with or without; `v2x sweep` passes one to every run
+    /// (about 0.6 MB per agent and frame with one camera, lz4). Virtual
+    /// time only.
     #[arg(long, value_name = "DIR")]
     pub capture_cache: Option<PathBuf>,
     /// Output directory for report.json and friends.
@@ -179,6 +180,12 @@ pub fn resolved_scenario(path: &std::path::Path, sets: &[String]) -> Result<sim:
 pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress) -> Result<RunOutcome> {
     let transport = transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
     let mode = args.time;
+    if mode == TimeMode::Realtime && args.capture_cache.is_some() {
+        bail!(
+            "--capture-cache: virtual time only (a capture read back instead of simulated shortens the agents' \
+             frames, which changes what a realtime run skips)"
+        );
+    }
     let scenario = resolved_scenario(&args.scenario, &args.overrides)?;
     let kill = args
         .kill_agent
