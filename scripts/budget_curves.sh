@@ -23,8 +23,9 @@
 # Every run is kept (`--reuse`): rerun the same command after a stop and it
 # goes on where it stopped. Each sweep writes sweep.md / sweep.json and the
 # charts into $OUT/<section>/. All five share $OUT/sim_cache (each world's
-# ground truth and sensor captures, simulated once: ~0.6 MB per agent and
-# frame with one camera, so ~2.3 GB for dair_like's 20 worlds).
+# ground truth and sensor captures, simulated once: about 0.5 MB per agent
+# and frame for a LiDAR-only capture and as much again with the camera, so
+# about 4 GB for dair_like's 20 worlds; delete it when the curves are done).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FAM=${1:?usage: scripts/budget_curves.sh FAMILY [SECTION...]}

@@ -577,7 +577,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
     // A `--once` variant's run is listed once, not at every value.
     let rows = || points.iter().filter(|p| args.listed_at(&p.variant, &p.value));
     md += &format!(
-        "## Runs\n\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "\n## Runs\n\nFates count the partners' messages; latency is the slowest partner link's median.\n\n| variant | {} | AP30 | AP50 | AP70 | bytes/frame | delivered | late | lost | dropped | latency p50 ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         args.grid.key
     );
     for p in rows() {

@@ -24,10 +24,12 @@ pub enum ProcessError {
 /// Identifies the running program for the caches of what the simulator
 /// produced (`--truth-cache`, `--capture-cache`, named by `flag` in an
 /// error): a hash of its executable, so a rebuilt binary (whose simulation
-/// may differ) never reads an older one's entries.
+/// may differ) never reads an older one's entries. On Linux it reads
+/// `/proc/self/exe`, which stays the running program even when a rebuild
+/// replaces the file on disk meanwhile.
 pub fn program_identity(flag: &str) -> Result<u128, ProcessError> {
-    let exe = std::env::current_exe()
-        .and_then(std::fs::read)
+    let exe = std::fs::read("/proc/self/exe")
+        .or_else(|_| std::env::current_exe().and_then(std::fs::read))
         .map_err(|e| ProcessError::Protocol(format!("{flag}: cannot read this program to identify it: {e}")))?;
     Ok(xxhash_rust::xxh3::xxh3_128(&exe))
 }
