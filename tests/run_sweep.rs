@@ -8,17 +8,23 @@ use common::{json, stderr, v2x};
 fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("sweep");
-    let o = v2x(&[
-        "sweep",
-        "scenarios/dair_like.toml",
-        "--grid",
-        "channel.default.rate_mbps=2,2000",
+    // Two frames on raw links without a fallback, for the sweep and the lone run.
+    let sets = [
         "--set",
         "world.frames=2",
         "--set",
         "model.fallback=none",
         "--set",
         "channel.default.codec=[]",
+    ];
+    let mut args = vec![
+        "sweep",
+        "scenarios/dair_like.toml",
+        "--grid",
+        "channel.default.rate_mbps=2,2000",
+    ];
+    args.extend(sets);
+    args.extend([
         "--variant",
         "late:model.detector=late",
         "--variant",
@@ -26,6 +32,7 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
         "--out",
         out.to_str().unwrap(),
     ]);
+    let o = v2x(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     let s = json(&out.join("sweep.json"));
     let points = s["points"].as_array().unwrap();
@@ -58,15 +65,9 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     assert_eq!(cache_entries(&out.join("truth_cache")), 2);
     assert_eq!(cache_entries(&out.join("capture_cache")), 4);
     let alone = tmp.path().join("alone");
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
-        "--set",
-        "world.frames=2",
-        "--set",
-        "model.fallback=none",
-        "--set",
-        "channel.default.codec=[]",
+    let mut args = vec!["run", "scenarios/dair_like.toml"];
+    args.extend(sets);
+    args.extend([
         "--set",
         "model.detector=early",
         "--set",
@@ -74,6 +75,7 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
         "--out",
         alone.to_str().unwrap(),
     ]);
+    let o = v2x(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     let swept = std::path::Path::new(at("early", "2000")["dir"].as_str().unwrap());
     for file in ["detections.json", "frames.json"] {

@@ -95,17 +95,18 @@ fn key_parts(agent: usize, frame: u64, sensors: SensorSelection) -> Vec<u8> {
 mod tests {
     use super::*;
 
-    fn scenario() -> Scenario {
+    /// A dair_like world, its simulator and an empty cache in a fresh directory.
+    fn fixture() -> (tempfile::TempDir, Simulator, CaptureCache) {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
-        sim::scenario::load(&path, &["world.seed=3".to_string()]).unwrap()
+        let s = sim::scenario::load(&path, &["world.seed=3".to_string()]).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let cache = CaptureCache::open(tmp.path(), &s, 1).unwrap();
+        (tmp, Simulator::new(&s), cache)
     }
 
     #[test]
     fn a_stored_capture_reads_back_bit_for_bit_for_its_agent_frame_and_sensors() {
-        let tmp = tempfile::tempdir().unwrap();
-        let s = scenario();
-        let sim = Simulator::new(&s);
-        let cache = CaptureCache::open(tmp.path(), &s, 1).unwrap();
+        let (_tmp, sim, cache) = fixture();
         let fresh = sim.capture_agent_with(1, 4, SensorSelection::ALL);
         assert!(fresh.lidar.as_ref().is_some_and(|l| !l.cloud.is_empty()));
         assert!(fresh.cameras.iter().any(|c| c.image.is_some()));
@@ -131,10 +132,7 @@ mod tests {
 
     #[test]
     fn a_bad_payload_or_another_frames_capture_is_simulated_again() {
-        let tmp = tempfile::tempdir().unwrap();
-        let s = scenario();
-        let sim = Simulator::new(&s);
-        let cache = CaptureCache::open(tmp.path(), &s, 1).unwrap();
+        let (_tmp, sim, cache) = fixture();
         let parts = key_parts(0, 2, SensorSelection::LIDAR_ONLY);
         let fresh = sim.capture_agent_with(0, 2, SensorSelection::LIDAR_ONLY);
         // Entries whose checksum holds but whose payload is not this capture:
@@ -161,10 +159,7 @@ mod tests {
 
     #[test]
     fn a_store_that_fails_still_gives_the_capture_and_says_why() {
-        let tmp = tempfile::tempdir().unwrap();
-        let s = scenario();
-        let sim = Simulator::new(&s);
-        let cache = CaptureCache::open(tmp.path(), &s, 1).unwrap();
+        let (tmp, sim, cache) = fixture();
         // The program's subdirectory removed under the running cache.
         std::fs::remove_dir_all(tmp.path().join(format!("{:032x}", 1u128))).unwrap();
         let c = cache.capture(&sim, 0, 1, SensorSelection::LIDAR_ONLY);
