@@ -1,0 +1,86 @@
+#!/usr/bin/env bash
+# Regenerates what docs/results.md shows for a family on its shipped
+# weights, then refreshes the document's generated blocks (`v2x docs`):
+#   tables   `v2x tables` (Tables 1-3, Fig. 5/6/7, compression, intervals
+#            and paired differences) into out/tables/<family>/
+#   curves   scripts/budget_curves.sh (the budget, codec, rate, stepped-link
+#            and latency sweeps over 20 unseen worlds) into out/curves/<family>/
+#   docs     `v2x docs docs/results.md` (every generated block from the files
+#            above, then `--check`)
+# On two cores each heavy step runs as two one-thread halves side by side
+# (disjoint models for the tables, disjoint worlds for the curves), then
+# one invocation over everything that only reads their results and writes
+# the pooled tables. Every step is resumable: the tables cache their
+# evaluations, the sweeps keep their runs (`--reuse`).
+#
+# Usage: scripts/results.sh FAMILY [STEP...]   (default: tables curves docs)
+#   FRAMES=200 (tables: val frames)   CURVE_FRAMES=100 (frames per sweep run)
+#   SEEDS_A=7001..7011 SEEDS_B=7011..7021 (the curves' two halves; 20 worlds)
+#   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FAM=${1:?usage: scripts/results.sh FAMILY [STEP...]}
+shift
+SCENARIO=scenarios/$FAM.toml
+[ -f "$SCENARIO" ] || { echo "$SCENARIO: no such scenario" >&2; exit 1; }
+STEPS=${*:-tables curves docs}
+FRAMES=${FRAMES:-200}
+CURVE_FRAMES=${CURVE_FRAMES:-100}
+SEEDS_A=${SEEDS_A:-7001..7011}
+SEEDS_B=${SEEDS_B:-7011..7021}
+if [ -z "${V2X:-}" ]; then
+  V2X=target/release/v2x
+  [ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
+fi
+[ -x "$V2X" ] || { echo "no v2x binary at $V2X: cargo build --release first" >&2; exit 1; }
+export V2X
+TABLES=out/tables/$FAM
+
+# The two halves of the tables' models: the camera archs (the slow ones)
+# against the rest, so the two one-thread invocations take about as long.
+HALF_A=ptp,coscoco,prgaf,single_lc,ptp_ae32
+HALF_B=single_lidar,early,early_on_single_lidar_weights,late,pyramid_lidar,ptp_pe_none,ptp_pe_learnable,ptp_pe_depth_height,pyramid_lidar_pe_budget
+
+# Runs "$@" twice side by side, each half on one thread, and fails if either does.
+both_halves() {
+  local a=$1 b=$2
+  shift 2
+  RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 bash -c "$a" &
+  local pid_a=$!
+  RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 bash -c "$b" &
+  local pid_b=$!
+  local failed=0
+  wait "$pid_a" || failed=1
+  wait "$pid_b" || failed=1
+  [ "$failed" = 0 ] || { echo "a half failed (its output is above)" >&2; exit 1; }
+}
+
+for step in $STEPS; do
+  case $step in
+    tables)
+      echo "== tables: $FAM, $FRAMES val frames" >&2
+      common="\"$V2X\" tables --scenario $SCENARIO --frames $FRAMES"
+      both_halves "$common --only $HALF_A --out $TABLES/half_a > /dev/null" \
+                  "$common --only $HALF_B --out $TABLES/half_b > /dev/null"
+      "$V2X" tables --scenario "$SCENARIO" --frames "$FRAMES" \
+        --cache-from "$TABLES/half_a" --cache-from "$TABLES/half_b" --out "$TABLES" > /dev/null
+      ;;
+    curves)
+      echo "== curves: $FAM, worlds $SEEDS_A and $SEEDS_B, $CURVE_FRAMES frames a run" >&2
+      both_halves "SEEDS=$SEEDS_A FRAMES=$CURVE_FRAMES scripts/budget_curves.sh $FAM" \
+                  "SEEDS=$SEEDS_B FRAMES=$CURVE_FRAMES scripts/budget_curves.sh $FAM"
+      # Every run is done: this only pools them (all 20 worlds) into sweep.md.
+      first=${SEEDS_A%%..*}
+      last=${SEEDS_B##*..}
+      SEEDS="$first..$last" FRAMES=$CURVE_FRAMES scripts/budget_curves.sh "$FAM"
+      ;;
+    docs)
+      "$V2X" docs docs/results.md
+      "$V2X" docs docs/results.md --check
+      ;;
+    *)
+      echo "unknown step $step (tables, curves, docs)" >&2
+      exit 1
+      ;;
+  esac
+done
