@@ -111,6 +111,46 @@ fn cache_entries(dir: &std::path::Path) -> usize {
     std::fs::read_dir(&programs[0]).unwrap().count()
 }
 
+/// Two runs of one world with a fallback: the second reads the ground
+/// truth and the fallback's ego-alone detections back, and reports what
+/// the first did (and a run without the cache).
+#[test]
+fn two_runs_of_one_world_share_the_truth_and_the_ego_alone_detections() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("truth");
+    let run = |name: &str, cached: bool| {
+        let out = tmp.path().join(name);
+        let mut args = vec![
+            "run",
+            "scenarios/dair_like.toml",
+            "--set",
+            "world.frames=2",
+            "--set",
+            "model.detector=early",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if cached {
+            args.extend(["--truth-cache", cache.to_str().unwrap()]);
+        }
+        let o = v2x(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        out
+    };
+    let (first, second, plain) = (run("first", true), run("second", true), run("plain", false));
+    let log = std::fs::read_to_string(second.join("logs/fusion.log")).unwrap();
+    assert!(
+        log.contains("truth cache: 2 of 2 frames read back")
+            && log.contains("ego-alone cache: 2 of 2 frames read back"),
+        "{log}"
+    );
+    for file in ["detections.json", "ego_alone.json", "frames.json"] {
+        let read = |dir: &std::path::Path| std::fs::read(dir.join(file)).unwrap();
+        assert_eq!(read(&first), read(&second), "{file}");
+        assert_eq!(read(&plain), read(&second), "{file}");
+    }
+}
+
 #[test]
 fn a_capture_cache_is_refused_in_realtime() {
     let tmp = tempfile::tempdir().unwrap();

@@ -15,6 +15,7 @@
 //! points instead of early fusion or a learned arch on the ego alone
 //! (counted in [`FrameDetector::fallback_frames`]).
 
+use crate::ego_alone_cache::EgoAloneCache;
 use crate::received::{FeatureMap, Received};
 use crate::report::{DetectionReport, FrameRecord};
 use crate::streaming::{DueFrame, ReadyOutput, StreamingReport};
@@ -92,6 +93,10 @@ pub struct FrameDetector {
     truth_cache_failures: std::cell::RefCell<Vec<String>>,
     /// Frames whose truth was read back from the cache, of all asked for.
     truth_cache_hits: std::cell::Cell<(usize, usize)>,
+    /// Where the fallback's ego-alone detections of earlier runs are kept.
+    ego_alone_cache: Option<EgoAloneCache>,
+    /// Ego-alone detections read back from that cache, of all asked for.
+    ego_alone_cache_hits: (usize, usize),
 }
 
 fn tensor(f: &FeatureMap) -> candle_core::Result<Tensor> {
@@ -149,6 +154,8 @@ impl FrameDetector {
             truth_cache: None,
             truth_cache_failures: Default::default(),
             truth_cache_hits: Default::default(),
+            ego_alone_cache: None,
+            ego_alone_cache_hits: (0, 0),
         }))
     }
 
@@ -157,6 +164,44 @@ impl FrameDetector {
     pub fn with_truth_cache(mut self, cache: TruthCache) -> FrameDetector {
         self.truth_cache = Some(cache);
         self
+    }
+
+    /// Reads the fallback's detections on the ego's points from `cache`
+    /// where an earlier run of the same world stored them for the same
+    /// points, and stores what it computes there.
+    pub fn with_ego_alone_cache(mut self, cache: EgoAloneCache) -> FrameDetector {
+        self.ego_alone_cache = Some(cache);
+        self
+    }
+
+    /// With an ego-alone cache: detections read back, of all asked for.
+    pub fn ego_alone_cache_hits(&self) -> Option<(usize, usize)> {
+        self.ego_alone_cache.as_ref().map(|_| self.ego_alone_cache_hits)
+    }
+
+    /// The fallback's detections on the ego's own points, through the
+    /// ego-alone cache when there is one (`hits` counts what it read back,
+    /// `failures` what it could not store).
+    fn ego_alone(
+        fallback: &perception::detector::LidarDetector,
+        cache: Option<&EgoAloneCache>,
+        hits: &mut (usize, usize),
+        failures: &std::cell::RefCell<Vec<String>>,
+        points: &[[f32; 4]],
+    ) -> Result<Vec<Detection>, DetectionError> {
+        let Some(cache) = cache else {
+            return Ok(fallback.detect(&[points])?.remove(0));
+        };
+        hits.1 += 1;
+        if let Some(found) = cache.load(points) {
+            hits.0 += 1;
+            return Ok(found);
+        }
+        let found = fallback.detect(&[points])?.remove(0);
+        if let Err(e) = cache.store(points, &found) {
+            failures.borrow_mut().push(e.to_string());
+        }
+        Ok(found)
     }
 
     /// Stops measuring the ego alone on every frame (a realtime server
@@ -298,7 +343,13 @@ impl FrameDetector {
         // The ego alone: on every frame a fallback exists for while measured, else where it stands in.
         let alone: Option<Vec<Detection>> = match (&self.fallback, ego) {
             (Some(_), _) if !self.measure_ego_alone && stand_in.is_none() => None,
-            (Some(fallback), Some(Received { points: Some(p), .. })) => Some(fallback.detect(&[p])?.remove(0)),
+            (Some(fallback), Some(Received { points: Some(p), .. })) => Some(Self::ego_alone(
+                fallback,
+                self.ego_alone_cache.as_ref(),
+                &mut self.ego_alone_cache_hits,
+                &self.truth_cache_failures,
+                p,
+            )?),
             (Some(_), _) => Some(Vec::new()),
             (None, _) => None,
         };

@@ -11,6 +11,7 @@
 pub mod assembler;
 pub mod compute;
 pub mod detection;
+pub mod ego_alone_cache;
 pub mod motion;
 pub mod received;
 pub mod report;

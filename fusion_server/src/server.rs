@@ -504,6 +504,11 @@ impl FusionServer {
         self.detector.as_ref().and_then(|d| d.truth_cache_hits())
     }
 
+    /// With an ego-alone cache: detections read back, of all asked for.
+    pub fn ego_alone_cache_hits(&self) -> Option<(usize, usize)> {
+        self.detector.as_ref().and_then(|d| d.ego_alone_cache_hits())
+    }
+
     /// Everything the server knows, for the run report.
     pub fn report(&self) -> FusionReport {
         FusionReport {

@@ -11,6 +11,7 @@ use super::shell::{CommandQueue, ProcessArgs, Waiting};
 use crate::topology;
 use channel_emulator::fate::Outcome;
 use fusion_server::detection::FrameDetector;
+use fusion_server::ego_alone_cache::EgoAloneCache;
 use fusion_server::server::FusionServer;
 use fusion_server::truth_cache::TruthCache;
 use sim::scenario::Scenario;
@@ -122,10 +123,31 @@ pub fn run<W: Write + ?Sized>(
     let run_id = args.run_id;
     // Before readiness: a bad weight file fails the handshake, not frame 0.
     let mut detector = FrameDetector::new(scenario).map_err(|e| ProcessError::Protocol(e.to_string()))?;
-    if let Some(dir) = truth_cache {
-        let cache = TruthCache::open(dir, scenario, super::program_identity("--truth-cache")?)
-            .map_err(|e| ProcessError::Protocol(format!("--truth-cache: {e}")))?;
-        detector = detector.map(|d| d.with_truth_cache(cache));
+    if let (Some(dir), true) = (truth_cache, detector.is_some()) {
+        let program = super::program_identity("--truth-cache")?;
+        let fail = |e: sim::cache_dir::CacheDirError| ProcessError::Protocol(format!("--truth-cache: {e}"));
+        let cache = TruthCache::open(dir, scenario, program).map_err(fail)?;
+        // With a fallback, its ego-alone detections are kept beside the truth.
+        let alone = match scenario.model.fallback {
+            Some(_) => {
+                let weights = perception::zoo::fallback_weights(&scenario.model);
+                let bytes = std::fs::read(&weights).map_err(|e| {
+                    ProcessError::Protocol(format!(
+                        "model.fallback_weights = {}: cannot read: {e}",
+                        weights.display()
+                    ))
+                })?;
+                Some(EgoAloneCache::open(dir, scenario, program, &bytes).map_err(fail)?)
+            }
+            None => None,
+        };
+        detector = detector.map(|d| {
+            let d = d.with_truth_cache(cache);
+            match alone {
+                Some(a) => d.with_ego_alone_cache(a),
+                None => d,
+            }
+        });
     }
     if args.time == fusion_server::report::TimeMode::Realtime
         && let Some(d) = &detector
@@ -291,6 +313,9 @@ fn finish<W: Write + ?Sized>(
     }
     if let Some((hits, asked)) = server.truth_cache_hits() {
         eprintln!("truth cache: {hits} of {asked} frames read back");
+    }
+    if let Some((hits, asked)) = server.ego_alone_cache_hits() {
+        eprintln!("ego-alone cache: {hits} of {asked} frames read back");
     }
     send_line(output, &Event::Report { report })?;
     Ok(())

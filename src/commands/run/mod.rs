@@ -87,7 +87,8 @@ pub struct RunArgs {
     /// Keep each frame's ground truth in DIR and read it from there on the
     /// next run of the same world (same program, world and agents): the
     /// fusion server then skips simulating every sensor again to score a
-    /// frame. The report is the same with or without; `v2x sweep` passes
+    /// frame (and, with a fallback, its detections on the ego's points are
+    /// kept there too). The report is the same with or without; `v2x sweep` passes
     /// one to every run (`--sim-cache`, default its output directory).
     #[arg(long, value_name = "DIR")]
     pub truth_cache: Option<PathBuf>,
