@@ -233,9 +233,10 @@ fn a_sweep_over_worlds_pools_them_with_intervals_and_reuses_finished_runs() {
     let s = json(&out.join("sweep.json"));
     assert_eq!(s["points"].as_array().unwrap().len(), 4, "two variants on two worlds");
     // What the simulator produced for the two worlds went to --sim-cache:
-    // two frames' truth and two agents' captures of each world.
+    // each world's two frames' truth and early's fallback's two ego-alone
+    // detections (late runs without a fallback), and two agents' captures.
     let entries = |d: &str| cache_entries(&shared.join(d));
-    assert_eq!((entries("truth_cache"), entries("capture_cache")), (4, 8));
+    assert_eq!((entries("truth_cache"), entries("capture_cache")), (8, 8));
     assert!(!out.join("truth_cache").exists() && !out.join("capture_cache").exists());
     let seeds: Vec<u64> = s["points"]
         .as_array()

@@ -127,9 +127,12 @@ pub fn run<W: Write + ?Sized>(
         let program = super::program_identity("--truth-cache")?;
         let fail = |e: sim::cache_dir::CacheDirError| ProcessError::Protocol(format!("--truth-cache: {e}"));
         let cache = TruthCache::open(dir, scenario, program).map_err(fail)?;
-        // With a fallback, its ego-alone detections are kept beside the truth.
+        // With a fallback, its ego-alone detections are kept beside the truth;
+        // not in realtime, where a stand-in read back instead of detected
+        // would shorten the server's frame and change what it skips.
+        let realtime = args.time == fusion_server::report::TimeMode::Realtime;
         let alone = match scenario.model.fallback {
-            Some(_) => {
+            Some(_) if !realtime => {
                 let weights = perception::zoo::fallback_weights(&scenario.model);
                 let bytes = std::fs::read(&weights).map_err(|e| {
                     ProcessError::Protocol(format!(
@@ -139,7 +142,7 @@ pub fn run<W: Write + ?Sized>(
                 })?;
                 Some(EgoAloneCache::open(dir, scenario, program, &bytes).map_err(fail)?)
             }
-            None => None,
+            _ => None,
         };
         detector = detector.map(|d| {
             let d = d.with_truth_cache(cache);
