@@ -28,20 +28,16 @@
 # about 4 GB for dair_like's 20 worlds; delete it when the curves are done).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/family_common.sh
 FAM=${1:?usage: scripts/budget_curves.sh FAMILY [SECTION...]}
 shift
-SCENARIO=scenarios/$FAM.toml
-[ -f "$SCENARIO" ] || { echo "$SCENARIO: no such scenario" >&2; exit 1; }
+family_scenario "$FAM"
 SECTIONS=${*:-select codecs rates stepped latency}
 SEEDS=${SEEDS:-7001..7021}
 FRAMES=${FRAMES:-100}
 OUT=${OUT:-out/curves/$FAM}
 STALENESS=${STALENESS:-300}
-if [ -z "${V2X:-}" ]; then
-  V2X=target/release/v2x
-  [ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
-fi
-[ -x "$V2X" ] || { echo "no v2x binary at $V2X: cargo build --release first" >&2; exit 1; }
+find_v2x
 
 sweep() {
   local section=$1

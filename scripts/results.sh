@@ -19,20 +19,16 @@
 #   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/family_common.sh
 FAM=${1:?usage: scripts/results.sh FAMILY [STEP...]}
 shift
-SCENARIO=scenarios/$FAM.toml
-[ -f "$SCENARIO" ] || { echo "$SCENARIO: no such scenario" >&2; exit 1; }
+family_scenario "$FAM"
 STEPS=${*:-tables curves docs}
 FRAMES=${FRAMES:-200}
 CURVE_FRAMES=${CURVE_FRAMES:-100}
 SEEDS_A=${SEEDS_A:-7001..7011}
 SEEDS_B=${SEEDS_B:-7011..7021}
-if [ -z "${V2X:-}" ]; then
-  V2X=target/release/v2x
-  [ -x "$V2X" ] || V2X="${CARGO_TARGET_DIR:-target}/release/v2x"
-fi
-[ -x "$V2X" ] || { echo "no v2x binary at $V2X: cargo build --release first" >&2; exit 1; }
+find_v2x
 export V2X
 TABLES=out/tables/$FAM
 
