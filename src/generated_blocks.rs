@@ -110,6 +110,8 @@ pub fn refresh(doc: &str, mut read: impl FnMut(&Path) -> std::io::Result<String>
     let mut open: Option<(usize, String, TextSource, String)> = None;
     // Markers inside a code fence are examples, not blocks.
     let mut in_fence = false;
+    // A block is written in the document's own line endings.
+    let crlf = doc.contains("\r\n");
     for (index, raw) in doc.split_inclusive('\n').enumerate() {
         let line = index + 1;
         let trimmed = raw.trim_end_matches(['\n', '\r']).trim();
@@ -130,7 +132,7 @@ pub fn refresh(doc: &str, mut read: impl FnMut(&Path) -> std::io::Result<String>
             let Some((open_line, named, source, old)) = open.take() else {
                 return Err(BlockError::StrayEnd { line });
             };
-            let new = block_content(&source, open_line, &mut read)?;
+            let new = with_line_endings(block_content(&source, open_line, &mut read)?, crlf);
             blocks += 1;
             if let Some(first_difference) = first_difference(&old, &new) {
                 stale.push(StaleBlock {
@@ -231,6 +233,15 @@ fn block_content(
     } else {
         format!("\n{body}\n\n")
     })
+}
+
+/// `text` with the line endings of a document that uses CRLF (`crlf`), so
+/// that a block of a CRLF document compares equal to the same text.
+fn with_line_endings(text: String, crlf: bool) -> String {
+    match crlf {
+        true => text.replace("\r\n", "\n").replace('\n', "\r\n"),
+        false => text,
+    }
 }
 
 /// The body of the first section of `markdown` headed `heading`: the text
@@ -369,6 +380,16 @@ mod tests {
             "a comment in a code fence is no heading"
         );
         assert_eq!(section(md, "C"), None);
+    }
+
+    #[test]
+    fn a_crlf_document_keeps_its_line_endings_and_an_unchanged_block_is_not_stale() {
+        let doc = "# Doc\r\n<!-- generated from a.md -->\r\nold\r\n<!-- end generated -->\r\n";
+        let r = refresh(doc, files(&[("a.md", "row 1\nrow 2\n")])).unwrap();
+        let want = "# Doc\r\n<!-- generated from a.md -->\r\n\r\nrow 1\r\nrow 2\r\n\r\n<!-- end generated -->\r\n";
+        assert_eq!((r.text.as_str(), r.stale.len()), (want, 1));
+        let again = refresh(&r.text, files(&[("a.md", "row 1\nrow 2\n")])).unwrap();
+        assert_eq!((again.text.as_str(), again.stale.len()), (want, 0));
     }
 
     #[test]
