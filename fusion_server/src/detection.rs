@@ -582,7 +582,7 @@ mod tests {
         let fresh = d.truth(2);
         assert!(!fresh.gt.is_empty());
         let tmp = tempfile::tempdir().unwrap();
-        let cache = || TruthCache::open(tmp.path(), &s, 1).unwrap();
+        let cache = || TruthCache::new(sim::cache_dir::CacheDir::open(tmp.path(), &s, 1).unwrap());
         let first = pyramid_lidar_detector().1.with_truth_cache(cache());
         let stored = first.truth(2);
         assert_eq!((&stored.gt, stored.ego_to_world), (&fresh.gt, fresh.ego_to_world));

@@ -15,8 +15,6 @@
 
 use perception::boxes::Detection;
 use sim::cache_dir::{CacheDir, CacheDirError};
-use sim::scenario::Scenario;
-use std::path::Path;
 use xxhash_rust::xxh3::xxh3_128;
 
 /// Largest entry read back: a frame's detections take a few kilobytes.
@@ -31,19 +29,14 @@ pub struct EgoAloneCache {
 }
 
 impl EgoAloneCache {
-    /// The cache under `dir` for the fallback whose weight file holds
-    /// `weights` (its bytes), on `scenario`'s world, for the program
-    /// `program` identifies.
-    pub fn open(
-        dir: &Path,
-        scenario: &Scenario,
-        program: u128,
-        weights: &[u8],
-    ) -> Result<EgoAloneCache, CacheDirError> {
-        Ok(EgoAloneCache {
-            entries: CacheDir::open(dir, scenario, program)?,
+    /// The detections of the fallback whose weight file holds `weights` (its
+    /// bytes), kept in `entries`, the cache directory of the run's world (the
+    /// ground truth's too: the keys are apart).
+    pub fn new(entries: CacheDir, weights: &[u8]) -> EgoAloneCache {
+        EgoAloneCache {
+            entries,
             weights: xxh3_128(weights),
-        })
+        }
     }
 
     fn key_parts(&self, points: &[[f32; 4]]) -> Vec<u8> {
@@ -57,14 +50,12 @@ impl EgoAloneCache {
 
     /// The stored detections on `points`, if any read back.
     pub fn load(&self, points: &[[f32; 4]]) -> Option<Vec<Detection>> {
-        let bytes = self.entries.read(&self.key_parts(points), MAX_ENTRY_BYTES)?;
-        serde_json::from_slice(&bytes).ok()
+        self.entries.read_json(&self.key_parts(points), MAX_ENTRY_BYTES)
     }
 
     /// Stores the detections on `points` (JSON: floats round-trip exactly).
     pub fn store(&self, points: &[[f32; 4]], detections: &[Detection]) -> Result<(), CacheDirError> {
-        let bytes = serde_json::to_vec(detections).expect("detections serialise");
-        self.entries.write(&self.key_parts(points), &bytes)
+        self.entries.write_json(&self.key_parts(points), detections)
     }
 }
 
@@ -72,13 +63,15 @@ impl EgoAloneCache {
 mod tests {
     use super::*;
     use perception::boxes::Box3;
+    use std::path::Path;
 
     #[test]
     fn detections_read_back_for_the_same_points_and_weights_only() {
         let tmp = tempfile::tempdir().unwrap();
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
         let s = sim::scenario::load(&path, &[]).unwrap();
-        let cache = EgoAloneCache::open(tmp.path(), &s, 1, b"weights A").unwrap();
+        let entries = CacheDir::open(tmp.path(), &s, 1).unwrap();
+        let cache = EgoAloneCache::new(entries.clone(), b"weights A");
         let points = vec![[1.0f32, 2.0, 0.5, 0.25], [3.0, -1.0, 0.1, 0.9]];
         let found = vec![Detection {
             bbox: Box3 {
@@ -99,7 +92,7 @@ mod tests {
         moved[1][0] = f32::from_bits(moved[1][0].to_bits() + 1);
         assert_eq!(cache.load(&moved), None, "points one ulp apart");
         assert_eq!(cache.load(&points[..1]), None);
-        let other_weights = EgoAloneCache::open(tmp.path(), &s, 1, b"weights B").unwrap();
+        let other_weights = EgoAloneCache::new(entries, b"weights B");
         assert_eq!(other_weights.load(&points), None);
     }
 }

@@ -15,8 +15,6 @@
 use perception::sample::GtRecord;
 use serde::{Deserialize, Serialize};
 use sim::cache_dir::{CacheDir, CacheDirError};
-use sim::scenario::Scenario;
-use std::path::Path;
 
 /// Largest entry read back: a frame's boxes take a few kilobytes.
 const MAX_ENTRY_BYTES: usize = 64 << 20;
@@ -39,28 +37,23 @@ pub struct TruthCache {
 }
 
 impl TruthCache {
-    /// The cache under `dir` for `scenario`'s world and agents as simulated
-    /// by the program `program` identifies (e.g. a hash of the running
-    /// executable).
-    pub fn open(dir: &Path, scenario: &Scenario, program: u128) -> Result<TruthCache, CacheDirError> {
-        Ok(TruthCache {
-            entries: CacheDir::open(dir, scenario, program)?,
-        })
+    /// The truth kept in `entries`, the cache directory of the run's world
+    /// and agents (which may hold other kinds of entries beside).
+    pub fn new(entries: CacheDir) -> TruthCache {
+        TruthCache { entries }
     }
 
     /// The stored truth of `frame`, or `None` when there is none that reads
     /// back as this frame's.
     pub fn load(&self, frame: u64) -> Option<EgoTruth> {
-        let bytes = self.entries.read(&frame.to_le_bytes(), MAX_ENTRY_BYTES)?;
-        serde_json::from_slice::<EgoTruth>(&bytes)
-            .ok()
+        self.entries
+            .read_json::<EgoTruth>(&frame.to_le_bytes(), MAX_ENTRY_BYTES)
             .filter(|t| t.frame == frame)
     }
 
     /// Stores `truth` (JSON: floats round-trip exactly).
     pub fn store(&self, truth: &EgoTruth) -> Result<(), CacheDirError> {
-        let bytes = serde_json::to_vec(truth).expect("the truth serialises");
-        self.entries.write(&truth.frame.to_le_bytes(), &bytes)
+        self.entries.write_json(&truth.frame.to_le_bytes(), truth)
     }
 }
 
@@ -68,6 +61,7 @@ impl TruthCache {
 mod tests {
     use super::*;
     use perception::boxes::Box3;
+    use std::path::Path;
 
     fn truth(frame: u64) -> EgoTruth {
         EgoTruth {
@@ -95,16 +89,13 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
         let s = sim::scenario::load(&path, &[]).unwrap();
-        let cache = TruthCache::open(tmp.path(), &s, 9).unwrap();
+        let cache = TruthCache::new(CacheDir::open(tmp.path(), &s, 9).unwrap());
         assert_eq!(cache.load(3), None);
         cache.store(&truth(3)).unwrap();
         assert_eq!(cache.load(3), Some(truth(3)), "floats round-trip bit for bit");
         assert_eq!(cache.load(4), None);
         // Another frame's truth stored under this frame's key is not taken.
-        cache
-            .entries
-            .write(&5u64.to_le_bytes(), &serde_json::to_vec(&truth(6)).unwrap())
-            .unwrap();
+        cache.entries.write_json(&5u64.to_le_bytes(), &truth(6)).unwrap();
         assert_eq!(cache.load(5), None);
     }
 }

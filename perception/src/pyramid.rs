@@ -297,7 +297,7 @@ mod tests {
         let loss = (out.sqr().unwrap().sum_all().unwrap() + logits[1][0].sum_all().unwrap()).unwrap();
         let g = loss.backward().unwrap();
         for v in ego.iter().chain(&other) {
-            let n = crate::test_support::max_abs(&g.get(v.as_tensor()).unwrap());
+            let n = crate::test_support::max_abs(g.get(v.as_tensor()).unwrap());
             assert!(n > 0.0);
         }
         for (name, v) in vars.data().lock().unwrap().iter().filter(|(n, _)| n.starts_with("occ")) {

@@ -13,6 +13,8 @@
 //! one never reads half an entry.
 
 use crate::scenario::Scenario;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use xxhash_rust::xxh3::xxh3_128;
@@ -34,6 +36,12 @@ pub enum CacheDirError {
         path: PathBuf,
         #[source]
         source: std::io::Error,
+    },
+    #[error("{path}: cannot encode a cache entry as JSON: {source}")]
+    Encode {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
     },
 }
 
@@ -114,6 +122,21 @@ impl CacheDir {
         tmp.persist(&path).map_err(|e| error(e.error))?;
         Ok(())
     }
+
+    /// The entry under `parts` decoded from JSON, or `None` when none reads
+    /// back ([`CacheDir::read`]) or it does not decode as a `T`.
+    pub fn read_json<T: DeserializeOwned>(&self, parts: &[u8], limit: usize) -> Option<T> {
+        serde_json::from_slice(&self.read(parts, limit)?).ok()
+    }
+
+    /// Stores `value` as JSON under `parts` (floats round-trip exactly).
+    pub fn write_json<T: Serialize + ?Sized>(&self, parts: &[u8], value: &T) -> Result<(), CacheDirError> {
+        let bytes = serde_json::to_vec(value).map_err(|source| CacheDirError::Encode {
+            path: self.path(parts),
+            source,
+        })?;
+        self.write(parts, &bytes)
+    }
 }
 
 #[cfg(test)]
@@ -183,5 +206,17 @@ mod tests {
         assert_eq!(cache.read(b"a", 100), None, "b's entry under a's name");
         cache.write(b"a", b"payload of a").unwrap();
         assert_eq!(cache.read(b"a", 100).as_deref(), Some(&b"payload of a"[..]));
+    }
+
+    #[test]
+    fn a_json_entry_reads_back_exactly_and_only_as_its_type() {
+        let tmp = tempfile::tempdir().unwrap();
+        let cache = CacheDir::open(tmp.path(), &scenario(1, &[]), 9).unwrap();
+        let value = (7u64, vec![0.1f64, -1e-300, 123456.789]);
+        cache.write_json(b"j", &value).unwrap();
+        assert_eq!(cache.read_json::<(u64, Vec<f64>)>(b"j", 1000), Some(value));
+        assert_eq!(cache.read_json::<String>(b"j", 1000), None, "another type");
+        assert_eq!(cache.read_json::<(u64, Vec<f64>)>(b"j", 4), None, "over the limit");
+        assert_eq!(cache.read_json::<(u64, Vec<f64>)>(b"k", 1000), None);
     }
 }

@@ -126,7 +126,8 @@ pub fn run<W: Write + ?Sized>(
     if let (Some(dir), true) = (truth_cache, detector.is_some()) {
         let program = super::program_identity("--truth-cache")?;
         let fail = |e: sim::cache_dir::CacheDirError| ProcessError::Protocol(format!("--truth-cache: {e}"));
-        let cache = TruthCache::open(dir, scenario, program).map_err(fail)?;
+        // One directory for the world's truth and ego-alone detections.
+        let entries = sim::cache_dir::CacheDir::open(dir, scenario, program).map_err(fail)?;
         // With a fallback, its ego-alone detections are kept beside the truth;
         // not in realtime, where a stand-in read back instead of detected
         // would shorten the server's frame and change what it skips.
@@ -140,12 +141,12 @@ pub fn run<W: Write + ?Sized>(
                         weights.display()
                     ))
                 })?;
-                Some(EgoAloneCache::open(dir, scenario, program, &bytes).map_err(fail)?)
+                Some(EgoAloneCache::new(entries.clone(), &bytes))
             }
             _ => None,
         };
         detector = detector.map(|d| {
-            let d = d.with_truth_cache(cache);
+            let d = d.with_truth_cache(TruthCache::new(entries));
             match alone {
                 Some(a) => d.with_ego_alone_cache(a),
                 None => d,
