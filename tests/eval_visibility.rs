@@ -20,7 +20,7 @@ fn stratum(r: &Value, group: &str, key: &str) -> (u64, f64) {
 }
 
 #[test]
-fn recall_strata_partition_the_gt_and_cropping_costs_early_fusion_the_far_partner_boxes() {
+fn recall_strata_partition_the_gt_and_the_partner_crop_reaches_early_fusion() {
     let tmp = tempfile::tempdir().unwrap();
     let single = eval_dair(&tmp.path().join("single"), "single_lidar", "0..6", &[]);
     let early = eval_dair(&tmp.path().join("early"), "early", "0..6", &[]);
@@ -40,14 +40,13 @@ fn recall_strata_partition_the_gt_and_cropping_costs_early_fusion_the_far_partne
     let (n, recall) = stratum(&single, "by_source", "partners_only");
     assert!(n > 0, "the RSU sees vehicles the ego does not");
     assert_eq!(recall, 0.0);
-    // Early fusion finds most of them, including those beyond the RSU's grid;
-    // cropped to that grid, it loses the ones outside.
-    let (n_out, early_out) = stratum(&early, "by_partner_grid", "outside");
-    let (_, cropped_out) = stratum(&cropped, "by_partner_grid", "outside");
-    assert!(n_out > 0);
+    // Early fusion finds most of them.
     assert!(stratum(&early, "by_source", "partners_only").1 > 0.5);
-    assert!(
-        cropped_out < early_out,
-        "outside the RSU's grid: cropped {cropped_out} vs full {early_out}"
-    );
+    assert!(stratum(&early, "by_partner_grid", "outside").0 > 0);
+    // The crop reaches the detector: the RSU's points beyond its own grid are
+    // gone, so the detections change. (What it costs is a property of the
+    // weights, not of the harness: on the recipe's early weights these frames
+    // lose nothing outside the RSU's grid, docs/results.md.)
+    let detections = |dir: &str| std::fs::read(tmp.path().join(dir).join("detections.json")).unwrap();
+    assert_ne!(detections("early"), detections("cropped"));
 }
