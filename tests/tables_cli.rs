@@ -101,6 +101,21 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         md.contains("## Table 1 with 95% intervals") && md.contains("| ptp_ae32 | ptp |"),
         "{md}"
     );
+    // Each evaluated weight file's training, read off its log: the recipe's
+    // runs validate at least ten times and say whether they reached the plateau.
+    let training = r["training"].as_array().unwrap();
+    assert_eq!(training.len(), 4, "{training:?}");
+    for t in training {
+        assert!(t["unknown"].is_null(), "{t}");
+        assert!(t["validations"].as_u64().unwrap() >= 10, "{t}");
+        assert!(t["plateau_reached"].is_boolean(), "{t}");
+        assert!(t["wall_s"].as_f64().unwrap() > 0.0, "{t}");
+    }
+    let ptp_training = training.iter().find(|t| t["model"] == "ptp").unwrap();
+    assert!(
+        (ptp_training["final_ap"][1].as_f64().unwrap() - 0.929).abs() < 0.0005,
+        "the card's validation AP50: {ptp_training}"
+    );
     for png in ["fig5_agents.png", "fig6_pose_noise.png"] {
         assert!(std::fs::metadata(out.join(png)).unwrap().len() > 1000, "{png}");
     }
@@ -114,6 +129,7 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         "## Fig. 5",
         "## Payload bytes per agent and frame",
         "## Compression of the shared map",
+        "## Training of the evaluated models (from their logs)",
         "## Table 1 with 95% intervals",
         "## Paired differences on Table 1's frames",
         "## Fig. 7 analog: what RG-Attn changes",

@@ -17,4 +17,5 @@ pub mod sweep_pooled;
 pub mod tables;
 pub mod tables_fig7;
 pub mod tables_intervals;
+pub mod tables_training;
 pub mod train;
