@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# single_lidar vs the non-learned cooperative baselines (early: merged
-# points, late: merged boxes) on unseen dair_like worlds, all on the shipped
-# single_lidar weights. Prints the table docs/results.md quotes.
+# single_lidar vs the cooperative baselines (early: merged points, on its
+# merged-cloud weights; late: merged boxes, on the single_lidar weights) on
+# unseen dair_like worlds, the family's shipped weights. Prints the table
+# docs/results.md quotes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # The table also goes to out/scripts/eval_baselines.md, the source a regenerated

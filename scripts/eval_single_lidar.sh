@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Evaluates the shipped single_lidar model on worlds and scenario variants it
-# was never trained on (training seeds are hashed from the base seed, so
+# Evaluates the shipped dair_like single_lidar model on worlds and scenario
+# variants it was never trained on (training seeds are hashed from the base seed, so
 # small seeds never coincide with them). Writes out/eval/<name>/report.json;
 # docs/results.md quotes these reports.
 set -euo pipefail
@@ -18,4 +18,6 @@ for seed in 101 202 303 404 505; do
   run "dair_like_seed$seed" --scenario scenarios/dair_like.toml --set world.seed=$seed
 done
 run dair_like_dense_seed101 --scenario scenarios/dair_like.toml --set world.seed=101 --set world.traffic_density=60
-run opv2v_like --scenario scenarios/opv2v_like.toml
+# Another layout (grid town), agent set and LiDAR, on the dair_like weights:
+# how far the detector carries to a scenario it was never trained on.
+run opv2v_like_on_dair_like_weights --scenario scenarios/opv2v_like.toml --weights models/dair_like/single_lidar.safetensors

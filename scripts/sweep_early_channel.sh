@@ -12,7 +12,10 @@ V2X="${V2X:-cargo run --release --}"
 echo "| link (RSU -> vehicle) | RSU delivered / late | AP30 | AP50 | AP70 | Mb per frame on air |"
 echo "|---|---|---|---|---|---|"
 row() { name=$1; shift; out="out/sweep_early/$name"
-  $V2X run scenarios/dair_like.toml --set model.fallback=none --set 'channel.default.codec=[]' --set world.frames=50 --set 'model.share=["raw_points"]' --set model.detector=early "$@" --out "$out" 2> /dev/null > /dev/null
+  mkdir -p "$out"
+  # The run's messages go to its directory; a failed run shows them and stops the script.
+  $V2X run scenarios/dair_like.toml --set model.fallback=none --set 'channel.default.codec=[]' --set world.frames=50 --set 'model.share=["raw_points"]' --set model.detector=early "$@" --out "$out" > "$out/run.log" 2>&1 \
+    || { cat "$out/run.log" >&2; echo "$name: v2x run failed" >&2; exit 1; }
   python3 -c "import json; r=json.load(open('$out/report.json')); a=r['detection']['ap']; l=r['ledger']['per_link']['rsu']; print('| $name | %d / %d | %.3f | %.3f | %.3f | %.2f |' % (l['delivered'], l['late'], a['ap30'], a['ap50'], a['ap70'], r['bytes_on_air']['mbit_per_frame']))"; }
 row "link cut (ego alone)" --set 'channel.links.rsu.loss={ kind = "bernoulli", p = 1.0 }'
 row "2000 Mb/s" --set channel.default.rate_mbps=2000

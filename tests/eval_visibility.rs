@@ -44,9 +44,10 @@ fn recall_strata_partition_the_gt_and_the_partner_crop_reaches_early_fusion() {
     assert!(stratum(&early, "by_source", "partners_only").1 > 0.5);
     assert!(stratum(&early, "by_partner_grid", "outside").0 > 0);
     // The crop reaches the detector: the RSU's points beyond its own grid are
-    // gone, so the detections change. (What it costs is a property of the
-    // weights, not of the harness: on the recipe's early weights these frames
-    // lose nothing outside the RSU's grid, docs/results.md.)
+    // gone, so the detections change. (What it costs depends on the frames:
+    // on these six, with the recipe's early weights, nothing outside the RSU's
+    // grid; on unseen worlds 101 and 202 a quarter of the recall there,
+    // docs/results.md, "Who saw each box".)
     let detections = |dir: &str| std::fs::read(tmp.path().join(dir).join("detections.json")).unwrap();
     assert_ne!(detections("early"), detections("cropped"));
 }
