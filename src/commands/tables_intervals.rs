@@ -1,8 +1,9 @@
 //! Table 1 of `v2x tables` with what a comparison needs: each model's AP
 //! with a 95% interval from resampling the val split's worlds, and the
 //! paired differences docs/results.md discusses (every model against the
-//! single agent and late fusion; ptp against pyramid_lidar and early
-//! fusion; prgaf, coscoco and the ptp variants against ptp), each with its
+//! single agent and late fusion; ptp against pyramid_lidar; every
+//! intermediate fusion against early fusion; prgaf, coscoco and the ptp
+//! variants against ptp, coscoco against prgaf), each with its
 //! interval from resampling the same worlds for both
 //! (`perception::bootstrap`).
 
@@ -49,7 +50,12 @@ fn pairs(models: &[&str]) -> Vec<(String, String)> {
         add(m, "late");
     }
     add("ptp", "pyramid_lidar");
-    add("ptp", "early");
+    // Every intermediate fusion against early fusion, and the RG-Attn
+    // architectures' order among themselves.
+    for m in ["pyramid_lidar", "ptp", "coscoco", "prgaf"] {
+        add(m, "early");
+    }
+    add("coscoco", "prgaf");
     for m in [
         "prgaf",
         "coscoco",
@@ -143,6 +149,12 @@ mod tests {
         assert!(has("ptp", "single_lidar") && has("ptp", "late") && has("late", "single_lidar"));
         assert!(has("ptp", "pyramid_lidar") && has("prgaf", "ptp"));
         assert!(!has("single_lidar", "single_lidar") && !has("ptp", "early") && !has("coscoco", "ptp"));
+        let all = pairs(&["early", "pyramid_lidar", "ptp", "coscoco", "prgaf"]);
+        let has_all = |a: &str, b: &str| all.contains(&(a.to_string(), b.to_string()));
+        for m in ["pyramid_lidar", "ptp", "coscoco", "prgaf"] {
+            assert!(has_all(m, "early"), "{m} against early fusion");
+        }
+        assert!(has_all("coscoco", "prgaf") && !has_all("prgaf", "coscoco"));
         assert_eq!(
             p.len(),
             p.iter().collect::<std::collections::BTreeSet<_>>().len(),
