@@ -5,15 +5,19 @@
 #            and paired differences) into out/tables/<family>/
 #   curves   scripts/budget_curves.sh (the budget, codec, rate, stepped-link
 #            and latency sweeps over 20 unseen worlds) into out/curves/<family>/
-#   docs     `v2x docs docs/results.md` (every generated block from the files
-#            above, then `--check`)
+#   scripts  dair_like only: the recorded eval scripts (eval_single_lidar,
+#            eval_baselines, eval_visibility, sweep_early_channel) into
+#            out/scripts/
+#   docs     `v2x docs docs/results.md` on this family's blocks (those whose
+#            source is one of the directories above; the other family's are
+#            left as they are), then `--check` on them
 # On two cores each heavy step runs as two one-thread halves side by side
 # (disjoint models for the tables, disjoint worlds for the curves), then
 # one invocation over everything that only reads their results and writes
 # the pooled tables. Every step is resumable: the tables cache their
 # evaluations, the sweeps keep their runs (`--reuse`).
 #
-# Usage: scripts/results.sh FAMILY [STEP...]   (default: tables curves docs)
+# Usage: scripts/results.sh FAMILY [STEP...]   (default: tables curves scripts docs)
 #   FRAMES=200 (tables: val frames)   CURVE_FRAMES=100 (frames per sweep run)
 #   SEEDS_A=7001..7011 SEEDS_B=7011..7021 (the curves' two halves; 20 worlds)
 #   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
@@ -23,7 +27,7 @@ cd "$(dirname "$0")/.."
 FAM=${1:?usage: scripts/results.sh FAMILY [STEP...]}
 shift
 family_scenario "$FAM"
-STEPS=${*:-tables curves docs}
+STEPS=${*:-tables curves scripts docs}
 FRAMES=${FRAMES:-200}
 CURVE_FRAMES=${CURVE_FRAMES:-100}
 SEEDS_A=${SEEDS_A:-7001..7011}
@@ -70,12 +74,24 @@ for step in $STEPS; do
       last=${SEEDS_B##*..}
       SEEDS="$first..$last" FRAMES=$CURVE_FRAMES scripts/budget_curves.sh "$FAM"
       ;;
+    scripts)
+      if [ "$FAM" = dair_like ]; then
+        for s in eval_single_lidar eval_baselines eval_visibility sweep_early_channel; do
+          echo "== scripts/$s.sh" >&2
+          scripts/$s.sh > /dev/null
+        done
+      else
+        echo "== scripts: none for $FAM (the eval scripts are dair_like's)" >&2
+      fi
+      ;;
     docs)
-      "$V2X" docs docs/results.md
-      "$V2X" docs docs/results.md --check
+      only=(--only "$TABLES" --only "out/curves/$FAM")
+      [ "$FAM" = dair_like ] && only+=(--only out/scripts)
+      "$V2X" docs docs/results.md "${only[@]}"
+      "$V2X" docs docs/results.md "${only[@]}" --check
       ;;
     *)
-      echo "unknown step $step (tables, curves, docs)" >&2
+      echo "unknown step $step (tables, curves, scripts, docs)" >&2
       exit 1
       ;;
   esac

@@ -90,8 +90,10 @@ pub struct StaleBlock {
 pub struct Refreshed {
     /// The document's new text (equal to the old one where nothing was stale).
     pub text: String,
-    /// How many text blocks the document has.
+    /// How many text blocks were refreshed (the selected ones).
     pub blocks: usize,
+    /// Text blocks left as they were because their source was not selected.
+    pub unselected: usize,
     /// The blocks whose content changed.
     pub stale: Vec<StaleBlock>,
     /// Every figure marker, for the caller to copy or compare.
@@ -101,11 +103,24 @@ pub struct Refreshed {
 /// Refreshes every generated block of `doc` from the text `read` returns for
 /// its source path. Either every block is refreshed or an error names the
 /// first marker that cannot be: a document is never half rewritten.
-pub fn refresh(doc: &str, mut read: impl FnMut(&Path) -> std::io::Result<String>) -> Result<Refreshed, BlockError> {
+pub fn refresh(doc: &str, read: impl FnMut(&Path) -> std::io::Result<String>) -> Result<Refreshed, BlockError> {
+    refresh_selected(doc, read, |_| true)
+}
+
+/// [`refresh`] for the blocks whose source path `selected` accepts; the
+/// others keep their content and their sources are never read (e.g. one
+/// family's blocks regenerated while another's outputs are not on disk).
+/// Every marker is still checked.
+pub fn refresh_selected(
+    doc: &str,
+    mut read: impl FnMut(&Path) -> std::io::Result<String>,
+    selected: impl Fn(&Path) -> bool,
+) -> Result<Refreshed, BlockError> {
     let mut text = String::with_capacity(doc.len());
     let mut stale = Vec::new();
     let mut figures = Vec::new();
     let mut blocks = 0;
+    let mut unselected = 0;
     // The open block: its marker's line, source and the old content so far.
     let mut open: Option<(usize, String, TextSource, String)> = None;
     // Markers inside a code fence are examples, not blocks.
@@ -132,6 +147,12 @@ pub fn refresh(doc: &str, mut read: impl FnMut(&Path) -> std::io::Result<String>
             let Some((open_line, named, source, old)) = open.take() else {
                 return Err(BlockError::StrayEnd { line });
             };
+            if !selected(&source.path) {
+                unselected += 1;
+                text.push_str(&old);
+                text.push_str(raw);
+                continue;
+            }
             let new = with_line_endings(block_content(&source, open_line, &mut read)?, crlf);
             blocks += 1;
             if let Some(first_difference) = first_difference(&old, &new) {
@@ -158,6 +179,7 @@ pub fn refresh(doc: &str, mut read: impl FnMut(&Path) -> std::io::Result<String>
     Ok(Refreshed {
         text,
         blocks,
+        unselected,
         stale,
         figures,
     })
@@ -324,6 +346,27 @@ mod tests {
                 .cloned()
                 .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::NotFound, "No such file"))
         }
+    }
+
+    #[test]
+    fn an_unselected_block_keeps_its_content_and_its_source_is_not_read() {
+        let doc = "<!-- generated from out/a/tables.md § Table 2 -->\nold a\n<!-- end generated -->\n<!-- generated from out/b/tables.md § Table 2 -->\nold b\n<!-- end generated -->\n";
+        let mut asked = Vec::new();
+        let r = refresh_selected(
+            doc,
+            |path: &Path| {
+                asked.push(path.to_path_buf());
+                Ok(TABLES.to_string())
+            },
+            |path| path.starts_with("out/a"),
+        )
+        .unwrap();
+        assert_eq!(asked, vec![PathBuf::from("out/a/tables.md")]);
+        assert_eq!((r.blocks, r.unselected, r.stale.len()), (1, 1, 1));
+        assert_eq!(
+            r.text,
+            "<!-- generated from out/a/tables.md § Table 2 -->\n\nsecond\n\n<!-- end generated -->\n<!-- generated from out/b/tables.md § Table 2 -->\nold b\n<!-- end generated -->\n"
+        );
     }
 
     #[test]

@@ -56,3 +56,38 @@ fn docs_refuses_bad_markers_and_check_writes_nothing() {
         "<!-- generated from sweep.md § Pairs -->\n\n| a |\n|---|\n| 1 |\n\n<!-- end generated -->\n"
     );
 }
+
+#[test]
+fn docs_only_refreshes_the_blocks_under_a_path_and_needs_no_other_source() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().to_str().unwrap();
+    std::fs::create_dir_all(tmp.path().join("out/a")).unwrap();
+    std::fs::write(tmp.path().join("out/a/t.md"), "## T\n\nnew a\n").unwrap();
+    std::fs::write(tmp.path().join("out/a/f.png"), b"png a").unwrap();
+    let doc = tmp.path().join("doc.md");
+    // out/b's sources do not exist: only out/a's blocks and figures are refreshed.
+    let text = "<!-- generated from out/a/t.md § T -->\nold a\n<!-- end generated -->\n\
+                <!-- generated from out/b/t.md § T -->\nold b\n<!-- end generated -->\n\
+                <!-- copied from out/a/f.png to a.png -->\n<!-- copied from out/b/f.png to b.png -->\n";
+    std::fs::write(&doc, text).unwrap();
+    let d = doc.to_str().unwrap();
+    let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--check"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let o = v2x(&["docs", d, "--root", root, "--only", "out/a"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_to_string(&doc).unwrap(),
+        text.replace("old a", "\nnew a\n"),
+        "out/b's block is left as it was"
+    );
+    assert_eq!(std::fs::read(tmp.path().join("a.png")).unwrap(), b"png a");
+    assert!(!tmp.path().join("b.png").exists());
+    let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--check"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Without --only the missing source is an error, and nothing is written.
+    let o = v2x(&["docs", d, "--root", root]);
+    assert!(!o.status.success() && stderr(&o).contains("out/b/t.md: cannot read"), "{}", stderr(&o));
+    // A path no marker lies under is an error too.
+    let o = v2x(&["docs", d, "--root", root, "--only", "out/c"]);
+    assert!(!o.status.success() && stderr(&o).contains("no generated block or copied figure has its source under out/c"), "{}", stderr(&o));
+}

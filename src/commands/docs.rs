@@ -19,6 +19,11 @@ pub struct DocsArgs {
     /// Directory the markers' paths are relative to (the repository's root).
     #[arg(long, default_value = ".")]
     pub root: PathBuf,
+    /// Only the blocks and figures whose source lies under this path (as
+    /// the marker names it, e.g. `out/tables/opv2v_like`; repeatable); the
+    /// others are left as they are and their sources need not exist.
+    #[arg(long = "only", value_name = "PATH")]
+    pub only: Vec<PathBuf>,
 }
 
 /// What `v2x docs` found or did, one line each.
@@ -32,14 +37,24 @@ pub struct DocsOutcome {
 }
 
 /// Refreshes (or checks) every document. Nothing is written for a document
-/// whose markers or sources cannot all be read.
+/// whose markers or selected sources cannot all be read.
 pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
     let mut outcome = DocsOutcome::default();
+    let selected = |path: &Path| args.only.is_empty() || args.only.iter().any(|p| path.starts_with(p));
     for doc in &args.docs {
         let text = std::fs::read_to_string(doc).with_context(|| format!("{}: cannot read", doc.display()))?;
-        let refreshed = generated_blocks::refresh(&text, |path| std::fs::read_to_string(args.root.join(path)))
-            .with_context(|| format!("{}", doc.display()))?;
-        if refreshed.blocks == 0 && refreshed.figures.is_empty() {
+        let refreshed =
+            generated_blocks::refresh_selected(&text, |path| std::fs::read_to_string(args.root.join(path)), selected)
+                .with_context(|| format!("{}", doc.display()))?;
+        let figures: Vec<&FigureCopy> = refreshed.figures.iter().filter(|f| selected(&f.source)).collect();
+        if refreshed.blocks == 0 && figures.is_empty() {
+            if refreshed.unselected > 0 || refreshed.figures.len() > figures.len() {
+                bail!(
+                    "{}: no generated block or copied figure has its source under {}",
+                    doc.display(),
+                    args.only.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                );
+            }
             bail!(
                 "{}: no generated blocks or copied figures (markers: `<!-- generated from PATH § HEADING -->` ... `<!-- end generated -->`, `<!-- copied from SRC to DST -->`)",
                 doc.display()
@@ -56,7 +71,7 @@ pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
             ));
         }
         let mut copies = Vec::new();
-        for figure in &refreshed.figures {
+        for figure in figures {
             match figure_difference(&args.root, figure).with_context(|| format!("{}:{}", doc.display(), figure.line))? {
                 Some((what, bytes)) => {
                     outcome
