@@ -9,6 +9,10 @@ cd "$(dirname "$0")/.."
 # docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/eval_baselines.md)
+# The table is whole on disk when the script returns: at exit, stdout closes
+# and the script waits for tee.
+TEE=$!
+trap 'exec >&-; wait "$TEE"' EXIT
 V2X="${V2X:-cargo run --release --}"
 echo "| arch | seed 101 | seed 202 | seed 303 | seed 404 | seed 505 | mean AP50 |"
 echo "|---|---|---|---|---|---|---|"

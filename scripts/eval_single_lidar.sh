@@ -9,6 +9,10 @@ cd "$(dirname "$0")/.."
 # docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/eval_single_lidar.md)
+# The table is whole on disk when the script returns: at exit, stdout closes
+# and the script waits for tee.
+TEE=$!
+trap 'exec >&-; wait "$TEE"' EXIT
 V2X="${V2X:-cargo run --release --}"
 run() { name=$1; shift; $V2X eval --arch single_lidar --out "out/eval/$name" "$@" > /dev/null; \
   python3 -c "import json,sys; r=json.load(open('out/eval/$name/report.json'))['ap']; b=r['by_range']; print('| $name | %.3f | %.3f | %.3f | %s | %.3f / %.3f / %.3f |' % (r['ap30'], r['ap50'], r['ap70'], r['num_gt'], b['0-30']['ap50'], b['30-50']['ap50'], b['50+']['ap50']))"; }

@@ -10,6 +10,10 @@ cd "$(dirname "$0")/.."
 # docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/eval_visibility.md)
+# The table is whole on disk when the script returns: at exit, stdout closes
+# and the script waits for tee.
+TEE=$!
+trap 'exec >&-; wait "$TEE"' EXIT
 V2X="${V2X:-cargo run --release --}"
 SCENARIO="${SCENARIO:-scenarios/dair_like.toml}"
 FAMILY="$(basename "$SCENARIO" .toml)"

@@ -85,6 +85,12 @@ for step in $STEPS; do
       fi
       ;;
     docs)
+      # Only this family's blocks; a family results.md does not quote yet is
+      # left to the prose to be written around its new sources.
+      if ! grep -qE "(generated|copied) from (out/tables|out/curves)/$FAM/" docs/results.md; then
+        echo "== docs: docs/results.md quotes nothing of $FAM yet; its sources are in $TABLES and out/curves/$FAM" >&2
+        continue
+      fi
       only=(--only "$TABLES" --only "out/curves/$FAM")
       [ "$FAM" = dair_like ] && only+=(--only out/scripts)
       "$V2X" docs docs/results.md "${only[@]}"

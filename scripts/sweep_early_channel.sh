@@ -8,6 +8,10 @@ cd "$(dirname "$0")/.."
 # docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
 exec > >(tee out/scripts/sweep_early_channel.md)
+# The table is whole on disk when the script returns: at exit, stdout closes
+# and the script waits for tee.
+TEE=$!
+trap 'exec >&-; wait "$TEE"' EXIT
 V2X="${V2X:-cargo run --release --}"
 echo "| link (RSU -> vehicle) | RSU delivered / late | AP30 | AP50 | AP70 | Mb per frame on air |"
 echo "|---|---|---|---|---|---|"

@@ -85,7 +85,7 @@ pub struct StaleBlock {
     pub first_difference: usize,
 }
 
-/// A document with every text block refreshed from its source.
+/// A document with every selected text block refreshed from its source.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Refreshed {
     /// The document's new text (equal to the old one where nothing was stale).

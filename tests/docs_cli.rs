@@ -64,30 +64,54 @@ fn docs_only_refreshes_the_blocks_under_a_path_and_needs_no_other_source() {
     std::fs::create_dir_all(tmp.path().join("out/a")).unwrap();
     std::fs::write(tmp.path().join("out/a/t.md"), "## T\n\nnew a\n").unwrap();
     std::fs::write(tmp.path().join("out/a/f.png"), b"png a").unwrap();
+    // out/b's sources do not exist (another family's outputs, not on disk);
+    // the document's copy of its figure does.
+    std::fs::write(tmp.path().join("b.png"), b"png b").unwrap();
     let doc = tmp.path().join("doc.md");
-    // out/b's sources do not exist: only out/a's blocks and figures are refreshed.
     let text = "<!-- generated from out/a/t.md § T -->\nold a\n<!-- end generated -->\n\
                 <!-- generated from out/b/t.md § T -->\nold b\n<!-- end generated -->\n\
                 <!-- copied from out/a/f.png to a.png -->\n<!-- copied from out/b/f.png to b.png -->\n";
     std::fs::write(&doc, text).unwrap();
     let d = doc.to_str().unwrap();
-    let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--check"]);
+    let stdout = |o: &std::process::Output| String::from_utf8_lossy(&o.stdout).into_owned();
+    let o = v2x(&["docs", d, "--root", root, "--only", "./out/a/", "--check"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let listed = stdout(&o);
+    assert!(
+        listed.contains("block from out/a/t.md § T differs") && listed.contains("a.png is missing"),
+        "{listed}"
+    );
+    assert!(!listed.contains("out/b"), "out/b is not selected: {listed}");
     let o = v2x(&["docs", d, "--root", root, "--only", "out/a"]);
     assert!(o.status.success(), "{}", stderr(&o));
+    let refreshed = text.replace("old a", "\nnew a\n");
     assert_eq!(
         std::fs::read_to_string(&doc).unwrap(),
-        text.replace("old a", "\nnew a\n"),
+        refreshed,
         "out/b's block is left as it was"
     );
     assert_eq!(std::fs::read(tmp.path().join("a.png")).unwrap(), b"png a");
-    assert!(!tmp.path().join("b.png").exists());
+    assert_eq!(std::fs::read(tmp.path().join("b.png")).unwrap(), b"png b");
     let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--check"]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // An unselected figure is not compared with its source, but its copy must be there.
+    std::fs::remove_file(tmp.path().join("b.png")).unwrap();
+    let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--check"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stdout(&o).contains("b.png is missing (a copy of out/b/f.png, not selected)"), "{}", stdout(&o));
     // Without --only the missing source is an error, and nothing is written.
     let o = v2x(&["docs", d, "--root", root]);
     assert!(!o.status.success() && stderr(&o).contains("out/b/t.md: cannot read"), "{}", stderr(&o));
-    // A path no marker lies under is an error too.
+    assert_eq!(std::fs::read_to_string(&doc).unwrap(), refreshed);
+    // A path no marker lies under: an error for a document with nothing
+    // selected, a warning beside a path that selects something.
     let o = v2x(&["docs", d, "--root", root, "--only", "out/c"]);
-    assert!(!o.status.success() && stderr(&o).contains("no generated block or copied figure has its source under out/c"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("no generated block or copied figure has its source under out/c"),
+        "{}",
+        stderr(&o)
+    );
+    let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--only", "out/c"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("warning: --only out/c: no block or figure has its source there"), "{}", stderr(&o));
 }

@@ -48,6 +48,12 @@ fn recall_strata_partition_the_gt_and_the_partner_crop_reaches_early_fusion() {
     // on these six, with the recipe's early weights, nothing outside the RSU's
     // grid; on unseen worlds 101 and 202 a quarter of the recall there,
     // docs/results.md, "Who saw each box".)
-    let detections = |dir: &str| std::fs::read(tmp.path().join(dir).join("detections.json")).unwrap();
-    assert_ne!(detections("early"), detections("cropped"));
+    let frames = |dir: &str| common::json(&tmp.path().join(dir).join("detections.json"));
+    let (full, crop) = (frames("early"), frames("cropped"));
+    let (full, crop) = (full.as_array().unwrap(), crop.as_array().unwrap());
+    assert_eq!(full.len(), crop.len());
+    let field = |frames: &[Value], key: &str| frames.iter().map(|f| f[key].clone()).collect::<Vec<_>>();
+    assert!(field(full, "gt") == field(crop, "gt"), "the crop leaves the ground truth alone");
+    let changed = full.iter().zip(crop).filter(|(a, b)| a["detections"] != b["detections"]).count();
+    assert!(changed > 0, "the crop changed no frame's detections");
 }

@@ -108,7 +108,7 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     for t in training {
         assert!(t["unknown"].is_null(), "{t}");
         assert!(t["validations"].as_u64().unwrap() >= 10, "{t}");
-        assert!(t["plateau_reached"].is_boolean(), "{t}");
+        assert!(t["plateau"]["reached"].is_boolean(), "{t}");
         assert!(t["wall_s"].as_f64().unwrap() > 0.0, "{t}");
     }
     let ptp_training = training.iter().find(|t| t["model"] == "ptp").unwrap();

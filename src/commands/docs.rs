@@ -21,7 +21,9 @@ pub struct DocsArgs {
     pub root: PathBuf,
     /// Only the blocks and figures whose source lies under this path (as
     /// the marker names it, e.g. `out/tables/opv2v_like`; repeatable); the
-    /// others are left as they are and their sources need not exist.
+    /// others are left as they are and their sources need not exist (an
+    /// unselected figure's copy must still be there). A path no marker lies
+    /// under is a warning.
     #[arg(long = "only", value_name = "PATH")]
     pub only: Vec<PathBuf>,
 }
@@ -36,19 +38,46 @@ pub struct DocsOutcome {
     pub unchanged: usize,
 }
 
-/// Refreshes (or checks) every document. Nothing is written for a document
-/// whose markers or selected sources cannot all be read.
+/// What one document's refresh will write once every document has been read.
+struct PendingWrite<'a> {
+    doc: &'a Path,
+    /// The refreshed text, where it differs from the document's.
+    text: Option<String>,
+    /// Figures to copy: the marker and its source's bytes.
+    copies: Vec<(FigureCopy, Vec<u8>)>,
+}
+
+/// `path` without `.` components, so `./out/a` and `out/a/` name `out/a`.
+fn normalised(path: &Path) -> PathBuf {
+    path.components()
+        .filter(|c| !matches!(c, std::path::Component::CurDir))
+        .collect()
+}
+
+/// Refreshes (or checks) every document. Nothing is written unless every
+/// document's markers and selected sources can be read.
 pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
     let mut outcome = DocsOutcome::default();
-    let selected = |path: &Path| args.only.is_empty() || args.only.iter().any(|p| path.starts_with(p));
+    let only: Vec<PathBuf> = args.only.iter().map(|p| normalised(p)).collect();
+    let selected = |path: &Path| only.is_empty() || only.iter().any(|p| normalised(path).starts_with(p));
+    // Every document is refreshed in memory first; then written.
+    let mut writes: Vec<PendingWrite> = Vec::new();
+    let mut sources_seen: Vec<PathBuf> = Vec::new();
     for doc in &args.docs {
         let text = std::fs::read_to_string(doc).with_context(|| format!("{}: cannot read", doc.display()))?;
-        let refreshed =
-            generated_blocks::refresh_selected(&text, |path| std::fs::read_to_string(args.root.join(path)), selected)
-                .with_context(|| format!("{}", doc.display()))?;
-        let figures: Vec<&FigureCopy> = refreshed.figures.iter().filter(|f| selected(&f.source)).collect();
+        let refreshed = generated_blocks::refresh_selected(
+            &text,
+            |path| {
+                sources_seen.push(normalised(path));
+                std::fs::read_to_string(args.root.join(path))
+            },
+            selected,
+        )
+        .with_context(|| format!("{}", doc.display()))?;
+        let (figures, unselected): (Vec<&FigureCopy>, Vec<&FigureCopy>) =
+            refreshed.figures.iter().partition(|f| selected(&f.source));
         if refreshed.blocks == 0 && figures.is_empty() {
-            if refreshed.unselected > 0 || refreshed.figures.len() > figures.len() {
+            if refreshed.unselected > 0 || !unselected.is_empty() {
                 bail!(
                     "{}: no generated block or copied figure has its source under {}",
                     doc.display(),
@@ -72,24 +101,50 @@ pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
         }
         let mut copies = Vec::new();
         for figure in figures {
+            sources_seen.push(normalised(&figure.source));
             match figure_difference(&args.root, figure).with_context(|| format!("{}:{}", doc.display(), figure.line))? {
                 Some((what, bytes)) => {
                     outcome
                         .differences
                         .push(format!("{}:{}: {what}", doc.display(), figure.line));
-                    copies.push((figure, bytes));
+                    copies.push((figure.clone(), bytes));
                 }
                 None => outcome.unchanged += 1,
             }
         }
-        if args.check {
-            continue;
+        // An unselected figure's source is not read, but its copy must exist.
+        for figure in unselected {
+            if !args.root.join(&figure.target).exists() {
+                outcome.differences.push(format!(
+                    "{}:{}: {} is missing (a copy of {}, not selected)",
+                    doc.display(),
+                    figure.line,
+                    figure.target.display(),
+                    figure.source.display()
+                ));
+            }
         }
-        for (figure, bytes) in copies {
+        let new_text = (refreshed.text != text).then_some(refreshed.text);
+        writes.push(PendingWrite {
+            doc,
+            text: new_text,
+            copies,
+        });
+    }
+    for (p, original) in only.iter().zip(&args.only) {
+        if !sources_seen.iter().any(|s| s.starts_with(p)) {
+            eprintln!("warning: --only {}: no block or figure has its source there", original.display());
+        }
+    }
+    if args.check {
+        return Ok(outcome);
+    }
+    for write in writes {
+        for (figure, bytes) in write.copies {
             write_replacing(&args.root.join(&figure.target), &bytes)?;
         }
-        if refreshed.text != text {
-            write_replacing(doc, refreshed.text.as_bytes())?;
+        if let Some(text) = write.text {
+            write_replacing(write.doc, text.as_bytes())?;
         }
     }
     Ok(outcome)

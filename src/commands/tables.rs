@@ -389,18 +389,11 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let payloads = payload_sizes(&entries, &samples);
     let compression = compression(&entries, &samples, &t1)?;
     // The training behind each evaluated model, under its family recipe's plateau rule.
-    let recipe_path = PathBuf::from(format!("models/{weights_fam}/recipe.toml"));
-    let rule = if recipe_path.exists() {
-        perception::recipe::Recipe::load(&recipe_path)
-            .with_context(|| format!("{}: the plateau rule of the training section", recipe_path.display()))?
-            .plateau
-    } else {
-        Default::default()
-    };
+    let (rule, rule_source) = crate::commands::tables_training::plateau_rule(&weights_fam)?;
     let trained_models: Vec<(&str, &Path)> = entries.iter().map(|e| (e.label.as_str(), e.weights.as_path())).collect();
     let trained = crate::commands::tables_training::training(&trained_models, &rule);
     let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
-    md += &crate::commands::tables_training::markdown(&trained, &rule);
+    md += &crate::commands::tables_training::markdown(&trained, &rule, &rule_source);
     md += &trust.markdown();
     md += &compression_markdown(&compression);
     md += &fig7_md;

@@ -155,6 +155,7 @@ mod tests {
             assert!(has_all(m, "early"), "{m} against early fusion");
         }
         assert!(has_all("coscoco", "prgaf") && !has_all("prgaf", "coscoco"));
+        assert_eq!(all.len(), all.iter().collect::<std::collections::BTreeSet<_>>().len());
         assert_eq!(
             p.len(),
             p.iter().collect::<std::collections::BTreeSet<_>>().len(),
