@@ -12,10 +12,14 @@
 #            frame 60, every shared-feature arch on the auto budget
 #   latency  AP against latency 0-500 ms: late, early and ptp with and
 #            without stale data (late: with and without box compensation)
+#   camera_share  the auto budget of the archs that also send camera
+#            features (prgaf, coscoco) on tight links, with and without
+#            model.camera_share_max = 0.5 (the cameras left out of a frame
+#            where they would take over half of its budget), paired
 # The select and codecs curves run on a 1000 Mb/s link, so what a point
 # sends, not whether it arrives in time, sets its AP.
 #
-# Usage: scripts/budget_curves.sh FAMILY [SECTION...]   (default: all five)
+# Usage: scripts/budget_curves.sh FAMILY [SECTION...]   (default: all six)
 #   SEEDS=7001..7021 (20 unseen worlds)  FRAMES=100  OUT=out/curves/<family>
 #   STALENESS=300 (model.max_staleness_ms of the stale variants)
 #   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
@@ -32,7 +36,7 @@ cd "$(dirname "$0")/.."
 FAM=${1:?usage: scripts/budget_curves.sh FAMILY [SECTION...]}
 shift
 family_scenario "$FAM"
-SECTIONS=${*:-select codecs rates stepped latency}
+SECTIONS=${*:-select codecs rates stepped latency camera_share}
 SEEDS=${SEEDS:-7001..7021}
 FRAMES=${FRAMES:-100}
 OUT=${OUT:-out/curves/$FAM}
@@ -106,8 +110,16 @@ for section in $SECTIONS; do
         --variant "ptp_stale:model.detector=ptp;model.max_staleness_ms=$STALENESS" \
         --once single --baseline single
       ;;
+    camera_share)
+      sweep camera_share --grid channel.default.rate_mbps=2,6,27 \
+        --variant "prgaf_auto:model.detector=prgaf;$AUTO" \
+        --variant "prgaf_auto_share:model.detector=prgaf;$AUTO;model.camera_share_max=0.5" \
+        --variant "coscoco_auto:model.detector=coscoco;$AUTO" \
+        --variant "coscoco_auto_share:model.detector=coscoco;$AUTO;model.camera_share_max=0.5" \
+        --baseline prgaf_auto --baseline coscoco_auto
+      ;;
     *)
-      echo "$section: no such section (select, codecs, rates, stepped, latency)" >&2
+      echo "$section: no such section (select, codecs, rates, stepped, latency, camera_share)" >&2
       exit 1
       ;;
   esac

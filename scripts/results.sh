@@ -3,8 +3,9 @@
 # weights, then refreshes the document's generated blocks (`v2x docs`):
 #   tables   `v2x tables` (Tables 1-3, Fig. 5/6/7, compression, intervals
 #            and paired differences) into out/tables/<family>/
-#   curves   scripts/budget_curves.sh (the budget, codec, rate, stepped-link
-#            and latency sweeps over 20 unseen worlds) into out/curves/<family>/
+#   curves   scripts/budget_curves.sh (the budget, codec, rate, stepped-link,
+#            latency and camera-share sweeps over 20 unseen worlds) into
+#            out/curves/<family>/
 #   scripts  dair_like only: the recorded eval scripts (eval_single_lidar,
 #            eval_baselines, eval_visibility, sweep_early_channel) into
 #            out/scripts/
