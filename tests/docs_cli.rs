@@ -98,10 +98,18 @@ fn docs_only_refreshes_the_blocks_under_a_path_and_needs_no_other_source() {
     std::fs::remove_file(tmp.path().join("b.png")).unwrap();
     let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--check"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    assert!(stdout(&o).contains("b.png is missing (a copy of out/b/f.png, not selected)"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("b.png is missing (a copy of out/b/f.png, not selected)"),
+        "{}",
+        stdout(&o)
+    );
     // Without --only the missing source is an error, and nothing is written.
     let o = v2x(&["docs", d, "--root", root]);
-    assert!(!o.status.success() && stderr(&o).contains("out/b/t.md: cannot read"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("out/b/t.md: cannot read"),
+        "{}",
+        stderr(&o)
+    );
     assert_eq!(std::fs::read_to_string(&doc).unwrap(), refreshed);
     // A path no marker lies under: an error for a document with nothing
     // selected, a warning beside a path that selects something.
@@ -113,5 +121,9 @@ fn docs_only_refreshes_the_blocks_under_a_path_and_needs_no_other_source() {
     );
     let o = v2x(&["docs", d, "--root", root, "--only", "out/a", "--only", "out/c"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stderr(&o).contains("warning: --only out/c: no block or figure has its source there"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("warning: --only out/c: no block or figure has its source there"),
+        "{}",
+        stderr(&o)
+    );
 }

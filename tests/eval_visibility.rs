@@ -53,7 +53,14 @@ fn recall_strata_partition_the_gt_and_the_partner_crop_reaches_early_fusion() {
     let (full, crop) = (full.as_array().unwrap(), crop.as_array().unwrap());
     assert_eq!(full.len(), crop.len());
     let field = |frames: &[Value], key: &str| frames.iter().map(|f| f[key].clone()).collect::<Vec<_>>();
-    assert!(field(full, "gt") == field(crop, "gt"), "the crop leaves the ground truth alone");
-    let changed = full.iter().zip(crop).filter(|(a, b)| a["detections"] != b["detections"]).count();
+    assert!(
+        field(full, "gt") == field(crop, "gt"),
+        "the crop leaves the ground truth alone"
+    );
+    let changed = full
+        .iter()
+        .zip(crop)
+        .filter(|(a, b)| a["detections"] != b["detections"])
+        .count();
     assert!(changed > 0, "the crop changed no frame's detections");
 }

@@ -90,7 +90,8 @@ pub struct FrameDetector {
     outputs: Vec<Detected>,
     /// Where the ground truth of earlier runs of this world is kept.
     truth_cache: Option<TruthCache>,
-    truth_cache_failures: std::cell::RefCell<Vec<String>>,
+    /// Entries the truth and ego-alone caches could not store.
+    cache_failures: std::cell::RefCell<Vec<String>>,
     /// Frames whose truth was read back from the cache, of all asked for.
     truth_cache_hits: std::cell::Cell<(usize, usize)>,
     /// Where the fallback's ego-alone detections of earlier runs are kept.
@@ -152,7 +153,7 @@ impl FrameDetector {
             names: scenario.agents.iter().map(|a| a.name.clone()).collect(),
             outputs: Vec::new(),
             truth_cache: None,
-            truth_cache_failures: Default::default(),
+            cache_failures: Default::default(),
             truth_cache_hits: Default::default(),
             ego_alone_cache: None,
             ego_alone_cache_hits: (0, 0),
@@ -189,19 +190,17 @@ impl FrameDetector {
         failures: &std::cell::RefCell<Vec<String>>,
         points: &[[f32; 4]],
     ) -> Result<Vec<Detection>, DetectionError> {
+        let detect = || Ok::<_, DetectionError>(fallback.detect(&[points])?.remove(0));
         let Some(cache) = cache else {
-            return Ok(fallback.detect(&[points])?.remove(0));
+            return detect();
         };
+        let alone = cache.detections(points, detect)?;
         hits.1 += 1;
-        if let Some(found) = cache.load(points) {
-            hits.0 += 1;
-            return Ok(found);
-        }
-        let found = fallback.detect(&[points])?.remove(0);
-        if let Err(e) = cache.store(points, &found) {
+        hits.0 += usize::from(alone.read_back);
+        if let Some(e) = alone.store_failed {
             failures.borrow_mut().push(e.to_string());
         }
-        Ok(found)
+        Ok(alone.detections)
     }
 
     /// Stops measuring the ego alone on every frame (a realtime server
@@ -347,7 +346,7 @@ impl FrameDetector {
                 fallback,
                 self.ego_alone_cache.as_ref(),
                 &mut self.ego_alone_cache_hits,
-                &self.truth_cache_failures,
+                &self.cache_failures,
                 p,
             )?),
             (Some(_), _) => Some(Vec::new()),
@@ -435,7 +434,7 @@ impl FrameDetector {
 
     /// The ground truth of frame `frame` and the ego's pose: from the truth
     /// cache where it holds the frame, else simulated (and then stored; a
-    /// failed store is kept for [`FrameDetector::truth_cache_failures`]).
+    /// failed store is kept for [`FrameDetector::cache_failures`]).
     pub fn truth(&self, frame: u64) -> FrameTruth {
         let cached = self.truth_cache.as_ref().and_then(|c| c.load(frame));
         if self.truth_cache.is_some() {
@@ -452,7 +451,7 @@ impl FrameDetector {
                 gt: ego.gt,
             };
             if let Some(Err(e)) = self.truth_cache.as_ref().map(|c| c.store(&truth)) {
-                self.truth_cache_failures.borrow_mut().push(e.to_string());
+                self.cache_failures.borrow_mut().push(e.to_string());
             }
             truth
         });
@@ -462,10 +461,11 @@ impl FrameDetector {
         }
     }
 
-    /// Ground-truth entries that could not be stored (the run's results do
-    /// not depend on them; a later run computes those frames again).
-    pub fn truth_cache_failures(&self) -> Vec<String> {
-        self.truth_cache_failures.borrow().clone()
+    /// Ground-truth and ego-alone cache entries that could not be stored
+    /// (the run's results do not depend on them; a later run computes those
+    /// entries again).
+    pub fn cache_failures(&self) -> Vec<String> {
+        self.cache_failures.borrow().clone()
     }
 
     /// With a truth cache: frames whose truth was read back, of all scored.
@@ -586,7 +586,7 @@ mod tests {
         let first = pyramid_lidar_detector().1.with_truth_cache(cache());
         let stored = first.truth(2);
         assert_eq!((&stored.gt, stored.ego_to_world), (&fresh.gt, fresh.ego_to_world));
-        assert!(first.truth_cache_failures().is_empty());
+        assert!(first.cache_failures().is_empty());
         assert_eq!(first.truth_cache_hits(), Some((0, 1)));
         // The next detector of this world reads the entry instead of simulating:
         // an entry moved by 1 m shows in its truth.

@@ -15,7 +15,7 @@
 
 use perception::boxes::Detection;
 use sim::cache_dir::{CacheDir, CacheDirError};
-use xxhash_rust::xxh3::xxh3_128;
+use xxhash_rust::xxh3::{Xxh3, xxh3_128};
 
 /// Largest entry read back: a frame's detections take a few kilobytes.
 const MAX_ENTRY_BYTES: usize = 64 << 20;
@@ -39,24 +39,55 @@ impl EgoAloneCache {
         }
     }
 
+    /// The entry's key: the weights, the number of points and the hash of
+    /// their little-endian bytes (streamed, no copy of the cloud).
     fn key_parts(&self, points: &[[f32; 4]]) -> Vec<u8> {
-        let bytes: Vec<u8> = points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+        let mut hasher = Xxh3::new();
+        for p in points {
+            for v in p {
+                hasher.update(&v.to_le_bytes());
+            }
+        }
         let mut parts = b"ego_alone".to_vec();
         parts.extend(self.weights.to_le_bytes());
         parts.extend((points.len() as u64).to_le_bytes());
-        parts.extend(xxh3_128(&bytes).to_le_bytes());
+        parts.extend(hasher.digest128().to_le_bytes());
         parts
     }
 
-    /// The stored detections on `points`, if any read back.
-    pub fn load(&self, points: &[[f32; 4]]) -> Option<Vec<Detection>> {
-        self.entries.read_json(&self.key_parts(points), MAX_ENTRY_BYTES)
+    /// The detections on `points`: read back where an earlier run stored
+    /// them, else `detect`ed and stored (a failed store still gives them and
+    /// says why; the next run detects again).
+    pub fn detections<E>(
+        &self,
+        points: &[[f32; 4]],
+        detect: impl FnOnce() -> Result<Vec<Detection>, E>,
+    ) -> Result<EgoAlone, E> {
+        let key = self.key_parts(points);
+        if let Some(detections) = self.entries.read_json(&key, MAX_ENTRY_BYTES) {
+            return Ok(EgoAlone {
+                detections,
+                read_back: true,
+                store_failed: None,
+            });
+        }
+        let detections = detect()?;
+        let store_failed = self.entries.write_json(&key, &detections).err();
+        Ok(EgoAlone {
+            detections,
+            read_back: false,
+            store_failed,
+        })
     }
+}
 
-    /// Stores the detections on `points` (JSON: floats round-trip exactly).
-    pub fn store(&self, points: &[[f32; 4]], detections: &[Detection]) -> Result<(), CacheDirError> {
-        self.entries.write_json(&self.key_parts(points), detections)
-    }
+/// Ego-alone detections, whether they were read back, and, when storing
+/// them failed, why.
+#[derive(Debug)]
+pub struct EgoAlone {
+    pub detections: Vec<Detection>,
+    pub read_back: bool,
+    pub store_failed: Option<CacheDirError>,
 }
 
 #[cfg(test)]
@@ -85,14 +116,36 @@ mod tests {
             },
             score: 0.123456789,
         }];
-        assert_eq!(cache.load(&points), None);
-        cache.store(&points, &found).unwrap();
-        assert_eq!(cache.load(&points), Some(found.clone()));
+        // Detected once, then read back exactly without detecting.
+        let calls = std::cell::Cell::new(0);
+        let detect = || -> Result<Vec<Detection>, ()> {
+            calls.set(calls.get() + 1);
+            Ok(found.clone())
+        };
+        let first = cache.detections(&points, detect).unwrap();
+        assert_eq!((&first.detections, first.read_back, calls.get()), (&found, false, 1));
+        assert!(first.store_failed.is_none());
+        let again = cache.detections(&points, detect).unwrap();
+        assert_eq!((&again.detections, again.read_back, calls.get()), (&found, true, 1));
+        // Points one ulp apart, fewer points, other weights: detected anew.
         let mut moved = points.clone();
         moved[1][0] = f32::from_bits(moved[1][0].to_bits() + 1);
-        assert_eq!(cache.load(&moved), None, "points one ulp apart");
-        assert_eq!(cache.load(&points[..1]), None);
+        assert!(
+            !cache.detections(&moved, detect).unwrap().read_back,
+            "points one ulp apart"
+        );
+        assert!(!cache.detections(&points[..1], detect).unwrap().read_back);
         let other_weights = EgoAloneCache::new(entries, b"weights B");
-        assert_eq!(other_weights.load(&points), None);
+        assert!(!other_weights.detections(&points, detect).unwrap().read_back);
+        assert_eq!(calls.get(), 4);
+        // The key hashes the points' bytes as one stream: the same as hashing them copied.
+        let bytes: Vec<u8> = points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+        assert!(cache.key_parts(&points).ends_with(&xxh3_128(&bytes).to_le_bytes()));
+        // A detector that fails is not stored.
+        let unseen = [[9.0f32, 9.0, 9.0, 9.0]];
+        let failed = cache.detections(&unseen, || Err::<Vec<Detection>, _>("no"));
+        assert_eq!(failed.unwrap_err(), "no");
+        assert!(!cache.detections(&unseen, detect).unwrap().read_back);
+        assert_eq!(calls.get(), 5);
     }
 }

@@ -491,12 +491,10 @@ impl FusionServer {
         Ok(())
     }
 
-    /// Ground-truth cache entries the report could not store (see
-    /// [`FrameDetector::truth_cache_failures`]).
-    pub fn truth_cache_failures(&self) -> Vec<String> {
-        self.detector
-            .as_ref()
-            .map_or_else(Vec::new, |d| d.truth_cache_failures())
+    /// Cache entries (ground truth, ego-alone detections) the run could not
+    /// store (see [`FrameDetector::cache_failures`]).
+    pub fn cache_failures(&self) -> Vec<String> {
+        self.detector.as_ref().map_or_else(Vec::new, |d| d.cache_failures())
     }
 
     /// With a truth cache: frames whose truth was read back, of all scored.

@@ -58,11 +58,21 @@ pub struct WeightFile {
     pub metadata: BTreeMap<String, String>,
 }
 
-/// Reads a weight file.
 /// The largest weight file read (the shipped ones are 1-3 MB; the paper
 /// profile's are larger).
 pub const MAX_WEIGHT_BYTES: u64 = 1 << 30;
 
+/// The header metadata of the weight file whose bytes are `bytes` (read from
+/// `path`, named in an error), without decoding its tensors.
+pub fn metadata_of(bytes: &[u8], path: &Path) -> Result<BTreeMap<String, String>> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| PerceptionError::WeightsFormat {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    Ok(header.metadata().clone().unwrap_or_default().into_iter().collect())
+}
+
+/// Reads a weight file.
 pub fn read(path: &Path) -> Result<WeightFile> {
     let bytes = sim::files::read_bounded(path, MAX_WEIGHT_BYTES).map_err(io_at(path))?;
     let format = |reason: String| PerceptionError::WeightsFormat {
@@ -70,8 +80,7 @@ pub fn read(path: &Path) -> Result<WeightFile> {
         reason,
     };
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format(e.to_string()))?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| format(e.to_string()))?;
-    let metadata = header.metadata().clone().unwrap_or_default().into_iter().collect();
+    let metadata = metadata_of(&bytes, path)?;
     let mut tensors = HashMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != safetensors::Dtype::F32 {

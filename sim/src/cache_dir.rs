@@ -13,8 +13,8 @@
 //! one never reads half an entry.
 
 use crate::scenario::Scenario;
-use serde::de::DeserializeOwned;
 use serde::Serialize;
+use serde::de::DeserializeOwned;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use xxhash_rust::xxh3::xxh3_128;

@@ -81,7 +81,11 @@ pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
                 bail!(
                     "{}: no generated block or copied figure has its source under {}",
                     doc.display(),
-                    args.only.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                    args.only
+                        .iter()
+                        .map(|p| p.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 );
             }
             bail!(
@@ -133,7 +137,10 @@ pub fn docs(args: &DocsArgs) -> Result<DocsOutcome> {
     }
     for (p, original) in only.iter().zip(&args.only) {
         if !sources_seen.iter().any(|s| s.starts_with(p)) {
-            eprintln!("warning: --only {}: no block or figure has its source there", original.display());
+            eprintln!(
+                "warning: --only {}: no block or figure has its source there",
+                original.display()
+            );
         }
     }
     if args.check {

@@ -64,6 +64,8 @@ struct Entry {
     model: Model,
     /// xxh3 of the weight file: evaluations cached on disk are keyed by it.
     weights_hash: u64,
+    /// The training step the weights hold (their `step` metadata), if recorded.
+    weights_step: Option<u64>,
 }
 
 /// One evaluation as cached in `<out>/evaluations.json`: the scored frames,
@@ -137,12 +139,16 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         }
         let model = Model::load(arch, &weights).with_context(|| format!("loading {label}"))?;
         let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read", weights.display()))?;
+        let weights_step = perception::weights::metadata_of(&bytes, &weights)?
+            .get("step")
+            .and_then(|s| s.parse().ok());
         entries.push(Entry {
             label: label.to_string(),
             arch,
             weights,
             model,
             weights_hash: xxhash_rust::xxh3::xxh3_64(&bytes),
+            weights_step,
         });
         Ok(())
     };
@@ -390,7 +396,14 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let compression = compression(&entries, &samples, &t1)?;
     // The training behind each evaluated model, under its family recipe's plateau rule.
     let (rule, rule_source) = crate::commands::tables_training::plateau_rule(&weights_fam)?;
-    let trained_models: Vec<(&str, &Path)> = entries.iter().map(|e| (e.label.as_str(), e.weights.as_path())).collect();
+    let trained_models: Vec<crate::commands::tables_training::Evaluated> = entries
+        .iter()
+        .map(|e| crate::commands::tables_training::Evaluated {
+            label: &e.label,
+            weights: &e.weights,
+            weights_step: e.weights_step,
+        })
+        .collect();
     let trained = crate::commands::tables_training::training(&trained_models, &rule);
     let mut md = markdown(&fam, &weights_fam, n, &t1, &t2, &t3, &fig6, &fig5, &payloads, &missing);
     md += &crate::commands::tables_training::markdown(&trained, &rule, &rule_source);

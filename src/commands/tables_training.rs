@@ -70,22 +70,32 @@ fn log_of(weights: &Path) -> PathBuf {
     weights.with_extension("log.jsonl")
 }
 
-/// One row per distinct weight file of `models` ((label, weights), in order;
-/// a label whose weights an earlier label already showed is left out).
-pub fn training(models: &[(&str, &Path)], rule: &PlateauRule) -> Vec<TrainedModel> {
+/// A model the tables evaluated.
+#[derive(Debug, Clone, Copy)]
+pub struct Evaluated<'a> {
+    pub label: &'a str,
+    pub weights: &'a Path,
+    /// The step its weights hold (their `step` metadata), where recorded.
+    pub weights_step: Option<u64>,
+}
+
+/// One row per distinct weight file of `models`, in order (a label whose
+/// weights an earlier label already showed is left out).
+pub fn training(models: &[Evaluated], rule: &PlateauRule) -> Vec<TrainedModel> {
     let mut seen: Vec<&Path> = Vec::new();
     let mut rows = Vec::new();
-    for &(label, weights) in models {
-        if seen.contains(&weights) {
+    for m in models {
+        if seen.contains(&m.weights) {
             continue;
         }
-        seen.push(weights);
-        rows.push(trained(label, weights, rule));
+        seen.push(m.weights);
+        rows.push(trained(m, rule));
     }
     rows
 }
 
-fn trained(label: &str, weights: &Path, rule: &PlateauRule) -> TrainedModel {
+fn trained(m: &Evaluated, rule: &PlateauRule) -> TrainedModel {
+    let (label, weights) = (m.label, m.weights);
     let mut row = TrainedModel {
         model: label.to_string(),
         weights: weights.to_path_buf(),
@@ -114,10 +124,7 @@ fn trained(label: &str, weights: &Path, rule: &PlateauRule) -> TrainedModel {
         return row;
     };
     // The step the weights hold, where they record it (older files do not).
-    let weights_step = perception::weights::read(weights)
-        .ok()
-        .and_then(|w| w.metadata.get("step").and_then(|s| s.parse::<u64>().ok()));
-    if let Some(held) = weights_step.filter(|&held| held != steps) {
+    if let Some(held) = m.weights_step.filter(|&held| held != steps) {
         row.unknown = Some(format!(
             "{}: the last validation is at step {steps}, the weights hold step {held}",
             path.display()
@@ -150,7 +157,10 @@ pub fn markdown(rows: &[TrainedModel], rule: &PlateauRule, rule_source: &str) ->
         rule.window * 100.0
     );
     for r in rows {
-        let name = r.weights.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+        let name = r
+            .weights
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
         if let Some(why) = &r.unknown {
             s += &format!("| {} | {name} | / | / | / | / | unknown ({why}) | / | / |\n", r.model);
             continue;
@@ -180,6 +190,15 @@ pub fn markdown(rows: &[TrainedModel], rule: &PlateauRule, rule_source: &str) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A model with weights that record no step (as older files).
+    fn ev<'a>(label: &'a str, weights: &'a Path) -> Evaluated<'a> {
+        Evaluated {
+            label,
+            weights,
+            weights_step: None,
+        }
+    }
 
     fn log(dir: &Path, name: &str, lines: &[&str]) -> PathBuf {
         let weights = dir.join(format!("{name}.safetensors"));
@@ -219,10 +238,10 @@ mod tests {
         let rule = PlateauRule::default();
         let rows = training(
             &[
-                ("rising", &rising),
-                ("rising_again", &rising),
-                ("flat", &flat),
-                ("missing", &missing),
+                ev("rising", &rising),
+                ev("rising_again", &rising),
+                ev("flat", &flat),
+                ev("missing", &missing),
             ],
             &rule,
         );
@@ -240,12 +259,20 @@ mod tests {
         assert!((f.gain - 0.001).abs() < 1e-12);
         assert!(rows[2].unknown.as_deref().unwrap().contains("missing.log.jsonl"));
         let md = markdown(&rows, &rule, "the default rule (no recipe)");
-        assert!(md.contains("Plateau (the default rule (no recipe)): validation AP50 gained less than 0.005 over the last 20%"), "{md}");
+        assert!(
+            md.contains(
+                "Plateau (the default rule (no recipe)): validation AP50 gained less than 0.005 over the last 20%"
+            ),
+            "{md}"
+        );
         assert!(
             md.contains("| rising | rising.safetensors | 100 | 3 | 0.700 / 0.520 / 0.350 | +0.0200 (steps 80-100) | not reached | 1.00 | 2 |"),
             "{md}"
         );
-        assert!(md.contains("| flat | flat.safetensors | 100 | 3 |") && md.contains("| reached |"), "{md}");
+        assert!(
+            md.contains("| flat | flat.safetensors | 100 | 3 |") && md.contains("| reached |"),
+            "{md}"
+        );
         assert!(md.contains("| missing | missing.safetensors | / |"), "{md}");
         assert!(!md.contains("rising_again"));
     }
@@ -265,12 +292,31 @@ mod tests {
             ],
         );
         let vars = candle_nn::VarMap::new();
-        vars.get((2,), "w", candle_nn::Init::Const(1.0), candle_core::DType::F32, &candle_core::Device::Cpu)
-            .unwrap();
+        vars.get(
+            (2,),
+            "w",
+            candle_nn::Init::Const(1.0),
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
         let metadata = [("step".to_string(), "60".to_string())].into_iter().collect();
         perception::weights::save(&vars, &Default::default(), &metadata, &other).unwrap();
-        let rows = training(&[("empty", &empty), ("other", &other)], &PlateauRule::default());
-        assert!(rows[0].unknown.as_deref().unwrap().contains("no validation point"), "{:?}", rows[0]);
+        // The step as `v2x tables` reads it off the weight file's header.
+        let held = perception::weights::metadata_of(&std::fs::read(&other).unwrap(), &other).unwrap()["step"]
+            .parse()
+            .ok();
+        assert_eq!(held, Some(60));
+        let other_model = Evaluated {
+            weights_step: held,
+            ..ev("other", &other)
+        };
+        let rows = training(&[ev("empty", &empty), other_model], &PlateauRule::default());
+        assert!(
+            rows[0].unknown.as_deref().unwrap().contains("no validation point"),
+            "{:?}",
+            rows[0]
+        );
         assert!(
             rows[1]
                 .unknown
@@ -286,7 +332,7 @@ mod tests {
             r#"{"step":60,"val_ap30":0.6,"val_ap50":0.5,"val_ap70":0.3}"#,
         )
         .unwrap();
-        let rows = training(&[("other", &other)], &PlateauRule::default());
+        let rows = training(&[other_model], &PlateauRule::default());
         assert_eq!((rows[0].unknown.as_deref(), rows[0].steps), (None, 60));
     }
 }

@@ -312,8 +312,8 @@ fn finish<W: Write + ?Sized>(
     }
     assemble(server, u64::MAX)?;
     let report = serde_json::to_value(server.report()).map_err(|e| ProcessError::Protocol(e.to_string()))?;
-    for failure in server.truth_cache_failures() {
-        eprintln!("warning: {failure} (the frame's truth is computed again by the next run)");
+    for failure in server.cache_failures() {
+        eprintln!("warning: {failure} (the entry is computed again by the next run)");
     }
     if let Some((hits, asked)) = server.truth_cache_hits() {
         eprintln!("truth cache: {hits} of {asked} frames read back");
