@@ -6,26 +6,32 @@
 #            fractions 1 .. 1/256, beside late and early fusion (run once)
 #   codecs   the dense maps through each codec chain (f32, f16, int8; lz4
 #            after), beside ptp's learned ratio-32 codec and late fusion
-#   rates    the auto budget (ptp, prgaf) on fixed links 1-1000 Mb/s against
+#   rates    the auto budget (ptp, prgaf; ptp also picking its lossy stage
+#            per frame, model.auto_codecs) on fixed links 1-1000 Mb/s against
 #            the same models' full sharing, late fusion and the ego alone
+#            (paired against each of the four)
 #   stepped  100 Mb/s that drops to 6 at frame 30 and recovers to 27 at
 #            frame 60, every shared-feature arch on the auto budget
 #   latency  AP against latency 0-500 ms: late, early and ptp with and
 #            without stale data (late: with and without box compensation)
 #   camera_share  the auto budget of the archs that also send camera
-#            features (prgaf, coscoco) on tight links, with and without
+#            features (prgaf, coscoco) on tight links (1-27 Mb/s), with and without
 #            model.camera_share_max = 0.5 (the cameras left out of a frame
 #            where they would take over half of its budget), paired
 # The select and codecs curves run on a 1000 Mb/s link, so what a point
 # sends, not whether it arrives in time, sets its AP.
 #
 # Usage: scripts/budget_curves.sh FAMILY [SECTION...]   (default: all six)
-#   SEEDS=7001..7021 (20 unseen worlds)  FRAMES=100  OUT=out/curves/<family>
+#   SEEDS=7001..7021 (20 unseen worlds)  OUT=out/curves/<family>
+#   FRAMES=30 (frames per run; the stepped link's runs take STEPPED_FRAMES=100,
+#   as its steps are at frames 30 and 60)
 #   STALENESS=300 (model.max_staleness_ms of the stale variants)
 #   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
 #   Relative paths (OUT, V2X) are taken from the repository root.
 # Every run is kept (`--reuse`): rerun the same command after a stop and it
-# goes on where it stopped. Each sweep writes sweep.md / sweep.json and the
+# goes on where it stopped. The agents' learned features of each world and
+# model are encoded once for all the runs ($OUT/sim_cache/feature_cache/).
+# Each sweep writes sweep.md / sweep.json and the
 # charts into $OUT/<section>/. All five share $OUT/sim_cache (each world's
 # ground truth and sensor captures, simulated once: about 0.5 MB per agent
 # and frame for a LiDAR-only capture and as much again with the camera, so
@@ -38,7 +44,8 @@ shift
 family_scenario "$FAM"
 SECTIONS=${*:-select codecs rates stepped latency camera_share}
 SEEDS=${SEEDS:-7001..7021}
-FRAMES=${FRAMES:-100}
+FRAMES=${FRAMES:-30}
+STEPPED_FRAMES=${STEPPED_FRAMES:-100}
 OUT=${OUT:-out/curves/$FAM}
 STALENESS=${STALENESS:-300}
 find_v2x
@@ -46,8 +53,10 @@ find_v2x
 sweep() {
   local section=$1
   shift
-  echo "== $section: $V2X sweep $SCENARIO $*" >&2
-  "$V2X" sweep "$SCENARIO" --seeds "$SEEDS" --set "world.frames=$FRAMES" --reuse \
+  local frames=$FRAMES
+  [ "$section" = stepped ] && frames=$STEPPED_FRAMES
+  echo "== $section: $V2X sweep $SCENARIO --set world.frames=$frames $*" >&2
+  "$V2X" sweep "$SCENARIO" --seeds "$SEEDS" --set "world.frames=$frames" --reuse \
     --sim-cache "$OUT/sim_cache" --out "$OUT/$section" "$@"
 }
 
@@ -85,9 +94,11 @@ for section in $SECTIONS; do
       sweep rates --grid channel.default.rate_mbps=1,2,6,27,100,1000 \
         --variant "ptp_auto:model.detector=ptp;$AUTO" \
         --variant "prgaf_auto:model.detector=prgaf;$AUTO" \
+        --variant "ptp_auto_codecs:model.detector=ptp;$AUTO;model.auto_codecs=[\"f16\", \"int8\"];channel.default.codec=[\"lz4\"]" \
         --variant 'ptp_dense:model.detector=ptp' \
         --variant 'prgaf_dense:model.detector=prgaf' \
-        --variant "$LATE" --variant "$SINGLE" --once single --baseline late --baseline single
+        --variant "$LATE" --variant "$SINGLE" --once single --baseline late --baseline single \
+        --baseline ptp_dense --baseline prgaf_dense
       ;;
     stepped)
       sweep stepped --grid channel.default.rate_mbps=100 \
@@ -111,7 +122,7 @@ for section in $SECTIONS; do
         --once single --baseline single
       ;;
     camera_share)
-      sweep camera_share --grid channel.default.rate_mbps=2,6,27 \
+      sweep camera_share --grid channel.default.rate_mbps=1,2,6,27 \
         --variant "prgaf_auto:model.detector=prgaf;$AUTO" \
         --variant "prgaf_auto_share:model.detector=prgaf;$AUTO;model.camera_share_max=0.5" \
         --variant "coscoco_auto:model.detector=coscoco;$AUTO" \

@@ -19,7 +19,9 @@
 # evaluations, the sweeps keep their runs (`--reuse`).
 #
 # Usage: scripts/results.sh FAMILY [STEP...]   (default: tables curves scripts docs)
-#   FRAMES=200 (tables: val frames)   CURVE_FRAMES=100 (frames per sweep run)
+#   FRAMES=200 (tables: val frames)   CURVE_FRAMES=30 (frames per sweep run;
+#   the stepped link's runs take 100)   CURVE_SECTIONS (default: all six, in the
+#   order rates select stepped latency codecs camera_share)
 #   SEEDS_A=7001..7011 SEEDS_B=7011..7021 (the curves' two halves; 20 worlds)
 #   V2X=path/to/v2x (default: target/release/v2x, else $CARGO_TARGET_DIR's)
 set -euo pipefail
@@ -30,7 +32,8 @@ shift
 family_scenario "$FAM"
 STEPS=${*:-tables curves scripts docs}
 FRAMES=${FRAMES:-200}
-CURVE_FRAMES=${CURVE_FRAMES:-100}
+CURVE_FRAMES=${CURVE_FRAMES:-30}
+CURVE_SECTIONS=${CURVE_SECTIONS:-rates select stepped latency codecs camera_share}
 SEEDS_A=${SEEDS_A:-7001..7011}
 SEEDS_B=${SEEDS_B:-7011..7021}
 find_v2x
@@ -67,13 +70,17 @@ for step in $STEPS; do
         --cache-from "$TABLES/half_a" --cache-from "$TABLES/half_b" --out "$TABLES" > /dev/null
       ;;
     curves)
-      echo "== curves: $FAM, worlds $SEEDS_A and $SEEDS_B, $CURVE_FRAMES frames a run" >&2
-      both_halves "SEEDS=$SEEDS_A FRAMES=$CURVE_FRAMES scripts/budget_curves.sh $FAM" \
-                  "SEEDS=$SEEDS_B FRAMES=$CURVE_FRAMES scripts/budget_curves.sh $FAM"
-      # Every run is done: this only pools them (all 20 worlds) into sweep.md.
+      # Section by section, each pooled over all 20 worlds as soon as its two
+      # halves are done, so a stopped invocation leaves whole sections.
       first=${SEEDS_A%%..*}
       last=${SEEDS_B##*..}
-      SEEDS="$first..$last" FRAMES=$CURVE_FRAMES scripts/budget_curves.sh "$FAM"
+      for section in $CURVE_SECTIONS; do
+        echo "== curves: $FAM $section, worlds $SEEDS_A and $SEEDS_B, $CURVE_FRAMES frames a run (stepped: 100)" >&2
+        both_halves "SEEDS=$SEEDS_A FRAMES=$CURVE_FRAMES scripts/budget_curves.sh $FAM $section" \
+                    "SEEDS=$SEEDS_B FRAMES=$CURVE_FRAMES scripts/budget_curves.sh $FAM $section"
+        # Every run is done: this only pools them (all 20 worlds) into sweep.md.
+        SEEDS="$first..$last" FRAMES=$CURVE_FRAMES scripts/budget_curves.sh "$FAM" "$section"
+      done
       ;;
     scripts)
       if [ "$FAM" = dair_like ]; then

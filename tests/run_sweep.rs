@@ -152,27 +152,29 @@ fn two_runs_of_one_world_share_the_truth_and_the_ego_alone_detections() {
 }
 
 #[test]
-fn a_capture_cache_is_refused_in_realtime() {
-    let tmp = tempfile::tempdir().unwrap();
-    let o = v2x(&[
-        "run",
-        "scenarios/dair_like.toml",
-        "--time",
-        "realtime",
-        "--capture-cache",
-        tmp.path().join("c").to_str().unwrap(),
-        "--out",
-        tmp.path().join("run").to_str().unwrap(),
-    ]);
-    let e = stderr(&o);
-    assert!(
-        !o.status.success() && e.contains("--capture-cache: virtual time only"),
-        "{e}"
-    );
-    assert!(
-        !tmp.path().join("run").exists() && !tmp.path().join("c").exists(),
-        "nothing started"
-    );
+fn the_capture_and_feature_caches_are_refused_in_realtime() {
+    for flag in ["--capture-cache", "--feature-cache"] {
+        let tmp = tempfile::tempdir().unwrap();
+        let o = v2x(&[
+            "run",
+            "scenarios/dair_like.toml",
+            "--time",
+            "realtime",
+            flag,
+            tmp.path().join("c").to_str().unwrap(),
+            "--out",
+            tmp.path().join("run").to_str().unwrap(),
+        ]);
+        let e = stderr(&o);
+        assert!(
+            !o.status.success() && e.contains(&format!("{flag}: virtual time only")),
+            "{e}"
+        );
+        assert!(
+            !tmp.path().join("run").exists() && !tmp.path().join("c").exists(),
+            "nothing started"
+        );
+    }
 }
 
 #[test]
@@ -411,4 +413,41 @@ fn a_once_variant_runs_one_point_without_the_grid_key_and_stands_at_every_value(
     assert_eq!(md.matches("| late | any (run once) (world 7001) |").count(), 1, "{md}");
     assert_eq!(md.matches("| early | any (run once) | late |").count(), 1, "{md}");
     assert!(md.contains("run once without `model.select_fraction`"), "{md}");
+    // Each world's frames went through each model stage once: pyramid_lidar's
+    // maps and late fusion's boxes (two agents, two frames, two worlds each).
+    // The second fraction read pyramid_lidar's back and sends and scores what
+    // a run without the cache does.
+    assert_eq!(cache_entries(&out.join("feature_cache")), 16);
+    let swept = out.join("pyramid/0.0625/seed_7002");
+    for agent in ["agent-rsu.log", "agent-vehicle.log"] {
+        let log = std::fs::read_to_string(swept.join("logs").join(agent)).unwrap();
+        assert!(
+            log.contains("feature cache: 2 of 2 model-stage outputs read back"),
+            "{log}"
+        );
+    }
+    let plain = tmp.path().join("plain");
+    let o = v2x(&[
+        "run",
+        "scenarios/dair_like.toml",
+        "--set",
+        "world.frames=2",
+        "--set",
+        "world.seed=7002",
+        "--set",
+        "model.detector=pyramid_lidar",
+        "--set",
+        "model.select=confidence",
+        "--set",
+        "model.select_fraction=0.0625",
+        "--out",
+        plain.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for file in ["detections.json", "frames.json"] {
+        let read = |dir: &std::path::Path| std::fs::read(dir.join(file)).unwrap();
+        assert_eq!(read(&plain), read(&swept), "{file}");
+    }
+    let sent = |dir: &std::path::Path| json(&dir.join("report.json"))["bytes_on_air"].clone();
+    assert_eq!(sent(&plain), sent(&swept));
 }

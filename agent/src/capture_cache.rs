@@ -11,7 +11,7 @@
 //! without. Virtual time only (`v2x run` refuses it in realtime, where a
 //! capture read back instead of simulated changes which frames are skipped).
 
-use sim::cache_dir::{CacheDir, CacheDirError};
+use sim::cache_dir::{CacheDir, CacheDirError, Cached};
 use sim::capture::{AgentCapture, SensorSelection, Simulator};
 use sim::scenario::Scenario;
 use std::path::Path;
@@ -28,15 +28,6 @@ pub struct CaptureCache {
     entries: CacheDir,
 }
 
-/// A capture, whether it was read back, and, when storing it failed, why
-/// (the capture is still good; a later run simulates it again).
-#[derive(Debug)]
-pub struct Captured {
-    pub capture: AgentCapture,
-    pub read_back: bool,
-    pub store_failed: Option<CacheDirError>,
-}
-
 impl CaptureCache {
     /// The cache under `dir` for `scenario`'s world and agents as simulated
     /// by the program `program` identifies (e.g. a hash of the running
@@ -49,23 +40,15 @@ impl CaptureCache {
 
     /// Agent `agent`'s capture of `frame` with `sensors`: read back when an
     /// earlier run stored it, else simulated by `sim` and stored.
-    pub fn capture(&self, sim: &Simulator, agent: usize, frame: u64, sensors: SensorSelection) -> Captured {
+    pub fn capture(&self, sim: &Simulator, agent: usize, frame: u64, sensors: SensorSelection) -> Cached<AgentCapture> {
         let parts = key_parts(agent, frame, sensors);
         if let Some(capture) = self.load(&parts).filter(|c| c.agent == agent && c.frame == frame) {
-            return Captured {
-                capture,
-                read_back: true,
-                store_failed: None,
-            };
+            return Cached::read_back(capture);
         }
         let capture = sim.capture_agent_with(agent, frame, sensors);
         let raw = bincode::serde::encode_to_vec(&capture, bincode::config::standard()).expect("a capture serialises");
         let stored = self.entries.write(&parts, &lz4_flex::compress_prepend_size(&raw));
-        Captured {
-            capture,
-            read_back: false,
-            store_failed: stored.err(),
-        }
+        Cached::computed(capture, stored)
     }
 
     fn load(&self, parts: &[u8]) -> Option<AgentCapture> {
@@ -112,10 +95,10 @@ mod tests {
         assert!(fresh.cameras.iter().any(|c| c.image.is_some()));
         let first = cache.capture(&sim, 1, 4, SensorSelection::ALL);
         assert!(first.store_failed.is_none() && !first.read_back);
-        assert_eq!(first.capture, fresh);
+        assert_eq!(first.value, fresh);
         let second = cache.capture(&sim, 1, 4, SensorSelection::ALL);
         assert!(second.read_back);
-        assert_eq!(second.capture, fresh);
+        assert_eq!(second.value, fresh);
         let all = key_parts(1, 4, SensorSelection::ALL);
         assert_eq!(cache.load(&all), Some(fresh), "read back exactly");
         for other in [
@@ -125,7 +108,7 @@ mod tests {
         ] {
             assert_eq!(cache.load(&other), None);
         }
-        let lidar_only = cache.capture(&sim, 1, 4, SensorSelection::LIDAR_ONLY).capture;
+        let lidar_only = cache.capture(&sim, 1, 4, SensorSelection::LIDAR_ONLY).value;
         assert_eq!(lidar_only, sim.capture_agent_with(1, 4, SensorSelection::LIDAR_ONLY));
         assert!(cache.load(&key_parts(1, 4, SensorSelection::LIDAR_ONLY)).is_some());
     }
@@ -152,7 +135,7 @@ mod tests {
             assert_eq!(cache.load(&parts).filter(|c| c.frame == 2), None);
             let again = cache.capture(&sim, 0, 2, SensorSelection::LIDAR_ONLY);
             assert!(again.store_failed.is_none() && !again.read_back);
-            assert_eq!(again.capture, fresh);
+            assert_eq!(again.value, fresh);
             assert_eq!(cache.load(&parts).as_ref(), Some(&fresh), "written again");
         }
     }
@@ -163,7 +146,7 @@ mod tests {
         // The program's subdirectory removed under the running cache.
         std::fs::remove_dir_all(tmp.path().join(format!("{:032x}", 1u128))).unwrap();
         let c = cache.capture(&sim, 0, 1, SensorSelection::LIDAR_ONLY);
-        assert_eq!(c.capture, sim.capture_agent_with(0, 1, SensorSelection::LIDAR_ONLY));
+        assert_eq!(c.value, sim.capture_agent_with(0, 1, SensorSelection::LIDAR_ONLY));
         let e = c.store_failed.expect("the store failed").to_string();
         assert!(e.contains("cannot write a cache entry"), "{e}");
     }

@@ -10,6 +10,7 @@
 //! itself (`plan`), tagged on the tensor; the link adds only lossless stages.
 
 use crate::budget::{BudgetConfig, CellBudget};
+use crate::feature_cache::FeatureCache;
 use crate::plan::{FormLadder, Plan};
 use crate::select::{CellSelector, Rule};
 use candle_core::{Device, Tensor};
@@ -18,7 +19,7 @@ use sim::capture::AgentCapture;
 use sim::scenario::channel::ResolvedLink;
 
 use sim::scenario::{PayloadKind, Scenario};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use wire::{CodecId, DType, TensorSpec};
 
 /// Values per box on the wire: x, y, z, l, w, h, yaw, score.
@@ -50,6 +51,11 @@ pub struct AgentEncoder {
     selector: Option<CellSelector>,
     /// The forms the sender picks from per frame (`model.auto_codecs`).
     ladder: Option<FormLadder>,
+    /// The weight file the model was loaded from.
+    weights: PathBuf,
+    /// Where the model stage's outputs are kept between runs
+    /// (`v2x run --feature-cache`).
+    features: Option<FeatureCache>,
 }
 
 /// Whether `agent`'s link compresses the BEV features with the model's autoencoder.
@@ -117,7 +123,26 @@ impl AgentEncoder {
             autoencode,
             selector: CellSelector::of(&scenario.model, &scenario.channel.link_for(&a.name)).filter(|_| !a.ego),
             ladder,
+            weights: weights.to_path_buf(),
+            features: None,
         }))
+    }
+
+    /// Keeps what the model stage makes of each capture (a learned arch's
+    /// agent features, late fusion's boxes) in a [`FeatureCache`] under
+    /// `dir` for `scenario`'s world as encoded by the program `program`
+    /// identifies, keyed by the weight file's bytes (read again here).
+    pub fn keep_features(&mut self, dir: &Path, scenario: &Scenario, program: u128) -> Result<(), EncoderError> {
+        let arch = match &self.model {
+            Model::Coop(m) => m.arch.name(),
+            Model::Late(_) => "late",
+            _ => return Ok(()),
+        };
+        let weights =
+            std::fs::read(&self.weights).map_err(|e| self.fail(format!("{}: {e}", self.weights.display())))?;
+        let cache = FeatureCache::open(dir, scenario, program, arch, &weights).map_err(|e| self.fail(e))?;
+        self.features = Some(cache);
+        Ok(())
     }
 
     /// Whether captures must render the cameras for this stage.
@@ -169,17 +194,27 @@ impl AgentEncoder {
     ) -> Result<Encoded, EncoderError> {
         let mut out = Vec::new();
         let mut bev_stage_bytes = None;
+        let mut feature_cache = None;
         match &self.model {
             Model::Late(det) if self.share.contains(&PayloadKind::Boxes) => {
-                let points = capture
-                    .lidar
-                    .as_ref()
-                    .map(perception::sample::points_in_agent_frame)
-                    .unwrap_or_default();
-                let dets = if points.is_empty() {
-                    Vec::new()
-                } else {
-                    det.detect(&[&points]).map_err(|e| self.fail(e))?.remove(0)
+                let detect = || -> Result<_, EncoderError> {
+                    let points = capture
+                        .lidar
+                        .as_ref()
+                        .map(perception::sample::points_in_agent_frame)
+                        .unwrap_or_default();
+                    Ok(match points.is_empty() {
+                        true => Vec::new(),
+                        false => det.detect(&[&points]).map_err(|e| self.fail(e))?.remove(0),
+                    })
+                };
+                let dets = match &self.features {
+                    None => detect()?,
+                    Some(cache) => {
+                        let (value, used) = cache.boxes(capture, detect)?.split();
+                        feature_cache = Some(used);
+                        value
+                    }
                 };
                 // A zero-length dimension is not allowed on the wire: no boxes is one zero-score row.
                 let mut values: Vec<f32> = dets
@@ -196,16 +231,28 @@ impl AgentEncoder {
                 out.push(f32_tensor("boxes", &[rows, BOX_VALUES as u32], &values, vec![]));
             }
             Model::Coop(m) => {
-                let input = perception::coop_input::agent_input_from_capture(
-                    capture,
-                    &self.name,
-                    self.is_ego,
-                    m.arch.uses_cameras(),
-                    &m.cfg.camera,
-                    &Device::Cpu,
-                )
-                .map_err(|e| self.fail(e))?;
-                let f = m.agent_features(&input).map_err(|e| self.fail(e))?;
+                let compute = || {
+                    let input = perception::coop_input::agent_input_from_capture(
+                        capture,
+                        &self.name,
+                        self.is_ego,
+                        m.arch.uses_cameras(),
+                        &m.cfg.camera,
+                        &Device::Cpu,
+                    )
+                    .map_err(|e| self.fail(e))?;
+                    m.agent_features(&input).map_err(|e| self.fail(e))
+                };
+                let f = match &self.features {
+                    None => compute()?,
+                    Some(cache) => {
+                        let (value, used) = cache
+                            .features(capture, self.is_ego, m.arch.uses_cameras(), compute)?
+                            .split();
+                        feature_cache = Some(used);
+                        value
+                    }
+                };
                 if let Some(level0) = f.level0.filter(|_| self.share.contains(&PayloadKind::BevFeatures)) {
                     let (tensors, stage_bytes) = self.bev_tensors(m, &level0, cell_bytes)?;
                     out.extend(tensors);
@@ -221,6 +268,7 @@ impl AgentEncoder {
         Ok(Encoded {
             tensors: out,
             bev_stage_bytes,
+            feature_cache,
         })
     }
 }
@@ -234,6 +282,9 @@ pub struct Encoded {
     /// Bytes of the BEV map at its lossy stage (selected cells, or
     /// the dense map), for a sender that selects cells; `None` otherwise.
     pub bev_stage_bytes: Option<u64>,
+    /// How the feature cache served this capture's model-stage output,
+    /// when there is one.
+    pub feature_cache: Option<sim::cache_dir::Cached<()>>,
 }
 
 impl AgentEncoder {

@@ -200,7 +200,7 @@ impl FrameDetector {
         if let Some(e) = alone.store_failed {
             failures.borrow_mut().push(e.to_string());
         }
-        Ok(alone.detections)
+        Ok(alone.value)
     }
 
     /// Stops measuring the ego alone on every frame (a realtime server
@@ -436,25 +436,28 @@ impl FrameDetector {
     /// cache where it holds the frame, else simulated (and then stored; a
     /// failed store is kept for [`FrameDetector::cache_failures`]).
     pub fn truth(&self, frame: u64) -> FrameTruth {
-        let cached = self.truth_cache.as_ref().and_then(|c| c.load(frame));
-        if self.truth_cache.is_some() {
-            let (hits, asked) = self.truth_cache_hits.get();
-            self.truth_cache_hits
-                .set((hits + usize::from(cached.is_some()), asked + 1));
-        }
-        let ego = cached.unwrap_or_else(|| {
+        let simulate = || {
             let mut sample = capture_sample(&self.sim, frame, false);
             let ego = sample.agents.swap_remove(self.ego);
-            let truth = EgoTruth {
+            EgoTruth {
                 frame,
                 pose: ego.pose,
                 gt: ego.gt,
-            };
-            if let Some(Err(e)) = self.truth_cache.as_ref().map(|c| c.store(&truth)) {
-                self.cache_failures.borrow_mut().push(e.to_string());
             }
-            truth
-        });
+        };
+        let ego = match &self.truth_cache {
+            None => simulate(),
+            Some(cache) => {
+                let got = cache.truth(frame, simulate);
+                let (hits, asked) = self.truth_cache_hits.get();
+                self.truth_cache_hits
+                    .set((hits + usize::from(got.read_back), asked + 1));
+                if let Some(e) = got.store_failed {
+                    self.cache_failures.borrow_mut().push(e.to_string());
+                }
+                got.value
+            }
+        };
         FrameTruth {
             gt: eval_gt_of(&ego.gt, &self.model.cfg().grid),
             ego_to_world: perception::coop::pose_to_world(ego.pose),
@@ -590,9 +593,9 @@ mod tests {
         assert_eq!(first.truth_cache_hits(), Some((0, 1)));
         // The next detector of this world reads the entry instead of simulating:
         // an entry moved by 1 m shows in its truth.
-        let mut entry = cache().load(2).unwrap();
+        let mut entry = cache().truth(2, || panic!("the first detector stored frame 2")).value;
         entry.pose[0] += 1.0;
-        cache().store(&entry).unwrap();
+        cache().overwrite(&entry).unwrap();
         let next = pyramid_lidar_detector().1.with_truth_cache(cache());
         let read = next.truth(2);
         assert_eq!(next.truth_cache_hits(), Some((1, 1)));

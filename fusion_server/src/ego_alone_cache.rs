@@ -14,7 +14,7 @@
 //! it detects without.
 
 use perception::boxes::Detection;
-use sim::cache_dir::{CacheDir, CacheDirError};
+use sim::cache_dir::{CacheDir, Cached};
 use xxhash_rust::xxh3::{Xxh3, xxh3_128};
 
 /// Largest entry read back: a frame's detections take a few kilobytes.
@@ -62,32 +62,10 @@ impl EgoAloneCache {
         &self,
         points: &[[f32; 4]],
         detect: impl FnOnce() -> Result<Vec<Detection>, E>,
-    ) -> Result<EgoAlone, E> {
-        let key = self.key_parts(points);
-        if let Some(detections) = self.entries.read_json(&key, MAX_ENTRY_BYTES) {
-            return Ok(EgoAlone {
-                detections,
-                read_back: true,
-                store_failed: None,
-            });
-        }
-        let detections = detect()?;
-        let store_failed = self.entries.write_json(&key, &detections).err();
-        Ok(EgoAlone {
-            detections,
-            read_back: false,
-            store_failed,
-        })
+    ) -> Result<Cached<Vec<Detection>>, E> {
+        self.entries
+            .json_or_compute(&self.key_parts(points), MAX_ENTRY_BYTES, |_| true, detect)
     }
-}
-
-/// Ego-alone detections, whether they were read back, and, when storing
-/// them failed, why.
-#[derive(Debug)]
-pub struct EgoAlone {
-    pub detections: Vec<Detection>,
-    pub read_back: bool,
-    pub store_failed: Option<CacheDirError>,
 }
 
 #[cfg(test)]
@@ -123,10 +101,10 @@ mod tests {
             Ok(found.clone())
         };
         let first = cache.detections(&points, detect).unwrap();
-        assert_eq!((&first.detections, first.read_back, calls.get()), (&found, false, 1));
+        assert_eq!((&first.value, first.read_back, calls.get()), (&found, false, 1));
         assert!(first.store_failed.is_none());
         let again = cache.detections(&points, detect).unwrap();
-        assert_eq!((&again.detections, again.read_back, calls.get()), (&found, true, 1));
+        assert_eq!((&again.value, again.read_back, calls.get()), (&found, true, 1));
         // Points one ulp apart, fewer points, other weights: detected anew.
         let mut moved = points.clone();
         moved[1][0] = f32::from_bits(moved[1][0].to_bits() + 1);

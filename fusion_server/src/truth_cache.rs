@@ -14,7 +14,7 @@
 
 use perception::sample::GtRecord;
 use serde::{Deserialize, Serialize};
-use sim::cache_dir::{CacheDir, CacheDirError};
+use sim::cache_dir::{CacheDir, Cached};
 
 /// Largest entry read back: a frame's boxes take a few kilobytes.
 const MAX_ENTRY_BYTES: usize = 64 << 20;
@@ -43,16 +43,25 @@ impl TruthCache {
         TruthCache { entries }
     }
 
-    /// The stored truth of `frame`, or `None` when there is none that reads
-    /// back as this frame's.
-    pub fn load(&self, frame: u64) -> Option<EgoTruth> {
-        self.entries
-            .read_json::<EgoTruth>(&frame.to_le_bytes(), MAX_ENTRY_BYTES)
-            .filter(|t| t.frame == frame)
+    /// The truth of `frame`: read back where an earlier run stored it (an
+    /// entry that reads back as another frame's is not taken), else
+    /// `compute`d and stored (JSON: floats round-trip exactly).
+    pub fn truth(&self, frame: u64, compute: impl FnOnce() -> EgoTruth) -> Cached<EgoTruth> {
+        let got = self.entries.json_or_compute(
+            &frame.to_le_bytes(),
+            MAX_ENTRY_BYTES,
+            |t: &EgoTruth| t.frame == frame,
+            || Ok::<_, std::convert::Infallible>(compute()),
+        );
+        match got {
+            Ok(cached) => cached,
+            Err(never) => match never {},
+        }
     }
 
-    /// Stores `truth` (JSON: floats round-trip exactly).
-    pub fn store(&self, truth: &EgoTruth) -> Result<(), CacheDirError> {
+    /// Replaces the stored entry of `truth.frame` (tests that plant one).
+    #[cfg(test)]
+    pub(crate) fn overwrite(&self, truth: &EgoTruth) -> Result<(), sim::cache_dir::CacheDirError> {
         self.entries.write_json(&truth.frame.to_le_bytes(), truth)
     }
 }
@@ -90,12 +99,17 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml");
         let s = sim::scenario::load(&path, &[]).unwrap();
         let cache = TruthCache::new(CacheDir::open(tmp.path(), &s, 9).unwrap());
-        assert_eq!(cache.load(3), None);
-        cache.store(&truth(3)).unwrap();
-        assert_eq!(cache.load(3), Some(truth(3)), "floats round-trip bit for bit");
-        assert_eq!(cache.load(4), None);
+        let first = cache.truth(3, || truth(3));
+        assert!(!first.read_back && first.store_failed.is_none());
+        let again = cache.truth(3, || truth(99));
+        assert!(again.read_back);
+        assert_eq!(again.value, truth(3), "floats round-trip bit for bit");
+        assert!(!cache.truth(4, || truth(4)).read_back);
         // Another frame's truth stored under this frame's key is not taken.
         cache.entries.write_json(&5u64.to_le_bytes(), &truth(6)).unwrap();
-        assert_eq!(cache.load(5), None);
+        let fifth = cache.truth(5, || truth(5));
+        assert!(!fifth.read_back);
+        assert_eq!(fifth.value, truth(5));
+        assert!(cache.truth(5, || truth(99)).read_back, "written again");
     }
 }

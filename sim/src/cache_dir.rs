@@ -45,6 +45,46 @@ pub enum CacheDirError {
     },
 }
 
+/// What a cache gave for one entry: the value (read back, or computed and
+/// then stored), whether it was read back, and, when storing it failed, why
+/// (the value is still good; a later run computes it again).
+#[derive(Debug)]
+pub struct Cached<T> {
+    pub value: T,
+    pub read_back: bool,
+    pub store_failed: Option<CacheDirError>,
+}
+
+impl<T> Cached<T> {
+    /// A value read back from the cache.
+    pub fn read_back(value: T) -> Cached<T> {
+        Cached {
+            value,
+            read_back: true,
+            store_failed: None,
+        }
+    }
+
+    /// A value computed, with the outcome of storing it.
+    pub fn computed(value: T, stored: Result<(), CacheDirError>) -> Cached<T> {
+        Cached {
+            value,
+            read_back: false,
+            store_failed: stored.err(),
+        }
+    }
+
+    /// The value, and how the cache served it.
+    pub fn split(self) -> (T, Cached<()>) {
+        let how = Cached {
+            value: (),
+            read_back: self.read_back,
+            store_failed: self.store_failed,
+        };
+        (self.value, how)
+    }
+}
+
 /// The entries of one (program, world, agents) in a cache directory.
 #[derive(Debug, Clone)]
 pub struct CacheDir {
@@ -136,6 +176,23 @@ impl CacheDir {
             source,
         })?;
         self.write(parts, &bytes)
+    }
+
+    /// The JSON entry under `parts` that `accept` takes: read back where one
+    /// is stored, else `compute`d and stored (a failing `compute` is not).
+    pub fn json_or_compute<T: Serialize + DeserializeOwned, E>(
+        &self,
+        parts: &[u8],
+        limit: usize,
+        accept: impl FnOnce(&T) -> bool,
+        compute: impl FnOnce() -> Result<T, E>,
+    ) -> Result<Cached<T>, E> {
+        if let Some(value) = self.read_json(parts, limit).filter(accept) {
+            return Ok(Cached::read_back(value));
+        }
+        let value = compute()?;
+        let stored = self.write_json(parts, &value);
+        Ok(Cached::computed(value, stored))
     }
 }
 

@@ -23,6 +23,11 @@ struct Cli {
     /// the runs of a sweep (simulated once instead of once per run).
     #[arg(long, value_name = "DIR")]
     capture_cache: Option<std::path::PathBuf>,
+    /// Directory of the learned model's agent features per world, weights
+    /// and capture, shared by the runs of a sweep (encoded once instead of
+    /// once per run).
+    #[arg(long, value_name = "DIR")]
+    feature_cache: Option<std::path::PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -42,6 +47,7 @@ fn main() -> std::process::ExitCode {
             source: cli.source.clone(),
             record: cli.record.clone(),
             capture_cache: cli.capture_cache.clone(),
+            feature_cache: cli.feature_cache.clone(),
         };
         run(&cfg, &cli.common, keys, commands, output).map_err(|e| e.to_string())
     })

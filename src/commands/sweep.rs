@@ -6,7 +6,7 @@
 
 use crate::commands::plot::{Series, line_chart};
 use crate::commands::run::{RunArgs, run};
-use crate::commands::sweep_pooled::{EGO_ALONE, PairedDifference, Pooled, PooledPoint, WorldRuns, pool};
+use crate::commands::sweep_pooled::{EGO_ALONE, PairedDifference, Pooled, PooledPoint, PooledSegment, WorldRuns, pool};
 use anyhow::{Context, Result, bail};
 use fusion_server::report::RunReport;
 use serde::Serialize;
@@ -152,8 +152,10 @@ pub struct SweepArgs {
     #[arg(long)]
     pub reuse: bool,
     /// Where the runs keep what the simulator produced, so that each world
-    /// is simulated once (`truth_cache/`, `capture_cache/`; default: the
-    /// output directory). Sweeps of the same worlds may share one.
+    /// is simulated once (`truth_cache/`, `capture_cache/`), and what the
+    /// agents' learned models encoded from it, so that each (world, model)
+    /// is encoded once (`feature_cache/`); default: the output directory.
+    /// Sweeps of the same worlds may share one.
     #[arg(long, value_name = "DIR")]
     pub sim_cache: Option<PathBuf>,
     /// Output directory (one run directory per point inside).
@@ -347,10 +349,12 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                 if !reused {
                     let mut run_args = RunArgs::new(args.scenario.clone(), sets, args.transport.clone(), dir.clone());
                     // Every point of one world senses the same frames and is scored on the
-                    // same ground truth: both simulated once.
+                    // same ground truth: both simulated once; each model's agent features
+                    // of those frames are encoded once.
                     let cache = args.sim_cache.as_ref().unwrap_or(&args.out);
                     run_args.truth_cache = Some(cache.join("truth_cache"));
                     run_args.capture_cache = Some(cache.join("capture_cache"));
+                    run_args.feature_cache = Some(cache.join("feature_cache"));
                     run(&run_args, interrupted.clone(), &mut |_| {}).with_context(|| point_name(args, v, value))?;
                 }
                 match value {
@@ -468,15 +472,18 @@ fn pooled_over_worlds(args: &SweepArgs, variants: &[Variant], points: &[Point]) 
     let mut groups = Vec::new();
     for v in variants {
         for value in &args.grid.values {
-            let runs = points
+            let of_worlds: Vec<&Point> = points
                 .iter()
-                .filter(|p| p.variant == v.name && p.value == *value)
-                .filter_map(|p| p.seed.map(|s| (s, PathBuf::from(&p.dir), p.bytes_per_frame)))
+                .filter(|p| p.variant == v.name && p.value == *value && p.seed.is_some())
                 .collect();
             groups.push(WorldRuns {
                 variant: &v.name,
                 value,
-                runs,
+                runs: of_worlds
+                    .iter()
+                    .filter_map(|p| p.seed.map(|s| (s, PathBuf::from(&p.dir), p.bytes_per_frame)))
+                    .collect(),
+                segments: of_worlds.iter().map(|p| p.segments.as_slice()).collect(),
             });
         }
     }
@@ -518,6 +525,15 @@ fn listed_once(args: &SweepArgs, pooled: &Pooled) -> Pooled {
             (true, false) => {}
         }
     }
+    for g in pooled.segments.iter().filter(|g| args.listed_at(&g.variant, &g.value)) {
+        listed.segments.push(match once(&g.variant) {
+            true => PooledSegment {
+                value: ONCE_VALUE.into(),
+                ..g.clone()
+            },
+            false => g.clone(),
+        });
+    }
     for u in &pooled.unpaired {
         if !listed.unpaired.contains(u) {
             listed.unpaired.push(u.clone());
@@ -539,6 +555,7 @@ fn write_outputs(args: &SweepArgs, variants: &[Variant], points: &[Point]) -> Re
         "points": points,
         "pooled": listed.points,
         "differences": listed.differences,
+        "segments_pooled": listed.segments,
         "unpaired": listed.unpaired,
     });
     let path = args.out.join("sweep.json");

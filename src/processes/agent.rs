@@ -36,6 +36,10 @@ pub struct AgentConfig {
     /// Read the sensors' captures from (and store them in) this directory
     /// instead of simulating each again (`v2x run --capture-cache`).
     pub capture_cache: Option<PathBuf>,
+    /// Read the model stage's outputs (a learned arch's agent features,
+    /// late fusion's boxes) from (and store them in) this directory instead
+    /// of encoding each capture again (`v2x run --feature-cache`).
+    pub feature_cache: Option<PathBuf>,
 }
 
 /// Why an agent process stopped.
@@ -84,10 +88,15 @@ pub fn run<W: Write + ?Sized>(
     let mut publisher = node.publisher(&topic, qos, Sealer::new(key))?;
     let sim = (cfg.source == Source::Sim).then(|| Simulator::new(&cfg.scenario));
     // The model stage (late fusion's boxes, the learned archs' features), loaded before readiness.
-    let encoder = match &sim {
+    let mut encoder = match &sim {
         Some(_) => AgentEncoder::load(&cfg.scenario, cfg.agent)?,
         None => None,
     };
+    if let (Some(e), Some(dir)) = (&mut encoder, &cfg.feature_cache) {
+        e.keep_features(dir, &cfg.scenario, super::program_identity("--feature-cache")?)
+            .map_err(|e| AgentError::Setup(format!("--feature-cache: {e}")))?;
+    }
+    let encoder = encoder;
     let selection = if encoder.as_ref().is_some_and(AgentEncoder::uses_cameras) {
         sim::capture::SensorSelection::ALL
     } else {
@@ -100,8 +109,9 @@ pub fn run<W: Write + ?Sized>(
         ),
         _ => None,
     };
-    // Captures read back from the cache, of all taken through it.
+    // Captures read back from the cache, of all taken through it; the same for features.
     let mut cache_counts = (0usize, 0usize);
+    let mut feature_counts = (0usize, 0usize);
     if let (Some(sim), Some(e), fusion_server::report::TimeMode::Realtime) = (&sim, &encoder, args.time) {
         // The first encoding pays for first use (allocation, caches): not on frame 0's clock.
         e.encode(&sim.capture_agent_with(cfg.agent, 0, selection))?;
@@ -195,7 +205,7 @@ pub fn run<W: Write + ?Sized>(
                         if let Some(e) = got.store_failed {
                             eprintln!("warning: {e} (the capture is simulated again by the next run)");
                         }
-                        got.capture
+                        got.value
                     }
                     None => sim.capture_agent_with(cfg.agent, frame, selection),
                 };
@@ -210,6 +220,13 @@ pub fn run<W: Write + ?Sized>(
                 let (learned, bev_stage_bytes) = match &encoder {
                     Some(e) => {
                         let enc = e.encode_within(&capture, plan.map(|p| p.cell_bytes), cameras)?;
+                        if let Some(used) = enc.feature_cache {
+                            feature_counts.0 += usize::from(used.read_back);
+                            feature_counts.1 += 1;
+                            if let Some(e) = used.store_failed {
+                                eprintln!("warning: {e} (the next run encodes this capture again)");
+                            }
+                        }
                         (enc.tensors, enc.bev_stage_bytes)
                     }
                     None => (Vec::new(), None),
@@ -252,6 +269,12 @@ pub fn run<W: Write + ?Sized>(
         eprintln!(
             "capture cache: {} of {} captures read back",
             cache_counts.0, cache_counts.1
+        );
+    }
+    if feature_counts.1 > 0 {
+        eprintln!(
+            "feature cache: {} of {} model-stage outputs read back",
+            feature_counts.0, feature_counts.1
         );
     }
     Ok(())

@@ -100,6 +100,16 @@ pub struct RunArgs {
     /// time only.
     #[arg(long, value_name = "DIR")]
     pub capture_cache: Option<PathBuf>,
+    /// Keep what every agent's model stage makes of its captures (a learned
+    /// arch's level-0 BEV map and the camera features the receiver needs,
+    /// before selection and codec; late fusion's boxes) in DIR, keyed by
+    /// the weights and the capture, and read it from there on the next run:
+    /// the agents then skip the model's encoder. What they
+    /// publish is the same with or without; `v2x sweep` passes one to
+    /// every run (about 1 MB per agent and frame for dair_like's ptp, lz4).
+    /// Virtual time only.
+    #[arg(long, value_name = "DIR")]
+    pub feature_cache: Option<PathBuf>,
     /// Output directory for report.json and friends.
     #[arg(long)]
     pub out: PathBuf,
@@ -125,6 +135,7 @@ impl RunArgs {
             liveness_timeout: 5.0,
             truth_cache: None,
             capture_cache: None,
+            feature_cache: None,
             out,
         }
     }
@@ -184,6 +195,12 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     if mode == TimeMode::Realtime && args.capture_cache.is_some() {
         bail!(
             "--capture-cache: virtual time only (a capture read back instead of simulated shortens the agents' \
+             frames, which changes what a realtime run skips)"
+        );
+    }
+    if mode == TimeMode::Realtime && args.feature_cache.is_some() {
+        bail!(
+            "--feature-cache: virtual time only (features read back instead of encoded shorten the agents' \
              frames, which changes what a realtime run skips)"
         );
     }
@@ -270,6 +287,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         threads_env: &threads_env,
         truth_cache: args.truth_cache.as_deref(),
         capture_cache: args.capture_cache.as_deref(),
+        feature_cache: args.feature_cache.as_deref(),
     })?;
     for p in std::iter::once(&mut procs.fusion)
         .chain(std::iter::once(&mut procs.channel))

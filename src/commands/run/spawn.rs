@@ -321,6 +321,8 @@ pub struct SpawnPlan<'a> {
     pub truth_cache: Option<&'a Path>,
     /// The agents' capture cache (`v2x run --capture-cache`).
     pub capture_cache: Option<&'a Path>,
+    /// The agents' feature cache (`v2x run --feature-cache`).
+    pub feature_cache: Option<&'a Path>,
 }
 
 /// Every process of a run.
@@ -416,6 +418,9 @@ impl Processes {
             }
             if let Some(dir) = plan.capture_cache {
                 argv.extend(["--capture-cache".into(), dir.display().to_string()]);
+            }
+            if let Some(dir) = plan.feature_cache {
+                argv.extend(["--feature-cache".into(), dir.display().to_string()]);
             }
             let log = plan.logs.join(format!("agent-{}.log", a.name));
             let mut agent = ChildProc::spawn(
