@@ -63,8 +63,10 @@ pub struct PooledSegment {
     /// AP minus the ego alone's, worlds resampled in pairs.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub against_ego_alone: Option<ApWithIntervals>,
-    /// Worlds whose segment scores an AP50 below their own ego alone's.
-    pub worlds_below_ego_alone: usize,
+    /// Worlds whose segment scores an AP50 below their own ego alone's
+    /// (`None`: the variant has no ego alone).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub worlds_below_ego_alone: Option<usize>,
 }
 
 /// A sweep pooled over its worlds.
@@ -236,10 +238,12 @@ fn pool_segments(points: &[WorldRuns], unpaired: &mut Vec<String>) -> Result<Vec
                 against_ego_alone: theirs
                     .as_ref()
                     .and_then(|t| paired_difference(&mine, t, RESAMPLES, SEED).ok()),
-                worlds_below_ego_alone: blocks
-                    .iter()
-                    .filter(|b| matches!((b.ap, b.ego_alone), (Some(a), Some(e)) if a.ap50 < e.ap50))
-                    .count(),
+                worlds_below_ego_alone: theirs.is_some().then(|| {
+                    blocks
+                        .iter()
+                        .filter(|b| matches!((b.ap, b.ego_alone), (Some(a), Some(e)) if a.ap50 < e.ap50))
+                        .count()
+                }),
             });
         }
     }
@@ -294,7 +298,7 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
         let pct = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x));
         for g in pooled_segments {
             md += &format!(
-                "| {} | {} | {}..{} | {} | {} | {} | {} | {} | {} of {} |\n",
+                "| {} | {} | {}..{} | {} | {} | {} | {} | {} | {} |\n",
                 g.variant,
                 g.value,
                 g.from_frame,
@@ -309,8 +313,8 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
                     with_interval(d.ap50, d.ap50_ci),
                     d.ap50_verdict()
                 )),
-                g.worlds_below_ego_alone,
-                g.ap.worlds
+                g.worlds_below_ego_alone
+                    .map_or("-".to_string(), |n| format!("{n} of {}", g.ap.worlds))
             );
         }
     }
@@ -413,13 +417,13 @@ mod tests {
         assert_eq!(before.ego_alone.unwrap().ap50, 1.0);
         assert_eq!(before.against_ego_alone.unwrap().ap50, 0.0);
         assert_eq!((before.on_time_share, before.settled_lowest), (1.0, Some(1.0)));
-        assert_eq!(before.worlds_below_ego_alone, 0);
+        assert_eq!(before.worlds_below_ego_alone, Some(0));
         // After it each finds half the cars (all-points AP 0.5), world 2 below its ego alone.
         assert_eq!(after.ap.ap50, 0.5);
         assert_eq!(after.ego_alone.unwrap().ap50, 0.5);
         assert_eq!(after.against_ego_alone.unwrap().ap50, 0.0);
         assert_eq!((after.on_time_share, after.settled_lowest), (0.75, None));
-        assert_eq!(after.worlds_below_ego_alone, 1);
+        assert_eq!(after.worlds_below_ego_alone, Some(1));
         let md = markdown(
             "rate",
             &Pooled {
