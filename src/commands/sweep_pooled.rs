@@ -118,6 +118,7 @@ fn pooled_frames(runs: &WorldRuns, file: &str) -> Result<Option<Vec<FrameDetecti
 pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
     let mut pooled = Vec::new();
     let mut differences = Vec::new();
+    let mut segments = Vec::new();
     let mut unpaired = Vec::new();
     let named = |p: &WorldRuns, what: &str| format!("variant {} at {}: {what}", p.variant, p.value);
     for p in points {
@@ -137,6 +138,7 @@ pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
         };
         let alone = pooled_frames(p, "ego_alone.json")?.filter(|a| !a.is_empty());
         let ego_alone = alone.as_ref().and_then(|a| ap_intervals(a, RESAMPLES, SEED).ok());
+        segments.extend(segments_of(p, &frames, alone.as_deref(), &mut unpaired));
         let mut references: Vec<(String, Vec<FrameDetections>)> = Vec::new();
         if let Some(a) = &alone {
             references.push((EGO_ALONE.into(), a.clone()));
@@ -172,7 +174,6 @@ pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
             bytes_per_frame: p.runs.iter().map(|(_, _, b)| b).sum::<f64>() / p.runs.len().max(1) as f64,
         });
     }
-    let segments = pool_segments(points, &mut unpaired)?;
     Ok(Pooled {
         points: pooled,
         differences,
@@ -181,73 +182,71 @@ pub fn pool(points: &[WorldRuns], baselines: &[&str]) -> Result<Pooled> {
     })
 }
 
-/// Each (variant, value) whose runs have segments, pooled per segment: the
-/// frames of the segment from every world, scored with intervals and paired
-/// with the ego alone on the same frames. A group whose worlds disagree on
-/// the segments (another schedule) is said in `unpaired` and left out.
-fn pool_segments(points: &[WorldRuns], unpaired: &mut Vec<String>) -> Result<Vec<PooledSegment>> {
+/// The segments of one (variant, value) whose runs have them, pooled: the
+/// frames of each segment from every world (`frames`, and the ego alone's
+/// `alone`, as `pool` read them), scored with intervals and paired with the
+/// ego alone on the same frames. Worlds that disagree on the segments
+/// (another schedule) are said in `unpaired` and left out.
+fn segments_of(
+    p: &WorldRuns,
+    frames: &[FrameDetections],
+    alone: Option<&[FrameDetections]>,
+    unpaired: &mut Vec<String>,
+) -> Vec<PooledSegment> {
     let mut out = Vec::new();
-    for p in points {
-        let Some(first) = p.segments.first().filter(|s| !s.is_empty()) else {
-            continue;
-        };
-        let ranges: Vec<(u64, u64)> = first.iter().map(|s| (s.from_frame, s.to_frame)).collect();
-        let same = |s: &[SegmentBlock]| s.iter().map(|s| (s.from_frame, s.to_frame)).eq(ranges.iter().copied());
-        if p.segments.len() != p.runs.len() || !p.segments.iter().all(|s| same(s)) {
-            unpaired.push(format!(
-                "variant {} at {}: segments not pooled: its worlds' runs have different segments",
-                p.variant, p.value
-            ));
-            continue;
-        }
-        let (Some(frames), alone) = (
-            pooled_frames(p, "detections.json")?,
-            pooled_frames(p, "ego_alone.json")?.filter(|a| !a.is_empty()),
-        ) else {
-            continue;
-        };
-        for (k, &(from, to)) in ranges.iter().enumerate() {
-            let inside = |of: &[FrameDetections]| -> Vec<FrameDetections> {
-                of.iter().filter(|f| (from..to).contains(&f.frame)).cloned().collect()
-            };
-            let (mine, theirs) = (inside(&frames), alone.as_deref().map(inside));
-            let Ok(ap) = ap_intervals(&mine, RESAMPLES, SEED) else {
-                continue;
-            };
-            let blocks: Vec<&SegmentBlock> = p.segments.iter().map(|s| &s[k]).collect();
-            let (messages, on_time) = blocks
-                .iter()
-                .fold((0, 0), |(m, o), b| (m + b.partner_messages, o + b.on_time));
-            out.push(PooledSegment {
-                variant: p.variant.to_string(),
-                value: p.value.to_string(),
-                from_frame: from,
-                to_frame: to,
-                on_time_share: if messages == 0 {
-                    0.0
-                } else {
-                    on_time as f64 / messages as f64
-                },
-                settled_lowest: blocks
-                    .iter()
-                    .map(|b| b.on_time_share_settled)
-                    .collect::<Option<Vec<f64>>>()
-                    .and_then(|s| s.into_iter().reduce(f64::min)),
-                ap,
-                ego_alone: theirs.as_ref().and_then(|t| ap_intervals(t, RESAMPLES, SEED).ok()),
-                against_ego_alone: theirs
-                    .as_ref()
-                    .and_then(|t| paired_difference(&mine, t, RESAMPLES, SEED).ok()),
-                worlds_below_ego_alone: theirs.is_some().then(|| {
-                    blocks
-                        .iter()
-                        .filter(|b| matches!((b.ap, b.ego_alone), (Some(a), Some(e)) if a.ap50 < e.ap50))
-                        .count()
-                }),
-            });
-        }
+    let Some(first) = p.segments.first().filter(|s| !s.is_empty()) else {
+        return out;
+    };
+    let ranges: Vec<(u64, u64)> = first.iter().map(|s| (s.from_frame, s.to_frame)).collect();
+    let same = |s: &[SegmentBlock]| s.iter().map(|s| (s.from_frame, s.to_frame)).eq(ranges.iter().copied());
+    if p.segments.len() != p.runs.len() || !p.segments.iter().all(|s| same(s)) {
+        unpaired.push(format!(
+            "variant {} at {}: segments not pooled: its worlds' runs have different segments",
+            p.variant, p.value
+        ));
+        return out;
     }
-    Ok(out)
+    for (k, &(from, to)) in ranges.iter().enumerate() {
+        let inside = |of: &[FrameDetections]| -> Vec<FrameDetections> {
+            of.iter().filter(|f| (from..to).contains(&f.frame)).cloned().collect()
+        };
+        let (mine, theirs) = (inside(frames), alone.map(inside));
+        let Ok(ap) = ap_intervals(&mine, RESAMPLES, SEED) else {
+            continue;
+        };
+        let blocks: Vec<&SegmentBlock> = p.segments.iter().map(|s| &s[k]).collect();
+        let (messages, on_time) = blocks
+            .iter()
+            .fold((0, 0), |(m, o), b| (m + b.partner_messages, o + b.on_time));
+        out.push(PooledSegment {
+            variant: p.variant.to_string(),
+            value: p.value.to_string(),
+            from_frame: from,
+            to_frame: to,
+            on_time_share: if messages == 0 {
+                0.0
+            } else {
+                on_time as f64 / messages as f64
+            },
+            settled_lowest: blocks
+                .iter()
+                .map(|b| b.on_time_share_settled)
+                .collect::<Option<Vec<f64>>>()
+                .and_then(|s| s.into_iter().reduce(f64::min)),
+            ap,
+            ego_alone: theirs.as_ref().and_then(|t| ap_intervals(t, RESAMPLES, SEED).ok()),
+            against_ego_alone: theirs
+                .as_ref()
+                .and_then(|t| paired_difference(&mine, t, RESAMPLES, SEED).ok()),
+            worlds_below_ego_alone: theirs.is_some().then(|| {
+                blocks
+                    .iter()
+                    .filter(|b| matches!((b.ap, b.ego_alone), (Some(a), Some(e)) if a.ap50 < e.ap50))
+                    .count()
+            }),
+        });
+    }
+    out
 }
 
 /// The markdown of the pooled points and the differences.
@@ -404,7 +403,14 @@ mod tests {
             segments: vec![&s1, &s2],
         };
         let mut unpaired = Vec::new();
-        let pooled = pool_segments(std::slice::from_ref(&runs), &mut unpaired).unwrap();
+        let frames = pooled_frames(&runs, "detections.json").unwrap().unwrap();
+        let alone = pooled_frames(&runs, "ego_alone.json").unwrap().unwrap();
+        let pooled = segments_of(&runs, &frames, Some(&alone), &mut unpaired);
+        assert_eq!(
+            pool(std::slice::from_ref(&runs), &[]).unwrap().segments,
+            pooled,
+            "pool pools them"
+        );
         assert!(unpaired.is_empty(), "{unpaired:?}");
         assert_eq!(pooled.len(), 2);
         let (before, after) = (&pooled[0], &pooled[1]);
@@ -440,7 +446,7 @@ mod tests {
             segments: vec![&s1, &s3],
             ..runs
         };
-        assert!(pool_segments(&[other], &mut unpaired).unwrap().is_empty());
+        assert!(segments_of(&other, &frames, Some(&alone), &mut unpaired).is_empty());
         assert!(unpaired[0].contains("different segments"), "{unpaired:?}");
     }
 }
