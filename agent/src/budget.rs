@@ -126,7 +126,9 @@ const UNREPORTED_FRAMES: usize = 256;
 /// the controller's budget on the air: the budget less the message's other
 /// bytes (header, calibration, camera features, fragment headers), which it
 /// learns from reports of messages that arrived (bytes on the air less the
-/// cells' bytes it selected for that frame). Cell bytes are counted at the
+/// cells' bytes it selected for that frame), and bounds from below with
+/// reports of messages discarded mid-transmission (the bytes that went out
+/// before the discard less the cells'). Cell bytes are counted at the
 /// lossy stage (the link's, or the one the sender picked itself with
 /// `model.auto_codecs`: `select::CellSelector::bytes`), so a lossless stage
 /// after it only leaves room to spare.
@@ -218,10 +220,21 @@ impl CellBudget {
 
     /// Takes the receiver's report of one message.
     pub fn on_report(&mut self, r: &ReceiverReport) {
-        if let Some(&(cells, cameras)) = self.selected.get(&r.frame)
-            && r.latency_us.is_some()
-        {
-            self.overhead[cameras as usize] = r.bytes_on_air.saturating_sub(cells);
+        if let Some(&(cells, cameras)) = self.selected.get(&r.frame) {
+            let beside = r.bytes_on_air.saturating_sub(cells);
+            let learned = &mut self.overhead[cameras as usize];
+            if r.latency_us.is_some() {
+                // It arrived whole: its bytes beside the cells, exactly.
+                *learned = beside;
+            } else {
+                // Discarded mid-transmission (or never sent: 0 bytes): what
+                // went out is a lower bound of the whole message, so of
+                // what goes beside the cells too. Without it a sender whose
+                // messages with cameras never arrive (a slow link that
+                // discards late data) never learns their size and never
+                // leaves them out.
+                *learned = (*learned).max(beside);
+            }
         }
         self.selected.remove(&r.frame);
         self.controller.on_report(r);
@@ -555,5 +568,69 @@ mod tests {
         }
         assert!(b.controller.budget() > 100_000, "{}", b.controller.budget());
         assert!(b.plan(Some(0.5)).cameras);
+    }
+
+    #[test]
+    fn camera_features_that_never_arrive_are_left_out_once_discards_bound_their_size() {
+        // A 1 Mb/s link that discards what is not through by the deadline:
+        // 100 ms carry 12 500 bytes; every message with 40 000 bytes of
+        // camera features beside its cells is cut off there.
+        let cfg = BudgetConfig {
+            deadline_us: 100_000.0,
+            margin: 0.8,
+            min_bytes: 500,
+            max_bytes: 1_000_000,
+            first_bytes: 4_000,
+        };
+        let mut b = CellBudget::new(cfg, 0);
+        let (camera_bytes, header_bytes) = (40_000u64, 300u64);
+        let bytes_per_us = 1e6 / 8.0 / 1e6;
+        let mut sent_with_cameras = Vec::new();
+        for frame in 0..12u64 {
+            let p = b.plan(Some(0.5));
+            sent_with_cameras.push(p.cameras);
+            b.on_sent_plan(frame, p.cell_bytes, p.cameras);
+            let whole = p.cell_bytes + header_bytes + if p.cameras { camera_bytes } else { 0 };
+            let transmit_us = (whole as f64 / bytes_per_us) as u64;
+            let report = if transmit_us <= 100_000 {
+                ReceiverReport {
+                    index: frame + 1,
+                    frame,
+                    on_time: true,
+                    bytes_on_air: whole,
+                    queue_delay_us: 0,
+                    transmit_us,
+                    latency_us: Some(transmit_us),
+                    totals: wire::report::ReportTotals::default(),
+                }
+            } else {
+                ReceiverReport {
+                    index: frame + 1,
+                    frame,
+                    on_time: false,
+                    bytes_on_air: (100_000.0 * bytes_per_us) as u64,
+                    queue_delay_us: 0,
+                    transmit_us: 100_000,
+                    latency_us: None,
+                    totals: wire::report::ReportTotals::default(),
+                }
+            };
+            b.on_report(&report);
+        }
+        // The first message goes with them (nothing known); its discard
+        // bounds the bytes beside the cells at 12 500 - 4 000 = 8 500, more
+        // than half the halved budget: from then on they stay home and the
+        // cells arrive.
+        assert!(sent_with_cameras[0]);
+        assert!(
+            sent_with_cameras[2..].iter().all(|&c| !c),
+            "{sent_with_cameras:?}"
+        );
+        let p = b.plan(Some(0.5));
+        assert!(!p.cameras);
+        // The budget recovered to the link's 0.8 x 12 500 bytes, less the
+        // header learned from the messages that arrived.
+        assert_eq!(b.controller.budget(), 10_000);
+        assert_eq!(p.cell_bytes, 10_000 - header_bytes);
     }
 }
