@@ -237,6 +237,57 @@ fn realtime_run_delivers_with_link_latency_on_the_clock() {
     }
 }
 
+/// A 6-frame realtime run of dair_like with the single-agent detector and
+/// the sensors simulated `sensors`; returns report.json's compute block.
+fn compute_with_sensors(out: &Path, sensors: &str) -> Value {
+    let o = run_dair(&[
+        "--set",
+        "world.frames=6",
+        "--set",
+        "model.detector=single_lidar",
+        "--set",
+        "model.fallback=none",
+        "--time",
+        "realtime",
+        "--sensors",
+        sensors,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    json(&out.join("report.json"))["compute"].clone()
+}
+
+#[test]
+fn realtime_agents_simulate_their_sensors_ahead_unless_asked_inline() {
+    let _turn = one_at_a_time();
+    let tmp = tempfile::tempdir().unwrap();
+    let ahead = compute_with_sensors(&tmp.path().join("ahead"), "ahead");
+    let inline = compute_with_sensors(&tmp.path().join("inline"), "inline");
+    assert_eq!(ahead["sensors"], "ahead");
+    assert_eq!(inline["sensors"], "inline");
+    for agent in ["vehicle", "rsu"] {
+        let taken = ahead["agents"][agent]["capture"]["p50_ms"].as_f64().unwrap();
+        let simulated = inline["agents"][agent]["capture"]["p50_ms"].as_f64().unwrap();
+        assert_eq!(ahead["agents"][agent]["capture"]["count"], 6, "{ahead}");
+        // Taking a frame from memory against ray-casting a LiDAR scan of
+        // tens of thousands of points.
+        assert!(taken < 1.0, "{agent}: {taken} ms to take a frame simulated ahead");
+        assert!(simulated > taken, "{agent}: simulated {simulated} ms, taken {taken} ms");
+    }
+    // Virtual time waits for the sensors anyway: asking for ahead there is a mistake.
+    let o = run_dair(&[
+        "--set",
+        "world.frames=1",
+        "--sensors",
+        "ahead",
+        "--out",
+        tmp.path().join("virtual").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--sensors ahead: realtime only"), "{}", stderr(&o));
+}
+
 /// Eight agents replaying ~2 MB recorded payloads at 10 Hz for 10 s through a
 /// shared 100 Mb/s medium: 16 MB offered per frame, so queues overflow.
 #[test]

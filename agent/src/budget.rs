@@ -622,10 +622,7 @@ mod tests {
         // than half the halved budget: from then on they stay home and the
         // cells arrive.
         assert!(sent_with_cameras[0]);
-        assert!(
-            sent_with_cameras[2..].iter().all(|&c| !c),
-            "{sent_with_cameras:?}"
-        );
+        assert!(sent_with_cameras[2..].iter().all(|&c| !c), "{sent_with_cameras:?}");
         let p = b.plan(Some(0.5));
         assert!(!p.cameras);
         // The budget recovered to the link's 0.8 x 12 500 bytes, less the

@@ -1,6 +1,7 @@
 //! The `v2x-agent` process's logic: regenerates its own sensor data for each
 //! frame from (scenario, agent, frame) with `sim` (or reads it from a
-//! sweep's `capture_cache`), runs the model stage
+//! sweep's `capture_cache`, or in realtime simulates every frame before
+//! the clock starts: `sensors_ahead`), runs the model stage
 //! (`encoder`; its learned features kept across a sweep's runs by
 //! `feature_cache`), builds the payload (`payload`, `bev_raster`), sizes it
 //! (`sizing`) and records or replays it (`recording`); `pacing` picks the
@@ -20,4 +21,5 @@ pub mod payload;
 pub mod plan;
 pub mod recording;
 pub mod select;
+pub mod sensors_ahead;
 pub mod sizing;

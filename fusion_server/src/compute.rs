@@ -4,7 +4,7 @@
 //! with the stage whose per-frame time bounds the frame rate. In realtime a
 //! stage slower than the frame period skips frames (fate "skipped").
 
-use crate::report::FrameRecord;
+use crate::report::{FrameRecord, SensorTiming};
 use channel_emulator::fate::Outcome;
 use channel_emulator::ledger::nearest_rank;
 use serde::{Deserialize, Serialize};
@@ -41,7 +41,8 @@ impl TimeSpread {
 /// What one agent reported per frame it produced (the orchestrator collects it).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct AgentTimes {
-    /// Sensor simulation per frame (this harness's cost, not a car's).
+    /// Sensor simulation per frame (this harness's cost, not a car's; with
+    /// the sensors simulated ahead, taking the frame from memory).
     pub capture_us: Vec<u64>,
     /// Payload and model work per frame, the compute delay included.
     pub encode_us: Vec<u64>,
@@ -91,6 +92,11 @@ pub struct LimitingStage {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct ComputeBlock {
     pub frame_period_ms: f64,
+    /// When the agents simulated their sensors: with `ahead` (before the
+    /// clock started) an agent's `capture` is only the time to take the
+    /// frame from memory, and its `busy` time is the perception's alone.
+    #[serde(default)]
+    pub sensors: SensorTiming,
     pub agents: BTreeMap<String, AgentCompute>,
     pub fusion: FusionCompute,
     /// Links that carried messages over the air (not the ego's own).
@@ -99,22 +105,27 @@ pub struct ComputeBlock {
 }
 
 impl ComputeBlock {
-    /// The block of a run of `scenario`: the agents' reports (scenario
-    /// order) and the fusion server's.
+    /// The block of a run of `scenario` whose agents simulated their
+    /// sensors `sensors`: the agents' reports (scenario order) and the
+    /// fusion server's.
     pub fn of_run(
         scenario: &sim::Scenario,
+        sensors: SensorTiming,
         agents: &[AgentTimes],
         fusion: &crate::report::FusionReport,
     ) -> ComputeBlock {
         let names: Vec<String> = scenario.agents.iter().map(|a| a.name.clone()).collect();
-        ComputeBlock::new(
-            1e3 / scenario.world.frame_rate_hz,
-            &names,
-            agents,
-            &fusion.detect_us,
-            &fusion.frames,
-            &fusion.outcomes,
-        )
+        ComputeBlock {
+            sensors,
+            ..ComputeBlock::new(
+                1e3 / scenario.world.frame_rate_hz,
+                &names,
+                agents,
+                &fusion.detect_us,
+                &fusion.frames,
+                &fusion.outcomes,
+            )
+        }
     }
 
     /// The block from the agents' reports (`agents[i]` is agent `names[i]`),
@@ -193,6 +204,7 @@ impl ComputeBlock {
             );
         ComputeBlock {
             frame_period_ms,
+            sensors: SensorTiming::Inline,
             agents: agent_block,
             fusion,
             links,

@@ -199,6 +199,41 @@ impl std::str::FromStr for TimeMode {
     }
 }
 
+/// When the agents simulate their sensors. The simulation is this
+/// harness's cost, not a car's: a real sensor's data is ready at capture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SensorTiming {
+    /// At each frame's capture, on the run's cores (what every run did
+    /// before the choice existed; a virtual-time run waits for it anyway).
+    #[default]
+    Inline,
+    /// Every frame before the clock starts, held in memory (realtime): the
+    /// cores then carry only the perception, as a car's computer does.
+    Ahead,
+}
+
+impl SensorTiming {
+    pub fn name(self) -> &'static str {
+        match self {
+            SensorTiming::Inline => "inline",
+            SensorTiming::Ahead => "ahead",
+        }
+    }
+}
+
+impl std::str::FromStr for SensorTiming {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<SensorTiming, String> {
+        match s {
+            "inline" => Ok(SensorTiming::Inline),
+            "ahead" => Ok(SensorTiming::Ahead),
+            other => Err(format!("unknown sensor timing '{other}': expected inline or ahead")),
+        }
+    }
+}
+
 /// Fates of the run: the total's counts, their sum, and each link's counts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LedgerBlock {

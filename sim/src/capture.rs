@@ -68,6 +68,24 @@ pub struct AgentCapture {
 }
 
 impl AgentCapture {
+    /// The bytes its points, labels and images hold in memory (what keeping
+    /// many captures costs; the calibration and the struct itself are
+    /// negligible beside them).
+    pub fn heap_bytes(&self) -> usize {
+        let id = std::mem::size_of::<crate::objects::ObjectId>();
+        let lidar = self
+            .lidar
+            .as_ref()
+            .map_or(0, |l| l.cloud.points.len() * 16 + l.cloud.labels.len() * id);
+        let cameras: usize = self
+            .cameras
+            .iter()
+            .filter_map(|c| c.image.as_ref())
+            .map(|i| i.rgb.len() + i.depth.len() * 4 + i.instance.len() * id)
+            .sum();
+        lidar + cameras
+    }
+
     /// Per-sensor visibility counts, for ground truth.
     pub fn observations(&self) -> Vec<Observation> {
         let mut out = Vec::new();
@@ -218,6 +236,22 @@ mod tests {
             .flat_map(|k| k.image.as_ref().unwrap().rgb.clone())
             .collect();
         (pts, img)
+    }
+
+    #[test]
+    fn heap_bytes_count_points_labels_and_every_image_plane() {
+        let s = dair(&[]);
+        let c = Simulator::new(&s).capture_agent(0, 3);
+        let points = c.lidar.as_ref().unwrap().cloud.len();
+        let pixels: usize = c
+            .cameras
+            .iter()
+            .map(|k| k.image.as_ref().map_or(0, |i| (i.width * i.height) as usize))
+            .sum();
+        assert!(points > 1000 && pixels > 1000, "{points} points, {pixels} pixels");
+        // 16 bytes a point + a 4-byte label; 3 colour bytes, a 4-byte depth
+        // and a 4-byte instance id a pixel.
+        assert_eq!(c.heap_bytes(), points * 20 + pixels * 11);
     }
 
     #[test]

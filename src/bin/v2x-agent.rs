@@ -28,6 +28,10 @@ struct Cli {
     /// once per run).
     #[arg(long, value_name = "DIR")]
     feature_cache: Option<std::path::PathBuf>,
+    /// When to simulate the sensors: inline (at each capture) or ahead
+    /// (every frame before readiness, held in memory; realtime).
+    #[arg(long, default_value = "inline", value_name = "WHEN")]
+    sensors: fusion_server::report::SensorTiming,
 }
 
 fn main() -> std::process::ExitCode {
@@ -48,6 +52,7 @@ fn main() -> std::process::ExitCode {
             record: cli.record.clone(),
             capture_cache: cli.capture_cache.clone(),
             feature_cache: cli.feature_cache.clone(),
+            sensors: cli.sensors,
         };
         run(&cfg, &cli.common, keys, commands, output).map_err(|e| e.to_string())
     })

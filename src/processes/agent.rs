@@ -11,6 +11,8 @@ use agent::encoder::AgentEncoder;
 use agent::pacing::FramePacer;
 use agent::payload::Outgoing;
 use agent::recording::{RecordingError, Source, record, replay};
+use agent::sensors_ahead::{CapturesAhead, MAX_AHEAD_BYTES};
+use fusion_server::report::SensorTiming;
 use sim::Simulator;
 use sim::scenario::Scenario;
 use std::io::Write;
@@ -40,6 +42,9 @@ pub struct AgentConfig {
     /// late fusion's boxes) from (and store them in) this directory instead
     /// of encoding each capture again (`v2x run --feature-cache`).
     pub feature_cache: Option<PathBuf>,
+    /// When the sensors are simulated: at each capture, or every frame
+    /// before readiness (`v2x run --sensors ahead`, realtime).
+    pub sensors: SensorTiming,
 }
 
 /// Why an agent process stopped.
@@ -106,6 +111,14 @@ pub fn run<W: Write + ?Sized>(
         (Some(_), Some(dir)) => Some(
             CaptureCache::open(dir, &cfg.scenario, super::program_identity("--capture-cache")?)
                 .map_err(|e| AgentError::Setup(format!("--capture-cache: {e}")))?,
+        ),
+        _ => None,
+    };
+    // Realtime with the sensors ahead: every frame simulated before readiness.
+    let mut ahead = match (&sim, cfg.sensors) {
+        (Some(sim), SensorTiming::Ahead) => Some(
+            CapturesAhead::simulate(sim, cfg.agent, cfg.scenario.world.frames, selection, MAX_AHEAD_BYTES)
+                .map_err(|e| AgentError::Setup(e.to_string()))?,
         ),
         _ => None,
     };
@@ -197,8 +210,9 @@ pub fn run<W: Write + ?Sized>(
         let (bytes, capture_us) = match (&sim, &cfg.source) {
             (Some(sim), _) => {
                 // Cameras are rendered only for a model that encodes them; calibration always travels.
-                let capture = match &cache {
-                    Some(c) => {
+                let capture = match (ahead.as_mut().and_then(|a| a.take(frame)), &cache) {
+                    (Some(ready), _) => ready,
+                    (None, Some(c)) => {
                         let got = c.capture(sim, cfg.agent, frame, selection);
                         cache_counts.0 += usize::from(got.read_back);
                         cache_counts.1 += 1;
@@ -207,7 +221,7 @@ pub fn run<W: Write + ?Sized>(
                         }
                         got.value
                     }
-                    None => sim.capture_agent_with(cfg.agent, frame, selection),
+                    (None, None) => sim.capture_agent_with(cfg.agent, frame, selection),
                 };
                 let captured = started.elapsed();
                 if let Some(r) = &mut reports {

@@ -25,7 +25,7 @@ use agent::recording::Source;
 use anyhow::{Context, Result, bail};
 use drive::Progress;
 use fusion_server::compute::ComputeBlock;
-use fusion_server::report::{AgentDown, RunFacts, RunReport, TimeMode};
+use fusion_server::report::{AgentDown, RunFacts, RunReport, SensorTiming, TimeMode};
 use spawn::{Processes, SpawnPlan, ZENOH_SETTLE};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -46,6 +46,14 @@ pub struct RunArgs {
     /// virtual (frames ticked by the orchestrator, reproducible) or realtime.
     #[arg(long, default_value = "virtual")]
     pub time: TimeMode,
+    /// When the agents simulate their sensors: `ahead` (every frame before
+    /// the clock starts, held in memory, so the cores carry only the
+    /// perception, as a car's computer does: a real sensor's data is ready
+    /// at capture) or `inline` (at each capture, on the same cores).
+    /// Realtime only; default ahead there. Virtual time waits for the
+    /// sensors either way.
+    #[arg(long, value_name = "WHEN")]
+    pub sensors: Option<SensorTiming>,
     /// Payload source of every agent: sim, or replay:DIR (recorded by --record).
     #[arg(long, default_value = "sim")]
     pub source: Source,
@@ -123,6 +131,7 @@ impl RunArgs {
             overrides,
             transport,
             time: TimeMode::Virtual,
+            sensors: None,
             source: Source::Sim,
             record: false,
             kill_agent: None,
@@ -188,6 +197,20 @@ pub fn resolved_scenario(path: &std::path::Path, sets: &[String]) -> Result<sim:
     Ok(scenario)
 }
 
+/// When a run's agents simulate their sensors: `--sensors` where given
+/// (ahead only in realtime), else ahead in realtime and inline in virtual time.
+fn sensor_timing(mode: TimeMode, asked: Option<SensorTiming>) -> Result<SensorTiming> {
+    match (mode, asked) {
+        (TimeMode::Virtual, Some(SensorTiming::Ahead)) => bail!(
+            "--sensors ahead: realtime only (in virtual time the clock waits for the sensors, so when \
+             they are simulated changes nothing)"
+        ),
+        (_, Some(t)) => Ok(t),
+        (TimeMode::Realtime, None) => Ok(SensorTiming::Ahead),
+        (TimeMode::Virtual, None) => Ok(SensorTiming::Inline),
+    }
+}
+
 /// Runs the scenario; `progress` hears of every frame.
 pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress) -> Result<RunOutcome> {
     let transport = transport::TransportKind::parse(&args.transport).map_err(anyhow::Error::msg)?;
@@ -204,6 +227,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
              frames, which changes what a realtime run skips)"
         );
     }
+    let sensors = sensor_timing(mode, args.sensors)?;
     let scenario = resolved_scenario(&args.scenario, &args.overrides)?;
     let kill = args
         .kill_agent
@@ -278,6 +302,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         observer: args.observer.as_deref(),
         transport,
         time: mode,
+        sensors,
         source: &args.source.to_string(),
         record: args.record.then(|| args.out.join("payloads")),
         listen: args.listen.as_deref(),
@@ -313,7 +338,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
     // What killed (or exited) children left in shared memory goes too.
     transport::remove_shm_leftovers("v2x-run")?;
     let driven = result?;
-    let compute = ComputeBlock::of_run(&scenario, &driven.agent_times, &driven.fusion_report);
+    let compute = ComputeBlock::of_run(&scenario, sensors, &driven.agent_times, &driven.fusion_report);
     let report = RunReport::new(
         &driven.fusion_report,
         RunFacts {

@@ -303,6 +303,8 @@ pub struct SpawnPlan<'a> {
     pub observer: Option<&'a Path>,
     pub transport: transport::TransportKind,
     pub time: fusion_server::report::TimeMode,
+    /// When the agents simulate their sensors (`v2x run --sensors`).
+    pub sensors: fusion_server::report::SensorTiming,
     /// `sim` or `replay:DIR`, for every agent.
     pub source: &'a str,
     /// Where agents record their messages, if they do.
@@ -419,6 +421,7 @@ impl Processes {
             if let Some(dir) = plan.capture_cache {
                 argv.extend(["--capture-cache".into(), dir.display().to_string()]);
             }
+            argv.extend(["--sensors".into(), plan.sensors.name().into()]);
             if let Some(dir) = plan.feature_cache {
                 argv.extend(["--feature-cache".into(), dir.display().to_string()]);
             }
