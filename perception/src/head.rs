@@ -7,7 +7,7 @@ use crate::boxes::{Box3, Detection};
 use crate::config::{ANCHOR_YAWS, BOX_CODE, DIR_BINS, ModelConfig};
 use crate::losses::{cross_entropy_sum, focal_loss_sum, sin_difference, smooth_l1_sum};
 use crate::nms::rotated_nms;
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 /// Loss weights and parameters (the reference's).
@@ -56,20 +56,24 @@ impl AnchorHead {
 
     /// `bev` is [B, C, H, W]; cells flatten in (row, column) order.
     pub fn forward(&self, bev: &Tensor) -> Result<HeadOutput> {
-        let (b, c, h, w) = bev.dims4()?;
-        let cells = bev.permute((0, 2, 3, 1))?.contiguous()?.reshape((b * h * w, c))?;
-        let flat = |t: Tensor, k: usize| -> Result<Tensor> {
+        let b = bev.dim(0)?;
+        // Each linear map over the cells, [B, cells, outputs]: already the
+        // anchor order (row, column, yaw), without copying the map first.
+        let cells_last = |lin: &Linear, k: usize| -> Result<Tensor> {
+            let mut y = crate::layers::per_cell_product(bev, lin.weight())?;
+            if let Some(bias) = lin.bias() {
+                y = y.broadcast_add(bias)?;
+            }
             if k == 1 {
-                t.reshape((b, ()))
+                y.reshape((b, ()))
             } else {
-                t.reshape((b, (), k))
+                y.reshape((b, (), k))
             }
         };
-        let bev = &cells;
         Ok(HeadOutput {
-            cls: flat(self.cls.forward(bev)?, 1)?,
-            reg: flat(self.reg.forward(bev)?, BOX_CODE)?,
-            dir: flat(self.dir.forward(bev)?, DIR_BINS)?,
+            cls: cells_last(&self.cls, 1)?,
+            reg: cells_last(&self.reg, BOX_CODE)?,
+            dir: cells_last(&self.dir, DIR_BINS)?,
         })
     }
 }
@@ -172,4 +176,40 @@ pub fn postprocess(cfg: &ModelConfig, anchors: &[Box3], out: &HeadOutput) -> Res
         all.push(rotated_nms(dets, cfg.nms_iou, cfg.max_detections));
     }
     Ok(all)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Module};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn outputs_are_each_cells_linear_maps_in_anchor_order() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let head = AnchorHead::new(5, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        let (b, h, w) = (2, 3, 7);
+        let bev = Tensor::randn(0f32, 1.0, (b, 5, h, w), &dev).unwrap();
+        let out = head.forward(&bev).unwrap();
+        let a = ANCHOR_YAWS.len();
+        assert_eq!(out.cls.dims(), &[b, h * w * a]);
+        assert_eq!(out.reg.dims(), &[b, h * w * a, BOX_CODE]);
+        assert_eq!(out.dir.dims(), &[b, h * w * a, DIR_BINS]);
+        // The reference: the linear layers on the cells in (row, column) order.
+        let cells = bev
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .reshape((b * h * w, 5))
+            .unwrap();
+        let diff = |got: &Tensor, lin: &Linear| {
+            let want = lin.forward(&cells).unwrap().reshape(got.shape()).unwrap();
+            crate::test_support::max_abs_diff(got, &want)
+        };
+        assert!(diff(&out.cls, &head.cls) < 1e-5);
+        assert!(diff(&out.reg, &head.reg) < 1e-5);
+        assert!(diff(&out.dir, &head.dir) < 1e-5);
+    }
 }

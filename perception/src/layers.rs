@@ -10,6 +10,23 @@ use crate::fast_conv::{Kernels, kernels};
 use candle_core::{ModuleT, Result, Tensor};
 use candle_nn::{BatchNorm, Init, VarBuilder};
 
+/// `weight` [K, C] applied to every cell of `x` [B, C, H, W] (a 1x1
+/// convolution without bias), channels-last: [B, H*W, K]. The map goes to
+/// the matrix product as a transposed view (the gemm reads it with its
+/// strides) instead of being copied to channels-last first: candle's
+/// strided copy of the C-channel map cost about as much as the product.
+/// The heads, the occupancy logits and the learned upsampling apply their
+/// per-cell linear maps this way.
+pub fn per_cell_product(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    // The weight copied per sample (it is small): with a broadcast one
+    // (batch stride 0) candle 0.11 multiplies all samples as one matrix,
+    // which is wrong for the transposed view of the map (../shared/notes/candle-0.11.md).
+    x.reshape((b, c, h * w))?
+        .transpose(1, 2)?
+        .matmul(&weight.t()?.broadcast_left(b)?.contiguous()?)
+}
+
 /// Batch norm at inference (running statistics) is an affine map per
 /// channel, `scale x + shift`; folded into the linear map before it, the
 /// kernel's output-channel rows are scaled and only the shift is left to
@@ -139,12 +156,11 @@ impl UpBnRelu {
 
     /// [`Self::upsample`] with another weight of the same shape.
     fn upsample_with(&self, x: &Tensor, weight: &Tensor) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
+        let (b, _, h, w) = x.dims4()?;
         let f = self.factor;
-        x.permute((0, 2, 3, 1))?
-            .contiguous()?
-            .reshape((b * h * w, c))?
-            .matmul(&weight.t()?)?
+        // Rows (fy, fx, cout) per input cell, then each cell's f x f block
+        // into place: (b, cout, h, fy, w, fx).
+        per_cell_product(x, weight)?
             .reshape((b, h, w, f, f, self.cout))?
             .permute((0, 5, 1, 3, 2, 4))?
             .contiguous()?
@@ -212,6 +228,77 @@ mod tests {
     }
 
     use crate::test_support::max_abs_diff as max_diff;
+
+    /// The formula [`per_cell_product`] replaced: every cell's C channels
+    /// copied to a row, times the weight's transpose, [B, H*W, K].
+    fn per_cell_reference(x: &Tensor, weight: &Tensor) -> Tensor {
+        let (b, c, h, w) = x.dims4().unwrap();
+        x.permute((0, 2, 3, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .reshape((b * h * w, c))
+            .unwrap()
+            .matmul(&weight.t().unwrap())
+            .unwrap()
+            .reshape((b, h * w, ()))
+            .unwrap()
+    }
+
+    #[test]
+    fn per_cell_product_equals_the_channels_last_product_forward_and_gradients() {
+        let dev = Device::Cpu;
+        // Odd sizes, one output channel (the occupancy logits) to many, and
+        // a map that is not contiguous (a narrowed view).
+        for (b, c, k, h, w) in [(1, 7, 1, 5, 9), (2, 13, 6, 3, 11), (3, 4, 20, 8, 1)] {
+            let x = candle_core::Var::randn(0f32, 1.0, (b, c, h, w + 2), &dev).unwrap();
+            let weight = candle_core::Var::randn(0f32, 1.0, (k, c), &dev).unwrap();
+            let view = x.narrow(3, 1, w).unwrap();
+            let fast = per_cell_product(&view, &weight).unwrap();
+            let reference = per_cell_reference(&view, &weight);
+            assert_eq!(fast.dims(), &[b, h * w, k]);
+            assert!(max_diff(&fast, &reference) < 1e-5, "{b} {c} {k} {h} {w}");
+            // Gradients of a weighted sum (weights vary per element).
+            let g = Tensor::randn(0f32, 1.0, (b, h * w, k), &dev).unwrap();
+            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [x.as_tensor(), weight.as_tensor()] {
+                let (a, r) = (gf.get(v).unwrap(), gr.get(v).unwrap());
+                assert!(max_diff(a, r) < 1e-4, "{b} {c} {k} {h} {w}: {}", max_diff(a, r));
+            }
+        }
+    }
+
+    #[test]
+    fn learned_upsampling_equals_its_channels_last_formula() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, &dev);
+        for (cin, cout, factor, h, w) in [(5, 3, 2, 3, 7), (4, 6, 4, 2, 5)] {
+            let up = UpBnRelu::new(cin, cout, factor, vb.pp(format!("u{cin}{factor}"))).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (2, cin, h, w), &dev).unwrap();
+            // The formula before: cells channels-last, then the pixel shuffle.
+            let reference = x
+                .permute((0, 2, 3, 1))
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .reshape((2 * h * w, cin))
+                .unwrap()
+                .matmul(&up.weight.t().unwrap())
+                .unwrap()
+                .reshape((2, h, w, factor, factor, cout))
+                .unwrap()
+                .permute((0, 5, 1, 3, 2, 4))
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .reshape((2, cout, h * factor, w * factor))
+                .unwrap();
+            let fast = up.upsample(&x).unwrap();
+            assert!(max_diff(&fast, &reference) < 1e-5, "{cin} {cout} {factor}");
+        }
+    }
 
     #[test]
     fn folded_batch_norm_equals_conv_then_bn_at_inference() {

@@ -16,7 +16,7 @@ use crate::config::LevelSpec;
 use crate::layers::{ConvBnRelu, LevelUp};
 use crate::sampler::BilinearSampler;
 use crate::warp::warp;
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 /// Occupancy supervision weights per level (the reference's).
@@ -95,13 +95,15 @@ impl PyramidFusion {
 
     /// Occupancy logits [1, 1, H, W] of one level's features [1, C, H, W].
     pub fn occupancy(&self, level: usize, f: &Tensor) -> Result<Tensor> {
-        let (b, c, h, w) = f.dims4()?;
-        let cells = f.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
-        self.occ[level]
-            .forward(&cells)?
-            .reshape((b, h, w, 1))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()
+        let (b, _, h, w) = f.dims4()?;
+        let occ = &self.occ[level];
+        // [B, H*W, 1] is already the cells in (row, column) order.
+        let logits = crate::layers::per_cell_product(f, occ.weight())?;
+        let logits = match occ.bias() {
+            Some(bias) => logits.broadcast_add(bias)?,
+            None => logits,
+        };
+        logits.reshape((b, 1, h, w))
     }
 
     /// Fuses agents. `per_agent[a][l]` is agent a's level-l map [1, C_l, H_l, W_l]
@@ -191,7 +193,7 @@ fn softplus(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::warp::{BevGeometry, warp_sampler};
-    use candle_core::{DType, Device, Var};
+    use candle_core::{DType, Device, Module, Var};
     use candle_nn::VarMap;
     use sim::frames::ground_pose;
 
@@ -232,6 +234,25 @@ mod tests {
                 Tensor::from_vec(v, (1, l.channels, g.height, g.width), dev).unwrap()
             })
             .collect()
+    }
+
+    #[test]
+    fn occupancy_logits_are_the_linear_map_of_every_cell_in_place() {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let fusion = PyramidFusion::new(&levels(), 4, 6, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        for (l, f) in maps(&dev, 0.3).iter().enumerate() {
+            let (_, c, h, w) = f.dims4().unwrap();
+            let logits = fusion.occupancy(l, f).unwrap();
+            assert_eq!(logits.dims(), &[1, 1, h, w]);
+            // Cell (y, x) is the linear layer of that cell's channels.
+            let cells = f.permute((0, 2, 3, 1)).unwrap().reshape((h * w, c)).unwrap();
+            let reference = fusion.occ[l].forward(&cells).unwrap().reshape((1, 1, h, w)).unwrap();
+            assert!(
+                crate::test_support::max_abs_diff(&logits, &reference) < 1e-5,
+                "level {l}"
+            );
+        }
     }
 
     #[test]
