@@ -156,8 +156,7 @@ impl PyramidFusion {
                 _ => None,
             };
             let wts = agent_weights(&Tensor::cat(&scores, 0)?, self.temperature, penalty.as_ref())?;
-            let f = Tensor::cat(&feats, 0)?; // [A, C, H, W]
-            fused_levels.push(f.broadcast_mul(&wts)?.sum_keepdim(0)?);
+            fused_levels.push(weighted_sum(&feats, &wts)?);
         }
         let ups = fused_levels
             .iter()
@@ -182,6 +181,23 @@ pub fn agent_weights(scores: &Tensor, temperature: f64, penalty: Option<&Tensor>
     let e = (logits.exp()? * covered)?;
     let denom = (e.sum_keepdim(0)? + 1e-12)?;
     e.broadcast_div(&denom)
+}
+
+/// The agents' maps `feats` ([1, C, H, W] each) weighted per cell by
+/// `wts` ([A, 1, H, W]) and summed, accumulated agent by agent in order:
+/// the same sums as stacking the maps, multiplying and reducing over the
+/// agents, without the stacked copy and candle's strided reduction over
+/// the first dimension (5% of a ptp fusion between them).
+pub fn weighted_sum(feats: &[Tensor], wts: &Tensor) -> Result<Tensor> {
+    let mut sum: Option<Tensor> = None;
+    for (a, f) in feats.iter().enumerate() {
+        let term = f.broadcast_mul(&wts.narrow(0, a, 1)?)?;
+        sum = Some(match sum {
+            None => term,
+            Some(s) => (s + term)?,
+        });
+    }
+    sum.ok_or_else(|| candle_core::Error::Msg("pyramid fusion of no agents".into()))
 }
 
 /// ln(1 + e^x), elementwise: a rate that stays positive.
@@ -234,6 +250,38 @@ mod tests {
                 Tensor::from_vec(v, (1, l.channels, g.height, g.width), dev).unwrap()
             })
             .collect()
+    }
+
+    #[test]
+    fn weighted_sum_equals_stacking_weighting_and_reducing_over_agents() {
+        let dev = Device::Cpu;
+        for agents in [1, 2, 4] {
+            let feats: Vec<Var> = (0..agents)
+                .map(|_| Var::randn(0f32, 1.0, (1, 5, 3, 7), &dev).unwrap())
+                .collect();
+            let wts = Var::rand(0f32, 1.0, (agents, 1, 3, 7), &dev).unwrap();
+            let maps: Vec<Tensor> = feats.iter().map(|v| v.as_tensor().clone()).collect();
+            let fast = weighted_sum(&maps, &wts).unwrap();
+            let reference = Tensor::cat(&maps, 0)
+                .unwrap()
+                .broadcast_mul(&wts)
+                .unwrap()
+                .sum_keepdim(0)
+                .unwrap();
+            assert_eq!(fast.dims(), &[1, 5, 3, 7]);
+            assert!(
+                crate::test_support::max_abs_diff(&fast, &reference) < 1e-6,
+                "{agents} agents"
+            );
+            let g = Tensor::randn(0f32, 1.0, (1, 5, 3, 7), &dev).unwrap();
+            let gf = (fast * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in feats.iter().map(Var::as_tensor).chain([wts.as_tensor()]) {
+                let d = crate::test_support::max_abs_diff(gf.get(v).unwrap(), gr.get(v).unwrap());
+                assert!(d < 1e-5, "{agents} agents: {d}");
+            }
+        }
+        assert!(weighted_sum(&[], &Tensor::zeros((0, 1, 3, 7), DType::F32, &dev).unwrap()).is_err());
     }
 
     #[test]
