@@ -33,4 +33,9 @@ for m in "$@"; do
     echo "$m: from the start"
     "$V2X" train --recipe "$RECIPE" --model "$m"
   fi
+  # Finished (weights and card written): the checkpoint has served
+  # (scripts/ship_family.sh refuses while one is left).
+  if [ -f "$DIR/$m.safetensors" ] && [ -f "$DIR/$m.md" ]; then
+    rm -f "$ck"
+  fi
 done
