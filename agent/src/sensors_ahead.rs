@@ -70,6 +70,12 @@ impl CapturesAhead {
         Ok(CapturesAhead { frames: out })
     }
 
+    /// Frame `frame`'s capture, left in place (`None` for a frame beyond
+    /// the run or one already taken).
+    pub fn peek(&self, frame: u64) -> Option<&AgentCapture> {
+        self.frames.get(usize::try_from(frame).ok()?)?.as_ref()
+    }
+
     /// Frame `frame`'s capture, handed out once (`None` for a frame beyond
     /// the run or one already taken).
     pub fn take(&mut self, frame: u64) -> Option<AgentCapture> {
@@ -92,11 +98,13 @@ mod tests {
         let s = scenario();
         let sim = Simulator::new(&s);
         let mut ahead = CapturesAhead::simulate(&sim, 1, 3, SensorSelection::ALL, MAX_AHEAD_BYTES).unwrap();
+        assert_eq!(ahead.peek(2), Some(&sim.capture_agent_with(1, 2, SensorSelection::ALL)));
         for frame in [2, 0, 1] {
             let c = ahead.take(frame).unwrap();
             assert_eq!(c, sim.capture_agent_with(1, frame, SensorSelection::ALL));
         }
         assert_eq!(ahead.take(1), None, "taken already");
+        assert_eq!(ahead.peek(1), None, "taken already");
         assert_eq!(ahead.take(3), None, "beyond the run");
         assert_eq!(ahead.take(u64::MAX), None);
     }

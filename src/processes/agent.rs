@@ -126,8 +126,17 @@ pub fn run<W: Write + ?Sized>(
     let mut cache_counts = (0usize, 0usize);
     let mut feature_counts = (0usize, 0usize);
     if let (Some(sim), Some(e), fusion_server::report::TimeMode::Realtime) = (&sim, &encoder, args.time) {
-        // The first encoding pays for first use (allocation, caches): not on frame 0's clock.
-        e.encode(&sim.capture_agent_with(cfg.agent, 0, selection))?;
+        // The first encoding pays for first use (allocation, caches): not on
+        // frame 0's clock. Frame 0 simulated ahead serves, else it is simulated.
+        let simulated;
+        let first = match ahead.as_ref().and_then(|a| a.peek(0)) {
+            Some(ready) => ready,
+            None => {
+                simulated = sim.capture_agent_with(cfg.agent, 0, selection);
+                &simulated
+            }
+        };
+        e.encode(first)?;
     }
     // Runs whose senders budget from the channel's receiver reports.
     let mut reports = match encoder
