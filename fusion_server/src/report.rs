@@ -178,7 +178,19 @@ pub enum TimeMode {
     Realtime,
 }
 
+/// The variant of `all` whose `name` is `s`, or a message naming `what`
+/// was asked for and the names there are (the settings below parse this
+/// way, so each lists its names once, in `name`).
+fn parse_by_name<T: Copy>(s: &str, all: &[T], name: fn(T) -> &'static str, what: &str) -> Result<T, String> {
+    all.iter().copied().find(|&t| name(t) == s).ok_or_else(|| {
+        let names: Vec<&str> = all.iter().map(|&t| name(t)).collect();
+        format!("unknown {what} '{s}': expected {}", names.join(" or "))
+    })
+}
+
 impl TimeMode {
+    pub const ALL: [TimeMode; 2] = [TimeMode::Virtual, TimeMode::Realtime];
+
     pub fn name(self) -> &'static str {
         match self {
             TimeMode::Virtual => "virtual",
@@ -191,11 +203,7 @@ impl std::str::FromStr for TimeMode {
     type Err = String;
 
     fn from_str(s: &str) -> Result<TimeMode, String> {
-        match s {
-            "virtual" => Ok(TimeMode::Virtual),
-            "realtime" => Ok(TimeMode::Realtime),
-            other => Err(format!("unknown time mode '{other}': expected virtual or realtime")),
-        }
+        parse_by_name(s, &TimeMode::ALL, TimeMode::name, "time mode")
     }
 }
 
@@ -214,6 +222,8 @@ pub enum SensorTiming {
 }
 
 impl SensorTiming {
+    pub const ALL: [SensorTiming; 2] = [SensorTiming::Inline, SensorTiming::Ahead];
+
     pub fn name(self) -> &'static str {
         match self {
             SensorTiming::Inline => "inline",
@@ -226,11 +236,7 @@ impl std::str::FromStr for SensorTiming {
     type Err = String;
 
     fn from_str(s: &str) -> Result<SensorTiming, String> {
-        match s {
-            "inline" => Ok(SensorTiming::Inline),
-            "ahead" => Ok(SensorTiming::Ahead),
-            other => Err(format!("unknown sensor timing '{other}': expected inline or ahead")),
-        }
+        parse_by_name(s, &SensorTiming::ALL, SensorTiming::name, "sensor timing")
     }
 }
 
@@ -591,6 +597,13 @@ mod tests {
         assert_eq!(
             "wall".parse::<TimeMode>(),
             Err("unknown time mode 'wall': expected virtual or realtime".to_string())
+        );
+        for t in SensorTiming::ALL {
+            assert_eq!(t.name().parse(), Ok(t));
+        }
+        assert_eq!(
+            "later".parse::<SensorTiming>(),
+            Err("unknown sensor timing 'later': expected inline or ahead".to_string())
         );
     }
 
