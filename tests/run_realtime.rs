@@ -237,6 +237,79 @@ fn realtime_run_delivers_with_link_latency_on_the_clock() {
     }
 }
 
+/// A 10-frame realtime run of dair_like with late fusion (single_lidar boxes,
+/// fast here) whose RSU link takes 50 ms, stale boxes fused up to 200 ms
+/// old, and the fusion server reserving `reserve_ms` of each frame's 100 ms
+/// deadline for its own work; returns (run.json, frames).
+fn reserve_run(out: &Path, reserve_ms: u32) -> (Value, Vec<Value>) {
+    let reserve = format!("compute.fusion_reserve_ms={reserve_ms}");
+    let o = run_dair(&[
+        "--time",
+        "realtime",
+        "--set",
+        "world.frames=10",
+        "--set",
+        "model.detector=late",
+        "--set",
+        "model.fallback=none",
+        "--set",
+        "channel.links.rsu.latency_ms=50",
+        "--set",
+        "model.max_staleness_ms=200",
+        "--set",
+        &reserve,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let frames = json(&out.join("frames.json")).as_array().unwrap().clone();
+    (json(&out.join("run.json")), frames)
+}
+
+/// The RSU's entry of a frame of frames.json.
+fn rsu(frame: &Value) -> &Value {
+    &frame["senders"][1]
+}
+
+#[test]
+fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_frame() {
+    let _turn = one_at_a_time();
+    let tmp = tempfile::tempdir().unwrap();
+    // Reserving 70 ms, the server waits for partners until 30 ms after
+    // capture; the RSU's boxes arrive 50 ms after their capture at the
+    // earliest (its detection comes on top), so no frame gets its own, and
+    // each frame after the first fuses the RSU's previous one (arrived well
+    // before the frame's due time, 100 ms old).
+    let (run, frames) = reserve_run(&tmp.path().join("cut"), 70);
+    assert_eq!(frames.len(), 10);
+    let mut stale = 0;
+    for f in frames.iter().filter(|f| f["skipped"].is_null()) {
+        let frame = f["frame"].as_u64().unwrap();
+        assert!(rsu(f)["fate"].is_null(), "the RSU's own boxes were not waited for: {f}");
+        assert_eq!(f["by_deadline"], true, "{f}");
+        assert_eq!(f["reserve_us"], 70_000, "{f}");
+        let assembled = f["assembled_us"].as_u64().unwrap();
+        assert!(assembled >= frame * 100_000 + 30_000, "assembled {assembled} us: {f}");
+        if rsu(f)["stale_from_frame"].as_u64() == Some(frame.wrapping_sub(1)) {
+            stale += 1;
+        }
+    }
+    assert!(stale >= 7, "the RSU's previous frame stood in on {stale} of frames 1-9");
+    // A realtime fusion server computes on every core (the agents wait for their next capture meanwhile).
+    if let (Some(agent), Some(fusion)) = (run["threads_per_process"].as_u64(), run["fusion_threads"].as_u64()) {
+        let cores = std::thread::available_parallelism().unwrap().get() as u64;
+        assert_eq!((agent, fusion), ((cores / 3).max(1), cores), "{run}");
+    }
+    // Without a reserve the server waits until the deadline, and the RSU's
+    // own boxes (about 80 ms after capture here) make most frames.
+    let (_, frames) = reserve_run(&tmp.path().join("wait"), 0);
+    let fresh = frames.iter().filter(|f| rsu(f)["fate"] == "delivered").count();
+    assert!(fresh >= 5, "the RSU's own boxes made {fresh} of 10 frames");
+    for f in frames.iter().filter(|f| f["skipped"].is_null()) {
+        assert_eq!(f["reserve_us"], 0, "{f}");
+    }
+}
+
 /// A 6-frame realtime run of dair_like with the single-agent detector and
 /// the sensors simulated `sensors`; returns report.json's compute block.
 fn compute_with_sensors(out: &Path, sensors: &str) -> Value {

@@ -9,7 +9,9 @@
 //! (`now_us = u64::MAX`) every frame completes. A detector that uses the
 //! ego's data alone does not wait for partners at all
 //! ([`FrameAssembler::ego_only`]; realtime only: virtual-time frames keep
-//! recording every fate due by then). A sender declared down gets a "lost" fate, reason
+//! recording every fate due by then). A realtime server that needs time of
+//! its own to finish a frame by its due time stops waiting for partners that
+//! much earlier ([`FrameAssembler::set_reserve`]). A sender declared down gets a "lost" fate, reason
 //! "sender down", for every frame from then on, so its absence never stalls
 //! assembly. Frames complete in order.
 
@@ -41,6 +43,8 @@ pub struct FrameAssembler {
     ego_only: bool,
     frames: u64,
     deadline_us: u64,
+    /// Partners are waited for until this long before the deadline.
+    reserve_us: u64,
     frame_period_us: f64,
     next: u64,
     slots: BTreeMap<u64, Slot>,
@@ -56,6 +60,7 @@ impl FrameAssembler {
             ego_only: false,
             frames,
             deadline_us,
+            reserve_us: 0,
             frame_period_us,
             next: 0,
             slots: BTreeMap::new(),
@@ -99,7 +104,7 @@ impl FrameAssembler {
             return None;
         }
         let f = self.next;
-        let deadline = self.deadline_us;
+        let deadline = self.deadline_us.saturating_sub(self.reserve_us);
         let slot = self.slot(f).clone();
         let own = slot.fates.get(self.ego).is_none_or(|x| x.is_some());
         let all = slot.fates.iter().all(|x| x.is_some()) || (self.ego_only && own);
@@ -120,6 +125,13 @@ impl FrameAssembler {
     /// waiting for partners (for a detector that never uses theirs).
     pub fn ego_only(&mut self) {
         self.ego_only = true;
+    }
+
+    /// Stops waiting for partners `reserve_us` before each frame's deadline
+    /// (the time the server's own work on the frame takes; see
+    /// [`crate::compute_reserve`]). The ego's own data is still waited for.
+    pub fn set_reserve(&mut self, reserve_us: u64) {
+        self.reserve_us = reserve_us;
     }
 
     /// The ego's sender index.
@@ -201,6 +213,26 @@ mod tests {
             (0, false, vec![Some(Fate::Delivered), None])
         );
         assert_eq!(a.poll_complete(150_000), None, "frame 1 waits for the ego's data");
+    }
+
+    #[test]
+    fn a_reserve_stops_waiting_for_partners_that_much_before_the_deadline() {
+        let mut a = FrameAssembler::new(2, 0, 3, 100_000.0, 100_000);
+        a.set_reserve(40_000);
+        a.on_outcome(&o(0, 0, Fate::Delivered));
+        assert_eq!(a.poll_complete(59_999), None, "the partner may still come");
+        let f0 = a.poll_complete(60_000).unwrap();
+        assert_eq!((f0.frame, f0.by_deadline), (0, true));
+        assert_eq!(f0.fates, vec![Some(Fate::Delivered), None]);
+        // The ego's own data is waited for past the cut-off.
+        assert_eq!(a.poll_complete(170_000), None);
+        a.on_outcome(&o(0, 1, Fate::Delivered));
+        assert_eq!(a.poll_complete(170_000).unwrap().frame, 1);
+        // A reserve longer than the deadline completes a frame as soon as the
+        // ego's data is in (at its capture at the earliest).
+        a.set_reserve(500_000);
+        a.on_outcome(&o(0, 2, Fate::Delivered));
+        assert_eq!(a.poll_complete(200_000).unwrap().frame, 2);
     }
 
     #[test]

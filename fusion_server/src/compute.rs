@@ -61,11 +61,24 @@ pub struct AgentCompute {
 }
 
 /// The fusion server's compute: decoding, fusion and detection per frame,
-/// and the frames it skipped because it was busy.
+/// the frames it skipped because it was busy and, in realtime, how early it
+/// stopped waiting for partners to finish by each frame's due time.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct FusionCompute {
     pub detect: TimeSpread,
     pub skipped: u64,
+    /// Realtime: how long before each detected frame's deadline the server
+    /// stopped waiting for partners (`compute.fusion_reserve_ms`; frames
+    /// before it knew its own compute time, when it waited for none, are
+    /// not counted).
+    #[serde(default)]
+    pub reserve: TimeSpread,
+    /// Realtime: partner messages that met their deadline but arrived after
+    /// the server had stopped waiting for their frame, so they were fused
+    /// only as stale data for a later frame (`model.max_staleness_ms`), if
+    /// at all.
+    #[serde(default)]
+    pub partners_after_cutoff: u64,
 }
 
 /// A link's time, apart from compute: transmission (first bit to last on
@@ -173,12 +186,32 @@ impl ComputeBlock {
             stages.push((format!("link {name}"), l.on_air.p50_ms));
             links.insert(name.clone(), l);
         }
+        let delivered: std::collections::BTreeSet<(usize, u64)> = outcomes
+            .iter()
+            .filter(|o| o.fate == channel_emulator::fate::Fate::Delivered)
+            .map(|o| (o.sender, o.frame))
+            .collect();
+        let detected = || frames.iter().filter(|f| f.skipped.is_none());
+        // A detected frame always has the ego's own fate: a sender without
+        // one at assembly is a partner the server stopped waiting for.
+        let after_cutoff = detected()
+            .filter(|f| f.reserve_us.is_some())
+            .flat_map(|f| {
+                f.senders
+                    .iter()
+                    .enumerate()
+                    .filter(|(s, sender)| sender.fate.is_none() && delivered.contains(&(*s, f.frame)))
+            })
+            .count();
+        let reserves: Vec<u64> = detected().filter_map(|f| f.reserve_us).collect();
         let fusion = FusionCompute {
             detect: TimeSpread::of_us(detect_us),
             skipped: frames
                 .iter()
                 .filter(|f| f.skipped.as_deref() == Some(channel_emulator::fate::COMPUTE_BUSY))
                 .count() as u64,
+            reserve: TimeSpread::of_us(&reserves),
+            partners_after_cutoff: after_cutoff as u64,
         };
         if fusion.detect.count > 0 {
             stages.push(("fusion".into(), fusion.detect.p50_ms));
@@ -249,6 +282,8 @@ mod tests {
             skipped: skipped.map(str::to_string),
             compute_us: None,
             finished_us: None,
+            assembled_us: None,
+            reserve_us: None,
         };
         let frames = vec![
             frame(0, None),
@@ -282,5 +317,50 @@ mod tests {
         assert!(!fast.limiting_stage.limits_frame_rate, "160 ms fits a 200 ms period");
         let none = ComputeBlock::new(100.0, &names, &[], &[], &[], &[]);
         assert_eq!(none.limiting_stage.stage, "none");
+    }
+
+    #[test]
+    fn partners_delivered_after_the_cutoff_are_counted() {
+        let names = vec!["car".to_string(), "rsu".to_string()];
+        let sender = |fate: Option<Fate>| crate::report::SenderInFrame {
+            agent: String::new(),
+            fate,
+            bev_cells: None,
+            points: None,
+            undecodable: None,
+            stale_from_frame: None,
+            staleness_ms: None,
+            bev_map: None,
+            camera_features: false,
+        };
+        let frame = |f: u64, rsu: Option<Fate>, reserve_us: Option<u64>| FrameRecord {
+            frame: f,
+            by_deadline: rsu.is_none(),
+            senders: vec![sender(Some(Fate::Delivered)), sender(rsu)],
+            skipped: None,
+            compute_us: Some(30_000),
+            finished_us: None,
+            assembled_us: None,
+            reserve_us,
+        };
+        // Frame 0: no reserve yet (waited for no partner); 1: the RSU's map
+        // came after the cutoff but by its deadline; 2: it came in time;
+        // 3: after the cutoff and late (not counted: it missed its deadline anyway).
+        let frames = vec![
+            frame(0, None, None),
+            frame(1, None, Some(40_000)),
+            frame(2, Some(Fate::Delivered), Some(45_000)),
+            frame(3, None, Some(50_000)),
+        ];
+        let fate = |f: u64, fate: Fate| Outcome::unsent(0, 1, f, fate, "", f * 100_000, 0);
+        let outcomes = vec![
+            fate(0, Fate::Delivered),
+            fate(1, Fate::Delivered),
+            fate(2, Fate::Delivered),
+            fate(3, Fate::Late),
+        ];
+        let c = ComputeBlock::new(100.0, &names, &[], &[30_000; 4], &frames, &outcomes);
+        assert_eq!(c.fusion.partners_after_cutoff, 1);
+        assert_eq!((c.fusion.reserve.count, c.fusion.reserve.p50_ms, c.fusion.reserve.max_ms), (3, 45.0, 50.0));
     }
 }

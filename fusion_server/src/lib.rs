@@ -3,13 +3,15 @@
 //! the scenario names run on what arrived by each frame's deadline and
 //! scored against ground truth the server computes itself (`detection`,
 //! `received`), the run's reports as types (`report`), where compute time went
-//! (`compute`), streaming AP (`streaming`), the motion compensation of
+//! (`compute`), when a realtime server stops waiting for partners
+//! (`compute_reserve`), streaming AP (`streaming`), the motion compensation of
 //! stale boxes (`motion`) and the scores per segment of a changing link
 //! (`segments`). The `v2x-fusion`
 //! process is a thin loop around [`server::FusionServer`].
 
 pub mod assembler;
 pub mod compute;
+pub mod compute_reserve;
 pub mod detection;
 pub mod ego_alone_cache;
 pub mod motion;

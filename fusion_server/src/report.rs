@@ -102,6 +102,14 @@ pub struct FrameRecord {
     /// Realtime: when the detection output was ready, microseconds of run time.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub finished_us: Option<u64>,
+    /// Realtime: when the frame was assembled, microseconds of run time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub assembled_us: Option<u64>,
+    /// Realtime: how long before the frame's deadline the server had stopped
+    /// waiting for partners (`compute.fusion_reserve_ms`; absent while the
+    /// server did not yet know its own compute time and waited for none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reserve_us: Option<u64>,
 }
 
 /// The detector's results at the fusion server.

@@ -4,6 +4,7 @@
 //! from the transport into [`FusionServer`] and answers the orchestrator.
 
 use crate::assembler::FrameAssembler;
+use crate::compute_reserve::ComputeReserve;
 use crate::detection::{DetectionError, FrameDetector};
 use crate::report::{FrameRecord, FusionReport, SenderInFrame, SharedMap};
 use channel_emulator::fate::{Fate, Outcome};
@@ -77,6 +78,8 @@ pub struct FusionServer {
     total_frames: u64,
     /// Decoding, fusion and detection per detected frame, microseconds.
     detect_us: Vec<u64>,
+    /// Realtime: how long before a frame is due partners stop being waited for.
+    reserve: ComputeReserve,
     ledger: Ledger,
     assembler: FrameAssembler,
     messages: BTreeMap<(usize, u64), Message>,
@@ -125,6 +128,7 @@ impl FusionServer {
             frame_period_us: period_us,
             total_frames: scenario.world.frames,
             detect_us: Vec::new(),
+            reserve: ComputeReserve::from_config(scenario.compute.fusion_reserve_ms),
             ledger: Ledger::new(),
             assembler: FrameAssembler::new(
                 names.len(),
@@ -158,6 +162,7 @@ impl FusionServer {
     /// wait for partners' messages either.
     pub fn set_realtime(&mut self, clock: RunClock) {
         self.clock = Some(clock);
+        self.assembler.set_reserve(self.reserve.reserve_us());
         if let Some(d) = self.detector.as_mut() {
             d.skip_ego_alone();
             if d.arch() == sim::scenario::DetectorArch::SingleLidar {
@@ -383,6 +388,11 @@ impl FusionServer {
             };
             let skip = why_skipped.is_some();
             let started = std::time::Instant::now();
+            // Realtime: when the frame was assembled, and the reserve it was assembled by.
+            let (assembled_us, reserve_us) = match self.clock.as_mut() {
+                Some(clock) if !skip => (Some(clock()), Some(self.reserve.reserve_us()).filter(|&r| r != u64::MAX)),
+                _ => (None, None),
+            };
             let mut senders = Vec::new();
             let mut received = Vec::new();
             let mut measured = Vec::new();
@@ -464,6 +474,8 @@ impl FusionServer {
                 // Wall-clock facts stay out of a virtual-time run's frames, which are reproducible.
                 if let Some(clock) = self.clock.as_mut() {
                     (compute_us, finished_us) = (Some(took), Some(clock()));
+                    self.reserve.on_compute(took);
+                    self.assembler.set_reserve(self.reserve.reserve_us());
                 }
             }
             // Counting what arrived is the report's work, after the output is out.
@@ -483,6 +495,8 @@ impl FusionServer {
                 skipped: why_skipped.map(str::to_string),
                 compute_us,
                 finished_us,
+                assembled_us,
+                reserve_us,
             });
         }
         // Messages of frames assembled by now cannot be fused any more.

@@ -324,6 +324,15 @@ mod tests {
     }
 
     #[test]
+    fn the_fusion_reserve_is_automatic_unless_given_in_milliseconds() {
+        assert_eq!(parse(MINIMAL, &[]).unwrap().compute.fusion_reserve_ms, None);
+        let given = parse(MINIMAL, &["compute.fusion_reserve_ms=30"]).unwrap();
+        assert_eq!(given.compute.fusion_reserve_ms, Some(30.0));
+        let e = parse(MINIMAL, &["compute.fusion_reserve_ms=-1"]).unwrap_err();
+        assert!(e.contains("compute.fusion_reserve_ms = -1: must be 0..=60000"), "{e}");
+    }
+
+    #[test]
     fn confidence_selection_takes_one_rule_on_an_arch_that_shares_bev_features() {
         let ok = parse(
             MINIMAL,

@@ -42,6 +42,13 @@ pub struct ComputeConfig {
     /// Added to the fusion server's work on each frame it detects on, milliseconds.
     #[serde(default)]
     pub fusion_delay_ms: f64,
+    /// Realtime only: the fusion server stops waiting for partners this
+    /// long before a frame is due, so its own work on the frame ends by the
+    /// due time, milliseconds (0: wait until the due time). Left out: the
+    /// longest of its last 20 frames' compute plus 5 ms (before its
+    /// first frame: no partner waited for).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_reserve_ms: Option<f64>,
     /// CPU threads each process of the run computes with (candle's and
     /// rayon's pools). Left out: the machine's cores shared out among the
     /// agents and the fusion server, at least one each; one run's

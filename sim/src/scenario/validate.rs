@@ -59,6 +59,9 @@ pub fn validate(s: &Scenario) -> Check {
     float_in("world.distractor_share", w.distractor_share, 0.0, 1.0)?;
     float_in("compute.agent_delay_ms", s.compute.agent_delay_ms, 0.0, 60_000.0)?;
     float_in("compute.fusion_delay_ms", s.compute.fusion_delay_ms, 0.0, 60_000.0)?;
+    if let Some(r) = s.compute.fusion_reserve_ms {
+        float_in("compute.fusion_reserve_ms", r, 0.0, 60_000.0)?;
+    }
     if let Some(t) = s.compute.threads_per_process {
         int_in("compute.threads_per_process", t, 1, 1024)?;
     }

@@ -286,12 +286,15 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         crate::topology::check_shm(crate::topology::shm_needed_bytes(&scenario, run_id), free)
             .map_err(anyhow::Error::msg)?;
     }
-    let threads = spawn::threads_per_process(
+    let threads = spawn::process_threads(
         scenario.compute.threads_per_process,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         scenario.agents.len(),
+        mode == TimeMode::Realtime,
     );
-    let threads_env = spawn::thread_env(threads, |v| std::env::var_os(v).is_some());
+    let user_set = |v: &str| std::env::var_os(v).is_some();
+    let threads_env = spawn::thread_env(threads.agent, user_set);
+    let fusion_threads_env = spawn::thread_env(threads.fusion, user_set);
     let started = Instant::now();
     let mut procs = Processes::spawn(&SpawnPlan {
         scenario: &scenario,
@@ -310,6 +313,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         launcher: &launcher,
         logs: &args.out.join("logs"),
         threads_env: &threads_env,
+        fusion_threads_env: &fusion_threads_env,
         truth_cache: args.truth_cache.as_deref(),
         capture_cache: args.capture_cache.as_deref(),
         feature_cache: args.feature_cache.as_deref(),
@@ -383,7 +387,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
             compute: compute.clone(),
             run_id,
             wall_time_s: started.elapsed().as_secs_f64(),
-            threads_per_process: (!threads_env.is_empty()).then_some(threads),
+            threads: (!threads_env.is_empty()).then_some(threads),
             statuses,
             resources,
         },

@@ -19,9 +19,9 @@ pub struct RunInfo {
     pub compute: fusion_server::compute::ComputeBlock,
     pub run_id: u64,
     pub wall_time_s: f64,
-    /// CPU threads each process computed with (`spawn::threads_per_process`);
+    /// CPU threads the processes computed with (`spawn::process_threads`);
     /// `None` where the caller's environment set them (`spawn::thread_env`).
-    pub threads_per_process: Option<usize>,
+    pub threads: Option<super::spawn::ProcessThreads>,
     /// (process, exit status).
     pub statuses: Vec<(String, String)>,
     /// Resident memory and open descriptors of each process, once a second.
@@ -132,7 +132,8 @@ pub fn write(
     let run_info = json!({
         "run_id": format!("{:016x}", info.run_id),
         "wall_time_s": info.wall_time_s,
-        "threads_per_process": info.threads_per_process,
+        "threads_per_process": info.threads.map(|t| t.agent),
+        "fusion_threads": info.threads.map(|t| t.fusion),
         "shm_reserved_bytes": driven.shm_bytes,
         "channel_peak_rss_bytes": driven.channel_peak_rss,
         "compute": info.compute,

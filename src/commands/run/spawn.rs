@@ -257,18 +257,41 @@ pub fn find_bin(dir: &Path, name: &str) -> Result<PathBuf> {
     }
 }
 
-/// The CPU threads each process of a run computes with: `configured`
-/// (the scenario's `compute.threads_per_process`) or the machine's `cores`
+/// The CPU threads a run's processes compute with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ProcessThreads {
+    /// Each agent's (and the channel's).
+    pub agent: usize,
+    /// The fusion server's.
+    pub fusion: usize,
+}
+
+/// The CPU threads of a run's processes: `configured` for every one (the
+/// scenario's `compute.threads_per_process`), else the machine's `cores`
 /// shared out among the `agents` and the fusion server, at least one each.
-/// A run's processes compute at the same time (in realtime every frame, in
-/// virtual time the agents together and then the fusion server beside the
-/// agents' next frame), so more threads than their share of the cores
-/// only contend: candle's element-wise workers spin after every op, on
-/// cores another process needs.
-pub fn threads_per_process(configured: Option<u64>, cores: usize, agents: usize) -> usize {
+/// In virtual time a run's processes compute at the same time (the agents
+/// together, then the fusion server beside the agents' next frame), so
+/// more threads than their share of the cores only contend: candle's
+/// element-wise workers spin after every op, on cores another process
+/// needs. In realtime the work is staged: the agents encode at capture,
+/// and the fusion server fuses once the ego's map is in and is done by the
+/// frame's due time (it stops waiting for partners early enough,
+/// `compute.fusion_reserve_ms`), while the agents wait for their next
+/// capture; so there the fusion server gets every core (docs/benchmarks.md,
+/// "The fusion server's reserve").
+pub fn process_threads(configured: Option<u64>, cores: usize, agents: usize, realtime: bool) -> ProcessThreads {
     match configured {
-        Some(t) => usize::try_from(t).unwrap_or(usize::MAX).max(1),
-        None => (cores / (agents + 1)).max(1),
+        Some(t) => {
+            let t = usize::try_from(t).unwrap_or(usize::MAX).max(1);
+            ProcessThreads { agent: t, fusion: t }
+        }
+        None => {
+            let share = (cores / (agents + 1)).max(1);
+            ProcessThreads {
+                agent: share,
+                fusion: if realtime { cores.max(1) } else { share },
+            }
+        }
     }
 }
 
@@ -317,8 +340,10 @@ pub struct SpawnPlan<'a> {
     pub launcher: &'a [String],
     /// `DIR/logs`, one stderr log per process.
     pub logs: &'a Path,
-    /// The thread variables every child gets ([`thread_env`]).
+    /// The thread variables the agents and the channel get ([`thread_env`]).
     pub threads_env: &'a [(&'static str, String)],
+    /// The thread variables the fusion server gets.
+    pub fusion_threads_env: &'a [(&'static str, String)],
     /// The fusion server's ground-truth cache (`v2x run --truth-cache`).
     pub truth_cache: Option<&'a Path>,
     /// The agents' capture cache (`v2x run --capture-cache`).
@@ -393,7 +418,7 @@ impl Processes {
             &fusion_args,
             &plan.logs.join("fusion.log"),
             &[],
-            plan.threads_env,
+            plan.fusion_threads_env,
         )?;
         fusion.send(&keys(&crate::topology::fusion_streams(), "v2x-fusion")?)?;
         let mut channel = ChildProc::spawn(
@@ -464,18 +489,29 @@ impl Processes {
 mod thread_tests {
     use super::*;
 
+    fn each(agent: usize, fusion: usize) -> ProcessThreads {
+        ProcessThreads { agent, fusion }
+    }
+
     #[test]
     fn the_cores_are_shared_among_the_agents_and_the_fusion_server() {
         // Two agents and the server on two cores: one thread each.
-        assert_eq!(threads_per_process(None, 2, 2), 1);
+        assert_eq!(process_threads(None, 2, 2, false), each(1, 1));
         // Sixteen cores, three agents: four each; one agent: eight.
-        assert_eq!(threads_per_process(None, 16, 3), 4);
-        assert_eq!(threads_per_process(None, 16, 1), 8);
+        assert_eq!(process_threads(None, 16, 3, false), each(4, 4));
+        assert_eq!(process_threads(None, 16, 1, false), each(8, 8));
         // More processes than cores still compute.
-        assert_eq!(threads_per_process(None, 2, 16), 1);
+        assert_eq!(process_threads(None, 2, 16, false), each(1, 1));
         // The scenario's setting wins, and is never 0.
-        assert_eq!(threads_per_process(Some(3), 2, 2), 3);
-        assert_eq!(threads_per_process(Some(0), 2, 2), 1);
+        assert_eq!(process_threads(Some(3), 2, 2, false), each(3, 3));
+        assert_eq!(process_threads(Some(0), 2, 2, false), each(1, 1));
+    }
+
+    #[test]
+    fn a_realtime_fusion_server_gets_every_core() {
+        assert_eq!(process_threads(None, 2, 2, true), each(1, 2));
+        assert_eq!(process_threads(None, 16, 3, true), each(4, 16));
+        assert_eq!(process_threads(Some(3), 2, 2, true), each(3, 3));
     }
 
     #[test]
