@@ -214,6 +214,10 @@ fn realtime_run_delivers_with_link_latency_on_the_clock() {
     assert!(o.status.success(), "{}", stderr(&o));
     let r = json(&out.join("report.json"));
     assert_eq!(r["time_mode"], "realtime");
+    assert_eq!(
+        r["scenario"]["model"]["max_staleness_ms"], 200.0,
+        "left out, realtime fuses partner data up to two frame periods old"
+    );
     assert_eq!(r["ledger"]["total"], 40);
     // Every message is accounted for; on an idle machine all 20 meet the
     // 100 ms deadline, on a loaded one the wall clock may make a few late.
@@ -277,11 +281,23 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_f
     let tmp = tempfile::tempdir().unwrap();
     // Reserving 70 ms, the server waits for partners until 30 ms after
     // capture; the RSU's boxes arrive 50 ms after their capture at the
-    // earliest (its detection comes on top), so no frame gets its own, and
-    // each frame after the first fuses the RSU's previous one (arrived well
-    // before the frame's due time, 100 ms old).
-    let (run, frames) = reserve_run(&tmp.path().join("cut"), 70);
+    // earliest (its detection comes on top), so no frame gets its own (and
+    // once the server has seen them come after the cut-off, it assembles
+    // each frame as soon as the ego's own data is in), and each frame after
+    // the first fuses the RSU's previous one (arrived well before the
+    // frame's due time, 100 ms old).
+    let cut = tmp.path().join("cut");
+    let (run, frames) = reserve_run(&cut, 70);
     assert_eq!(frames.len(), 10);
+    let outcomes = json(&cut.join("outcomes.json"));
+    let arrival = |sender: u64, frame: u64| {
+        outcomes
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|o| o["sender"] == sender && o["frame"] == frame)
+            .and_then(|o| o["arrival_time_us"].as_u64())
+    };
     let mut stale = 0;
     for f in frames.iter().filter(|f| f["skipped"].is_null()) {
         let frame = f["frame"].as_u64().unwrap();
@@ -289,7 +305,10 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_f
         assert_eq!(f["by_deadline"], true, "{f}");
         assert_eq!(f["reserve_us"], 70_000, "{f}");
         let assembled = f["assembled_us"].as_u64().unwrap();
-        assert!(assembled >= frame * 100_000 + 30_000, "assembled {assembled} us: {f}");
+        assert!(assembled >= arrival(0, frame).unwrap(), "assembled before the ego's data: {f}");
+        if let Some(rsu_arrival) = arrival(1, frame) {
+            assert!(assembled < rsu_arrival, "assembled {assembled} us, the RSU's boxes came at {rsu_arrival}: {f}");
+        }
         if rsu(f)["stale_from_frame"].as_u64() == Some(frame.wrapping_sub(1)) {
             stale += 1;
         }

@@ -11,7 +11,9 @@
 //! ([`FrameAssembler::ego_only`]; realtime only: virtual-time frames keep
 //! recording every fate due by then). A realtime server that needs time of
 //! its own to finish a frame by its due time stops waiting for partners that
-//! much earlier ([`FrameAssembler::set_reserve`]). A sender declared down gets a "lost" fate, reason
+//! much earlier ([`FrameAssembler::set_reserve`]), and not at all for a
+//! partner it does not expect by then ([`FrameAssembler::wait_for`]). A
+//! sender declared down gets a "lost" fate, reason
 //! "sender down", for every frame from then on, so its absence never stalls
 //! assembly. Frames complete in order.
 
@@ -24,7 +26,8 @@ use std::collections::BTreeMap;
 pub struct AssembledFrame {
     pub frame: u64,
     pub fates: Vec<Option<Fate>>,
-    /// Whether the deadline, not the last fate, completed the frame.
+    /// Whether the frame completed without every sender's fate: by the
+    /// deadline (less the reserve), or without a partner not waited for.
     pub by_deadline: bool,
 }
 
@@ -45,6 +48,8 @@ pub struct FrameAssembler {
     deadline_us: u64,
     /// Partners are waited for until this long before the deadline.
     reserve_us: u64,
+    /// Per sender, whether a frame waits for its fate (the ego's always).
+    waited_for: Vec<bool>,
     frame_period_us: f64,
     next: u64,
     slots: BTreeMap<u64, Slot>,
@@ -61,6 +66,7 @@ impl FrameAssembler {
             frames,
             deadline_us,
             reserve_us: 0,
+            waited_for: vec![true; senders],
             frame_period_us,
             next: 0,
             slots: BTreeMap::new(),
@@ -107,9 +113,18 @@ impl FrameAssembler {
         let deadline = self.deadline_us.saturating_sub(self.reserve_us);
         let slot = self.slot(f).clone();
         let own = slot.fates.get(self.ego).is_none_or(|x| x.is_some());
-        let all = slot.fates.iter().all(|x| x.is_some()) || (self.ego_only && own);
+        let every_fate = slot.fates.iter().all(|x| x.is_some());
+        let all = every_fate || (self.ego_only && own);
+        // Every sender waited for has its fate (the ego's own included).
+        let expected_in = own
+            && slot
+                .fates
+                .iter()
+                .zip(&self.waited_for)
+                .enumerate()
+                .all(|(s, (fate, &wait))| fate.is_some() || (s != self.ego && !wait));
         let expired = now_us >= slot.capture_time_us + deadline && (own || now_us == u64::MAX);
-        if !(all || expired) {
+        if !(all || expired || expected_in) {
             return None;
         }
         self.slots.remove(&f);
@@ -132,6 +147,17 @@ impl FrameAssembler {
     /// [`crate::compute_reserve`]). The ego's own data is still waited for.
     pub fn set_reserve(&mut self, reserve_us: u64) {
         self.reserve_us = reserve_us;
+    }
+
+    /// Whether frames wait for `sender`'s fate (until the deadline less the
+    /// reserve; by default every sender is waited for): a realtime server
+    /// does not wait for a partner whose messages lately all came after the
+    /// cut-off ([`crate::arrival_forecast`]). The ego's own data is always
+    /// waited for.
+    pub fn wait_for(&mut self, sender: usize, wait: bool) {
+        if let Some(w) = self.waited_for.get_mut(sender) {
+            *w = wait || sender == self.ego;
+        }
     }
 
     /// The ego's sender index.
@@ -233,6 +259,26 @@ mod tests {
         a.set_reserve(500_000);
         a.on_outcome(&o(0, 2, Fate::Delivered));
         assert_eq!(a.poll_complete(200_000).unwrap().frame, 2);
+    }
+
+    #[test]
+    fn a_partner_not_waited_for_does_not_hold_a_frame_past_the_egos_data() {
+        let mut a = FrameAssembler::new(3, 0, 2, 100_000.0, 100_000);
+        a.wait_for(2, false);
+        a.wait_for(0, false);
+        a.on_outcome(&o(1, 0, Fate::Delivered));
+        assert_eq!(a.poll_complete(30_000), None, "the ego's own data is always waited for");
+        a.on_outcome(&o(0, 0, Fate::Delivered));
+        let f0 = a.poll_complete(30_000).unwrap();
+        assert_eq!((f0.frame, f0.by_deadline), (0, true));
+        assert_eq!(f0.fates, vec![Some(Fate::Delivered), Some(Fate::Delivered), None]);
+        // Sender 1 is still waited for.
+        a.on_outcome(&o(0, 1, Fate::Delivered));
+        assert_eq!(a.poll_complete(130_000), None);
+        a.wait_for(2, true);
+        a.on_outcome(&o(1, 1, Fate::Delivered));
+        assert_eq!(a.poll_complete(130_000), None, "sender 2 is waited for again");
+        assert_eq!(a.poll_complete(200_000).unwrap().frame, 1);
     }
 
     #[test]

@@ -4,11 +4,13 @@
 //! scored against ground truth the server computes itself (`detection`,
 //! `received`), the run's reports as types (`report`), where compute time went
 //! (`compute`), when a realtime server stops waiting for partners
-//! (`compute_reserve`), streaming AP (`streaming`), the motion compensation of
+//! (`compute_reserve`) and which partners it does not expect by then
+//! (`arrival_forecast`), streaming AP (`streaming`), the motion compensation of
 //! stale boxes (`motion`) and the scores per segment of a changing link
 //! (`segments`). The `v2x-fusion`
 //! process is a thin loop around [`server::FusionServer`].
 
+pub mod arrival_forecast;
 pub mod assembler;
 pub mod compute;
 pub mod compute_reserve;

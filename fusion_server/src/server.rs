@@ -3,6 +3,7 @@
 //! and the fusion report out. The `v2x-fusion` process only moves messages
 //! from the transport into [`FusionServer`] and answers the orchestrator.
 
+use crate::arrival_forecast::ArrivalForecast;
 use crate::assembler::FrameAssembler;
 use crate::compute_reserve::ComputeReserve;
 use crate::detection::{DetectionError, FrameDetector};
@@ -80,6 +81,9 @@ pub struct FusionServer {
     detect_us: Vec<u64>,
     /// Realtime: how long before a frame is due partners stop being waited for.
     reserve: ComputeReserve,
+    /// Realtime: how soon after capture each partner's messages lately
+    /// arrived (one not expected by the cut-off is not waited for).
+    arrivals: ArrivalForecast,
     ledger: Ledger,
     assembler: FrameAssembler,
     messages: BTreeMap<(usize, u64), Message>,
@@ -129,6 +133,7 @@ impl FusionServer {
             total_frames: scenario.world.frames,
             detect_us: Vec::new(),
             reserve: ComputeReserve::from_config(scenario.compute.fusion_reserve_ms),
+            arrivals: ArrivalForecast::new(scenario.agents.len()),
             ledger: Ledger::new(),
             assembler: FrameAssembler::new(
                 names.len(),
@@ -147,7 +152,7 @@ impl FusionServer {
             max_tensor_bytes: wire::MAX_PAYLOAD_BYTES,
             duplicate_fates: Vec::new(),
             duplicates_seen: 0,
-            max_staleness_us: (scenario.model.max_staleness_ms * 1e3).round() as u64,
+            max_staleness_us: (scenario.model.staleness_ms() * 1e3).round() as u64,
             latest: vec![std::collections::VecDeque::new(); scenario.agents.len()],
             extrapolate_boxes: scenario.model.box_extrapolation.unwrap_or(true),
         }
@@ -289,7 +294,10 @@ impl FusionServer {
     /// A message's fate, from the channel's fate topic.
     pub fn on_fate(&mut self, o: Outcome) -> Result<(), DuplicateFate> {
         self.assembler.on_outcome(&o);
-        self.ledger.record(o)
+        let (sender, capture, arrival) = (o.sender, o.capture_time_us, o.arrival_time_us);
+        self.ledger.record(o)?;
+        self.arrivals.on_fate(sender, capture, arrival);
+        Ok(())
     }
 
     /// [`FusionServer::on_fate`] for the process loop: a second fate for a
@@ -367,6 +375,14 @@ impl FusionServer {
     /// Assembles and detects every frame complete at `now_us` (realtime:
     /// only the newest; the others are skipped).
     pub fn assemble(&mut self, now_us: u64) -> Result<(), FrameError> {
+        if self.clock.is_some() {
+            // Realtime: a partner not expected by the cut-off is not waited for.
+            let cutoff = self.deadline_us.saturating_sub(self.reserve.reserve_us());
+            let ego = self.assembler.ego();
+            for s in (0..self.names.len()).filter(|&s| s != ego) {
+                self.assembler.wait_for(s, self.arrivals.may_arrive_by(s, cutoff));
+            }
+        }
         let mut complete = Vec::new();
         while let Some(done) = self.assembler.poll_complete(now_us) {
             complete.push(done);

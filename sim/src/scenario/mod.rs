@@ -311,14 +311,13 @@ mod tests {
 
     #[test]
     fn staleness_is_zero_or_more_milliseconds() {
-        assert_eq!(parse(MINIMAL, &[]).unwrap().model.max_staleness_ms, 0.0);
-        assert_eq!(
-            parse(MINIMAL, &["model.max_staleness_ms=300"])
-                .unwrap()
-                .model
-                .max_staleness_ms,
-            300.0
-        );
+        let default = parse(MINIMAL, &[]).unwrap().model;
+        assert_eq!((default.max_staleness_ms, default.staleness_ms()), (None, 0.0));
+        assert_eq!(default.realtime_staleness_ms(100.0), 200.0, "realtime: two frame periods");
+        let given = parse(MINIMAL, &["model.max_staleness_ms=300"]).unwrap().model;
+        assert_eq!((given.staleness_ms(), given.realtime_staleness_ms(100.0)), (300.0, 300.0));
+        let never = parse(MINIMAL, &["model.max_staleness_ms=0"]).unwrap().model;
+        assert_eq!(never.realtime_staleness_ms(100.0), 0.0, "0 is never, in realtime too");
         let e = parse(MINIMAL, &["model.max_staleness_ms=-1"]).unwrap_err();
         assert!(e.contains("model.max_staleness_ms = -1: must be 0..=10000"), "{e}");
     }

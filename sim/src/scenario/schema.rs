@@ -410,10 +410,14 @@ pub struct ModelConfig {
     /// A partner whose message for a frame did not arrive by its deadline is
     /// fused from its most recent earlier message that had arrived by then,
     /// if that one was captured at most this long before the frame,
-    /// milliseconds (default 0: never; the message's own pose moves it into
-    /// the ego's frame).
-    #[serde(default, skip_serializing_if = "is_zero")]
-    pub max_staleness_ms: f64,
+    /// milliseconds (0: never; the message's own pose moves it into the
+    /// ego's frame). Left out: 0 in virtual time; a realtime run sets it to
+    /// two frame periods ([`ModelConfig::realtime_staleness_ms`]), since a
+    /// realtime fusion server stops waiting for partners early enough to
+    /// finish by the due time and would otherwise fuse none whose map takes
+    /// longer than that.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_staleness_ms: Option<f64>,
     /// Late fusion of stale boxes moves each partner box on to the frame's
     /// capture time with the velocity its object had between the partner's
     /// last two box sets (default: on wherever stale boxes are fused,
@@ -505,15 +509,23 @@ pub enum AutoBudget {
     Auto,
 }
 
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
-}
-
 fn no_fallback_is_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<DetectorArch>, D::Error> {
     Ok(Option::<DetectorArch>::deserialize(d)?.filter(|a| *a != DetectorArch::None))
 }
 
 impl ModelConfig {
+    /// `max_staleness_ms` as a run uses it (left out: 0).
+    pub fn staleness_ms(&self) -> f64 {
+        self.max_staleness_ms.unwrap_or(0.0)
+    }
+
+    /// The staleness a realtime run of frames `frame_period_ms` apart uses
+    /// where the scenario leaves it out: two frame periods (the previous
+    /// frame's message, with room for one that came later still).
+    pub fn realtime_staleness_ms(&self, frame_period_ms: f64) -> f64 {
+        self.max_staleness_ms.unwrap_or(2.0 * frame_period_ms)
+    }
+
     /// The payloads agents share: `share` as written, else what the detector
     /// needs, else the LiDAR BEV raster.
     pub fn shared(&self) -> Vec<PayloadKind> {

@@ -194,7 +194,9 @@ pub fn validate(s: &Scenario) -> Check {
             ));
         }
     }
-    float_in("model.max_staleness_ms", s.model.max_staleness_ms, 0.0, 10_000.0)?;
+    if let Some(ms) = s.model.max_staleness_ms {
+        float_in("model.max_staleness_ms", ms, 0.0, 10_000.0)?;
+    }
     validate_selection(s)?;
     if let Some(b) = s.model.box_extrapolation {
         if s.model.detector != DetectorArch::Late {
@@ -207,7 +209,7 @@ pub fn validate(s: &Scenario) -> Check {
                 ),
             ));
         }
-        if b && s.model.max_staleness_ms == 0.0 {
+        if b && s.model.staleness_ms() == 0.0 {
             return Err(fail(
                 "model.box_extrapolation",
                 b,

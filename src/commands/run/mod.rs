@@ -228,7 +228,12 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         );
     }
     let sensors = sensor_timing(mode, args.sensors)?;
-    let scenario = resolved_scenario(&args.scenario, &args.overrides)?;
+    let mut scenario = resolved_scenario(&args.scenario, &args.overrides)?;
+    if mode == TimeMode::Realtime {
+        // Written into the run's scenario.toml, so report.json says what was fused.
+        let period_ms = 1e3 / scenario.world.frame_rate_hz;
+        scenario.model.max_staleness_ms = Some(scenario.model.realtime_staleness_ms(period_ms));
+    }
     let kill = args
         .kill_agent
         .as_deref()
