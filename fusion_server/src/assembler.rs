@@ -21,13 +21,16 @@ use channel_emulator::fate::{Fate, Outcome};
 use std::collections::BTreeMap;
 
 /// A complete frame: one entry per sender, `None` where the message was
-/// still travelling when the deadline passed.
+/// still travelling when the frame completed (its deadline less the
+/// reserve passed, or the sender was not waited for).
 #[derive(Debug, Clone, PartialEq)]
 pub struct AssembledFrame {
     pub frame: u64,
     pub fates: Vec<Option<Fate>>,
-    /// Whether the frame completed without every sender's fate: by the
-    /// deadline (less the reserve), or without a partner not waited for.
+    /// Whether the frame completed without every sender's fate, by its
+    /// deadline (less the reserve) or without a partner not waited for;
+    /// `false` for an ego-only assembler's frames, which wait for no
+    /// partner by design.
     pub by_deadline: bool,
 }
 
@@ -110,7 +113,7 @@ impl FrameAssembler {
             return None;
         }
         let f = self.next;
-        let deadline = self.deadline_us.saturating_sub(self.reserve_us);
+        let deadline = self.cutoff_us();
         let slot = self.slot(f).clone();
         let own = slot.fates.get(self.ego).is_none_or(|x| x.is_some());
         let every_fate = slot.fates.iter().all(|x| x.is_some());
@@ -147,6 +150,12 @@ impl FrameAssembler {
     /// [`crate::compute_reserve`]). The ego's own data is still waited for.
     pub fn set_reserve(&mut self, reserve_us: u64) {
         self.reserve_us = reserve_us;
+    }
+
+    /// How long after its capture a frame stops waiting for partners: the
+    /// deadline less the reserve.
+    pub fn cutoff_us(&self) -> u64 {
+        self.deadline_us.saturating_sub(self.reserve_us)
     }
 
     /// Whether frames wait for `sender`'s fate (until the deadline less the

@@ -67,10 +67,12 @@ pub struct AgentCompute {
 pub struct FusionCompute {
     pub detect: TimeSpread,
     pub skipped: u64,
-    /// Realtime: how long before each detected frame's deadline the server
-    /// stopped waiting for partners (`compute.fusion_reserve_ms`; frames
-    /// before it knew its own compute time, when it waited for none, are
-    /// not counted).
+    /// Realtime, with a detector that waits for partners: the time each
+    /// detected frame's deadline reserved for the server's own work, i.e.
+    /// partners were waited for until that long before the deadline at
+    /// most (`compute.fusion_reserve_ms`; partners the server did not
+    /// expect by then were not waited for at all; frames before it knew
+    /// its own compute time, when it waited for none, are not counted).
     #[serde(default)]
     pub reserve: TimeSpread,
     /// Realtime: partner messages that met their deadline but arrived after

@@ -167,13 +167,41 @@ impl FusionServer {
     /// wait for partners' messages either.
     pub fn set_realtime(&mut self, clock: RunClock) {
         self.clock = Some(clock);
-        self.assembler.set_reserve(self.reserve.reserve_us());
         if let Some(d) = self.detector.as_mut() {
             d.skip_ego_alone();
             if d.arch() == sim::scenario::DetectorArch::SingleLidar {
                 self.assembler.ego_only();
             }
         }
+        if self.finishes_by_due() {
+            self.assembler.set_reserve(self.reserve.reserve_us());
+        }
+    }
+
+    /// Realtime with a detector that waits for partners: the server
+    /// reserves time before each deadline for its own work and does not
+    /// wait for partners it does not expect by then (without a detector it
+    /// has no work of its own, and single_lidar waits for no partner).
+    fn finishes_by_due(&self) -> bool {
+        self.clock.is_some()
+            && self
+                .detector
+                .as_ref()
+                .is_some_and(|d| d.arch() != sim::scenario::DetectorArch::SingleLidar)
+    }
+
+    /// Realtime: the channel publishes a message before its fate, on
+    /// another topic, so the ego's fate may come first; the next frame to
+    /// assemble waits for the ego's own message while its fate says
+    /// delivered, until the frame's deadline.
+    fn egos_message_pending(&self, now_us: u64) -> bool {
+        let (ego, next) = (self.assembler.ego(), self.assembler.assembled());
+        self.clock.is_some()
+            && now_us != u64::MAX
+            && next < self.total_frames
+            && now_us < self.capture_us(next) + self.deadline_us
+            && self.ledger.get(ego, next).is_some_and(|o| o.fate == Fate::Delivered)
+            && !self.messages.contains_key(&(ego, next))
     }
 
     /// Sender `s`'s most recent message of a frame before `frame` that had
@@ -375,13 +403,15 @@ impl FusionServer {
     /// Assembles and detects every frame complete at `now_us` (realtime:
     /// only the newest; the others are skipped).
     pub fn assemble(&mut self, now_us: u64) -> Result<(), FrameError> {
-        if self.clock.is_some() {
-            // Realtime: a partner not expected by the cut-off is not waited for.
-            let cutoff = self.deadline_us.saturating_sub(self.reserve.reserve_us());
-            let ego = self.assembler.ego();
+        if self.finishes_by_due() {
+            // A partner not expected by the cut-off is not waited for.
+            let (cutoff, ego) = (self.assembler.cutoff_us(), self.assembler.ego());
             for s in (0..self.names.len()).filter(|&s| s != ego) {
                 self.assembler.wait_for(s, self.arrivals.may_arrive_by(s, cutoff));
             }
+        }
+        if self.egos_message_pending(now_us) {
+            return Ok(());
         }
         let mut complete = Vec::new();
         while let Some(done) = self.assembler.poll_complete(now_us) {
@@ -405,8 +435,12 @@ impl FusionServer {
             let skip = why_skipped.is_some();
             let started = std::time::Instant::now();
             // Realtime: when the frame was assembled, and the reserve it was assembled by.
+            let reserving = self.finishes_by_due();
             let (assembled_us, reserve_us) = match self.clock.as_mut() {
-                Some(clock) if !skip => (Some(clock()), Some(self.reserve.reserve_us()).filter(|&r| r != u64::MAX)),
+                Some(clock) if !skip => (
+                    Some(clock()),
+                    Some(self.reserve.reserve_us()).filter(|&r| reserving && r != u64::MAX),
+                ),
                 _ => (None, None),
             };
             let mut senders = Vec::new();
@@ -491,7 +525,9 @@ impl FusionServer {
                 if let Some(clock) = self.clock.as_mut() {
                     (compute_us, finished_us) = (Some(took), Some(clock()));
                     self.reserve.on_compute(took);
-                    self.assembler.set_reserve(self.reserve.reserve_us());
+                    if reserving {
+                        self.assembler.set_reserve(self.reserve.reserve_us());
+                    }
                 }
             }
             // Counting what arrived is the report's work, after the output is out.
@@ -594,6 +630,64 @@ mod tests {
         assert_eq!(server.frames.len(), 1);
         server.on_link(at(1, 0));
         assert_eq!(server.waiting(), 0);
+    }
+
+    fn dair(frames: u64) -> Scenario {
+        sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &[format!("world.frames={frames}")],
+        )
+        .unwrap()
+    }
+
+    fn header_only(sender: u32, frame: u64) -> Message {
+        Message::build(Header::new(1, sender, frame, 0, Pose::IDENTITY), 0, &[]).unwrap()
+    }
+
+    #[test]
+    fn a_realtime_server_without_a_detector_waits_for_partners_until_the_deadline() {
+        // No work of its own to reserve time for: the partners are waited
+        // for until the deadline, as in virtual time.
+        let mut server = FusionServer::new(&dair(2), None);
+        server.set_realtime(Box::new(|| 0));
+        server.on_link(header_only(0, 0));
+        server
+            .on_fate(Outcome::unsent(0, 0, 0, Fate::Delivered, "local (ego)", 0, 0))
+            .unwrap();
+        server.assemble(50_000).unwrap();
+        assert_eq!(server.frames.len(), 0, "the RSU may still come");
+        server.assemble(100_000).unwrap();
+        assert_eq!(server.frames.len(), 1);
+        assert!(server.frames[0].by_deadline && server.frames[0].reserve_us.is_none());
+    }
+
+    #[test]
+    fn a_realtime_frame_waits_for_the_egos_message_its_fate_came_before() {
+        let mut server = FusionServer::new(&dair(2), None);
+        server.set_realtime(Box::new(|| 0));
+        server.on_link(header_only(1, 0));
+        for sender in [0, 1] {
+            server
+                .on_fate(Outcome::unsent(0, sender, 0, Fate::Delivered, "", 0, 0))
+                .unwrap();
+        }
+        server.assemble(40_000).unwrap();
+        assert_eq!(server.frames.len(), 0, "every fate is in, the ego's message is not");
+        server.on_link(header_only(0, 0));
+        server.assemble(41_000).unwrap();
+        assert_eq!(server.frames.len(), 1);
+        assert!(!server.frames[0].by_deadline);
+        // Never longer than the frame's deadline.
+        server.on_link(header_only(1, 1));
+        for sender in [0, 1] {
+            server
+                .on_fate(Outcome::unsent(0, sender, 1, Fate::Delivered, "", 100_000, 0))
+                .unwrap();
+        }
+        server.assemble(199_999).unwrap();
+        assert_eq!(server.frames.len(), 1);
+        server.assemble(200_000).unwrap();
+        assert_eq!(server.frames.len(), 2);
     }
 
     /// Early fusion over two frames; the partner's frame-1 message is lost.

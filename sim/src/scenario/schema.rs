@@ -513,6 +513,14 @@ fn no_fallback_is_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<
     Ok(Option::<DetectorArch>::deserialize(d)?.filter(|a| *a != DetectorArch::None))
 }
 
+/// Frame periods of staleness a realtime run fuses where the scenario
+/// leaves `model.max_staleness_ms` out: the previous frame's message, with
+/// room for one that came later still.
+pub const REALTIME_STALENESS_PERIODS: f64 = 2.0;
+
+/// The most `model.max_staleness_ms` may be, milliseconds.
+pub const MAX_STALENESS_MS: f64 = 10_000.0;
+
 impl ModelConfig {
     /// `max_staleness_ms` as a run uses it (left out: 0).
     pub fn staleness_ms(&self) -> f64 {
@@ -520,10 +528,11 @@ impl ModelConfig {
     }
 
     /// The staleness a realtime run of frames `frame_period_ms` apart uses
-    /// where the scenario leaves it out: two frame periods (the previous
-    /// frame's message, with room for one that came later still).
+    /// where the scenario leaves it out: [`REALTIME_STALENESS_PERIODS`]
+    /// frame periods, at most [`MAX_STALENESS_MS`].
     pub fn realtime_staleness_ms(&self, frame_period_ms: f64) -> f64 {
-        self.max_staleness_ms.unwrap_or(2.0 * frame_period_ms)
+        self.max_staleness_ms
+            .unwrap_or((REALTIME_STALENESS_PERIODS * frame_period_ms).min(MAX_STALENESS_MS))
     }
 
     /// The payloads agents share: `share` as written, else what the detector

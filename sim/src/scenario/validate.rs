@@ -195,7 +195,7 @@ pub fn validate(s: &Scenario) -> Check {
         }
     }
     if let Some(ms) = s.model.max_staleness_ms {
-        float_in("model.max_staleness_ms", ms, 0.0, 10_000.0)?;
+        float_in("model.max_staleness_ms", ms, 0.0, super::schema::MAX_STALENESS_MS)?;
     }
     validate_selection(s)?;
     if let Some(b) = s.model.box_extrapolation {

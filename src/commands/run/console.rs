@@ -183,18 +183,17 @@ pub fn summary(o: &RunOutcome) -> String {
             }
         );
     }
-    if c.fusion.reserve.count > 0 {
+    if c.fusion.reserve.count > 0 && (c.fusion.reserve.p50_ms > 0.0 || c.fusion.partners_after_cutoff > 0) {
         let stale_ms = r.scenario.model.staleness_ms();
         let _ = writeln!(
             s,
-            "               stopped waiting for partners p50 {:.1} ms before the deadline, to finish by it; {} partner messages came after that{}",
+            "               reserved p50 {:.1} ms of the deadline for its own work (waiting for partners until then at most); {} partner messages came after that{}",
             c.fusion.reserve.p50_ms,
             c.fusion.partners_after_cutoff,
             match (c.fusion.partners_after_cutoff > 0, stale_ms > 0.0) {
-                // Two frame periods: the previous frame's message, with room for one more late.
                 (true, false) => format!(
                     " (unused with model.max_staleness_ms = 0; {:.0} fuses each with the next frame)",
-                    2.0 * c.frame_period_ms
+                    sim::scenario::REALTIME_STALENESS_PERIODS * c.frame_period_ms
                 ),
                 (true, true) => format!(" (fused with a later frame: model.max_staleness_ms = {stale_ms:.0})"),
                 (false, _) => String::new(),

@@ -278,7 +278,9 @@ pub struct ProcessThreads {
 /// frame's due time (it stops waiting for partners early enough,
 /// `compute.fusion_reserve_ms`), while the agents wait for their next
 /// capture; so there the fusion server gets every core (docs/benchmarks.md,
-/// "The fusion server's reserve").
+/// "The fusion server's reserve"). That holds while the deadline is at
+/// most the frame period; a longer one overlaps the next frame's encoding,
+/// and `threads_per_process` is the way to share the cores then.
 pub fn process_threads(configured: Option<u64>, cores: usize, agents: usize, realtime: bool) -> ProcessThreads {
     match configured {
         Some(t) => {
