@@ -324,10 +324,12 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_f
         })
         .count();
     assert!(stale >= 6, "the RSU's previous frame stood in on {stale} of frames 1-9");
-    // A realtime fusion server computes on every core (the agents wait for their next capture meanwhile).
+    // A realtime fusion server computes on every core where each of the two
+    // agents has one (they wait for their next capture meanwhile).
     if let (Some(agent), Some(fusion)) = (run["threads_per_process"].as_u64(), run["fusion_threads"].as_u64()) {
         let cores = std::thread::available_parallelism().unwrap().get() as u64;
-        assert_eq!((agent, fusion), ((cores / 3).max(1), cores), "{run}");
+        let share = (cores / 3).max(1);
+        assert_eq!((agent, fusion), (share, if cores >= 2 { cores } else { share }), "{run}");
     }
     // Without a reserve the server waits until the deadline, and the RSU's
     // own boxes (30 ms latency, about 60 ms after capture here) make most frames.

@@ -278,9 +278,12 @@ pub struct ProcessThreads {
 /// frame's due time (it stops waiting for partners early enough,
 /// `compute.fusion_reserve_ms`), while the agents wait for their next
 /// capture; so there the fusion server gets every core (docs/benchmarks.md,
-/// "The fusion server's reserve"). That holds while the deadline is at
-/// most the frame period; a longer one overlaps the next frame's encoding,
-/// and `threads_per_process` is the way to share the cores then.
+/// "The fusion server's reserve") where each agent has a core of its own.
+/// With more agents than cores the agents' encoding already overruns into
+/// the fusion server's time, and it keeps its share. That holds while the
+/// deadline is at most the frame period; a longer one overlaps the next
+/// frame's encoding, and `threads_per_process` is the way to share the
+/// cores then.
 pub fn process_threads(configured: Option<u64>, cores: usize, agents: usize, realtime: bool) -> ProcessThreads {
     match configured {
         Some(t) => {
@@ -291,7 +294,7 @@ pub fn process_threads(configured: Option<u64>, cores: usize, agents: usize, rea
             let share = (cores / (agents + 1)).max(1);
             ProcessThreads {
                 agent: share,
-                fusion: if realtime { cores.max(1) } else { share },
+                fusion: if realtime && cores >= agents { cores.max(1) } else { share },
             }
         }
     }
@@ -510,9 +513,11 @@ mod thread_tests {
     }
 
     #[test]
-    fn a_realtime_fusion_server_gets_every_core() {
+    fn a_realtime_fusion_server_gets_every_core_where_each_agent_has_one() {
         assert_eq!(process_threads(None, 2, 2, true), each(1, 2));
         assert_eq!(process_threads(None, 16, 3, true), each(4, 16));
+        // Four agents on two cores already overrun into the server's time: its share only.
+        assert_eq!(process_threads(None, 2, 4, true), each(1, 1));
         assert_eq!(process_threads(Some(3), 2, 2, true), each(3, 3));
     }
 
