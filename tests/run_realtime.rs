@@ -242,10 +242,11 @@ fn realtime_run_delivers_with_link_latency_on_the_clock() {
 }
 
 /// A 10-frame realtime run of dair_like with late fusion (single_lidar boxes,
-/// fast here) whose RSU link takes `rsu_latency_ms`, stale boxes fused up
-/// to 200 ms old, and the fusion server reserving `reserve_ms` of each
-/// frame's 100 ms deadline for its own work; returns (run.json, frames).
-fn reserve_run(out: &Path, rsu_latency_ms: u32, reserve_ms: u32) -> (Value, Vec<Value>) {
+/// fast here), a 300 ms deadline on every link (long enough for a loaded
+/// machine), the RSU's link taking `rsu_latency_ms`, stale boxes fused up
+/// to 400 ms old, and the fusion server reserving `reserve_ms` of each
+/// frame's deadline for its own work; returns (run.json, frames, outcomes).
+fn reserve_run(out: &Path, rsu_latency_ms: u32, reserve_ms: u32) -> (Value, Vec<Value>, Vec<Value>) {
     let reserve = format!("compute.fusion_reserve_ms={reserve_ms}");
     let latency = format!("channel.links.rsu.latency_ms={rsu_latency_ms}");
     let o = run_dair(&[
@@ -258,17 +259,19 @@ fn reserve_run(out: &Path, rsu_latency_ms: u32, reserve_ms: u32) -> (Value, Vec<
         "--set",
         "model.fallback=none",
         "--set",
+        "channel.default.deadline_ms=300",
+        "--set",
         &latency,
         "--set",
-        "model.max_staleness_ms=200",
+        "model.max_staleness_ms=400",
         "--set",
         &reserve,
         "--out",
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let frames = json(&out.join("frames.json")).as_array().unwrap().clone();
-    (json(&out.join("run.json")), frames)
+    let rows = |file: &str| json(&out.join(file)).as_array().unwrap().clone();
+    (json(&out.join("run.json")), rows("frames.json"), rows("outcomes.json"))
 }
 
 /// The RSU's entry of a frame of frames.json.
@@ -277,24 +280,20 @@ fn rsu(frame: &Value) -> &Value {
 }
 
 #[test]
-fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_frame() {
+fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_a_later_frame() {
     let _turn = one_at_a_time();
     let tmp = tempfile::tempdir().unwrap();
-    // Reserving 70 ms, the server waits for partners until 30 ms after
-    // capture; the RSU's boxes arrive 50 ms after their capture at the
-    // earliest (its detection comes on top), so no frame gets its own (and
-    // once the server has seen them come after the cut-off, it assembles
-    // each frame as soon as the ego's own data is in), and each frame after
-    // the first fuses the RSU's previous one (arrived well before the
-    // frame's due time, 100 ms old).
-    let cut = tmp.path().join("cut");
-    let (run, frames) = reserve_run(&cut, 50, 70);
+    // Reserving 290 ms of the 300, the server waits for partners until 10 ms
+    // after capture; the RSU's boxes arrive 200 ms after their capture at
+    // the earliest, the ego's as soon as its detection is done, so frames
+    // are assembled without the RSU's own boxes (and once the server has
+    // seen them all come after the cut-off, as soon as the ego's own data is
+    // in). The RSU's newest boxes that have arrived by then stand in,
+    // mostly those of two or three frames before, 200-300 ms old.
+    let (run, frames, outcomes) = reserve_run(&tmp.path().join("cut"), 200, 290);
     assert_eq!(frames.len(), 10);
-    let outcomes = json(&cut.join("outcomes.json"));
     let arrival = |sender: u64, frame: u64| {
         outcomes
-            .as_array()
-            .unwrap()
             .iter()
             .find(|o| o["sender"] == sender && o["frame"] == frame)
             .and_then(|o| o["arrival_time_us"].as_u64())
@@ -302,28 +301,29 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_f
     let detected: Vec<&Value> = frames.iter().filter(|f| f["skipped"].is_null()).collect();
     for f in &detected {
         let frame = f["frame"].as_u64().unwrap();
-        assert_eq!(f["reserve_us"], 70_000, "{f}");
+        assert_eq!(f["reserve_us"], 290_000, "{f}");
         let assembled = f["assembled_us"].as_u64().unwrap();
         assert!(assembled >= arrival(0, frame).unwrap(), "assembled before the ego's data: {f}");
     }
-    // On a loaded machine an ego frame may come so late that the RSU's
-    // boxes are in first: most frames, not all, are assembled without them.
-    let without_own = |f: &&&Value| {
-        let frame = f["frame"].as_u64().unwrap();
-        rsu(f)["fate"].is_null()
-            && f["by_deadline"] == true
-            && arrival(1, frame).is_none_or(|a| f["assembled_us"].as_u64().unwrap() < a)
-    };
-    let cut_off = detected.iter().filter(without_own).count();
-    assert!(cut_off >= 7, "{cut_off} of {} frames assembled before the RSU's boxes came", detected.len());
-    let stale = detected
+    // An ego frame more than 200 ms late (a very loaded machine) lets the RSU's boxes in first.
+    let cut_off = detected
         .iter()
         .filter(|f| {
             let frame = f["frame"].as_u64().unwrap();
-            frame > 0 && rsu(f)["stale_from_frame"].as_u64() == Some(frame - 1)
+            rsu(f)["fate"].is_null()
+                && f["by_deadline"] == true
+                && arrival(1, frame).is_some_and(|a| f["assembled_us"].as_u64().unwrap() < a)
         })
         .count();
-    assert!(stale >= 6, "the RSU's previous frame stood in on {stale} of frames 1-9");
+    assert!(cut_off >= 8, "{cut_off} of {} frames assembled before the RSU's boxes came", detected.len());
+    let stale: Vec<(u64, u64)> = detected
+        .iter()
+        .filter_map(|f| Some((f["frame"].as_u64()?, rsu(f)["stale_from_frame"].as_u64()?)))
+        .collect();
+    // Older, and at most the 400 ms of model.max_staleness_ms (usually 2-3
+    // frames; 1 where the ego's frame came late enough).
+    assert!(stale.iter().all(|&(f, g)| g < f && g + 4 >= f), "{stale:?}");
+    assert!(stale.len() >= 5, "the RSU's earlier boxes stood in on {stale:?}");
     // A realtime fusion server computes on every core where each of the two
     // agents has one (they wait for their next capture meanwhile).
     if let (Some(agent), Some(fusion)) = (run["threads_per_process"].as_u64(), run["fusion_threads"].as_u64()) {
@@ -332,10 +332,10 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_the_next_f
         assert_eq!((agent, fusion), (share, if cores >= 2 { cores } else { share }), "{run}");
     }
     // Without a reserve the server waits until the deadline, and the RSU's
-    // own boxes (30 ms latency, about 60 ms after capture here) make most frames.
-    let (_, frames) = reserve_run(&tmp.path().join("wait"), 30, 0);
+    // own boxes (30 ms latency) make nearly every frame.
+    let (_, frames, _) = reserve_run(&tmp.path().join("wait"), 30, 0);
     let fresh = frames.iter().filter(|f| rsu(f)["fate"] == "delivered").count();
-    assert!(fresh >= 5, "the RSU's own boxes made {fresh} of 10 frames");
+    assert!(fresh >= 8, "the RSU's own boxes made {fresh} of 10 frames");
     for f in frames.iter().filter(|f| f["skipped"].is_null()) {
         assert_eq!(f["reserve_us"], 0, "{f}");
     }
