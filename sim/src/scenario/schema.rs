@@ -412,7 +412,8 @@ pub struct ModelConfig {
     /// if that one was captured at most this long before the frame,
     /// milliseconds (0: never; the message's own pose moves it into the
     /// ego's frame). Left out: 0 in virtual time; a realtime run sets it to
-    /// two frame periods ([`ModelConfig::realtime_staleness_ms`]), since a
+    /// two frame periods but for early fusion
+    /// ([`ModelConfig::realtime_staleness_ms`]), since a
     /// realtime fusion server stops waiting for partners early enough to
     /// finish by the due time and would otherwise fuse none whose map takes
     /// longer than that.
@@ -529,10 +530,17 @@ impl ModelConfig {
 
     /// The staleness a realtime run of frames `frame_period_ms` apart uses
     /// where the scenario leaves it out: [`REALTIME_STALENESS_PERIODS`]
-    /// frame periods, at most [`MAX_STALENESS_MS`].
+    /// frame periods, at most [`MAX_STALENESS_MS`], for the detectors that
+    /// make up for the age (late fusion moves stale boxes on with their
+    /// velocity, the learned archs trained with delayed partners); none for
+    /// early fusion, whose stale raw points put a moving car where it was
+    /// and cost more than they give (docs/results.md, "Late data").
     pub fn realtime_staleness_ms(&self, frame_period_ms: f64) -> f64 {
-        self.max_staleness_ms
-            .unwrap_or((REALTIME_STALENESS_PERIODS * frame_period_ms).min(MAX_STALENESS_MS))
+        match self.max_staleness_ms {
+            Some(ms) => ms,
+            None if self.detector == DetectorArch::Early => 0.0,
+            None => (REALTIME_STALENESS_PERIODS * frame_period_ms).min(MAX_STALENESS_MS),
+        }
     }
 
     /// The payloads agents share: `share` as written, else what the detector
