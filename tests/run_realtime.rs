@@ -303,7 +303,10 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_a_later_fr
         let frame = f["frame"].as_u64().unwrap();
         assert_eq!(f["reserve_us"], 290_000, "{f}");
         let assembled = f["assembled_us"].as_u64().unwrap();
-        assert!(assembled >= arrival(0, frame).unwrap(), "assembled before the ego's data: {f}");
+        assert!(
+            assembled >= arrival(0, frame).unwrap(),
+            "assembled before the ego's data: {f}"
+        );
     }
     // An ego frame more than 200 ms late (a very loaded machine) lets the RSU's boxes in first.
     let cut_off = detected
@@ -315,7 +318,11 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_a_later_fr
                 && arrival(1, frame).is_some_and(|a| f["assembled_us"].as_u64().unwrap() < a)
         })
         .count();
-    assert!(cut_off >= 8, "{cut_off} of {} frames assembled before the RSU's boxes came", detected.len());
+    assert!(
+        cut_off >= 8,
+        "{cut_off} of {} frames assembled before the RSU's boxes came",
+        detected.len()
+    );
     let stale: Vec<(u64, u64)> = detected
         .iter()
         .filter_map(|f| Some((f["frame"].as_u64()?, rsu(f)["stale_from_frame"].as_u64()?)))
@@ -329,7 +336,11 @@ fn a_fusion_reserve_stops_waiting_for_a_slow_partner_whose_map_serves_a_later_fr
     if let (Some(agent), Some(fusion)) = (run["threads_per_process"].as_u64(), run["fusion_threads"].as_u64()) {
         let cores = std::thread::available_parallelism().unwrap().get() as u64;
         let share = (cores / 3).max(1);
-        assert_eq!((agent, fusion), (share, if cores >= 2 { cores } else { share }), "{run}");
+        assert_eq!(
+            (agent, fusion),
+            (share, if cores >= 2 { cores } else { share }),
+            "{run}"
+        );
     }
     // Without a reserve the server waits until the deadline, and the RSU's
     // own boxes (30 ms latency) make nearly every frame.

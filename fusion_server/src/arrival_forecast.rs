@@ -69,7 +69,10 @@ mod tests {
         f.on_fate(1, 0, Some(80_000));
         f.on_fate(1, 100_000, Some(190_000));
         assert_eq!(f.earliest_delay_us(1), Some(80_000));
-        assert!(!f.may_arrive_by(1, 50_000), "80 and 90 ms after capture: past a 50 ms cut-off");
+        assert!(
+            !f.may_arrive_by(1, 50_000),
+            "80 and 90 ms after capture: past a 50 ms cut-off"
+        );
         assert!(f.may_arrive_by(1, 80_000));
         // One message in time is enough to be waited for again.
         f.on_fate(1, 200_000, Some(240_000));
@@ -86,7 +89,11 @@ mod tests {
         for k in 1..=19 {
             f.on_fate(1, k * 100_000, None);
         }
-        assert_eq!(f.earliest_delay_us(1), Some(10_000), "the quick one is one of the last 20");
+        assert_eq!(
+            f.earliest_delay_us(1),
+            Some(10_000),
+            "the quick one is one of the last 20"
+        );
         f.on_fate(1, 2_000_000, None);
         assert_eq!(f.earliest_delay_us(1), Some(u64::MAX), "lost, all of them");
         assert!(!f.may_arrive_by(1, 100_000));

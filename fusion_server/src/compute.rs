@@ -363,6 +363,9 @@ mod tests {
         ];
         let c = ComputeBlock::new(100.0, &names, &[], &[30_000; 4], &frames, &outcomes);
         assert_eq!(c.fusion.partners_after_cutoff, 1);
-        assert_eq!((c.fusion.reserve.count, c.fusion.reserve.p50_ms, c.fusion.reserve.max_ms), (3, 45.0, 50.0));
+        assert_eq!(
+            (c.fusion.reserve.count, c.fusion.reserve.p50_ms, c.fusion.reserve.max_ms),
+            (3, 45.0, 50.0)
+        );
     }
 }

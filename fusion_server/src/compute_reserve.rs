@@ -87,7 +87,11 @@ mod tests {
         for _ in 0..19 {
             r.on_compute(10_000);
         }
-        assert_eq!(r.reserve_us(), 90_000 + MARGIN_US, "the slow frame is one of the last 20");
+        assert_eq!(
+            r.reserve_us(),
+            90_000 + MARGIN_US,
+            "the slow frame is one of the last 20"
+        );
         r.on_compute(10_000);
         assert_eq!(r.reserve_us(), 10_000 + MARGIN_US, "and now it is not");
     }

@@ -313,12 +313,27 @@ mod tests {
     fn staleness_is_zero_or_more_milliseconds() {
         let default = parse(MINIMAL, &[]).unwrap().model;
         assert_eq!((default.max_staleness_ms, default.staleness_ms()), (None, 0.0));
-        assert_eq!(default.realtime_staleness_ms(100.0), 200.0, "realtime: two frame periods");
+        assert_eq!(
+            default.realtime_staleness_ms(100.0),
+            200.0,
+            "realtime: two frame periods"
+        );
         let given = parse(MINIMAL, &["model.max_staleness_ms=300"]).unwrap().model;
-        assert_eq!((given.staleness_ms(), given.realtime_staleness_ms(100.0)), (300.0, 300.0));
-        assert_eq!(default.realtime_staleness_ms(20_000.0), 10_000.0, "at most what validation takes");
+        assert_eq!(
+            (given.staleness_ms(), given.realtime_staleness_ms(100.0)),
+            (300.0, 300.0)
+        );
+        assert_eq!(
+            default.realtime_staleness_ms(20_000.0),
+            10_000.0,
+            "at most what validation takes"
+        );
         let early = parse(MINIMAL, &["model.detector=early"]).unwrap().model;
-        assert_eq!(early.realtime_staleness_ms(100.0), 0.0, "stale raw points cost early fusion");
+        assert_eq!(
+            early.realtime_staleness_ms(100.0),
+            0.0,
+            "stale raw points cost early fusion"
+        );
         let never = parse(MINIMAL, &["model.max_staleness_ms=0"]).unwrap().model;
         assert_eq!(never.realtime_staleness_ms(100.0), 0.0, "0 is never, in realtime too");
         let e = parse(MINIMAL, &["model.max_staleness_ms=-1"]).unwrap_err();

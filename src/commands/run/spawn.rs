@@ -294,7 +294,11 @@ pub fn process_threads(configured: Option<u64>, cores: usize, agents: usize, rea
             let share = (cores / (agents + 1)).max(1);
             ProcessThreads {
                 agent: share,
-                fusion: if realtime && cores >= agents { cores.max(1) } else { share },
+                fusion: if realtime && cores >= agents {
+                    cores.max(1)
+                } else {
+                    share
+                },
             }
         }
     }
