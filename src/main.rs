@@ -157,14 +157,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Eval(args) => {
             let report = v2x::commands::eval::eval(&args)?;
+            // `ap.ci95`: the intervals over the resampled worlds.
             println!("{}", serde_json::to_string_pretty(&report["ap"])?);
-            if let Some(ci) = report.get("ap_intervals") {
-                println!(
-                    "95% intervals over {} worlds (resampled): {}",
-                    ci["worlds"],
-                    serde_json::to_string_pretty(ci)?
-                );
-            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Fuzz(args) => {

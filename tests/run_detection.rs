@@ -40,7 +40,10 @@ fn fusion_server_detects_on_received_points_and_scores_them() {
     // they are not fused: early fusion's weights run on the ego's cloud alone,
     // exactly the single-process evaluation of the ego-only mix.
     assert_eq!(early["ledger"]["per_link"]["rsu"]["late"], 4);
-    let early_alone = eval_dair(&tmp.path().join("eval_early_alone"), "early", "0..4", &["--mix", "L"])["ap"].clone();
+    let mut early_alone =
+        eval_dair(&tmp.path().join("eval_early_alone"), "early", "0..4", &["--mix", "L"])["ap"].clone();
+    // A run scores one world and carries no interval; the eval's is the AP itself.
+    early_alone.as_object_mut().unwrap().remove("ci95");
     assert_eq!(early["detection"]["ap"], early_alone);
     // A fast link delivers them in time: early fusion then sees the RSU's
     // points and matches the single-process early evaluation.
@@ -121,15 +124,17 @@ fn eval_over_several_worlds_pools_them_with_an_interval() {
     );
     assert_eq!(pooled["seeds"], serde_json::json!([7001, 7002]));
     assert_eq!(pooled["ap"]["frames"], 4);
-    let ci = &pooled["ap_intervals"];
+    let ci = &pooled["ap"]["ci95"];
     assert_eq!((ci["worlds"].as_u64(), ci["resamples"].as_u64()), (Some(2), Some(1000)));
-    assert_eq!(ci["ap50"], pooled["ap"]["ap50"]);
-    let (lo, hi) = (
-        ci["ap50_ci"]["lo"].as_f64().unwrap(),
-        ci["ap50_ci"]["hi"].as_f64().unwrap(),
+    for t in ["ap30", "ap50", "ap70"] {
+        let (lo, hi) = (ci[t]["lo"].as_f64().unwrap(), ci[t]["hi"].as_f64().unwrap());
+        let ap = pooled["ap"][t].as_f64().unwrap();
+        assert!(lo <= ap && ap <= hi, "{t}: {ci}");
+    }
+    assert!(
+        ci["ap50"]["lo"].as_f64() < ci["ap50"]["hi"].as_f64(),
+        "two worlds spread: {ci}"
     );
-    let ap50 = pooled["ap"]["ap50"].as_f64().unwrap();
-    assert!(lo <= ap50 && ap50 <= hi && lo < hi, "{ci}");
     let alone = eval_dair(
         &tmp.path().join("alone"),
         "single_lidar",
@@ -137,7 +142,13 @@ fn eval_over_several_worlds_pools_them_with_an_interval() {
         &["--set", "world.seed=7002"],
     );
     assert_eq!(pooled["per_world"][1]["seed"], 7002);
-    assert_eq!(pooled["per_world"][1]["ap"], alone["ap"]);
+    // One world: the same AP, and an interval that is the AP itself.
+    let mut alone_ap = alone["ap"].clone();
+    let one = alone_ap.as_object_mut().unwrap().remove("ci95").unwrap();
+    assert_eq!(pooled["per_world"][1]["ap"], alone_ap);
+    assert_eq!(one["worlds"], 1);
+    assert_eq!(one["ap50"]["lo"], alone["ap"]["ap50"]);
+    assert_eq!(one["ap50"]["hi"], alone["ap"]["ap50"]);
     let seeds: Vec<u64> = json(&tmp.path().join("pooled/detections.json"))
         .as_array()
         .unwrap()

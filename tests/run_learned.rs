@@ -58,7 +58,7 @@ fn learned_archs_over_the_wire_score_what_the_single_process_eval_scores() {
             .map(|o| o["bytes_on_air"].as_u64().unwrap())
             .sum();
         match arch {
-            // [64, 64, 64] f32 = 1 MiB per frame.
+            // [32, 64, 128] f32 = 1 MiB per frame.
             "ptp" => assert!(rsu_bytes > 3 * (1 << 20), "{rsu_bytes}"),
             "coscoco" => assert!(rsu_bytes > 3 * (1 << 20) + 3 * 4096, "{rsu_bytes}"),
             _ => assert!(rsu_bytes < 3 * 8192, "late sends boxes only: {rsu_bytes}"),
@@ -159,7 +159,9 @@ fn an_autoencoder_link_without_a_trained_codec_is_one_clear_error() {
 #[test]
 fn a_confidence_selected_sparse_map_crosses_a_link_the_dense_one_misses() {
     let tmp = tempfile::tempdir().unwrap();
-    // 1/64 of ptp's 4096 level-0 cells: 64 cells of 4 + 64 x 4 bytes, ~16.6 KB a frame.
+    // 1/64 of ptp's 64 x 128 level-0 cells: 128 cells of a 4-byte index and
+    // 32 f32 values (no codec): 16 896 bytes a frame, with the 1 336-byte
+    // header and the per-fragment framing on the air.
     let r = run(
         &tmp.path().join("sparse"),
         &[
@@ -171,15 +173,15 @@ fn a_confidence_selected_sparse_map_crosses_a_link_the_dense_one_misses() {
     assert_eq!(r["ledger"]["per_link"]["rsu"]["delivered"], 3, "{}", r["ledger"]);
     assert_eq!(r["detection"]["undecodable"], serde_json::json!([]));
     let per_frame = r["bytes_on_air"]["per_link"]["rsu"].as_u64().unwrap() / 3;
-    assert!((16_000..20_000).contains(&per_frame), "{per_frame} bytes a frame");
+    let least = 16_896 + wire::HEADER_BYTES as u64;
+    assert!((least..least + 1_000).contains(&per_frame), "{per_frame} bytes a frame");
     let frames = json(&tmp.path().join("sparse").join("frames.json"));
-    assert!(
-        frames
-            .as_array()
-            .unwrap()
-            .iter()
-            .all(|f| f["senders"][1]["undecodable"].is_null())
-    );
+    for f in frames.as_array().unwrap() {
+        let rsu = &f["senders"][1];
+        assert!(rsu["undecodable"].is_null(), "{rsu}");
+        assert_eq!(rsu["bev_map"]["cells"], 128, "{rsu}");
+        assert_eq!(rsu["bev_map"]["sparse"], true, "{rsu}");
+    }
     assert!(r["detection"]["ap"]["ap50"].as_f64().unwrap() > 0.0);
 }
 

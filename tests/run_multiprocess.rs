@@ -190,6 +190,64 @@ fn bad_run_arguments_fail_with_one_clear_line() {
     assert!(stderr(&o).contains("no agent named bus"), "{}", stderr(&o));
 }
 
+/// The budget-aware keys' bad input: one error line naming the field,
+/// exit 1, before any process starts (no run directory is made).
+#[test]
+fn bad_selection_schedule_and_staleness_keys_fail_before_any_process_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let step = |from: u64, rate: u64| format!("{{ from_frame = {from}, rate_mbps = {rate} }}");
+    let out_of_order = format!("channel.links.rsu.schedule=[{}, {}]", step(30, 6), step(10, 27));
+    let out_of_range = "channel.schedule=[{ from_frame = 200, shared_medium_mbps = 6 }]".to_string();
+    let cases: [(&[&str], &str); 6] = [
+        (
+            &[
+                "model.detector=late",
+                r#"model.select="confidence""#,
+                "model.select_fraction=0.25",
+            ],
+            "model.select = confidence: selects BEV feature cells",
+        ),
+        (
+            &["model.detector=early", r#"model.budget_bytes="auto""#],
+            "model.budget_bytes",
+        ),
+        (
+            &[&out_of_order],
+            "channel.links.rsu.schedule[1].from_frame = 10: must come after",
+        ),
+        (&[&out_of_range], "channel.schedule[0].from_frame = 200: "),
+        (
+            &["model.max_staleness_ms=-5"],
+            "model.max_staleness_ms = -5: must be 0..=10000",
+        ),
+        (
+            &["model.detector=late", "model.box_extrapolation=true"],
+            "model.box_extrapolation = true: applies to stale boxes, and this virtual run fuses none",
+        ),
+    ];
+    for (k, (sets, want)) in cases.iter().enumerate() {
+        let out = tmp.path().join(format!("case{k}"));
+        let mut args = vec![
+            "run",
+            common::DAIR,
+            "--set",
+            "world.frames=100",
+            "--set",
+            "model.fallback=none",
+        ];
+        for s in *sets {
+            args.extend(["--set", s]);
+        }
+        args.extend(["--out", out.to_str().unwrap()]);
+        let o = v2x(&args);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(1), "{sets:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{sets:?}: one line: {err}");
+        assert!(err.contains(want), "{sets:?}: {err}");
+        assert!(!out.exists(), "{sets:?}: nothing started");
+    }
+}
+
 #[test]
 fn replaying_recorded_payloads_reproduces_the_run() {
     let tmp = tempfile::tempdir().unwrap();
@@ -390,9 +448,9 @@ fn a_scheduled_link_change_takes_effect_from_its_frame_and_runs_reproduce() {
 #[test]
 fn with_staleness_a_partners_late_boxes_stand_in_for_later_frames_and_without_none_do() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = |staleness: &str| {
-        let out = tmp.path().join(staleness);
-        let o = v2x(&[
+    let run_with = |name: &str, sets: &[&str]| {
+        let out = tmp.path().join(name);
+        let mut args = vec![
             "run",
             common::DAIR,
             "--set",
@@ -403,15 +461,35 @@ fn with_staleness_a_partners_late_boxes_stand_in_for_later_frames_and_without_no
             "model.fallback=none",
             "--set",
             "channel.default.latency_ms=200",
-            "--set",
-            &format!("model.max_staleness_ms={staleness}"),
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        ];
+        for s in sets {
+            args.extend(["--set", s]);
+        }
+        args.extend(["--out", out.to_str().unwrap()]);
+        let o = v2x(&args);
         assert!(o.status.success(), "{}", stderr(&o));
         (json(&out.join("report.json")), json(&out.join("frames.json")))
     };
+    let run = |staleness: &str| run_with(staleness, &[&format!("model.max_staleness_ms={staleness}")]);
     let (plain, plain_frames) = run("0");
+    // Staleness 0 is the behaviour before stale fusion: a late message
+    // counts for nothing, exactly as if it had been lost (the same
+    // detections on every frame), and leaving the key out is 0.
+    let detections = |name: &str| json(&tmp.path().join(name).join("detections.json"));
+    let (lost, _) = run_with(
+        "lost",
+        &[
+            "model.max_staleness_ms=0",
+            r#"channel.links.rsu.loss={ kind = "bernoulli", p = 1.0 }"#,
+        ],
+    );
+    assert_eq!(lost["ledger"]["per_link"]["rsu"]["lost"], 8);
+    assert_eq!(plain["ledger"]["per_link"]["rsu"]["late"], 8);
+    assert_eq!(plain["detection"], lost["detection"], "late = lost at staleness 0");
+    assert_eq!(detections("0"), detections("lost"));
+    let (unset, _) = run_with("unset", &[]);
+    assert_eq!(unset["detection"], plain["detection"]);
+    assert_eq!(unset["ledger"], plain["ledger"]);
     assert!(plain.get("stale_stand_ins").is_none());
     assert!(
         plain_frames

@@ -119,23 +119,50 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     for png in ["fig5_agents.png", "fig6_pose_noise.png"] {
         assert!(std::fs::metadata(out.join(png)).unwrap().len() > 1000, "{png}");
     }
-    // Every section docs/results.md shows for a family (but "Not evaluated",
-    // which lists missing weights and has none here).
-    for section in [
-        "## Table 1: AP of every architecture",
-        "## Table 2: sensor mixes",
-        "## Table 3: RG-Attn positional encoding in PTP",
-        "## Fig. 6",
-        "## Fig. 5",
-        "## Payload bytes per agent and frame",
-        "## Compression of the shared map",
-        "## Training of the evaluated models (from their logs)",
-        "## Table 1 with 95% intervals",
-        "## Paired differences on Table 1's frames",
-        "## Fig. 7 analog: what RG-Attn changes",
-    ] {
-        assert!(md.contains(section), "tables.md lacks `{section}`:\n{md}");
+    // Every section docs/results.md shows of a family's tables.md (read off
+    // its generated blocks' markers) is written here, up to what depends on
+    // the run (a heading's last parenthesis: worlds, agent-frames).
+    let headings: Vec<String> = md
+        .lines()
+        .filter_map(|l| l.strip_prefix("## "))
+        .map(without_run_details)
+        .collect();
+    let results = std::fs::read_to_string("docs/results.md").unwrap();
+    let shown: Vec<String> = results
+        .lines()
+        .filter_map(|l| {
+            l.split_once("tables.md § ")
+                .filter(|_| l.contains("generated from out/tables/"))
+        })
+        .map(|(_, rest)| without_run_details(rest.trim_end_matches("-->").trim()))
+        .collect();
+    assert!(shown.len() >= 10, "{shown:?}");
+    for section in shown.iter().chain(&[
+        // What results.md is to cite as well: the intervals beyond Table 1.
+        "Table 2 with 95% intervals".to_string(),
+        "Fig. 6 with 95% intervals".to_string(),
+        "Fig. 5 with 95% intervals".to_string(),
+        "Compression with 95% intervals".to_string(),
+        "Paired differences across sensor mixes, pose noise, agents and codecs".to_string(),
+    ]) {
+        assert!(headings.contains(section), "tables.md lacks `{section}`: {headings:?}");
     }
+    let settings = r["settings_differences"].as_array().unwrap();
+    let partner = settings
+        .iter()
+        .find(|d| d["question"] == "a LiDAR-only partner" && d["model"] == "ptp")
+        .unwrap();
+    assert_eq!(
+        (partner["setting"].as_str(), partner["against_setting"].as_str()),
+        (Some("mix LC+L"), Some("mix LC+LC"))
+    );
+    assert!(partner["difference"]["ap50_ci"]["lo"].is_number(), "{partner}");
+    assert!(
+        settings
+            .iter()
+            .any(|d| d["question"] == "what a lossy codec costs" && d["setting"] == "codec int8 + zlib"),
+        "{settings:?}"
+    );
     // Fig. 7: the two frames, both models' heatmaps per anchor yaw.
     let f7 = &r["fig7"];
     for key in ["gain", "loss"] {
@@ -235,4 +262,28 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
     let missing = tables_of("ptp", &other, &["--cache-from", nowhere.to_str().unwrap()]);
     assert!(!missing.status.success());
     assert!(stderr(&missing).contains("--cache-from") && stderr(&missing).contains("nowhere"));
+}
+
+/// A heading without its last parenthesised part (which names what depends
+/// on the run: worlds, frames), e.g. "Table 1 with 95% intervals (20
+/// worlds, ...)" -> "Table 1 with 95% intervals".
+fn without_run_details(heading: &str) -> String {
+    let h = heading.trim();
+    if !h.ends_with(')') {
+        return h.to_string();
+    }
+    let mut depth = 0;
+    for (i, c) in h.char_indices().rev() {
+        match c {
+            ')' => depth += 1,
+            '(' => {
+                depth -= 1;
+                if depth == 0 {
+                    return h[..i].trim_end().to_string();
+                }
+            }
+            _ => {}
+        }
+    }
+    h.to_string()
 }

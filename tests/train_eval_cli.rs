@@ -304,6 +304,10 @@ fn a_recipe_trains_its_models_and_a_resumed_run_keeps_its_curve() {
             r.data.val_samples >= 200 && r.data.val_samples / r.data.per_world >= 20,
             "{family}: 200 frames of 20 worlds"
         );
+        assert!(
+            r.schedule.validations >= 10,
+            "{family}: a validation point every 10% of the steps"
+        );
     }
     let tmp = tempfile::tempdir().unwrap();
     let p = |s: &str| tmp.path().join(s).to_string_lossy().into_owned();
@@ -366,7 +370,7 @@ rotation_deg = 45.0
 flip = true
 scale = [0.95, 1.05]
 
-[models.ptp]
+[models.ptp_tiny]
 arch = "ptp"
 steps = 5
 init = "none"
@@ -380,7 +384,7 @@ init = "none"
     // run resumes from the step-3 checkpoint: the card holds both
     // invocations' curve and time.
     std::fs::write(&recipe_path, recipe.replace("steps = 5", "steps = 3")).unwrap();
-    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp"]);
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp_tiny"]);
     assert!(
         !o.status.success() && stderr(&o).contains("holds delayed partners of up to 0 frames"),
         "{}",
@@ -388,9 +392,9 @@ init = "none"
     );
     std::fs::remove_dir_all(p("train")).unwrap();
     build("train", "3");
-    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp"]);
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp_tiny"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let first = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
+    let first = std::fs::read_to_string(tmp.path().join("m/ptp_tiny.md")).unwrap();
     assert!(first.contains("over 1 invocation(s)"), "{first}");
     std::fs::write(&recipe_path, &recipe).unwrap();
     let o = v2x(&[
@@ -398,14 +402,14 @@ init = "none"
         "--recipe",
         &recipe_path,
         "--model",
-        "ptp",
+        "ptp_tiny",
         "--resume",
-        &p("m/ptp.ckpt.safetensors"),
+        &p("m/ptp_tiny.ckpt.safetensors"),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let card = std::fs::read_to_string(tmp.path().join("m/ptp.md")).unwrap();
+    let card = std::fs::read_to_string(tmp.path().join("m/ptp_tiny.md")).unwrap();
     assert!(
-        card.contains(&format!("v2x train --recipe {recipe_path} --model ptp`")),
+        card.contains(&format!("v2x train --recipe {recipe_path} --model ptp_tiny`")),
         "{card}"
     );
     assert!(
@@ -413,6 +417,8 @@ init = "none"
         "{card}"
     );
     assert!(card.contains("over 2 invocation(s)"), "{card}");
+    // Named by the recipe's model, not its arch.
+    assert!(card.starts_with("# ptp_tiny (tiny profile)"), "{card}");
     assert!(
         card.contains("flip across x, rotation in [-45, 45] deg, scale [0.95, 1.05]"),
         "{card}"
@@ -424,7 +430,7 @@ init = "none"
         ),
         "{card}"
     );
-    let weights = perception::weights::read(&tmp.path().join("m/ptp.safetensors")).unwrap();
+    let weights = perception::weights::read(&tmp.path().join("m/ptp_tiny.safetensors")).unwrap();
     assert_eq!(
         weights.metadata.get("fusion_staleness").map(String::as_str),
         Some("rate_per_level"),
@@ -441,7 +447,7 @@ init = "none"
     };
     assert_eq!(rows(&card), ["1", "2", "3", "4", "5"], "{card}");
     // A flag the recipe decides is refused beside it; an unknown model is named.
-    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp", "--steps", "9"]);
+    let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp_tiny", "--steps", "9"]);
     assert!(
         !o.status.success() && stderr(&o).contains("cannot be used with"),
         "{}",

@@ -299,7 +299,7 @@ mod tests {
     }
 
     #[test]
-    fn on_a_stepped_link_the_budget_converges_within_three_frames_and_is_never_exceeded() {
+    fn on_a_fifo_link_without_a_discard_timer_the_budget_settles_to_each_rate() {
         let deadline_us = 100_000.0;
         let cfg = BudgetConfig {
             deadline_us,
@@ -427,7 +427,7 @@ mod tests {
     /// ms; reports reach the sender at the next frame boundary, as in a
     /// virtual-time run. The link steps 100 -> 6 -> 27 Mb/s.
     #[test]
-    fn on_the_emulators_stepped_link_the_loop_converges_within_three_frames() {
+    fn on_the_emulators_stepped_link_the_loop_converges_within_three_frames_and_never_exceeds_its_budget() {
         use channel_emulator::fate::Fate;
         use channel_emulator::link::{Change, LinkModel, Submission};
         use channel_emulator::report::ReportBook;
@@ -464,6 +464,7 @@ mod tests {
         let mut book = ReportBook::new(2);
         let mut fates = std::collections::BTreeMap::new();
         let mut sent = Vec::new();
+        let mut given = Vec::new();
         for f in 0..91u64 {
             let now = f as f64 * 100_000.0;
             model.advance_to(now);
@@ -475,6 +476,8 @@ mod tests {
                 break;
             }
             let cells = budget.cell_bytes().min(dense);
+            // What the controller allowed on the air for this frame, and what went.
+            given.push(budget.controller.budget());
             let sub = Submission {
                 sender: 1,
                 frame: f,
@@ -501,6 +504,29 @@ mod tests {
         assert!(fast > 3 * mid && mid > 3 * slow, "{fast} {slow} {mid}");
         // 6 Mb/s x (80 - 10) ms = 52 500 bytes on the air.
         assert!((40_000..52_500).contains(&(slow + overhead)), "{slow}");
+        // Never more on the air than the budget given, once the first
+        // report taught the bytes beside the cells (frame 0 guessed 0).
+        for f in 1..90 {
+            assert!(
+                sent[f] + overhead <= given[f],
+                "frame {f}: {} > {}",
+                sent[f] + overhead,
+                given[f]
+            );
+        }
+        // Converged from 3 frames after each step: every frame's budget
+        // is within [0.6, 1] of what (80 - 10) ms of the link's rate
+        // carries (at most the dense map + its overhead at 100 Mb/s).
+        for (frames, rate_mbps) in [(3..30, 100.0), (33..60, 6.0), (63..90, 27.0)] {
+            let carries = (rate_mbps / 8.0 * 70_000.0f64).min((dense + overhead) as f64);
+            for f in frames {
+                let b = (sent[f] + overhead) as f64;
+                assert!(
+                    (0.6 * carries..=carries).contains(&b),
+                    "frame {f}: {b} bytes on the air, the link carries {carries}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -447,3 +447,84 @@ fn tensor_bytes(name: &str, t: &Tensor, codecs: Vec<CodecId>) -> candle_core::Re
     let values: Vec<f32> = t.flatten_all()?.to_vec1()?;
     Ok(f32_tensor(name, &shape, &values, codecs))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The RSU's encoder of dair_like's ptp with `overrides`.
+    fn rsu_encoder(overrides: &[&str]) -> AgentEncoder {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut sets = vec![
+            "model.detector=ptp".to_string(),
+            format!(
+                "model.weights=\"{}\"",
+                root.join("models/dair_like/ptp.safetensors").display()
+            ),
+        ];
+        sets.extend(overrides.iter().map(|s| s.to_string()));
+        let s = sim::scenario::load(&root.join("scenarios/dair_like.toml"), &sets).unwrap();
+        let rsu = (0..s.agents.len()).find(|&a| !s.agents[a].ego).unwrap();
+        AgentEncoder::load(&s, rsu).unwrap().unwrap()
+    }
+
+    #[test]
+    fn a_selected_map_leaves_as_cell_indices_and_their_values_and_nothing_else() {
+        let select = ["model.select=\"confidence\"", "model.select_fraction=0.015625"];
+        let e = rsu_encoder(&[select[0], select[1], "channel.default.codec=[]"]);
+        let Model::Coop(m) = &e.model else {
+            panic!("ptp is a coop model")
+        };
+        let (c, h, w) = m.level0_shape();
+        let level0 = Tensor::randn(0f32, 1.0, (1, c, h, w), &Device::Cpu).unwrap();
+        let (tensors, stage_bytes) = e.bev_tensors(m, &level0, None).unwrap();
+        // 1/64 of the cells, rounded up: indices u32 [k], values f32 [C, k].
+        let k = (h * w).div_ceil(64);
+        let [(cells, index_bytes), (values, value_bytes)] = &tensors[..] else {
+            panic!("{tensors:?}")
+        };
+        assert_eq!(
+            (cells.name.as_str(), cells.dtype, &cells.shape[..]),
+            ("bev_cells", DType::U32, &[k as u32][..])
+        );
+        assert_eq!(
+            (values.name.as_str(), values.dtype, &values.shape[..]),
+            ("bev_features", DType::F32, &[c as u32, k as u32][..])
+        );
+        assert_eq!((index_bytes.len(), cells.len), (4 * k, 4 * k as u64));
+        assert_eq!((value_bytes.len(), values.len), (4 * c * k, (4 * c * k) as u64));
+        // Byte count = cells x (index + values).
+        assert_eq!(stage_bytes, Some((k * (4 + 4 * c)) as u64));
+        // The values are the map's at the listed cells, channel-major.
+        let dense = level0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let idx: Vec<usize> = index_bytes
+            .chunks(4)
+            .map(|b| u32::from_le_bytes(b.try_into().unwrap()) as usize)
+            .collect();
+        let got: Vec<f32> = value_bytes
+            .chunks(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        for ch in [0, c - 1] {
+            for (j, &i) in idx.iter().enumerate() {
+                assert_eq!(got[ch * k + j], dense[ch * h * w + i]);
+            }
+        }
+        // Sized at the link's lossy stage, int8: the indices and what the
+        // int8 codec makes of the values (a byte each and a scale per channel).
+        let (_, at_int8) = rsu_encoder(&select).bev_tensors(m, &level0, None).unwrap();
+        let int8 = wire::codec::Chain {
+            stages: vec![CodecId::Int8],
+            zlib_level: 6,
+        }
+        .encode(value_bytes, DType::F32, &values.shape)
+        .unwrap();
+        assert_eq!(int8.len(), k * c + 4 * c);
+        assert_eq!(at_int8, Some((4 * k + int8.len()) as u64));
+        // Without selection the map leaves dense.
+        let (dense_t, none) = rsu_encoder(&[]).bev_tensors(m, &level0, None).unwrap();
+        assert_eq!(none, None);
+        assert_eq!(dense_t.len(), 1);
+        assert_eq!(dense_t[0].1.len(), 4 * c * h * w);
+    }
+}

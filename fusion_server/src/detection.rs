@@ -409,6 +409,13 @@ impl FrameDetector {
         Ok(())
     }
 
+    /// The detections of the last frame detected on (tests look at the
+    /// output before it is scored).
+    #[cfg(test)]
+    pub(crate) fn last_detections(&self) -> Option<&[Detection]> {
+        self.outputs.last().map(|o| o.detections.as_slice())
+    }
+
     /// Forgets the outputs recorded so far (`v2x fuzz` detects on cases,
     /// not on a run's frames).
     pub fn forget_outputs(&mut self) {

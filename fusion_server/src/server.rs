@@ -828,6 +828,116 @@ mod tests {
         assert!((x - 9.0).abs() < 1e-5, "{x}");
     }
 
+    /// Late fusion through the whole server, both sides driving and
+    /// turning: the ego (empty box sets) and the partner (one car) send
+    /// frames 0-3; the partner's frames 2 and 3 are lost, so its frame 1
+    /// stands in for frame 3 (200 ms old). `car(f)` is the car's world
+    /// position at frame f. Returns the fused box of frame 3 in the ego's
+    /// frame-3 frame.
+    fn fused_stale_box(car: impl Fn(u64) -> [f64; 2]) -> [f64; 2] {
+        use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+        let s = sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &[
+                "world.frames=4".to_string(),
+                "model.detector=late".to_string(),
+                "model.fallback=none".to_string(),
+                "model.max_staleness_ms=300".to_string(),
+                format!(
+                    "model.weights=\"{}/../models/single_lidar.safetensors\"",
+                    env!("CARGO_MANIFEST_DIR")
+                ),
+            ],
+        )
+        .unwrap();
+        let ego = s.ego_index();
+        let partner = 1 - ego;
+        let pose = |x: f64, y: f64, yaw: f64| {
+            Isometry3::from_parts(
+                Translation3::new(x, y, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+            )
+        };
+        // The ego drives 2 m per frame turning 0.1 rad per frame; the partner 1.5 m and -0.05 rad.
+        let ego_pose = |f: u64| pose(2.0 * f as f64, 0.0, 0.1 * f as f64);
+        let partner_pose = |f: u64| pose(5.0 + 1.5 * f as f64, -4.0, 0.3 - 0.05 * f as f64);
+        let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap());
+        let send = |server: &mut FusionServer, sender: usize, frame: u64, at: &Isometry3<f64>, boxes: &[[f64; 2]]| {
+            let rows: Vec<u8> = boxes
+                .iter()
+                .flat_map(|c| {
+                    let p = at.inverse() * Point3::new(c[0], c[1], 0.8);
+                    [p.x as f32, p.y as f32, p.z as f32, 4.5, 1.9, 1.6, 0.0, 0.9]
+                })
+                .flat_map(|v| v.to_le_bytes())
+                .collect();
+            let h = Header::new(1, sender as u32, frame, frame * 100_000, Pose::from_isometry(at));
+            let spec = TensorSpec::raw("boxes", DType::F32, &[boxes.len() as u32, 8]);
+            server.on_link(Message::build(h, 0, &[(spec, &rows)]).unwrap());
+            let mut o = Outcome::unsent(
+                frame * 2 + sender as u64,
+                sender,
+                frame,
+                Fate::Delivered,
+                "",
+                frame * 100_000,
+                frame * 100_000,
+            );
+            o.arrival_time_us = Some(frame * 100_000 + 30_000);
+            server.on_fate(o).unwrap();
+        };
+        for f in 0..4u64 {
+            send(&mut server, ego, f, &ego_pose(f), &[]);
+            if f < 2 {
+                send(&mut server, partner, f, &partner_pose(f), &[car(f)]);
+            } else {
+                let lost = Outcome::unsent(
+                    100 + f,
+                    partner,
+                    f,
+                    Fate::Lost,
+                    "fragment 1 of 9 lost",
+                    f * 100_000,
+                    f * 100_000,
+                );
+                server.on_fate(lost).unwrap();
+            }
+        }
+        server.assemble(u64::MAX).unwrap();
+        assert_eq!(server.frames[3].senders[partner].stale_from_frame, Some(1));
+        let out = server.detector.as_ref().unwrap().last_detections().unwrap();
+        assert_eq!(out.len(), 1, "{out:?}");
+        [out[0].bbox.x, out[0].bbox.y]
+    }
+
+    #[test]
+    fn a_stale_partner_box_lands_where_its_object_is_now_in_the_egos_current_frame() {
+        let in_ego_frame_3 = |w: [f64; 2]| {
+            use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+            let ego3 = Isometry3::from_parts(
+                Translation3::new(6.0, 0.0, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3),
+            );
+            let p = ego3.inverse() * Point3::new(w[0], w[1], 0.0);
+            [p.x, p.y]
+        };
+        // A parked car: both sides' motion compensated, it stays put in the world.
+        let parked = |_| [20.0, 6.0];
+        // A car driving 1 m and 0.5 m per frame: moved on to where it is at frame 3.
+        let driving = |f: u64| [12.0 + f as f64, 3.0 + 0.5 * f as f64];
+        for (car, at) in [
+            (&parked as &dyn Fn(u64) -> [f64; 2], [20.0, 6.0]),
+            (&driving, [15.0, 4.5]),
+        ] {
+            let got = fused_stale_box(car);
+            let want = in_ego_frame_3(at);
+            assert!(
+                (got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4,
+                "{got:?} vs {want:?}"
+            );
+        }
+    }
+
     #[test]
     fn a_second_fate_is_left_out_and_reported_and_a_stop_drops_fates_past_it() {
         let s = sim::scenario::load(

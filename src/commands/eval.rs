@@ -204,16 +204,23 @@ pub fn eval(args: &EvalArgs) -> Result<serde_json::Value> {
         "recall_by_visibility": recall,
         "per_frame": per_frame,
     });
+    // Beside each AP its 95% interval from resampling the worlds (frames
+    // of one world are correlated); one world has no spread to resample,
+    // so its interval is the AP itself (`worlds` says so: use --seeds).
+    let ci =
+        perception::bootstrap::ap_intervals(&frames, perception::bootstrap::RESAMPLES, perception::bootstrap::SEED)?;
+    report["ap"]["ci95"] = serde_json::json!({
+        "ap30": ci.ap30_ci,
+        "ap50": ci.ap50_ci,
+        "ap70": ci.ap70_ci,
+        "worlds": ci.worlds,
+        "resamples": ci.resamples,
+        "seed": perception::bootstrap::SEED,
+    });
     if let Some(seeds) = &args.seeds {
-        let intervals = perception::bootstrap::ap_intervals(
-            &frames,
-            perception::bootstrap::RESAMPLES,
-            perception::bootstrap::SEED,
-        )?;
         // One seed no longer describes the frames: `seeds` does (scenario.toml is the first world's).
         report["seed"] = serde_json::Value::Null;
         report["seeds"] = serde_json::json!(seeds.0);
-        report["ap_intervals"] = serde_json::to_value(intervals)?;
         report["per_world"] = serde_json::json!(per_world);
     }
     write_json(&args.out.join("report.json"), &report)?;

@@ -17,5 +17,6 @@ pub mod sweep_pooled;
 pub mod tables;
 pub mod tables_fig7;
 pub mod tables_intervals;
+pub mod tables_settings;
 pub mod tables_training;
 pub mod train;

@@ -9,6 +9,7 @@
 
 use crate::commands::eval::pose_offsets;
 use crate::commands::plot::{Series, line_chart};
+use crate::commands::tables_settings::Setting;
 use crate::commands::train::open_or_build;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -76,6 +77,8 @@ enum Cached {
     Skipped(serde_json::Value),
 }
 
+/// ptp's scored frames through one lossy codec chain, named as the compression table names it.
+type ChainFrames = (String, Vec<FrameDetections>);
 /// A Table 1 row: model label, sensor mix, AP (None: could not run).
 type ModelRow = (String, String, Option<Evaluation>);
 /// A named AP (None: could not run).
@@ -126,6 +129,17 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         );
     }
     let samples: Vec<Sample> = (0..n).map(|i| val.get(i)).collect::<Result<_, _>>()?;
+    // What an evaluation cached on disk depends on beyond its weights and
+    // frames: the program that ran it (a rebuilt binary may detect or score
+    // differently) and the dataset's contents (a rebuilt one under the same
+    // path holds other frames): its meta.json and the size of its samples.
+    let program = crate::processes::program_identity("v2x tables")?;
+    let dataset = {
+        let meta = std::fs::read(val_dir.join("meta.json"))
+            .with_context(|| format!("{}: cannot read meta.json", val_dir.display()))?;
+        let samples_len = std::fs::metadata(val_dir.join("samples.bin")).map_or(0, |m| m.len());
+        xxhash_rust::xxh3::xxh3_64(&meta) ^ samples_len.rotate_left(32)
+    };
     // Every model with weights for this family; ablation variants of ptp beside them.
     let mut entries = Vec::new();
     let mut missing = Vec::new();
@@ -267,7 +281,12 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             bar.inc(1);
             return hit.clone();
         }
-        let disk_key = format!("{key}|{:016x}|{}|{}", e.weights_hash, val_dir.display(), samples.len());
+        let disk_key = format!(
+            "{key}|{:016x}|{}|{}|{program:032x}|{dataset:016x}",
+            e.weights_hash,
+            val_dir.display(),
+            samples.len()
+        );
         let cached = disk.borrow().get(&disk_key).cloned();
         let fresh = cached.is_none();
         let c = cached.unwrap_or_else(|| evaluate_once(e, mix, sigma, agents));
@@ -393,7 +412,37 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let models: Vec<(&str, &Model)> = entries.iter().map(|e| (e.label.as_str(), &e.model)).collect();
     let (fig7_md, fig7) = crate::commands::tables_fig7::fig7(&models, &samples, &t1_frames, out)?;
     let payloads = payload_sizes(&entries, &samples);
-    let compression = compression(&entries, &samples, &t1)?;
+    let (compression, codec_frames) = compression(&entries, &samples, &t1)?;
+    // Intervals of Table 2, Fig. 5/6 and the codecs, and their paired differences.
+    let frames_of = |label: &str, setting: &Setting| -> Option<Vec<FrameDetections>> {
+        let e = find(label)?;
+        let default = e.model.default_mix().name();
+        let key = match setting {
+            Setting::Default => format!("{label}|{default}|0|None"),
+            Setting::Mix(m) => format!("{label}|{m}|0|None"),
+            Setting::Sigma(s) => format!("{label}|{default}|{s}|None"),
+            Setting::Agents(k) => format!("{label}|{default}|0|{:?}", Some(*k).filter(|&k| k < max_agents)),
+            Setting::Codec(c) => {
+                return codec_frames
+                    .iter()
+                    .find(|(name, _)| name == c && label == "ptp")
+                    .map(|(_, f)| f.clone());
+            }
+        };
+        scored.borrow().get(&key).cloned()
+    };
+    let table2_archs: Vec<&str> = TABLE2_ARCHS.iter().map(|a| a.name()).collect();
+    let sweep_labels: Vec<&str> = SWEEP_ARCHS.iter().map(|a| a.name()).chain([EARLY_ON_SINGLE]).collect();
+    let codec_names: Vec<String> = codec_frames.iter().map(|(n, _)| n.clone()).collect();
+    let evaluated = crate::commands::tables_settings::Evaluated {
+        table2_archs: &table2_archs,
+        mixes: TABLE2_MIXES,
+        sweep_labels: &sweep_labels,
+        noise: &args.noise,
+        max_agents,
+        codecs: &codec_names,
+    };
+    let settings_trust = crate::commands::tables_settings::settings(&evaluated, &frames_of)?;
     // The training behind each evaluated model, under its family recipe's plateau rule.
     let (rule, rule_source) = crate::commands::tables_training::plateau_rule(&weights_fam)?;
     let trained_models: Vec<crate::commands::tables_training::Evaluated> = entries
@@ -409,6 +458,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     md += &crate::commands::tables_training::markdown(&trained, &rule, &rule_source);
     md += &trust.markdown();
     md += &compression_markdown(&compression);
+    md += &settings_trust.markdown();
     md += &fig7_md;
     std::fs::write(out.join("tables.md"), &md).with_context(|| format!("{}: cannot write tables.md", out.display()))?;
     let result = json!({
@@ -429,6 +479,8 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "training": trained,
         "table1_intervals": trust.intervals,
         "table1_differences": trust.differences,
+        "settings_intervals": settings_trust.grids,
+        "settings_differences": settings_trust.differences,
         "fig7": fig7,
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&result)?)
@@ -466,12 +518,18 @@ fn payload_sizes(entries: &[Entry], samples: &[Sample]) -> serde_json::Value {
 /// The shared level-0 map of `ptp` under every codec: measured bytes on 10
 /// frames (lossless and quantising chains of the channel emulator, and the
 /// learned codec's latent), with the AP of `ptp` and `ptp_ae32` from Table 1.
-fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result<serde_json::Value> {
+/// With the table, ptp's scored frames through each lossy chain (for their
+/// intervals and paired differences).
+fn compression(
+    entries: &[Entry],
+    samples: &[Sample],
+    t1: &[ModelRow],
+) -> Result<(serde_json::Value, Vec<ChainFrames>)> {
     let Some(ptp) = entries.iter().find(|e| e.label == "ptp") else {
-        return Ok(json!(null));
+        return Ok((json!(null), Vec::new()));
     };
     let Model::Coop(m) = &ptp.model else {
-        return Ok(json!(null));
+        return Ok((json!(null), Vec::new()));
     };
     let mut maps: Vec<Vec<f32>> = Vec::new();
     let mut shape = Vec::new();
@@ -484,7 +542,7 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         }
     }
     if maps.is_empty() {
-        return Ok(json!(null));
+        return Ok((json!(null), Vec::new()));
     }
     use wire::CodecId::*;
     let chains: [(&str, Vec<wire::CodecId>); 5] = [
@@ -496,6 +554,7 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
     ];
     let ap_of = |label: &str| t1.iter().find(|r| r.0 == label).and_then(|r| r.2.clone());
     let mut rows = Vec::new();
+    let mut lossy_frames = Vec::new();
     for (name, stages) in chains {
         let lossy = stages
             .iter()
@@ -508,7 +567,10 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         }
         // A lossless chain keeps ptp's AP; a lossy one is scored on what the receiver decodes.
         let ap = if lossy {
-            Some(ap_through_chain(m, samples, &chain)?)
+            let frames = frames_through_chain(m, samples, &chain)?;
+            let ap = score(&frames);
+            lossy_frames.push((name.to_string(), frames));
+            Some(ap)
         } else {
             ap_of("ptp")
         };
@@ -525,22 +587,24 @@ fn compression(entries: &[Entry], samples: &[Sample], t1: &[ModelRow]) -> Result
         learned = json!({"ratio": c.ratio, "bytes_per_agent_frame": raw / c.ratio as f64,
             "ap": ap_json(&ap_of("ptp_ae32"))});
     }
-    Ok(json!({
+    let table = json!({
         "map_shape": shape,
         "frames": maps.len(),
         "chains": rows,
         "ptp_ap": ap_json(&ap_of("ptp")),
         "autoencoder": learned,
-    }))
+    });
+    Ok((table, lossy_frames))
 }
 
-/// ptp's AP when every partner's level-0 map crosses `chain` (encoded at
-/// the sender, decoded at the receiver) before fusion, as in `v2x run`.
-fn ap_through_chain(
+/// ptp's scored frames when every partner's level-0 map crosses `chain`
+/// (encoded at the sender, decoded at the receiver) before fusion, as in
+/// `v2x run`.
+fn frames_through_chain(
     m: &perception::architectures::CoopDetector,
     samples: &[Sample],
     chain: &wire::codec::Chain,
-) -> Result<Evaluation> {
+) -> Result<Vec<FrameDetections>> {
     let dev = candle_core::Device::Cpu;
     let mut frames = Vec::with_capacity(samples.len());
     for s in samples {
@@ -580,7 +644,7 @@ fn ap_through_chain(
             gt: eval_gt(ego, &m.cfg.grid),
         });
     }
-    Ok(score(&frames))
+    Ok(frames)
 }
 
 fn compression_markdown(c: &serde_json::Value) -> String {

@@ -1,7 +1,7 @@
 //! Table 1 of `v2x tables` with what a comparison needs: each model's AP
 //! with a 95% interval from resampling the val split's worlds, and the
 //! paired differences docs/results.md discusses (every model against the
-//! single agent and late fusion; ptp against pyramid_lidar; every
+//! single agent and late fusion; the RG-Attn archs against pyramid_lidar; every
 //! intermediate fusion against early fusion; prgaf, coscoco and the ptp
 //! variants against ptp, coscoco against prgaf), each with its
 //! interval from resampling the same worlds for both
@@ -49,7 +49,10 @@ fn pairs(models: &[&str]) -> Vec<(String, String)> {
         add(m, "single_lidar");
         add(m, "late");
     }
-    add("ptp", "pyramid_lidar");
+    // The RG-Attn architectures against the LiDAR-only pyramid.
+    for m in ["ptp", "coscoco", "prgaf"] {
+        add(m, "pyramid_lidar");
+    }
     // Every intermediate fusion against early fusion, and the RG-Attn
     // architectures' order among themselves.
     for m in ["pyramid_lidar", "ptp", "coscoco", "prgaf"] {

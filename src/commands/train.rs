@@ -741,7 +741,9 @@ fn model_card(
     init_note: &str,
 ) -> String {
     let mut s = String::new();
-    s += &format!("# {} ({} profile)\n\n", args.arch.name(), cfg.profile);
+    // A recipe's model is named by the recipe (ptp_ae32, ptp_pe_none), not by its arch.
+    let name = args.recipe.as_ref().map_or(args.arch.name(), |r| r.model.as_str());
+    s += &format!("# {name} ({} profile)\n\n", cfg.profile);
     s += "Written by `v2x train` at the end of training.\n\n";
     s += "## Data\n";
     s += &format!(

@@ -385,6 +385,13 @@ mod tests {
         )
         .unwrap();
         assert!(auto.model.budget_is_auto());
+        for bad in ["-5", "\"lots\"", "1.5"] {
+            let e = parse(MINIMAL, &[&format!("model.budget_bytes={bad}")]).unwrap_err();
+            assert!(
+                e.contains("model.budget_bytes") && e.contains("a whole number of bytes >= 0 or \"auto\""),
+                "{bad}: {e}"
+            );
+        }
         assert_eq!(
             parse(MINIMAL, &["model.budget_bytes=\"auto\""]).unwrap_err(),
             "scenarios/x.toml: model.budget_bytes = \"auto\": needs model.select = \"confidence\" (set by --set)"
@@ -460,14 +467,27 @@ mod tests {
         fn strs(v: &[String]) -> Vec<&str> {
             v.iter().map(String::as_str).collect()
         }
-        let share = parse(MINIMAL, &strs(&with(&["model.camera_share_max=0.5"]))).unwrap();
+        // On an arch that shares camera features.
+        let coscoco = |extra: &[&str]| -> Vec<String> {
+            let mut v = with(extra);
+            v[0] = "model.detector=coscoco".to_string();
+            v
+        };
+        let share = parse(MINIMAL, &strs(&coscoco(&["model.camera_share_max=0.5"]))).unwrap();
         assert_eq!(share.model.camera_share_max, Some(0.5));
-        let share_cases: [(Vec<String>, &str); 2] = [
+        let share_cases: [(Vec<String>, &str); 3] = [
             (
-                vec!["model.camera_share_max=0.5".to_string()],
+                vec![
+                    "model.detector=coscoco".to_string(),
+                    "model.camera_share_max=0.5".to_string(),
+                ],
                 "needs model.budget_bytes = \"auto\"",
             ),
-            (with(&["model.camera_share_max=1.5"]), "in (0, 1]"),
+            (coscoco(&["model.camera_share_max=1.5"]), "in (0, 1]"),
+            (
+                with(&["model.camera_share_max=0.5"]),
+                "which model.detector = \"ptp\" does not share",
+            ),
         ];
         for (sets, want) in share_cases {
             let e = parse(MINIMAL, &strs(&sets)).unwrap_err();
@@ -521,8 +541,16 @@ mod tests {
             e.contains("model.box_extrapolation") && e.contains("only late fusion"),
             "{e}"
         );
-        let e = parse(MINIMAL, &["model.detector=late", "model.box_extrapolation=true"]).unwrap_err();
+        let never = [
+            "model.detector=late",
+            "model.max_staleness_ms=0",
+            "model.box_extrapolation=true",
+        ];
+        let e = parse(MINIMAL, &never).unwrap_err();
         assert!(e.contains("model.max_staleness_ms > 0"), "{e}");
+        // Left out, the staleness is the time mode's (`v2x run` checks it).
+        let unset = ["model.detector=late", "model.box_extrapolation=true"];
+        assert_eq!(parse(MINIMAL, &unset).unwrap().model.box_extrapolation, Some(true));
     }
 
     #[test]

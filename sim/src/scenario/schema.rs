@@ -487,11 +487,41 @@ impl Select {
 
 /// A byte budget per frame (`model.budget_bytes`): a number, or `"auto"`,
 /// sized from the channel's receiver reports.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(untagged)]
 pub enum BudgetBytes {
     Bytes(u64),
     Auto(AutoBudget),
+}
+
+/// A whole number of bytes or the word `"auto"`; anything else is refused
+/// with what the key takes (serde's untagged enums say only that no
+/// variant matched).
+impl<'de> Deserialize<'de> for BudgetBytes {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<BudgetBytes, D::Error> {
+        struct Expect;
+        impl serde::de::Visitor<'_> for Expect {
+            type Value = BudgetBytes;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a whole number of bytes >= 0 or \"auto\"")
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<BudgetBytes, E> {
+                Ok(BudgetBytes::Bytes(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<BudgetBytes, E> {
+                u64::try_from(v)
+                    .map(BudgetBytes::Bytes)
+                    .map_err(|_| E::invalid_value(serde::de::Unexpected::Signed(v), &self))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<BudgetBytes, E> {
+                match v {
+                    "auto" => Ok(BudgetBytes::Auto(AutoBudget::Auto)),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(Expect)
+    }
 }
 
 impl std::fmt::Display for BudgetBytes {

@@ -209,7 +209,9 @@ pub fn validate(s: &Scenario) -> Check {
                 ),
             ));
         }
-        if b && s.model.staleness_ms() == 0.0 {
+        // Left out, the staleness depends on the run's time mode (realtime:
+        // two frame periods), which `v2x run` checks once it knows it.
+        if b && s.model.max_staleness_ms == Some(0.0) {
             return Err(fail(
                 "model.box_extrapolation",
                 b,
@@ -305,6 +307,16 @@ fn validate_camera_share(s: &Scenario) -> Check {
             "model.camera_share_max",
             v,
             "a share of the frame's budget in (0, 1]",
+        ));
+    }
+    if !s.model.shared().contains(&PayloadKind::CameraFeatures) {
+        return Err(fail(
+            "model.camera_share_max",
+            v,
+            format!(
+                "leaves camera features out, which model.detector = \"{}\" does not share (coscoco and prgaf do)",
+                s.model.detector.name()
+            ),
         ));
     }
     if !s.model.budget_is_auto() {
