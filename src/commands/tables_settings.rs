@@ -96,6 +96,9 @@ pub struct Evaluated<'a> {
     pub codecs: &'a [String],
 }
 
+/// The RG-Attn architectures.
+const RG_ATTN: [&str; 3] = ["ptp", "coscoco", "prgaf"];
+
 /// One pair: (question, model, setting, against, its setting).
 type Pair = (&'static str, String, Setting, String, Setting);
 
@@ -106,10 +109,7 @@ fn pairs(e: &Evaluated) -> Vec<Pair> {
         out.push((q, a.to_string(), sa, b.to_string(), sb));
     };
     let has_mix = |m: &str| e.mixes.contains(&m);
-    for arch in ["ptp", "coscoco", "prgaf"]
-        .iter()
-        .filter(|a| e.table2_archs.contains(a))
-    {
+    for arch in RG_ATTN.iter().filter(|a| e.table2_archs.contains(a)) {
         if has_mix("LC+L") && has_mix("LC+LC") {
             add(
                 "a LiDAR-only partner",
@@ -181,6 +181,18 @@ fn pairs(e: &Evaluated) -> Vec<Pair> {
                 Setting::Sigma(s),
             );
         }
+        // The paper's Fig. 6: the RG-Attn archs ahead of the others at every noise level.
+        for label in RG_ATTN.iter().filter(|l| e.sweep_labels.contains(l)) {
+            for other in ["pyramid_lidar", "late"] {
+                add(
+                    "under pose noise, RG-Attn against a baseline",
+                    label,
+                    Setting::Sigma(s),
+                    other,
+                    Setting::Sigma(s),
+                );
+            }
+        }
     }
     if e.max_agents > 1 {
         for label in e.sweep_labels.iter().filter(|l| **l != super::tables::EARLY_ON_SINGLE) {
@@ -190,6 +202,16 @@ fn pairs(e: &Evaluated) -> Vec<Pair> {
                 Setting::Agents(1),
                 "single_lidar",
                 Setting::Default,
+            );
+        }
+        // The paper's Fig. 5: the RG-Attn archs' lead at every agent count.
+        for label in RG_ATTN.iter().filter(|l| e.sweep_labels.contains(l)) {
+            add(
+                "alone, RG-Attn against the LiDAR-only pyramid",
+                label,
+                Setting::Agents(1),
+                "pyramid_lidar",
+                Setting::Agents(1),
             );
         }
     }
@@ -364,7 +386,7 @@ mod tests {
         let e = Evaluated {
             table2_archs: &["ptp"],
             mixes: &["L", "LC", "LC+C", "LC+L", "LC+LC"],
-            sweep_labels: &["early", "ptp"],
+            sweep_labels: &["early", "ptp", "pyramid_lidar"],
             noise: &[0.0, 0.6],
             max_agents: 2,
             codecs: &["int8 + zlib".to_string()],
@@ -379,6 +401,8 @@ mod tests {
                 ("early", Setting::Sigma(s)) if *s > 0.0 => Some(frames(10, |_, _| false)),
                 ("early", _) => Some(frames(10, |_, _| true)),
                 ("single_lidar", Setting::Default) => Some(frames(10, |_, f| f == 0)),
+                ("pyramid_lidar", Setting::Sigma(s)) if *s > 0.0 => Some(frames(10, |w, _| w < 5)),
+                ("pyramid_lidar", _) => Some(frames(10, |_, f| f == 0)),
                 _ => None,
             }
         };
@@ -404,6 +428,14 @@ mod tests {
             against.verdict == "above" && against.setting == "sigma 0.6",
             "{against:?}"
         );
+        // Against the pyramid under noise (half its worlds lost) and alone (the same).
+        let noisy = find("under pose noise, RG-Attn against a baseline", "ptp");
+        assert!(
+            noisy.against == "pyramid_lidar" && noisy.verdict == "above",
+            "{noisy:?}"
+        );
+        let alone = find("alone, RG-Attn against the LiDAR-only pyramid", "ptp");
+        assert_eq!((alone.difference.ap50, alone.verdict), (0.0, "inconclusive"));
         // The mix ptp did not run leaves its pair and its cell out.
         assert!(t.differences.iter().all(|d| d.question != "a camera-only partner"));
         let t2 = &t.grids[0];
