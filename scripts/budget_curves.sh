@@ -13,7 +13,9 @@
 #   stepped  100 Mb/s that drops to 6 at frame 30 and recovers to 27 at
 #            frame 60, every shared-feature arch on the auto budget
 #   latency  AP against latency 0-500 ms: late, early and ptp with and
-#            without stale data (late: with and without box compensation)
+#            without stale data, the stale variants with and without pose
+#            compensation (model.stale_pose_compensation; late also with
+#            and without moving its boxes on, model.box_extrapolation)
 #   camera_share  the auto budget of the archs that also send camera
 #            features (prgaf, coscoco) on tight links (1-27 Mb/s), with and without
 #            model.camera_share_max = 0.5 (the cameras left out of a frame
@@ -115,10 +117,13 @@ for section in $SECTIONS; do
         --variant "$LATE" \
         --variant "late_stale:$LATE_SETS;model.max_staleness_ms=$STALENESS;model.box_extrapolation=false" \
         --variant "late_stale_cv:$LATE_SETS;model.max_staleness_ms=$STALENESS" \
+        --variant "late_stale_raw:$LATE_SETS;model.max_staleness_ms=$STALENESS;model.box_extrapolation=false;model.stale_pose_compensation=false" \
         --variant 'early:model.detector=early' \
         --variant "early_stale:model.detector=early;model.max_staleness_ms=$STALENESS" \
+        --variant "early_stale_raw:model.detector=early;model.max_staleness_ms=$STALENESS;model.stale_pose_compensation=false" \
         --variant 'ptp:model.detector=ptp' \
         --variant "ptp_stale:model.detector=ptp;model.max_staleness_ms=$STALENESS" \
+        --variant "ptp_stale_raw:model.detector=ptp;model.max_staleness_ms=$STALENESS;model.stale_pose_compensation=false" \
         --once single --baseline single
       ;;
     camera_share)

@@ -198,7 +198,7 @@ fn bad_selection_schedule_and_staleness_keys_fail_before_any_process_starts() {
     let step = |from: u64, rate: u64| format!("{{ from_frame = {from}, rate_mbps = {rate} }}");
     let out_of_order = format!("channel.links.rsu.schedule=[{}, {}]", step(30, 6), step(10, 27));
     let out_of_range = "channel.schedule=[{ from_frame = 200, shared_medium_mbps = 6 }]".to_string();
-    let cases: [(&[&str], &str); 6] = [
+    let cases: [(&[&str], &str); 7] = [
         (
             &[
                 "model.detector=late",
@@ -223,6 +223,10 @@ fn bad_selection_schedule_and_staleness_keys_fail_before_any_process_starts() {
         (
             &["model.detector=late", "model.box_extrapolation=true"],
             "model.box_extrapolation = true: applies to stale boxes, and this virtual run fuses none",
+        ),
+        (
+            &["model.detector=ptp", "model.stale_pose_compensation=false"],
+            "model.stale_pose_compensation = false: applies to stale data, and this virtual run fuses none",
         ),
     ];
     for (k, (sets, want)) in cases.iter().enumerate() {

@@ -104,6 +104,10 @@ pub struct FusionServer {
     /// A stale partner's boxes are moved on with their velocity
     /// (`model.box_extrapolation`; late fusion).
     extrapolate_boxes: bool,
+    /// Stale data is moved into the ego's current frame with both sides'
+    /// poses (`model.stale_pose_compensation`, default); off, it stays
+    /// where it lay relative to the ego when captured.
+    compensate_poses: bool,
     /// Second fates for a (sender, frame), not recorded (the first stands):
     /// the first few, and how many.
     duplicate_fates: Vec<String>,
@@ -155,6 +159,7 @@ impl FusionServer {
             max_staleness_us: (scenario.model.staleness_ms() * 1e3).round() as u64,
             latest: vec![std::collections::VecDeque::new(); scenario.agents.len()],
             extrapolate_boxes: scenario.model.box_extrapolation.unwrap_or(true),
+            compensate_poses: scenario.model.stale_pose_compensation.unwrap_or(true),
         }
     }
 
@@ -208,7 +213,8 @@ impl FusionServer {
     /// arrived by `frame`'s deadline and was captured at most
     /// `model.max_staleness_ms` before it, decoded (its own pose moves it
     /// into the ego's frame, as any message's does; both sides' motion is
-    /// thereby compensated). Its boxes (late fusion) are moved on to
+    /// thereby compensated, unless `model.stale_pose_compensation = false`
+    /// places it as it lay relative to the ego then). Its boxes (late fusion) are moved on to
     /// `frame`'s capture time with each object's velocity between this
     /// message and the sender's one before it (`motion::extrapolate`)
     /// unless `model.box_extrapolation = false`.
@@ -258,8 +264,29 @@ impl FusionServer {
             };
             r.boxes = Some(crate::motion::extrapolate(prev.as_ref(), &last, capture(frame)));
         }
+        // Placed after the boxes moved on: their velocity is the world's, from the true poses.
+        if !self.compensate_poses {
+            r.pose = self.as_if_the_ego_stood_still(&r.pose, g, frame)?;
+        }
         r.staleness_us = capture(frame) - capture(g);
         Some((g, r))
+    }
+
+    /// A stale partner pose (`partner`, captured at frame `then`) as the
+    /// uncompensated fusion uses it at frame `now`: the pose that puts the
+    /// partner where it was relative to the ego at `then`, in the ego's
+    /// frame of `now` (ego_now * ego_then^-1 * partner_then), as if the ego
+    /// had not moved since. `None` without the ego's poses of both frames.
+    fn as_if_the_ego_stood_still(&self, partner: &wire::Pose, then: u64, now: u64) -> Option<wire::Pose> {
+        let ego = self.assembler.ego();
+        let pose_at = |f: u64| {
+            self.messages
+                .get(&(ego, f))
+                .or_else(|| self.latest.get(ego)?.iter().find(|m| m.header.frame == f))
+                .map(|m| m.header.pose.to_isometry())
+        };
+        let moved = pose_at(now)? * pose_at(then)?.inverse() * partner.to_isometry();
+        Some(wire::Pose::from_isometry(&moved))
     }
 
     /// When frame `frame` is captured, microseconds of run time.
@@ -834,7 +861,7 @@ mod tests {
     /// stands in for frame 3 (200 ms old). `car(f)` is the car's world
     /// position at frame f. Returns the fused box of frame 3 in the ego's
     /// frame-3 frame.
-    fn fused_stale_box(car: impl Fn(u64) -> [f64; 2]) -> [f64; 2] {
+    fn fused_stale_box(car: impl Fn(u64) -> [f64; 2], compensate: bool) -> [f64; 2] {
         use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
         let s = sim::scenario::load(
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
@@ -843,6 +870,7 @@ mod tests {
                 "model.detector=late".to_string(),
                 "model.fallback=none".to_string(),
                 "model.max_staleness_ms=300".to_string(),
+                format!("model.stale_pose_compensation={compensate}"),
                 format!(
                     "model.weights=\"{}/../models/single_lidar.safetensors\"",
                     env!("CARGO_MANIFEST_DIR")
@@ -912,14 +940,21 @@ mod tests {
 
     #[test]
     fn a_stale_partner_box_lands_where_its_object_is_now_in_the_egos_current_frame() {
-        let in_ego_frame_3 = |w: [f64; 2]| {
+        // The ego's frame at frame f (2 m and 0.1 rad per frame).
+        let in_ego_frame = |f: f64, w: [f64; 2]| {
             use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-            let ego3 = Isometry3::from_parts(
-                Translation3::new(6.0, 0.0, 0.0),
-                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3),
+            let ego = Isometry3::from_parts(
+                Translation3::new(2.0 * f, 0.0, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.1 * f),
             );
-            let p = ego3.inverse() * Point3::new(w[0], w[1], 0.0);
+            let p = ego.inverse() * Point3::new(w[0], w[1], 0.0);
             [p.x, p.y]
+        };
+        let close = |got: [f64; 2], want: [f64; 2]| {
+            assert!(
+                (got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4,
+                "{got:?} vs {want:?}"
+            );
         };
         // A parked car: both sides' motion compensated, it stays put in the world.
         let parked = |_| [20.0, 6.0];
@@ -929,13 +964,13 @@ mod tests {
             (&parked as &dyn Fn(u64) -> [f64; 2], [20.0, 6.0]),
             (&driving, [15.0, 4.5]),
         ] {
-            let got = fused_stale_box(car);
-            let want = in_ego_frame_3(at);
-            assert!(
-                (got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4,
-                "{got:?} vs {want:?}"
-            );
+            close(fused_stale_box(car, true), in_ego_frame(3.0, at));
         }
+        // Without pose compensation the parked car stays where it lay
+        // relative to the ego at frame 1, 200 ms and 4 m of driving ago.
+        let uncompensated = fused_stale_box(parked, false);
+        close(uncompensated, in_ego_frame(1.0, [20.0, 6.0]));
+        assert!((uncompensated[0] - in_ego_frame(3.0, [20.0, 6.0])[0]).abs() > 3.0);
     }
 
     #[test]

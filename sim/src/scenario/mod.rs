@@ -548,6 +548,15 @@ mod tests {
         ];
         let e = parse(MINIMAL, &never).unwrap_err();
         assert!(e.contains("model.max_staleness_ms > 0"), "{e}");
+        let e = parse(
+            MINIMAL,
+            &["model.max_staleness_ms=0", "model.stale_pose_compensation=false"],
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("model.stale_pose_compensation") && e.contains("model.max_staleness_ms > 0"),
+            "{e}"
+        );
         // Left out, the staleness is the time mode's (`v2x run` checks it).
         let unset = ["model.detector=late", "model.box_extrapolation=true"];
         assert_eq!(parse(MINIMAL, &unset).unwrap().model.box_extrapolation, Some(true));

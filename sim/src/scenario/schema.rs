@@ -426,6 +426,13 @@ pub struct ModelConfig {
     /// where they were seen).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub box_extrapolation: Option<bool>,
+    /// Stale data is moved with the poses of both sides into the ego's
+    /// current frame (default, `true`); `false` places it as it lay
+    /// relative to the ego when it was captured, as if the ego had not
+    /// moved since (the ablation that shows what the compensation buys).
+    /// Any detector, with `max_staleness_ms` > 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stale_pose_compensation: Option<bool>,
     /// Which of its level-0 cells a sender of BEV features shares: every
     /// one (`"all"`, the default) or the ones its own occupancy confidence
     /// ranks highest (`"confidence"`, sent sparse: cell indices + values),

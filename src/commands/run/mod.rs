@@ -234,11 +234,19 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         let period_ms = 1e3 / scenario.world.frame_rate_hz;
         scenario.model.max_staleness_ms = Some(scenario.model.realtime_staleness_ms(period_ms));
     }
-    if scenario.model.box_extrapolation == Some(true) && scenario.model.staleness_ms() == 0.0 {
-        bail!(
-            "model.box_extrapolation = true: applies to stale boxes, and this {} run fuses none: set model.max_staleness_ms > 0",
-            mode.name()
-        );
+    if scenario.model.staleness_ms() == 0.0 {
+        if scenario.model.box_extrapolation == Some(true) {
+            bail!(
+                "model.box_extrapolation = true: applies to stale boxes, and this {} run fuses none: set model.max_staleness_ms > 0",
+                mode.name()
+            );
+        }
+        if let Some(c) = scenario.model.stale_pose_compensation {
+            bail!(
+                "model.stale_pose_compensation = {c}: applies to stale data, and this {} run fuses none: set model.max_staleness_ms > 0",
+                mode.name()
+            );
+        }
     }
     let kill = args
         .kill_agent
