@@ -667,6 +667,23 @@ mod tests {
         .unwrap()
     }
 
+    /// dair_like with `frames` frames, `detector` on the weight file
+    /// `weights` (relative to the repository), no fallback, and `extra`.
+    fn stale_scenario(frames: u64, detector: &str, weights: &str, extra: &[String]) -> Scenario {
+        let mut sets = vec![
+            format!("world.frames={frames}"),
+            format!("model.detector={detector}"),
+            "model.fallback=none".to_string(),
+            format!("model.weights=\"{}/../{weights}\"", env!("CARGO_MANIFEST_DIR")),
+        ];
+        sets.extend_from_slice(extra);
+        sim::scenario::load(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+            &sets,
+        )
+        .unwrap()
+    }
+
     fn header_only(sender: u32, frame: u64) -> Message {
         Message::build(Header::new(1, sender, frame, 0, Pose::IDENTITY), 0, &[]).unwrap()
     }
@@ -720,20 +737,12 @@ mod tests {
     /// Early fusion over two frames; the partner's frame-1 message is lost.
     /// Returns which frame stood in for the partner on frame 1.
     fn stale_case(staleness_ms: f64) -> Option<u64> {
-        let s = sim::scenario::load(
-            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
-            &[
-                "world.frames=2".to_string(),
-                "model.detector=early".to_string(),
-                "model.fallback=none".to_string(),
-                format!("model.max_staleness_ms={staleness_ms}"),
-                format!(
-                    "model.weights=\"{}/../models/dair_like/early.safetensors\"",
-                    env!("CARGO_MANIFEST_DIR")
-                ),
-            ],
-        )
-        .unwrap();
+        let s = stale_scenario(
+            2,
+            "early",
+            "models/dair_like/early.safetensors",
+            &[format!("model.max_staleness_ms={staleness_ms}")],
+        );
         let ego = s.ego_index();
         let partner = 1 - ego;
         let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap());
@@ -796,21 +805,15 @@ mod tests {
     /// lost. Returns the box that stands in for frame 3, in the partner's
     /// frame-1 frame (x; y is 2 throughout).
     fn stale_box(extrapolate: bool, pose: impl Fn(u64) -> Pose, box_x: impl Fn(u64) -> f32) -> f64 {
-        let s = sim::scenario::load(
-            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+        let s = stale_scenario(
+            4,
+            "late",
+            "models/single_lidar.safetensors",
             &[
-                "world.frames=4".to_string(),
-                "model.detector=late".to_string(),
-                "model.fallback=none".to_string(),
                 "model.max_staleness_ms=300".to_string(),
                 format!("model.box_extrapolation={extrapolate}"),
-                format!(
-                    "model.weights=\"{}/../models/single_lidar.safetensors\"",
-                    env!("CARGO_MANIFEST_DIR")
-                ),
             ],
-        )
-        .unwrap();
+        );
         let partner = 1 - s.ego_index();
         let mut server = FusionServer::new(&s, FrameDetector::new(&s).unwrap());
         for frame in [0u64, 1] {
@@ -863,21 +866,15 @@ mod tests {
     /// frame-3 frame.
     fn fused_stale_box(car: impl Fn(u64) -> [f64; 2], compensate: bool) -> [f64; 2] {
         use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-        let s = sim::scenario::load(
-            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/dair_like.toml"),
+        let s = stale_scenario(
+            4,
+            "late",
+            "models/single_lidar.safetensors",
             &[
-                "world.frames=4".to_string(),
-                "model.detector=late".to_string(),
-                "model.fallback=none".to_string(),
                 "model.max_staleness_ms=300".to_string(),
                 format!("model.stale_pose_compensation={compensate}"),
-                format!(
-                    "model.weights=\"{}/../models/single_lidar.safetensors\"",
-                    env!("CARGO_MANIFEST_DIR")
-                ),
             ],
-        )
-        .unwrap();
+        );
         let ego = s.ego_index();
         let partner = 1 - ego;
         let pose = |x: f64, y: f64, yaw: f64| {

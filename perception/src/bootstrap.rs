@@ -57,6 +57,17 @@ pub struct ApWithIntervals {
 }
 
 impl ApWithIntervals {
+    /// AP30, AP50 and AP70 each with its interval, as three cells of a
+    /// markdown row: "0.883 [0.861, 0.902] | ... | ...".
+    pub fn cells(&self) -> String {
+        format!(
+            "{} | {} | {}",
+            with_interval(self.ap30, self.ap30_ci),
+            with_interval(self.ap50, self.ap50_ci),
+            with_interval(self.ap70, self.ap70_ci)
+        )
+    }
+
     /// For a difference: "above" / "below" where the AP50 interval lies
     /// above / below 0, else "inconclusive" (the only claims the data makes).
     pub fn ap50_verdict(&self) -> &'static str {

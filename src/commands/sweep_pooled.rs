@@ -260,13 +260,11 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
     );
     for p in pooled {
         md += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
+            "| {} | {} | {} | {} | {} | {:.0} |\n",
             p.variant,
             p.value,
             p.ap.worlds,
-            with_interval(p.ap.ap30, p.ap.ap30_ci),
-            with_interval(p.ap.ap50, p.ap.ap50_ci),
-            with_interval(p.ap.ap70, p.ap.ap70_ci),
+            p.ap.cells(),
             p.ego_alone
                 .map_or("-".to_string(), |e| with_interval(e.ap50, e.ap50_ci)),
             p.bytes_per_frame
@@ -279,13 +277,11 @@ pub fn markdown(grid_key: &str, pooled: &Pooled) -> String {
         for d in differences {
             let x = &d.difference;
             md += &format!(
-                "| {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} |\n",
                 d.variant,
                 d.value,
                 d.against,
-                with_interval(x.ap30, x.ap30_ci),
-                with_interval(x.ap50, x.ap50_ci),
-                with_interval(x.ap70, x.ap70_ci),
+                x.cells(),
                 x.ap50_verdict()
             );
         }

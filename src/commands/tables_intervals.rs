@@ -8,7 +8,7 @@
 //! (`perception::bootstrap`).
 
 use anyhow::Result;
-use perception::bootstrap::{ApWithIntervals, RESAMPLES, SEED, ap_intervals, paired_difference, with_interval};
+use perception::bootstrap::{ApWithIntervals, RESAMPLES, SEED, ap_intervals, paired_difference};
 use perception::eval::FrameDetections;
 use serde::Serialize;
 
@@ -114,27 +114,13 @@ impl Table1Trust {
         );
         for m in &self.intervals {
             let a = &m.ap;
-            s += &format!(
-                "| {} | {} | {} | {} |\n",
-                m.model,
-                with_interval(a.ap30, a.ap30_ci),
-                with_interval(a.ap50, a.ap50_ci),
-                with_interval(a.ap70, a.ap70_ci)
-            );
+            s += &format!("| {} | {} |\n", m.model, a.cells());
         }
         if !self.differences.is_empty() {
             s += "\n## Paired differences on Table 1's frames (model minus reference; AP50 \"above\" / \"below\" only where its interval excludes 0)\n\n| model | against | AP30 difference | AP50 difference | AP70 difference | AP50 |\n|---|---|---|---|---|---|\n";
             for d in &self.differences {
                 let x = &d.difference;
-                s += &format!(
-                    "| {} | {} | {} | {} | {} | {} |\n",
-                    d.model,
-                    d.against,
-                    with_interval(x.ap30, x.ap30_ci),
-                    with_interval(x.ap50, x.ap50_ci),
-                    with_interval(x.ap70, x.ap70_ci),
-                    d.verdict
-                );
+                s += &format!("| {} | {} | {} | {} |\n", d.model, d.against, x.cells(), d.verdict);
             }
         }
         s

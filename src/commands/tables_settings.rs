@@ -327,15 +327,13 @@ impl SettingsTrust {
             for d in &self.differences {
                 let x = &d.difference;
                 s += &format!(
-                    "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {} | {} | {} | {} | {} |\n",
                     d.question,
                     d.model,
                     d.setting,
                     d.against,
                     d.against_setting,
-                    with_interval(x.ap30, x.ap30_ci),
-                    with_interval(x.ap50, x.ap50_ci),
-                    with_interval(x.ap70, x.ap70_ci),
+                    x.cells(),
                     d.verdict
                 );
             }
