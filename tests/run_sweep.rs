@@ -196,6 +196,29 @@ fn a_bad_sweep_point_is_refused_before_any_run() {
         "{err}"
     );
     assert!(!out.join("base").exists(), "no point ran");
+    // An ablation of stale fusion in a variant that leaves the staleness
+    // out (0 in virtual time, which the scenario alone cannot tell):
+    // refused with the run's own message before the first point runs.
+    let o = v2x(&[
+        "sweep",
+        "scenarios/dair_like.toml",
+        "--grid",
+        "channel.default.latency_ms=0,200",
+        "--variant",
+        "stale:model.detector=ptp;model.max_staleness_ms=300",
+        "--variant",
+        "raw:model.detector=ptp;model.stale_pose_compensation=false",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("model.stale_pose_compensation = false: applies to stale data, and this virtual run fuses none")
+            && err.contains("variant raw"),
+        "{err}"
+    );
+    assert!(!out.join("stale").exists() && !out.join("raw").exists(), "no point ran");
 }
 
 /// `--seeds`: every point on each world, then pooled over the worlds with

@@ -138,6 +138,10 @@ fn tables_score_models_and_lossy_chains_on_the_val_frames() {
         .collect();
     assert!(shown.len() >= 10, "{shown:?}");
     for section in shown.iter().chain(&[
+        // What every family's tables hold whether or not results.md quotes it.
+        "Table 1: AP of every architecture".to_string(),
+        "Fig. 6: pose noise, sigma_p (m) = sigma_r (deg)".to_string(),
+        "Fig. 5: number of agents".to_string(),
         // What results.md is to cite as well: the intervals beyond Table 1.
         "Table 2 with 95% intervals".to_string(),
         "Fig. 6 with 95% intervals".to_string(),

@@ -108,6 +108,9 @@ pub struct FusionServer {
     /// poses (`model.stale_pose_compensation`, default); off, it stays
     /// where it lay relative to the ego when captured.
     compensate_poses: bool,
+    /// The ego's pose per frame while stale data may stand in (kept apart
+    /// from `latest`, which holds only the newest few messages).
+    ego_poses: BTreeMap<u64, wire::Pose>,
     /// Second fates for a (sender, frame), not recorded (the first stands):
     /// the first few, and how many.
     duplicate_fates: Vec<String>,
@@ -160,6 +163,7 @@ impl FusionServer {
             latest: vec![std::collections::VecDeque::new(); scenario.agents.len()],
             extrapolate_boxes: scenario.model.box_extrapolation.unwrap_or(true),
             compensate_poses: scenario.model.stale_pose_compensation.unwrap_or(true),
+            ego_poses: BTreeMap::new(),
         }
     }
 
@@ -264,7 +268,7 @@ impl FusionServer {
             };
             r.boxes = Some(crate::motion::extrapolate(prev.as_ref(), &last, capture(frame)));
         }
-        // Placed after the boxes moved on: their velocity is the world's, from the true poses.
+        // Placed after the boxes moved on: their velocity is the world's, from the poses the messages carried.
         if !self.compensate_poses {
             r.pose = self.as_if_the_ego_stood_still(&r.pose, g, frame)?;
         }
@@ -276,15 +280,11 @@ impl FusionServer {
     /// uncompensated fusion uses it at frame `now`: the pose that puts the
     /// partner where it was relative to the ego at `then`, in the ego's
     /// frame of `now` (ego_now * ego_then^-1 * partner_then), as if the ego
-    /// had not moved since. `None` without the ego's poses of both frames.
+    /// had not moved since. `None` without the ego's poses of both frames
+    /// (its messages of both arrived: in realtime an ego agent that skipped
+    /// `then` leaves that frame's partners without a stand-in).
     fn as_if_the_ego_stood_still(&self, partner: &wire::Pose, then: u64, now: u64) -> Option<wire::Pose> {
-        let ego = self.assembler.ego();
-        let pose_at = |f: u64| {
-            self.messages
-                .get(&(ego, f))
-                .or_else(|| self.latest.get(ego)?.iter().find(|m| m.header.frame == f))
-                .map(|m| m.header.pose.to_isometry())
-        };
+        let pose_at = |f: u64| self.ego_poses.get(&f).map(wire::Pose::to_isometry);
         let moved = pose_at(now)? * pose_at(then)?.inverse() * partner.to_isometry();
         Some(wire::Pose::from_isometry(&moved))
     }
@@ -405,6 +405,10 @@ impl FusionServer {
             }
             while kept.len() > KEPT_PER_SENDER {
                 kept.pop_front();
+            }
+            if sender == self.assembler.ego() && !self.compensate_poses {
+                self.ego_poses.insert(frame, m.header.pose);
+                self.ego_poses.retain(|&f, _| f >= oldest_stand_in);
             }
         }
         if sender < self.names.len() && frame >= self.assembler.assembled() && frame < self.total_frames {

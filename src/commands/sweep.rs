@@ -326,7 +326,9 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
         for value in grid_values(args, v) {
             for seed in &seeds {
                 let sets = overrides(args, v, value, *seed);
-                sim::scenario::load(&args.scenario, &sets).with_context(|| point_name(args, v, value))?;
+                let s = sim::scenario::load(&args.scenario, &sets).with_context(|| point_name(args, v, value))?;
+                crate::commands::run::check_stale_options(&s, fusion_server::report::TimeMode::Virtual)
+                    .with_context(|| point_name(args, v, value))?;
             }
         }
     }

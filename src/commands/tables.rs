@@ -50,9 +50,10 @@ pub struct TablesArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Another `v2x tables` output directory whose evaluations (its
-    /// evaluations.json: the same weights, val set and frames) are taken
-    /// instead of recomputed, e.g. from invocations with disjoint `--only`
-    /// run side by side (repeat for several).
+    /// evaluations.json: the same weights, val set and frames, by the same
+    /// build of this program) are taken instead of recomputed, e.g. from
+    /// invocations with disjoint `--only` run side by side (repeat for
+    /// several).
     #[arg(long = "cache-from", value_name = "DIR")]
     pub cache_from: Vec<PathBuf>,
 }
@@ -210,7 +211,9 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
     let memo: std::cell::RefCell<std::collections::HashMap<String, Option<Evaluation>>> = Default::default();
     // The scored frames behind each evaluation, for intervals and paired differences.
     let scored: std::cell::RefCell<std::collections::HashMap<String, Vec<FrameDetections>>> = Default::default();
-    // Evaluations of earlier invocations on the same frames with the same weights.
+    // Evaluations of earlier invocations on the same frames with the same
+    // weights, by this program on this val set (the end of every key).
+    let this_build = format!("|{program:032x}|{dataset:016x}");
     let cache_path = out.join("evaluations.json");
     let mut cache: std::collections::BTreeMap<String, Cached> = std::fs::read(&cache_path)
         .ok()
@@ -221,11 +224,21 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         let bytes = std::fs::read(&path).with_context(|| format!("--cache-from {}: cannot read", path.display()))?;
         let other: std::collections::BTreeMap<String, Cached> = serde_json::from_slice(&bytes)
             .with_context(|| format!("--cache-from {}: not a v2x tables evaluation cache", path.display()))?;
-        for (key, evaluation) in other {
+        let before = cache.len();
+        for (key, evaluation) in other.into_iter().filter(|(k, _)| k.ends_with(&this_build)) {
             cache.entry(key).or_insert(evaluation);
         }
+        if cache.len() == before {
+            eprintln!(
+                "warning: --cache-from {}: no evaluation of this program on this val set to take (another build's, or the same as this directory's)",
+                dir.display()
+            );
+        }
     }
-    if !args.cache_from.is_empty() {
+    // Evaluations of another build or val set can never be read again: dropped.
+    let held = cache.len();
+    cache.retain(|k, _| k.ends_with(&this_build));
+    if !args.cache_from.is_empty() || cache.len() < held {
         // The merged cache is this directory's from now on.
         std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
         std::fs::write(&cache_path, serde_json::to_vec(&cache)?)
@@ -282,7 +295,7 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             return hit.clone();
         }
         let disk_key = format!(
-            "{key}|{:016x}|{}|{}|{program:032x}|{dataset:016x}",
+            "{key}|{:016x}|{}|{}{this_build}",
             e.weights_hash,
             val_dir.display(),
             samples.len()

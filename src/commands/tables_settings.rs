@@ -181,7 +181,7 @@ fn pairs(e: &Evaluated) -> Vec<Pair> {
                 Setting::Sigma(s),
             );
         }
-        // The paper's Fig. 6: the RG-Attn archs ahead of the others at every noise level.
+        // The paper's Fig. 6 (RG-Attn ahead of the others under pose noise), at the largest noise.
         for label in RG_ATTN.iter().filter(|l| e.sweep_labels.contains(l)) {
             for other in ["pyramid_lidar", "late"] {
                 add(
@@ -204,7 +204,7 @@ fn pairs(e: &Evaluated) -> Vec<Pair> {
                 Setting::Default,
             );
         }
-        // The paper's Fig. 5: the RG-Attn archs' lead at every agent count.
+        // The paper's Fig. 5 (RG-Attn's lead at every agent count): alone; with every agent it is Table 1's.
         for label in RG_ATTN.iter().filter(|l| e.sweep_labels.contains(l)) {
             add(
                 "alone, RG-Attn against the LiDAR-only pyramid",

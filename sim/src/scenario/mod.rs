@@ -388,7 +388,7 @@ mod tests {
         for bad in ["-5", "\"lots\"", "1.5"] {
             let e = parse(MINIMAL, &[&format!("model.budget_bytes={bad}")]).unwrap_err();
             assert!(
-                e.contains("model.budget_bytes") && e.contains("a whole number of bytes >= 0 or \"auto\""),
+                e.contains("model.budget_bytes") && e.contains("a whole number of bytes >= 1 or \"auto\""),
                 "{bad}: {e}"
             );
         }

@@ -430,7 +430,7 @@ pub struct ModelConfig {
     /// current frame (default, `true`); `false` places it as it lay
     /// relative to the ego when it was captured, as if the ego had not
     /// moved since (the ablation that shows what the compensation buys).
-    /// Any detector, with `max_staleness_ms` > 0.
+    /// Any detector that fuses partners, with `max_staleness_ms` > 0.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stale_pose_compensation: Option<bool>,
     /// Which of its level-0 cells a sender of BEV features shares: every
@@ -510,7 +510,7 @@ impl<'de> Deserialize<'de> for BudgetBytes {
         impl serde::de::Visitor<'_> for Expect {
             type Value = BudgetBytes;
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("a whole number of bytes >= 0 or \"auto\"")
+                f.write_str("a whole number of bytes >= 1 or \"auto\"")
             }
             fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<BudgetBytes, E> {
                 Ok(BudgetBytes::Bytes(v))

@@ -219,10 +219,10 @@ pub fn validate(s: &Scenario) -> Check {
             ));
         }
     }
-    if s.model.stale_pose_compensation.is_some() && s.model.max_staleness_ms == Some(0.0) {
+    if s.model.stale_pose_compensation == Some(false) && s.model.max_staleness_ms == Some(0.0) {
         return Err(fail(
             "model.stale_pose_compensation",
-            s.model.stale_pose_compensation.unwrap_or(true),
+            false,
             "applies to stale data: set model.max_staleness_ms > 0",
         ));
     }

@@ -197,6 +197,34 @@ pub fn resolved_scenario(path: &std::path::Path, sets: &[String]) -> Result<sim:
     Ok(scenario)
 }
 
+/// The options that change how stale data is fused, against the
+/// staleness a run of `mode` uses (`scenario` as `run` resolves it: in
+/// realtime `max_staleness_ms` is set by then): asking for what a run that
+/// fuses no stale data cannot do is an error, before any process starts.
+pub fn check_stale_options(scenario: &sim::Scenario, mode: TimeMode) -> Result<()> {
+    let m = &scenario.model;
+    let staleness = match mode {
+        TimeMode::Realtime => m.realtime_staleness_ms(1e3 / scenario.world.frame_rate_hz),
+        TimeMode::Virtual => m.staleness_ms(),
+    };
+    if staleness > 0.0 {
+        return Ok(());
+    }
+    if m.box_extrapolation == Some(true) {
+        bail!(
+            "model.box_extrapolation = true: applies to stale boxes, and this {} run fuses none: set model.max_staleness_ms > 0",
+            mode.name()
+        );
+    }
+    if m.stale_pose_compensation == Some(false) {
+        bail!(
+            "model.stale_pose_compensation = false: applies to stale data, and this {} run fuses none: set model.max_staleness_ms > 0",
+            mode.name()
+        );
+    }
+    Ok(())
+}
+
 /// When a run's agents simulate their sensors: `--sensors` where given
 /// (ahead only in realtime), else ahead in realtime and inline in virtual time.
 fn sensor_timing(mode: TimeMode, asked: Option<SensorTiming>) -> Result<SensorTiming> {
@@ -234,20 +262,7 @@ pub fn run(args: &RunArgs, interrupted: Arc<AtomicBool>, progress: &mut Progress
         let period_ms = 1e3 / scenario.world.frame_rate_hz;
         scenario.model.max_staleness_ms = Some(scenario.model.realtime_staleness_ms(period_ms));
     }
-    if scenario.model.staleness_ms() == 0.0 {
-        if scenario.model.box_extrapolation == Some(true) {
-            bail!(
-                "model.box_extrapolation = true: applies to stale boxes, and this {} run fuses none: set model.max_staleness_ms > 0",
-                mode.name()
-            );
-        }
-        if let Some(c) = scenario.model.stale_pose_compensation {
-            bail!(
-                "model.stale_pose_compensation = {c}: applies to stale data, and this {} run fuses none: set model.max_staleness_ms > 0",
-                mode.name()
-            );
-        }
-    }
+    check_stale_options(&scenario, mode)?;
     let kill = args
         .kill_agent
         .as_deref()
