@@ -688,6 +688,23 @@ mod tests {
         .unwrap()
     }
 
+    /// Message `seq` of `sender` for `frame`, captured at the frame's
+    /// time and delivered 30 ms later (within the 100 ms deadline).
+    fn arrived(seq: u64, sender: usize, frame: u64) -> Outcome {
+        Outcome {
+            arrival_time_us: Some(frame * 100_000 + 30_000),
+            ..Outcome::unsent(
+                seq,
+                sender,
+                frame,
+                Fate::Delivered,
+                "",
+                frame * 100_000,
+                frame * 100_000,
+            )
+        }
+    }
+
     fn header_only(sender: u32, frame: u64) -> Message {
         Message::build(Header::new(1, sender, frame, 0, Pose::IDENTITY), 0, &[]).unwrap()
     }
@@ -758,18 +775,6 @@ mod tests {
             let h = Header::new(1, sender as u32, frame, frame * 100_000, Pose::IDENTITY);
             Message::build(h, 0, &[(TensorSpec::raw("points", DType::F32, &[2, 4]), &pts)]).unwrap()
         };
-        let arrived = |seq: u64, sender: usize, frame: u64| Outcome {
-            arrival_time_us: Some(frame * 100_000 + 30_000),
-            ..Outcome::unsent(
-                seq,
-                sender,
-                frame,
-                Fate::Delivered,
-                "",
-                frame * 100_000,
-                frame * 100_000,
-            )
-        };
         server.on_link(points(ego, 0));
         server.on_link(points(partner, 0));
         server.on_link(points(ego, 1));
@@ -827,17 +832,7 @@ mod tests {
                 .collect();
             let h = Header::new(1, partner as u32, frame, frame * 100_000, pose(frame));
             server.on_link(Message::build(h, 0, &[(TensorSpec::raw("boxes", DType::F32, &[1, 8]), &row)]).unwrap());
-            let mut o = Outcome::unsent(
-                frame,
-                partner,
-                frame,
-                Fate::Delivered,
-                "",
-                frame * 100_000,
-                frame * 100_000,
-            );
-            o.arrival_time_us = Some(frame * 100_000 + 30_000);
-            server.on_fate(o).unwrap();
+            server.on_fate(arrived(frame, partner, frame)).unwrap();
         }
         let (_, r) = server
             .stale_stand_in(partner, 3)
@@ -903,17 +898,9 @@ mod tests {
             let h = Header::new(1, sender as u32, frame, frame * 100_000, Pose::from_isometry(at));
             let spec = TensorSpec::raw("boxes", DType::F32, &[boxes.len() as u32, 8]);
             server.on_link(Message::build(h, 0, &[(spec, &rows)]).unwrap());
-            let mut o = Outcome::unsent(
-                frame * 2 + sender as u64,
-                sender,
-                frame,
-                Fate::Delivered,
-                "",
-                frame * 100_000,
-                frame * 100_000,
-            );
-            o.arrival_time_us = Some(frame * 100_000 + 30_000);
-            server.on_fate(o).unwrap();
+            server
+                .on_fate(arrived(frame * 2 + sender as u64, sender, frame))
+                .unwrap();
         };
         for f in 0..4u64 {
             send(&mut server, ego, f, &ego_pose(f), &[]);
