@@ -43,7 +43,7 @@ TABLES=out/tables/$FAM
 # The two halves of the tables' models: the camera archs (the slow ones)
 # against the rest, so the two one-thread invocations take about as long.
 HALF_A=ptp,coscoco,prgaf,single_lc,ptp_ae32
-HALF_B=single_lidar,early,early_on_single_lidar_weights,late,pyramid_lidar,ptp_pe_none,ptp_pe_learnable,ptp_pe_depth_height,pyramid_lidar_pe_budget
+HALF_B=single_lidar,early,early_on_single_lidar_weights,late,pyramid_lidar,ptp_pe_none,ptp_pe_depth_height
 
 # Runs "$@" twice side by side, each half on one thread, and fails if either does.
 both_halves() {

@@ -179,9 +179,9 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
             default_weights(DetectorArch::SingleLidar, &weights_fam),
         )?;
     }
-    // Table 3's ablations; `ptp_pe_learnable` is the learnable row trained
-    // like them where the shipped ptp had another recipe (opv2v_like).
-    for pe in ["none", "learnable", "depth_height"] {
+    // Table 3's ablations (the learnable row is the shipped ptp: every model
+    // of a family follows its recipe) and the learned codec.
+    for pe in ["none", "depth_height"] {
         add(
             &format!("ptp_pe_{pe}"),
             DetectorArch::Ptp,
@@ -192,12 +192,6 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         "ptp_ae32",
         DetectorArch::Ptp,
         perception::zoo::family_file(&weights_fam, "ptp_ae32"),
-    )?;
-    // The LiDAR-only pyramid trained like the ablations (Table 3's fair "no cross-modal" row).
-    add(
-        "pyramid_lidar_pe_budget",
-        DetectorArch::PyramidLidar,
-        perception::zoo::family_file(&weights_fam, "pyramid_lidar_pe_budget"),
     )?;
     let find = |label: &str| entries.iter().find(|e| e.label == label);
     // Evaluations an arch cannot run (e.g. a mix without a usable LiDAR), with the reason.
@@ -356,22 +350,10 @@ pub fn tables(args: &TablesArgs) -> Result<serde_json::Value> {
         t2.push((arch.name().to_string(), row));
     }
     // Table 3.
-    let evaluated = |label: &str| t1.iter().any(|r| r.0 == label && r.2.is_some());
     let t3_rows = [
-        if evaluated("pyramid_lidar_pe_budget") {
-            (
-                "no cross-modal attention (pyramid_lidar trained like the ablations)",
-                "pyramid_lidar_pe_budget",
-            )
-        } else {
-            ("no cross-modal attention (pyramid_lidar)", "pyramid_lidar")
-        },
+        ("no cross-modal attention (pyramid_lidar)", "pyramid_lidar"),
         ("RG-Attn, no positional encoding", "ptp_pe_none"),
-        if evaluated("ptp_pe_learnable") {
-            ("RG-Attn, learnable encoding", "ptp_pe_learnable")
-        } else {
-            ("RG-Attn, learnable encoding", "ptp")
-        },
+        ("RG-Attn, learnable encoding", "ptp"),
         ("RG-Attn, depth-height hybrid", "ptp_pe_depth_height"),
     ];
     let t3: Vec<(String, Option<Evaluation>)> = t3_rows

@@ -59,17 +59,9 @@ fn pairs(models: &[&str]) -> Vec<(String, String)> {
         add(m, "early");
     }
     add("coscoco", "prgaf");
-    for m in [
-        "prgaf",
-        "coscoco",
-        "ptp_ae32",
-        "ptp_pe_none",
-        "ptp_pe_depth_height",
-        "ptp_pe_learnable",
-    ] {
+    for m in ["prgaf", "coscoco", "ptp_ae32", "ptp_pe_none", "ptp_pe_depth_height"] {
         add(m, "ptp");
     }
-    add("pyramid_lidar", "pyramid_lidar_pe_budget");
     out
 }
 
