@@ -6,17 +6,17 @@
 # detections have). Prints the two tables docs/results.md quotes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# The table also goes to out/scripts/eval_visibility.md, the source a regenerated
-# docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
+V2X="${V2X:-cargo run --release --}"
+SCENARIO="${SCENARIO:-scenarios/dair_like.toml}"
+FAMILY="$(basename "$SCENARIO" .toml)"
+# The table also goes to out/scripts/eval_visibility_<family>.md, the source a
+# regenerated docs/results.md quotes as a generated block (`v2x docs docs/results.md`).
 mkdir -p out/scripts
-exec > >(tee out/scripts/eval_visibility.md)
+exec > >(tee "out/scripts/eval_visibility_$FAMILY.md")
 # The table is whole on disk when the script returns: at exit, stdout closes
 # and the script waits for tee.
 TEE=$!
 trap 'exec >&-; wait "$TEE"' EXIT
-V2X="${V2X:-cargo run --release --}"
-SCENARIO="${SCENARIO:-scenarios/dair_like.toml}"
-FAMILY="$(basename "$SCENARIO" .toml)"
 SEEDS="${SEEDS:-101 202}"
 FRAMES="${FRAMES:-}"   # e.g. 0..30; empty: all of world.frames
 # Extra rows for weights that are not shipped, as label=arch:weights, e.g.

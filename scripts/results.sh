@@ -6,9 +6,9 @@
 #   curves   scripts/budget_curves.sh (the budget, codec, rate, stepped-link,
 #            latency and camera-share sweeps over 20 unseen worlds) into
 #            out/curves/<family>/
-#   scripts  dair_like only: the recorded eval scripts (eval_single_lidar,
-#            eval_baselines, eval_visibility, sweep_early_channel) into
-#            out/scripts/
+#   scripts  the recorded eval scripts into out/scripts/: who saw each box
+#            (eval_visibility, every family), and dair_like's
+#            eval_single_lidar, eval_baselines and sweep_early_channel
 #   docs     `v2x docs docs/results.md` on this family's blocks (those whose
 #            source is one of the directories above; the other family's are
 #            left as they are), then `--check` on them
@@ -83,14 +83,16 @@ for step in $STEPS; do
       done
       ;;
     scripts)
+      # The recorded eval scripts are dair_like's; who saw each box (the
+      # coverage behind early fusion's lead) runs on every family.
       if [ "$FAM" = dair_like ]; then
-        for s in eval_single_lidar eval_baselines eval_visibility sweep_early_channel; do
+        for s in eval_single_lidar eval_baselines sweep_early_channel; do
           echo "== scripts/$s.sh" >&2
           scripts/$s.sh > /dev/null
         done
-      else
-        echo "== scripts: none for $FAM (the eval scripts are dair_like's)" >&2
       fi
+      echo "== scripts/eval_visibility.sh on $SCENARIO" >&2
+      SCENARIO="$SCENARIO" scripts/eval_visibility.sh > /dev/null
       ;;
     docs)
       # Only this family's blocks; a family results.md does not quote yet is
@@ -99,8 +101,12 @@ for step in $STEPS; do
         echo "== docs: docs/results.md quotes nothing of $FAM yet; its sources are in $TABLES and out/curves/$FAM" >&2
         continue
       fi
-      only=(--only "$TABLES" --only "out/curves/$FAM")
-      [ "$FAM" = dair_like ] && only+=(--only out/scripts)
+      only=(--only "$TABLES" --only "out/curves/$FAM" --only "out/scripts/eval_visibility_$FAM.md")
+      if [ "$FAM" = dair_like ]; then
+        for s in eval_single_lidar eval_baselines sweep_early_channel; do
+          only+=(--only "out/scripts/$s.md")
+        done
+      fi
       "$V2X" docs docs/results.md "${only[@]}"
       "$V2X" docs docs/results.md "${only[@]}" --check
       ;;
