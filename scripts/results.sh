@@ -40,11 +40,13 @@ find_v2x
 export V2X
 TABLES=out/tables/$FAM
 
-# The two halves of the tables' models: the camera archs (the slow ones)
-# against the rest, so the two one-thread invocations take about as long.
-HALF_A=ptp,coscoco,prgaf,single_lc,ptp_ae32
-HALF_B=single_lidar,early,early_on_single_lidar_weights,late,pyramid_lidar,ptp_pe_none,ptp_pe_depth_height
-
+# The two halves of the tables' models, so the two one-thread invocations
+# take about as long: the two RG-Attn archs that also run Table 2 and
+# Fig. 5/6 (11 evaluations each) against the rest. On opv2v_like a camera
+# arch's evaluation of 200 frames takes about 100 s on one thread, a
+# LiDAR-only one about 30 s.
+HALF_A=ptp,prgaf
+HALF_B=coscoco,single_lc,ptp_ae32,ptp_pe_none,ptp_pe_depth_height,single_lidar,early,early_on_single_lidar_weights,late,pyramid_lidar
 # Runs "$@" twice side by side, each half on one thread, and fails if either does.
 both_halves() {
   local a=$1 b=$2
