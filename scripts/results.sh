@@ -47,6 +47,7 @@ TABLES=out/tables/$FAM
 # LiDAR-only one about 30 s.
 HALF_A=ptp,prgaf
 HALF_B=coscoco,single_lc,ptp_ae32,ptp_pe_none,ptp_pe_depth_height,single_lidar,early,early_on_single_lidar_weights,late,pyramid_lidar
+
 # Runs "$@" twice side by side, each half on one thread, and fails if either does.
 both_halves() {
   local a=$1 b=$2
