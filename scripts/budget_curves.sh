@@ -34,10 +34,11 @@
 # goes on where it stopped. The agents' learned features of each world and
 # model are encoded once for all the runs ($OUT/sim_cache/feature_cache/).
 # Each sweep writes sweep.md / sweep.json and the
-# charts into $OUT/<section>/. All five share $OUT/sim_cache (each world's
+# charts into $OUT/<section>/. All six share $OUT/sim_cache (each world's
 # ground truth and sensor captures, simulated once: about 0.5 MB per agent
 # and frame for a LiDAR-only capture and as much again with the camera, so
-# about 4 GB for dair_like's 20 worlds; delete it when the curves are done).
+# about 4 GB for dair_like's 20 worlds; and each model's agent features of
+# the 30-frame sections; delete it when the curves are done).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/family_common.sh
@@ -55,11 +56,13 @@ find_v2x
 sweep() {
   local section=$1
   shift
-  local frames=$FRAMES
-  [ "$section" = stepped ] && frames=$STEPPED_FRAMES
-  echo "== $section: $V2X sweep $SCENARIO --set world.frames=$frames $*" >&2
+  local frames=$FRAMES keep=()
+  # The stepped link runs each (world, model) once, on 100 frames: its
+  # features would fill the disk (opv2v_like: about 8 GB a model) for nothing.
+  [ "$section" = stepped ] && frames=$STEPPED_FRAMES && keep=(--no-feature-cache)
+  echo "== $section: $V2X sweep $SCENARIO --set world.frames=$frames ${keep[*]} $*" >&2
   "$V2X" sweep "$SCENARIO" --seeds "$SEEDS" --set "world.frames=$frames" --reuse \
-    --sim-cache "$OUT/sim_cache" --out "$OUT/$section" "$@"
+    --sim-cache "$OUT/sim_cache" "${keep[@]}" --out "$OUT/$section" "$@"
 }
 
 # Late fusion sends its boxes raw (int8 would quantise the box coordinates).

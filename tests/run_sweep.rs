@@ -29,6 +29,7 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
         "late:model.detector=late",
         "--variant",
         "early:model.detector=early",
+        "--no-feature-cache",
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -64,6 +65,8 @@ fn a_sweep_runs_every_point_and_collects_what_each_run_reported() {
     // caches sends and scores exactly the same.
     assert_eq!(cache_entries(&out.join("truth_cache")), 2);
     assert_eq!(cache_entries(&out.join("capture_cache")), 4);
+    // `--no-feature-cache`: late fusion's boxes were encoded by every run and kept nowhere.
+    assert!(!out.join("feature_cache").exists());
     let alone = tmp.path().join("alone");
     let mut args = vec!["run", "scenarios/dair_like.toml"];
     args.extend(sets);

@@ -158,6 +158,13 @@ pub struct SweepArgs {
     /// Sweeps of the same worlds may share one.
     #[arg(long, value_name = "DIR")]
     pub sim_cache: Option<PathBuf>,
+    /// Encode every run's agent features afresh and keep none on disk: for
+    /// sweeps that run each (world, model) once (one grid value per
+    /// variant), where `feature_cache/` would only fill the disk (an
+    /// opv2v_like agent's level-0 map is about 1 MB a frame, and lz4 does
+    /// not shrink it). The simulator's caches stay.
+    #[arg(long)]
+    pub no_feature_cache: bool,
     /// Output directory (one run directory per point inside).
     #[arg(long)]
     pub out: PathBuf,
@@ -356,7 +363,7 @@ pub fn sweep(args: &SweepArgs, interrupted: Arc<AtomicBool>, mut progress: impl 
                     let cache = args.sim_cache.as_ref().unwrap_or(&args.out);
                     run_args.truth_cache = Some(cache.join("truth_cache"));
                     run_args.capture_cache = Some(cache.join("capture_cache"));
-                    run_args.feature_cache = Some(cache.join("feature_cache"));
+                    run_args.feature_cache = (!args.no_feature_cache).then(|| cache.join("feature_cache"));
                     run(&run_args, interrupted.clone(), &mut |_| {}).with_context(|| point_name(args, v, value))?;
                 }
                 match value {
