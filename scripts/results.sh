@@ -39,6 +39,10 @@ SEEDS_B=${SEEDS_B:-7011..7021}
 find_v2x
 export V2X
 TABLES=out/tables/$FAM
+# The recorded eval scripts of this family beside eval_visibility.sh (which
+# runs on every family): dair_like's, none elsewhere.
+OWN_SCRIPTS=
+[ "$FAM" = dair_like ] && OWN_SCRIPTS="eval_single_lidar eval_baselines sweep_early_channel"
 
 # The two halves of the tables' models, so the two one-thread invocations
 # take about as long: the two RG-Attn archs that also run Table 2 and
@@ -86,14 +90,11 @@ for step in $STEPS; do
       done
       ;;
     scripts)
-      # The recorded eval scripts are dair_like's; who saw each box (the
-      # coverage behind early fusion's lead) runs on every family.
-      if [ "$FAM" = dair_like ]; then
-        for s in eval_single_lidar eval_baselines sweep_early_channel; do
-          echo "== scripts/$s.sh" >&2
-          scripts/$s.sh > /dev/null
-        done
-      fi
+      # Who saw each box (the coverage behind early fusion's lead) runs on every family.
+      for s in $OWN_SCRIPTS; do
+        echo "== scripts/$s.sh" >&2
+        scripts/$s.sh > /dev/null
+      done
       echo "== scripts/eval_visibility.sh on $SCENARIO" >&2
       SCENARIO="$SCENARIO" scripts/eval_visibility.sh > /dev/null
       ;;
@@ -105,11 +106,9 @@ for step in $STEPS; do
         continue
       fi
       only=(--only "$TABLES" --only "out/curves/$FAM" --only "out/scripts/eval_visibility_$FAM.md")
-      if [ "$FAM" = dair_like ]; then
-        for s in eval_single_lidar eval_baselines sweep_early_channel; do
-          only+=(--only "out/scripts/$s.md")
-        done
-      fi
+      for s in $OWN_SCRIPTS; do
+        only+=(--only "out/scripts/$s.md")
+      done
       "$V2X" docs docs/results.md "${only[@]}"
       "$V2X" docs docs/results.md "${only[@]}" --check
       ;;
