@@ -32,7 +32,9 @@
 #   Relative paths (OUT, V2X) are taken from the repository root.
 # Every run is kept (`--reuse`): rerun the same command after a stop and it
 # goes on where it stopped. The agents' learned features of each world and
-# model are encoded once for all the runs ($OUT/sim_cache/feature_cache/).
+# model are encoded once for all the runs of a 30-frame section
+# ($OUT/sim_cache/feature_cache/); the stepped section keeps none
+# (--no-feature-cache: each of its runs encodes its frames once anyway).
 # Each sweep writes sweep.md / sweep.json and the
 # charts into $OUT/<section>/. All six share $OUT/sim_cache (each world's
 # ground truth and sensor captures, simulated once: about 0.5 MB per agent

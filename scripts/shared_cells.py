@@ -5,7 +5,7 @@ and the share of their messages that carried camera features.
 Reads every run's frames.json and report.json under a `v2x sweep` output
 directory (DIR/<variant>/<grid value>/seed_<world>/) and prints, per variant
 and grid value, the median number of map cells in the partners' messages,
-the median bytes per frame on the air, over all frames of all worlds, and
+the median over runs of each run's mean bytes per frame on the air, and
 the share of the partners' messages that carried camera features (runs
 from before frames.json recorded it count as without).
 
