@@ -229,6 +229,44 @@ fn build_train_eval_round_trip_and_bad_weights() {
     ]);
     assert!(!o.status.success() && stderr(&o).contains("early"), "{}", stderr(&o));
 
+    // Early fusion also starts from an early model (one family's merged-cloud
+    // detector adapting to the next); the single agent does not.
+    let train_from_early = |arch: &str, out: &str| {
+        v2x(&[
+            "train",
+            "--arch",
+            arch,
+            "--init",
+            &early,
+            "--scenario",
+            "scenarios/dair_like.toml",
+            "--profile",
+            "tiny",
+            "--steps",
+            "1",
+            "--batch",
+            "1",
+            "--val-samples",
+            "2",
+            "--data",
+            &p("train"),
+            "--val",
+            &p("val"),
+            "--out",
+            out,
+        ])
+    };
+    let o = train_from_early("early", &p("m/early_again.safetensors"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let card = std::fs::read_to_string(tmp.path().join("m/early_again.md")).unwrap();
+    assert!(card.contains(&format!("fine-tuned from `{early}`")), "{card}");
+    let o = train_from_early("single_lidar", &p("m/single_from_early.safetensors"));
+    assert!(
+        !o.status.success() && stderr(&o).contains("arch") && stderr(&o).contains("early"),
+        "{}",
+        stderr(&o)
+    );
+
     // Bad input: a missing file, a file of another arch, garbage.
     let bad = |w: &str| {
         v2x(&[

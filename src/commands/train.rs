@@ -330,6 +330,18 @@ impl TrainRun {
     }
 }
 
+/// The arch a LiDAR-only detector's start weights must declare: a model of
+/// its own arch (early fusion adapting one family's merged-cloud detector to
+/// the next) or else the single-agent detector, whose tensors every LiDAR-only
+/// arch shares (early fusion starting from the single agent).
+fn lidar_init_arch(arch: DetectorArch, file: &perception::weights::WeightFile) -> &'static str {
+    if file.metadata.get("arch").map(String::as_str) == Some(arch.name()) {
+        arch.name()
+    } else {
+        "single_lidar"
+    }
+}
+
 /// Arguments of `v2x dataset build`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BuildArgs {
@@ -560,12 +572,8 @@ pub fn run(args: &TrainRun) -> Result<()> {
             perception::init::seeded_init(&vars, args.seed)?;
             if let Some(init) = &args.init_weights() {
                 let file = perception::weights::read(init)?;
-                perception::weights::load_into(
-                    &vars,
-                    &file,
-                    init,
-                    &[("arch", "single_lidar"), ("profile", &cfg.profile)],
-                )?;
+                let start_arch = lidar_init_arch(args.arch, &file);
+                perception::weights::load_into(&vars, &file, init, &[("arch", start_arch), ("profile", &cfg.profile)])?;
                 println!("fine-tuning {}", init.display());
                 init_note = format!("- fine-tuned from `{}` (every tensor)\n", init.display());
             }
