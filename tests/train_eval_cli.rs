@@ -484,6 +484,17 @@ init = "none"
             .collect::<Vec<_>>()
     };
     assert_eq!(rows(&card), ["1", "2", "3", "4", "5"], "{card}");
+    // A checkpoint follows its step's validation, so a run stopped just
+    // after the checkpoint has already logged that point.
+    let log = std::fs::read_to_string(tmp.path().join("m/ptp_tiny.log.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let at = |key: &str| {
+        lines
+            .iter()
+            .position(|j| j["step"] == 2 && j.get(key).is_some())
+            .unwrap_or_else(|| panic!("no {key} at step 2: {log}"))
+    };
+    assert!(at("val_ap30") < at("checkpoint"), "{log}");
     // A flag the recipe decides is refused beside it; an unknown model is named.
     let o = v2x(&["train", "--recipe", &recipe_path, "--model", "ptp_tiny", "--steps", "9"]);
     assert!(

@@ -386,15 +386,19 @@ pub fn train_loop(
             lr,
         });
         let done = step + 1;
+        // Validation before the checkpoint of the same step: a run stopped
+        // between the two resumes from the checkpoint before and redoes
+        // both, where the other order would lose the point for good (a
+        // resumed run starts after its checkpoint's step).
+        if spec.val_every > 0 && done % spec.val_every == 0 && done < spec.steps {
+            on_event(&score_val(&(t.validate)()?, done));
+        }
         if spec.checkpoint_every > 0 && done % spec.checkpoint_every == 0 && done < spec.steps {
             weights::save(vars, &opt.state(), &(t.metadata)(done), &ckpt)?;
             on_event(&TrainEvent::Checkpoint {
                 step: done,
                 path: ckpt.clone(),
             });
-        }
-        if spec.val_every > 0 && done % spec.val_every == 0 && done < spec.steps {
-            on_event(&score_val(&(t.validate)()?, done));
         }
     }
     weights::save(vars, &BTreeMap::new(), &(t.metadata)(spec.steps), out)?;
