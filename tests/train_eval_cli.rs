@@ -60,29 +60,37 @@ fn build_train_eval_round_trip_and_bad_weights() {
     assert!(card.contains(&data_flags), "{card}");
     let log = std::fs::read_to_string(tmp.path().join("m/tiny.log.jsonl")).unwrap();
     assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
+    // `v2x train` of a tiny model on the two datasets above: its arch, start
+    // weights (none: the arch's default), steps and output.
+    let train_tiny = |arch: &str, init: Option<&str>, steps: &str, out: &str| {
+        let mut args = vec!["train", "--arch", arch];
+        if let Some(init) = init {
+            args.extend(["--init", init]);
+        }
+        let (data, val) = (p("train"), p("val"));
+        args.extend([
+            "--scenario",
+            "scenarios/dair_like.toml",
+            "--profile",
+            "tiny",
+            "--steps",
+            steps,
+            "--batch",
+            "1",
+            "--val-samples",
+            "2",
+            "--data",
+            &data,
+            "--val",
+            &val,
+            "--out",
+            out,
+        ]);
+        v2x(&args)
+    };
     // A camera arch refuses a dataset built without images, naming it.
     let train_dir = p("train");
-    let o = v2x(&[
-        "train",
-        "--arch",
-        "ptp",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--profile",
-        "tiny",
-        "--steps",
-        "1",
-        "--batch",
-        "1",
-        "--val-samples",
-        "2",
-        "--data",
-        &train_dir,
-        "--val",
-        &p("val"),
-        "--out",
-        &p("m/ptp.safetensors"),
-    ]);
+    let o = train_tiny("ptp", None, "1", &p("m/ptp.safetensors"));
     assert!(!o.status.success());
     let err = stderr(&o);
     assert!(
@@ -182,29 +190,7 @@ fn build_train_eval_round_trip_and_bad_weights() {
 
     // Early fusion trained on the merged clouds, fine-tuned from those weights.
     let early = p("m/early.safetensors");
-    let o = v2x(&[
-        "train",
-        "--arch",
-        "early",
-        "--init",
-        &weights,
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--profile",
-        "tiny",
-        "--steps",
-        "2",
-        "--batch",
-        "1",
-        "--val-samples",
-        "2",
-        "--data",
-        &p("train"),
-        "--val",
-        &p("val"),
-        "--out",
-        &early,
-    ]);
+    let o = train_tiny("early", Some(weights.as_str()), "2", &early);
     assert!(o.status.success(), "{}", stderr(&o));
     let card = std::fs::read_to_string(tmp.path().join("m/early.md")).unwrap();
     assert!(
@@ -231,36 +217,11 @@ fn build_train_eval_round_trip_and_bad_weights() {
 
     // Early fusion also starts from an early model (one family's merged-cloud
     // detector adapting to the next); the single agent does not.
-    let train_from_early = |arch: &str, out: &str| {
-        v2x(&[
-            "train",
-            "--arch",
-            arch,
-            "--init",
-            &early,
-            "--scenario",
-            "scenarios/dair_like.toml",
-            "--profile",
-            "tiny",
-            "--steps",
-            "1",
-            "--batch",
-            "1",
-            "--val-samples",
-            "2",
-            "--data",
-            &p("train"),
-            "--val",
-            &p("val"),
-            "--out",
-            out,
-        ])
-    };
-    let o = train_from_early("early", &p("m/early_again.safetensors"));
+    let o = train_tiny("early", Some(early.as_str()), "1", &p("m/early_again.safetensors"));
     assert!(o.status.success(), "{}", stderr(&o));
     let card = std::fs::read_to_string(tmp.path().join("m/early_again.md")).unwrap();
     assert!(card.contains(&format!("fine-tuned from `{early}`")), "{card}");
-    let o = train_from_early("single_lidar", &p("m/single_from_early.safetensors"));
+    let o = train_tiny("single_lidar", Some(early.as_str()), "1", &p("m/single_from_early.safetensors"));
     assert!(
         !o.status.success() && stderr(&o).contains("arch") && stderr(&o).contains("early"),
         "{}",
