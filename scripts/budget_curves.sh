@@ -21,7 +21,8 @@
 #            model.camera_share_max = 0.5 (the cameras left out of a frame
 #            where they would take over half of its budget), paired
 # The select and codecs curves run on a 1000 Mb/s link, so what a point
-# sends, not whether it arrives in time, sets its AP.
+# sends, not whether it arrives in time, sets its AP; so does opv2v_like's
+# latency curve, whose maps would not fit its 27 Mb/s link at 0 ms.
 #
 # Usage: scripts/budget_curves.sh FAMILY [SECTION...]   (default: all six)
 #   SEEDS=7001..7021 (20 unseen worlds)  OUT=out/curves/<family>
@@ -117,7 +118,16 @@ for section in $SECTIONS; do
         --variant "$LATE" --variant "$SINGLE" --baseline late --baseline single
       ;;
     latency)
-      sweep latency --grid channel.default.latency_ms=0,100,200,300,400,500 \
+      # The link must carry every variant's message within the deadline
+      # at 0 ms, so that the latency alone decides what arrives late.
+      # dair_like's link does (27 Mb/s, int8 + lz4: ptp's map 118 KB,
+      # 35 ms on the air); opv2v_like's has no codec, and at 27 Mb/s
+      # ptp's f32 map (1.05 MB a partner) takes 311 ms and early's raw
+      # points (about 480 KB) 142 ms, late at any latency: it runs at
+      # 1000 Mb/s, under 10 ms on the air.
+      link=()
+      [ "$FAM" = opv2v_like ] && link=(--set channel.default.rate_mbps=1000)
+      sweep latency --grid channel.default.latency_ms=0,100,200,300,400,500 "${link[@]}" \
         --variant "$SINGLE" \
         --variant "$LATE" \
         --variant "late_stale:$LATE_SETS;model.max_staleness_ms=$STALENESS;model.box_extrapolation=false" \
