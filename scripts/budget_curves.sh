@@ -123,7 +123,7 @@ for section in $SECTIONS; do
       # dair_like's link does (27 Mb/s, int8 + lz4: ptp's map 118 KB,
       # 35 ms on the air); opv2v_like's has no codec, and at 27 Mb/s
       # ptp's f32 map (1.05 MB a partner) takes 311 ms and early's raw
-      # points (about 480 KB) 142 ms, late at any latency: it runs at
+      # points (about 490 KB) 145 ms, late at any latency: it runs at
       # 1000 Mb/s, under 10 ms on the air.
       link=()
       [ "$FAM" = opv2v_like ] && link=(--set channel.default.rate_mbps=1000)
