@@ -109,8 +109,12 @@ for section in $SECTIONS; do
         --baseline ptp_dense --baseline prgaf_dense
       ;;
     stepped)
+      # The fallback measures the ego alone on every frame, which each
+      # segment is checked against (dair_like's scenario has it already;
+      # opv2v_like's has none). Late fusion and the single agent turn it off.
       sweep stepped --grid channel.default.rate_mbps=100 \
         --set 'channel.default.schedule=[{from_frame=30, rate_mbps=6}, {from_frame=60, rate_mbps=27}]' \
+        --set 'model.fallback="single_lidar"' \
         --variant "pyramid_lidar_auto:model.detector=pyramid_lidar;$AUTO" \
         --variant "ptp_auto:model.detector=ptp;$AUTO" \
         --variant "coscoco_auto:model.detector=coscoco;$AUTO" \
