@@ -28,38 +28,6 @@ fn build_train_eval_round_trip_and_bad_weights() {
         assert_eq!(meta["index"].as_array().unwrap().len(), n.parse::<usize>().unwrap());
     }
     let weights = p("m/tiny.safetensors");
-    let o = v2x(&[
-        "train",
-        "--arch",
-        "single_lidar",
-        "--scenario",
-        "scenarios/dair_like.toml",
-        "--profile",
-        "tiny",
-        "--steps",
-        "3",
-        "--batch",
-        "1",
-        "--val-samples",
-        "2",
-        "--data",
-        &p("train"),
-        "--val",
-        &p("val"),
-        "--out",
-        &weights,
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let card = std::fs::read_to_string(tmp.path().join("m/tiny.md")).unwrap();
-    assert!(
-        card.contains("single_lidar (tiny profile)") && card.contains("AP50"),
-        "{card}"
-    );
-    // The card's command reproduces the run, dataset flags included.
-    let data_flags = format!(" --data {} --val {} --val-samples 2 --out", p("train"), p("val"));
-    assert!(card.contains(&data_flags), "{card}");
-    let log = std::fs::read_to_string(tmp.path().join("m/tiny.log.jsonl")).unwrap();
-    assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
     // `v2x train` of a tiny model on the two datasets above: its arch, start
     // weights (none: the arch's default), steps and output.
     let train_tiny = |arch: &str, init: Option<&str>, steps: &str, out: &str| {
@@ -88,6 +56,18 @@ fn build_train_eval_round_trip_and_bad_weights() {
         ]);
         v2x(&args)
     };
+    let o = train_tiny("single_lidar", None, "3", &weights);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let card = std::fs::read_to_string(tmp.path().join("m/tiny.md")).unwrap();
+    assert!(
+        card.contains("single_lidar (tiny profile)") && card.contains("AP50"),
+        "{card}"
+    );
+    // The card's command reproduces the run, dataset flags included.
+    let data_flags = format!(" --data {} --val {} --val-samples 2 --out", p("train"), p("val"));
+    assert!(card.contains(&data_flags), "{card}");
+    let log = std::fs::read_to_string(tmp.path().join("m/tiny.log.jsonl")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.contains("\"loss\"")).count(), 3);
     // A camera arch refuses a dataset built without images, naming it.
     let train_dir = p("train");
     let o = train_tiny("ptp", None, "1", &p("m/ptp.safetensors"));
@@ -221,7 +201,12 @@ fn build_train_eval_round_trip_and_bad_weights() {
     assert!(o.status.success(), "{}", stderr(&o));
     let card = std::fs::read_to_string(tmp.path().join("m/early_again.md")).unwrap();
     assert!(card.contains(&format!("fine-tuned from `{early}`")), "{card}");
-    let o = train_tiny("single_lidar", Some(early.as_str()), "1", &p("m/single_from_early.safetensors"));
+    let o = train_tiny(
+        "single_lidar",
+        Some(early.as_str()),
+        "1",
+        &p("m/single_from_early.safetensors"),
+    );
     assert!(
         !o.status.success() && stderr(&o).contains("arch") && stderr(&o).contains("early"),
         "{}",
