@@ -3,6 +3,7 @@
 //! `V2X_FONT`); without one the chart is drawn without labels.
 
 use anyhow::{Context, Result};
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
@@ -48,6 +49,36 @@ const COLOURS: [RGBColor; 8] = [
     RGBColor(227, 119, 194),
     RGBColor(127, 127, 127),
 ];
+
+/// How a line is stroked: the first eight series solid, the next eight
+/// dashed, then dotted, so a chart of more than eight variants (the latency
+/// curves have ten) still tells every line apart.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Stroke {
+    Solid,
+    Dashed,
+    Dotted,
+}
+
+/// The marker at each point, changing with the stroke for the same reason
+/// (and so a legend-less chart, drawn without a font, stays readable).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Marker {
+    Circle,
+    Triangle,
+    Cross,
+}
+
+/// The look of the `i`-th series: colour `i mod 8`, stroke and marker
+/// from `i / 8` (wrapping after 24 series).
+fn series_look(i: usize) -> (RGBColor, Stroke, Marker) {
+    let colour = COLOURS[i % COLOURS.len()];
+    match (i / COLOURS.len()) % 3 {
+        0 => (colour, Stroke::Solid, Marker::Circle),
+        1 => (colour, Stroke::Dashed, Marker::Triangle),
+        _ => (colour, Stroke::Dotted, Marker::Cross),
+    }
+}
 
 /// The x axis of a chart: the points' span with 3% room either side, so
 /// points at the ends are drawn whole; one x for every point (a one-value
@@ -95,13 +126,30 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
         }
         mesh.draw()?;
         for (i, s) in series.iter().enumerate() {
-            let c = COLOURS[i % COLOURS.len()];
-            let line = chart.draw_series(LineSeries::new(s.points.clone(), c.stroke_width(2)))?;
+            let (c, stroke, marker) = series_look(i);
+            let style = c.stroke_width(2);
+            let (dash, gap) = match stroke {
+                // A dash as long as the legend's sample, no gap: solid.
+                Stroke::Solid => (24, 0),
+                Stroke::Dashed => (8, 5),
+                Stroke::Dotted => (2, 4),
+            };
+            let line = if stroke == Stroke::Solid {
+                chart.draw_series(LineSeries::new(s.points.clone(), style))?
+            } else {
+                chart.draw_series(DashedLineSeries::new(s.points.clone(), dash, gap, style))?
+            };
             if text {
                 line.label(s.name.clone())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                    .legend(move |(x, y)| DashedPathElement::new(vec![(x, y), (x + 24, y)], dash, gap, style));
             }
-            chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
+            match marker {
+                Marker::Circle => chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 4, c.filled())))?,
+                Marker::Triangle => {
+                    chart.draw_series(s.points.iter().map(|&p| TriangleMarker::new(p, 5, c.filled())))?
+                }
+                Marker::Cross => chart.draw_series(s.points.iter().map(|&p| Cross::new(p, 4, style)))?,
+            };
         }
         if text {
             chart
@@ -121,7 +169,20 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
 
 #[cfg(test)]
 mod tests {
-    use super::x_range;
+    use super::{series_look, x_range};
+
+    #[test]
+    fn the_first_24_series_each_look_different() {
+        let looks: Vec<_> = (0..24).map(series_look).collect();
+        for (i, a) in looks.iter().enumerate() {
+            for b in &looks[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+        // The ninth series shares the first one's colour, not its stroke.
+        assert_eq!(looks[8].0, looks[0].0);
+        assert_ne!(looks[8].1, looks[0].1);
+    }
 
     #[test]
     fn the_x_axis_holds_every_point_with_room_at_the_ends() {
