@@ -11,7 +11,9 @@
 #            the same models' full sharing, late fusion and the ego alone
 #            (paired against each of the four)
 #   stepped  100 Mb/s that drops to 6 at frame 30 and recovers to 27 at
-#            frame 60, every shared-feature arch on the auto budget
+#            frame 60, every shared-feature arch on the auto budget (on
+#            opv2v_like, whose link has no codec, coscoco and prgaf also
+#            with model.camera_share_max = 0.5)
 #   latency  AP against latency 0-500 ms: late, early and ptp with and
 #            without stale data, the stale variants with and without pose
 #            compensation (model.stale_pose_compensation; late also with
@@ -112,13 +114,22 @@ for section in $SECTIONS; do
       # The fallback measures the ego alone on every frame, which each
       # segment is checked against (dair_like's scenario has it already;
       # opv2v_like's has none). Late fusion and the single agent turn it off.
+      # opv2v_like's link has no codec: the camera archs' f32 camera
+      # features (204 KB a partner) cannot fit 6 Mb/s at any selection, so
+      # their auto budget also runs with camera_share_max = 0.5 (the
+      # camera_share section's remedy). dair_like's int8 + lz4 link
+      # carries them, and its section stays as measured.
+      share=()
+      [ "$FAM" = opv2v_like ] && share=(
+        --variant "coscoco_auto_share:model.detector=coscoco;$AUTO;model.camera_share_max=0.5"
+        --variant "prgaf_auto_share:model.detector=prgaf;$AUTO;model.camera_share_max=0.5")
       sweep stepped --grid channel.default.rate_mbps=100 \
         --set 'channel.default.schedule=[{from_frame=30, rate_mbps=6}, {from_frame=60, rate_mbps=27}]' \
         --set 'model.fallback="single_lidar"' \
         --variant "pyramid_lidar_auto:model.detector=pyramid_lidar;$AUTO" \
         --variant "ptp_auto:model.detector=ptp;$AUTO" \
         --variant "coscoco_auto:model.detector=coscoco;$AUTO" \
-        --variant "prgaf_auto:model.detector=prgaf;$AUTO" \
+        --variant "prgaf_auto:model.detector=prgaf;$AUTO" "${share[@]}" \
         --variant "$LATE" --variant "$SINGLE" --baseline late --baseline single
       ;;
     latency)
