@@ -52,7 +52,7 @@ const COLOURS: [RGBColor; 8] = [
 
 /// How a line is stroked: the first eight series solid, the next eight
 /// dashed, then dotted, so a chart of more than eight variants (the latency
-/// curves have ten) still tells every line apart.
+/// curves have eleven) still tells every line apart.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Stroke {
     Solid,
@@ -129,8 +129,7 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
             let (c, stroke, marker) = series_look(i);
             let style = c.stroke_width(2);
             let (dash, gap) = match stroke {
-                // A dash as long as the legend's sample, no gap: solid.
-                Stroke::Solid => (24, 0),
+                Stroke::Solid => (0, 0),
                 Stroke::Dashed => (8, 5),
                 Stroke::Dotted => (2, 4),
             };
@@ -140,8 +139,16 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
                 chart.draw_series(DashedLineSeries::new(s.points.clone(), dash, gap, style))?
             };
             if text {
-                line.label(s.name.clone())
-                    .legend(move |(x, y)| DashedPathElement::new(vec![(x, y), (x + 24, y)], dash, gap, style));
+                // The legend's sample of the line, 20 px: a solid one as
+                // charts of up to eight series have always drawn it.
+                line.label(s.name.clone()).legend(move |(x, y)| {
+                    let sample = vec![(x, y), (x + 20, y)];
+                    if stroke == Stroke::Solid {
+                        PathElement::new(sample, style).into_dyn()
+                    } else {
+                        DashedPathElement::new(sample, dash, gap, style).into_dyn()
+                    }
+                });
             }
             match marker {
                 Marker::Circle => chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 4, c.filled())))?,
