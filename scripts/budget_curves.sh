@@ -57,6 +57,12 @@ STEPPED_FRAMES=${STEPPED_FRAMES:-100}
 OUT=${OUT:-out/curves/$FAM}
 STALENESS=${STALENESS:-300}
 find_v2x
+# RAW_LINK: the family's scenario sets no channel codec, so its maps go as
+# f32 (opv2v_like; dair_like's link applies int8 + lz4). Its latency curve
+# then runs on a faster link and its stepped link also with a camera share
+# limit (the two sections say why).
+RAW_LINK=
+[ "$FAM" = opv2v_like ] && RAW_LINK=1
 
 sweep() {
   local section=$1
@@ -114,13 +120,13 @@ for section in $SECTIONS; do
       # The fallback measures the ego alone on every frame, which each
       # segment is checked against (dair_like's scenario has it already;
       # opv2v_like's has none). Late fusion and the single agent turn it off.
-      # opv2v_like's link has no codec: the camera archs' f32 camera
-      # features (204 KB a partner) cannot fit 6 Mb/s at any selection, so
-      # their auto budget also runs with camera_share_max = 0.5 (the
-      # camera_share section's remedy). dair_like's int8 + lz4 link
-      # carries them, and its section stays as measured.
+      # On a raw link the camera archs' f32 camera features (opv2v_like:
+      # 204 KB a partner) cannot fit 6 Mb/s at any selection, so their auto
+      # budget also runs with camera_share_max = 0.5 (the camera_share
+      # section's remedy). dair_like's int8 + lz4 link carries them, and
+      # its section stays as measured.
       share=()
-      [ "$FAM" = opv2v_like ] && share=(
+      [ -n "$RAW_LINK" ] && share=(
         --variant "coscoco_auto_share:model.detector=coscoco;$AUTO;model.camera_share_max=0.5"
         --variant "prgaf_auto_share:model.detector=prgaf;$AUTO;model.camera_share_max=0.5")
       sweep stepped --grid channel.default.rate_mbps=100 \
@@ -136,12 +142,12 @@ for section in $SECTIONS; do
       # The link must carry every variant's message within the deadline
       # at 0 ms, so that the latency alone decides what arrives late.
       # dair_like's link does (27 Mb/s, int8 + lz4: ptp's map 118 KB,
-      # 35 ms on the air); opv2v_like's has no codec, and at 27 Mb/s
+      # 35 ms on the air); a raw link does not: on opv2v_like's at 27 Mb/s
       # ptp's f32 map (1.05 MB a partner) takes 311 ms and early's raw
-      # points (about 490 KB) 145 ms, late at any latency: it runs at
-      # 1000 Mb/s, under 10 ms on the air.
+      # points (about 490 KB) 145 ms, late at any latency. A raw link's
+      # curve runs at 1000 Mb/s, under 10 ms on the air.
       link=()
-      [ "$FAM" = opv2v_like ] && link=(--set channel.default.rate_mbps=1000)
+      [ -n "$RAW_LINK" ] && link=(--set channel.default.rate_mbps=1000)
       sweep latency --grid channel.default.latency_ms=0,100,200,300,400,500 "${link[@]}" \
         --variant "$SINGLE" \
         --variant "$LATE" \
