@@ -60,6 +60,17 @@ enum Stroke {
     Dotted,
 }
 
+impl Stroke {
+    /// Dash and gap lengths in pixels; none for a solid line.
+    fn dashes(self) -> Option<(u32, u32)> {
+        match self {
+            Stroke::Solid => None,
+            Stroke::Dashed => Some((8, 5)),
+            Stroke::Dotted => Some((2, 4)),
+        }
+    }
+}
+
 /// The marker at each point, changing with the stroke for the same reason
 /// (and so a legend-less chart, drawn without a font, stays readable).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -128,25 +139,19 @@ pub fn line_chart(path: &Path, title: &str, x_label: &str, y_label: &str, series
         for (i, s) in series.iter().enumerate() {
             let (c, stroke, marker) = series_look(i);
             let style = c.stroke_width(2);
-            let (dash, gap) = match stroke {
-                Stroke::Solid => (0, 0),
-                Stroke::Dashed => (8, 5),
-                Stroke::Dotted => (2, 4),
-            };
-            let line = if stroke == Stroke::Solid {
-                chart.draw_series(LineSeries::new(s.points.clone(), style))?
-            } else {
-                chart.draw_series(DashedLineSeries::new(s.points.clone(), dash, gap, style))?
+            let dashes = stroke.dashes();
+            let line = match dashes {
+                None => chart.draw_series(LineSeries::new(s.points.clone(), style))?,
+                Some((dash, gap)) => chart.draw_series(DashedLineSeries::new(s.points.clone(), dash, gap, style))?,
             };
             if text {
                 // The legend's sample of the line, 20 px: a solid one as
                 // charts of up to eight series have always drawn it.
                 line.label(s.name.clone()).legend(move |(x, y)| {
                     let sample = vec![(x, y), (x + 20, y)];
-                    if stroke == Stroke::Solid {
-                        PathElement::new(sample, style).into_dyn()
-                    } else {
-                        DashedPathElement::new(sample, dash, gap, style).into_dyn()
+                    match dashes {
+                        None => PathElement::new(sample, style).into_dyn(),
+                        Some((dash, gap)) => DashedPathElement::new(sample, dash, gap, style).into_dyn(),
                     }
                 });
             }
